@@ -1,0 +1,186 @@
+"""Batched quadrotor racing env: Warp state, torch views, the ``VecEnv`` protocol of ``sim.protocol``."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import warp as wp
+
+from sim import drone_kernels as K
+from sim.quadrotor import QuadrotorParams
+from sim.state_io import gather_rows, scatter_rows_masked
+from sim.tracks import Track, get_track, track_to_warp
+
+
+@dataclass(kw_only=True)
+class DroneEnvConfig:
+    """Task settings of drone racing; reward terms follow Swift (Kaufmann et al. 2023) / Xing et al. 2024."""
+
+    track: str = "split_s"
+    """Race track name (see sim.tracks.TRACKS)."""
+    episode_length_s: float = 20.0
+    """Time limit of an episode [s]; reaching it is a time-out (bootstrapped), not a termination."""
+    laps: int = 1
+    """Laps after which the episode ends successfully."""
+    w_progress: float = 1.0
+    """Reward per metre of progress towards the next gate centre (d_{t-1} - d_t)."""
+    w_gate: float = 5.0
+    """Bonus for passing the next gate."""
+    w_rate: float = 5e-4
+    """Penalty on |omega|^2 [(rad/s)^-2] per step."""
+    w_action_rate: float = 1e-4
+    """Penalty on |a_t - a_{t-1}|^2 per step."""
+    crash_penalty: float = 5.0
+    """Penalty for hitting the ground, a gate frame or the arena bounds (ends the episode)."""
+    start_pos_noise: float = 0.2
+    """Half-width of the uniform start-position noise per axis [m]."""
+    start_yaw_noise: float = 0.2
+    """Half-width of the uniform start-yaw noise [rad]."""
+    start_vel_noise: float = 0.1
+    """Half-width of the uniform start-velocity noise per axis [m/s]."""
+    quad: QuadrotorParams = field(default_factory=QuadrotorParams)
+
+
+def resolve_device(device: str) -> str:
+    """'auto' -> 'cuda:0' when a CUDA device is present, else 'cpu'; a CUDA request without one is an error."""
+    if device == "auto":
+        return "cuda:0" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} requested but no CUDA device is available")
+    if device == "cuda":
+        return "cuda:0"
+    return device
+
+
+class DroneRacingEnv:
+    """``num_envs`` quadrotors racing one track; every buffer is allocated once and viewed by torch zero-copy.
+
+    Tensors (torch views of Warp memory, shapes [env, ...]):
+    ``obs`` (N, 18); ``rewards`` (N,); ``dones``/``time_outs`` (N,) bool; ``outcome`` (N,) int32 (0 running,
+    1 crash, 2 time-out, 3 lap completed) and ``episode_steps`` (N,) int32 of the episodes that ended this step.
+    """
+
+    num_obs = K.NUM_OBS
+    num_actions = 4
+    state_dim = K.STATE_DIM
+
+    def __init__(self, cfg: DroneEnvConfig, num_envs: int, device: str = "cpu", seed: int = 0):
+        if num_envs <= 0:
+            raise ValueError(f"num_envs must be positive, got {num_envs}")
+        self.cfg = cfg
+        self.track: Track = get_track(cfg.track)
+        self.num_envs = num_envs
+        self.device = resolve_device(device)
+        self.policy_dt = cfg.quad.policy_dt
+        self.max_episode_length = int(math.ceil(cfg.episode_length_s / self.policy_dt))
+        self._wp_device = wp.get_device(self.device)
+        self._model = cfg.quad.to_warp()
+        self._track = track_to_warp(self.track, self.device)
+        self._task = self._make_task(cfg)
+        n = num_envs
+        with wp.ScopedDevice(self._wp_device):
+            self._rows = wp.zeros((n, K.STATE_DIM), dtype=wp.float32)
+            self._rng = wp.array(self._seed_rng(seed, n), dtype=wp.uint32)
+            self._actions = wp.zeros(n, dtype=wp.vec4)
+            self._obs = wp.zeros((n, K.NUM_OBS), dtype=wp.float32)
+            self._reward = wp.zeros(n, dtype=wp.float32)
+            self._done = wp.zeros(n, dtype=wp.bool)
+            self._time_out = wp.zeros(n, dtype=wp.bool)
+            self._outcome = wp.zeros(n, dtype=wp.int32)
+            self._episode_steps = wp.zeros(n, dtype=wp.int32)
+            self._all = wp.ones(n, dtype=wp.bool)
+        self.states = wp.to_torch(self._rows)
+        self.obs = wp.to_torch(self._obs)
+        self.rewards = wp.to_torch(self._reward)
+        self.dones = wp.to_torch(self._done)
+        self.time_outs = wp.to_torch(self._time_out)
+        self.outcome = wp.to_torch(self._outcome)
+        self.episode_steps = wp.to_torch(self._episode_steps)
+        self._actions_t = wp.to_torch(self._actions).view(n, 4)
+        self._stream = wp.stream_from_torch(torch.cuda.current_stream(self.device)) if self.is_cuda else None
+        self.reset()
+
+    @property
+    def is_cuda(self) -> bool:
+        return self._wp_device.is_cuda
+
+    def _make_task(self, cfg: DroneEnvConfig) -> K.RaceTask:
+        t = K.RaceTask()
+        t.w_progress, t.w_gate, t.w_rate = cfg.w_progress, cfg.w_gate, cfg.w_rate
+        t.w_action_rate, t.crash_penalty = cfg.w_action_rate, cfg.crash_penalty
+        t.max_steps, t.laps = self.max_episode_length, cfg.laps
+        t.start_pos_noise, t.start_yaw_noise = cfg.start_pos_noise, cfg.start_yaw_noise
+        t.start_vel_noise = cfg.start_vel_noise
+        t.hover_motor = cfg.quad.hover_motor_speed()
+        t.hover_action = wp.vec4(*cfg.quad.hover_action().tolist())
+        return t
+
+    @staticmethod
+    def _seed_rng(seed: int, n: int) -> np.ndarray:
+        return np.random.default_rng(seed).integers(1, 2**32 - 1, size=n, dtype=np.uint32)
+
+    def _launch(self, kernel, inputs: list) -> None:
+        if self._stream is not None:
+            with wp.ScopedStream(self._stream):
+                wp.launch(kernel, dim=self.num_envs, inputs=inputs, device=self._wp_device)
+        else:
+            wp.launch(kernel, dim=self.num_envs, inputs=inputs, device=self._wp_device)
+
+    # --- VecEnv protocol -------------------------------------------------------------------------------------
+    def reset(self) -> torch.Tensor:
+        self._launch(K.drone_reset_kernel, [self._track, self._task, self._all, self._rows, self._rng, self._obs])
+        self.dones.zero_()
+        self.time_outs.zero_()
+        self.outcome.zero_()
+        return self.obs
+
+    def get_observations(self) -> torch.Tensor:
+        return self.obs
+
+    def step(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+        self._actions_t.copy_(actions)
+        self.step_kernel()
+        extras = {
+            "time_outs": self.time_outs,
+            "episode": {"outcome": self.outcome, "steps": self.episode_steps},
+        }
+        return self.obs, self.rewards, self.dones, extras
+
+    def step_kernel(self) -> None:
+        """Launch the fused step with the actions already in the action buffer (graph-capturable)."""
+        self._launch(
+            K.drone_step_kernel,
+            [
+                self._model, self._track, self._task, self._actions, self._rows, self._rng, self._obs,
+                self._reward, self._done, self._time_out, self._outcome, self._episode_steps,
+            ],
+        )  # fmt: skip
+
+    def capture(self, env_ids: torch.Tensor | None = None) -> torch.Tensor:
+        if env_ids is None:
+            return self.states.clone()
+        ids = env_ids.to(device=self.device, dtype=torch.int32)
+        out = torch.empty((ids.shape[0], self.state_dim), dtype=torch.float32, device=self.device)
+        gather_rows(self._rows, wp.from_torch(ids), wp.from_torch(out))
+        return out
+
+    def restore(self, states: torch.Tensor, mask: torch.Tensor) -> None:
+        if states.shape != (self.num_envs, self.state_dim) or mask.shape != (self.num_envs,):
+            raise ValueError(f"restore: states {tuple(states.shape)} / mask {tuple(mask.shape)} do not match env")
+        src = wp.from_torch(states.to(device=self.device, dtype=torch.float32).contiguous())
+        m = wp.from_torch(mask.to(device=self.device, dtype=torch.bool).contiguous())
+        scatter_rows_masked(src, m, self._rows)
+        self._launch(K.drone_observe_kernel, [self._track, m, self._rows, self._obs])
+
+    # --- task metrics -------------------------------------------------------------------------------------------
+    def episode_metrics(self, outcome: torch.Tensor, steps: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Success flag and lap time [s] for the episodes with the given outcome codes / lengths."""
+        success = outcome == K.OUTCOME_LAP
+        return {"success": success, "lap_time": steps.to(torch.float32) * self.policy_dt}
+
+    def positions(self, states: torch.Tensor) -> torch.Tensor:
+        """World positions [m] of captured states (M, state_dim) -> (M, 3): where a state lies on the track."""
+        return states[:, K.POS : K.POS + 3]
