@@ -19,8 +19,6 @@ from sim.tracks import Track, get_track, track_to_warp
 class DroneEnvConfig:
     """Task settings of drone racing; reward terms follow Swift (Kaufmann et al. 2023) / Xing et al. 2024."""
 
-    track: str = "split_s"
-    """Race track name (see sim.tracks.TRACKS)."""
     episode_length_s: float = 20.0
     """Time limit of an episode [s]; reaching it is a time-out (bootstrapped), not a termination."""
     laps: int = 1
@@ -67,11 +65,13 @@ class DroneRacingEnv:
     num_actions = 4
     state_dim = K.STATE_DIM
 
-    def __init__(self, cfg: DroneEnvConfig, num_envs: int, device: str = "cpu", seed: int = 0):
+    def __init__(
+        self, cfg: DroneEnvConfig, num_envs: int, track: str = "split_s", device: str = "cpu", seed: int = 0
+    ):
         if num_envs <= 0:
             raise ValueError(f"num_envs must be positive, got {num_envs}")
         self.cfg = cfg
-        self.track: Track = get_track(cfg.track)
+        self.track: Track = get_track(track)
         self.num_envs = num_envs
         self.device = resolve_device(device)
         self.policy_dt = cfg.quad.policy_dt

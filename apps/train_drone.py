@@ -1,0 +1,108 @@
+"""Train a drone-racing policy with PPO: ``python -m apps.train_drone --track circle --device cpu``.
+
+Every field of ``DroneTrainConfig`` (and its nested sections) is a flag; ``--help`` lists them. The run directory
+``--out`` receives config.json, metrics.jsonl (one JSON object per iteration) and checkpoint.pt.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import tyro
+
+from learn.io import write_json
+from learn.ppo import PPOConfig
+from learn.runner import OnPolicyRunner, RunnerConfig
+from sim.drone_env import DroneEnvConfig, DroneRacingEnv, resolve_device
+from sim.tracks import get_track
+
+
+def drone_ppo() -> PPOConfig:
+    """PPO settings of agile_flight's racing policy (100 envs x 250 steps; gamma .99, lam .95, clip .2)."""
+    return PPOConfig(
+        num_steps_per_env=250,
+        num_epochs=5,
+        num_minibatches=4,
+        learning_rate=3e-4,
+        entropy_coef=0.0,
+        actor_hidden=(128, 128),
+        critic_hidden=(256, 256),
+        init_std=0.6,
+    )
+
+
+@dataclass(kw_only=True)
+class DroneTrainConfig:
+    """Drone-racing training run."""
+
+    device: str = "auto"
+    """auto (CUDA when present) | cpu | cuda | cuda:N."""
+    num_envs: int = 100
+    """Training envs."""
+    iterations: int = 2000
+    """PPO iterations."""
+    seed: int = 0
+    track: str = "split_s"
+    """Race track: split_s | circle."""
+    out: Path = Path("runs/drone")
+    """Run directory."""
+    num_eval_envs: int = 100
+    """Envs of the evaluation from the nominal start."""
+    eval_every: int = 100
+    """Evaluate every this many iterations (and after the last); 0 disables."""
+    save_every: int = 100
+    """Checkpoint every this many iterations (and after the last)."""
+    progress: bool = True
+    env: DroneEnvConfig = field(default_factory=DroneEnvConfig)
+    ppo: PPOConfig = field(default_factory=drone_ppo)
+
+
+def validate(cfg: DroneTrainConfig) -> None:
+    """Reject bad settings with a one-line error before anything compiles."""
+    if cfg.num_envs <= 0 or cfg.num_eval_envs <= 0:
+        raise ValueError(f"env counts must be positive (num_envs={cfg.num_envs}, num_eval_envs={cfg.num_eval_envs})")
+    if cfg.iterations <= 0:
+        raise ValueError(f"iterations must be positive, got {cfg.iterations}")
+    if cfg.ppo.num_minibatches <= 0 or (cfg.num_envs * cfg.ppo.num_steps_per_env) < cfg.ppo.num_minibatches:
+        raise ValueError("num_minibatches must be in [1, num_envs * num_steps_per_env]")
+    get_track(cfg.track)
+    resolve_device(cfg.device)
+
+
+def run_drone(cfg: DroneTrainConfig) -> dict[str, float]:
+    validate(cfg)
+    device = resolve_device(cfg.device)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    write_json(cfg.out / "config.json", dataclasses.asdict(cfg))
+    env = DroneRacingEnv(cfg.env, cfg.num_envs, cfg.track, device, seed=cfg.seed)
+    eval_env = DroneRacingEnv(cfg.env, cfg.num_eval_envs, cfg.track, device, seed=cfg.seed + 10_000)
+    runner = OnPolicyRunner(
+        env,
+        cfg.ppo,
+        RunnerConfig(
+            iterations=cfg.iterations, eval_every=cfg.eval_every, save_every=cfg.save_every, progress=cfg.progress
+        ),
+        cfg.out,
+        seed=cfg.seed,
+        eval_env=eval_env,
+        progress_keys={"success": "eval/success_rate", "lap_s": "eval/lap_time"},
+    )
+    final = runner.learn()
+    summary = {k: v for k, v in {**final, **runner.last_eval}.items() if k.startswith(("eval/", "train/"))}
+    print("final:", " ".join(f"{k}={v:.4g}" for k, v in summary.items() if v is not None))
+    return final
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = tyro.cli(DroneTrainConfig, args=argv)
+    try:
+        run_drone(cfg)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,46 @@
+"""Evaluation from the nominal start: run the mean action until every env has ended its first episode."""
+
+from __future__ import annotations
+
+import torch
+
+from learn.modules import ActorCritic
+from sim.protocol import VecEnv
+
+
+@torch.no_grad()
+def evaluate_first_episodes(env: VecEnv, policy: ActorCritic) -> dict[str, float]:
+    """Reset ``env`` to its nominal start and roll the deterministic policy for one episode per env.
+
+    Returns the mean episode return and length, plus the means of the task's ``env.episode_metrics`` (e.g.
+    success rate; lap time is averaged over successful episodes only, NaN when there are none)."""
+    obs = env.reset()
+    n = env.num_envs
+    finished = torch.zeros(n, dtype=torch.bool, device=env.device)
+    returns = torch.zeros(n, device=env.device)
+    lengths = torch.zeros(n, device=env.device)
+    outcome = torch.zeros(n, dtype=torch.int32, device=env.device)
+    steps = torch.zeros(n, dtype=torch.int32, device=env.device)
+    for _ in range(env.max_episode_length + 1):
+        obs, rew, dones, extras = env.step(policy.act_inference(obs))
+        active = ~finished
+        returns += rew * active
+        lengths += active.float()
+        newly = dones & active
+        outcome = torch.where(newly, extras["episode"]["outcome"], outcome)
+        steps = torch.where(newly, extras["episode"]["steps"], steps)
+        finished |= dones
+        if bool(finished.all()):
+            break
+    metrics = env.episode_metrics(outcome, steps)
+    success = metrics["success"]
+    out = {
+        "eval/return": returns.mean().item(),
+        "eval/episode_length": lengths.mean().item(),
+        "eval/success_rate": success.float().mean().item(),
+    }
+    lap = metrics.get("lap_time")
+    if lap is not None:
+        out["eval/lap_time"] = lap[success].mean().item() if bool(success.any()) else float("nan")
+    env.reset()
+    return out

@@ -1,0 +1,99 @@
+"""Networks of PPO: a Gaussian actor, a critic and a running observation normaliser (rsl_rl's modules)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+from torch.distributions import Normal
+
+ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
+
+
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, activation: str = "elu") -> nn.Sequential:
+    """Fully connected network in_dim -> hidden... -> out_dim with ``activation`` between layers."""
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"unknown activation {activation!r}; choose from {sorted(ACTIVATIONS)}")
+    layers: list[nn.Module] = []
+    dims = [in_dim, *hidden]
+    for a, b in zip(dims[:-1], dims[1:]):
+        layers += [nn.Linear(a, b), ACTIVATIONS[activation]()]
+    layers.append(nn.Linear(dims[-1], out_dim))
+    return nn.Sequential(*layers)
+
+
+class EmpiricalNormalization(nn.Module):
+    """Running mean / variance of observations (Chan's parallel update); normalises (x - mean) / (std + eps)."""
+
+    def __init__(self, dim: int, eps: float = 1e-2, until: int | None = None):
+        super().__init__()
+        self.eps = eps
+        self.until = until
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("var", torch.ones(dim))
+        self.register_buffer("count", torch.zeros((), dtype=torch.long))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / (self.var.sqrt() + self.eps)
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        if self.until is not None and self.count >= self.until:
+            return
+        n = x.shape[0]
+        batch_mean = x.mean(dim=0)
+        batch_var = x.var(dim=0, unbiased=False)
+        total = self.count + n
+        delta = batch_mean - self.mean
+        self.mean += delta * (n / total)
+        self.var.copy_((self.var * self.count + batch_var * n + delta**2 * self.count * n / total) / total)
+        self.count += n
+
+
+class ActorCritic(nn.Module):
+    """Gaussian policy N(mu(o), diag(sigma^2)) with a state-independent learned std, and a value network.
+
+    Both nets see the normalised observation when ``normalize_obs`` is on (the normaliser belongs to the policy,
+    so an exported actor carries it)."""
+
+    def __init__(
+        self,
+        num_obs: int,
+        num_actions: int,
+        actor_hidden: Sequence[int] = (256, 256),
+        critic_hidden: Sequence[int] = (256, 256),
+        activation: str = "elu",
+        init_std: float = 1.0,
+        normalize_obs: bool = True,
+    ):
+        super().__init__()
+        self.actor = mlp(num_obs, actor_hidden, num_actions, activation)
+        self.critic = mlp(num_obs, critic_hidden, 1, activation)
+        self.log_std = nn.Parameter(torch.full((num_actions,), float(torch.tensor(init_std).log())))
+        self.obs_normalizer = EmpiricalNormalization(num_obs) if normalize_obs else nn.Identity()
+
+    def normalize(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.obs_normalizer(obs)
+
+    def distribution(self, obs: torch.Tensor) -> Normal:
+        mu = self.actor(self.normalize(obs))
+        return Normal(mu, self.log_std.exp().expand_as(mu))
+
+    def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, Normal]:
+        """Sample actions; returns (actions, log-prob summed over action dims, distribution)."""
+        dist = self.distribution(obs)
+        actions = dist.sample()
+        return actions, dist.log_prob(actions).sum(-1), dist
+
+    def act_inference(self, obs: torch.Tensor) -> torch.Tensor:
+        """Deterministic (mean) action."""
+        return self.actor(self.normalize(obs))
+
+    def evaluate(self, obs: torch.Tensor) -> torch.Tensor:
+        """V(o), shape (batch,)."""
+        return self.critic(self.normalize(obs)).squeeze(-1)
+
+    def update_normalizer(self, obs: torch.Tensor) -> None:
+        if isinstance(self.obs_normalizer, EmpiricalNormalization):
+            self.obs_normalizer.update(obs)

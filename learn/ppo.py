@@ -1,0 +1,133 @@
+"""Proximal Policy Optimisation as rsl_rl runs it for legged_gym (Schulman et al. 2017; Rudin et al. 2021)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import nn
+
+from learn.modules import ActorCritic
+from learn.storage import RolloutStorage
+
+
+@dataclass(kw_only=True)
+class PPOConfig:
+    """PPO hyper-parameters; defaults are rsl_rl's (legged_gym) unless noted."""
+
+    num_steps_per_env: int = 24
+    """Rollout length per env per iteration."""
+    num_epochs: int = 5
+    """Passes over each rollout."""
+    num_minibatches: int = 4
+    """Minibatches per pass."""
+    learning_rate: float = 1e-3
+    """Initial Adam learning rate (adapted from the KL when schedule='adaptive')."""
+    schedule: Literal["adaptive", "fixed"] = "adaptive"
+    desired_kl: float = 0.01
+    """KL target of the adaptive schedule: lr /= 1.5 above 2x, lr *= 1.5 below 0.5x."""
+    lr_min: float = 1e-5
+    lr_max: float = 1e-2
+    gamma: float = 0.99
+    """Discount factor."""
+    lam: float = 0.95
+    """GAE lambda."""
+    clip: float = 0.2
+    """PPO ratio clip epsilon (also clips the value update)."""
+    value_loss_coef: float = 1.0
+    use_clipped_value_loss: bool = True
+    entropy_coef: float = 0.01
+    max_grad_norm: float = 1.0
+    actor_hidden: tuple[int, ...] = (512, 256, 128)
+    critic_hidden: tuple[int, ...] = (512, 256, 128)
+    activation: Literal["elu", "relu", "tanh"] = "elu"
+    init_std: float = 1.0
+    """Initial action standard deviation."""
+    normalize_obs: bool = True
+    """Running mean/std observation normalisation."""
+
+
+def adapt_learning_rate(lr: float, kl: float, cfg: PPOConfig) -> float:
+    """rsl_rl's adaptive rule: shrink lr by 1.5 when KL > 2 desired, grow by 1.5 when KL < desired / 2."""
+    if kl > 2.0 * cfg.desired_kl:
+        return max(cfg.lr_min, lr / 1.5)
+    if 0.0 < kl < 0.5 * cfg.desired_kl:
+        return min(cfg.lr_max, lr * 1.5)
+    return lr
+
+
+def gaussian_kl(mu_old, sigma_old, mu_new, sigma_new) -> torch.Tensor:
+    """KL(old || new) of diagonal Gaussians, summed over action dims: shape (batch,)."""
+    return torch.sum(
+        torch.log(sigma_new / sigma_old + 1e-5)
+        + (sigma_old.square() + (mu_old - mu_new).square()) / (2.0 * sigma_new.square())
+        - 0.5,
+        dim=-1,
+    )
+
+
+class GradStepHooks:
+    """Called around every optimiser step of the PPO update (the CL buffer measures the critic here)."""
+
+    def before_grad_step(self, ppo: PPO) -> None: ...
+
+    def after_grad_step(self, ppo: PPO) -> None: ...
+
+
+class PPO:
+    def __init__(self, policy: ActorCritic, cfg: PPOConfig, generator: torch.Generator):
+        self.policy = policy
+        self.cfg = cfg
+        self.learning_rate = cfg.learning_rate
+        self.optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate)
+        self.generator = generator
+
+    def update(self, storage: RolloutStorage, hooks: GradStepHooks | None = None) -> dict[str, float]:
+        """Minibatch epochs of the clipped surrogate + clipped value loss - entropy bonus; returns mean losses."""
+        cfg = self.cfg
+        sums = {"value_loss": 0.0, "surrogate_loss": 0.0, "entropy": 0.0, "kl": 0.0}
+        n = 0
+        for batch in storage.minibatches(cfg.num_minibatches, cfg.num_epochs, self.generator):
+            dist = self.policy.distribution(batch["obs"])
+            log_prob = dist.log_prob(batch["actions"]).sum(-1)
+            values = self.policy.evaluate(batch["obs"])
+            entropy = dist.entropy().sum(-1)
+
+            with torch.no_grad():
+                kl = gaussian_kl(batch["mu"], batch["sigma"], dist.mean, dist.stddev).mean()
+            if cfg.schedule == "adaptive":
+                self.learning_rate = adapt_learning_rate(self.learning_rate, kl.item(), cfg)
+                for group in self.optimizer.param_groups:
+                    group["lr"] = self.learning_rate
+
+            ratio = torch.exp(log_prob - batch["log_probs"])
+            adv = batch["advantages"]
+            surrogate = -torch.min(ratio * adv, torch.clamp(ratio, 1.0 - cfg.clip, 1.0 + cfg.clip) * adv).mean()
+            if cfg.use_clipped_value_loss:
+                clipped = batch["values"] + (values - batch["values"]).clamp(-cfg.clip, cfg.clip)
+                value_loss = torch.max((values - batch["returns"]).square(), (clipped - batch["returns"]).square())
+                value_loss = value_loss.mean()
+            else:
+                value_loss = (values - batch["returns"]).square().mean()
+            loss = surrogate + cfg.value_loss_coef * value_loss - cfg.entropy_coef * entropy.mean()
+
+            if not torch.isfinite(loss):
+                raise FloatingPointError("non-finite PPO loss; refusing to step the optimiser")
+            if hooks is not None:
+                hooks.before_grad_step(self)
+            self.optimizer.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
+            self.optimizer.step()
+            if hooks is not None:
+                hooks.after_grad_step(self)
+
+            sums["value_loss"] += value_loss.item()
+            sums["surrogate_loss"] += surrogate.item()
+            sums["entropy"] += entropy.mean().item()
+            sums["kl"] += kl.item()
+            n += 1
+        out = {k: v / max(n, 1) for k, v in sums.items()}
+        out["learning_rate"] = self.learning_rate
+        return out

@@ -1,0 +1,229 @@
+"""On-policy runner: rollout -> hooks -> PPO update -> log -> evaluate -> checkpoint.
+
+The hook points are where an initial-state buffer plugs in (see ``RunnerHooks``); the runner itself knows nothing
+about buffers or tasks beyond the ``VecEnv`` protocol.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tqdm import tqdm
+
+from learn.evaluate import evaluate_first_episodes
+from learn.io import MetricsLog, save_checkpoint
+from learn.modules import ActorCritic
+from learn.ppo import PPO, GradStepHooks, PPOConfig
+from learn.storage import RolloutStorage
+from sim.protocol import VecEnv
+
+
+@dataclass(kw_only=True)
+class RunnerConfig:
+    """Schedule of a training run."""
+
+    iterations: int = 2000
+    """PPO iterations (rollout + update)."""
+    eval_every: int = 100
+    """Evaluate from the nominal start every this many iterations (and after the last one); 0 disables."""
+    save_every: int = 100
+    """Write a checkpoint every this many iterations (and after the last one)."""
+    progress: bool = True
+    """Show a progress bar."""
+
+
+class RunnerHooks(GradStepHooks):
+    """No-op hooks; a buffer overrides what it needs.
+
+    ``needs_states``: the runner captures every env's state at every rollout step into ``storage.states``."""
+
+    needs_states: bool = False
+
+    def after_env_step(self, env: VecEnv, dones: torch.Tensor) -> None:
+        """After each env.step (resets already applied to nominal); may restore some envs from stored states."""
+
+    def after_rollout(self, storage: RolloutStorage, episode_starts: torch.Tensor) -> None:
+        """After returns/advantages are computed. ``episode_starts`` (T, N) bool marks steps that began an
+        episode (the first step of the rollout counts as a start only where it truly began one)."""
+
+    def before_update(self, ppo: PPO, storage: RolloutStorage) -> None: ...
+
+    def after_update(self, ppo: PPO) -> None: ...
+
+    def metrics(self) -> dict[str, float]:
+        return {}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+class OnPolicyRunner:
+    def __init__(
+        self,
+        env: VecEnv,
+        ppo_cfg: PPOConfig,
+        runner_cfg: RunnerConfig,
+        out_dir: Path,
+        seed: int = 0,
+        eval_env: VecEnv | None = None,
+        hooks: RunnerHooks | None = None,
+        progress_keys: dict[str, str] | None = None,
+    ):
+        self.env, self.eval_env = env, eval_env
+        self.cfg, self.ppo_cfg = runner_cfg, ppo_cfg
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.hooks = hooks or RunnerHooks()
+        self.progress_keys = progress_keys or {}
+        torch.manual_seed(seed)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.device = env.device
+        self.policy = ActorCritic(
+            env.num_obs,
+            env.num_actions,
+            ppo_cfg.actor_hidden,
+            ppo_cfg.critic_hidden,
+            ppo_cfg.activation,
+            ppo_cfg.init_std,
+            ppo_cfg.normalize_obs,
+        ).to(self.device)
+        self.ppo = PPO(self.policy, ppo_cfg, self.generator)
+        state_dim = env.state_dim if self.hooks.needs_states else 0
+        self.storage = RolloutStorage(
+            ppo_cfg.num_steps_per_env, env.num_envs, env.num_obs, env.num_actions, self.device, state_dim
+        )
+        self.iteration = 0
+        self.metrics_log = MetricsLog(self.out_dir / "metrics.jsonl")
+        n = env.num_envs
+        self._ep_return = torch.zeros(n, device=self.device)
+        self._ep_length = torch.zeros(n, device=self.device)
+        self._ep_started = torch.ones(n, dtype=torch.bool, device=self.device)
+        self.last_eval: dict[str, float] = {}
+
+    # --- rollout ------------------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def rollout(self) -> dict[str, float]:
+        env, storage, policy, gamma = self.env, self.storage, self.policy, self.ppo_cfg.gamma
+        obs = env.get_observations()
+        starts = torch.zeros(storage.num_steps, env.num_envs, dtype=torch.bool, device=self.device)
+        finished_returns, finished_lengths, outcomes, ep_steps = [], [], [], []
+        for t in range(storage.num_steps):
+            starts[t] = self._ep_started
+            states = env.capture() if self.hooks.needs_states else None
+            policy.update_normalizer(obs)
+            actions, log_prob, dist = policy.act(obs)
+            values = policy.evaluate(obs)
+            obs_t = obs.clone()
+            obs, rewards, dones, extras = env.step(actions)
+            time_outs = extras["time_outs"]
+            rewards = torch.nan_to_num(rewards, nan=0.0, posinf=0.0, neginf=0.0)
+            self._ep_return += rewards
+            # rsl_rl's bootstrap of time-outs: r += gamma * V(s_t) where the episode was cut by the time limit.
+            boot = rewards + gamma * values * time_outs
+            storage.add(obs_t, actions, boot, dones, time_outs, values, log_prob, dist.mean, dist.stddev, states)
+            self._ep_length += 1
+            if bool(dones.any()):
+                finished_returns.append(self._ep_return[dones])
+                finished_lengths.append(self._ep_length[dones])
+                ep = extras.get("episode", {})
+                if "outcome" in ep:
+                    outcomes.append(ep["outcome"][dones])
+                    ep_steps.append(ep["steps"][dones])
+            self._ep_return[dones] = 0.0
+            self._ep_length[dones] = 0.0
+            self._ep_started = dones.clone()
+            self.hooks.after_env_step(env, dones)
+            obs = env.get_observations()
+        last_values = policy.evaluate(obs)
+        storage.compute_returns(last_values, gamma, self.ppo_cfg.lam)
+        self.hooks.after_rollout(storage, starts)
+        return self._episode_stats(finished_returns, finished_lengths, outcomes, ep_steps)
+
+    def _episode_stats(self, returns, lengths, outcomes, steps) -> dict[str, float]:
+        if not returns:
+            return {}
+        stats = {
+            "train/episode_return": torch.cat(returns).mean().item(),
+            "train/episode_length": torch.cat(lengths).mean().item(),
+            "train/episodes": float(sum(r.numel() for r in returns)),
+        }
+        if outcomes and hasattr(self.env, "episode_metrics"):
+            m = self.env.episode_metrics(torch.cat(outcomes), torch.cat(steps))
+            stats["train/success_rate"] = m["success"].float().mean().item()
+        return stats
+
+    # --- loop ---------------------------------------------------------------------------------------------------
+    def learn(self, on_iteration: Callable[[dict], None] | None = None) -> dict[str, float]:
+        total = self.cfg.iterations
+        bar = tqdm(total=total, initial=self.iteration, disable=not self.cfg.progress, dynamic_ncols=True)
+        record: dict[str, float] = {}
+        while self.iteration < total:
+            t0 = time.perf_counter()
+            stats = self.rollout()
+            t1 = time.perf_counter()
+            self.hooks.before_update(self.ppo, self.storage)
+            losses = self.ppo.update(self.storage, self.hooks)
+            self.hooks.after_update(self.ppo)
+            self.storage.clear()
+            t2 = time.perf_counter()
+            self.iteration += 1
+            steps = self.storage.num_steps * self.env.num_envs
+            record = {
+                "iteration": self.iteration,
+                "env_steps": self.iteration * steps,
+                **stats,
+                **{f"loss/{k}": v for k, v in losses.items()},
+                "time/rollout_s": t1 - t0,
+                "time/update_s": t2 - t1,
+                "time/steps_per_s": steps / max(t2 - t0, 1e-9),
+                **self.hooks.metrics(),
+            }
+            last = self.iteration == total
+            if self.eval_env is not None and self.cfg.eval_every > 0 and (
+                self.iteration % self.cfg.eval_every == 0 or last
+            ):
+                self.last_eval = evaluate_first_episodes(self.eval_env, self.policy)
+                record.update(self.last_eval)
+            self.metrics_log.write(_finite(record))
+            if self.iteration % self.cfg.save_every == 0 or last:
+                self.save()
+            bar.set_postfix(self._postfix(record), refresh=False)
+            bar.update(1)
+            if on_iteration is not None:
+                on_iteration(record)
+        bar.close()
+        return record
+
+    def _postfix(self, record: dict) -> dict[str, str]:
+        keys = {"reward": "train/episode_return", **self.progress_keys}
+        src = {**self.last_eval, **record}
+        return {short: f"{src[k]:.3g}" for short, k in keys.items() if k in src}
+
+    # --- checkpoints --------------------------------------------------------------------------------------------
+    def save(self) -> Path:
+        path = self.out_dir / "checkpoint.pt"
+        payload = {
+            "iteration": self.iteration,
+            "policy": self.policy.state_dict(),
+            "optimizer": self.ppo.optimizer.state_dict(),
+            "learning_rate": self.ppo.learning_rate,
+            "hooks": self.hooks.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "generator": self.generator.get_state(),
+        }
+        save_checkpoint(path, payload)
+        self.metrics_log.sync()
+        return path
+
+
+def _finite(record: dict) -> dict:
+    """JSON has no NaN: write non-finite floats as null."""
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in record.items()}
