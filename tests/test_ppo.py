@@ -1,0 +1,67 @@
+"""PPO pieces checked by hand: GAE with dones and time-outs, the adaptive learning rate, the KL, normaliser."""
+
+import pytest
+import torch
+
+from learn.modules import EmpiricalNormalization
+from learn.ppo import PPOConfig, adapt_learning_rate, gaussian_kl
+from learn.storage import gae
+
+
+def test_gae_against_hand_computed_reference():
+    gamma, lam = 0.9, 0.8
+    # one env, T = 3; the episode ends after step 1 (terminal), a new one runs steps 2..3
+    rewards = torch.tensor([[1.0], [2.0], [3.0]])
+    values = torch.tensor([[0.5], [1.0], [1.5]])
+    dones = torch.tensor([[False], [True], [False]])
+    last = torch.tensor([2.0])
+    adv, ret = gae(rewards, values, dones, last, gamma, lam)
+    d2 = 3.0 + 0.9 * 2.0 - 1.5  # 3.3
+    d1 = 2.0 - 1.0  # terminal: no bootstrap -> 1.0
+    d0 = 1.0 + 0.9 * 1.0 - 0.5  # 1.4
+    a2 = d2
+    a1 = d1  # the done cuts the trace
+    a0 = d0 + 0.9 * 0.8 * a1  # 2.12
+    torch.testing.assert_close(adv.squeeze(1), torch.tensor([a0, a1, a2]))
+    torch.testing.assert_close(ret, adv + values)
+
+
+def test_time_out_bootstrap_folds_value_into_reward():
+    """rsl_rl's rule: on a time-out the stored reward is r + gamma * V(s_t); GAE then treats it as terminal."""
+    gamma, lam = 0.99, 0.95
+    values = torch.tensor([[2.0]])
+    r = torch.tensor([[1.0]])
+    boot = r + gamma * values * torch.tensor([[1.0]])
+    adv, ret = gae(boot, values, torch.tensor([[True]]), torch.tensor([100.0]), gamma, lam)
+    torch.testing.assert_close(ret, torch.tensor([[1.0 + 0.99 * 2.0]]))  # last_values (100) is not used
+    torch.testing.assert_close(adv, torch.tensor([[1.0 + 0.99 * 2.0 - 2.0]]))
+
+
+def test_adaptive_learning_rate_rule():
+    cfg = PPOConfig(desired_kl=0.01, lr_min=1e-5, lr_max=1e-2)
+    assert adapt_learning_rate(1e-3, 0.03, cfg) == pytest.approx(1e-3 / 1.5)
+    assert adapt_learning_rate(1e-3, 0.004, cfg) == pytest.approx(1.5e-3)
+    assert adapt_learning_rate(1e-3, 0.01, cfg) == 1e-3
+    assert adapt_learning_rate(1.2e-5, 0.5, cfg) == 1e-5  # floor
+    assert adapt_learning_rate(9e-3, 1e-4, cfg) == 1e-2  # ceiling
+
+
+def test_gaussian_kl_closed_form():
+    mu0, s0 = torch.tensor([[0.0, 1.0]]), torch.tensor([[1.0, 0.5]])
+    mu1, s1 = torch.tensor([[0.5, 1.0]]), torch.tensor([[2.0, 0.5]])
+    expected = (torch.log(torch.tensor(2.0)) + (1 + 0.25) / 8 - 0.5) + 0.0
+    torch.testing.assert_close(gaussian_kl(mu0, s0, mu1, s1), expected.reshape(1), atol=1e-4, rtol=0)
+    p = torch.distributions.Normal(mu0, s0)
+    q = torch.distributions.Normal(mu1, s1)
+    torch.testing.assert_close(gaussian_kl(mu0, s0, mu1, s1), torch.distributions.kl_divergence(p, q).sum(-1),
+                               atol=1e-4, rtol=0)
+
+
+def test_running_normaliser_matches_batch_statistics():
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(1000, 3, generator=g) * torch.tensor([1.0, 5.0, 0.1]) + torch.tensor([2.0, -1.0, 0.0])
+    norm = EmpiricalNormalization(3)
+    for chunk in x.split(137):
+        norm.update(chunk)
+    torch.testing.assert_close(norm.mean, x.mean(0), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(norm.var, x.var(0, unbiased=False), atol=1e-4, rtol=1e-4)

@@ -1,0 +1,41 @@
+"""Behavioural smoke runs of apps/train_drone.py on the CPU."""
+
+import json
+
+import pytest
+
+from apps.train_drone import DroneTrainConfig, drone_ppo, run_drone, validate
+from learn.io import read_metrics
+
+
+def test_training_on_circle_track_raises_return(tmp_path):
+    ppo = drone_ppo()
+    ppo.num_steps_per_env = 100
+    cfg = DroneTrainConfig(
+        device="cpu", num_envs=64, iterations=30, track="circle", out=tmp_path, num_eval_envs=16,
+        eval_every=30, progress=False, ppo=ppo,
+    )  # fmt: skip
+    run_drone(cfg)
+    records = read_metrics(tmp_path / "metrics.jsonl")
+    assert [r["iteration"] for r in records] == list(range(1, 31))
+    first = sum(r["train/episode_return"] for r in records[:3]) / 3
+    last = sum(r["train/episode_return"] for r in records[-3:]) / 3
+    assert last > first + 5.0, (first, last)
+    assert "eval/success_rate" in records[-1]
+    assert (tmp_path / "checkpoint.pt").exists()
+    saved = json.loads((tmp_path / "config.json").read_text())
+    assert saved["track"] == "circle" and saved["ppo"]["num_steps_per_env"] == 100
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"num_envs": -4}, "env counts must be positive"),
+        ({"track": "moon"}, "unknown track 'moon'"),
+        ({"iterations": 0}, "iterations must be positive"),
+    ],
+)
+def test_bad_config_is_rejected_before_work(change, message):
+    cfg = DroneTrainConfig(**change)
+    with pytest.raises(ValueError, match=message):
+        validate(cfg)
