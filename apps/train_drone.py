@@ -10,9 +10,11 @@ import dataclasses
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import tyro
 
+from buffer.isb import BufferConfig, InitialStateBuffer, validate_buffer
 from learn.io import write_json
 from learn.ppo import PPOConfig
 from learn.runner import OnPolicyRunner, RunnerConfig
@@ -32,6 +34,11 @@ def drone_ppo() -> PPOConfig:
         critic_hidden=(256, 256),
         init_std=0.6,
     )
+
+
+def drone_buffer() -> BufferConfig:
+    """The paper's drone setting: only states of episodes that began at the nominal start enter V."""
+    return BufferConfig(only_nominal_starts=True)
 
 
 @dataclass(kw_only=True)
@@ -58,6 +65,8 @@ class DroneTrainConfig:
     progress: bool = True
     env: DroneEnvConfig = field(default_factory=DroneEnvConfig)
     ppo: PPOConfig = field(default_factory=drone_ppo)
+    isb: Annotated[BufferConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=drone_buffer)
+    """Initial-state buffer (flags without prefix: --buffer, --isb-mode, --isb-prob, ...)."""
 
 
 def validate(cfg: DroneTrainConfig) -> None:
@@ -69,6 +78,7 @@ def validate(cfg: DroneTrainConfig) -> None:
     if cfg.ppo.num_minibatches <= 0 or (cfg.num_envs * cfg.ppo.num_steps_per_env) < cfg.ppo.num_minibatches:
         raise ValueError("num_minibatches must be in [1, num_envs * num_steps_per_env]")
     get_track(cfg.track)
+    validate_buffer(cfg.isb)
     resolve_device(cfg.device)
 
 
@@ -79,6 +89,7 @@ def run_drone(cfg: DroneTrainConfig) -> dict[str, float]:
     write_json(cfg.out / "config.json", dataclasses.asdict(cfg))
     env = DroneRacingEnv(cfg.env, cfg.num_envs, cfg.track, device, seed=cfg.seed)
     eval_env = DroneRacingEnv(cfg.env, cfg.num_eval_envs, cfg.track, device, seed=cfg.seed + 10_000)
+    hooks = InitialStateBuffer(cfg.isb, env, cfg.out, seed=cfg.seed) if cfg.isb.buffer != "none" else None
     runner = OnPolicyRunner(
         env,
         cfg.ppo,
@@ -88,7 +99,10 @@ def run_drone(cfg: DroneTrainConfig) -> dict[str, float]:
         cfg.out,
         seed=cfg.seed,
         eval_env=eval_env,
-        progress_keys={"success": "eval/success_rate", "lap_s": "eval/lap_time"},
+        hooks=hooks,
+        progress_keys={
+            "success": "eval/success_rate", "lap_s": "eval/lap_time", "isb": "buffer/isb_start_fraction",
+        },  # fmt: skip
     )
     final = runner.learn()
     summary = {k: v for k, v in {**final, **runner.last_eval}.items() if k.startswith(("eval/", "train/"))}

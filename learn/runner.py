@@ -45,6 +45,9 @@ class RunnerHooks(GradStepHooks):
 
     needs_states: bool = False
 
+    def bind(self, runner: OnPolicyRunner) -> None:
+        """Called once by the runner after it built the policy (hooks may keep a reference to it)."""
+
     def after_env_step(self, env: VecEnv, dones: torch.Tensor) -> None:
         """After each env.step (resets already applied to nominal); may restore some envs from stored states."""
 
@@ -107,6 +110,7 @@ class OnPolicyRunner:
         self._ep_length = torch.zeros(n, device=self.device)
         self._ep_started = torch.ones(n, dtype=torch.bool, device=self.device)
         self.last_eval: dict[str, float] = {}
+        self.hooks.bind(self)
 
     # --- rollout ------------------------------------------------------------------------------------------------
     @torch.no_grad()

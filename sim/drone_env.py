@@ -167,12 +167,14 @@ class DroneRacingEnv:
         gather_rows(self._rows, wp.from_torch(ids), wp.from_torch(out))
         return out
 
-    def restore(self, states: torch.Tensor, mask: torch.Tensor) -> None:
+    def restore(self, states: torch.Tensor, mask: torch.Tensor, new_episode: bool = False) -> None:
         if states.shape != (self.num_envs, self.state_dim) or mask.shape != (self.num_envs,):
             raise ValueError(f"restore: states {tuple(states.shape)} / mask {tuple(mask.shape)} do not match env")
         src = wp.from_torch(states.to(device=self.device, dtype=torch.float32).contiguous())
         m = wp.from_torch(mask.to(device=self.device, dtype=torch.bool).contiguous())
         scatter_rows_masked(src, m, self._rows)
+        if new_episode:
+            self._launch(K.drone_begin_episode_kernel, [m, self._rows])
         self._launch(K.drone_observe_kernel, [self._track, m, self._rows, self._obs])
 
     # --- task metrics -------------------------------------------------------------------------------------------

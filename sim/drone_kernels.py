@@ -279,3 +279,13 @@ def drone_observe_kernel(
     tid = wp.tid()
     if mask[tid]:
         write_observation(track, load_state(rows, tid), obs, tid)
+
+
+@wp.kernel
+def drone_begin_episode_kernel(mask: wp.array(dtype=wp.bool), rows: wp.array2d(dtype=wp.float32)):
+    """Start a new episode from the masked envs' current state: episode timer and lap progress back to zero
+    (the next gate stays: a drone restarted mid-track flies a full lap from there)."""
+    tid = wp.tid()
+    if mask[tid]:
+        rows[tid, STEPS] = 0.0
+        rows[tid, PASSED] = 0.0

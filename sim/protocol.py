@@ -48,7 +48,10 @@ class VecEnv(Protocol):
         Restoring a captured row reproduces the env's future exactly (given the same actions and RNG)."""
         ...
 
-    def restore(self, states: torch.Tensor, mask: torch.Tensor) -> None:
+    def restore(self, states: torch.Tensor, mask: torch.Tensor, new_episode: bool = False) -> None:
         """Write states[i] (num_envs, state_dim) into env i wherever mask[i] (num_envs,) is true, and refresh
-        those envs' observations. Envs with mask false are left bit-identical."""
+        those envs' observations. Envs with mask false are left bit-identical.
+
+        ``new_episode``: the restored state begins a new episode (episode timer and per-episode progress are
+        reset; the physical state is restored exactly) -- how the initial-state buffer restarts envs."""
         ...

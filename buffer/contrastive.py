@@ -1,0 +1,122 @@
+"""CL-Buffer: a projection network trained so that states whose value improves alike under a policy-gradient step
+lie close together (Messikommer et al. 2024, Sec. III).
+
+Per PPO gradient step: for a fixed set of sub-trajectories (segments) of the current rollout, the value improvement
+D(s) = sum_t gamma^t A_GAE(s_t) is evaluated with the critic before and after the step; the segments whose
+improvement g = D_after - D_before is largest form the positive set P, the smallest the negative set Nn, and one Adam
+step on the projection f lowers the supervised-contrastive loss
+
+    L = mean_{i in P} -log( sum_{j in P, j != i} exp(s_ij / tau) / sum_{k in P u Nn, k != i} exp(s_ik / tau) ),
+
+with s_ij the cosine similarity of f(x_i) and f(x_j) (positive exponent: similar states attract; the paper's Eq. 7
+writes exp(-g/tau) with g a similarity, a sign slip). Only the first state of each segment is embedded.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from learn.storage import gae
+
+
+class Projection(nn.Module):
+    """f: obs -> 64 -> 64 -> 64 with Tanh, output L2-normalised (the authors' 3-layer MLP)."""
+
+    def __init__(self, obs_dim: int, width: int = 64):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(obs_dim, width), nn.Tanh(), nn.Linear(width, width), nn.Tanh(), nn.Linear(width, width)
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return nn.functional.normalize(self.net(x), dim=-1)
+
+
+def contrastive_loss(z: torch.Tensor, pos: torch.Tensor, neg: torch.Tensor, tau: float) -> torch.Tensor:
+    """The loss above for embeddings z (M, E) (unit rows) and index sets pos, neg into z."""
+    zp, zn = z[pos], z[neg]
+    sim_pp = zp @ zp.T / tau  # (P, P)
+    sim_pn = zp @ zn.T / tau  # (P, Nn)
+    eye = torch.eye(len(pos), dtype=torch.bool, device=z.device)
+    sim_pp = sim_pp.masked_fill(eye, float("-inf"))
+    log_num = torch.logsumexp(sim_pp, dim=1)
+    log_den = torch.logsumexp(torch.cat([sim_pp, sim_pn], dim=1), dim=1)
+    return (log_den - log_num).mean()
+
+
+def mine(g: torch.Tensor, k: int, authors_argpartition: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices of the k largest (positives) and k smallest (negatives) improvements.
+
+    ``authors_argpartition`` reproduces the public code's ``np.argpartition(g, k)[-k:]`` for the positives, which
+    returns k arbitrary elements above the k-th smallest, not the k largest (an ablation only)."""
+    if authors_argpartition:
+        part = np.argpartition(g.detach().cpu().numpy(), k)
+        return torch.as_tensor(part[-k:], device=g.device), torch.as_tensor(part[:k], device=g.device)
+    return g.topk(k).indices, (-g).topk(k).indices
+
+
+@dataclass
+class Segments:
+    """M sub-trajectories of a rollout, padded to the longest: obs (L+1, M, O), rewards/dones (L, M), lengths."""
+
+    obs: torch.Tensor
+    rewards: torch.Tensor
+    dones: torch.Tensor
+    lengths: torch.Tensor
+    first_obs: torch.Tensor  # (M, O)
+
+
+def draw_segments(
+    obs: torch.Tensor,
+    rewards: torch.Tensor,
+    dones: torch.Tensor,
+    eligible: torch.Tensor,
+    num: int,
+    min_len: int,
+    max_len: int,
+    generator: torch.Generator,
+) -> Segments | None:
+    """Draw ``num`` segments from a rollout (obs (T, N, O), rewards/dones (T, N)) starting at eligible (T, N)
+    states: each runs to its episode's end or is truncated (at ``max_len`` or one step before the rollout's end, so
+    that V(s_L) exists for the bootstrap). Segments shorter than ``min_len`` are not drawn. None if none qualify."""
+    T, N = rewards.shape
+    t = torch.arange(T, device=rewards.device)[:, None].expand(T, N)
+    idx = torch.where(dones, t, torch.full_like(t, T)).flip(0).cummin(0).values.flip(0)  # next done
+    to_end = torch.where(idx < T, idx - t + 1, T - 1 - t)  # ends at a done, or truncated before T-1
+    length = to_end.clamp(max=max_len)
+    ok = (eligible & (length >= min_len)).flatten().nonzero().squeeze(1)
+    if ok.numel() == 0:
+        return None
+    pick = ok[torch.randint(ok.numel(), (num,), generator=generator, device="cpu").to(ok.device)]
+    t0, env = pick // N, pick % N
+    lengths = length.flatten()[pick]
+    L = int(lengths.max())
+    steps = (t0[None, :] + torch.arange(L + 1, device=t0.device)[:, None]).clamp(max=T - 1)  # (L+1, M)
+    seg_obs = obs[steps, env[None, :]]
+    seg_rew = rewards[steps[:-1], env[None, :]]
+    seg_done = dones[steps[:-1], env[None, :]]
+    return Segments(seg_obs, seg_rew, seg_done, lengths, obs[t0, env])
+
+
+@torch.no_grad()
+def value_improvement(critic, seg: Segments, gamma: float, lam: float) -> torch.Tensor:
+    """D(s) = sum_{l < L} gamma^l A_GAE(s_l) per segment (M,), with the critic ``critic(obs) -> (..., )``."""
+    Lp1, M, O = seg.obs.shape
+    values = critic(seg.obs.reshape(-1, O)).reshape(Lp1, M)
+    L = Lp1 - 1
+    l = torch.arange(L, device=values.device)[:, None]
+    last = l == (seg.lengths[None, :] - 1)
+    ended = seg.dones & (l < seg.lengths[None, :])
+    # truncated segments bootstrap from V(s_L): fold gamma V into the last reward, then cut like a done
+    boot = last & ~ended
+    v_next = values[1:]
+    rewards = seg.rewards + gamma * v_next * boot
+    cut = ended | last
+    adv, _ = gae(rewards, values[:-1], cut, torch.zeros(M, device=values.device), gamma, lam)
+    discount = gamma ** l.to(values.dtype)
+    valid = l < seg.lengths[None, :]
+    return (discount * adv * valid).sum(0)

@@ -1,0 +1,291 @@
+"""The initial-state buffer (ISB) as runner hooks: collect visited states, select N of them after each rollout with
+the configured strategy, and restart ended episodes from them with probability p.
+
+Task-agnostic: it touches the env only through ``capture``/``restore`` of ``sim.protocol.VecEnv``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from buffer.contrastive import Projection, contrastive_loss, draw_segments, mine, value_improvement
+from buffer.strategies import SelectionContext, select
+from buffer.visited import RolloutVisits, VisitedStates, VisitFilter
+from learn.ppo import PPO
+from learn.runner import RunnerHooks
+from learn.storage import RolloutStorage
+from sim.protocol import VecEnv
+
+Strategy = Literal["none", "random", "obs", "cl", "terminal", "value"]
+
+
+@dataclass(kw_only=True)
+class BufferConfig:
+    """Initial-state buffer settings; defaults are the paper's (N 256, p 0.8, K 64, CL tau 0.5, |P| = |Nn| = 10)."""
+
+    buffer: Strategy = "none"
+    """ISB strategy: none (vanilla) | random | obs | cl | terminal | value."""
+    isb_size: int = 256
+    """N: states selected after each rollout."""
+    isb_prob: float = 0.8
+    """p: probability that an ended episode restarts from an ISB state instead of the nominal start."""
+    isb_mode: Literal["replace", "accumulate"] = "replace"
+    """replace: the ISB is the latest selection (the authors' code); accumulate: selections are appended to a FIFO
+    of isb_capacity states (the paper's wording). Default replace: the ISB then follows the current policy's
+    frontier instead of restarting from states that were hard many iterations ago."""
+    isb_capacity: int = 2048
+    """ISB capacity in accumulate mode."""
+    visited_capacity: int = 50_000
+    """Capacity of the visited-states FIFO V."""
+    num_clusters: int = 64
+    """K of the k-means of the Obs- and CL-Buffer."""
+    kmeans_iters: int = 100
+    kmeans_tol: float = 1e-4
+    kmeans_max_points: int = 16384
+    """k-means runs on a uniform subsample of V of at most this many states (the N/K nearest states are then
+    taken from all of V); bounds the clustering cost on large buffers and on the CPU."""
+    min_steps_since_start: int = 0
+    """Filter: only states at least this many steps into their episode enter V (paper, quadruped: 15)."""
+    min_accumulated_reward: float | None = None
+    """Filter: only states whose episode has earned at least this much so far enter V (paper, quadruped: 0)."""
+    only_nominal_starts: bool = False
+    """Filter: only states of episodes that began at the nominal start enter V (paper, drone)."""
+    cl_lr: float = 1e-4
+    """Adam learning rate of the projection network."""
+    cl_tau: float = 0.5
+    """Temperature of the contrastive loss."""
+    cl_num_pos: int = 10
+    """|P| = |Nn|: positives and negatives mined per gradient step."""
+    cl_num_segments: int = 256
+    """Sub-trajectories drawn per policy update to measure value improvements."""
+    cl_min_len: int = 16
+    """Shortest sub-trajectory."""
+    cl_max_len: int = 64
+    """Longest sub-trajectory (a cap on compute; the authors run to the episode end)."""
+    cl_authors_argpartition: bool = False
+    """Ablation: mine positives with the authors' np.argpartition(g, k)[-k:] instead of the true top-k."""
+    isb_log_every: int = 100
+    """Save the ISB (states, positions, clusters) every this many iterations to RUN/isb/; 0 disables."""
+
+
+def validate_buffer(cfg: BufferConfig) -> None:
+    if not 0.0 <= cfg.isb_prob <= 1.0:
+        raise ValueError(f"isb_prob must be in [0, 1], got {cfg.isb_prob}")
+    if cfg.isb_size <= 0 or cfg.visited_capacity < cfg.isb_size:
+        raise ValueError(f"need 0 < isb_size <= visited_capacity (got {cfg.isb_size}, {cfg.visited_capacity})")
+    if cfg.buffer in ("obs", "cl") and not 0 < cfg.num_clusters <= cfg.isb_size:
+        raise ValueError(f"need 0 < num_clusters (K) <= isb_size (N), got K={cfg.num_clusters}, N={cfg.isb_size}")
+    if cfg.isb_mode == "accumulate" and cfg.isb_capacity < cfg.isb_size:
+        raise ValueError("isb_capacity must be >= isb_size in accumulate mode")
+    if cfg.cl_min_len < 1 or cfg.cl_max_len < cfg.cl_min_len:
+        raise ValueError("need 1 <= cl_min_len <= cl_max_len")
+
+
+@dataclass
+class _Rollout:
+    """Per-step bookkeeping of the current rollout (which episodes began from the ISB)."""
+
+    from_nominal: list[torch.Tensor] = field(default_factory=list)
+    episodes: int = 0
+    from_isb: int = 0
+
+
+class InitialStateBuffer(RunnerHooks):
+    needs_states = True
+
+    def __init__(self, cfg: BufferConfig, env: VecEnv, run_dir: Path | None = None, seed: int = 0):
+        validate_buffer(cfg)
+        self.cfg, self.env, self.device = cfg, env, env.device
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+        self.generator = torch.Generator().manual_seed(seed + 7919)
+        self.device_generator = torch.Generator(device=self.device).manual_seed(seed + 104729)
+        filt = VisitFilter(
+            min_steps_since_start=cfg.min_steps_since_start,
+            min_accumulated_reward=cfg.min_accumulated_reward,
+            only_nominal_starts=cfg.only_nominal_starts,
+        )
+        self.visited = VisitedStates(cfg.visited_capacity, env.state_dim, env.num_obs, env.num_envs, self.device, filt)
+        self.isb = torch.zeros(0, env.state_dim, device=self.device)
+        self.isb_labels = torch.zeros(0, dtype=torch.long, device=self.device)
+        self.episode_from_isb = torch.zeros(env.num_envs, dtype=torch.bool, device=self.device)
+        self.projection = Projection(env.num_obs).to(self.device) if cfg.buffer == "cl" else None
+        self.proj_optimizer = (
+            torch.optim.Adam(self.projection.parameters(), lr=cfg.cl_lr) if self.projection is not None else None
+        )
+        self.policy = None
+        self.gamma, self.lam = 0.99, 0.95
+        self.iteration = 0
+        self._roll = _Rollout()
+        self._timing: dict[str, float] = {}
+        self._cl_loss: list[float] = []
+        self._segments = None
+        self._d_before = None
+
+    def bind(self, runner) -> None:
+        self.policy = runner.policy
+        self.gamma, self.lam = runner.ppo_cfg.gamma, runner.ppo_cfg.lam
+
+    # --- during the rollout ----------------------------------------------------------------------------------
+    def after_env_step(self, env: VecEnv, dones: torch.Tensor) -> None:
+        self._roll.from_nominal.append(~self.episode_from_isb)
+        if self.cfg.buffer == "none" or self.isb.shape[0] == 0:
+            self.episode_from_isb = self.episode_from_isb & ~dones
+            return
+        n = env.num_envs
+        u = torch.rand(n, generator=self.device_generator, device=self.device)
+        use = dones & (u < self.cfg.isb_prob)
+        pick = torch.randint(self.isb.shape[0], (n,), generator=self.device_generator, device=self.device)
+        env.restore(self.isb[pick], use, new_episode=True)
+        self.episode_from_isb = torch.where(dones, use, self.episode_from_isb)
+        self._roll.episodes += int(dones.sum())
+        self._roll.from_isb += int(use.sum())
+
+    # --- after the rollout -------------------------------------------------------------------------------------
+    def after_rollout(self, storage: RolloutStorage, episode_starts: torch.Tensor) -> None:
+        t0 = time.perf_counter()
+        visits = RolloutVisits(
+            states=storage.states,
+            obs=storage.observations,
+            rewards=storage.rewards,
+            dones=storage.dones,
+            starts=episode_starts,
+            from_nominal=torch.stack(self._roll.from_nominal),
+        )
+        self.visited.insert(visits)
+        self._eligible = self.visited.last_keep
+        t1 = time.perf_counter()
+        if self.cfg.buffer != "none" and self.visited.size >= self.cfg.isb_size:
+            self._select()
+        t2 = time.perf_counter()
+        self._timing = {"buffer/insert_s": t1 - t0, "buffer/select_s": t2 - t1}
+        self._last_rollout = (self._roll.episodes, self._roll.from_isb)
+        self._roll = _Rollout()
+        self.iteration += 1
+        if self.cfg.isb_log_every > 0 and self.run_dir is not None and self.iteration % self.cfg.isb_log_every == 0:
+            self.save_snapshot()
+
+    def _embed(self, obs: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return self.projection(self.policy.normalize(obs))
+
+    def _select(self) -> None:
+        v = self.visited
+        ctx = SelectionContext(
+            obs=v.obs[: v.size],
+            steps_to_end=v.steps_to_end,
+            values=lambda: self._critic_values(v.obs[: v.size]),
+            embed=(lambda: self._embed(v.obs[: v.size])) if self.projection is not None else None,
+            num_clusters=self.cfg.num_clusters,
+            kmeans_iters=self.cfg.kmeans_iters,
+            kmeans_tol=self.cfg.kmeans_tol,
+            kmeans_max_points=self.cfg.kmeans_max_points,
+            generator=self.generator,
+        )
+        idx, labels = select(self.cfg.buffer, ctx, self.cfg.isb_size)
+        chosen = v.states[idx]
+        if self.cfg.isb_mode == "replace":
+            self.isb, self.isb_labels = chosen, labels
+        else:
+            self.isb = torch.cat([self.isb, chosen])[-self.cfg.isb_capacity :]
+            self.isb_labels = torch.cat([self.isb_labels, labels])[-self.cfg.isb_capacity :]
+
+    def _critic_values(self, obs: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return torch.cat([self.policy.evaluate(chunk) for chunk in obs.split(65536)])
+
+    # --- around the PPO update (CL only) -----------------------------------------------------------------------
+    def before_update(self, ppo: PPO, storage: RolloutStorage) -> None:
+        self._segments = None
+        self._cl_loss = []
+        self._cl_time = 0.0
+        if self.projection is None:
+            return
+        t0 = time.perf_counter()
+        c = self.cfg
+        self._segments = draw_segments(
+            storage.observations, storage.rewards, storage.dones, self._eligible,
+            c.cl_num_segments, c.cl_min_len, c.cl_max_len, self.generator,
+        )  # fmt: skip
+        if self._segments is not None:
+            self._d_before = value_improvement(self.policy.evaluate, self._segments, self.gamma, self.lam)
+        self._cl_time += time.perf_counter() - t0
+
+    def after_grad_step(self, ppo: PPO) -> None:
+        if self._segments is None:
+            return
+        t0 = time.perf_counter()
+        c = self.cfg
+        d_after = value_improvement(self.policy.evaluate, self._segments, self.gamma, self.lam)
+        g = d_after - self._d_before
+        self._d_before = d_after
+        k = min(c.cl_num_pos, g.numel() // 2)
+        if k >= 2:
+            pos, neg = mine(g, k, c.cl_authors_argpartition)
+            with torch.no_grad():
+                x = self.policy.normalize(self._segments.first_obs)
+            loss = contrastive_loss(self.projection(x), pos, neg, c.cl_tau)
+            self.proj_optimizer.zero_grad()
+            loss.backward()
+            self.proj_optimizer.step()
+            self._cl_loss.append(loss.item())
+        self._cl_time += time.perf_counter() - t0
+
+    # --- reporting ---------------------------------------------------------------------------------------------
+    def metrics(self) -> dict[str, float]:
+        episodes, from_isb = getattr(self, "_last_rollout", (0, 0))
+        out = {
+            "buffer/isb_start_fraction": from_isb / episodes if episodes else 0.0,
+            "buffer/visited": float(self.visited.size),
+            "buffer/isb_size": float(self.isb.shape[0]),
+            **self._timing,
+        }
+        if self.projection is not None:
+            out["buffer/cl_train_s"] = getattr(self, "_cl_time", 0.0)
+            if self._cl_loss:
+                out["buffer/cl_loss"] = float(np.mean(self._cl_loss))
+        out["buffer/time_s"] = sum(v for k, v in out.items() if k.endswith("_s") and k != "buffer/time_s")
+        return out
+
+    def save_snapshot(self) -> Path | None:
+        """RUN/isb/iter_XXXXXX.npz: the ISB's states, world positions and cluster labels (where the ISB lies)."""
+        if self.run_dir is None or self.isb.shape[0] == 0:
+            return None
+        folder = self.run_dir / "isb"
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / f"iter_{self.iteration:06d}.npz"
+        tmp = folder / f".{path.name}.tmp.npz"
+        positions = self.env.positions(self.isb) if hasattr(self.env, "positions") else self.isb[:, :3]
+        np.savez(tmp, states=self.isb.cpu().numpy(), positions=positions.cpu().numpy(),
+                 labels=self.isb_labels.cpu().numpy(), iteration=self.iteration)  # fmt: skip
+        tmp.replace(path)
+        return path
+
+    def state_dict(self) -> dict:
+        d = {
+            "visited": self.visited.state_dict(),
+            "isb": self.isb,
+            "isb_labels": self.isb_labels,
+            "episode_from_isb": self.episode_from_isb,
+            "generator": self.generator.get_state(),
+            "iteration": torch.tensor(self.iteration),
+        }
+        if self.projection is not None:
+            d["projection"] = self.projection.state_dict()
+            d["proj_optimizer"] = self.proj_optimizer.state_dict()
+        return d
+
+    def load_state_dict(self, d: dict) -> None:
+        self.visited.load_state_dict(d["visited"])
+        self.isb, self.isb_labels = d["isb"].to(self.device), d["isb_labels"].to(self.device)
+        self.episode_from_isb = d["episode_from_isb"].to(self.device)
+        self.generator.set_state(d["generator"])
+        self.iteration = int(d["iteration"])
+        if self.projection is not None:
+            self.projection.load_state_dict(d["projection"])
+            self.proj_optimizer.load_state_dict(d["proj_optimizer"])

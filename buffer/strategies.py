@@ -1,0 +1,63 @@
+"""ISB selection strategies: which N states of the visited-states buffer V to restart from."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from buffer.kmeans import kmeans, nearest_to_centers
+
+
+@dataclass
+class SelectionContext:
+    """What a strategy may look at; expensive quantities are computed lazily."""
+
+    obs: torch.Tensor
+    """(M, O) observations of V."""
+    steps_to_end: Callable[[], torch.Tensor]
+    """() -> (M,) steps from each state to its episode's end (large where unknown)."""
+    values: Callable[[], torch.Tensor]
+    """() -> (M,) critic values of the states."""
+    embed: Callable[[], torch.Tensor] | None
+    """() -> (M, E) CL embeddings (None without a projection net)."""
+    num_clusters: int
+    kmeans_iters: int
+    kmeans_tol: float
+    kmeans_max_points: int
+    generator: torch.Generator
+
+
+def _cluster_select(x: torch.Tensor, n: int, ctx: SelectionContext) -> tuple[torch.Tensor, torch.Tensor]:
+    """Spherical k-means with K centres, then the N/K states nearest to each centre; labels = their centre."""
+    k = ctx.num_clusters
+    fit_on = x
+    if x.shape[0] > ctx.kmeans_max_points:
+        sub = torch.randperm(x.shape[0], generator=ctx.generator)[: ctx.kmeans_max_points].to(x.device)
+        fit_on = x[sub]
+    res = kmeans(fit_on, k, ctx.generator, ctx.kmeans_iters, ctx.kmeans_tol, spherical=True)
+    per = max(1, n // k)
+    idx = nearest_to_centers(x, res.centers, per, spherical=True)
+    labels = torch.arange(k, device=x.device).repeat_interleave(min(per, x.shape[0]))
+    return idx, labels
+
+
+def select(strategy: str, ctx: SelectionContext, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices into V of the selected states and a cluster label per state (0 for unclustered strategies)."""
+    m = ctx.obs.shape[0]
+    zeros = torch.zeros(min(n, m), dtype=torch.long, device=ctx.obs.device)
+    if strategy == "random":
+        idx = torch.randint(m, (n,), generator=ctx.generator, device="cpu").to(ctx.obs.device)
+        return idx, torch.zeros(n, dtype=torch.long, device=ctx.obs.device)
+    if strategy == "obs":
+        return _cluster_select(ctx.obs, n, ctx)
+    if strategy == "cl":
+        if ctx.embed is None:
+            raise ValueError("the cl strategy needs a projection network")
+        return _cluster_select(ctx.embed(), n, ctx)
+    if strategy == "terminal":
+        return (-ctx.steps_to_end()).topk(min(n, m)).indices, zeros
+    if strategy == "value":
+        return ctx.values().topk(min(n, m)).indices, zeros
+    raise ValueError(f"unknown buffer strategy {strategy!r}")
