@@ -1,0 +1,191 @@
+"""Initial-state buffer: V's ring and filters, k-means, selection, CL mining and loss, wiring into training."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from sklearn.cluster import KMeans
+
+from buffer.contrastive import (
+    Projection,
+    Segments,
+    contrastive_loss,
+    draw_segments,
+    mine,
+    value_improvement,
+)
+from buffer.kmeans import kmeans, nearest_to_centers
+from buffer.visited import RolloutVisits, VisitedStates, VisitFilter, episode_progress
+
+
+def rollout(T, N, reward=1.0, dones=None, starts=None, nominal=None, offset=0.0):
+    """States carry (time, env, offset) so that entries are recognisable."""
+    t = torch.arange(T, dtype=torch.float32)[:, None].expand(T, N)
+    e = torch.arange(N, dtype=torch.float32)[None, :].expand(T, N)
+    states = torch.stack([t, e, torch.full((T, N), offset)], dim=-1)
+    z = torch.zeros(T, N, dtype=torch.bool)
+    return RolloutVisits(
+        states=states,
+        obs=states.clone(),
+        rewards=torch.full((T, N), reward) if not torch.is_tensor(reward) else reward,
+        dones=z.clone() if dones is None else dones,
+        starts=z.clone() if starts is None else starts,
+        from_nominal=torch.ones(T, N, dtype=torch.bool) if nominal is None else nominal,
+    )
+
+
+def test_episode_progress_hand_computed():
+    rewards = torch.tensor([[1.0], [2.0], [3.0], [4.0]])
+    starts = torch.tensor([[False], [False], [True], [False]])
+    steps, acc = episode_progress(rewards, starts, torch.tensor([5]), torch.tensor([10.0]))
+    assert steps.squeeze(1).tolist() == [5, 6, 0, 1]
+    assert acc.squeeze(1).tolist() == [10.0, 11.0, 0.0, 3.0]
+
+
+def test_fifo_wraps_around_and_keeps_newest():
+    v = VisitedStates(10, 3, 3, 2, "cpu", VisitFilter())
+    v.insert(rollout(4, 2, offset=0.0))  # 8 entries
+    v.insert(rollout(4, 2, offset=1.0))  # 8 more: the ring holds the newest 10
+    assert v.size == 10 and v.ptr == 6
+    offsets = v.states[:, 2]
+    assert int((offsets == 1.0).sum()) == 8 and int((offsets == 0.0).sum()) == 2
+    # the two survivors of the first rollout are its last two entries (t=3, env 0 and 1)
+    old = v.states[offsets == 0.0]
+    assert old[:, 0].tolist() == [3.0, 3.0] and sorted(old[:, 1].tolist()) == [0.0, 1.0]
+    assert v.global_step[offsets == 1.0].min() == 4  # second rollout starts at global step 4
+
+
+def test_filters_on_steps_reward_and_nominal_start():
+    T, N = 6, 2
+    starts = torch.zeros(T, N, dtype=torch.bool)
+    starts[0] = True
+    rewards = torch.ones(T, N)
+    rewards[:, 1] = -1.0  # env 1 accumulates negative reward
+    nominal = torch.ones(T, N, dtype=torch.bool)
+    v = VisitedStates(100, 3, 3, N, "cpu", VisitFilter(min_steps_since_start=2, min_accumulated_reward=0.0))
+    v.insert(rollout(T, N, reward=rewards, starts=starts, nominal=nominal))
+    assert v.size == 4  # env 0, t = 2..5 (env 1's accumulated reward is negative from t = 1)
+    assert v.env_id[: v.size].tolist() == [0, 0, 0, 0]
+    assert v.steps_since_start[: v.size].tolist() == [2, 3, 4, 5]
+    assert v.accumulated_reward[: v.size].tolist() == [2.0, 3.0, 4.0, 5.0]
+
+    nominal[:, 0] = False
+    w = VisitedStates(100, 3, 3, N, "cpu", VisitFilter(only_nominal_starts=True))
+    w.insert(rollout(T, N, starts=starts, nominal=nominal))
+    assert w.size == T and set(w.env_id[: w.size].tolist()) == {1}
+
+
+def test_episode_ends_resolve_across_rollouts():
+    v = VisitedStates(100, 3, 3, 1, "cpu", VisitFilter())
+    v.insert(rollout(3, 1))  # episode still running
+    assert (v.end_step[:3] == -1).all()
+    dones = torch.tensor([[False], [True], [False]])
+    v.insert(rollout(3, 1, dones=dones))  # it ends at global step 4
+    assert v.end_step[:5].tolist() == [4, 4, 4, 4, 4] and v.end_step[5] == -1
+    assert v.steps_to_end()[:5].tolist() == [4, 3, 2, 1, 0]
+
+
+def test_kmeans_matches_scikit_learn_inertia():
+    g = torch.Generator().manual_seed(0)
+    centers = torch.randn(8, 5, generator=g) * 4
+    x = (centers[torch.randint(8, (3000,), generator=g)] + torch.randn(3000, 5, generator=g)).float()
+    ours = kmeans(x, 8, g, max_iter=100, tol=1e-4)
+    ref = KMeans(8, n_init=1, random_state=0).fit(x.numpy())
+    assert abs(ours.inertia - ref.inertia_) / ref.inertia_ < 0.02
+    assert ours.labels.shape == (3000,) and int(ours.labels.max()) < 8
+
+
+def test_kmeans_reseeds_empty_clusters():
+    g = torch.Generator().manual_seed(1)
+    x = torch.cat([torch.zeros(50, 2), torch.ones(50, 2) * 10, torch.tensor([[5.0, -5.0]])])
+    res = kmeans(x, 3, g, max_iter=50)
+    counts = torch.bincount(res.labels, minlength=3)
+    assert (counts > 0).all()
+
+
+def test_nearest_to_centers_on_hand_made_clusters():
+    a = torch.tensor([[1.0, 0.0], [0.99, 0.14], [0.95, -0.3], [0.8, 0.6]])
+    b = torch.tensor([[0.0, 1.0], [0.1, 0.99], [-0.2, 0.98]])
+    x = torch.cat([a, b])
+    centers = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    idx = nearest_to_centers(x, centers, 2, spherical=True)
+    assert idx[:2].tolist() == [0, 1] and idx[2:].tolist() == [4, 5]
+    eu = nearest_to_centers(x * 3, centers * 3, 1, spherical=False)
+    assert eu.tolist() == [0, 4]
+
+
+def test_true_top_k_mining_and_the_authors_ablation():
+    g = torch.tensor([5.0, 0.0, 9.0, 1.0, 7.0, 3.0, 8.0, 2.0, 6.0, 4.0, -1.0, 10.0])
+    pos, neg = mine(g, 3)
+    assert sorted(pos.tolist()) == [2, 6, 11] and sorted(neg.tolist()) == [1, 3, 10]
+    # np.argpartition(g, k)[-k:] only guarantees elements above the k-th smallest
+    pos_a, neg_a = mine(g, 3, authors_argpartition=True)
+    expected = np.argpartition(g.numpy(), 3)
+    assert pos_a.tolist() == expected[-3:].tolist() and neg_a.tolist() == expected[:3].tolist()
+    # with 1000 candidates numpy's introselect leaves other elements at the end: not the 10 largest (990..999)
+    g2 = torch.randperm(1000, generator=torch.Generator().manual_seed(0)).float()
+    p2, _ = mine(g2, 10, authors_argpartition=True)
+    assert g2[p2].min() < 990
+
+
+def test_contrastive_loss_against_direct_formula():
+    g = torch.Generator().manual_seed(0)
+    z = torch.nn.functional.normalize(torch.randn(9, 4, generator=g), dim=1)
+    pos, neg, tau = torch.tensor([0, 3, 5, 7]), torch.tensor([1, 2, 8]), 0.5
+    total = 0.0
+    for i in pos.tolist():
+        num = sum(math.exp(float(z[i] @ z[j]) / tau) for j in pos.tolist() if j != i)
+        den = sum(math.exp(float(z[i] @ z[k]) / tau) for k in pos.tolist() + neg.tolist() if k != i)
+        total += -math.log(num / den)
+    assert contrastive_loss(z, pos, neg, tau).item() == pytest.approx(total / len(pos), rel=1e-5)
+
+
+def test_value_improvement_hand_computed():
+    gamma, lam = 0.9, 0.5
+    obs = torch.tensor([[[0.0]], [[1.0]], [[2.0]]])  # (L+1, M=1, O=1); V(o) = o
+    seg = Segments(obs, torch.tensor([[1.0], [1.0]]), torch.tensor([[False], [False]]), torch.tensor([2]), obs[0])
+    d = value_improvement(lambda o: o.squeeze(-1), seg, gamma, lam)
+    delta1 = 1.0 + 0.9 * 2.0 - 1.0  # truncated: bootstraps V(s_2) = 2
+    delta0 = 1.0 + 0.9 * 1.0 - 0.0
+    a1, a0 = delta1, delta0 + 0.9 * 0.5 * delta1
+    assert d.item() == pytest.approx(a0 + 0.9 * a1)
+
+
+def test_draw_segments_stop_at_episode_end():
+    T, N = 10, 1
+    obs = torch.arange(T, dtype=torch.float32).reshape(T, 1, 1)
+    dones = torch.zeros(T, N, dtype=torch.bool)
+    dones[5] = True
+    eligible = torch.zeros(T, N, dtype=torch.bool)
+    eligible[2] = True
+    seg = draw_segments(obs, torch.ones(T, N), dones, eligible, 4, 2, 20, torch.Generator().manual_seed(0))
+    assert seg.lengths.tolist() == [4, 4, 4, 4]  # t = 2..5 inclusive
+    assert seg.first_obs.squeeze(-1).tolist() == [2.0] * 4
+    assert draw_segments(obs, torch.ones(T, N), dones, eligible, 4, 5, 20, torch.Generator()) is None
+
+
+def test_cl_separates_two_skills_with_opposite_improvement():
+    """States of skill A always improve, skill B always worsen: after training, k-means (K=2) in the embedding
+    splits them exactly."""
+    g = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    m = 40
+    skill = torch.arange(m) % 2
+    obs = torch.randn(m, 6, generator=g) * 0.5
+    obs[:, 0] += torch.where(skill == 0, 1.0, -1.0)
+    f = Projection(6)
+    opt = torch.optim.Adam(f.parameters(), lr=3e-3)
+    for _ in range(300):
+        g_improve = torch.where(skill == 0, 1.0, -1.0) + 0.1 * torch.randn(m, generator=g)
+        pos, neg = mine(g_improve, 10)
+        loss = contrastive_loss(f(obs), pos, neg, 0.5)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        z = f(obs)
+    res = kmeans(z, 2, torch.Generator().manual_seed(0), spherical=True)
+    labels = res.labels
+    purity = max((labels == skill).float().mean().item(), (labels != skill).float().mean().item())
+    assert purity == 1.0

@@ -1,0 +1,102 @@
+"""The ISB wired into short drone training runs (CPU)."""
+
+import numpy as np
+import pytest
+import torch
+
+from apps.train_drone import DroneTrainConfig, drone_ppo, run_drone
+from buffer.isb import BufferConfig, InitialStateBuffer, validate_buffer
+from learn.io import read_metrics
+from learn.runner import OnPolicyRunner, RunnerConfig
+from sim import drone_kernels as K
+from sim.drone_env import DroneEnvConfig, DroneRacingEnv
+
+EPISODE_COLS = [K.STEPS, K.PASSED]
+
+
+def small_buffer(strategy: str, **kw) -> BufferConfig:
+    return BufferConfig(
+        buffer=strategy, isb_size=32, num_clusters=8, visited_capacity=4000, only_nominal_starts=True,
+        cl_num_segments=32, cl_min_len=8, isb_log_every=0, **kw,
+    )  # fmt: skip
+
+
+class CheckedBuffer(InitialStateBuffer):
+    """Checks, through the env's own state, which ended episodes were restarted from ISB states."""
+
+    checked_dones = 0
+    matched = 0
+
+    def after_env_step(self, env, dones):
+        super().after_env_step(env, dones)
+        if self.isb.shape[0] == 0 or not bool(dones.any()):
+            return
+        keep = [c for c in range(env.state_dim) if c not in EPISODE_COLS]
+        now = env.capture()[dones][:, keep]
+        isb = self.isb[:, keep]
+        hit = (now[:, None, :] == isb[None, :, :]).all(-1).any(1)
+        assert (env.capture()[dones][hit][:, K.STEPS] == 0).all()  # restarted envs begin a new episode
+        assert torch.equal(hit, self.episode_from_isb[dones])
+        self.checked_dones += int(dones.sum())
+        self.matched += int(hit.sum())
+
+
+def test_cl_run_restarts_about_p_of_episodes_from_isb(tmp_path):
+    env = DroneRacingEnv(DroneEnvConfig(), 32, "circle", "cpu", seed=1)
+    hooks = CheckedBuffer(small_buffer("cl"), env, tmp_path, seed=1)
+    ppo = drone_ppo()
+    ppo.num_steps_per_env = 50
+    runner = OnPolicyRunner(env, ppo, RunnerConfig(iterations=12, eval_every=0, progress=False), tmp_path,
+                            seed=1, hooks=hooks)  # fmt: skip
+    runner.learn()
+    assert hooks.checked_dones > 400
+    frac = hooks.matched / hooks.checked_dones
+    assert abs(frac - 0.8) < 0.07, frac
+    records = read_metrics(tmp_path / "metrics.jsonl")
+    assert records[0]["buffer/isb_start_fraction"] == 0.0  # no ISB during the first rollout
+    weighted = sum(r["buffer/isb_start_fraction"] * r["train/episodes"] for r in records[1:])
+    assert abs(weighted / sum(r["train/episodes"] for r in records[1:]) - 0.8) < 0.07
+    assert "buffer/cl_loss" in records[-1] and records[-1]["buffer/time_s"] > 0
+
+
+@pytest.mark.parametrize("strategy", ["random", "obs", "cl", "terminal", "value"])
+def test_every_strategy_trains_and_records_where_its_states_lie(tmp_path, strategy):
+    ppo = drone_ppo()
+    ppo.num_steps_per_env = 40
+    cfg = DroneTrainConfig(
+        device="cpu", num_envs=32, iterations=3, track="circle", out=tmp_path, num_eval_envs=4, eval_every=0,
+        progress=False, ppo=ppo, isb=small_buffer(strategy),
+    )  # fmt: skip
+    cfg.isb.isb_log_every = 1
+    run_drone(cfg)
+    snap = np.load(tmp_path / "isb" / "iter_000003.npz")
+    assert snap["states"].shape == (32, K.STATE_DIM)
+    np.testing.assert_array_equal(snap["positions"], snap["states"][:, K.POS : K.POS + 3])
+    assert snap["labels"].min() >= 0 and snap["labels"].max() < 8
+    if strategy in ("obs", "cl"):
+        assert len(set(snap["labels"].tolist())) == 8  # N/K = 4 states per cluster
+    assert (snap["positions"][:, 2] > 0).all()  # states of flights, not of crashes below ground
+
+
+def test_accumulate_mode_grows_the_isb(tmp_path):
+    env = DroneRacingEnv(DroneEnvConfig(), 32, "circle", "cpu", seed=2)
+    hooks = InitialStateBuffer(small_buffer("random", isb_mode="accumulate", isb_capacity=80), env, None, seed=2)
+    ppo = drone_ppo()
+    ppo.num_steps_per_env = 40
+    runner = OnPolicyRunner(env, ppo, RunnerConfig(iterations=3, eval_every=0, progress=False), tmp_path,
+                            hooks=hooks)  # fmt: skip
+    runner.learn()
+    assert hooks.isb.shape[0] == 80  # 3 x 32 selected, capped at the capacity
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"isb_prob": 1.5}, "isb_prob must be in"),
+        ({"buffer": "obs", "num_clusters": 512}, "num_clusters"),
+        ({"isb_size": 0}, "isb_size"),
+    ],
+)
+def test_bad_buffer_config_is_rejected(change, message):
+    with pytest.raises(ValueError, match=message):
+        validate_buffer(BufferConfig(**change))
