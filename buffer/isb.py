@@ -92,8 +92,8 @@ class _Rollout:
     """Per-step bookkeeping of the current rollout (which episodes began from the ISB)."""
 
     from_nominal: list[torch.Tensor] = field(default_factory=list)
-    episodes: int = 0
-    from_isb: int = 0
+    episodes: torch.Tensor | int = 0  # device scalars: no host sync per step
+    from_isb: torch.Tensor | int = 0
 
 
 class InitialStateBuffer(RunnerHooks):
@@ -143,8 +143,8 @@ class InitialStateBuffer(RunnerHooks):
         pick = torch.randint(self.isb.shape[0], (n,), generator=self.device_generator, device=self.device)
         env.restore(self.isb[pick], use, new_episode=True)
         self.episode_from_isb = torch.where(dones, use, self.episode_from_isb)
-        self._roll.episodes += int(dones.sum())
-        self._roll.from_isb += int(use.sum())
+        self._roll.episodes = self._roll.episodes + dones.sum()
+        self._roll.from_isb = self._roll.from_isb + use.sum()
 
     # --- after the rollout -------------------------------------------------------------------------------------
     def after_rollout(self, storage: RolloutStorage, episode_starts: torch.Tensor) -> None:
@@ -164,7 +164,7 @@ class InitialStateBuffer(RunnerHooks):
             self._select()
         t2 = time.perf_counter()
         self._timing = {"buffer/insert_s": t1 - t0, "buffer/select_s": t2 - t1}
-        self._last_rollout = (self._roll.episodes, self._roll.from_isb)
+        self._last_rollout = (int(self._roll.episodes), int(self._roll.from_isb))
         self._roll = _Rollout()
         self.iteration += 1
         if self.cfg.isb_log_every > 0 and self.run_dir is not None and self.iteration % self.cfg.isb_log_every == 0:

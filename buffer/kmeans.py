@@ -6,6 +6,7 @@ centre is the normalised mean of its members (the Obs- and CL-Buffer's clusterin
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -28,18 +29,24 @@ def _sq_dists(x: torch.Tensor, c: torch.Tensor, x_sq: torch.Tensor) -> torch.Ten
 
 
 def kmeans_plusplus(x: torch.Tensor, k: int, generator: torch.Generator) -> torch.Tensor:
-    """Arthur & Vassilvitskii's seeding: each next centre drawn with probability proportional to D(x)^2."""
+    """Greedy k-means++ (Arthur & Vassilvitskii; scikit-learn's variant): each next centre is the best of
+    2 + log(k) candidates drawn with probability proportional to D(x)^2.
+
+    The uniforms are drawn up front (CPU generator) so that the loop runs on the device without host syncs."""
     m = x.shape[0]
+    trials = 2 + int(math.log(k))
     x_sq = (x * x).sum(1)
-    first = torch.randint(m, (1,), generator=generator, device="cpu").to(x.device)
+    u = torch.rand(k, trials, generator=generator).to(x.device)
+    first = (u[0, :1] * m).long().clamp(max=m - 1)
     centers = [x[first]]
     d2 = _sq_dists(x, centers[0], x_sq).squeeze(1)
-    for _ in range(1, k):
-        total = d2.sum()
-        probs = d2 / total if total > 0 else torch.full_like(d2, 1.0 / m)
-        idx = torch.multinomial(probs.cpu(), 1, generator=generator).to(x.device)
-        centers.append(x[idx])
-        d2 = torch.minimum(d2, _sq_dists(x, x[idx], x_sq).squeeze(1))
+    for i in range(1, k):
+        cdf = d2.cumsum(0)
+        cand = torch.searchsorted(cdf, u[i] * cdf[-1]).clamp(max=m - 1)  # (trials,)
+        d2_cand = torch.minimum(d2[:, None], _sq_dists(x, x[cand], x_sq))  # (m, trials)
+        best = d2_cand.sum(0).argmin()
+        centers.append(x[cand[best]][None])
+        d2 = d2_cand[:, best]
     return torch.cat(centers, 0)
 
 
@@ -50,8 +57,9 @@ def kmeans(
     max_iter: int = 100,
     tol: float = 1e-4,
     spherical: bool = False,
+    n_init: int = 1,
 ) -> KMeansResult:
-    """Cluster the rows of ``x`` (M, D) into ``k`` groups.
+    """Cluster the rows of ``x`` (M, D) into ``k`` groups; the best (lowest inertia) of ``n_init`` seedings.
 
     Stops when the centres move less than ``tol`` (relative to the data's mean variance, like scikit-learn) or
     after ``max_iter`` Lloyd iterations. An empty cluster is re-seeded at the point farthest from its centre."""
@@ -60,6 +68,11 @@ def kmeans(
     x = x.float()
     if spherical:
         x = torch.nn.functional.normalize(x, dim=1)
+    runs = [_lloyd(x, k, generator, max_iter, tol, spherical) for _ in range(n_init)]
+    return min(runs, key=lambda r: r.inertia)
+
+
+def _lloyd(x: torch.Tensor, k: int, generator: torch.Generator, max_iter: int, tol: float, spherical: bool):
     x_sq = (x * x).sum(1)
     tol_abs = tol * x.var(0).mean().item() if x.shape[0] > 1 else 0.0
     centers = kmeans_plusplus(x, k, generator)
@@ -71,15 +84,16 @@ def kmeans(
         sums = torch.zeros_like(centers).index_add_(0, labels, x)
         counts = torch.bincount(labels, minlength=k).to(x.dtype)
         new = sums / counts.clamp_min(1.0)[:, None]
+        # empty clusters take the points farthest from their centres (vectorised: no host sync)
         empty = counts == 0
-        if bool(empty.any()):
-            far = d2.gather(1, labels[:, None]).squeeze(1).topk(int(empty.sum())).indices
-            new[empty] = x[far]
+        far = d2.gather(1, labels[:, None]).squeeze(1).topk(min(k, x.shape[0])).indices
+        rank = (empty.long().cumsum(0) - 1).clamp(0, far.numel() - 1)
+        new = torch.where(empty[:, None], x[far[rank]], new)
         if spherical:
             new = torch.nn.functional.normalize(new, dim=1)
-        shift = ((new - centers) ** 2).sum().item()
+        shift = ((new - centers) ** 2).sum()
         centers = new
-        if shift <= tol_abs:
+        if shift.item() <= tol_abs:
             break
     d2 = _sq_dists(x, centers, x_sq)
     labels = d2.argmin(1)

@@ -90,8 +90,8 @@ def test_kmeans_matches_scikit_learn_inertia():
     g = torch.Generator().manual_seed(0)
     centers = torch.randn(8, 5, generator=g) * 4
     x = (centers[torch.randint(8, (3000,), generator=g)] + torch.randn(3000, 5, generator=g)).float()
-    ours = kmeans(x, 8, g, max_iter=100, tol=1e-4)
-    ref = KMeans(8, n_init=1, random_state=0).fit(x.numpy())
+    ours = kmeans(x, 8, g, max_iter=100, tol=1e-4, n_init=3)
+    ref = KMeans(8, n_init=3, random_state=0).fit(x.numpy())
     assert abs(ours.inertia - ref.inertia_) / ref.inertia_ < 0.02
     assert ours.labels.shape == (3000,) and int(ours.labels.max()) < 8
 
