@@ -2,11 +2,12 @@
 
 Every field of ``DroneTrainConfig`` (and its nested sections) is a flag; ``--help`` lists them. The run directory
 ``--out`` receives config.json, metrics.jsonl (one JSON object per iteration) and checkpoint.pt.
+``--config FILE`` starts from a saved config; ``--resume RUN_DIR`` continues a run from its last checkpoint
+(flags given with it override the saved config, e.g. ``--iterations`` to train longer).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,7 +16,7 @@ from typing import Annotated
 import tyro
 
 from buffer.isb import BufferConfig, InitialStateBuffer, validate_buffer
-from learn.io import write_json
+from learn.config import parse_cli, save_config
 from learn.ppo import PPOConfig
 from learn.runner import OnPolicyRunner, RunnerConfig
 from sim.drone_env import DroneEnvConfig, DroneRacingEnv, resolve_device
@@ -56,6 +57,8 @@ class DroneTrainConfig:
     """Race track: split_s | circle."""
     out: Path = Path("runs/drone")
     """Run directory."""
+    resume: Path | None = None
+    """Continue the run in this directory from its checkpoint (its config.json supplies the defaults)."""
     num_eval_envs: int = 100
     """Envs of the evaluation from the nominal start."""
     eval_every: int = 100
@@ -85,8 +88,10 @@ def validate(cfg: DroneTrainConfig) -> None:
 def run_drone(cfg: DroneTrainConfig) -> dict[str, float]:
     validate(cfg)
     device = resolve_device(cfg.device)
+    if cfg.resume is not None:
+        cfg.out = cfg.resume
     cfg.out.mkdir(parents=True, exist_ok=True)
-    write_json(cfg.out / "config.json", dataclasses.asdict(cfg))
+    save_config(cfg, cfg.out / "config.json")
     env = DroneRacingEnv(cfg.env, cfg.num_envs, cfg.track, device, seed=cfg.seed)
     eval_env = DroneRacingEnv(cfg.env, cfg.num_eval_envs, cfg.track, device, seed=cfg.seed + 10_000)
     hooks = InitialStateBuffer(cfg.isb, env, cfg.out, seed=cfg.seed) if cfg.isb.buffer != "none" else None
@@ -104,6 +109,9 @@ def run_drone(cfg: DroneTrainConfig) -> dict[str, float]:
             "success": "eval/success_rate", "lap_s": "eval/lap_time", "isb": "buffer/isb_start_fraction",
         },  # fmt: skip
     )
+    if cfg.resume is not None:
+        used = runner.resume()
+        print(f"resumed from {used} at iteration {runner.iteration}", flush=True)
     final = runner.learn()
     summary = {k: v for k, v in {**final, **runner.last_eval}.items() if k.startswith(("eval/", "train/"))}
     print("final:", " ".join(f"{k}={v:.4g}" for k, v in summary.items() if v is not None))
@@ -111,7 +119,7 @@ def run_drone(cfg: DroneTrainConfig) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    cfg = tyro.cli(DroneTrainConfig, args=argv)
+    cfg = parse_cli(DroneTrainConfig, argv)
     try:
         run_drone(cfg)
     except ValueError as e:

@@ -114,7 +114,11 @@ class InitialStateBuffer(RunnerHooks):
         self.isb = torch.zeros(0, env.state_dim, device=self.device)
         self.isb_labels = torch.zeros(0, dtype=torch.long, device=self.device)
         self.episode_from_isb = torch.zeros(env.num_envs, dtype=torch.bool, device=self.device)
-        self.projection = Projection(env.num_obs).to(self.device) if cfg.buffer == "cl" else None
+        self.projection = None
+        if cfg.buffer == "cl":
+            with torch.random.fork_rng(devices=[]):  # initialise from the run's seed, not the global RNG state
+                torch.manual_seed(seed + 15485863)
+                self.projection = Projection(env.num_obs).to(self.device)
         self.proj_optimizer = (
             torch.optim.Adam(self.projection.parameters(), lr=cfg.cl_lr) if self.projection is not None else None
         )
@@ -273,6 +277,7 @@ class InitialStateBuffer(RunnerHooks):
             "isb_labels": self.isb_labels,
             "episode_from_isb": self.episode_from_isb,
             "generator": self.generator.get_state(),
+            "device_generator": self.device_generator.get_state(),
             "iteration": torch.tensor(self.iteration),
         }
         if self.projection is not None:
@@ -284,7 +289,8 @@ class InitialStateBuffer(RunnerHooks):
         self.visited.load_state_dict(d["visited"])
         self.isb, self.isb_labels = d["isb"].to(self.device), d["isb_labels"].to(self.device)
         self.episode_from_isb = d["episode_from_isb"].to(self.device)
-        self.generator.set_state(d["generator"])
+        self.generator.set_state(d["generator"].cpu())
+        self.device_generator.set_state(d["device_generator"].cpu())
         self.iteration = int(d["iteration"])
         if self.projection is not None:
             self.projection.load_state_dict(d["projection"])

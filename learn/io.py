@@ -21,13 +21,15 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
-    """torch.save ``payload`` atomically (temp file + rename)."""
+def save_checkpoint(path: Path, payload: dict[str, Any], keep_previous: Path | None = None) -> None:
+    """torch.save ``payload`` atomically (temp file + rename); the file it replaces moves to ``keep_previous``."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     torch.save(payload, tmp)
     with open(tmp, "rb+") as f:
         os.fsync(f.fileno())
+    if keep_previous is not None and path.exists():
+        os.replace(path, keep_previous)
     os.replace(tmp, path)
 
 
@@ -57,6 +59,13 @@ class MetricsLog:
     def sync(self) -> None:
         os.fsync(self._f.fileno())
 
+    def truncate_after(self, iteration: int) -> None:
+        """Rewrite the file without records past ``iteration`` (and without a torn last line), atomically."""
+        self._f.close()
+        keep = [r for r in read_metrics(self.path) if r.get("iteration", 0) <= iteration]
+        atomic_write_bytes(self.path, "".join(json.dumps(r) + "\n" for r in keep).encode())
+        self._f = open(self.path, "a", buffering=1)
+
     def close(self) -> None:
         self._f.close()
 
@@ -64,6 +73,8 @@ class MetricsLog:
 def read_metrics(path: Path) -> list[dict[str, Any]]:
     """All complete records of a metrics file (a torn last line is ignored)."""
     out = []
+    if not Path(path).exists():
+        return out
     for line in Path(path).read_text().splitlines():
         try:
             out.append(json.loads(line))

@@ -17,11 +17,15 @@ import torch
 from tqdm import tqdm
 
 from learn.evaluate import evaluate_first_episodes
-from learn.io import MetricsLog, save_checkpoint
+from learn.io import MetricsLog, load_checkpoint, save_checkpoint
 from learn.modules import ActorCritic
 from learn.ppo import PPO, GradStepHooks, PPOConfig
 from learn.storage import RolloutStorage
 from sim.protocol import VecEnv
+
+
+CHECKPOINT = "checkpoint.pt"
+PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
 
 
 @dataclass(kw_only=True)
@@ -120,6 +124,7 @@ class OnPolicyRunner:
         starts = torch.zeros(storage.num_steps, env.num_envs, dtype=torch.bool, device=self.device)
         finished_returns, finished_lengths, outcomes, ep_steps = [], [], [], []
         for t in range(storage.num_steps):
+            obs = torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)  # the env resets such envs next step
             starts[t] = self._ep_started
             states = env.capture() if self.hooks.needs_states else None
             policy.update_normalizer(obs)
@@ -146,7 +151,7 @@ class OnPolicyRunner:
             self._ep_started = dones.clone()
             self.hooks.after_env_step(env, dones)
             obs = env.get_observations()
-        last_values = policy.evaluate(obs)
+        last_values = policy.evaluate(torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0))
         storage.compute_returns(last_values, gamma, self.ppo_cfg.lam)
         self.hooks.after_rollout(storage, starts)
         return self._episode_stats(finished_returns, finished_lengths, outcomes, ep_steps)
@@ -162,6 +167,8 @@ class OnPolicyRunner:
         if outcomes and hasattr(self.env, "episode_metrics"):
             m = self.env.episode_metrics(torch.cat(outcomes), torch.cat(steps))
             stats["train/success_rate"] = m["success"].float().mean().item()
+            if "nonfinite" in m:
+                stats["train/nonfinite_resets"] = float(m["nonfinite"].sum().item())
         return stats
 
     # --- loop ---------------------------------------------------------------------------------------------------
@@ -213,7 +220,8 @@ class OnPolicyRunner:
 
     # --- checkpoints --------------------------------------------------------------------------------------------
     def save(self) -> Path:
-        path = self.out_dir / "checkpoint.pt"
+        """Write checkpoint.pt atomically; the one it replaces is kept as checkpoint.prev.pt."""
+        path = self.out_dir / CHECKPOINT
         payload = {
             "iteration": self.iteration,
             "policy": self.policy.state_dict(),
@@ -221,11 +229,52 @@ class OnPolicyRunner:
             "learning_rate": self.ppo.learning_rate,
             "hooks": self.hooks.state_dict(),
             "torch_rng": torch.get_rng_state(),
+            "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
             "generator": self.generator.get_state(),
+            "env": self.env.state_dict() if hasattr(self.env, "state_dict") else {},
+            "episodes": {"return": self._ep_return, "length": self._ep_length, "started": self._ep_started},
         }
-        save_checkpoint(path, payload)
         self.metrics_log.sync()
+        save_checkpoint(path, payload, keep_previous=self.out_dir / PREVIOUS_CHECKPOINT)
         return path
+
+    def load(self, path: Path) -> None:
+        """Restore everything ``save`` wrote, so that training continues exactly (CPU, fixed seed)."""
+        ck = load_checkpoint(path, map_location=self.device)
+        self.iteration = int(ck["iteration"])
+        self.policy.load_state_dict(ck["policy"])
+        self.ppo.optimizer.load_state_dict(ck["optimizer"])
+        self.ppo.learning_rate = float(ck["learning_rate"])
+        for group in self.ppo.optimizer.param_groups:
+            group["lr"] = self.ppo.learning_rate
+        self.hooks.load_state_dict(ck["hooks"])
+        torch.set_rng_state(ck["torch_rng"].cpu())
+        if ck["cuda_rng"] and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all([s.cpu() for s in ck["cuda_rng"]])
+        self.generator.set_state(ck["generator"].cpu())
+        if ck["env"]:
+            self.env.load_state_dict(ck["env"])
+        self._ep_return.copy_(ck["episodes"]["return"])
+        self._ep_length.copy_(ck["episodes"]["length"])
+        self._ep_started.copy_(ck["episodes"]["started"])
+
+    def resume(self) -> Path:
+        """Load the newest readable checkpoint of the run directory (falling back to the previous one with a
+        warning) and drop metrics records written after it. Returns the checkpoint used."""
+        errors = []
+        for name in (CHECKPOINT, PREVIOUS_CHECKPOINT):
+            path = self.out_dir / name
+            if not path.exists():
+                continue
+            try:
+                self.load(path)
+            except ValueError as e:
+                errors.append(str(e))
+                print(f"warning: {e}; trying the previous checkpoint", flush=True)
+                continue
+            self.metrics_log.truncate_after(self.iteration)
+            return path
+        raise ValueError(f"no readable checkpoint in {self.out_dir}" + (f" ({'; '.join(errors)})" if errors else ""))
 
 
 def _finite(record: dict) -> dict:

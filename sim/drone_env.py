@@ -58,7 +58,8 @@ class DroneRacingEnv:
 
     Tensors (torch views of Warp memory, shapes [env, ...]):
     ``obs`` (N, 18); ``rewards`` (N,); ``dones``/``time_outs`` (N,) bool; ``outcome`` (N,) int32 (0 running,
-    1 crash, 2 time-out, 3 lap completed) and ``episode_steps`` (N,) int32 of the episodes that ended this step.
+    1 crash, 2 time-out, 3 lap completed, 4 non-finite state detected and reset) and ``episode_steps`` (N,) int32
+    of the episodes that ended this step.
     """
 
     num_obs = K.NUM_OBS
@@ -177,11 +178,24 @@ class DroneRacingEnv:
             self._launch(K.drone_begin_episode_kernel, [m, self._rows])
         self._launch(K.drone_observe_kernel, [self._track, m, self._rows, self._obs])
 
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Everything that determines the env's future: state rows and per-env RNG states (for exact resume)."""
+        return {"rows": self.states.clone(), "rng": torch.from_numpy(self._rng.numpy().astype(np.int64))}
+
+    def load_state_dict(self, d: dict[str, torch.Tensor]) -> None:
+        self.states.copy_(d["rows"].to(self.device))
+        self._rng.assign(d["rng"].cpu().numpy().astype(np.uint32))
+        self._launch(K.drone_observe_kernel, [self._track, self._all, self._rows, self._obs])
+
     # --- task metrics -------------------------------------------------------------------------------------------
     def episode_metrics(self, outcome: torch.Tensor, steps: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Success flag and lap time [s] for the episodes with the given outcome codes / lengths."""
+        """Success flag, lap time [s] and non-finite resets for episodes with the given outcome codes / lengths."""
         success = outcome == K.OUTCOME_LAP
-        return {"success": success, "lap_time": steps.to(torch.float32) * self.policy_dt}
+        return {
+            "success": success,
+            "lap_time": steps.to(torch.float32) * self.policy_dt,
+            "nonfinite": outcome == K.OUTCOME_NONFINITE,
+        }
 
     def positions(self, states: torch.Tensor) -> torch.Tensor:
         """World positions [m] of captured states (M, state_dim) -> (M, 3): where a state lies on the track."""

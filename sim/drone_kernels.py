@@ -18,7 +18,7 @@ PREV_DIST, GATE, PASSED, STEPS = 21, 22, 23, 24
 STATE_DIM = 25
 NUM_OBS = 18
 
-OUTCOME_NONE, OUTCOME_CRASH, OUTCOME_TIMEOUT, OUTCOME_LAP = 0, 1, 2, 3
+OUTCOME_NONE, OUTCOME_CRASH, OUTCOME_TIMEOUT, OUTCOME_LAP, OUTCOME_NONFINITE = 0, 1, 2, 3, 4
 
 
 @wp.struct
@@ -232,7 +232,9 @@ def drone_step_kernel(
     timed_out = (not crashed) and (not lap) and s.steps >= task.max_steps
 
     result = OUTCOME_NONE
-    if crashed:
+    if not healthy:
+        result = OUTCOME_NONFINITE
+    elif crashed:
         result = OUTCOME_CRASH
     elif lap:
         result = OUTCOME_LAP

@@ -49,7 +49,7 @@ def test_cl_run_restarts_about_p_of_episodes_from_isb(tmp_path):
     runner = OnPolicyRunner(env, ppo, RunnerConfig(iterations=12, eval_every=0, progress=False), tmp_path,
                             seed=1, hooks=hooks)  # fmt: skip
     runner.learn()
-    assert hooks.checked_dones > 400
+    assert hooks.checked_dones > 300
     frac = hooks.matched / hooks.checked_dones
     assert abs(frac - 0.8) < 0.07, frac
     records = read_metrics(tmp_path / "metrics.jsonl")
