@@ -18,7 +18,7 @@ import tyro
 from buffer.isb import BufferConfig, InitialStateBuffer, validate_buffer
 from learn.config import parse_cli, save_config
 from learn.ppo import PPOConfig
-from learn.runner import OnPolicyRunner, RunnerConfig
+from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT, OnPolicyRunner, RunnerConfig
 from sim.drone_env import DroneEnvConfig, DroneRacingEnv, resolve_device
 from sim.tracks import get_track
 
@@ -82,6 +82,8 @@ def validate(cfg: DroneTrainConfig) -> None:
         raise ValueError("num_minibatches must be in [1, num_envs * num_steps_per_env]")
     get_track(cfg.track)
     validate_buffer(cfg.isb)
+    if cfg.resume is not None and not any((cfg.resume / n).exists() for n in (CHECKPOINT, PREVIOUS_CHECKPOINT)):
+        raise ValueError(f"no checkpoint to resume from in {cfg.resume}")
     resolve_device(cfg.device)
 
 

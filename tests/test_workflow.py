@@ -1,0 +1,131 @@
+"""The user's workflow: config reload, exact resume, corrupt checkpoints, non-finite states, SIGKILL + resume."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from apps.train_drone import DroneTrainConfig, drone_ppo, run_drone
+from buffer.isb import BufferConfig
+from learn.config import load_config, parse_cli
+from learn.io import load_checkpoint, read_metrics
+from learn.runner import OnPolicyRunner, RunnerConfig
+from sim import drone_kernels as K
+from sim.drone_env import DroneEnvConfig, DroneRacingEnv
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def tiny(out: Path, iterations: int, buffer: str = "cl", **kw) -> DroneTrainConfig:
+    ppo = drone_ppo()
+    ppo.num_steps_per_env = 30
+    isb = BufferConfig(buffer=buffer, isb_size=16, num_clusters=4, visited_capacity=2000, only_nominal_starts=True,
+                       cl_num_segments=16, cl_min_len=4, isb_log_every=0)  # fmt: skip
+    return DroneTrainConfig(device="cpu", num_envs=16, iterations=iterations, track="circle", out=out,
+                            eval_every=0, save_every=2, progress=False, ppo=ppo, isb=isb, **kw)  # fmt: skip
+
+
+def test_config_round_trip_and_cli_overrides(tmp_path):
+    cfg = tiny(tmp_path / "a", 3)
+    run_drone(cfg)
+    saved = load_config(DroneTrainConfig, tmp_path / "a" / "config.json")
+    assert saved == cfg
+    again = parse_cli(DroneTrainConfig, ["--config", str(tmp_path / "a" / "config.json"), "--seed", "5"])
+    assert again.seed == 5 and again.ppo.num_steps_per_env == 30 and again.isb.buffer == "cl"
+    assert again.ppo.actor_hidden == cfg.ppo.actor_hidden  # tuples survive JSON
+
+
+def test_resume_continues_bit_for_bit(tmp_path):
+    straight = tiny(tmp_path / "straight", 4)
+    run_drone(straight)
+    half = tiny(tmp_path / "halves", 2)
+    run_drone(half)
+    lr_at_2 = load_checkpoint(tmp_path / "halves" / "checkpoint.pt")["learning_rate"]
+    resumed = parse_cli(DroneTrainConfig, ["--resume", str(tmp_path / "halves"), "--iterations", "4"])
+    assert resumed.out == tmp_path / "halves" and resumed.iterations == 4
+    run_drone(resumed)
+    a = load_checkpoint(tmp_path / "straight" / "checkpoint.pt")
+    b = load_checkpoint(tmp_path / "halves" / "checkpoint.pt")
+    assert a["iteration"] == b["iteration"] == 4
+    for k in a["policy"]:
+        assert torch.equal(a["policy"][k], b["policy"][k]), k
+    for k in a["hooks"]["projection"]:
+        assert torch.equal(a["hooks"]["projection"][k], b["hooks"]["projection"][k]), k
+    assert torch.equal(a["hooks"]["isb"], b["hooks"]["isb"])
+    assert a["learning_rate"] == b["learning_rate"]
+    assert lr_at_2 != drone_ppo().learning_rate  # the adaptive schedule moved it: resume restored that value
+    iters = [r["iteration"] for r in read_metrics(tmp_path / "halves" / "metrics.jsonl")]
+    assert iters == [1, 2, 3, 4]
+
+
+def test_corrupt_checkpoint_is_reported_and_the_previous_one_used(tmp_path, capsys):
+    run_drone(tiny(tmp_path / "r", 4))  # checkpoints at 2 (-> prev) and 4
+    ck = tmp_path / "r" / "checkpoint.pt"
+    ck.write_bytes(ck.read_bytes()[:1000])  # truncated
+    with pytest.raises(ValueError, match="is unreadable"):
+        load_checkpoint(ck)
+    run_drone(parse_cli(DroneTrainConfig, ["--resume", str(tmp_path / "r"), "--iterations", "5"]))
+    out = capsys.readouterr().out
+    assert "trying the previous checkpoint" in out and "at iteration 2" in out
+    assert [r["iteration"] for r in read_metrics(tmp_path / "r" / "metrics.jsonl")] == [1, 2, 3, 4, 5]
+
+
+def test_non_finite_state_is_reset_counted_and_kept_from_the_update(tmp_path):
+    env = DroneRacingEnv(DroneEnvConfig(), 8, "circle", "cpu", seed=0)
+    ppo = drone_ppo()
+    ppo.num_steps_per_env = 20
+    runner = OnPolicyRunner(env, ppo, RunnerConfig(iterations=1, eval_every=0, progress=False), tmp_path)
+    states = env.capture()
+    states[0, K.VEL] = float("nan")
+    mask = torch.zeros(8, dtype=torch.bool)
+    mask[0] = True
+    env.restore(states, mask)  # inject through the scatter kernel
+    assert not torch.isfinite(env.obs[0]).all()
+    stats = runner.rollout()
+    assert stats["train/nonfinite_resets"] == 1.0
+    s = runner.storage
+    for t in (s.observations, s.actions, s.rewards, s.values, s.returns, s.advantages, s.log_probs):
+        assert torch.isfinite(t).all()
+    assert torch.isfinite(env.states).all()
+    runner.ppo.update(runner.storage)  # runs: the loss is finite
+
+
+def test_sigkill_then_resume_loses_at_most_one_interval(tmp_path):
+    out = tmp_path / "killed"
+    args = [sys.executable, "-m", "apps.train_drone", "--device", "cpu", "--track", "circle", "--num-envs", "16",
+            "--ppo.num-steps-per-env", "30", "--iterations", "12", "--save-every", "3", "--eval-every", "0",
+            "--no-progress", "--out", str(out)]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        if len(read_metrics(out / "metrics.jsonl")) >= 7:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = read_metrics(out / "metrics.jsonl")
+    assert 7 <= len(done) < 12
+    ck = load_checkpoint(out / "checkpoint.pt")
+    assert len(done) - ck["iteration"] <= 3  # at most one checkpoint interval lost
+    res = subprocess.run([sys.executable, "-m", "apps.train_drone", "--resume", str(out)], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-2000:]
+    lines = (out / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(line)["iteration"] for line in lines] == list(range(1, 13))
+
+
+def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
+    cfg = tiny(tmp_path / "fresh", 2)
+    cfg.out.mkdir(parents=True)
+    (cfg.out / "config.json").write_text(json.dumps({"seed": 1}))
+    with pytest.raises(SystemExit, match="no checkpoint to resume from"):
+        from apps.train_drone import main
+
+        main(["--resume", str(cfg.out)])
