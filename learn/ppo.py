@@ -67,6 +67,13 @@ def gaussian_kl(mu_old, sigma_old, mu_new, sigma_new) -> torch.Tensor:
     )
 
 
+def build_policy(num_obs: int, num_actions: int, cfg: PPOConfig) -> ActorCritic:
+    """The actor-critic that ``cfg`` describes."""
+    return ActorCritic(
+        num_obs, num_actions, cfg.actor_hidden, cfg.critic_hidden, cfg.activation, cfg.init_std, cfg.normalize_obs
+    )
+
+
 class GradStepHooks:
     """Called around every optimiser step of the PPO update (the CL buffer measures the critic here)."""
 

@@ -18,8 +18,7 @@ from tqdm import tqdm
 
 from learn.evaluate import evaluate_first_episodes
 from learn.io import MetricsLog, load_checkpoint, save_checkpoint
-from learn.modules import ActorCritic
-from learn.ppo import PPO, GradStepHooks, PPOConfig
+from learn.ppo import PPO, GradStepHooks, PPOConfig, build_policy
 from learn.storage import RolloutStorage
 from sim.protocol import VecEnv
 
@@ -93,15 +92,7 @@ class OnPolicyRunner:
         torch.manual_seed(seed)
         self.generator = torch.Generator().manual_seed(seed)
         self.device = env.device
-        self.policy = ActorCritic(
-            env.num_obs,
-            env.num_actions,
-            ppo_cfg.actor_hidden,
-            ppo_cfg.critic_hidden,
-            ppo_cfg.activation,
-            ppo_cfg.init_std,
-            ppo_cfg.normalize_obs,
-        ).to(self.device)
+        self.policy = build_policy(env.num_obs, env.num_actions, ppo_cfg).to(self.device)
         self.ppo = PPO(self.policy, ppo_cfg, self.generator)
         state_dim = env.state_dim if self.hooks.needs_states else 0
         self.storage = RolloutStorage(

@@ -197,6 +197,22 @@ class DroneRacingEnv:
             "nonfinite": outcome == K.OUTCOME_NONFINITE,
         }
 
+    def scene(self) -> dict:
+        """Static geometry for visualisation: the gates as boxes (centres [m], half sizes [m], xyzw rotations)."""
+        t = self.track
+        outer = 0.5 * t.opening + t.frame_width
+        yaw = np.radians(np.array(t.gate_yaws_deg))
+        quats = np.stack([np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2), np.cos(yaw / 2)], axis=1)
+        return {
+            "boxes": {
+                "centers": np.array(t.gate_centers, dtype=np.float32),
+                "half_sizes": np.tile(np.array([0.05, outer, outer], dtype=np.float32), (t.num_gates, 1)),
+                "quaternions": quats.astype(np.float32),
+                "labels": [f"G{i + 1}" for i in range(t.num_gates)],
+            },
+            "start": np.array(t.start, dtype=np.float32),
+        }
+
     def positions(self, states: torch.Tensor) -> torch.Tensor:
         """World positions [m] of captured states (M, state_dim) -> (M, 3): where a state lies on the track."""
         return states[:, K.POS : K.POS + 3]

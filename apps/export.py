@@ -1,0 +1,38 @@
+"""Export a trained policy for deployment: ``python -m apps.export RUN_DIR [--out DIR]``.
+
+Writes DIR/policy.pt (TorchScript) and DIR/policy.onnx (input "obs" (batch, 18), output "actions" (batch, 4)):
+the deterministic actor with its observation normalisation. DIR defaults to RUN_DIR/export.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import tyro
+
+from apps.play import load_policy
+from learn.export import export_policy
+from sim.drone_kernels import NUM_OBS
+
+
+@dataclass(kw_only=True)
+class ExportConfig:
+    run_dir: tyro.conf.Positional[Path]
+    out: Path | None = None
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = tyro.cli(ExportConfig, args=argv)
+    try:
+        _, policy = load_policy(cfg.run_dir, NUM_OBS, 4, "cpu")
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+    paths = export_policy(policy, NUM_OBS, cfg.out or cfg.run_dir / "export")
+    for kind, path in paths.items():
+        print(f"{kind}: {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,100 @@
+"""Run a trained drone-racing policy: ``python -m apps.play RUN_DIR [--episodes 100] [--rerun play.rrd]``.
+
+Loads RUN_DIR/config.json and the newest readable checkpoint, runs the deterministic policy for one episode per env
+from the nominal start and prints the success rate, lap time and return. With ``--rerun`` the flown trajectories
+and the gates are written to a Rerun recording (open it with ``rerun FILE.rrd``).
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import tyro
+
+from apps.train_drone import DroneTrainConfig
+from learn.config import load_config
+from learn.evaluate import evaluate_first_episodes
+from learn.io import load_checkpoint
+from learn.modules import ActorCritic
+from learn.ppo import build_policy
+from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT
+from sim.drone_env import DroneRacingEnv, resolve_device
+
+
+@dataclass(kw_only=True)
+class PlayConfig:
+    run_dir: tyro.conf.Positional[Path]
+    """Run directory written by apps.train_drone."""
+    episodes: int = 100
+    """Episodes to run (one per env, in parallel)."""
+    device: str = "cpu"
+    seed: int = 12345
+    rerun: Path | None = None
+    """Write the episodes' trajectories to this .rrd file."""
+
+
+def load_run(run_dir: Path, device: str) -> tuple[DroneTrainConfig, dict]:
+    """The run's config and its newest readable checkpoint (falls back to the previous one)."""
+    cfg = load_config(DroneTrainConfig, run_dir / "config.json")
+    for name in (CHECKPOINT, PREVIOUS_CHECKPOINT):
+        if (run_dir / name).exists():
+            try:
+                return cfg, load_checkpoint(run_dir / name, map_location=device)
+            except ValueError as e:
+                print(f"warning: {e}", file=sys.stderr)
+    raise ValueError(f"no readable checkpoint in {run_dir}")
+
+
+def load_policy(run_dir: Path, num_obs: int, num_actions: int, device: str) -> tuple[DroneTrainConfig, ActorCritic]:
+    cfg, ck = load_run(run_dir, device)
+    policy = build_policy(num_obs, num_actions, cfg.ppo).to(device)
+    policy.load_state_dict(ck["policy"])
+    policy.eval()
+    return cfg, policy
+
+
+@torch.no_grad()
+def record_episodes(env: DroneRacingEnv, policy: ActorCritic, path: Path) -> None:
+    """Fly one episode per env and write the trajectories (until each env's first episode ends) and the gates."""
+    from buffer.recording import Recording
+
+    rec = Recording(path, "warp-isb-play")
+    rec.scene(env.scene())
+    obs = env.reset()
+    alive = torch.ones(env.num_envs, dtype=torch.bool)
+    traj = [[p] for p in env.positions(env.states).cpu().numpy()]
+    for t in range(env.max_episode_length):
+        obs, _, dones, _ = env.step(policy.act_inference(obs))
+        pos = env.positions(env.states).cpu().numpy()
+        for i in torch.nonzero(alive & ~dones.cpu()).squeeze(1).tolist():
+            traj[i].append(pos[i])
+        alive &= ~dones.cpu()
+        if not bool(alive.any()):
+            break
+    rec.trajectories("episodes/trajectories", traj)
+    rec.close()
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = tyro.cli(PlayConfig, args=argv)
+    try:
+        if cfg.episodes <= 0:
+            raise ValueError(f"episodes must be positive, got {cfg.episodes}")
+        device = resolve_device(cfg.device)
+        train_cfg = load_config(DroneTrainConfig, cfg.run_dir / "config.json")
+        env = DroneRacingEnv(train_cfg.env, cfg.episodes, train_cfg.track, device, seed=cfg.seed)
+        _, policy = load_policy(cfg.run_dir, env.num_obs, env.num_actions, device)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+    metrics = evaluate_first_episodes(env, policy)
+    print(" ".join(f"{k.removeprefix('eval/')}={v:.4g}" for k, v in metrics.items()))
+    if cfg.rerun is not None:
+        record_episodes(env, policy, cfg.rerun)
+        print(f"recording: {cfg.rerun}")
+
+
+if __name__ == "__main__":
+    main()

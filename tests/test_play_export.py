@@ -1,0 +1,57 @@
+"""Play, export (TorchScript + ONNX run by onnxruntime) and Rerun recording of a trained run."""
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from apps.export import main as export_main
+from apps.play import load_policy, main as play_main
+from apps.train_drone import DroneTrainConfig, drone_ppo, run_drone
+from learn.export import DeployedActor
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    ppo = drone_ppo()
+    ppo.num_steps_per_env = 30
+    run_drone(DroneTrainConfig(device="cpu", num_envs=16, iterations=2, track="circle", out=out, eval_every=0,
+                               progress=False, ppo=ppo))  # fmt: skip
+    return out
+
+
+def test_export_matches_torch_outputs(run_dir, tmp_path):
+    export_main([str(run_dir), "--out", str(tmp_path)])
+    _, policy = load_policy(run_dir, 18, 4, "cpu")
+    obs = torch.randn(7, 18, generator=torch.Generator().manual_seed(0)) * 3
+    with torch.no_grad():
+        expected = policy.act_inference(obs).numpy()
+    assert policy.obs_normalizer.count > 0  # the normaliser is part of what is exported
+    sess = ort.InferenceSession(str(tmp_path / "policy.onnx"))
+    (onnx_out,) = sess.run(["actions"], {"obs": obs.numpy()})
+    np.testing.assert_allclose(onnx_out, expected, rtol=1e-5, atol=1e-5)
+    ts = torch.jit.load(str(tmp_path / "policy.pt"))
+    np.testing.assert_allclose(ts(obs).detach().numpy(), expected, rtol=1e-6, atol=1e-6)
+    assert isinstance(DeployedActor(policy)(obs), torch.Tensor)
+
+
+def test_play_prints_metrics_and_records(run_dir, tmp_path, capsys):
+    rrd = tmp_path / "play.rrd"
+    play_main([str(run_dir), "--episodes", "6", "--rerun", str(rrd)])
+    out = capsys.readouterr().out
+    assert "success_rate=" in out and "lap_time=" in out
+    from rerun.chunk import RrdReader
+
+    store = RrdReader(str(rrd)).stream().collect()
+    gates = list(store.stream().filter(content="/scene/gates", components="Boxes3D:centers"))
+    assert gates, "gates not logged"
+    centers = gates[0].to_record_batch().column("Boxes3D:centers").to_pylist()[0]
+    assert len(centers) == 4  # the circle track's gates
+    strips = list(store.stream().filter(content="/episodes/trajectories", components="LineStrips3D:strips"))
+    assert strips and 1 <= len(strips[0].to_record_batch().column("LineStrips3D:strips").to_pylist()[0]) <= 6
+
+
+def test_play_rejects_a_run_without_checkpoint(tmp_path):
+    with pytest.raises(SystemExit):
+        play_main([str(tmp_path)])
