@@ -64,6 +64,8 @@ def bench_one(device: str, n: int, cfg: BenchConfig) -> dict[str, float]:
     env._actions_t.copy_(torch.tensor(params.hover_action()))
     res["env_step"] = n * timed(env.step_kernel, device, cfg.min_time_s)
     if wp.get_device(device).is_cuda:
+        wp.synchronize_device(device)
+        env._stream = wp.Stream(device)  # capture on a Warp-owned stream
         with wp.ScopedCapture(device=device, stream=env._stream) as cap:
             for _ in range(cfg.graph_steps):
                 env.step_kernel()

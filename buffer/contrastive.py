@@ -20,7 +20,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from learn.storage import gae
 
 
 class Projection(nn.Module):
@@ -104,19 +103,22 @@ def draw_segments(
 
 @torch.no_grad()
 def value_improvement(critic, seg: Segments, gamma: float, lam: float) -> torch.Tensor:
-    """D(s) = sum_{l < L} gamma^l A_GAE(s_l) per segment (M,), with the critic ``critic(obs) -> (..., )``."""
+    """D(s) = sum_{l < L} gamma^l A_GAE(s_l) per segment (M,), with the critic ``critic(obs) -> (..., )``.
+
+    A segment has no done before its last step, so A_l = sum_{j >= l} (gamma lam)^(j-l) delta_j and the double sum
+    collapses to D = sum_j w_j delta_j with w_j = gamma^j (1 - lam^(j+1)) / (1 - lam): one weighted sum, no loop
+    over time. delta_j = r_j + gamma V(s_{j+1}) - V(s_j), with V(s_L) dropped where the segment ended at a done."""
     Lp1, M, O = seg.obs.shape
     values = critic(seg.obs.reshape(-1, O)).reshape(Lp1, M)
     L = Lp1 - 1
-    l = torch.arange(L, device=values.device)[:, None]
-    last = l == (seg.lengths[None, :] - 1)
-    ended = seg.dones & (l < seg.lengths[None, :])
-    # truncated segments bootstrap from V(s_L): fold gamma V into the last reward, then cut like a done
-    boot = last & ~ended
-    v_next = values[1:]
-    rewards = seg.rewards + gamma * v_next * boot
-    cut = ended | last
-    adv, _ = gae(rewards, values[:-1], cut, torch.zeros(M, device=values.device), gamma, lam)
-    discount = gamma ** l.to(values.dtype)
-    valid = l < seg.lengths[None, :]
-    return (discount * adv * valid).sum(0)
+    j = torch.arange(L, device=values.device)[:, None]
+    valid = j < seg.lengths[None, :]
+    last = j == (seg.lengths[None, :] - 1)
+    not_terminal = ~(seg.dones & last)
+    delta = seg.rewards + gamma * values[1:] * not_terminal - values[:-1]
+    jf = j.to(values.dtype)
+    if lam < 1.0:
+        w = gamma**jf * (1.0 - lam ** (jf + 1.0)) / (1.0 - lam)
+    else:
+        w = gamma**jf * (jf + 1.0)
+    return (w * delta * valid).sum(0)

@@ -72,7 +72,10 @@ def kmeans(
     return min(runs, key=lambda r: r.inertia)
 
 
-def _lloyd(x: torch.Tensor, k: int, generator: torch.Generator, max_iter: int, tol: float, spherical: bool):
+def _lloyd(
+    x: torch.Tensor, k: int, generator: torch.Generator, max_iter: int, tol: float, spherical: bool,
+    check_every: int = 5,
+) -> KMeansResult:
     x_sq = (x * x).sum(1)
     tol_abs = tol * x.var(0).mean().item() if x.shape[0] > 1 else 0.0
     centers = kmeans_plusplus(x, k, generator)
@@ -93,7 +96,7 @@ def _lloyd(x: torch.Tensor, k: int, generator: torch.Generator, max_iter: int, t
             new = torch.nn.functional.normalize(new, dim=1)
         shift = ((new - centers) ** 2).sum()
         centers = new
-        if shift.item() <= tol_abs:
+        if it % check_every == 0 and shift.item() <= tol_abs:  # a host sync: only every check_every iterations
             break
     d2 = _sq_dists(x, centers, x_sq)
     labels = d2.argmin(1)

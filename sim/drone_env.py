@@ -124,11 +124,8 @@ class DroneRacingEnv:
         return np.random.default_rng(seed).integers(1, 2**32 - 1, size=n, dtype=np.uint32)
 
     def _launch(self, kernel, inputs: list) -> None:
-        if self._stream is not None:
-            with wp.ScopedStream(self._stream):
-                wp.launch(kernel, dim=self.num_envs, inputs=inputs, device=self._wp_device)
-        else:
-            wp.launch(kernel, dim=self.num_envs, inputs=inputs, device=self._wp_device)
+        """Launch over all envs on the torch stream (CUDA), so torch and Warp work stay ordered."""
+        wp.launch(kernel, dim=self.num_envs, inputs=inputs, device=self._wp_device, stream=self._stream)
 
     # --- VecEnv protocol -------------------------------------------------------------------------------------
     def reset(self) -> torch.Tensor:
