@@ -165,6 +165,15 @@ def nominal_state(track: TrackData, task: RaceTask, rng: wp.uint32):
 
 
 @wp.func
+def draw_nominal(track: TrackData, task: RaceTask, rng_state: wp.array(dtype=wp.uint32), i: int) -> DroneState:
+    """nominal_state with env i's persistent RNG state (advanced in place)."""
+    rng = rng_state[i]
+    s, rng = nominal_state(track, task, rng)
+    rng_state[i] = rng
+    return s
+
+
+@wp.func
 def inside_arena(track: TrackData, p: wp.vec3) -> bool:
     inside = True
     for k in range(3):
@@ -247,9 +256,7 @@ def drone_step_kernel(
     outcome[tid] = result
     episode_steps[tid] = s.steps
     if ended:
-        rng = rng_state[tid]
-        s, rng = nominal_state(track, task, rng)
-        rng_state[tid] = rng
+        s = draw_nominal(track, task, rng_state, tid)
     store_state(rows, tid, s)
     write_observation(track, s, obs, tid)
 
@@ -266,9 +273,7 @@ def drone_reset_kernel(
     """Reset masked envs to the nominal initial distribution."""
     tid = wp.tid()
     if mask[tid]:
-        rng = rng_state[tid]
-        s, rng = nominal_state(track, task, rng)
-        rng_state[tid] = rng
+        s = draw_nominal(track, task, rng_state, tid)
         store_state(rows, tid, s)
         write_observation(track, s, obs, tid)
 
