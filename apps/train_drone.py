@@ -16,6 +16,7 @@ from typing import Annotated
 import tyro
 
 from buffer.isb import BufferConfig, InitialStateBuffer, validate_buffer
+from learn import distributed
 from learn.config import parse_cli, save_config
 from learn.ppo import PPOConfig
 from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT, OnPolicyRunner, RunnerConfig
@@ -88,15 +89,21 @@ def validate(cfg: DroneTrainConfig) -> None:
 
 
 def run_drone(cfg: DroneTrainConfig) -> dict[str, float]:
+    """Train; under ``torchrun --nproc-per-node K`` each process runs ``num_envs`` envs of its own (see
+    learn/distributed.py) and only rank 0 evaluates, logs and checkpoints."""
     validate(cfg)
-    device = resolve_device(cfg.device)
+    rank_info, device = distributed.init_from_env(resolve_device(cfg.device))
     if cfg.resume is not None:
         cfg.out = cfg.resume
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, cfg.out / "config.json")
-    env = DroneRacingEnv(cfg.env, cfg.num_envs, cfg.track, device, seed=cfg.seed)
-    eval_env = DroneRacingEnv(cfg.env, cfg.num_eval_envs, cfg.track, device, seed=cfg.seed + 10_000)
-    hooks = InitialStateBuffer(cfg.isb, env, cfg.out, seed=cfg.seed) if cfg.isb.buffer != "none" else None
+    if rank_info.is_main:
+        cfg.out.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, cfg.out / "config.json")
+    env_seed = cfg.seed + 1000 * rank_info.rank  # ranks explore different episodes
+    env = DroneRacingEnv(cfg.env, cfg.num_envs, cfg.track, device, seed=env_seed)
+    eval_env = None
+    if rank_info.is_main:
+        eval_env = DroneRacingEnv(cfg.env, cfg.num_eval_envs, cfg.track, device, seed=cfg.seed + 10_000)
+    hooks = InitialStateBuffer(cfg.isb, env, cfg.out, seed=env_seed) if cfg.isb.buffer != "none" else None
     runner = OnPolicyRunner(
         env,
         cfg.ppo,
@@ -116,7 +123,8 @@ def run_drone(cfg: DroneTrainConfig) -> dict[str, float]:
         print(f"resumed from {used} at iteration {runner.iteration}", flush=True)
     final = runner.learn()
     summary = {k: v for k, v in {**final, **runner.last_eval}.items() if k.startswith(("eval/", "train/"))}
-    print("final:", " ".join(f"{k}={v:.4g}" for k, v in summary.items() if v is not None))
+    if rank_info.is_main:
+        print("final:", " ".join(f"{k}={v:.4g}" for k, v in summary.items() if v is not None))
     return final
 
 

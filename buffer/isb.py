@@ -17,6 +17,7 @@ import torch
 from buffer.contrastive import Projection, contrastive_loss, draw_segments, mine, value_improvement
 from buffer.strategies import SelectionContext, select
 from buffer.visited import RolloutVisits, VisitedStates, VisitFilter
+from learn import distributed
 from learn.ppo import PPO
 from learn.runner import RunnerHooks
 from learn.storage import RolloutStorage
@@ -133,6 +134,8 @@ class InitialStateBuffer(RunnerHooks):
 
     def bind(self, runner) -> None:
         self.policy = runner.policy
+        if self.projection is not None:
+            distributed.broadcast_module(self.projection)  # one projection net, kept in sync like the policy
         self.gamma, self.lam = runner.ppo_cfg.gamma, runner.ppo_cfg.lam
 
     # --- during the rollout ----------------------------------------------------------------------------------
@@ -221,23 +224,28 @@ class InitialStateBuffer(RunnerHooks):
         self._cl_time += time.perf_counter() - t0
 
     def after_grad_step(self, ppo: PPO) -> None:
-        if self._segments is None:
+        """One Adam step of the projection on the states whose value this PPO step improved most / least.
+        Under torchrun every rank takes part (a rank without segments contributes zero gradients)."""
+        if self.projection is None or (self._segments is None and not distributed.active()):
             return
         t0 = time.perf_counter()
         c = self.cfg
-        d_after = value_improvement(self.policy.evaluate, self._segments, self.gamma, self.lam)
-        g = d_after - self._d_before
-        self._d_before = d_after
-        k = min(c.cl_num_pos, g.numel() // 2)
-        if k >= 2:
-            pos, neg = mine(g, k, c.cl_authors_argpartition)
-            with torch.no_grad():
-                x = self.policy.normalize(self._segments.first_obs)
-            loss = contrastive_loss(self.projection(x), pos, neg, c.cl_tau)
-            self.proj_optimizer.zero_grad()
-            loss.backward()
+        self.proj_optimizer.zero_grad()
+        if self._segments is not None:
+            d_after = value_improvement(self.policy.evaluate, self._segments, self.gamma, self.lam)
+            g = d_after - self._d_before
+            self._d_before = d_after
+            k = min(c.cl_num_pos, g.numel() // 2)
+            if k >= 2:
+                pos, neg = mine(g, k, c.cl_authors_argpartition)
+                with torch.no_grad():
+                    x = self.policy.normalize(self._segments.first_obs)
+                loss = contrastive_loss(self.projection(x), pos, neg, c.cl_tau)
+                loss.backward()
+                self._cl_loss.append(loss.item())
+        distributed.average_gradients(self.projection.parameters())
+        if any(p.grad is not None for p in self.projection.parameters()):
             self.proj_optimizer.step()
-            self._cl_loss.append(loss.item())
         self._cl_time += time.perf_counter() - t0
 
     # --- reporting ---------------------------------------------------------------------------------------------

@@ -8,6 +8,8 @@ import torch
 from torch import nn
 from torch.distributions import Normal
 
+from learn.distributed import all_sum
+
 ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
 
 
@@ -41,9 +43,13 @@ class EmpiricalNormalization(nn.Module):
     def update(self, x: torch.Tensor) -> None:
         if self.until is not None and self.count >= self.until:
             return
-        n = x.shape[0]
-        batch_mean = x.mean(dim=0)
-        batch_var = x.var(dim=0, unbiased=False)
+        # batch statistics over all ranks (identical normalisers everywhere under torchrun)
+        x64 = x.double()
+        stats = all_sum(torch.cat([x64.new_tensor([x.shape[0]]), x64.sum(0), (x64 * x64).sum(0)]))
+        d = x.shape[1]
+        n = int(stats[0].item())
+        batch_mean = (stats[1 : 1 + d] / n).to(x.dtype)
+        batch_var = (stats[1 + d :] / n - (stats[1 : 1 + d] / n) ** 2).clamp_min(0.0).to(x.dtype)
         total = self.count + n
         delta = batch_mean - self.mean
         self.mean += delta * (n / total)

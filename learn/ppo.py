@@ -8,6 +8,7 @@ from typing import Literal
 import torch
 from torch import nn
 
+from learn.distributed import all_mean, average_gradients
 from learn.modules import ActorCritic
 from learn.storage import RolloutStorage
 
@@ -102,7 +103,7 @@ class PPO:
             entropy = dist.entropy().sum(-1)
 
             with torch.no_grad():
-                kl = gaussian_kl(batch["mu"], batch["sigma"], dist.mean, dist.stddev).mean()
+                kl = all_mean(gaussian_kl(batch["mu"], batch["sigma"], dist.mean, dist.stddev).mean())
             if cfg.schedule == "adaptive":
                 self.learning_rate = adapt_learning_rate(self.learning_rate, kl.item(), cfg)
                 for group in self.optimizer.param_groups:
@@ -125,6 +126,7 @@ class PPO:
                 hooks.before_grad_step(self)
             self.optimizer.zero_grad()
             loss.backward()
+            average_gradients(self.policy.parameters())
             nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
             self.optimizer.step()
             if hooks is not None:

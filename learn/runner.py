@@ -17,6 +17,7 @@ import torch
 from tqdm import tqdm
 
 from learn.evaluate import evaluate_first_episodes
+from learn import distributed
 from learn.io import MetricsLog, load_checkpoint, save_checkpoint
 from learn.ppo import PPO, GradStepHooks, PPOConfig, build_policy
 from learn.storage import RolloutStorage
@@ -93,13 +94,15 @@ class OnPolicyRunner:
         self.generator = torch.Generator().manual_seed(seed)
         self.device = env.device
         self.policy = build_policy(env.num_obs, env.num_actions, ppo_cfg).to(self.device)
+        self.dist = distributed.info()
+        distributed.broadcast_module(self.policy)  # every rank starts from rank 0's parameters
         self.ppo = PPO(self.policy, ppo_cfg, self.generator)
         state_dim = env.state_dim if self.hooks.needs_states else 0
         self.storage = RolloutStorage(
             ppo_cfg.num_steps_per_env, env.num_envs, env.num_obs, env.num_actions, self.device, state_dim
         )
         self.iteration = 0
-        self.metrics_log = MetricsLog(self.out_dir / "metrics.jsonl")
+        self.metrics_log = MetricsLog(self.out_dir / "metrics.jsonl") if self.dist.is_main else None
         n = env.num_envs
         self._ep_return = torch.zeros(n, device=self.device)
         self._ep_length = torch.zeros(n, device=self.device)
@@ -165,7 +168,8 @@ class OnPolicyRunner:
     # --- loop ---------------------------------------------------------------------------------------------------
     def learn(self, on_iteration: Callable[[dict], None] | None = None) -> dict[str, float]:
         total = self.cfg.iterations
-        bar = tqdm(total=total, initial=self.iteration, disable=not self.cfg.progress, dynamic_ncols=True)
+        main = self.dist.is_main
+        bar = tqdm(total=total, initial=self.iteration, disable=not (self.cfg.progress and main), dynamic_ncols=True)
         record: dict[str, float] = {}
         while self.iteration < total:
             t0 = time.perf_counter()
@@ -177,7 +181,7 @@ class OnPolicyRunner:
             self.storage.clear()
             t2 = time.perf_counter()
             self.iteration += 1
-            steps = self.storage.num_steps * self.env.num_envs
+            steps = self.storage.num_steps * self.env.num_envs * self.dist.world_size  # all ranks' samples
             record = {
                 "iteration": self.iteration,
                 "env_steps": self.iteration * steps,
@@ -189,13 +193,14 @@ class OnPolicyRunner:
                 **self.hooks.metrics(),
             }
             last = self.iteration == total
-            if self.eval_env is not None and self.cfg.eval_every > 0 and (
+            if main and self.eval_env is not None and self.cfg.eval_every > 0 and (
                 self.iteration % self.cfg.eval_every == 0 or last
             ):
                 self.last_eval = evaluate_first_episodes(self.eval_env, self.policy)
                 record.update(self.last_eval)
-            self.metrics_log.write(_finite(record))
-            if self.iteration % self.cfg.save_every == 0 or last:
+            if main:
+                self.metrics_log.write(_finite(record))
+            if main and (self.iteration % self.cfg.save_every == 0 or last):
                 self.save()
             bar.set_postfix(self._postfix(record), refresh=False)
             bar.update(1)
@@ -243,7 +248,7 @@ class OnPolicyRunner:
         if ck["cuda_rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all([s.cpu() for s in ck["cuda_rng"]])
         self.generator.set_state(ck["generator"].cpu())
-        if ck["env"]:
+        if ck["env"] and self.dist.is_main:  # the checkpoint holds rank 0's envs; other ranks keep their own
             self.env.load_state_dict(ck["env"])
         self._ep_return.copy_(ck["episodes"]["return"])
         self._ep_length.copy_(ck["episodes"]["length"])
@@ -263,7 +268,8 @@ class OnPolicyRunner:
                 errors.append(str(e))
                 print(f"warning: {e}; trying the previous checkpoint", flush=True)
                 continue
-            self.metrics_log.truncate_after(self.iteration)
+            if self.metrics_log is not None:
+                self.metrics_log.truncate_after(self.iteration)
             return path
         raise ValueError(f"no readable checkpoint in {self.out_dir}" + (f" ({'; '.join(errors)})" if errors else ""))
 

@@ -6,6 +6,8 @@ from collections.abc import Iterator
 
 import torch
 
+from learn.distributed import all_sum
+
 
 def gae(
     rewards: torch.Tensor,
@@ -84,7 +86,11 @@ class RolloutStorage:
     def compute_returns(self, last_values: torch.Tensor, gamma: float, lam: float) -> None:
         """GAE over the rollout; advantages are then normalised over the whole rollout (rsl_rl)."""
         adv, self.returns = gae(self.rewards, self.values, self.dones, last_values, gamma, lam)
-        self.advantages = (adv - adv.mean()) / (adv.std() + 1e-8)
+        a = adv.double()
+        n, s, ss = all_sum(torch.stack([a.new_tensor(float(a.numel())), a.sum(), (a * a).sum()])).unbind()
+        mean = s / n
+        std = ((ss - n * mean * mean) / (n - 1)).clamp_min(0.0).sqrt()  # over all ranks' rollouts
+        self.advantages = ((a - mean) / (std + 1e-8)).to(adv.dtype)
 
     def minibatches(self, num_minibatches: int, num_epochs: int, generator: torch.Generator) -> Iterator[dict]:
         """Shuffled minibatches over all T*N samples, ``num_epochs`` passes."""

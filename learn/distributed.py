@@ -1,0 +1,91 @@
+"""Multi-process training the rsl_rl way: one process per GPU (or CPU process with gloo), launched by torchrun.
+
+Rank 0's parameters are broadcast at start, gradients are averaged over ranks after every backward pass, the KL
+of the adaptive learning rate and the statistics of advantage and observation normalisation are global, and only
+rank 0 logs and checkpoints. Every helper is a no-op in a single process.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import torch
+import torch.distributed as dist
+from torch import nn
+
+
+@dataclass(frozen=True)
+class DistInfo:
+    rank: int = 0
+    local_rank: int = 0
+    world_size: int = 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def active() -> bool:
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
+def info() -> DistInfo:
+    if not active():
+        return DistInfo()
+    return DistInfo(dist.get_rank(), int(os.environ.get("LOCAL_RANK", dist.get_rank())), dist.get_world_size())
+
+
+def init_from_env(device: str) -> tuple[DistInfo, str]:
+    """Join the process group torchrun describes (WORLD_SIZE > 1): NCCL on CUDA, gloo on CPU. Returns the info and
+    this process's device (cuda:LOCAL_RANK on CUDA)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo(), device
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if device.startswith("cuda"):
+        device = f"cuda:{local}"
+        torch.cuda.set_device(local)
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    return info(), device
+
+
+def broadcast_module(module: nn.Module) -> None:
+    """Copy rank 0's parameters and buffers into every rank."""
+    if not active():
+        return
+    for t in module.state_dict().values():
+        dist.broadcast(t, src=0)
+
+
+def average_gradients(params) -> None:
+    """Average the .grad of ``params`` over ranks (one flat all-reduce); missing grads count as zeros."""
+    if not active():
+        return
+    params = [p for p in params if p.requires_grad]
+    for p in params:
+        if p.grad is None:
+            p.grad = torch.zeros_like(p)
+    flat = torch.cat([p.grad.reshape(-1) for p in params])
+    dist.all_reduce(flat)
+    flat /= dist.get_world_size()
+    offset = 0
+    for p in params:
+        n = p.numel()
+        p.grad.copy_(flat[offset : offset + n].view_as(p))
+        offset += n
+
+
+def all_sum(t: torch.Tensor) -> torch.Tensor:
+    """Sum of ``t`` over ranks (a new tensor; ``t`` itself in a single process)."""
+    if not active():
+        return t
+    out = t.clone()
+    dist.all_reduce(out)
+    return out
+
+
+def all_mean(x: float | torch.Tensor, device: str | torch.device = "cpu") -> torch.Tensor:
+    t = torch.as_tensor(x, dtype=torch.float64, device=device)
+    return all_sum(t) / (dist.get_world_size() if active() else 1)
