@@ -1,0 +1,184 @@
+"""legged_gym-style terrain (Rudin et al. 2021) as one height field of 8 m x 8 m tiles.
+
+Rows are difficulty levels (row i has difficulty d = i / num_rows, legged_gym's curriculum layout), columns are
+terrain types. Per difficulty d: slope 0.4 d; rough noise +-5 cm on top of the slope; stair height 0.05 + 0.18 d
+with 0.31 m treads; discrete obstacles 0.05 + 0.2 d high; every tile keeps a flat 3 m platform at its centre.
+Heights are metres, quantised to the vertical scale (0.005 m) on a 0.1 m grid, array [x index, y index].
+The world frame has x, y in metres from the height field's corner and z up.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import RegularGridInterpolator
+
+TERRAIN_TYPES = ("flat", "smooth_slope", "rough_slope", "stairs_up", "stairs_down", "discrete")
+
+
+@dataclass(kw_only=True)
+class TerrainConfig:
+    """Terrain layout and parameters (legged_gym's defaults)."""
+
+    tile_size: float = 8.0
+    """Side of a square tile [m]."""
+    horizontal_scale: float = 0.1
+    """Grid spacing [m]."""
+    vertical_scale: float = 0.005
+    """Height quantum [m]."""
+    num_rows: int = 10
+    """Difficulty levels (rows)."""
+    types: tuple[str, ...] = TERRAIN_TYPES
+    """Terrain type of each column."""
+    platform_size: float = 3.0
+    """Flat platform at each tile centre [m]."""
+    slope_per_difficulty: float = 0.4
+    rough_noise: float = 0.05
+    """Half-range of the rough-slope noise [m]."""
+    rough_downsample: float = 0.2
+    """Grid of the rough noise before bilinear upsampling [m]."""
+    stair_width: float = 0.31
+    stair_height_base: float = 0.05
+    stair_height_per_difficulty: float = 0.18
+    obstacle_height_base: float = 0.05
+    obstacle_height_per_difficulty: float = 0.2
+    obstacle_min_size: float = 1.0
+    obstacle_max_size: float = 2.0
+    num_obstacles: int = 20
+    seed: int = 0
+
+    def validate(self) -> None:
+        unknown = [t for t in self.types if t not in TERRAIN_TYPES]
+        if unknown:
+            raise ValueError(f"unknown terrain type(s) {unknown}; known: {', '.join(TERRAIN_TYPES)}")
+        if self.num_rows <= 0 or not self.types:
+            raise ValueError("terrain needs at least one row and one type")
+
+
+@dataclass
+class Terrain:
+    """The generated height field and where its tiles are."""
+
+    cfg: TerrainConfig
+    heights: np.ndarray
+    """(nx, ny) float32 heights [m]; sample (i, j) sits at x = i * horizontal_scale, y = j * horizontal_scale."""
+    tile_difficulty: np.ndarray
+    """(num_rows,) difficulty of each row."""
+
+    @property
+    def tile_pixels(self) -> int:
+        return int(round(self.cfg.tile_size / self.cfg.horizontal_scale))
+
+    def tile_center(self, row: int, col: int) -> np.ndarray:
+        """World (x, y, z) [m] of the centre of tile (row, col), on its platform."""
+        p = self.tile_pixels
+        i, j = row * p + p // 2, col * p + p // 2
+        hs = self.cfg.horizontal_scale
+        return np.array([i * hs, j * hs, self.heights[i, j]], dtype=np.float32)
+
+    def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Bilinear height [m] at world points (the reference the Warp sampler is tested against)."""
+        hs = self.cfg.horizontal_scale
+        nx, ny = self.heights.shape
+        interp = RegularGridInterpolator((np.arange(nx) * hs, np.arange(ny) * hs), self.heights)
+        pts = np.stack([np.clip(x, 0, (nx - 1) * hs), np.clip(y, 0, (ny - 1) * hs)], axis=-1)
+        return interp(pts)
+
+
+def generate_terrain(cfg: TerrainConfig) -> Terrain:
+    """All tiles of the layout; deterministic in ``cfg.seed``."""
+    cfg.validate()
+    rng = np.random.default_rng(cfg.seed)
+    p = int(round(cfg.tile_size / cfg.horizontal_scale))
+    heights = np.zeros((cfg.num_rows * p, len(cfg.types) * p), dtype=np.float32)
+    difficulty = np.arange(cfg.num_rows) / cfg.num_rows
+    for row, d in enumerate(difficulty):
+        for col, kind in enumerate(cfg.types):
+            heights[row * p : (row + 1) * p, col * p : (col + 1) * p] = make_tile(kind, float(d), cfg, rng)
+    return Terrain(cfg=cfg, heights=heights, tile_difficulty=difficulty.astype(np.float32))
+
+
+def make_tile(kind: str, d: float, cfg: TerrainConfig, rng: np.random.Generator) -> np.ndarray:
+    """One tile's (p, p) heights [m], quantised to the vertical scale, centre platform flat."""
+    p = int(round(cfg.tile_size / cfg.horizontal_scale))
+    if kind == "flat":
+        h = np.zeros((p, p))
+    elif kind == "smooth_slope":
+        h = pyramid_slope(p, cfg.slope_per_difficulty * d, cfg)
+    elif kind == "rough_slope":
+        h = pyramid_slope(p, cfg.slope_per_difficulty * d, cfg) + rough_noise(p, cfg, rng)
+    elif kind == "stairs_up":  # the platform is the pit's floor: walking out climbs
+        h = pyramid_stairs(p, -(cfg.stair_height_base + cfg.stair_height_per_difficulty * d), cfg)
+    elif kind == "stairs_down":  # the platform is the top: walking out descends
+        h = pyramid_stairs(p, cfg.stair_height_base + cfg.stair_height_per_difficulty * d, cfg)
+    elif kind == "discrete":
+        h = discrete_obstacles(p, cfg.obstacle_height_base + cfg.obstacle_height_per_difficulty * d, cfg, rng)
+    else:
+        raise ValueError(f"unknown terrain type {kind!r}")
+    h = np.round(h / cfg.vertical_scale) * cfg.vertical_scale
+    return _flatten_platform(h, p, cfg).astype(np.float32)
+
+
+def _platform_slice(p: int, cfg: TerrainConfig) -> slice:
+    half = int(cfg.platform_size / cfg.horizontal_scale / 2)
+    return slice(p // 2 - half, p // 2 + half)
+
+
+def _flatten_platform(h: np.ndarray, p: int, cfg: TerrainConfig) -> np.ndarray:
+    s = _platform_slice(p, cfg)
+    h[s, s] = h[p // 2, p // 2] if h[s, s].std() > 0 else h[s, s]
+    return h
+
+
+def pyramid_slope(p: int, slope: float, cfg: TerrainConfig) -> np.ndarray:
+    """A pyramid rising with ``slope`` [m/m] from the tile edge to the centre platform (the platform is its top)."""
+    c = p / 2
+    idx = np.arange(p) + 0.5
+    dist_to_edge = np.minimum(c - np.abs(idx - c), c)  # [pixels] from the nearest edge, per axis
+    edge = np.minimum(dist_to_edge[:, None], dist_to_edge[None, :]) * cfg.horizontal_scale
+    top = (cfg.tile_size - cfg.platform_size) / 2
+    return slope * np.minimum(edge, top)
+
+
+def rough_noise(p: int, cfg: TerrainConfig, rng: np.random.Generator) -> np.ndarray:
+    """Uniform noise in +-rough_noise on a coarse grid, bilinearly upsampled to the tile grid."""
+    step = max(1, int(round(cfg.rough_downsample / cfg.horizontal_scale)))
+    coarse_n = p // step + 1
+    levels = np.arange(-cfg.rough_noise, cfg.rough_noise + 1e-9, cfg.vertical_scale)
+    coarse = rng.choice(levels, size=(coarse_n, coarse_n))
+    grid = np.arange(coarse_n) * step
+    interp = RegularGridInterpolator((grid, grid), coarse)
+    ii, jj = np.meshgrid(np.arange(p), np.arange(p), indexing="ij")
+    return interp(np.stack([ii, jj], axis=-1))
+
+
+def pyramid_stairs(p: int, step_height: float, cfg: TerrainConfig) -> np.ndarray:
+    """Concentric square steps of ``stair_width`` treads, each ``step_height`` [m] higher towards the centre
+    (negative: lower), until the centre platform."""
+    w = int(round(cfg.stair_width / cfg.horizontal_scale))
+    step_height = round(step_height / cfg.vertical_scale) * cfg.vertical_scale  # every step the same quantum
+    plat = int(cfg.platform_size / cfg.horizontal_scale)
+    h = np.zeros((p, p))
+    lo, hi, level = 0, p, 0.0
+    while hi - lo - 2 * w >= plat:  # the innermost square (the platform) stays >= platform_size
+        lo, hi = lo + w, hi - w
+        level += step_height
+        h[lo:hi, lo:hi] = level
+    return h
+
+
+def discrete_obstacles(p: int, height: float, cfg: TerrainConfig, rng: np.random.Generator) -> np.ndarray:
+    """``num_obstacles`` axis-aligned rectangles of 1..2 m sides at +-height or +-height/2 (legged_gym)."""
+    h = np.zeros((p, p))
+    lo = int(cfg.obstacle_min_size / cfg.horizontal_scale)
+    hi = int(cfg.obstacle_max_size / cfg.horizontal_scale)
+    levels = np.array([-height, -height / 2, height / 2, height])
+    for _ in range(cfg.num_obstacles):
+        w, length = rng.integers(lo, hi, size=2)
+        i0 = rng.integers(0, max(1, p - w))
+        j0 = rng.integers(0, max(1, p - length))
+        h[i0 : i0 + w, j0 : j0 + length] = rng.choice(levels)
+    s = _platform_slice(p, cfg)
+    h[s, s] = 0.0
+    return h

@@ -1,0 +1,91 @@
+"""Terrain tiles at known points and the Warp height scan against a numpy reference (CPU)."""
+
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+from sim.heightscan import HeightScanner, scan_offsets
+from sim.terrain import TERRAIN_TYPES, TerrainConfig, generate_terrain
+
+
+@pytest.fixture(scope="module")
+def terrain():
+    return generate_terrain(TerrainConfig(num_rows=5))
+
+
+def tile(terrain, row, kind):
+    p = terrain.tile_pixels
+    col = terrain.cfg.types.index(kind)
+    return terrain.heights[row * p : (row + 1) * p, col * p : (col + 1) * p]
+
+
+def test_layout_and_difficulty(terrain):
+    assert terrain.heights.shape == (5 * 80, len(TERRAIN_TYPES) * 80)
+    np.testing.assert_allclose(terrain.tile_difficulty, [0.0, 0.2, 0.4, 0.6, 0.8])
+    np.testing.assert_array_equal(tile(terrain, 4, "flat"), 0.0)
+    c = terrain.tile_center(2, 3)
+    np.testing.assert_allclose(c[:2], [2 * 8 + 4, 3 * 8 + 4])
+
+
+@pytest.mark.parametrize("kind", TERRAIN_TYPES)
+def test_every_tile_has_a_flat_centre_platform(terrain, kind):
+    t = tile(terrain, 4, kind)
+    plat = t[40 - 15 : 40 + 15, 40 - 15 : 40 + 15]
+    assert plat.max() == plat.min()
+
+
+def test_stairs_have_the_parametrised_step_height(terrain):
+    d = 0.8
+    step = 0.05 + 0.18 * d  # 0.194 m, quantised to 0.005 m -> 0.195
+    up = tile(terrain, 4, "stairs_up")[:, 40]  # a line through the centre along x
+    down = tile(terrain, 4, "stairs_down")[:, 40]
+    rise = np.diff(up[:40])
+    steps = rise[np.abs(rise) > 1e-6]
+    np.testing.assert_allclose(steps, -round(step / 0.005) * 0.005, atol=1e-6)  # stairs up: the centre is lowest
+    assert down[40] > down[0] and np.allclose(np.diff(down[:40])[np.abs(np.diff(down[:40])) > 1e-6],
+                                              round(step / 0.005) * 0.005, atol=1e-6)  # fmt: skip
+    treads = np.diff(np.flatnonzero(np.abs(rise) > 1e-6))
+    assert set(treads.tolist()) == {3}  # 0.31 m treads on the 0.1 m grid
+
+
+def test_slope_and_roughness(terrain):
+    d = 0.8
+    smooth = tile(terrain, 4, "smooth_slope")[:, 40]
+    grad = np.diff(smooth[:20]) / 0.1
+    np.testing.assert_allclose(grad.mean(), 0.4 * d, atol=0.02)  # slope 0.32 m/m up to the platform
+    rough = tile(terrain, 4, "rough_slope")
+    noise = rough - tile(terrain, 4, "smooth_slope")
+    outside = np.ones_like(noise, dtype=bool)
+    outside[25:55, 25:55] = False
+    assert 0.03 < np.abs(noise[outside]).max() <= 0.05 + 1e-6
+
+
+def test_discrete_obstacles_heights(terrain):
+    t = tile(terrain, 4, "discrete")
+    h = 0.05 + 0.2 * 0.8
+    levels = set(np.round(np.unique(t) / 0.005).astype(int).tolist())
+    allowed = {0} | {round(v / 0.005) for v in (-h, -h / 2, h / 2, h)}
+    assert levels <= allowed and len(levels) > 2
+
+
+def test_unknown_terrain_type_is_rejected():
+    with pytest.raises(ValueError, match="unknown terrain type"):
+        generate_terrain(TerrainConfig(types=("flat", "lava")))
+
+
+def test_height_scan_matches_numpy_reference(terrain):
+    rng = np.random.default_rng(0)
+    n = 16
+    pos = np.stack([rng.uniform(1, 39, n), rng.uniform(1, 47, n), rng.uniform(0, 1, n)], axis=1).astype(np.float32)
+    yaw = rng.uniform(-math.pi, math.pi, n)
+    quat = np.stack([np.zeros(n), np.zeros(n), np.sin(yaw / 2), np.cos(yaw / 2)], axis=1).astype(np.float32)
+    scanner = HeightScanner(terrain, "cpu")
+    out = wp.zeros((n, 187), dtype=wp.float32)
+    scanner.scan(wp.array(pos, dtype=wp.vec3), wp.array(quat, dtype=wp.quat), out)
+    off = scan_offsets()
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    wx = pos[:, :1] + c * off[None, :, 0] - s * off[None, :, 1]
+    wy = pos[:, 1:2] + s * off[None, :, 0] + c * off[None, :, 1]
+    np.testing.assert_allclose(out.numpy(), terrain.height_at(wx, wy), atol=1e-5)
