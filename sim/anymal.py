@@ -1,0 +1,58 @@
+"""ANYmal C from the ``example-robot-data`` package (BSD-3, primitive collision shapes), as a Newton builder.
+
+Nothing is downloaded: the URDF ships inside the wheel under ``cmeel.prefix/share/example-robot-data``. Its
+<visual> elements reference .dae meshes that Newton would try to load (needs trimesh) although visuals are
+hidden, so the builder reads a copy without them.
+"""
+
+from __future__ import annotations
+
+import sysconfig
+import tempfile
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+URDF_RELATIVE = "cmeel.prefix/share/example-robot-data/robots/anymal_c_simple_description/urdf/anymal.urdf"
+NUM_BODIES, NUM_DOFS = 13, 18  # base + 12 leg links after collapsing fixed joints; 6 free-joint + 12 joint DoF
+
+
+def anymal_urdf_path() -> Path:
+    """Path of the packaged ANYmal C URDF; a one-line error when example-robot-data is not installed."""
+    for root in {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}:
+        path = Path(root) / URDF_RELATIVE
+        if path.exists():
+            return path
+    raise FileNotFoundError("ANYmal C URDF not found: pip install example-robot-data")
+
+
+def urdf_without_visuals(src: Path, dst_dir: Path | None = None) -> Path:
+    """Copy of ``src`` with every <visual> element removed (collision and inertial data untouched)."""
+    tree = ET.parse(src)
+    for link in tree.getroot().iter("link"):
+        for visual in link.findall("visual"):
+            link.remove(visual)
+    dst = Path(dst_dir or tempfile.mkdtemp(prefix="warp_isb_")) / "anymal_c_collision_only.urdf"
+    tree.write(dst)
+    return dst
+
+
+def anymal_builder(kp: float = 80.0, kd: float = 2.0, base_height: float = 0.62):
+    """A ``newton.ModelBuilder`` holding one floating-base ANYmal C with PD joint gains (legged_gym: Kp 80, Kd 2),
+    ready to be replicated over worlds. Registers SolverMuJoCo's custom attributes."""
+    import newton
+    import warp as wp
+
+    builder = newton.ModelBuilder()
+    newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
+    builder.add_urdf(
+        str(urdf_without_visuals(anymal_urdf_path())),
+        xform=wp.transform(wp.vec3(0.0, 0.0, base_height), wp.quat_identity()),
+        floating=True,
+        enable_self_collisions=False,
+        collapse_fixed_joints=True,
+        hide_visuals=True,
+    )
+    for i in range(len(builder.joint_target_ke)):
+        builder.joint_target_ke[i] = kp
+        builder.joint_target_kd[i] = kd
+    return builder

@@ -1,0 +1,21 @@
+"""The packaged ANYmal C loads into Newton without network access or mesh loaders (CPU, no solver compile)."""
+
+import xml.etree.ElementTree as ET
+
+from sim.anymal import NUM_BODIES, NUM_DOFS, anymal_builder, anymal_urdf_path, urdf_without_visuals
+
+
+def test_urdf_ships_with_example_robot_data(tmp_path):
+    src = anymal_urdf_path()
+    assert src.name == "anymal.urdf"
+    stripped = urdf_without_visuals(src, tmp_path)
+    root = ET.parse(stripped).getroot()
+    assert not list(root.iter("visual"))
+    assert len(list(root.iter("collision"))) == len(list(ET.parse(src).getroot().iter("collision")))
+
+
+def test_builder_has_the_expected_articulation():
+    b = anymal_builder()
+    assert b.body_count == NUM_BODIES and b.joint_dof_count == NUM_DOFS
+    assert b.shape_count == 45  # 29 cylinders, 12 boxes, 4 spheres
+    assert set(b.joint_target_ke[6:]) == {80.0} and set(b.joint_target_kd[6:]) == {2.0}  # the 12 leg joints
