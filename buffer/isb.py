@@ -242,7 +242,7 @@ class InitialStateBuffer(RunnerHooks):
                     x = self.policy.normalize(self._segments.first_obs)
                 loss = contrastive_loss(self.projection(x), pos, neg, c.cl_tau)
                 loss.backward()
-                self._cl_loss.append(loss.item())
+                self._cl_loss.append(loss.detach())  # read once per iteration, not per step (no host sync)
         distributed.average_gradients(self.projection.parameters())
         if any(p.grad is not None for p in self.projection.parameters()):
             self.proj_optimizer.step()
@@ -260,7 +260,7 @@ class InitialStateBuffer(RunnerHooks):
         if self.projection is not None:
             out["buffer/cl_train_s"] = getattr(self, "_cl_time", 0.0)
             if self._cl_loss:
-                out["buffer/cl_loss"] = float(np.mean(self._cl_loss))
+                out["buffer/cl_loss"] = torch.stack(self._cl_loss).mean().item()
         out["buffer/time_s"] = sum(v for k, v in out.items() if k.endswith("_s") and k != "buffer/time_s")
         return out
 

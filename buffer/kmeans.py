@@ -85,7 +85,8 @@ def _lloyd(
         d2 = _sq_dists(x, centers, x_sq)
         labels = d2.argmin(1)
         sums = torch.zeros_like(centers).index_add_(0, labels, x)
-        counts = torch.bincount(labels, minlength=k).to(x.dtype)
+        # index_add_ instead of bincount: bincount sizes its output from the data (a host sync on CUDA)
+        counts = torch.zeros(k, dtype=x.dtype, device=x.device).index_add_(0, labels, torch.ones_like(x_sq))
         new = sums / counts.clamp_min(1.0)[:, None]
         # empty clusters take the points farthest from their centres (vectorised: no host sync)
         empty = counts == 0

@@ -3,6 +3,7 @@
 import json
 
 import pytest
+import torch
 
 from apps.train_drone import DroneTrainConfig, drone_ppo, run_drone, validate
 from learn.io import read_metrics
@@ -33,9 +34,12 @@ def test_training_on_circle_track_raises_return(tmp_path):
         ({"num_envs": -4}, "env counts must be positive"),
         ({"track": "moon"}, "unknown track 'moon'"),
         ({"iterations": 0}, "iterations must be positive"),
+        ({"device": "cuda"}, "no CUDA device"),
     ],
 )
 def test_bad_config_is_rejected_before_work(change, message):
+    if change.get("device") == "cuda" and torch.cuda.is_available():
+        pytest.skip("this machine has a CUDA device")
     cfg = DroneTrainConfig(**change)
     with pytest.raises(ValueError, match=message):
         validate(cfg)
