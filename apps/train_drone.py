@@ -67,6 +67,10 @@ class DroneTrainConfig:
     save_every: int = 100
     """Checkpoint every this many iterations (and after the last)."""
     progress: bool = True
+    rerun: Path | None = None
+    """Write a Rerun recording (ISB states and clusters, trajectories, scalars); a relative path goes in --out."""
+    rerun_every: int = 10
+    """Log the buffer to the recording every this many iterations."""
     env: DroneEnvConfig = field(default_factory=DroneEnvConfig)
     ppo: PPOConfig = field(default_factory=drone_ppo)
     isb: Annotated[BufferConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=drone_buffer)
@@ -83,6 +87,8 @@ def validate(cfg: DroneTrainConfig) -> None:
         raise ValueError("num_minibatches must be in [1, num_envs * num_steps_per_env]")
     get_track(cfg.track)
     validate_buffer(cfg.isb)
+    if cfg.rerun_every <= 0:
+        raise ValueError(f"rerun_every must be positive, got {cfg.rerun_every}")
     if cfg.resume is not None and not any((cfg.resume / n).exists() for n in (CHECKPOINT, PREVIOUS_CHECKPOINT)):
         raise ValueError(f"no checkpoint to resume from in {cfg.resume}")
     resolve_device(cfg.device)
@@ -121,7 +127,17 @@ def run_drone(cfg: DroneTrainConfig) -> dict[str, float]:
     if cfg.resume is not None:
         used = runner.resume()
         print(f"resumed from {used} at iteration {runner.iteration}", flush=True)
-    final = runner.learn()
+    recorder = None
+    if cfg.rerun is not None and rank_info.is_main:
+        from buffer.rerun_log import TrainingRecorder
+
+        path = cfg.rerun if cfg.rerun.is_absolute() else cfg.out / cfg.rerun
+        recorder = TrainingRecorder(path, env, hooks, runner.storage, every=cfg.rerun_every, seed=cfg.seed)
+    try:
+        final = runner.learn(on_iteration=recorder.on_iteration if recorder else None)
+    finally:
+        if recorder is not None:
+            recorder.close()
     summary = {k: v for k, v in {**final, **runner.last_eval}.items() if k.startswith(("eval/", "train/"))}
     if rank_info.is_main:
         print("final:", " ".join(f"{k}={v:.4g}" for k, v in summary.items() if v is not None))

@@ -114,6 +114,9 @@ class InitialStateBuffer(RunnerHooks):
         self.visited = VisitedStates(cfg.visited_capacity, env.state_dim, env.num_obs, env.num_envs, self.device, filt)
         self.isb = torch.zeros(0, env.state_dim, device=self.device)
         self.isb_labels = torch.zeros(0, dtype=torch.long, device=self.device)
+        self.centers: torch.Tensor | None = None
+        self.selected_obs: torch.Tensor | None = None
+        self.last_isb_starts: torch.Tensor | None = None
         self.episode_from_isb = torch.zeros(env.num_envs, dtype=torch.bool, device=self.device)
         self.projection = None
         if cfg.buffer == "cl":
@@ -165,6 +168,7 @@ class InitialStateBuffer(RunnerHooks):
             from_nominal=torch.stack(self._roll.from_nominal),
         )
         self.visited.insert(visits)
+        self.last_isb_starts = episode_starts & ~visits.from_nominal  # (T, N): episodes begun from the ISB
         self._eligible = self.visited.last_keep
         t1 = time.perf_counter()
         if self.cfg.buffer != "none" and self.visited.size >= self.cfg.isb_size:
@@ -176,6 +180,12 @@ class InitialStateBuffer(RunnerHooks):
         self.iteration += 1
         if self.cfg.isb_log_every > 0 and self.run_dir is not None and self.iteration % self.cfg.isb_log_every == 0:
             self.save_snapshot()
+
+    def features(self, obs: torch.Tensor) -> torch.Tensor:
+        """The space the strategy clusters in: CL embedding, or L2-normalised observations."""
+        if self.projection is not None:
+            return self._embed(obs)
+        return torch.nn.functional.normalize(obs.float(), dim=1)
 
     def _embed(self, obs: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
@@ -195,6 +205,8 @@ class InitialStateBuffer(RunnerHooks):
             generator=self.generator,
         )
         idx, labels = select(self.cfg.buffer, ctx, self.cfg.isb_size)
+        self.centers = ctx.centers
+        self.selected_obs = v.obs[idx]
         chosen = v.states[idx]
         if self.cfg.isb_mode == "replace":
             self.isb, self.isb_labels = chosen, labels

@@ -20,10 +20,13 @@ class Recording:
         self.rr = rr
         self.path = Path(path)
         self.failed = False
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.rec = rr.RecordingStream(application_id, recording_id=self.path.stem)
+        self._guard(self._open, blueprint)
+        self.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+
+    def _open(self, blueprint) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.rec.save(self.path, default_blueprint=blueprint)
-        self.rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
     def _guard(self, fn, *args, **kwargs) -> None:
         if self.failed:

@@ -27,6 +27,8 @@ class SelectionContext:
     kmeans_tol: float
     kmeans_max_points: int
     generator: torch.Generator
+    centers: torch.Tensor | None = None
+    """Set by the clustering strategies: the (K, E) unit-norm centres in the space they clustered."""
 
 
 def _cluster_select(x: torch.Tensor, n: int, ctx: SelectionContext) -> tuple[torch.Tensor, torch.Tensor]:
@@ -37,6 +39,7 @@ def _cluster_select(x: torch.Tensor, n: int, ctx: SelectionContext) -> tuple[tor
         sub = torch.randperm(x.shape[0], generator=ctx.generator)[: ctx.kmeans_max_points].to(x.device)
         fit_on = x[sub]
     res = kmeans(fit_on, k, ctx.generator, ctx.kmeans_iters, ctx.kmeans_tol, spherical=True)
+    ctx.centers = res.centers
     per = max(1, n // k)
     idx = nearest_to_centers(x, res.centers, per, spherical=True)
     labels = torch.arange(k, device=x.device).repeat_interleave(min(per, x.shape[0]))

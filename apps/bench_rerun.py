@@ -1,0 +1,63 @@
+"""Cost of the Rerun training recording: ``python -m apps.bench_rerun [--device cpu] [--rerun-every 10]``.
+
+Trains the drone with the CL-Buffer and a recording, timing every ``on_iteration`` call of the recorder against
+the iteration time (rollout + update). Prints the recorder's amortised share.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from tempfile import TemporaryDirectory
+
+import tyro
+
+from apps.train_drone import drone_buffer, drone_ppo
+from buffer.isb import InitialStateBuffer
+from buffer.rerun_log import TrainingRecorder
+from learn.runner import OnPolicyRunner, RunnerConfig
+from sim.drone_env import DroneEnvConfig, DroneRacingEnv, resolve_device
+
+
+@dataclass(kw_only=True)
+class BenchRerunConfig:
+    device: str = "cpu"
+    num_envs: int = 100
+    iterations: int = 30
+    rerun_every: int = 10
+    out: Path | None = None
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = tyro.cli(BenchRerunConfig, args=argv)
+    device = resolve_device(cfg.device)
+    isb_cfg = drone_buffer()
+    isb_cfg.buffer, isb_cfg.isb_log_every = "cl", 0
+    env = DroneRacingEnv(DroneEnvConfig(), cfg.num_envs, "split_s", device)
+    with TemporaryDirectory() as tmp:
+        hooks = InitialStateBuffer(isb_cfg, env, None)
+        runner = OnPolicyRunner(env, drone_ppo(), RunnerConfig(iterations=cfg.iterations, eval_every=0,
+                                save_every=10**9, progress=False), Path(tmp), hooks=hooks)  # fmt: skip
+        recorder = TrainingRecorder(Path(tmp) / "bench.rrd", env, hooks, runner.storage, every=cfg.rerun_every)
+        rec_s, it_s = [], []
+
+        def timed(record):
+            t0 = time.perf_counter()
+            recorder.on_iteration(record)
+            rec_s.append(time.perf_counter() - t0)
+            it_s.append(record["time/rollout_s"] + record["time/update_s"])
+
+        runner.learn(on_iteration=timed)
+        recorder.close()
+        size = (Path(tmp) / "bench.rrd").stat().st_size
+    res = {"device": device, "rerun_every": cfg.rerun_every, "recorder_ms_per_iteration": 1e3 * sum(rec_s) / len(rec_s),
+           "iteration_ms": 1e3 * sum(it_s) / len(it_s), "share": sum(rec_s) / sum(it_s), "rrd_bytes": size}  # fmt: skip
+    print(json.dumps(res))
+    if cfg.out is not None:
+        cfg.out.write_text(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()
