@@ -116,7 +116,8 @@ class OnPolicyRunner:
         env, storage, policy, gamma = self.env, self.storage, self.policy, self.ppo_cfg.gamma
         obs = env.get_observations()
         starts = torch.zeros(storage.num_steps, env.num_envs, dtype=torch.bool, device=self.device)
-        finished_returns, finished_lengths, outcomes, ep_steps = [], [], [], []
+        # sums over the episodes that end in this rollout, kept on the device (no host sync per step)
+        sums = torch.zeros(5, device=self.device)  # episodes, return, length, successes, non-finite resets
         for t in range(storage.num_steps):
             obs = torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)  # the env resets such envs next step
             starts[t] = self._ep_started
@@ -133,36 +134,41 @@ class OnPolicyRunner:
             boot = rewards + gamma * values * time_outs
             storage.add(obs_t, actions, boot, dones, time_outs, values, log_prob, dist.mean, dist.stddev, states)
             self._ep_length += 1
-            if bool(dones.any()):
-                finished_returns.append(self._ep_return[dones])
-                finished_lengths.append(self._ep_length[dones])
-                ep = extras.get("episode", {})
-                if "outcome" in ep:
-                    outcomes.append(ep["outcome"][dones])
-                    ep_steps.append(ep["steps"][dones])
-            self._ep_return[dones] = 0.0
-            self._ep_length[dones] = 0.0
+            sums += self._finished_sums(dones, extras)
+            self._ep_return.masked_fill_(dones, 0.0)
+            self._ep_length.masked_fill_(dones, 0.0)
             self._ep_started = dones.clone()
             self.hooks.after_env_step(env, dones)
             obs = env.get_observations()
         last_values = policy.evaluate(torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0))
         storage.compute_returns(last_values, gamma, self.ppo_cfg.lam)
         self.hooks.after_rollout(storage, starts)
-        return self._episode_stats(finished_returns, finished_lengths, outcomes, ep_steps)
+        return self._episode_stats(sums)
 
-    def _episode_stats(self, returns, lengths, outcomes, steps) -> dict[str, float]:
-        if not returns:
+    def _finished_sums(self, dones: torch.Tensor, extras: dict) -> torch.Tensor:
+        """(episodes, return, length, successes, non-finite resets) summed over the envs whose episode ended."""
+        d = dones.to(self._ep_return.dtype)
+        out = [d.sum(), (self._ep_return * d).sum(), (self._ep_length * d).sum()]
+        ep = extras.get("episode", {})
+        if "outcome" in ep and hasattr(self.env, "episode_metrics"):
+            m = self.env.episode_metrics(ep["outcome"], ep["steps"])
+            out += [(m["success"] * d).sum(), (m.get("nonfinite", torch.zeros_like(d)) * d).sum()]
+        else:
+            out += [torch.full_like(d[0], float("nan")), torch.zeros_like(d[0])]
+        return torch.stack(out)
+
+    def _episode_stats(self, sums: torch.Tensor) -> dict[str, float]:
+        n, ret, length, success, nonfinite = sums.tolist()
+        if n == 0:
             return {}
         stats = {
-            "train/episode_return": torch.cat(returns).mean().item(),
-            "train/episode_length": torch.cat(lengths).mean().item(),
-            "train/episodes": float(sum(r.numel() for r in returns)),
+            "train/episode_return": ret / n,
+            "train/episode_length": length / n,
+            "train/episodes": n,
+            "train/nonfinite_resets": nonfinite,
         }
-        if outcomes and hasattr(self.env, "episode_metrics"):
-            m = self.env.episode_metrics(torch.cat(outcomes), torch.cat(steps))
-            stats["train/success_rate"] = m["success"].float().mean().item()
-            if "nonfinite" in m:
-                stats["train/nonfinite_resets"] = float(m["nonfinite"].sum().item())
+        if success == success:  # NaN: the env reports no outcomes
+            stats["train/success_rate"] = success / n
         return stats
 
     # --- loop ---------------------------------------------------------------------------------------------------
