@@ -79,6 +79,10 @@ class ActorCritic(nn.Module):
         self.log_std = nn.Parameter(torch.full((num_actions,), float(torch.tensor(init_std).log())))
         self.obs_normalizer = EmpiricalNormalization(num_obs) if normalize_obs else nn.Identity()
 
+    def actor_parameters(self) -> list[nn.Parameter]:
+        """The policy's parameters (mean network and std)."""
+        return [*self.actor.parameters(), self.log_std]
+
     def normalize(self, obs: torch.Tensor) -> torch.Tensor:
         return self.obs_normalizer(obs)
 

@@ -127,7 +127,10 @@ class PPO:
             self.optimizer.zero_grad()
             loss.backward()
             average_gradients(self.policy.parameters())
-            nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.max_grad_norm)
+            # actor and critic are clipped separately (rsl-rl-lib 5): the value loss's large gradients must not
+            # shrink the policy's step
+            nn.utils.clip_grad_norm_(self.policy.actor_parameters(), cfg.max_grad_norm)
+            nn.utils.clip_grad_norm_(self.policy.critic.parameters(), cfg.max_grad_norm)
             self.optimizer.step()
             if hooks is not None:
                 hooks.after_grad_step(self)

@@ -122,7 +122,6 @@ class OnPolicyRunner:
             obs = torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)  # the env resets such envs next step
             starts[t] = self._ep_started
             states = env.capture() if self.hooks.needs_states else None
-            policy.update_normalizer(obs)
             actions, log_prob, dist = policy.act(obs)
             values = policy.evaluate(obs)
             obs_t = obs.clone()
@@ -183,6 +182,9 @@ class OnPolicyRunner:
             t1 = time.perf_counter()
             self.hooks.before_update(self.ppo, self.storage)
             losses = self.ppo.update(self.storage, self.hooks)
+            # like rsl-rl-lib 5: the normaliser moves once per iteration, after the update, so that acting, the
+            # stored log-probs and the update all see the same normalisation
+            self.policy.update_normalizer(self.storage.observations.flatten(0, 1))
             self.hooks.after_update(self.ppo)
             self.storage.clear()
             t2 = time.perf_counter()
