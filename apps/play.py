@@ -17,10 +17,9 @@ import tyro
 from apps.train_drone import DroneTrainConfig
 from learn.config import load_config
 from learn.evaluate import evaluate_first_episodes
-from learn.io import load_checkpoint
 from learn.modules import ActorCritic
 from learn.ppo import build_policy
-from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT
+from learn.runner import load_latest_checkpoint
 from sim.drone_env import DroneRacingEnv, resolve_device
 
 
@@ -39,13 +38,7 @@ class PlayConfig:
 def load_run(run_dir: Path, device: str) -> tuple[DroneTrainConfig, dict]:
     """The run's config and its newest readable checkpoint (falls back to the previous one)."""
     cfg = load_config(DroneTrainConfig, run_dir / "config.json")
-    for name in (CHECKPOINT, PREVIOUS_CHECKPOINT):
-        if (run_dir / name).exists():
-            try:
-                return cfg, load_checkpoint(run_dir / name, map_location=device)
-            except ValueError as e:
-                print(f"warning: {e}", file=sys.stderr)
-    raise ValueError(f"no readable checkpoint in {run_dir}")
+    return cfg, load_latest_checkpoint(run_dir, device)[1]
 
 
 def load_policy(run_dir: Path, num_obs: int, num_actions: int, device: str) -> tuple[DroneTrainConfig, ActorCritic]:

@@ -20,6 +20,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from buffer.visited import next_done_index
+
 
 
 class Projection(nn.Module):
@@ -84,7 +86,7 @@ def draw_segments(
     that V(s_L) exists for the bootstrap). Segments shorter than ``min_len`` are not drawn. None if none qualify."""
     T, N = rewards.shape
     t = torch.arange(T, device=rewards.device)[:, None].expand(T, N)
-    idx = torch.where(dones, t, torch.full_like(t, T)).flip(0).cummin(0).values.flip(0)  # next done
+    idx = next_done_index(dones)
     to_end = torch.where(idx < T, idx - t + 1, T - 1 - t)  # ends at a done, or truncated before T-1
     length = to_end.clamp(max=max_len)
     ok = (eligible & (length >= min_len)).flatten().nonzero().squeeze(1)

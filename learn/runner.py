@@ -242,9 +242,8 @@ class OnPolicyRunner:
         save_checkpoint(path, payload, keep_previous=self.out_dir / PREVIOUS_CHECKPOINT)
         return path
 
-    def load(self, path: Path) -> None:
+    def load(self, ck: dict) -> None:
         """Restore everything ``save`` wrote, so that training continues exactly (CPU, fixed seed)."""
-        ck = load_checkpoint(path, map_location=self.device)
         self.iteration = int(ck["iteration"])
         self.policy.load_state_dict(ck["policy"])
         self.ppo.optimizer.load_state_dict(ck["optimizer"])
@@ -265,21 +264,26 @@ class OnPolicyRunner:
     def resume(self) -> Path:
         """Load the newest readable checkpoint of the run directory (falling back to the previous one with a
         warning) and drop metrics records written after it. Returns the checkpoint used."""
-        errors = []
-        for name in (CHECKPOINT, PREVIOUS_CHECKPOINT):
-            path = self.out_dir / name
-            if not path.exists():
-                continue
-            try:
-                self.load(path)
-            except ValueError as e:
-                errors.append(str(e))
-                print(f"warning: {e}; trying the previous checkpoint", flush=True)
-                continue
-            if self.metrics_log is not None:
-                self.metrics_log.truncate_after(self.iteration)
-            return path
-        raise ValueError(f"no readable checkpoint in {self.out_dir}" + (f" ({'; '.join(errors)})" if errors else ""))
+        path, ck = load_latest_checkpoint(self.out_dir, self.device)
+        self.load(ck)
+        if self.metrics_log is not None:
+            self.metrics_log.truncate_after(self.iteration)
+        return path
+
+
+def load_latest_checkpoint(run_dir: Path, map_location: str = "cpu") -> tuple[Path, dict]:
+    """checkpoint.pt, or checkpoint.prev.pt when the newest is unreadable (with a warning); ValueError if none."""
+    errors = []
+    for name in (CHECKPOINT, PREVIOUS_CHECKPOINT):
+        path = Path(run_dir) / name
+        if not path.exists():
+            continue
+        try:
+            return path, load_checkpoint(path, map_location=map_location)
+        except ValueError as e:
+            errors.append(str(e))
+            print(f"warning: {e}; trying the previous checkpoint", flush=True)
+    raise ValueError(f"no readable checkpoint in {run_dir}" + (f" ({'; '.join(errors)})" if errors else ""))
 
 
 def _finite(record: dict) -> dict:
