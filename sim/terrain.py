@@ -77,6 +77,23 @@ class Terrain:
         hs = self.cfg.horizontal_scale
         return np.array([i * hs, j * hs, self.heights[i, j]], dtype=np.float32)
 
+    def add_to_builder(self, builder) -> None:
+        """Add the field to a ``newton.ModelBuilder`` as one heightfield shape shared by all worlds, placed so
+        that sample (i, j) sits at world (i * spacing, j * spacing).
+
+        Newton's ``Heightfield`` takes data (nrow, ncol) with rows along y and columns along x, spanning
+        [-hx, hx] x [-hy, hy] around the shape's origin, so the [x, y] array goes in transposed."""
+        import newton
+        import warp as wp
+
+        nx, ny = self.heights.shape
+        hs = self.cfg.horizontal_scale
+        hx, hy = (nx - 1) * hs / 2, (ny - 1) * hs / 2
+        lo, hi = float(self.heights.min()), float(self.heights.max())
+        field = newton.Heightfield(data=np.ascontiguousarray(self.heights.T), nrow=ny, ncol=nx, hx=hx, hy=hy,
+                                   min_z=lo, max_z=max(hi, lo + 1e-3))  # fmt: skip
+        builder.add_shape_heightfield(xform=wp.transform(wp.vec3(hx, hy, 0.0), wp.quat_identity()), heightfield=field)
+
     def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Bilinear height [m] at world points (the reference the Warp sampler is tested against)."""
         hs = self.cfg.horizontal_scale

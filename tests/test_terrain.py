@@ -89,3 +89,30 @@ def test_height_scan_matches_numpy_reference(terrain):
     wx = pos[:, :1] + c * off[None, :, 0] - s * off[None, :, 1]
     wy = pos[:, 1:2] + s * off[None, :, 0] + c * off[None, :, 1]
     np.testing.assert_allclose(out.numpy(), terrain.height_at(wx, wy), atol=1e-5)
+
+
+def test_newton_heightfield_has_the_terrain_orientation():
+    """Spheres dropped on a field raised 0.4 m for x >= 8 m come to rest at the terrain's height below them
+    (Newton's rows run along y: the x-major array must go in transposed)."""
+    import newton
+
+    from sim.terrain import Terrain
+
+    h = np.zeros((160, 80), dtype=np.float32)
+    h[80:, :] = 0.4
+    terr = Terrain(cfg=TerrainConfig(num_rows=2, types=("flat",)), heights=h, tile_difficulty=np.zeros(2))
+    b = newton.ModelBuilder()
+    newton.solvers.SolverMuJoCo.register_custom_attributes(b)
+    terr.add_to_builder(b)
+    for x, z in [(4.0, 0.5), (12.0, 0.9)]:
+        body = b.add_body(xform=wp.transform(wp.vec3(x, 4.0, z), wp.quat_identity()))
+        b.add_shape_sphere(body, radius=0.1)
+    model = b.finalize(device="cpu")
+    s0, s1, ctrl = model.state(), model.state(), model.control()
+    solver = newton.solvers.SolverMuJoCo(model, use_mujoco_contacts=True)
+    for _ in range(200):  # 1 s
+        s0.clear_forces()
+        solver.step(s0, s1, ctrl, None, 0.005)
+        s0, s1 = s1, s0
+    z = s0.body_q.numpy()[:, 2]
+    np.testing.assert_allclose(z, [0.1, 0.5], atol=0.01)
