@@ -57,16 +57,16 @@ def record_episodes(env: DroneRacingEnv, policy: ActorCritic, path: Path) -> Non
     rec = Recording(path, "warp-isb-play")
     rec.scene(env.scene())
     obs = env.reset()
-    alive = torch.ones(env.num_envs, dtype=torch.bool)
-    traj = [[p] for p in env.positions(env.states).cpu().numpy()]
+    positions = [env.positions(env.states).clone()]  # (N, 3) per step
+    length = torch.full((env.num_envs,), env.max_episode_length + 1, device=env.device)  # points per trajectory
     for t in range(env.max_episode_length):
         obs, _, dones, _ = env.step(policy.act_inference(obs))
-        pos = env.positions(env.states).cpu().numpy()
-        for i in torch.nonzero(alive & ~dones.cpu()).squeeze(1).tolist():
-            traj[i].append(pos[i])
-        alive &= ~dones.cpu()
-        if not bool(alive.any()):
+        positions.append(env.positions(env.states).clone())
+        length = torch.where(dones & (length > t + 1), torch.full_like(length, t + 1), length)
+        if bool((length <= t + 1).all()):
             break
+    pos = torch.stack(positions, dim=1).cpu().numpy()  # (N, T+1, 3); after a done the row holds the reset state
+    traj = [pos[i, : int(n)] for i, n in enumerate(length.tolist())]
     rec.trajectories("episodes/trajectories", traj)
     rec.close()
 

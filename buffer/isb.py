@@ -131,6 +131,8 @@ class InitialStateBuffer(RunnerHooks):
         self.iteration = 0
         self._roll = _Rollout()
         self._timing: dict[str, float] = {}
+        self._last_rollout = (0, 0)  # (episodes ended, of which restarted from the ISB) in the latest rollout
+        self._cl_time = 0.0
         self._cl_loss: list[float] = []
         self._segments = None
         self._d_before = None
@@ -169,7 +171,6 @@ class InitialStateBuffer(RunnerHooks):
         )
         self.visited.insert(visits)
         self.last_isb_starts = episode_starts & ~visits.from_nominal  # (T, N): episodes begun from the ISB
-        self._eligible = self.visited.last_keep
         t1 = time.perf_counter()
         if self.cfg.buffer != "none" and self.visited.size >= self.cfg.isb_size:
             self._select()
@@ -228,7 +229,7 @@ class InitialStateBuffer(RunnerHooks):
         t0 = time.perf_counter()
         c = self.cfg
         self._segments = draw_segments(
-            storage.observations, storage.rewards, storage.dones, self._eligible,
+            storage.observations, storage.rewards, storage.dones, self.visited.last_keep,
             c.cl_num_segments, c.cl_min_len, c.cl_max_len, self.generator,
         )  # fmt: skip
         if self._segments is not None:
@@ -262,7 +263,7 @@ class InitialStateBuffer(RunnerHooks):
 
     # --- reporting ---------------------------------------------------------------------------------------------
     def metrics(self) -> dict[str, float]:
-        episodes, from_isb = getattr(self, "_last_rollout", (0, 0))
+        episodes, from_isb = self._last_rollout
         out = {
             "buffer/isb_start_fraction": from_isb / episodes if episodes else 0.0,
             "buffer/visited": float(self.visited.size),
@@ -270,7 +271,7 @@ class InitialStateBuffer(RunnerHooks):
             **self._timing,
         }
         if self.projection is not None:
-            out["buffer/cl_train_s"] = getattr(self, "_cl_time", 0.0)
+            out["buffer/cl_train_s"] = self._cl_time
             if self._cl_loss:
                 out["buffer/cl_loss"] = torch.stack(self._cl_loss).mean().item()
         out["buffer/time_s"] = sum(v for k, v in out.items() if k.endswith("_s") and k != "buffer/time_s")
