@@ -15,12 +15,11 @@ from typing import Annotated
 
 import tyro
 
-from buffer.isb import BufferConfig, InitialStateBuffer, validate_buffer
-from learn import distributed
-from learn.config import parse_cli, save_config
+from apps.common import train, validate_common
+from buffer.isb import BufferConfig
+from learn.config import parse_cli
 from learn.ppo import PPOConfig
-from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT, OnPolicyRunner, RunnerConfig
-from sim.drone_env import DroneEnvConfig, DroneRacingEnv, resolve_device
+from sim.drone_env import DroneEnvConfig, DroneRacingEnv
 from sim.tracks import get_track
 
 
@@ -79,69 +78,21 @@ class DroneTrainConfig:
 
 def validate(cfg: DroneTrainConfig) -> None:
     """Reject bad settings with a one-line error before anything compiles."""
-    if cfg.num_envs <= 0 or cfg.num_eval_envs <= 0:
-        raise ValueError(f"env counts must be positive (num_envs={cfg.num_envs}, num_eval_envs={cfg.num_eval_envs})")
-    if cfg.iterations <= 0:
-        raise ValueError(f"iterations must be positive, got {cfg.iterations}")
-    if cfg.ppo.num_minibatches <= 0 or (cfg.num_envs * cfg.ppo.num_steps_per_env) < cfg.ppo.num_minibatches:
-        raise ValueError("num_minibatches must be in [1, num_envs * num_steps_per_env]")
+    validate_common(cfg, cfg.num_envs)
+    if cfg.num_eval_envs <= 0:
+        raise ValueError(f"env counts must be positive (num_eval_envs={cfg.num_eval_envs})")
     get_track(cfg.track)
-    validate_buffer(cfg.isb)
-    if cfg.rerun_every <= 0:
-        raise ValueError(f"rerun_every must be positive, got {cfg.rerun_every}")
-    if cfg.resume is not None and not any((cfg.resume / n).exists() for n in (CHECKPOINT, PREVIOUS_CHECKPOINT)):
-        raise ValueError(f"no checkpoint to resume from in {cfg.resume}")
-    resolve_device(cfg.device)
 
 
 def run_drone(cfg: DroneTrainConfig) -> dict[str, float]:
-    """Train; under ``torchrun --nproc-per-node K`` each process runs ``num_envs`` envs of its own (see
-    learn/distributed.py) and only rank 0 evaluates, logs and checkpoints."""
+    """Train a drone-racing policy (see ``apps.common.train``)."""
     validate(cfg)
-    rank_info, device = distributed.init_from_env(resolve_device(cfg.device))
-    if cfg.resume is not None:
-        cfg.out = cfg.resume
-    if rank_info.is_main:
-        cfg.out.mkdir(parents=True, exist_ok=True)
-        save_config(cfg, cfg.out / "config.json")
-    env_seed = cfg.seed + 1000 * rank_info.rank  # ranks explore different episodes
-    env = DroneRacingEnv(cfg.env, cfg.num_envs, cfg.track, device, seed=env_seed)
-    eval_env = None
-    if rank_info.is_main:
-        eval_env = DroneRacingEnv(cfg.env, cfg.num_eval_envs, cfg.track, device, seed=cfg.seed + 10_000)
-    hooks = InitialStateBuffer(cfg.isb, env, cfg.out, seed=env_seed) if cfg.isb.buffer != "none" else None
-    runner = OnPolicyRunner(
-        env,
-        cfg.ppo,
-        RunnerConfig(
-            iterations=cfg.iterations, eval_every=cfg.eval_every, save_every=cfg.save_every, progress=cfg.progress
-        ),
-        cfg.out,
-        seed=cfg.seed,
-        eval_env=eval_env,
-        hooks=hooks,
-        progress_keys={
-            "success": "eval/success_rate", "lap_s": "eval/lap_time", "isb": "buffer/isb_start_fraction",
-        },  # fmt: skip
+    return train(
+        cfg,
+        lambda device, seed: DroneRacingEnv(cfg.env, cfg.num_envs, cfg.track, device, seed=seed),
+        lambda device: DroneRacingEnv(cfg.env, cfg.num_eval_envs, cfg.track, device, seed=cfg.seed + 10_000),
+        {"success": "eval/success_rate", "lap_s": "eval/lap_time", "isb": "buffer/isb_start_fraction"},
     )
-    if cfg.resume is not None:
-        used = runner.resume()
-        print(f"resumed from {used} at iteration {runner.iteration}", flush=True)
-    recorder = None
-    if cfg.rerun is not None and rank_info.is_main:
-        from buffer.rerun_log import TrainingRecorder
-
-        path = cfg.rerun if cfg.rerun.is_absolute() else cfg.out / cfg.rerun
-        recorder = TrainingRecorder(path, env, hooks, runner.storage, every=cfg.rerun_every, seed=cfg.seed)
-    try:
-        final = runner.learn(on_iteration=recorder.on_iteration if recorder else None)
-    finally:
-        if recorder is not None:
-            recorder.close()
-    summary = {k: v for k, v in {**final, **runner.last_eval}.items() if k.startswith(("eval/", "train/"))}
-    if rank_info.is_main:
-        print("final:", " ".join(f"{k}={v:.4g}" for k, v in summary.items() if v is not None))
-    return final
 
 
 def main(argv: list[str] | None = None) -> None:

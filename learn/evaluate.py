@@ -13,7 +13,8 @@ def evaluate_first_episodes(env: VecEnv, policy: ActorCritic) -> dict[str, float
     """Reset ``env`` to its nominal start and roll the deterministic policy for one episode per env.
 
     Returns the mean episode return and length, plus the means of the task's ``env.episode_metrics`` (e.g.
-    success rate; lap time is averaged over successful episodes only, NaN when there are none)."""
+    success rate; lap time is averaged over successful episodes only, NaN when there are none). A task with
+    ``env.eval_groups()`` (name -> env mask) also gets ``eval/return_<name>``: the mean return over those envs."""
     obs = env.reset()
     n = env.num_envs
     finished = torch.zeros(n, dtype=torch.bool, device=env.device)
@@ -39,6 +40,9 @@ def evaluate_first_episodes(env: VecEnv, policy: ActorCritic) -> dict[str, float
         "eval/episode_length": lengths.mean().item(),
         "eval/success_rate": success.float().mean().item(),
     }
+    for name, group in (env.eval_groups() if hasattr(env, "eval_groups") else {}).items():
+        if bool(group.any()):
+            out[f"eval/return_{name}"] = returns[group].mean().item()
     lap = metrics.get("lap_time")
     if lap is not None:
         out["eval/lap_time"] = lap[success].mean().item() if bool(success.any()) else float("nan")

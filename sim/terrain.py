@@ -94,6 +94,21 @@ class Terrain:
                                    min_z=lo, max_z=max(hi, lo + 1e-3))  # fmt: skip
         builder.add_shape_heightfield(xform=wp.transform(wp.vec3(hx, hy, 0.0), wp.quat_identity()), heightfield=field)
 
+    def mesh(self, stride: int = 2) -> dict[str, np.ndarray]:
+        """Triangle mesh of the field for visualisation, every ``stride``-th sample: ``vertices`` (V, 3) [m],
+        ``triangles`` (T, 3) int32, ``colors`` (V, 3) uint8 (height, blue low -> yellow high)."""
+        h = self.heights[::stride, ::stride]
+        nx, ny = h.shape
+        hs = self.cfg.horizontal_scale * stride
+        xx, yy = np.meshgrid(np.arange(nx) * hs, np.arange(ny) * hs, indexing="ij")
+        vertices = np.stack([xx.ravel(), yy.ravel(), h.ravel()], axis=1).astype(np.float32)
+        idx = np.arange(nx * ny).reshape(nx, ny)
+        a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel()
+        triangles = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)]).astype(np.int32)
+        t = (h.ravel() - h.min()) / max(float(np.ptp(h)), 1e-6)
+        colors = np.stack([255 * t, 80 + 175 * t, 255 * (1 - t)], axis=1).astype(np.uint8)
+        return {"vertices": vertices, "triangles": triangles, "colors": colors}
+
     def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Bilinear height [m] at world points (the reference the Warp sampler is tested against)."""
         hs = self.cfg.horizontal_scale

@@ -1,0 +1,73 @@
+"""What every train app shares: settings validation and the train loop around ``OnPolicyRunner`` (buffer hooks,
+torchrun ranks, resume, Rerun recording). A task app supplies its config and how to build its envs."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from buffer.isb import InitialStateBuffer, validate_buffer
+from learn import distributed
+from learn.config import save_config
+from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT, OnPolicyRunner, RunnerConfig
+from sim.drone_env import resolve_device
+
+
+def validate_common(cfg: Any, num_envs: int) -> None:
+    """Checks shared by all train configs; a one-line ValueError before anything compiles."""
+    if num_envs <= 0:
+        raise ValueError(f"env counts must be positive (num_envs={num_envs})")
+    if cfg.iterations <= 0:
+        raise ValueError(f"iterations must be positive, got {cfg.iterations}")
+    if cfg.ppo.num_minibatches <= 0 or (num_envs * cfg.ppo.num_steps_per_env) < cfg.ppo.num_minibatches:
+        raise ValueError("num_minibatches must be in [1, num_envs * num_steps_per_env]")
+    validate_buffer(cfg.isb)
+    if cfg.rerun_every <= 0:
+        raise ValueError(f"rerun_every must be positive, got {cfg.rerun_every}")
+    if cfg.resume is not None and not any((cfg.resume / n).exists() for n in (CHECKPOINT, PREVIOUS_CHECKPOINT)):
+        raise ValueError(f"no checkpoint to resume from in {cfg.resume}")
+    resolve_device(cfg.device)
+
+
+def train(
+    cfg: Any,
+    make_env: Callable[[str, int], Any],
+    make_eval_env: Callable[[str], Any],
+    progress_keys: dict[str, str],
+) -> dict[str, float]:
+    """Train ``cfg`` (a task's train config). ``make_env(device, seed)`` builds the training envs of one rank,
+    ``make_eval_env(device)`` the evaluation envs (rank 0 only). Under ``torchrun --nproc-per-node K`` each
+    process trains its own envs (learn/distributed.py); only rank 0 evaluates, logs and checkpoints."""
+    rank_info, device = distributed.init_from_env(resolve_device(cfg.device))
+    if cfg.resume is not None:
+        cfg.out = cfg.resume
+    if rank_info.is_main:
+        cfg.out.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, cfg.out / "config.json")
+    env_seed = cfg.seed + 1000 * rank_info.rank  # ranks explore different episodes
+    env = make_env(device, env_seed)
+    eval_env = make_eval_env(device) if rank_info.is_main and cfg.eval_every > 0 else None
+    hooks = InitialStateBuffer(cfg.isb, env, cfg.out, seed=env_seed) if cfg.isb.buffer != "none" else None
+    schedule = RunnerConfig(
+        iterations=cfg.iterations, eval_every=cfg.eval_every, save_every=cfg.save_every, progress=cfg.progress
+    )
+    runner = OnPolicyRunner(env, cfg.ppo, schedule, cfg.out, seed=cfg.seed, eval_env=eval_env, hooks=hooks,
+                            progress_keys=progress_keys)  # fmt: skip
+    if cfg.resume is not None:
+        used = runner.resume()
+        print(f"resumed from {used} at iteration {runner.iteration}", flush=True)
+    recorder = None
+    if cfg.rerun is not None and rank_info.is_main:
+        from buffer.rerun_log import TrainingRecorder
+
+        path = cfg.rerun if cfg.rerun.is_absolute() else cfg.out / cfg.rerun
+        recorder = TrainingRecorder(path, env, hooks, runner.storage, every=cfg.rerun_every, seed=cfg.seed)
+    try:
+        final = runner.learn(on_iteration=recorder.on_iteration if recorder else None)
+    finally:
+        if recorder is not None:
+            recorder.close()
+    summary = {k: v for k, v in {**final, **runner.last_eval}.items() if k.startswith(("eval/", "train/"))}
+    if rank_info.is_main:
+        print("final:", " ".join(f"{k}={v:.4g}" for k, v in summary.items() if v is not None), flush=True)
+    return final

@@ -1,0 +1,125 @@
+"""Train ANYmal C on legged_gym terrain with PPO: ``python -m apps.train_quadruped`` (the paper's main task).
+
+Training robots start in the middle of the whole terrain (the paper's setting); validation every ``--eval-every``
+iterations starts ``--eval-envs-per-tile`` robots at the centre of every tile and reports the mean episode reward
+Overall (``eval/return``), Easy (tiles of difficulty < 0.5: ``eval/return_easy``) and Hard (difficulty >= 0.5:
+``eval/return_hard``), as in the paper's Table I, plus one figure per terrain type.
+Every field of ``QuadrupedTrainConfig`` is a flag (``--help``); ``--config`` / ``--resume`` as in train_drone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from apps.common import train, validate_common
+from buffer.isb import BufferConfig
+from learn.config import parse_cli
+from learn.ppo import PPOConfig
+from sim.drone_env import resolve_device
+from sim.quadruped_env import QuadrupedEnv, QuadrupedEnvConfig
+from sim.terrain import generate_terrain
+
+GPU_NUM_ENVS, CPU_NUM_ENVS = 1024, 16
+
+
+def quadruped_buffer() -> BufferConfig:
+    """The paper's quadruped filters: states >= 15 steps into their episode with accumulated reward >= 0."""
+    return BufferConfig(min_steps_since_start=15, min_accumulated_reward=0.0)
+
+
+@dataclass(kw_only=True)
+class QuadrupedTrainConfig:
+    """Quadruped locomotion training run (defaults: the paper's 1024 envs x 2000 iterations on a GPU)."""
+
+    device: str = "auto"
+    """auto (CUDA when present, else CPU with fewer envs) | cpu | cuda | cuda:N."""
+    num_envs: int | None = None
+    """Training envs (default 1024 on CUDA, 16 on CPU)."""
+    iterations: int = 2000
+    seed: int = 0
+    out: Path = Path("runs/quadruped")
+    resume: Path | None = None
+    """Continue the run in this directory from its checkpoint."""
+    eval_envs_per_tile: int | None = None
+    """Validation robots started at the centre of each tile (default 4 on CUDA, 1 on CPU)."""
+    eval_every: int = 100
+    """Validate every this many iterations (and after the last); 0 disables."""
+    eval_episode_s: float | None = None
+    """Length of a validation episode [s] (default: the training episode length)."""
+    save_every: int = 100
+    progress: bool = True
+    rerun: Path | None = None
+    """Write a Rerun recording (terrain, ISB states and clusters, trajectories, scalars) into --out."""
+    rerun_every: int = 10
+    env: QuadrupedEnvConfig = field(default_factory=QuadrupedEnvConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """rsl_rl's PPO defaults (legged_gym's ANYmal-C rough runner)."""
+    isb: Annotated[BufferConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=quadruped_buffer)
+    """Initial-state buffer (flags without prefix: --buffer, --isb-mode, --isb-prob, ...)."""
+
+
+def resolve_num_envs(cfg: QuadrupedTrainConfig) -> int:
+    """The explicit --num-envs, else 1024 on CUDA / 16 on CPU (with a note)."""
+    if cfg.num_envs is not None:
+        return cfg.num_envs
+    if resolve_device(cfg.device).startswith("cuda"):
+        return GPU_NUM_ENVS
+    print(f"note: no CUDA device, training {CPU_NUM_ENVS} envs on the CPU (the paper uses {GPU_NUM_ENVS}); "
+          "pass --num-envs to change", flush=True)  # fmt: skip
+    return CPU_NUM_ENVS
+
+
+def resolve_eval_envs_per_tile(cfg: QuadrupedTrainConfig) -> int:
+    if cfg.eval_envs_per_tile is not None:
+        return cfg.eval_envs_per_tile
+    return 4 if resolve_device(cfg.device).startswith("cuda") else 1
+
+
+def validate(cfg: QuadrupedTrainConfig) -> None:
+    """Reject bad settings with a one-line error before anything compiles."""
+    resolve_device(cfg.device)
+    validate_common(cfg, cfg.num_envs if cfg.num_envs is not None else 1)
+    if cfg.eval_envs_per_tile is not None and cfg.eval_envs_per_tile <= 0:
+        raise ValueError(f"eval_envs_per_tile must be positive, got {cfg.eval_envs_per_tile}")
+    if cfg.eval_episode_s is not None and cfg.eval_episode_s <= 0:
+        raise ValueError(f"eval_episode_s must be positive, got {cfg.eval_episode_s}")
+    cfg.env.validate()
+
+
+def validation_config(cfg: QuadrupedTrainConfig) -> QuadrupedEnvConfig:
+    """The training task with robots at the tile centres (and the validation episode length)."""
+    length = cfg.eval_episode_s if cfg.eval_episode_s is not None else cfg.env.episode_length_s
+    return dataclasses.replace(cfg.env, spawn="validation", episode_length_s=length)
+
+
+def run_quadruped(cfg: QuadrupedTrainConfig) -> dict[str, float]:
+    validate(cfg)
+    cfg.num_envs = resolve_num_envs(cfg)
+    cfg.eval_envs_per_tile = resolve_eval_envs_per_tile(cfg)
+    terrain = generate_terrain(cfg.env.terrain)  # one terrain for the training and validation envs
+    tiles = terrain.cfg.num_rows * len(terrain.cfg.types)
+    return train(
+        cfg,
+        lambda device, seed: QuadrupedEnv(cfg.env, cfg.num_envs, device, seed=seed, terrain=terrain),
+        lambda device: QuadrupedEnv(validation_config(cfg), cfg.eval_envs_per_tile * tiles, device,
+                                    seed=cfg.seed + 10_000, terrain=terrain),  # fmt: skip
+        {"easy": "eval/return_easy", "hard": "eval/return_hard", "isb": "buffer/isb_start_fraction"},
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = parse_cli(QuadrupedTrainConfig, argv)
+    try:
+        run_quadruped(cfg)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+
+
+if __name__ == "__main__":
+    main()

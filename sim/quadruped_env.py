@@ -1,0 +1,413 @@
+"""1024 ANYmal C on legged_gym terrain: Newton + MuJoCo Warp physics, Warp task kernels, torch views.
+
+One Newton model holds every robot as its own world (replicated without spacing, so joint_q positions are terrain
+coordinates) and one heightfield shared by all worlds. A policy step = PD targets -> ``decimation`` solver substeps
+(one CUDA graph on GPU) -> contact sensor -> post-step kernel (commands, rewards, termination, resets) -> masked FK
+and solver reset of the reset worlds -> observation kernel. Implements ``sim.protocol.VecEnv``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import warp as wp
+
+from sim import quadruped_kernels as K
+from sim.anymal import anymal_builder
+from sim.drone_env import resolve_device
+from sim.heightscan import HeightScanner
+from sim.terrain import Terrain, TerrainConfig, generate_terrain
+
+# ANYmal C default joint angles [rad], legged_gym's order LF, RF, LH, RH x (HAA, HFE, KFE)
+DEFAULT_JOINT_ANGLES = (0.0, 0.4, -0.8, 0.0, 0.4, -0.8, 0.0, -0.4, 0.8, 0.0, -0.4, 0.8)
+# collision shapes kept from the URDF (index within one robot): base box + its front/hind shells, thigh boxes,
+# shank tubes, foot spheres -- what termination, the collision penalty and air time need
+BASE_SHAPES, THIGH_SHAPES, SHANK_SHAPES, FOOT_SHAPES = (0, 5, 8), (15, 23, 31, 39), (19, 27, 35, 43), (20, 28, 36, 44)
+SPAWN_MODES = ("middle", "tiles", "validation")
+
+
+@dataclass(kw_only=True)
+class RewardScales:
+    """legged_gym's ANYmal-C rough reward scales (multiplied by the policy dt inside the env)."""
+
+    tracking_lin_vel: float = 1.0
+    tracking_ang_vel: float = 0.5
+    lin_vel_z: float = -2.0
+    ang_vel_xy: float = -0.05
+    torques: float = -1e-5
+    dof_acc: float = -2.5e-7
+    feet_air_time: float = 1.0
+    collision: float = -1.0
+    action_rate: float = -0.01
+
+
+@dataclass(kw_only=True)
+class QuadrupedEnvConfig:
+    """legged_gym's ANYmal-C rough-terrain task (no actuator network: PD with Kp 80, Kd 2)."""
+
+    episode_length_s: float = 20.0
+    sim_dt: float = 0.005
+    """Physics step [s]."""
+    decimation: int = 4
+    """Physics steps per policy step (policy at 50 Hz)."""
+    kp: float = 80.0
+    kd: float = 2.0
+    effort_limit: float = 80.0
+    """Joint torque limit [N m] (the URDF's)."""
+    action_scale: float = 0.5
+    clip_actions: float = 100.0
+    rewards: RewardScales = field(default_factory=RewardScales)
+    tracking_sigma: float = 0.25
+    only_positive_rewards: bool = True
+    command_vx: float = 1.0
+    """Commands vx ~ U(+-command_vx) [m/s]."""
+    command_vy: float = 1.0
+    command_yaw: float = 1.0
+    """Yaw-rate command range [rad/s] when heading_command is off."""
+    heading_command: bool = True
+    """Yaw rate follows a random heading: clip(0.5 * heading error, +-1)."""
+    resampling_time_s: float = 10.0
+    noise_level: float = 1.0
+    """Scales legged_gym's observation noise (0 disables it)."""
+    friction_range: tuple[float, float] = (0.5, 1.25)
+    added_mass_range: tuple[float, float] = (-5.0, 5.0)
+    """Base mass change per env [kg]."""
+    push_interval_s: float = 15.0
+    """Push every robot this often (0 disables)."""
+    max_push_vel: float = 1.0
+    spawn: str = "middle"
+    """middle: every robot starts at the centre of the whole terrain (the paper's training setting);
+    tiles: at random tile centres; validation: env i at the centre of tile i mod (rows x types)."""
+    solver_iterations: int = 10
+    ls_iterations: int = 10
+    njmax: int = 300
+    """Constraint rows per world."""
+    nconmax: int = 96
+    """Contacts per world."""
+    terrain: TerrainConfig = field(default_factory=TerrainConfig)
+
+    def validate(self) -> None:
+        if self.spawn not in SPAWN_MODES:
+            raise ValueError(f"spawn must be one of {SPAWN_MODES}, got {self.spawn!r}")
+        if self.decimation < 1 or self.sim_dt <= 0 or self.episode_length_s <= 0:
+            raise ValueError("need decimation >= 1, sim_dt > 0 and episode_length_s > 0")
+        if self.friction_range[0] > self.friction_range[1] or self.added_mass_range[0] > self.added_mass_range[1]:
+            raise ValueError("randomisation ranges must be (low, high) with low <= high")
+        self.terrain.validate()
+
+
+class QuadrupedEnv:
+    """``num_envs`` ANYmal C robots; tensors are torch views of Warp memory, shapes [env, ...].
+
+    ``obs`` (N, 235); ``rewards`` (N,); ``dones`` / ``time_outs`` (N,) bool; ``outcome`` (N,) int32 (0 running,
+    1 base contact, 2 time-out, 4 non-finite state reset) and ``episode_steps`` of episodes that ended this step;
+    ``reward_terms`` (N, 9) the scaled terms of the last step (``sim.quadruped_kernels.REWARD_TERMS``).
+    """
+
+    num_obs = K.NUM_OBS
+    num_actions = K.NUM_JOINTS
+    state_dim = K.STATE_DIM
+
+    def __init__(self, cfg: QuadrupedEnvConfig, num_envs: int, device: str = "cpu", seed: int = 0,
+                 terrain: Terrain | None = None):  # fmt: skip
+        import newton
+
+        if num_envs <= 0:
+            raise ValueError(f"num_envs must be positive, got {num_envs}")
+        cfg.validate()
+        self.cfg, self.num_envs = cfg, num_envs
+        self.device = resolve_device(device)
+        self._wp_device = wp.get_device(self.device)
+        self.policy_dt = cfg.sim_dt * cfg.decimation
+        self.max_episode_length = int(math.ceil(cfg.episode_length_s / self.policy_dt))
+        self.terrain = terrain if terrain is not None else generate_terrain(cfg.terrain)
+        rng = np.random.default_rng(seed)
+        if self.is_cuda:  # torch and Warp share Warp's stream, so their work stays ordered and graphs capture
+            torch.cuda.set_stream(wp.stream_to_torch(self._wp_device.stream))
+        with wp.ScopedDevice(self._wp_device):
+            self.model = self._build_model(newton, rng)
+            self._make_solver(newton)
+            self._allocate(rng)
+        self._graph = None
+        self._push_every = int(round(cfg.push_interval_s / self.policy_dt)) if cfg.push_interval_s > 0 else 0
+        self.common_step = 0
+        self.reset()
+
+    @property
+    def is_cuda(self) -> bool:
+        return self._wp_device.is_cuda
+
+    # --- construction -------------------------------------------------------------------------------------------
+    def _build_model(self, newton, rng: np.random.Generator):
+        robot = anymal_builder(self.cfg.kp, self.cfg.kd)
+        keep = set(BASE_SHAPES + THIGH_SHAPES + SHANK_SHAPES + FOOT_SHAPES)
+        collide = int(newton.ShapeFlags.COLLIDE_SHAPES)
+        for s in range(len(robot.shape_flags)):
+            if s not in keep:
+                robot.shape_flags[s] &= ~collide
+        self.shapes_per_robot, self.bodies_per_world = len(robot.shape_flags), len(robot.body_mass)
+        scene = newton.ModelBuilder()
+        newton.solvers.SolverMuJoCo.register_custom_attributes(scene)
+        scene.replicate(robot, self.num_envs, spacing=(0.0, 0.0, 0.0))
+        n, spr, bpw = self.num_envs, self.shapes_per_robot, self.bodies_per_world
+        mu = rng.uniform(*self.cfg.friction_range, size=n)
+        for w in range(n):  # per-world friction and base mass (legged_gym's domain randomisation)
+            for s in range(w * spr, (w + 1) * spr):
+                scene.shape_material_mu[s] = float(mu[w])
+            b = w * bpw
+            scene.body_mass[b] += float(rng.uniform(*self.cfg.added_mass_range))
+            scene.body_inv_mass[b] = 1.0 / scene.body_mass[b]
+        self.friction = mu.astype(np.float32)
+        terrain_shape = len(scene.shape_flags)
+        self.terrain.add_to_builder(scene)
+        # MuJoCo combines friction by the max of the two geoms: the terrain takes the range's low end
+        scene.shape_material_mu[terrain_shape] = float(self.cfg.friction_range[0])
+        return scene.finalize(device=self.device)
+
+    def _make_solver(self, newton) -> None:
+        from newton.sensors import SensorContact
+
+        cfg, model = self.cfg, self.model
+        self.solver = newton.solvers.SolverMuJoCo(
+            model, use_mujoco_contacts=True, solver="newton", iterations=cfg.solver_iterations,
+            ls_iterations=cfg.ls_iterations, njmax=cfg.njmax, nconmax=cfg.nconmax,
+        )  # fmt: skip
+        groups = (BASE_SHAPES, THIGH_SHAPES, SHANK_SHAPES, FOOT_SHAPES)
+        local = [s for g in groups for s in g]  # slot order of the contact table
+        shapes = [w * self.shapes_per_robot + s for w in range(self.num_envs) for s in local]
+        self.sensor = SensorContact(model, sensing_shapes=shapes, request_contact_attributes=False)
+        order = {s: k for k, s in enumerate(shapes)}
+        idx = np.array([order[s] for s in self.sensor.sensing_indices])  # sensor rows -> our (env, slot)
+        self._sensor_env = wp.array((idx // len(local)).astype(np.int32))
+        self._sensor_slot = wp.array((idx % len(local)).astype(np.int32))
+        self.contacts = newton.Contacts(self.solver.get_max_contact_count(), 0, device=self.device)
+        import mujoco_warp as mjw
+
+        iters = int(mjw.OverflowType.ITERATIONS) | int(mjw.OverflowType.LS_ITERATIONS)
+        # capacity overflows (dropped contacts / constraint rows) are counted; solver iteration limits are not
+        self._capacity_bits = (int(mjw.OverflowType.ALL) & ~iters & ~int(mjw.OverflowType.CCD)
+                               & ~int(mjw.OverflowType.EPA_HORIZON)) | int(self.solver.OverflowBits.SOLVER_NCONMAX)
+        opt = self.solver.mjw_model.opt
+        if hasattr(opt, "warn_overflow"):
+            opt.warn_overflow = int(opt.warn_overflow) & ~iters
+        kinds = set(self.sensor.solver_observable_kinds) | {newton.solvers.SolverMuJoCo.ObservableKind.OVERFLOW}
+        self.observables = self.solver.observables(kinds=kinds, contacts=self.contacts)
+
+    def _allocate(self, rng: np.random.Generator) -> None:
+        n, model = self.num_envs, self.model
+        self.state_0, self.state_1, self.control = model.state(), model.state(), model.control()
+        self.scanner = HeightScanner(self.terrain, self.device)
+        self.task = self._make_task()
+        self._origins = wp.array(self._spawn_origins(), dtype=wp.vec3)
+        self._rows = wp.zeros((n, K.TASK_DIM), dtype=wp.float32)
+        self._rng = wp.array(rng.integers(1, 2**32 - 1, size=n, dtype=np.uint32), dtype=wp.uint32)
+        self._actions = wp.zeros((n, K.NUM_JOINTS), dtype=wp.float32)
+        self._contact_f = wp.zeros((n, K.NUM_CONTACT_SLOTS), dtype=wp.float32)
+        self._terms = wp.zeros((n, K.NUM_TERMS), dtype=wp.float32)
+        self._obs = wp.zeros((n, K.NUM_OBS), dtype=wp.float32)
+        self._reward = wp.zeros(n, dtype=wp.float32)
+        self._done = wp.zeros(n, dtype=wp.bool)
+        self._time_out = wp.zeros(n, dtype=wp.bool)
+        self._outcome = wp.zeros(n, dtype=wp.int32)
+        self._episode_steps = wp.zeros(n, dtype=wp.int32)
+        self._reset_mask = wp.zeros(n, dtype=wp.bool)
+        self._world_mask = wp.zeros(n + 1, dtype=wp.bool)
+        self._all = wp.ones(n, dtype=wp.bool)
+        self._overflow = wp.zeros(1, dtype=wp.int32)
+        self.obs, self.rewards = wp.to_torch(self._obs), wp.to_torch(self._reward)
+        self.dones, self.time_outs = wp.to_torch(self._done), wp.to_torch(self._time_out)
+        self.outcome, self.episode_steps = wp.to_torch(self._outcome), wp.to_torch(self._episode_steps)
+        self.reward_terms, self.contact_forces = wp.to_torch(self._terms), wp.to_torch(self._contact_f)
+        self.task_rows = wp.to_torch(self._rows)
+        self._actions_t = wp.to_torch(self._actions)
+        self.overflow_count = wp.to_torch(self._overflow)
+
+    def _make_task(self) -> K.LocoTask:
+        cfg, t = self.cfg, K.LocoTask()
+        dt = self.policy_dt
+        t.dt, t.max_steps, t.bodies_per_world = dt, self.max_episode_length, self.bodies_per_world
+        t.resample_steps = max(1, int(round(cfg.resampling_time_s / dt)))
+        t.kp, t.kd, t.effort_limit = cfg.kp, cfg.kd, cfg.effort_limit
+        t.action_scale, t.action_clip = cfg.action_scale, cfg.clip_actions
+        t.default_q = wp.array(np.array(DEFAULT_JOINT_ANGLES, dtype=np.float32))
+        scales = [getattr(cfg.rewards, name) * dt for name in K.REWARD_TERMS]
+        t.scales = wp.array(np.array(scales, dtype=np.float32))
+        t.tracking_sigma, t.only_positive = cfg.tracking_sigma, int(cfg.only_positive_rewards)
+        t.cmd_vx, t.cmd_vy, t.cmd_yaw = cfg.command_vx, cfg.command_vy, cfg.command_yaw
+        t.heading_mode, t.min_cmd_norm = int(cfg.heading_command), 0.2
+        t.obs_lin_vel, t.obs_ang_vel, t.obs_dof_vel, t.obs_height, t.obs_clip = 2.0, 0.25, 0.05, 5.0, 100.0
+        t.noise_level = cfg.noise_level
+        t.noise_dof_pos, t.noise_dof_vel, t.noise_lin_vel = 0.01, 1.5, 0.1
+        t.noise_ang_vel, t.noise_gravity, t.noise_height = 0.2, 0.05, 0.1
+        t.reset_dof_lo, t.reset_dof_hi, t.reset_xy, t.reset_vel, t.base_height = 0.5, 1.5, 1.0, 0.5, 0.6
+        t.base_contact_force, t.collision_force, t.foot_contact_force, t.air_time_target = 1.0, 0.1, 1.0, 0.5
+        return t
+
+    def _spawn_origins(self) -> np.ndarray:
+        """(N, 3) env origins [m] of the nominal start (see ``QuadrupedEnvConfig.spawn``)."""
+        ter, n = self.terrain, self.num_envs
+        rows, cols = ter.cfg.num_rows, len(ter.cfg.types)
+        if self.cfg.spawn == "middle":
+            nx, ny = ter.heights.shape
+            hs = ter.cfg.horizontal_scale
+            return np.tile(np.array([(nx - 1) * hs / 2, (ny - 1) * hs / 2, 0.0], np.float32), (n, 1))
+        if self.cfg.spawn == "tiles":
+            tiles = np.random.default_rng(ter.cfg.seed).integers(0, rows * cols, size=n)
+        else:
+            tiles = np.arange(n) % (rows * cols)
+        return np.stack([ter.tile_center(t // cols, t % cols) for t in tiles]).astype(np.float32)
+
+    def tile_of_env(self) -> tuple[np.ndarray, np.ndarray]:
+        """(row, col) of each env's spawn tile (validation layout)."""
+        cols = len(self.terrain.cfg.types)
+        t = np.arange(self.num_envs) % (self.terrain.cfg.num_rows * cols)
+        return t // cols, t % cols
+
+    # --- physics ------------------------------------------------------------------------------------------------
+    def _launch(self, kernel, dim, inputs: list) -> None:
+        wp.launch(kernel, dim=dim, inputs=inputs, device=self._wp_device)
+
+    def _simulate(self) -> None:
+        """``decimation`` solver substeps with the PD targets in ``control``, then the contact-force table."""
+        for _ in range(self.cfg.decimation):
+            self.solver.step(self.state_0, self.state_1, self.control, self.contacts, self.cfg.sim_dt,
+                             observables=self.observables)  # fmt: skip
+            self.state_0, self.state_1 = self.state_1, self.state_0
+            self._launch(K.count_overflow_kernel, self.num_envs,
+                         [self.observables.overflow, self._capacity_bits, self._overflow])  # fmt: skip
+        self.sensor.update(self.state_0, self.contacts, observables=self.observables)
+        self._launch(K.contact_table_kernel, len(self.sensor.sensing_indices),
+                     [self.sensor.total_force, self._sensor_env, self._sensor_slot, self._contact_f])  # fmt: skip
+
+    def _physics(self) -> None:
+        """Run ``_simulate`` -- replayed from a CUDA graph on GPU (decimation is even, so the state buffers swap
+        back to where they were captured)."""
+        if not self.is_cuda or self.cfg.decimation % 2:
+            self._simulate()
+            return
+        if self._graph is None:
+            self._simulate()  # compile every kernel outside the capture
+            with wp.ScopedCapture(device=self._wp_device) as cap:
+                self._simulate()
+            self._graph = cap.graph
+            return
+        wp.capture_launch(self._graph)
+
+    def _refresh(self, mask: wp.array, world_mask: wp.array, observe: wp.array) -> None:
+        """After joint states of masked envs were written: clear their MuJoCo warm start and applied forces (the
+        state itself is kept: flags=0), forward kinematics, then observations of the envs in ``observe``."""
+        import newton
+
+        s = self.state_0
+        self.solver.reset(s, world_mask=world_mask, flags=0)
+        newton.eval_fk(self.model, s.joint_q, s.joint_qd, s, mask=mask)
+        self._observe(observe)
+
+    def _observe(self, mask: wp.array) -> None:
+        s = self.state_0
+        self._launch(K.observe_kernel, self.num_envs, [
+            self.task, self.scanner.field, self.scanner.offsets, mask, s.body_q, s.body_qd, s.joint_q, s.joint_qd,
+            self._rows, self._rng, self._obs,
+        ])  # fmt: skip
+
+    # --- VecEnv protocol ----------------------------------------------------------------------------------------
+    def reset(self) -> torch.Tensor:
+        s = self.state_0
+        self._launch(K.reset_kernel, self.num_envs,
+                     [self.task, self.scanner.field, self._origins, self._all, s.joint_q, s.joint_qd, self._rows,
+                      self._rng])  # fmt: skip
+        self.contact_forces.zero_()
+        self._world_mask.fill_(True)
+        self._refresh(self._all, self._world_mask, self._all)
+        self.dones.zero_()
+        self.time_outs.zero_()
+        self.outcome.zero_()
+        return self.obs
+
+    def get_observations(self) -> torch.Tensor:
+        return self.obs
+
+    def step(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+        self._actions_t.copy_(actions)
+        n = self.num_envs
+        self._launch(K.apply_actions_kernel, (n, K.NUM_JOINTS), [self.task, self._actions, self.control.joint_target_q])
+        self._physics()
+        self._post_step()
+        self.common_step += 1
+        if self._push_every and self.common_step % self._push_every == 0:
+            self._launch(K.push_kernel, n, [self.cfg.max_push_vel, self._reset_mask, self.state_0.joint_qd, self._rng])
+        self._refresh(self._reset_mask, self._world_mask, self._all)
+        extras = {"time_outs": self.time_outs, "episode": {"outcome": self.outcome, "steps": self.episode_steps}}
+        return self.obs, self.rewards, self.dones, extras
+
+    def _post_step(self) -> None:
+        """Commands, rewards, termination and resets from the current physics state and contact table."""
+        s = self.state_0
+        self._launch(K.post_step_kernel, self.num_envs, [
+            self.task, self.scanner.field, self._origins, s.body_q, s.body_qd, s.joint_q, s.joint_qd,
+            self.control.joint_target_q, self._actions, self._contact_f, self._rows, self._rng, self._terms,
+            self._reward, self._done, self._time_out, self._outcome, self._episode_steps, self._reset_mask,
+            self._world_mask,
+        ])  # fmt: skip
+
+    def capture(self, env_ids: torch.Tensor | None = None) -> torch.Tensor:
+        if env_ids is None:
+            env_ids = torch.arange(self.num_envs, device=self.device)
+        ids = env_ids.to(device=self.device, dtype=torch.int32).contiguous()
+        out = torch.empty((ids.shape[0], self.state_dim), dtype=torch.float32, device=self.device)
+        s = self.state_0
+        self._launch(K.gather_state_kernel, tuple(out.shape),
+                     [wp.from_torch(ids), s.joint_q, s.joint_qd, self._rows, wp.from_torch(out)])  # fmt: skip
+        return out
+
+    def restore(self, states: torch.Tensor, mask: torch.Tensor, new_episode: bool = False) -> None:
+        if states.shape != (self.num_envs, self.state_dim) or mask.shape != (self.num_envs,):
+            raise ValueError(f"restore: states {tuple(states.shape)} / mask {tuple(mask.shape)} do not match env")
+        src = wp.from_torch(states.to(device=self.device, dtype=torch.float32).contiguous())
+        m = wp.from_torch(mask.to(device=self.device, dtype=torch.bool).contiguous())
+        s = self.state_0
+        self._launch(K.scatter_state_kernel, (self.num_envs, self.state_dim),
+                     [src, m, int(new_episode), s.joint_q, s.joint_qd, self._rows])  # fmt: skip
+        self._launch(K.world_mask_kernel, self.num_envs, [m, self._world_mask])
+        self._refresh(m, self._world_mask, m)
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Joint and task state, observation, RNGs and the push counter (MuJoCo's warm start is not saved)."""
+        return {
+            "rows": self.capture(),
+            "obs": self.obs.clone(),
+            "rng": torch.from_numpy(self._rng.numpy().astype(np.int64)),
+            "common_step": torch.tensor(self.common_step),
+        }
+
+    def load_state_dict(self, d: dict[str, torch.Tensor]) -> None:
+        self.restore(d["rows"].to(self.device), torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
+        self.obs.copy_(d["obs"].to(self.device))  # the saved (noisy) observation, not a fresh draw
+        self._rng.assign(d["rng"].cpu().numpy().astype(np.uint32))
+        self.common_step = int(d["common_step"])
+
+    # --- task metrics and geometry -------------------------------------------------------------------------------
+    def episode_metrics(self, outcome: torch.Tensor, steps: torch.Tensor) -> dict[str, torch.Tensor]:
+        """success: the episode ran to its time limit without a base contact."""
+        return {"success": outcome == K.OUTCOME_TIMEOUT, "nonfinite": outcome == K.OUTCOME_NONFINITE}
+
+    def eval_groups(self) -> dict[str, torch.Tensor]:
+        """Env masks of the validation report (spawn='validation'): Easy = tiles of difficulty < 0.5, Hard = the
+        rest (legged_gym's difficulty d = row / num_rows), and one mask per terrain type."""
+        rows, cols = self.tile_of_env()
+        d = torch.as_tensor(self.terrain.tile_difficulty[rows], device=self.device)
+        groups = {"easy": d < 0.5, "hard": d >= 0.5}
+        for c, name in enumerate(self.terrain.cfg.types):
+            groups[name] = torch.as_tensor(cols == c, device=self.device)
+        return groups
+
+    def positions(self, states: torch.Tensor) -> torch.Tensor:
+        """Base positions [m] of captured states (M, state_dim) -> (M, 3)."""
+        return states[:, K.S_Q : K.S_Q + 3]
+
+    def scene(self) -> dict:
+        """Static geometry for visualisation: the terrain as a triangle mesh coloured by height."""
+        return {"mesh": self.terrain.mesh()}

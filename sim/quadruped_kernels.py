@@ -1,0 +1,454 @@
+"""Warp kernels of legged_gym's rough-terrain locomotion task (Rudin et al. 2021) for ANYmal C on Newton.
+
+Physics state lives in Newton's arrays (``joint_q`` 19 per world: base position [m], quaternion xyzw, 12 joint
+angles [rad]; ``joint_qd`` 18 per world: base linear [m/s] and angular [rad/s] velocity, 12 joint rates [rad/s]).
+The task's own per-env state is one float32 row of ``TASK_DIM`` values (layout below). A captured state row is
+joint_q | joint_qd | task row (``STATE_DIM`` values), so capture/restore are gather/scatter kernels.
+
+Every kernel is one launch over all envs; arrays are laid out [env, ...].
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from sim.heightscan import HeightField, heading_rotate, sample_height
+
+NUM_JOINTS = 12
+COORDS, DOFS = 19, 18  # joint_q / joint_qd entries per world
+# task row layout
+T_CMD, T_HEADING, T_STEPS, T_AIR, T_CONTACT, T_LAST_ACT, T_LAST_DQ = 0, 3, 4, 5, 9, 13, 25
+TASK_DIM = 37
+# captured state row layout
+S_Q, S_QD, S_TASK = 0, COORDS, COORDS + DOFS
+STATE_DIM = COORDS + DOFS + TASK_DIM
+NUM_SCAN = 187
+NUM_PROPRIO = 48
+NUM_OBS = NUM_PROPRIO + NUM_SCAN
+# slots of the per-env contact-force table: |F| of base shapes, thighs, shanks; vertical force of the feet [N]
+C_BASE, C_THIGH, C_SHANK, C_FOOT = 0, 3, 7, 11
+NUM_CONTACT_SLOTS = 15
+REWARD_TERMS = (
+    "tracking_lin_vel", "tracking_ang_vel", "lin_vel_z", "ang_vel_xy", "torques", "dof_acc", "feet_air_time",
+    "collision", "action_rate",
+)  # fmt: skip
+NUM_TERMS = len(REWARD_TERMS)
+vec_terms = wp.types.vector(length=NUM_TERMS, dtype=wp.float32)
+OUTCOME_NONE, OUTCOME_FALL, OUTCOME_TIMEOUT, OUTCOME_NONFINITE = 0, 1, 2, 4
+
+
+@wp.struct
+class LocoTask:
+    """Coefficients of the task; reward scales are already multiplied by the policy dt (legged_gym)."""
+
+    dt: float
+    max_steps: int
+    resample_steps: int
+    bodies_per_world: int
+    kp: float
+    kd: float
+    effort_limit: float
+    action_scale: float
+    action_clip: float
+    default_q: wp.array(dtype=wp.float32)
+    scales: wp.array(dtype=wp.float32)
+    """(NUM_TERMS,) reward scale x dt, in REWARD_TERMS order."""
+    tracking_sigma: float
+    only_positive: int
+    cmd_vx: float
+    cmd_vy: float
+    cmd_yaw: float
+    heading_mode: int
+    min_cmd_norm: float
+    obs_lin_vel: float
+    obs_ang_vel: float
+    obs_dof_vel: float
+    obs_height: float
+    obs_clip: float
+    noise_level: float
+    noise_dof_pos: float
+    noise_dof_vel: float
+    noise_lin_vel: float
+    noise_ang_vel: float
+    noise_gravity: float
+    noise_height: float
+    reset_dof_lo: float
+    reset_dof_hi: float
+    reset_xy: float
+    reset_vel: float
+    base_height: float
+    base_contact_force: float
+    collision_force: float
+    foot_contact_force: float
+    air_time_target: float
+
+
+@wp.func
+def wrap_to_pi(a: float) -> float:
+    return wp.atan2(wp.sin(a), wp.cos(a))
+
+
+@wp.func
+def base_frame(body_q: wp.array(dtype=wp.transform), body_qd: wp.array(dtype=wp.spatial_vector), b: int):
+    """Base position [m] (world), attitude, linear / angular velocity [m/s, rad/s] in the base frame."""
+    x = body_q[b]
+    q = wp.transform_get_rotation(x)
+    v = body_qd[b]
+    return wp.transform_get_translation(x), q, wp.quat_rotate_inv(q, wp.spatial_top(v)), wp.quat_rotate_inv(
+        q, wp.spatial_bottom(v)
+    )
+
+
+@wp.func
+def yaw_of(q: wp.quat) -> float:
+    f = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
+    return wp.atan2(f[1], f[0])
+
+
+@wp.func
+def resample_command(task: LocoTask, rows: wp.array2d(dtype=wp.float32), i: int, rng: wp.uint32) -> wp.uint32:
+    """New command (vx, vy [m/s], yaw rate [rad/s], heading [rad]); planar speeds below min_cmd_norm become 0."""
+    vx = wp.randf(rng, -task.cmd_vx, task.cmd_vx)
+    vy = wp.randf(rng, -task.cmd_vy, task.cmd_vy)
+    yaw = wp.randf(rng, -task.cmd_yaw, task.cmd_yaw)
+    heading = wp.randf(rng, -wp.pi, wp.pi)
+    if wp.sqrt(vx * vx + vy * vy) <= task.min_cmd_norm:
+        vx = 0.0
+        vy = 0.0
+    rows[i, T_CMD + 0] = vx
+    rows[i, T_CMD + 1] = vy
+    rows[i, T_CMD + 2] = yaw
+    rows[i, T_HEADING] = heading
+    return rng
+
+
+@wp.func
+def reward_terms(
+    task: LocoTask,
+    v_b: wp.vec3,
+    w_b: wp.vec3,
+    cmd: wp.vec3,
+    joint_qd: wp.array(dtype=wp.float32),
+    joint_q: wp.array(dtype=wp.float32),
+    targets: wp.array(dtype=wp.float32),
+    actions: wp.array2d(dtype=wp.float32),
+    rows: wp.array2d(dtype=wp.float32),
+    contact_f: wp.array2d(dtype=wp.float32),
+    i: int,
+    terms: wp.array2d(dtype=wp.float32),
+) -> float:
+    """legged_gym's reward terms of env i, scaled, into terms[i, :]; updates the feet air-time / contact memory.
+    Returns the total (clipped at 0 when only_positive)."""
+    e_lin = (cmd[0] - v_b[0]) * (cmd[0] - v_b[0]) + (cmd[1] - v_b[1]) * (cmd[1] - v_b[1])
+    e_ang = (cmd[2] - w_b[2]) * (cmd[2] - w_b[2])
+    torque_sq = float(0.0)
+    acc_sq = float(0.0)
+    rate_sq = float(0.0)
+    for j in range(NUM_JOINTS):
+        q = joint_q[i * COORDS + 7 + j]
+        qd = joint_qd[i * DOFS + 6 + j]
+        tau = task.kp * (targets[i * COORDS + 7 + j] - q) - task.kd * qd
+        tau = wp.clamp(tau, -task.effort_limit, task.effort_limit)
+        torque_sq += tau * tau
+        acc = (rows[i, T_LAST_DQ + j] - qd) / task.dt
+        acc_sq += acc * acc
+        da = rows[i, T_LAST_ACT + j] - actions[i, j]
+        rate_sq += da * da
+    air_reward = float(0.0)
+    for f in range(4):
+        contact = contact_f[i, C_FOOT + f] > task.foot_contact_force
+        filt = contact or rows[i, T_CONTACT + f] > 0.5
+        air = rows[i, T_AIR + f]
+        if air > 0.0 and filt:
+            air_reward += air + task.dt - task.air_time_target
+        air = air + task.dt
+        if filt:
+            air = 0.0
+        rows[i, T_AIR + f] = air
+        rows[i, T_CONTACT + f] = wp.where(contact, 1.0, 0.0)
+    if wp.sqrt(cmd[0] * cmd[0] + cmd[1] * cmd[1]) <= 0.1:
+        air_reward = 0.0
+    collisions = float(0.0)
+    for k in range(C_THIGH, C_FOOT):
+        if contact_f[i, k] > task.collision_force:
+            collisions += 1.0
+    raw = vec_terms(
+        wp.exp(-e_lin / task.tracking_sigma), wp.exp(-e_ang / task.tracking_sigma), v_b[2] * v_b[2],
+        w_b[0] * w_b[0] + w_b[1] * w_b[1], torque_sq, acc_sq, air_reward, collisions, rate_sq,
+    )  # fmt: skip
+    total = float(0.0)
+    for k in range(NUM_TERMS):
+        r = raw[k] * task.scales[k]
+        terms[i, k] = r
+        total += r
+    if task.only_positive != 0:
+        total = wp.max(total, 0.0)
+    return total
+
+
+@wp.func
+def draw_reset(
+    task: LocoTask,
+    hf: HeightField,
+    origins: wp.array(dtype=wp.vec3),
+    joint_q: wp.array(dtype=wp.float32),
+    joint_qd: wp.array(dtype=wp.float32),
+    rows: wp.array2d(dtype=wp.float32),
+    i: int,
+    rng: wp.uint32,
+) -> wp.uint32:
+    """legged_gym's reset: joints default x U(0.5, 1.5) at rest, base at the env origin +-reset_xy [m] in x/y,
+    base_height above the highest terrain under the body, upright, velocities U(+-reset_vel); new command."""
+    o = origins[i]
+    x = o[0] + wp.randf(rng, -task.reset_xy, task.reset_xy)
+    y = o[1] + wp.randf(rng, -task.reset_xy, task.reset_xy)
+    h = sample_height(hf, x, y)
+    for cx in range(-1, 2, 2):
+        for cy in range(-1, 2, 2):
+            h = wp.max(h, sample_height(hf, x + 0.4 * float(cx), y + 0.3 * float(cy)))
+    c = i * COORDS
+    joint_q[c + 0] = x
+    joint_q[c + 1] = y
+    joint_q[c + 2] = h + task.base_height
+    joint_q[c + 3] = 0.0
+    joint_q[c + 4] = 0.0
+    joint_q[c + 5] = 0.0
+    joint_q[c + 6] = 1.0
+    for j in range(NUM_JOINTS):
+        joint_q[c + 7 + j] = task.default_q[j] * wp.randf(rng, task.reset_dof_lo, task.reset_dof_hi)
+    d = i * DOFS
+    for k in range(6):
+        joint_qd[d + k] = wp.randf(rng, -task.reset_vel, task.reset_vel)
+    for j in range(NUM_JOINTS):
+        joint_qd[d + 6 + j] = 0.0
+    for k in range(TASK_DIM):
+        rows[i, k] = 0.0
+    return resample_command(task, rows, i, rng)
+
+
+@wp.kernel
+def apply_actions_kernel(
+    task: LocoTask,
+    actions: wp.array2d(dtype=wp.float32),
+    targets: wp.array(dtype=wp.float32),
+):
+    """PD targets [rad] = action_scale * clip(a) + default joint angles; one thread per (env, joint)."""
+    i, j = wp.tid()
+    a = wp.clamp(actions[i, j], -task.action_clip, task.action_clip)
+    actions[i, j] = a
+    targets[i * COORDS + 7 + j] = task.action_scale * a + task.default_q[j]
+
+
+@wp.kernel
+def contact_table_kernel(
+    forces: wp.array(dtype=wp.vec3),
+    sensor_env: wp.array(dtype=wp.int32),
+    sensor_slot: wp.array(dtype=wp.int32),
+    table: wp.array2d(dtype=wp.float32),
+):
+    """Scatter the contact sensor's per-shape total forces [N] into the [env, slot] table (feet: vertical part)."""
+    k = wp.tid()
+    f = forces[k]
+    s = sensor_slot[k]
+    table[sensor_env[k], s] = wp.where(s >= C_FOOT, f[2], wp.length(f))
+
+
+@wp.kernel
+def count_overflow_kernel(overflow: wp.array(dtype=wp.int32), bits: int, counter: wp.array(dtype=wp.int32)):
+    """counter[0] += number of worlds with any of ``bits`` (capacity overflows) set in the last substep."""
+    w = wp.tid()
+    if (overflow[w] & bits) != 0:
+        wp.atomic_add(counter, 0, 1)
+
+
+@wp.kernel
+def post_step_kernel(
+    task: LocoTask,
+    hf: HeightField,
+    origins: wp.array(dtype=wp.vec3),
+    body_q: wp.array(dtype=wp.transform),
+    body_qd: wp.array(dtype=wp.spatial_vector),
+    joint_q: wp.array(dtype=wp.float32),
+    joint_qd: wp.array(dtype=wp.float32),
+    targets: wp.array(dtype=wp.float32),
+    actions: wp.array2d(dtype=wp.float32),
+    contact_f: wp.array2d(dtype=wp.float32),
+    rows: wp.array2d(dtype=wp.float32),
+    rng_state: wp.array(dtype=wp.uint32),
+    terms: wp.array2d(dtype=wp.float32),
+    reward: wp.array(dtype=wp.float32),
+    done: wp.array(dtype=wp.bool),
+    time_out: wp.array(dtype=wp.bool),
+    outcome: wp.array(dtype=wp.int32),
+    episode_steps: wp.array(dtype=wp.int32),
+    reset_mask: wp.array(dtype=wp.bool),
+    reset_world_mask: wp.array(dtype=wp.bool),
+):
+    """After the physics of one policy step: commands, reward terms, termination, time-out, and the reset of
+    ended envs (their new joint state is written; the caller runs masked FK and solver reset on reset_mask)."""
+    i = wp.tid()
+    rng = rng_state[i]
+    p, q, v_b, w_b = base_frame(body_q, body_qd, i * task.bodies_per_world)
+    steps = int(rows[i, T_STEPS]) + 1
+    rows[i, T_STEPS] = float(steps)
+    if steps % task.resample_steps == 0:
+        rng = resample_command(task, rows, i, rng)
+    if task.heading_mode != 0:
+        err = wrap_to_pi(rows[i, T_HEADING] - yaw_of(q))
+        rows[i, T_CMD + 2] = wp.clamp(0.5 * err, -1.0, 1.0)
+    cmd = wp.vec3(rows[i, T_CMD + 0], rows[i, T_CMD + 1], rows[i, T_CMD + 2])
+    r = reward_terms(task, v_b, w_b, cmd, joint_qd, joint_q, targets, actions, rows, contact_f, i, terms)
+    fell = False
+    for k in range(C_BASE, C_THIGH):
+        if contact_f[i, k] > task.base_contact_force:
+            fell = True
+    finite = wp.isfinite(p) and wp.isfinite(v_b) and wp.isfinite(w_b) and wp.isfinite(r)
+    timed_out = steps >= task.max_steps
+    code = OUTCOME_NONE
+    if not finite:
+        code = OUTCOME_NONFINITE
+        r = 0.0
+    elif fell:
+        code = OUTCOME_FALL
+    elif timed_out:
+        code = OUTCOME_TIMEOUT
+    ended = code != OUTCOME_NONE
+    reward[i] = r
+    done[i] = ended
+    time_out[i] = code == OUTCOME_TIMEOUT
+    outcome[i] = code
+    episode_steps[i] = steps
+    reset_mask[i] = ended
+    reset_world_mask[i] = ended
+    if ended:
+        rng = draw_reset(task, hf, origins, joint_q, joint_qd, rows, i, rng)
+    else:
+        for j in range(NUM_JOINTS):
+            rows[i, T_LAST_ACT + j] = actions[i, j]
+            rows[i, T_LAST_DQ + j] = joint_qd[i * DOFS + 6 + j]
+    rng_state[i] = rng
+
+
+@wp.kernel
+def reset_kernel(
+    task: LocoTask,
+    hf: HeightField,
+    origins: wp.array(dtype=wp.vec3),
+    mask: wp.array(dtype=wp.bool),
+    joint_q: wp.array(dtype=wp.float32),
+    joint_qd: wp.array(dtype=wp.float32),
+    rows: wp.array2d(dtype=wp.float32),
+    rng_state: wp.array(dtype=wp.uint32),
+):
+    """Draw the nominal initial state for envs where mask is true."""
+    i = wp.tid()
+    if mask[i]:
+        rng_state[i] = draw_reset(task, hf, origins, joint_q, joint_qd, rows, i, rng_state[i])
+
+
+@wp.kernel
+def observe_kernel(
+    task: LocoTask,
+    hf: HeightField,
+    scan: wp.array(dtype=wp.vec2),
+    mask: wp.array(dtype=wp.bool),
+    body_q: wp.array(dtype=wp.transform),
+    body_qd: wp.array(dtype=wp.spatial_vector),
+    joint_q: wp.array(dtype=wp.float32),
+    joint_qd: wp.array(dtype=wp.float32),
+    rows: wp.array2d(dtype=wp.float32),
+    rng_state: wp.array(dtype=wp.uint32),
+    obs: wp.array2d(dtype=wp.float32),
+):
+    """legged_gym's 235-value observation with its uniform noise, for envs where mask is true."""
+    i = wp.tid()
+    if not mask[i]:
+        return
+    rng = rng_state[i]
+    p, q, v_b, w_b = base_frame(body_q, body_qd, i * task.bodies_per_world)
+    g = wp.quat_rotate_inv(q, wp.vec3(0.0, 0.0, -1.0))
+    for k in range(3):
+        obs[i, k] = (v_b[k] + wp.randf(rng, -1.0, 1.0) * task.noise_lin_vel * task.noise_level) * task.obs_lin_vel
+        obs[i, 3 + k] = (w_b[k] + wp.randf(rng, -1.0, 1.0) * task.noise_ang_vel * task.noise_level) * task.obs_ang_vel
+        obs[i, 6 + k] = g[k] + wp.randf(rng, -1.0, 1.0) * task.noise_gravity * task.noise_level
+    obs[i, 9] = rows[i, T_CMD + 0] * task.obs_lin_vel
+    obs[i, 10] = rows[i, T_CMD + 1] * task.obs_lin_vel
+    obs[i, 11] = rows[i, T_CMD + 2] * task.obs_ang_vel
+    for j in range(NUM_JOINTS):
+        obs[i, 12 + j] = joint_q[i * COORDS + 7 + j] - task.default_q[j] + wp.randf(rng, -1.0, 1.0) * task.noise_dof_pos * task.noise_level
+        qd = joint_qd[i * DOFS + 6 + j] + wp.randf(rng, -1.0, 1.0) * task.noise_dof_vel * task.noise_level
+        obs[i, 24 + j] = qd * task.obs_dof_vel
+        obs[i, 36 + j] = rows[i, T_LAST_ACT + j]
+    for k in range(NUM_SCAN):
+        d = heading_rotate(q, scan[k])
+        h = sample_height(hf, p[0] + d[0], p[1] + d[1])
+        s = wp.clamp(p[2] - 0.5 - h, -1.0, 1.0) + wp.randf(rng, -1.0, 1.0) * task.noise_height * task.noise_level
+        obs[i, NUM_PROPRIO + k] = s * task.obs_height
+    for k in range(NUM_OBS):
+        obs[i, k] = wp.clamp(obs[i, k], -task.obs_clip, task.obs_clip)
+    rng_state[i] = rng
+
+
+@wp.kernel
+def push_kernel(
+    push_vel: float, mask: wp.array(dtype=wp.bool), joint_qd: wp.array(dtype=wp.float32),
+    rng_state: wp.array(dtype=wp.uint32),
+):  # fmt: skip
+    """legged_gym's push: set the base's horizontal velocity to U(+-push_vel) [m/s] (envs not just reset)."""
+    i = wp.tid()
+    if mask[i]:
+        return
+    rng = rng_state[i]
+    joint_qd[i * DOFS + 0] = wp.randf(rng, -push_vel, push_vel)
+    joint_qd[i * DOFS + 1] = wp.randf(rng, -push_vel, push_vel)
+    rng_state[i] = rng
+
+
+@wp.kernel
+def gather_state_kernel(
+    env_ids: wp.array(dtype=wp.int32),
+    joint_q: wp.array(dtype=wp.float32),
+    joint_qd: wp.array(dtype=wp.float32),
+    rows: wp.array2d(dtype=wp.float32),
+    out: wp.array2d(dtype=wp.float32),
+):
+    """out[k, :] = joint_q | joint_qd | task row of env env_ids[k]; one thread per (k, column)."""
+    k, c = wp.tid()
+    e = env_ids[k]
+    if c < S_QD:
+        out[k, c] = joint_q[e * COORDS + c]
+    elif c < S_TASK:
+        out[k, c] = joint_qd[e * DOFS + c - S_QD]
+    else:
+        out[k, c] = rows[e, c - S_TASK]
+
+
+@wp.kernel
+def scatter_state_kernel(
+    states: wp.array2d(dtype=wp.float32),
+    mask: wp.array(dtype=wp.bool),
+    new_episode: int,
+    joint_q: wp.array(dtype=wp.float32),
+    joint_qd: wp.array(dtype=wp.float32),
+    rows: wp.array2d(dtype=wp.float32),
+):
+    """Inverse of gather_state_kernel for envs where mask is true (new_episode: episode timer restarts at 0)."""
+    e, c = wp.tid()
+    if not mask[e]:
+        return
+    v = states[e, c]
+    if c < S_QD:
+        joint_q[e * COORDS + c] = v
+    elif c < S_TASK:
+        joint_qd[e * DOFS + c - S_QD] = v
+    else:
+        if new_episode != 0 and c == S_TASK + T_STEPS:
+            v = 0.0
+        rows[e, c - S_TASK] = v
+
+
+@wp.kernel
+def world_mask_kernel(mask: wp.array(dtype=wp.bool), world_mask: wp.array(dtype=wp.bool)):
+    """world_mask[:N] = mask; world_mask[N] (Newton's global world) stays false."""
+    i = wp.tid()
+    world_mask[i] = mask[i]

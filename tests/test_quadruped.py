@@ -1,0 +1,222 @@
+"""The ANYmal task on CPU: reward terms on crafted inputs, termination, observation layout, capture/restore and a
+smoke training through the app. One small env (4 worlds, 2 x 2 tiles) is built once per module."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+import warp as wp
+
+from sim import quadruped_kernels as K
+from sim.heightscan import scan_offsets
+from sim.quadruped_env import DEFAULT_JOINT_ANGLES, QuadrupedEnv, QuadrupedEnvConfig
+from sim.terrain import TerrainConfig
+
+TYPES = ("flat", "stairs_up")
+
+
+@pytest.fixture(scope="module")
+def env():
+    cfg = QuadrupedEnvConfig(spawn="validation", noise_level=0.0, push_interval_s=0.0, friction_range=(1.0, 1.0),
+                             added_mass_range=(0.0, 0.0), terrain=TerrainConfig(num_rows=2, types=TYPES))  # fmt: skip
+    return QuadrupedEnv(cfg, 4, "cpu", seed=0)
+
+
+@wp.kernel
+def reward_terms_kernel(
+    task: K.LocoTask, v_b: wp.vec3, w_b: wp.vec3, cmd: wp.vec3, joint_qd: wp.array(dtype=wp.float32),
+    joint_q: wp.array(dtype=wp.float32), targets: wp.array(dtype=wp.float32), actions: wp.array2d(dtype=wp.float32),
+    rows: wp.array2d(dtype=wp.float32), contact_f: wp.array2d(dtype=wp.float32), terms: wp.array2d(dtype=wp.float32),
+    total: wp.array(dtype=wp.float32),
+):  # fmt: skip
+    total[0] = K.reward_terms(task, v_b, w_b, cmd, joint_qd, joint_q, targets, actions, rows, contact_f, 0, terms)
+
+
+def crafted_reward(task):
+    """One env: q = default + 0.1, qd = 1, targets = default, actions 0.5 after 0; feet / collision as below."""
+    default = np.array(DEFAULT_JOINT_ANGLES, np.float32)
+    q = np.zeros(K.COORDS, np.float32)
+    q[7:] = default + 0.1
+    qd = np.zeros(K.DOFS, np.float32)
+    qd[6:] = 1.0
+    targets = np.zeros(K.COORDS, np.float32)  # Newton's targets follow the joint_q layout
+    targets[7:] = default
+    rows = np.zeros((1, K.TASK_DIM), np.float32)
+    rows[0, K.T_AIR : K.T_AIR + 4] = [0.3, 0.1, 0.2, 0.0]
+    rows[0, K.T_CONTACT : K.T_CONTACT + 4] = [0, 0, 1, 0]
+    contact = np.zeros((1, K.NUM_CONTACT_SLOTS), np.float32)
+    contact[0, K.C_FOOT : K.C_FOOT + 4] = [50.0, 0.0, 0.5, 80.0]
+    contact[0, K.C_THIGH : K.C_THIGH + 2] = [0.05, 0.2]
+    contact[0, K.C_SHANK + 2] = 5.0
+    arrays = [wp.array(a) for a in (qd, q, targets, np.full((1, 12), 0.5, np.float32), rows, contact)]
+    terms = wp.zeros((1, K.NUM_TERMS), dtype=wp.float32)
+    total = wp.zeros(1, dtype=wp.float32)
+    wp.launch(reward_terms_kernel, 1, inputs=[task, wp.vec3(0.5, -0.2, 0.1), wp.vec3(0.3, -0.1, 0.4),
+                                              wp.vec3(1.0, 0.0, 0.2), *arrays, terms, total], device="cpu")  # fmt: skip
+    return terms.numpy()[0], float(total.numpy()[0]), arrays[4].numpy()[0]
+
+
+def test_reward_terms_match_hand_computed_values(env):
+    terms, total, rows = crafted_reward(env.task)
+    dt = 0.02
+    # air time: foot 0 lands after 0.3 s (0.32 - 0.5), foot 2 counts through last contact (0.22 - 0.5)
+    expected = dt * np.array([
+        1.0 * math.exp(-(0.5**2 + 0.2**2) / 0.25), 0.5 * math.exp(-(0.2 - 0.4) ** 2 / 0.25), -2.0 * 0.1**2,
+        -0.05 * (0.3**2 + 0.1**2), -1e-5 * 12 * (80 * -0.1 - 2 * 1.0) ** 2, -2.5e-7 * 12 * (1.0 / dt) ** 2,
+        1.0 * ((0.32 - 0.5) + (0.22 - 0.5)), -1.0 * 2, -0.01 * 12 * 0.25,
+    ])  # fmt: skip
+    np.testing.assert_allclose(terms, expected, rtol=1e-5, atol=1e-7)
+    assert total == 0.0  # the sum is negative: only-positive rewards clip it
+    np.testing.assert_allclose(rows[K.T_AIR : K.T_AIR + 4], [0.0, 0.12, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_array_equal(rows[K.T_CONTACT : K.T_CONTACT + 4], [1, 0, 0, 1])
+
+
+def test_unclipped_total_is_the_sum_of_terms(env):
+    task = env._make_task()
+    task.only_positive = 0
+    terms, total, _ = crafted_reward(task)
+    assert total == pytest.approx(float(terms.sum()), rel=1e-5)
+
+
+def test_termination_on_base_contact_and_time_out(env):
+    env.reset()
+    env.contact_forces.zero_()
+    env.contact_forces[1, K.C_BASE + 1] = 5.0  # base shell touches: terminate
+    env.contact_forces[3, K.C_BASE] = 0.5  # below the 1 N threshold
+    env.task_rows[2, K.T_STEPS] = env.max_episode_length - 1
+    env._post_step()
+    np.testing.assert_array_equal(env.dones.numpy(), [False, True, True, False])
+    np.testing.assert_array_equal(env.time_outs.numpy(), [False, False, True, False])
+    np.testing.assert_array_equal(env.outcome.numpy(), [K.OUTCOME_NONE, K.OUTCOME_FALL, K.OUTCOME_TIMEOUT, 0])
+    assert int(env.episode_steps[2]) == env.max_episode_length
+    np.testing.assert_array_equal(env.task_rows[:, K.T_STEPS].numpy(), [1, 0, 0, 1])  # ended envs restart
+    env.reset()
+
+
+def yawed_state(env, e: int, yaw: float, lin_vel_world) -> torch.Tensor:
+    """Env e's captured state moved to its tile centre, rotated by yaw, with a base velocity; a command set."""
+    s = env.capture()
+    row, col = (e // len(TYPES)) % 2, e % len(TYPES)
+    c = env.terrain.tile_center(row, col)
+    s[e, 0:3] = torch.tensor([c[0] + 0.3, c[1] + 1.2, c[2] + 0.6])  # the scan crosses the platform edge
+    s[e, 3:7] = torch.tensor([0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
+    s[e, K.S_QD : K.S_QD + 6] = torch.tensor([*lin_vel_world, 0.0, 0.0, 0.0])
+    s[e, K.S_TASK + K.T_CMD : K.S_TASK + K.T_CMD + 3] = torch.tensor([0.7, -0.3, 0.4])
+    return s
+
+
+def test_observation_layout_and_height_scan(env):
+    env.reset()
+    e, yaw = 1, math.pi / 2
+    states = yawed_state(env, e, yaw, (1.0, 0.0, 0.0))
+    mask = torch.tensor([False, True, False, False])
+    env.restore(states, mask)
+    o = env.obs[e].numpy()
+    np.testing.assert_allclose(o[0:3], [0.0, -2.0, 0.0], atol=1e-5)  # world +x is the yawed base's -y; x2
+    np.testing.assert_allclose(o[3:6], 0.0, atol=1e-6)
+    np.testing.assert_allclose(o[6:9], [0.0, 0.0, -1.0], atol=1e-6)
+    np.testing.assert_allclose(o[9:12], [1.4, -0.6, 0.1], atol=1e-6)
+    np.testing.assert_allclose(o[12:24], states[e, 7:19].numpy() - np.array(DEFAULT_JOINT_ANGLES), atol=1e-6)
+    base = states[e, 0:3].numpy()
+    off = scan_offsets()
+    dx = np.cos(yaw) * off[:, 0] - np.sin(yaw) * off[:, 1]
+    dy = np.sin(yaw) * off[:, 0] + np.cos(yaw) * off[:, 1]
+    h = env.terrain.height_at(base[0] + dx, base[1] + dy)
+    np.testing.assert_allclose(o[48:], np.clip(base[2] - 0.5 - h, -1, 1) * 5, atol=1e-4)
+    assert np.ptp(o[48:]) > 0.1  # the scan reaches the first step of the stairs
+
+
+def test_restore_round_trip_and_untouched_envs(env):
+    env.reset()
+    zero = torch.zeros(env.num_envs, 12)
+    for _ in range(3):
+        env.step(zero)
+    stored = env.capture()
+    body_before = env.state_0.body_q.numpy().copy()
+    for _ in range(5):
+        env.step(zero)
+    before = env.capture()
+    body_mid = env.state_0.body_q.numpy().copy()
+    mask = torch.tensor([True, False, True, False])
+    env.restore(stored, mask)
+    after = env.capture()
+    assert torch.equal(after[mask], stored[mask])
+    assert torch.equal(after[~mask], before[~mask])
+    body = env.state_0.body_q.numpy().reshape(4, -1, 7)
+    np.testing.assert_array_equal(body[[1, 3]], body_mid.reshape(4, -1, 7)[[1, 3]])
+    np.testing.assert_allclose(body[[0, 2]], body_before.reshape(4, -1, 7)[[0, 2]], atol=1e-5)  # FK of the store
+    new = env.capture(torch.tensor([0, 2]))
+    env.restore(stored, mask, new_episode=True)
+    assert torch.equal(env.task_rows[[0, 2], K.T_STEPS], torch.zeros(2))
+    assert torch.equal(new, stored[mask])
+
+
+def test_restored_state_replays_identically(env):
+    """Same stored state + same actions -> the same next state: no warm start or contact leaks across a restore."""
+    env.reset()
+    actions = 0.3 * torch.sin(torch.arange(48, dtype=torch.float32)).reshape(4, 12)
+    for _ in range(4):
+        env.step(actions)
+    stored = env.capture()
+    mask = torch.ones(4, dtype=torch.bool)
+    runs = []
+    for _ in range(2):
+        env.restore(stored, mask)
+        for _ in range(3):
+            env.step(-actions)
+        runs.append(env.capture())
+        env.step(actions)  # different warm start before the next restore
+    assert torch.equal(runs[0], runs[1])
+
+
+def test_standing_robot_is_carried_by_its_feet(env):
+    """Dropped gently in the default pose on flat ground, the robot's weight shows up in the foot slots only."""
+    env.reset()
+    flat = [0, 2]  # envs on the flat tiles
+    states = env.capture()
+    for e in flat:
+        c = env.terrain.tile_center(e // len(TYPES), 0)
+        states[e, : K.S_TASK] = 0.0
+        states[e, 0:3] = torch.tensor([c[0], c[1], c[2] + 0.62])
+        states[e, 6] = 1.0
+        states[e, 7:19] = torch.tensor(DEFAULT_JOINT_ANGLES)
+    env.restore(states, torch.tensor([True, False, True, False]))
+    zero, feet, others = torch.zeros(4, 12), [], []
+    for t in range(60):
+        env.step(zero)
+        assert not bool(env.dones[flat].any())
+        if t >= 30:
+            feet.append(env.contact_forces[flat, K.C_FOOT :].sum(dim=1))
+            others.append(env.contact_forces[flat, : K.C_FOOT].max())
+    weight = env.model.body_mass.numpy().reshape(4, -1)[flat].sum(axis=1) * 9.81
+    np.testing.assert_allclose(torch.stack(feet).mean(dim=0).numpy(), weight, rtol=0.25)
+    assert float(torch.stack(others).max()) == 0.0  # neither base nor legs touch the ground
+
+
+def test_bad_spawn_is_rejected_before_work():
+    from apps.train_quadruped import main
+
+    with pytest.raises(SystemExit, match="spawn must be one of"):
+        main(["--device", "cpu", "--env.spawn", "nowhere"])
+
+
+@pytest.mark.parametrize("buffer", ["none", "cl"])
+def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
+    from apps.train_quadruped import main
+
+    out = tmp_path / buffer
+    main(["--device", "cpu", "--num-envs", "4", "--iterations", "2", "--eval-every", "2", "--eval-episode-s", "0.2",
+          "--env.terrain.num-rows", "2", "--env.terrain.types", *TYPES, "--no-progress", "--out", str(out),
+          "--buffer", buffer, "--isb-prob", "1.0", "--min-steps-since-start", "2"])  # fmt: skip
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in records] == [1, 2]
+    last = records[-1]
+    for key in ("eval/return", "eval/return_easy", "eval/return_hard", "eval/return_stairs_up"):
+        assert np.isfinite(last[key])
+    assert last["env_steps"] == 2 * 24 * 4
+    assert "eval/return_easy=" in capsys.readouterr().out
+    assert (out / "checkpoint.pt").exists()
+    if buffer == "cl":
+        assert last["buffer/visited"] > 0
