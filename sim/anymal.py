@@ -7,6 +7,7 @@ hidden, so the builder reads a copy without them.
 
 from __future__ import annotations
 
+import os
 import sysconfig
 import tempfile
 import xml.etree.ElementTree as ET
@@ -17,7 +18,13 @@ NUM_BODIES, NUM_DOFS = 13, 18  # base + 12 leg links after collapsing fixed join
 
 
 def anymal_urdf_path() -> Path:
-    """Path of the packaged ANYmal C URDF; a one-line error when example-robot-data is not installed."""
+    """Path of the packaged ANYmal C URDF (or of the file named by $WARP_ISB_ANYMAL_URDF, for machines without
+    the package); a one-line error when neither exists."""
+    override = os.environ.get("WARP_ISB_ANYMAL_URDF")
+    if override:
+        if not Path(override).exists():
+            raise FileNotFoundError(f"WARP_ISB_ANYMAL_URDF={override} does not exist")
+        return Path(override)
     for root in {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}:
         path = Path(root) / URDF_RELATIVE
         if path.exists():

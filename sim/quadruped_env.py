@@ -290,11 +290,18 @@ class QuadrupedEnv:
             return
         if self._graph is None:
             self._simulate()  # compile every kernel outside the capture
-            with wp.ScopedCapture(device=self._wp_device) as cap:
-                self._simulate()
-            self._graph = cap.graph
+            try:
+                with wp.ScopedCapture(device=self._wp_device) as cap:
+                    self._simulate()
+                self._graph = cap.graph
+            except Exception as e:  # noqa: BLE001 -- a solver that cannot be captured still runs eagerly
+                print(f"note: CUDA graph capture of the physics failed ({e}); stepping without a graph", flush=True)
+                self._graph = False
             return
-        wp.capture_launch(self._graph)
+        if self._graph is False:
+            self._simulate()
+        else:
+            wp.capture_launch(self._graph)
 
     def _refresh(self, mask: wp.array, world_mask: wp.array, observe: wp.array) -> None:
         """After joint states of masked envs were written: clear their MuJoCo warm start and applied forces (the
