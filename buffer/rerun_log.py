@@ -8,7 +8,8 @@ Logged on the ``iteration`` timeline every ``every`` iterations (training scalar
 - ``/buffer/trajectories``: a few rollout trajectories that began at ISB states, as line strips;
 - ``/embedding/{visited,isb,centers}``: the CL embedding (cl) or normalised observation (obs) projected to 2-D by
   PCA on the training device, coloured by cluster;
-- ``/metrics/...``: mean reward, success rate, lap time, ISB start fraction, buffer time.
+- ``/metrics/...``: mean reward, validation reward (Overall/Easy/Hard for the quadruped), success rate, lap time,
+  ISB start fraction, buffer time.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ from learn.storage import RolloutStorage
 SCALARS = {
     "train/episode_return": "metrics/train_return",
     "eval/return": "metrics/validation_return",
+    "eval/return_easy": "metrics/validation_return_easy",
+    "eval/return_hard": "metrics/validation_return_hard",
     "eval/success_rate": "metrics/success_rate",
     "eval/lap_time": "metrics/lap_time",
     "buffer/isb_start_fraction": "metrics/isb_start_fraction",

@@ -204,12 +204,18 @@ def test_bad_spawn_is_rejected_before_work():
 
 @pytest.mark.parametrize("buffer", ["none", "cl"])
 def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
+    """A few iterations of 4 robots; the CL run also writes a Rerun recording, read back with Rerun's reader."""
+    from rerun.chunk import RrdReader
+
     from apps.train_quadruped import main
+    from tests.test_rerun import column
 
     out = tmp_path / buffer
+    isb = ["--isb-prob", "1.0", "--min-steps-since-start", "2", "--isb-size", "16", "--num-clusters", "4",
+           "--cl-num-segments", "16", "--cl-min-len", "4", "--rerun", "train.rrd", "--rerun-every", "1"]  # fmt: skip
     main(["--device", "cpu", "--num-envs", "4", "--iterations", "2", "--eval-every", "2", "--eval-episode-s", "0.2",
           "--env.terrain.num-rows", "2", "--env.terrain.types", *TYPES, "--no-progress", "--out", str(out),
-          "--buffer", buffer, "--isb-prob", "1.0", "--min-steps-since-start", "2"])  # fmt: skip
+          "--buffer", buffer, *(isb if buffer == "cl" else [])])  # fmt: skip
     records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in records] == [1, 2]
     last = records[-1]
@@ -220,3 +226,10 @@ def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
     assert (out / "checkpoint.pt").exists()
     if buffer == "cl":
         assert last["buffer/visited"] > 0
+        store = RrdReader(str(out / "train.rrd")).stream().collect()
+        mesh = column(store, "/scene/terrain", "Mesh3D:vertex_positions")
+        assert len(mesh[None]) == 80 * 80  # 16 m x 16 m at 0.1 m, every 2nd sample
+        isb_points = column(store, "/buffer/isb", "Points3D:class_ids")
+        assert isb_points and all(len(v) == 16 and 0 <= min(v) and max(v) < 4 for v in isb_points.values())
+        hard = column(store, "/metrics/validation_return_hard", "Scalars:scalars")
+        assert sorted(hard) == [2]
