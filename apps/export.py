@@ -1,7 +1,8 @@
 """Export a trained policy for deployment: ``python -m apps.export RUN_DIR [--out DIR]``.
 
-Writes DIR/policy.pt (TorchScript) and DIR/policy.onnx (input "obs" (batch, 18), output "actions" (batch, 4)):
-the deterministic actor with its observation normalisation. DIR defaults to RUN_DIR/export.
+Writes DIR/policy.pt (TorchScript) and DIR/policy.onnx (input "obs" (batch, num_obs), output "actions"
+(batch, num_actions): drone 18 -> 4, quadruped 235 -> 12): the deterministic actor with its observation
+normalisation. DIR defaults to RUN_DIR/export.
 """
 
 from __future__ import annotations
@@ -12,9 +13,8 @@ from pathlib import Path
 
 import tyro
 
-from apps.play import load_policy
+from apps.play import TASKS, load_policy, run_task
 from learn.export import export_policy
-from sim.drone_kernels import NUM_OBS
 
 
 @dataclass(kw_only=True)
@@ -26,10 +26,11 @@ class ExportConfig:
 def main(argv: list[str] | None = None) -> None:
     cfg = tyro.cli(ExportConfig, args=argv)
     try:
-        _, policy = load_policy(cfg.run_dir, NUM_OBS, 4, "cpu")
+        _, policy = load_policy(cfg.run_dir, "cpu")
+        num_obs = TASKS[run_task(cfg.run_dir)][1].num_obs
     except ValueError as e:
         sys.exit(f"error: {e}")
-    paths = export_policy(policy, NUM_OBS, cfg.out or cfg.run_dir / "export")
+    paths = export_policy(policy, num_obs, cfg.out or cfg.run_dir / "export")
     for kind, path in paths.items():
         print(f"{kind}: {path}")
 

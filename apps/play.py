@@ -1,12 +1,14 @@
-"""Run a trained drone-racing policy: ``python -m apps.play RUN_DIR [--episodes 100] [--rerun play.rrd]``.
+"""Run a trained policy: ``python -m apps.play RUN_DIR [--episodes 100] [--rerun play.rrd]``.
 
-Loads RUN_DIR/config.json and the newest readable checkpoint, runs the deterministic policy for one episode per env
-from the nominal start and prints the success rate, lap time and return. With ``--rerun`` the flown trajectories
-and the gates are written to a Rerun recording (open it with ``rerun FILE.rrd``).
+Loads RUN_DIR/config.json (a drone-racing or quadruped run) and the newest readable checkpoint, runs the
+deterministic policy for one episode per env -- drone: from the nominal start; quadruped: robots at the tile centres,
+as in validation -- and prints the task's figures. With ``--rerun`` the trajectories and the scene (gates or
+terrain) are written to a Rerun recording (open it with ``rerun FILE.rrd``).
 """
 
 from __future__ import annotations
 
+import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,18 +17,20 @@ import torch
 import tyro
 
 from apps.train_drone import DroneTrainConfig
+from apps.train_quadruped import QuadrupedTrainConfig, validation_config
 from learn.config import load_config
 from learn.evaluate import evaluate_first_episodes
 from learn.modules import ActorCritic
 from learn.ppo import build_policy
 from learn.runner import load_latest_checkpoint
 from sim.drone_env import DroneRacingEnv, resolve_device
+from sim.quadruped_env import QuadrupedEnv
 
 
 @dataclass(kw_only=True)
 class PlayConfig:
     run_dir: tyro.conf.Positional[Path]
-    """Run directory written by apps.train_drone."""
+    """Run directory written by apps.train_drone or apps.train_quadruped."""
     episodes: int = 100
     """Episodes to run (one per env, in parallel)."""
     device: str = "cpu"
@@ -35,33 +39,52 @@ class PlayConfig:
     """Write the episodes' trajectories to this .rrd file."""
 
 
-def load_run(run_dir: Path, device: str) -> tuple[DroneTrainConfig, dict]:
+def run_task(run_dir: Path) -> str:
+    """'drone' or 'quadruped': which app wrote the run (a drone config names its track)."""
+    try:
+        data = json.loads((run_dir / "config.json").read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"cannot read {run_dir / 'config.json'}: {e}") from None
+    return "drone" if "track" in data else "quadruped"
+
+
+TASKS = {"drone": (DroneTrainConfig, DroneRacingEnv), "quadruped": (QuadrupedTrainConfig, QuadrupedEnv)}
+
+
+def load_run(run_dir: Path, device: str) -> tuple[DroneTrainConfig | QuadrupedTrainConfig, dict]:
     """The run's config and its newest readable checkpoint (falls back to the previous one)."""
-    cfg = load_config(DroneTrainConfig, run_dir / "config.json")
+    cfg = load_config(TASKS[run_task(run_dir)][0], run_dir / "config.json")
     return cfg, load_latest_checkpoint(run_dir, device)[1]
 
 
-def load_policy(run_dir: Path, num_obs: int, num_actions: int, device: str) -> tuple[DroneTrainConfig, ActorCritic]:
+def make_play_env(cfg: DroneTrainConfig | QuadrupedTrainConfig, num_envs: int, device: str, seed: int):
+    if isinstance(cfg, DroneTrainConfig):
+        return DroneRacingEnv(cfg.env, num_envs, cfg.track, device, seed=seed)
+    return QuadrupedEnv(validation_config(cfg), num_envs, device, seed=seed)
+
+
+def load_policy(run_dir: Path, device: str) -> tuple[DroneTrainConfig | QuadrupedTrainConfig, ActorCritic]:
     cfg, ck = load_run(run_dir, device)
-    policy = build_policy(num_obs, num_actions, cfg.ppo).to(device)
+    env_cls = TASKS[run_task(run_dir)][1]
+    policy = build_policy(env_cls.num_obs, env_cls.num_actions, cfg.ppo).to(device)
     policy.load_state_dict(ck["policy"])
     policy.eval()
     return cfg, policy
 
 
 @torch.no_grad()
-def record_episodes(env: DroneRacingEnv, policy: ActorCritic, path: Path) -> None:
-    """Fly one episode per env and write the trajectories (until each env's first episode ends) and the gates."""
+def record_episodes(env, policy: ActorCritic, path: Path) -> None:
+    """Run one episode per env and write the trajectories (until each env's first episode ends) and the scene."""
     from buffer.recording import Recording
 
     rec = Recording(path, "warp-isb-play")
     rec.scene(env.scene())
     obs = env.reset()
-    positions = [env.positions(env.states).clone()]  # (N, 3) per step
+    positions = [env.positions(env.capture())]  # (N, 3) per step
     length = torch.full((env.num_envs,), env.max_episode_length + 1, device=env.device)  # points per trajectory
     for t in range(env.max_episode_length):
         obs, _, dones, _ = env.step(policy.act_inference(obs))
-        positions.append(env.positions(env.states).clone())
+        positions.append(env.positions(env.capture()))
         length = torch.where(dones & (length > t + 1), torch.full_like(length, t + 1), length)
         if bool((length <= t + 1).all()):
             break
@@ -77,9 +100,8 @@ def main(argv: list[str] | None = None) -> None:
         if cfg.episodes <= 0:
             raise ValueError(f"episodes must be positive, got {cfg.episodes}")
         device = resolve_device(cfg.device)
-        train_cfg = load_config(DroneTrainConfig, cfg.run_dir / "config.json")
-        env = DroneRacingEnv(train_cfg.env, cfg.episodes, train_cfg.track, device, seed=cfg.seed)
-        _, policy = load_policy(cfg.run_dir, env.num_obs, env.num_actions, device)
+        train_cfg, policy = load_policy(cfg.run_dir, device)
+        env = make_play_env(train_cfg, cfg.episodes, device, cfg.seed)
     except ValueError as e:
         sys.exit(f"error: {e}")
     metrics = evaluate_first_episodes(env, policy)

@@ -224,6 +224,18 @@ def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
     assert last["env_steps"] == 2 * 24 * 4
     assert "eval/return_easy=" in capsys.readouterr().out
     assert (out / "checkpoint.pt").exists()
+    if buffer == "none":  # play and export read the quadruped run
+        from apps.export import main as export_main
+        from apps.play import main as play_main
+
+        play_main([str(out), "--episodes", "4"])
+        assert "return_hard=" in capsys.readouterr().out
+        export_main([str(out)])
+        import onnxruntime as ort
+
+        sess = ort.InferenceSession(str(out / "export" / "policy.onnx"))
+        act = sess.run(None, {"obs": np.zeros((2, K.NUM_OBS), np.float32)})[0]
+        assert act.shape == (2, K.NUM_JOINTS)
     if buffer == "cl":
         assert last["buffer/visited"] > 0
         store = RrdReader(str(out / "train.rrd")).stream().collect()
