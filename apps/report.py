@@ -1,0 +1,170 @@
+"""Paper-style results from run directories: ``python -m apps.report runs/grid --out docs/results``.
+
+Finds every run (a folder with config.json and metrics.jsonl) under the given roots, groups them by task and
+method (the ``--buffer`` of the run, with ablation tags), and writes to ``--out``:
+- ``summary.md``: per task a table of the final validation figures, mean ± std over seeds (quadruped:
+  Overall / Easy / Hard validation reward, like the paper's Table I; drone: success rate and lap time);
+- ``<task>_<metric>.png``: validation curves over iterations, one line per method with a ±std band;
+- ``summary.json``: the same numbers, machine-readable.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from apps.play import run_task
+from learn.io import read_metrics, write_json
+
+METRICS = {
+    "quadruped": [("eval/return", "Overall"), ("eval/return_easy", "Easy"), ("eval/return_hard", "Hard")],
+    "drone": [("eval/success_rate", "success rate"), ("eval/lap_time", "lap time [s]")],
+}
+METHOD_ORDER = ("none", "random", "obs", "cl", "terminal", "value")
+
+
+@dataclass(kw_only=True)
+class ReportConfig:
+    roots: tyro.conf.Positional[list[Path]]
+    """Folders searched (recursively) for run directories."""
+    out: Path = Path("docs/results")
+
+
+@dataclass
+class Run:
+    path: Path
+    task: str
+    method: str
+    seed: int
+    curves: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    """metric -> (iterations, values) of the evaluated iterations."""
+
+
+def method_name(cfg: dict) -> str:
+    """The run's buffer, tagged with the ablation settings that differ from the defaults."""
+    isb = cfg.get("isb", {})
+    name = isb.get("buffer", "none")
+    if name != "none" and isb.get("isb_mode", "replace") != "replace":
+        name += f"+{isb['isb_mode']}"
+    if name.startswith("cl") and isb.get("cl_authors_argpartition"):
+        name += "+argpartition"
+    return name
+
+
+def load_run(path: Path) -> Run | None:
+    """A run directory's task, method, seed and evaluated curves; None when it has no evaluation yet."""
+    task = run_task(path)
+    cfg = json.loads((path / "config.json").read_text())
+    run = Run(path, task, method_name(cfg), int(cfg.get("seed", 0)))
+    records = read_metrics(path / "metrics.jsonl")
+    for key, _ in METRICS[task]:
+        pts = [(r["iteration"], r[key]) for r in records if r.get(key) is not None]
+        if pts:
+            it, v = np.array(pts, dtype=np.float64).T
+            run.curves[key] = (it, v)
+    return run if run.curves else None
+
+
+def find_runs(roots: list[Path]) -> list[Run]:
+    runs = []
+    for root in roots:
+        for cfg in sorted(Path(root).rglob("config.json")):
+            if (cfg.parent / "metrics.jsonl").exists() and (run := load_run(cfg.parent)) is not None:
+                runs.append(run)
+    return runs
+
+
+def _order(method: str) -> tuple[int, str]:
+    base = method.split("+")[0]
+    return (METHOD_ORDER.index(base) if base in METHOD_ORDER else len(METHOD_ORDER), method)
+
+
+def summarise(runs: list[Run]) -> dict:
+    """task -> method -> metric -> {mean, std, n, iteration}: the last evaluated value of each seed."""
+    out: dict = defaultdict(lambda: defaultdict(dict))
+    groups: dict = defaultdict(list)
+    for r in runs:
+        groups[(r.task, r.method)].append(r)
+    for (task, method), group in sorted(groups.items(), key=lambda kv: (kv[0][0], _order(kv[0][1]))):
+        for key, _ in METRICS[task]:
+            finals = [r.curves[key] for r in group if key in r.curves]
+            vals = np.array([v[-1] for _, v in finals])
+            vals = vals[np.isfinite(vals)]
+            out[task][method][key] = {
+                "mean": float(vals.mean()) if vals.size else float("nan"),
+                "std": float(vals.std()) if vals.size else float("nan"),
+                "n": int(vals.size),
+                "iteration": int(min(it[-1] for it, _ in finals)) if finals else 0,
+            }
+    return out
+
+
+def plot_curves(runs: list[Run], task: str, key: str, label: str, path: Path) -> None:
+    """Mean +- std over the seeds evaluated at each iteration, one line per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    methods = sorted({r.method for r in runs if r.task == task}, key=_order)
+    for method in methods:
+        curves = [r.curves[key] for r in runs if r.task == task and r.method == method and key in r.curves]
+        if not curves:
+            continue
+        common = sorted(set().union(*(it.tolist() for it, _ in curves)))
+        vals = np.array([[dict(zip(it.tolist(), v.tolist())).get(c, np.nan) for c in common] for it, v in curves])
+        mean, std = np.nanmean(vals, axis=0), np.nanstd(vals, axis=0)
+        ax.plot(common, mean, label=f"{method} (n={len(curves)})")
+        ax.fill_between(common, mean - std, mean + std, alpha=0.2)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(label)
+    ax.set_title(f"{task}: validation {label}")
+    ax.grid(alpha=0.3)
+    if ax.lines:
+        ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def markdown(summary: dict, images: dict[str, list[str]]) -> str:
+    lines = []
+    for task, methods in summary.items():
+        cols = METRICS[task]
+        lines += [f"## {task}", "", "| method | " + " | ".join(lbl for _, lbl in cols) + " | seeds | iteration |",
+                  "|---" * (len(cols) + 3) + "|"]  # fmt: skip
+        for method, stats in methods.items():
+            cells = [f"{stats[k]['mean']:.3f} ± {stats[k]['std']:.3f}" for k, _ in cols]
+            first = stats[cols[0][0]]
+            lines.append(f"| {method} | " + " | ".join(cells) + f" | {first['n']} | {first['iteration']} |")
+        lines += [""] + [f"![{task}]({name})" for name in images.get(task, [])] + [""]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = tyro.cli(ReportConfig, args=argv)
+    runs = find_runs(cfg.roots)
+    if not runs:
+        sys.exit(f"error: no evaluated runs (config.json + metrics.jsonl) under {', '.join(map(str, cfg.roots))}")
+    summary = summarise(runs)
+    images: dict[str, list[str]] = defaultdict(list)
+    for task in summary:
+        for key, label in METRICS[task]:
+            name = f"{task}_{key.split('/')[-1]}.png"
+            plot_curves(runs, task, key, label, cfg.out / name)
+            images[task].append(name)
+    write_json(cfg.out / "summary.json", summary)
+    (cfg.out / "summary.md").write_text(markdown(summary, images))
+    print(markdown(summary, images))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,62 @@
+"""apps.report over synthetic run directories: grouping by method, mean/std over seeds, curves written."""
+
+import json
+
+import pytest
+
+from apps.report import find_runs, main, summarise
+
+
+def fake_run(root, name, task, buffer, seed, finals, **isb):
+    d = root / name
+    d.mkdir(parents=True)
+    cfg = {"seed": seed, "isb": {"buffer": buffer, **isb}}
+    if task == "drone":
+        cfg["track"] = "split_s"
+    (d / "config.json").write_text(json.dumps(cfg))
+    lines = []
+    for it in (1, 50, 100):
+        rec = {"iteration": it}
+        if it % 50 == 0:
+            frac = it / 100
+            for k, v in finals.items():
+                rec[k] = v * frac
+        lines.append(json.dumps(rec))
+    (d / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+
+
+@pytest.fixture
+def grid(tmp_path):
+    for seed, (o, e, h) in enumerate([(9.0, 10.0, 8.0), (11.0, 12.0, 10.0)]):
+        fake_run(tmp_path, f"q_cl_{seed}", "quadruped", "cl", seed,
+                 {"eval/return": o, "eval/return_easy": e, "eval/return_hard": h})  # fmt: skip
+    fake_run(tmp_path, "q_none_0", "quadruped", "none", 0,
+             {"eval/return": 5.0, "eval/return_easy": 6.0, "eval/return_hard": 4.0})  # fmt: skip
+    fake_run(tmp_path, "d_cl_acc", "drone", "cl", 0, {"eval/success_rate": 0.5, "eval/lap_time": 10.0},
+             isb_mode="accumulate", cl_authors_argpartition=True)  # fmt: skip
+    return tmp_path
+
+
+def test_summary_groups_methods_and_averages_seeds(grid):
+    s = summarise(find_runs([grid]))
+    cl = s["quadruped"]["cl"]
+    assert cl["eval/return"]["mean"] == pytest.approx(10.0)
+    assert cl["eval/return"]["std"] == pytest.approx(1.0)
+    assert cl["eval/return_hard"]["n"] == 2 and cl["eval/return_hard"]["iteration"] == 100
+    assert list(s["quadruped"]) == ["none", "cl"]  # the paper's method order
+    assert s["drone"]["cl+accumulate+argpartition"]["eval/success_rate"]["mean"] == pytest.approx(0.5)
+
+
+def test_report_writes_table_and_curves(grid, tmp_path):
+    out = tmp_path / "report"
+    main([str(grid), "--out", str(out)])
+    md = (out / "summary.md").read_text()
+    assert "| cl | 10.000 ± 1.000 | 11.000 ± 1.000 | 9.000 ± 1.000 | 2 | 100 |" in md
+    for name in ("quadruped_return.png", "quadruped_return_hard.png", "drone_success_rate.png"):
+        assert (out / name).read_bytes()[:4] == b"\x89PNG"
+    assert json.loads((out / "summary.json").read_text())["quadruped"]["none"]["eval/return"]["mean"] == 5.0
+
+
+def test_no_runs_is_a_one_line_error(tmp_path):
+    with pytest.raises(SystemExit, match="no evaluated runs"):
+        main([str(tmp_path)])
