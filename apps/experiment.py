@@ -1,0 +1,127 @@
+"""Experiment grid: ``python -m apps.experiment --task quadruped --methods none random obs cl --seeds 0 1 2``.
+
+Runs {task} x {methods} x {seeds} as separate training processes (``apps.train_<task>``), ``--parallel`` at a time
+(several share one GPU, or the CPU cores). Each run lives in ``OUT/<method>_s<seed>``; a finished run (its
+metrics reached ``--iterations``) is never redone, an interrupted one resumes from its checkpoint, so the same
+command can be repeated until the grid is complete. Flags after ``--`` go to every run (e.g. ``-- --track circle``).
+Methods are buffer names, optionally with ablation tags: ``cl+argpartition`` (the authors' positive mining),
+``<buffer>+accumulate`` (ISB accumulate mode). ``python -m apps.report OUT`` turns the grid into tables and curves.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import tyro
+
+from learn.io import read_metrics
+from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT
+
+BUFFERS = ("none", "random", "obs", "cl", "terminal", "value")
+TAGS = {"argpartition": ["--cl-authors-argpartition"], "accumulate": ["--isb-mode", "accumulate"]}
+
+
+@dataclass(kw_only=True)
+class ExperimentConfig:
+    task: str = "drone"
+    """drone | quadruped."""
+    methods: list[str] = field(default_factory=lambda: list(BUFFERS))
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
+    iterations: int = 2000
+    parallel: int = 1
+    """Runs at the same time."""
+    out: Path = Path("runs/grid")
+    dry_run: bool = False
+    """Print what would run and stop."""
+
+
+def method_flags(method: str) -> list[str]:
+    """--buffer and ablation flags of a method spec such as 'cl+argpartition'; ValueError when unknown."""
+    buffer, *tags = method.split("+")
+    if buffer not in BUFFERS:
+        raise ValueError(f"unknown method {method!r}: buffer must be one of {', '.join(BUFFERS)}")
+    flags = ["--buffer", buffer]
+    for tag in tags:
+        if tag not in TAGS or buffer == "none" or (tag == "argpartition" and buffer != "cl"):
+            raise ValueError(f"unknown or inapplicable tag {tag!r} in method {method!r}")
+        flags += TAGS[tag]
+    return flags
+
+
+def iterations_done(run_dir: Path) -> int:
+    """Last iteration a run logged (0 when it has not started)."""
+    records = read_metrics(run_dir / "metrics.jsonl") if (run_dir / "metrics.jsonl").exists() else []
+    return max((int(r["iteration"]) for r in records), default=0)
+
+
+def run_command(cfg: ExperimentConfig, method: str, seed: int, extra: list[str]) -> list[str] | None:
+    """The command that brings one run to cfg.iterations: fresh, resumed, or None when it is finished."""
+    run_dir = cfg.out / f"{method}_s{seed}"
+    has_checkpoint = any((run_dir / n).exists() for n in (CHECKPOINT, PREVIOUS_CHECKPOINT))
+    if has_checkpoint and iterations_done(run_dir) >= cfg.iterations:
+        return None
+    app = [sys.executable, "-m", f"apps.train_{cfg.task}", "--no-progress", "--iterations", str(cfg.iterations)]
+    if has_checkpoint:
+        return [*app, "--resume", str(run_dir)]
+    return [*app, *method_flags(method), "--seed", str(seed), "--out", str(run_dir), *extra]
+
+
+def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
+    """Run every unfinished (method, seed), ``parallel`` at a time; returns the names of failed runs."""
+    if cfg.task not in ("drone", "quadruped"):
+        raise ValueError(f"task must be drone or quadruped, got {cfg.task!r}")
+    if cfg.parallel < 1 or cfg.iterations < 1 or not cfg.seeds or not cfg.methods:
+        raise ValueError("need parallel >= 1, iterations >= 1 and at least one method and seed")
+    for m in cfg.methods:
+        method_flags(m)
+    jobs = []
+    for method in cfg.methods:
+        for seed in cfg.seeds:
+            cmd = run_command(cfg, method, seed, extra)
+            name = f"{method}_s{seed}"
+            print(f"{name}: {'finished' if cmd is None else ('resume' if '--resume' in cmd else 'start')}")
+            if cmd is not None:
+                jobs.append((name, cmd))
+    if cfg.dry_run:
+        for name, cmd in jobs:
+            print(name, " ".join(cmd))
+        return []
+    failed: list[str] = []
+    running: list[tuple[str, subprocess.Popen, float]] = []
+    while jobs or running:
+        while jobs and len(running) < cfg.parallel:
+            name, cmd = jobs.pop(0)
+            (cfg.out / name).mkdir(parents=True, exist_ok=True)
+            log = open(cfg.out / name / "train.log", "a")  # noqa: SIM115 -- owned by the child process
+            running.append((name, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), time.time()))
+        time.sleep(0.5)
+        for item in list(running):
+            name, proc, t0 = item
+            if proc.poll() is not None:
+                running.remove(item)
+                status = "done" if proc.returncode == 0 else f"FAILED (exit {proc.returncode}, see train.log)"
+                print(f"{name}: {status} in {time.time() - t0:.0f} s", flush=True)
+                if proc.returncode != 0:
+                    failed.append(name)
+    return failed
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
+    own = argv[: argv.index("--")] if "--" in argv else argv
+    cfg = tyro.cli(ExperimentConfig, args=own)
+    try:
+        failed = run_grid(cfg, extra)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+    if failed:
+        sys.exit(f"error: {len(failed)} run(s) failed: {', '.join(failed)}")
+
+
+if __name__ == "__main__":
+    main()
