@@ -10,6 +10,7 @@ Methods are buffer names, optionally with ablation tags: ``cl+argpartition`` (th
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
 import time
@@ -92,6 +93,17 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
         return []
     failed: list[str] = []
     running: list[tuple[str, subprocess.Popen, float]] = []
+    try:
+        _drain(cfg, jobs, running, failed)
+    finally:  # interrupted (Ctrl-C, SIGTERM): stop the children; their last checkpoints stay resumable
+        for _, proc, _ in running:
+            proc.terminate()
+        for _, proc, _ in running:
+            proc.wait()
+    return failed
+
+
+def _drain(cfg: ExperimentConfig, jobs: list, running: list, failed: list[str]) -> None:
     while jobs or running:
         while jobs and len(running) < cfg.parallel:
             name, cmd = jobs.pop(0)
@@ -107,7 +119,6 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
                 print(f"{name}: {status} in {time.time() - t0:.0f} s", flush=True)
                 if proc.returncode != 0:
                     failed.append(name)
-    return failed
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -115,6 +126,7 @@ def main(argv: list[str] | None = None) -> None:
     extra = argv[argv.index("--") + 1 :] if "--" in argv else []
     own = argv[: argv.index("--")] if "--" in argv else argv
     cfg = tyro.cli(ExperimentConfig, args=own)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # run the cleanup in run_grid's finally
     try:
         failed = run_grid(cfg, extra)
     except ValueError as e:
