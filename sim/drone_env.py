@@ -11,7 +11,7 @@ import warp as wp
 
 from sim import drone_kernels as K
 from sim.quadrotor import QuadrotorParams
-from sim.state_io import gather_rows, scatter_rows_masked
+from sim.state_io import gather_rows, restore_inputs, scatter_rows_masked
 from sim.tracks import Track, get_track, track_to_warp
 
 
@@ -166,10 +166,7 @@ class DroneRacingEnv:
         return out
 
     def restore(self, states: torch.Tensor, mask: torch.Tensor, new_episode: bool = False) -> None:
-        if states.shape != (self.num_envs, self.state_dim) or mask.shape != (self.num_envs,):
-            raise ValueError(f"restore: states {tuple(states.shape)} / mask {tuple(mask.shape)} do not match env")
-        src = wp.from_torch(states.to(device=self.device, dtype=torch.float32).contiguous())
-        m = wp.from_torch(mask.to(device=self.device, dtype=torch.bool).contiguous())
+        src, m = restore_inputs(states, mask, self)
         scatter_rows_masked(src, m, self._rows)
         if new_episode:
             self._launch(K.drone_begin_episode_kernel, [m, self._rows])

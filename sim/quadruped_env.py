@@ -19,6 +19,7 @@ from sim import quadruped_kernels as K
 from sim.anymal import anymal_builder
 from sim.drone_env import resolve_device
 from sim.heightscan import HeightScanner
+from sim.state_io import restore_inputs
 from sim.terrain import Terrain, TerrainConfig, generate_terrain
 
 # ANYmal C default joint angles [rad], legged_gym's order LF, RF, LH, RH x (HAA, HFE, KFE)
@@ -371,10 +372,7 @@ class QuadrupedEnv:
         return out
 
     def restore(self, states: torch.Tensor, mask: torch.Tensor, new_episode: bool = False) -> None:
-        if states.shape != (self.num_envs, self.state_dim) or mask.shape != (self.num_envs,):
-            raise ValueError(f"restore: states {tuple(states.shape)} / mask {tuple(mask.shape)} do not match env")
-        src = wp.from_torch(states.to(device=self.device, dtype=torch.float32).contiguous())
-        m = wp.from_torch(mask.to(device=self.device, dtype=torch.bool).contiguous())
+        src, m = restore_inputs(states, mask, self)
         s = self.state_0
         self._launch(K.scatter_state_kernel, (self.num_envs, self.state_dim),
                      [src, m, int(new_episode), s.joint_q, s.joint_qd, self._rows])  # fmt: skip

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import torch
 import warp as wp
 
 
@@ -36,3 +37,11 @@ def scatter_rows_masked(src: wp.array2d, mask: wp.array, dst: wp.array2d) -> Non
     if src.shape != dst.shape or mask.shape[0] != dst.shape[0]:
         raise ValueError(f"scatter_rows_masked: shapes src {src.shape} mask {mask.shape} dst {dst.shape}")
     wp.launch(scatter_rows_masked_kernel, dim=dst.shape, inputs=[src, mask, dst], device=dst.device)
+
+
+def restore_inputs(states: torch.Tensor, mask: torch.Tensor, env) -> tuple[wp.array, wp.array]:
+    """Checked, contiguous Warp views of ``restore``'s states (num_envs, state_dim) and mask (num_envs,)."""
+    if states.shape != (env.num_envs, env.state_dim) or mask.shape != (env.num_envs,):
+        raise ValueError(f"restore: states {tuple(states.shape)} / mask {tuple(mask.shape)} do not match env")
+    src = wp.from_torch(states.to(device=env.device, dtype=torch.float32).contiguous())
+    return src, wp.from_torch(mask.to(device=env.device, dtype=torch.bool).contiguous())
