@@ -1,7 +1,8 @@
-"""Cost of the Rerun training recording: ``python -m apps.bench_rerun [--device cpu] [--rerun-every 10]``.
+"""Cost of the Rerun training recording: ``python -m apps.bench_rerun [--task drone|quadruped] [--rerun-every 10]``.
 
-Trains the drone with the CL-Buffer and a recording, timing every ``on_iteration`` call of the recorder against
-the iteration time (rollout + update). Prints the recorder's amortised share.
+Trains the task with the CL-Buffer and a recording, timing every ``on_iteration`` call of the recorder against
+the iteration time (rollout + update). Prints the recorder's amortised share and the one-off cost of logging the
+static scene (the quadruped's terrain mesh).
 """
 
 from __future__ import annotations
@@ -15,14 +16,19 @@ from tempfile import TemporaryDirectory
 import tyro
 
 from apps.train_drone import drone_buffer, drone_ppo
+from apps.train_quadruped import quadruped_buffer
 from buffer.isb import InitialStateBuffer
 from buffer.rerun_log import TrainingRecorder
+from learn.ppo import PPOConfig
 from learn.runner import OnPolicyRunner, RunnerConfig
 from sim.drone_env import DroneEnvConfig, DroneRacingEnv, resolve_device
+from sim.quadruped_env import QuadrupedEnv, QuadrupedEnvConfig
 
 
 @dataclass(kw_only=True)
 class BenchRerunConfig:
+    task: str = "drone"
+    """drone | quadruped."""
     device: str = "cpu"
     num_envs: int = 100
     iterations: int = 30
@@ -33,14 +39,22 @@ class BenchRerunConfig:
 def main(argv: list[str] | None = None) -> None:
     cfg = tyro.cli(BenchRerunConfig, args=argv)
     device = resolve_device(cfg.device)
-    isb_cfg = drone_buffer()
+    if cfg.task == "drone":
+        isb_cfg, ppo = drone_buffer(), drone_ppo()
+        env = DroneRacingEnv(DroneEnvConfig(), cfg.num_envs, "split_s", device)
+    elif cfg.task == "quadruped":
+        isb_cfg, ppo = quadruped_buffer(), PPOConfig()
+        env = QuadrupedEnv(QuadrupedEnvConfig(), cfg.num_envs, device)
+    else:
+        raise SystemExit(f"error: task must be drone or quadruped, got {cfg.task!r}")
     isb_cfg.buffer, isb_cfg.isb_log_every = "cl", 0
-    env = DroneRacingEnv(DroneEnvConfig(), cfg.num_envs, "split_s", device)
     with TemporaryDirectory() as tmp:
         hooks = InitialStateBuffer(isb_cfg, env, None)
-        runner = OnPolicyRunner(env, drone_ppo(), RunnerConfig(iterations=cfg.iterations, eval_every=0,
+        runner = OnPolicyRunner(env, ppo, RunnerConfig(iterations=cfg.iterations, eval_every=0,
                                 save_every=10**9, progress=False), Path(tmp), hooks=hooks)  # fmt: skip
+        t0 = time.perf_counter()
         recorder = TrainingRecorder(Path(tmp) / "bench.rrd", env, hooks, runner.storage, every=cfg.rerun_every)
+        scene_ms = 1e3 * (time.perf_counter() - t0)
         rec_s, it_s = [], []
 
         def timed(record):
@@ -52,7 +66,7 @@ def main(argv: list[str] | None = None) -> None:
         runner.learn(on_iteration=timed)
         recorder.close()
         size = (Path(tmp) / "bench.rrd").stat().st_size
-    res = {"device": device, "rerun_every": cfg.rerun_every, "recorder_ms_per_iteration": 1e3 * sum(rec_s) / len(rec_s),
+    res = {"task": cfg.task, "device": device, "scene_ms": scene_ms, "rerun_every": cfg.rerun_every, "recorder_ms_per_iteration": 1e3 * sum(rec_s) / len(rec_s),
            "iteration_ms": 1e3 * sum(it_s) / len(it_s), "share": sum(rec_s) / sum(it_s), "rrd_bytes": size}  # fmt: skip
     print(json.dumps(res))
     if cfg.out is not None:
