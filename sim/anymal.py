@@ -15,6 +15,7 @@ from pathlib import Path
 
 URDF_RELATIVE = "cmeel.prefix/share/example-robot-data/robots/anymal_c_simple_description/urdf/anymal.urdf"
 NUM_BODIES, NUM_DOFS = 13, 18  # base + 12 leg links after collapsing fixed joints; 6 free-joint + 12 joint DoF
+URDF_MASS = 52.13485  # [kg], the sum of the URDF's <inertial> masses
 
 
 def anymal_urdf_path() -> Path:
@@ -51,6 +52,9 @@ def anymal_builder(kp: float = 80.0, kd: float = 2.0, base_height: float = 0.62)
 
     builder = newton.ModelBuilder()
     newton.solvers.SolverMuJoCo.register_custom_attributes(builder)
+    # mass and inertia come from the URDF's <inertial> elements only: with Newton's default shape density
+    # (1000 kg/m^3) the collision shapes of links without <inertial> add ~29 kg to the 52.1 kg robot
+    builder.default_shape_cfg.density = 0.0
     builder.add_urdf(
         str(urdf_without_visuals(anymal_urdf_path())),
         xform=wp.transform(wp.vec3(0.0, 0.0, base_height), wp.quat_identity()),

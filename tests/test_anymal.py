@@ -2,7 +2,7 @@
 
 import xml.etree.ElementTree as ET
 
-from sim.anymal import NUM_BODIES, NUM_DOFS, anymal_builder, anymal_urdf_path, urdf_without_visuals
+from sim.anymal import NUM_BODIES, NUM_DOFS, URDF_MASS, anymal_builder, anymal_urdf_path, urdf_without_visuals
 
 
 def test_urdf_ships_with_example_robot_data(tmp_path):
@@ -19,3 +19,11 @@ def test_builder_has_the_expected_articulation():
     assert b.body_count == NUM_BODIES and b.joint_dof_count == NUM_DOFS
     assert b.shape_count == 45  # 29 cylinders, 12 boxes, 4 spheres
     assert set(b.joint_target_ke[6:]) == {80.0} and set(b.joint_target_kd[6:]) == {2.0}  # the 12 leg joints
+
+
+def test_mass_is_the_urdf_inertials_only():
+    """Collision shapes carry no mass: the robot weighs what the URDF's <inertial> elements say."""
+    root = ET.parse(anymal_urdf_path()).getroot()
+    urdf_mass = sum(float(m.get("value")) for m in root.iter("mass"))
+    assert abs(urdf_mass - URDF_MASS) < 1e-6
+    assert abs(sum(anymal_builder().body_mass) - URDF_MASS) < 1e-4
