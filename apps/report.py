@@ -121,7 +121,7 @@ def plot_curves(runs: list[Run], task: str, key: str, label: str, path: Path) ->
         common = sorted(set().union(*(it.tolist() for it, _ in curves)))
         vals = np.array([[dict(zip(it.tolist(), v.tolist())).get(c, np.nan) for c in common] for it, v in curves])
         mean, std = np.nanmean(vals, axis=0), np.nanstd(vals, axis=0)
-        ax.plot(common, mean, label=f"{method} (n={len(curves)})")
+        ax.plot(common, mean, marker="o", markersize=3, label=f"{method} (n={len(curves)})")
         ax.fill_between(common, mean - std, mean + std, alpha=0.2)
     ax.set_xlabel("iteration")
     ax.set_ylabel(label)
