@@ -4,6 +4,8 @@ torchrun ranks, resume, Rerun recording). A task app supplies its config and how
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from buffer.isb import InitialStateBuffer, validate_buffer
@@ -11,6 +13,28 @@ from learn import distributed
 from learn.config import save_config
 from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT, OnPolicyRunner, RunnerConfig
 from sim.drone_env import resolve_device
+
+
+@dataclass(kw_only=True)
+class RunSettings:
+    """Settings every train app has (a task's config adds its envs, PPO, buffer and output folder)."""
+
+    device: str = "auto"
+    """auto (CUDA when present) | cpu | cuda | cuda:N."""
+    iterations: int = 2000
+    """PPO iterations."""
+    seed: int = 0
+    resume: Path | None = None
+    """Continue the run in this directory from its checkpoint (its config.json supplies the defaults)."""
+    eval_every: int = 100
+    """Evaluate every this many iterations (and after the last); 0 disables."""
+    save_every: int = 100
+    """Checkpoint every this many iterations (and after the last)."""
+    progress: bool = True
+    rerun: Path | None = None
+    """Write a Rerun recording (ISB states and clusters, trajectories, scalars); a relative path goes in --out."""
+    rerun_every: int = 10
+    """Log the buffer to the recording every this many iterations."""
 
 
 def validate_common(cfg: Any, num_envs: int) -> None:

@@ -15,7 +15,7 @@ from typing import Annotated
 
 import tyro
 
-from apps.common import train, validate_common
+from apps.common import RunSettings, train, validate_common
 from buffer.isb import BufferConfig
 from learn.config import parse_cli
 from learn.ppo import PPOConfig
@@ -43,33 +43,17 @@ def drone_buffer() -> BufferConfig:
 
 
 @dataclass(kw_only=True)
-class DroneTrainConfig:
+class DroneTrainConfig(RunSettings):
     """Drone-racing training run."""
 
-    device: str = "auto"
-    """auto (CUDA when present) | cpu | cuda | cuda:N."""
     num_envs: int = 100
     """Training envs."""
-    iterations: int = 2000
-    """PPO iterations."""
-    seed: int = 0
     track: str = "split_s"
     """Race track: split_s | circle."""
     out: Path = Path("runs/drone")
     """Run directory."""
-    resume: Path | None = None
-    """Continue the run in this directory from its checkpoint (its config.json supplies the defaults)."""
     num_eval_envs: int = 100
     """Envs of the evaluation from the nominal start."""
-    eval_every: int = 100
-    """Evaluate every this many iterations (and after the last); 0 disables."""
-    save_every: int = 100
-    """Checkpoint every this many iterations (and after the last)."""
-    progress: bool = True
-    rerun: Path | None = None
-    """Write a Rerun recording (ISB states and clusters, trajectories, scalars); a relative path goes in --out."""
-    rerun_every: int = 10
-    """Log the buffer to the recording every this many iterations."""
     env: DroneEnvConfig = field(default_factory=DroneEnvConfig)
     ppo: PPOConfig = field(default_factory=drone_ppo)
     isb: Annotated[BufferConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=drone_buffer)

@@ -17,7 +17,7 @@ from typing import Annotated
 
 import tyro
 
-from apps.common import train, validate_common
+from apps.common import RunSettings, train, validate_common
 from buffer.isb import BufferConfig
 from learn.config import parse_cli
 from learn.ppo import PPOConfig
@@ -34,29 +34,17 @@ def quadruped_buffer() -> BufferConfig:
 
 
 @dataclass(kw_only=True)
-class QuadrupedTrainConfig:
+class QuadrupedTrainConfig(RunSettings):
     """Quadruped locomotion training run (defaults: the paper's 1024 envs x 2000 iterations on a GPU)."""
 
-    device: str = "auto"
-    """auto (CUDA when present, else CPU with fewer envs) | cpu | cuda | cuda:N."""
     num_envs: int | None = None
     """Training envs (default 1024 on CUDA, 16 on CPU)."""
-    iterations: int = 2000
-    seed: int = 0
     out: Path = Path("runs/quadruped")
-    resume: Path | None = None
-    """Continue the run in this directory from its checkpoint."""
+    """Run directory."""
     eval_envs_per_tile: int | None = None
     """Validation robots started at the centre of each tile (default 4 on CUDA, 1 on CPU)."""
-    eval_every: int = 100
-    """Validate every this many iterations (and after the last); 0 disables."""
     eval_episode_s: float | None = None
     """Length of a validation episode [s] (default: the training episode length)."""
-    save_every: int = 100
-    progress: bool = True
-    rerun: Path | None = None
-    """Write a Rerun recording (terrain, ISB states and clusters, trajectories, scalars) into --out."""
-    rerun_every: int = 10
     env: QuadrupedEnvConfig = field(default_factory=QuadrupedEnvConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     """rsl_rl's PPO defaults (legged_gym's ANYmal-C rough runner)."""
