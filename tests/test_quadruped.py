@@ -245,3 +245,20 @@ def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
         assert isb_points and all(len(v) == 16 and 0 <= min(v) and max(v) < 4 for v in isb_points.values())
         hard = column(store, "/metrics/validation_return_hard", "Scalars:scalars")
         assert sorted(hard) == [2]
+
+
+def test_resume_continues_the_quadruped_run(tmp_path):
+    """Checkpoint -> --resume: iterations continue without gaps, the env state comes back from the checkpoint."""
+    from apps.train_quadruped import main
+    from learn.io import load_checkpoint
+
+    out = tmp_path / "run"
+    common = ["--no-progress", "--eval-every", "0", "--save-every", "1"]
+    main(["--device", "cpu", "--num-envs", "4", "--iterations", "1", "--env.terrain.num-rows", "2",
+          "--env.terrain.types", *TYPES, "--out", str(out), *common])  # fmt: skip
+    saved = load_checkpoint(out / "checkpoint.pt")["env"]
+    main(["--resume", str(out), "--iterations", "2", *common])
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["iteration"] for r in records] == [1, 2]
+    assert int(saved["common_step"]) == 24
+    assert int(load_checkpoint(out / "checkpoint.pt")["env"]["common_step"]) == 48
