@@ -214,7 +214,6 @@ class QuadrupedEnv:
         self._time_out = wp.zeros(n, dtype=wp.bool)
         self._outcome = wp.zeros(n, dtype=wp.int32)
         self._episode_steps = wp.zeros(n, dtype=wp.int32)
-        self._reset_mask = wp.zeros(n, dtype=wp.bool)
         self._world_mask = wp.zeros(n + 1, dtype=wp.bool)
         self._all = wp.ones(n, dtype=wp.bool)
         self._overflow = wp.zeros(1, dtype=wp.int32)
@@ -257,9 +256,8 @@ class QuadrupedEnv:
             return np.tile(np.array([(nx - 1) * hs / 2, (ny - 1) * hs / 2, 0.0], np.float32), (n, 1))
         if self.cfg.spawn == "tiles":
             tiles = np.random.default_rng(ter.cfg.seed).integers(0, rows * cols, size=n)
-        else:
-            tiles = np.arange(n) % (rows * cols)
-        return np.stack([ter.tile_center(t // cols, t % cols) for t in tiles]).astype(np.float32)
+            return np.stack([ter.tile_center(t // cols, t % cols) for t in tiles]).astype(np.float32)
+        return np.stack([ter.tile_center(r, c) for r, c in zip(*self.tile_of_env())]).astype(np.float32)
 
     def tile_of_env(self) -> tuple[np.ndarray, np.ndarray]:
         """(row, col) of each env's spawn tile (validation layout)."""
@@ -346,8 +344,8 @@ class QuadrupedEnv:
         self._post_step()
         self.common_step += 1
         if self._push_every and self.common_step % self._push_every == 0:
-            self._launch(K.push_kernel, n, [self.cfg.max_push_vel, self._reset_mask, self.state_0.joint_qd, self._rng])
-        self._refresh(self._reset_mask, self._world_mask, self._all)
+            self._launch(K.push_kernel, n, [self.cfg.max_push_vel, self._done, self.state_0.joint_qd, self._rng])
+        self._refresh(self._done, self._world_mask, self._all)  # the ended envs were just reset
         extras = {"time_outs": self.time_outs, "episode": {"outcome": self.outcome, "steps": self.episode_steps}}
         return self.obs, self.rewards, self.dones, extras
 
@@ -357,8 +355,7 @@ class QuadrupedEnv:
         self._launch(K.post_step_kernel, self.num_envs, [
             self.task, self.scanner.field, self._origins, s.body_q, s.body_qd, s.joint_q, s.joint_qd,
             self.control.joint_target_q, self._actions, self._contact_f, self._rows, self._rng, self._terms,
-            self._reward, self._done, self._time_out, self._outcome, self._episode_steps, self._reset_mask,
-            self._world_mask,
+            self._reward, self._done, self._time_out, self._outcome, self._episode_steps, self._world_mask,
         ])  # fmt: skip
 
     def capture(self, env_ids: torch.Tensor | None = None) -> torch.Tensor:

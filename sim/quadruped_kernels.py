@@ -281,11 +281,11 @@ def post_step_kernel(
     time_out: wp.array(dtype=wp.bool),
     outcome: wp.array(dtype=wp.int32),
     episode_steps: wp.array(dtype=wp.int32),
-    reset_mask: wp.array(dtype=wp.bool),
     reset_world_mask: wp.array(dtype=wp.bool),
 ):
     """After the physics of one policy step: commands, reward terms, termination, time-out, and the reset of
-    ended envs (their new joint state is written; the caller runs masked FK and solver reset on reset_mask)."""
+    ended envs (their new joint state is written; the caller runs masked FK on ``done`` and the solver reset on
+    reset_world_mask, its copy with Newton's extra global-world entry)."""
     i = wp.tid()
     rng = rng_state[i]
     p, q, v_b, w_b = base_frame(body_q, body_qd, i * task.bodies_per_world)
@@ -318,7 +318,6 @@ def post_step_kernel(
     time_out[i] = code == OUTCOME_TIMEOUT
     outcome[i] = code
     episode_steps[i] = steps
-    reset_mask[i] = ended
     reset_world_mask[i] = ended
     if ended:
         rng = draw_reset(task, hf, origins, joint_q, joint_qd, rows, i, rng)
