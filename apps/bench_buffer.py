@@ -23,7 +23,7 @@ from sklearn.cluster import KMeans
 from apps.train_drone import DroneTrainConfig, drone_buffer, drone_ppo, run_drone
 from buffer.kmeans import kmeans
 from learn.io import read_metrics
-from sim.drone_env import resolve_device
+from sim.protocol import resolve_device
 
 
 @dataclass(kw_only=True)

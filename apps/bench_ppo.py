@@ -22,7 +22,8 @@ import tyro
 from apps.train_drone import drone_ppo
 from learn.io import read_metrics
 from learn.runner import OnPolicyRunner, RunnerConfig
-from sim.drone_env import DroneEnvConfig, DroneRacingEnv, resolve_device
+from sim.drone_env import DroneEnvConfig, DroneRacingEnv
+from sim.protocol import resolve_device
 
 
 @dataclass(kw_only=True)

@@ -24,7 +24,7 @@ import warp as wp
 from apps.bench_drone import timed
 from learn.ppo import PPOConfig
 from learn.runner import OnPolicyRunner, RunnerConfig
-from sim.drone_env import resolve_device
+from sim.protocol import resolve_device
 from sim.quadruped_env import QuadrupedEnv, QuadrupedEnvConfig
 
 

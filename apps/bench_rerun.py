@@ -21,7 +21,8 @@ from buffer.isb import InitialStateBuffer
 from buffer.rerun_log import TrainingRecorder
 from learn.ppo import PPOConfig
 from learn.runner import OnPolicyRunner, RunnerConfig
-from sim.drone_env import DroneEnvConfig, DroneRacingEnv, resolve_device
+from sim.drone_env import DroneEnvConfig, DroneRacingEnv
+from sim.protocol import resolve_device
 from sim.quadruped_env import QuadrupedEnv, QuadrupedEnvConfig
 
 

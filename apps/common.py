@@ -12,7 +12,7 @@ from buffer.isb import InitialStateBuffer, validate_buffer
 from learn import distributed
 from learn.config import save_config
 from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT, OnPolicyRunner, RunnerConfig
-from sim.drone_env import resolve_device
+from sim.protocol import resolve_device
 
 
 @dataclass(kw_only=True)

@@ -23,7 +23,8 @@ from learn.evaluate import evaluate_first_episodes
 from learn.modules import ActorCritic
 from learn.ppo import build_policy
 from learn.runner import load_latest_checkpoint
-from sim.drone_env import DroneRacingEnv, resolve_device
+from sim.drone_env import DroneRacingEnv
+from sim.protocol import resolve_device
 from sim.quadruped_env import QuadrupedEnv
 
 

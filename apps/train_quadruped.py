@@ -21,7 +21,7 @@ from apps.common import RunSettings, train, validate_common
 from buffer.isb import BufferConfig
 from learn.config import parse_cli
 from learn.ppo import PPOConfig
-from sim.drone_env import resolve_device
+from sim.protocol import resolve_device
 from sim.quadruped_env import QuadrupedEnv, QuadrupedEnvConfig
 from sim.terrain import generate_terrain
 

@@ -10,6 +10,7 @@ import torch
 import warp as wp
 
 from sim import drone_kernels as K
+from sim.protocol import resolve_device
 from sim.quadrotor import QuadrotorParams
 from sim.state_io import gather_rows, restore_inputs, scatter_rows_masked
 from sim.tracks import Track, get_track, track_to_warp
@@ -40,17 +41,6 @@ class DroneEnvConfig:
     start_vel_noise: float = 0.1
     """Half-width of the uniform start-velocity noise per axis [m/s]."""
     quad: QuadrotorParams = field(default_factory=QuadrotorParams)
-
-
-def resolve_device(device: str) -> str:
-    """'auto' -> 'cuda:0' when a CUDA device is present, else 'cpu'; a CUDA request without one is an error."""
-    if device == "auto":
-        return "cuda:0" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r} requested but no CUDA device is available")
-    if device == "cuda":
-        return "cuda:0"
-    return device
 
 
 class DroneRacingEnv:

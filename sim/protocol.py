@@ -14,6 +14,17 @@ from typing import Protocol, runtime_checkable
 import torch
 
 
+def resolve_device(device: str) -> str:
+    """'auto' -> 'cuda:0' when a CUDA device is present, else 'cpu'; a CUDA request without one is an error."""
+    if device == "auto":
+        return "cuda:0" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} requested but no CUDA device is available")
+    if device == "cuda":
+        return "cuda:0"
+    return device
+
+
 @runtime_checkable
 class VecEnv(Protocol):
     num_envs: int

@@ -17,8 +17,8 @@ import warp as wp
 
 from sim import quadruped_kernels as K
 from sim.anymal import anymal_builder
-from sim.drone_env import resolve_device
 from sim.heightscan import HeightScanner
+from sim.protocol import resolve_device
 from sim.state_io import restore_inputs
 from sim.terrain import Terrain, TerrainConfig, generate_terrain
 
