@@ -3,7 +3,8 @@
 # see ../shared/gpu/README.md). Resumable: call it again on the same machine and every run continues.
 #   scripts/gpu_evidence.sh TRAIN_SECONDS [BENCH_SIZES]
 # - the vanilla quadruped run (1024 envs, runs/q_vanilla) for at most TRAIN_SECONDS, and beside it on the
-#   machine's CPU cores the drone grid (none/random/obs/cl x 2 seeds, 100 envs each);
+#   machine's CPU cores (niced, so the GPU job's launching core stays free) the drone grid
+#   (none/random/obs/cl x 5 seeds, 100 envs each); if the quadruped run fails, the grid is stopped at once;
 # - then, alone on the GPU, apps.bench_quadruped at BENCH_SIZES (e.g. "1024 4096"; empty: skipped).
 # Results go to $OUT (logs, metrics, bench JSON, a tarball of the grid's metrics).
 set -u
@@ -13,13 +14,17 @@ out=${OUT:-/tmp/out}
 export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=1
 nvidia-smi -L > "$out/gpu.txt"; nproc >> "$out/gpu.txt"
 q=runs/q_vanilla
-if [ -f $q/checkpoint.pt ]; then args="--resume $q"; else args="--out $q --save-every 25"; fi
-timeout "$budget" python -m apps.train_quadruped --device cuda:0 --iterations 2000 --no-progress $args >> "$out/train.log" 2>&1 &
+if [ -f $q/checkpoint.pt ]; then args="--resume $q"; else args="--out $q"; fi
+timeout "$budget" python -m apps.train_quadruped --device cuda:0 --iterations 2000 --eval-every 50 --save-every 25 --no-progress $args >> "$out/train.log" 2>&1 &
 qpid=$!
-( python -m apps.train_drone --device cpu --num-envs 8 --iterations 1 --eval-every 0 --out runs/drone_warmup > "$out/drone_warmup.log" 2>&1 \
-  && timeout $((budget - 60)) python -m apps.experiment --task drone --methods none random obs cl --seeds 0 1 \
-     --parallel 8 --iterations 2000 --out runs/grid_drone -- --device cpu --eval-every 50 --save-every 50 >> "$out/grid.log" 2>&1 ) &
-wait $qpid
+( nice -n 10 python -m apps.train_drone --device cpu --num-envs 8 --iterations 1 --eval-every 0 --out runs/drone_warmup > "$out/drone_warmup.log" 2>&1 \
+  && timeout $((budget - 60)) nice -n 10 python -m apps.experiment --task drone --methods none random obs cl \
+     --seeds 0 1 2 3 4 --parallel $(( $(nproc) - 2 )) --iterations 2000 --out runs/grid_drone -- --device cpu --eval-every 50 --save-every 50 >> "$out/grid.log" 2>&1 ) &
+wait $qpid; qrc=$?
+if [ $qrc -ne 0 ] && [ $qrc -ne 124 ]; then
+  echo "quadruped run failed (rc $qrc); stopping the grid"
+  pkill -TERM -f apps.experiment; pkill -TERM -f apps.train_drone; sleep 5; tail -40 "$out/train.log"; exit $qrc
+fi
 cp $q/metrics.jsonl "$out/q_metrics.jsonl"
 if [ -n "$sizes" ]; then
   python -m apps.bench_quadruped --device cuda:0 --sizes $sizes --min-time-s 1 --iterations 3 --out "$out/bench_quadruped.json" > "$out/bench.log" 2>&1
