@@ -12,12 +12,12 @@ budget=${1:-540}
 sizes=${2:-}
 out=${OUT:-/tmp/out}
 export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=1
-nvidia-smi -L > "$out/gpu.txt"; nproc >> "$out/gpu.txt"
+nvidia-smi -L; echo "cpus: $(nproc)"
 q=runs/q_vanilla
 if [ -f $q/checkpoint.pt ]; then args="--resume $q"; else args="--out $q"; fi
 timeout "$budget" python -m apps.train_quadruped --device cuda:0 --iterations 2000 --eval-every 50 --save-every 25 --no-progress $args >> "$out/train.log" 2>&1 &
 qpid=$!
-( nice -n 10 python -m apps.train_drone --device cpu --num-envs 8 --iterations 1 --eval-every 0 --out runs/drone_warmup > "$out/drone_warmup.log" 2>&1 \
+( nice -n 10 python -m apps.train_drone --device cpu --num-envs 8 --iterations 1 --eval-every 0 --out runs/drone_warmup > "$out/grid.log" 2>&1 \
   && timeout $((budget - 60)) nice -n 10 python -m apps.experiment --task drone --methods none random obs cl \
      --seeds 0 1 2 3 4 --parallel $(( $(nproc) - 2 )) --iterations 2000 --out runs/grid_drone -- --device cpu --eval-every 50 --save-every 50 >> "$out/grid.log" 2>&1 ) &
 wait $qpid; qrc=$?
@@ -32,4 +32,5 @@ if [ -n "$sizes" ]; then
 fi
 wait
 tar czf "$out/grid_drone.tgz" runs/grid_drone/*/metrics.jsonl runs/grid_drone/*/config.json 2>/dev/null
+cp $q/checkpoint.pt $q/config.json "$out/" 2>/dev/null  # for play / a Rerun recording on the CPU afterwards
 tail -3 "$out/train.log"; tail -2 $q/metrics.jsonl | cut -c1-400
