@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU runs behind docs/RESULTS.md and docs/BENCHMARKS.md, as run on the device machine (bundle installed,
 # see ../shared/gpu/README.md). Resumable: call it again on the same machine and every run continues.
-#   scripts/gpu_evidence.sh TRAIN_SECONDS [BENCH_SIZES]
+#   [GRID_PARALLEL=N] scripts/gpu_evidence.sh TRAIN_SECONDS [BENCH_SIZES]   (GRID_PARALLEL=0: no drone grid)
 # - the vanilla quadruped run (1024 envs, runs/q_vanilla) for at most TRAIN_SECONDS, and beside it on the
 #   machine's CPU cores (niced, so the GPU job's launching core stays free) the drone grid
 #   (none/random/obs/cl x 5 seeds, 100 envs each); if the quadruped run fails, the grid is stopped at once;
@@ -17,9 +17,10 @@ q=runs/q_vanilla
 if [ -f $q/checkpoint.pt ]; then args="--resume $q"; else args="--out $q"; fi
 timeout "$budget" python -m apps.train_quadruped --device cuda:0 --iterations 2000 --eval-every 50 --save-every 25 --no-progress $args >> "$out/train.log" 2>&1 &
 qpid=$!
-( nice -n 10 python -m apps.train_drone --device cpu --num-envs 8 --iterations 1 --eval-every 0 --out runs/drone_warmup > "$out/grid.log" 2>&1 \
+parallel=${GRID_PARALLEL:-$(( $(nproc) - 2 ))}
+[ "$parallel" -gt 0 ] && ( nice -n 10 python -m apps.train_drone --device cpu --num-envs 8 --iterations 1 --eval-every 0 --out runs/drone_warmup > "$out/grid.log" 2>&1 \
   && timeout $((budget - 60)) nice -n 10 python -m apps.experiment --task drone --methods none random obs cl \
-     --seeds 0 1 2 3 4 --parallel $(( $(nproc) - 2 )) --iterations 2000 --out runs/grid_drone -- --device cpu --eval-every 50 --save-every 50 >> "$out/grid.log" 2>&1 ) &
+     --seeds 0 1 2 3 4 --parallel $parallel --iterations 2000 --out runs/grid_drone -- --device cpu --eval-every 50 --save-every 50 >> "$out/grid.log" 2>&1 ) &
 wait $qpid; qrc=$?
 if [ $qrc -ne 0 ] && [ $qrc -ne 124 ]; then
   echo "quadruped run failed (rc $qrc); stopping the grid"
