@@ -24,9 +24,11 @@ from sim.terrain import Terrain, TerrainConfig, generate_terrain
 
 # ANYmal C default joint angles [rad], legged_gym's order LF, RF, LH, RH x (HAA, HFE, KFE)
 DEFAULT_JOINT_ANGLES = (0.0, 0.4, -0.8, 0.0, 0.4, -0.8, 0.0, -0.4, 0.8, 0.0, -0.4, 0.8)
-# collision shapes kept from the URDF (index within one robot): base box + its front/hind shells, thigh boxes,
-# shank tubes, foot spheres -- what termination, the collision penalty and air time need
-BASE_SHAPES, THIGH_SHAPES, SHANK_SHAPES, FOOT_SHAPES = (0, 5, 8), (15, 23, 31, 39), (19, 27, 35, 43), (20, 28, 36, 44)
+# collision shapes kept from the URDF (index within one robot): all 13 of the base (box, the four side cylinders
+# that give the shell its 0.32 m width, front/hind faces, handle), thigh boxes, shank tubes, foot spheres -- what
+# termination, the collision penalty and air time need
+BASE_SHAPES = tuple(range(13))
+THIGH_SHAPES, SHANK_SHAPES, FOOT_SHAPES = (15, 23, 31, 39), (19, 27, 35, 43), (20, 28, 36, 44)
 SPAWN_MODES = ("middle", "tiles", "validation")
 
 
@@ -82,11 +84,16 @@ class QuadrupedEnvConfig:
     spawn: str = "middle"
     """middle: every robot starts at the centre of the whole terrain (the paper's training setting);
     tiles: at random tile centres; validation: env i at the centre of tile i mod (rows x types)."""
+    max_joint_speed: float = 100.0
+    """A joint faster than this [rad/s] (13x the URDF's 7.5) means the solver diverged: the env is reset as
+    non-finite, so a blown-up robot never stays in the batch until its time-out."""
+    max_base_speed: float = 20.0
+    """The same bound for the base's linear speed [m/s] (a 0.6 m fall reaches 3.4 m/s; pushes set 1 m/s)."""
     solver_iterations: int = 10
     ls_iterations: int = 10
-    njmax: int = 300
+    njmax: int = 400
     """Constraint rows per world."""
-    nconmax: int = 96
+    nconmax: int = 128
     """Contacts per world."""
     terrain: TerrainConfig = field(default_factory=TerrainConfig)
 
@@ -104,7 +111,7 @@ class QuadrupedEnv:
     """``num_envs`` ANYmal C robots; tensors are torch views of Warp memory, shapes [env, ...].
 
     ``obs`` (N, 235); ``rewards`` (N,); ``dones`` / ``time_outs`` (N,) bool; ``outcome`` (N,) int32 (0 running,
-    1 base contact, 2 time-out, 4 non-finite state reset) and ``episode_steps`` of episodes that ended this step;
+    1 base contact, 2 time-out, 4 non-finite or diverged state reset) and ``episode_steps`` of episodes that ended this step;
     ``reward_terms`` (N, 9) the scaled terms of the last step (``sim.quadruped_kernels.REWARD_TERMS``).
     """
 
@@ -244,6 +251,7 @@ class QuadrupedEnv:
         t.noise_ang_vel, t.noise_gravity, t.noise_height = 0.2, 0.05, 0.1
         t.reset_dof_lo, t.reset_dof_hi, t.reset_xy, t.reset_vel, t.base_height = 0.5, 1.5, 1.0, 0.5, 0.6
         t.base_contact_force, t.collision_force, t.foot_contact_force, t.air_time_target = 1.0, 0.1, 1.0, 0.5
+        t.max_joint_speed, t.max_base_speed = cfg.max_joint_speed, cfg.max_base_speed
         return t
 
     def _spawn_origins(self) -> np.ndarray:

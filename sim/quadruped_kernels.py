@@ -26,15 +26,15 @@ NUM_SCAN = 187
 NUM_PROPRIO = 48
 NUM_OBS = NUM_PROPRIO + NUM_SCAN
 # slots of the per-env contact-force table: |F| of base shapes, thighs, shanks; vertical force of the feet [N]
-C_BASE, C_THIGH, C_SHANK, C_FOOT = 0, 3, 7, 11
-NUM_CONTACT_SLOTS = 15
+C_BASE, C_THIGH, C_SHANK, C_FOOT = 0, 13, 17, 21
+NUM_CONTACT_SLOTS = 25
 REWARD_TERMS = (
     "tracking_lin_vel", "tracking_ang_vel", "lin_vel_z", "ang_vel_xy", "torques", "dof_acc", "feet_air_time",
     "collision", "action_rate",
 )  # fmt: skip
 NUM_TERMS = len(REWARD_TERMS)
 vec_terms = wp.types.vector(length=NUM_TERMS, dtype=wp.float32)
-OUTCOME_NONE, OUTCOME_FALL, OUTCOME_TIMEOUT, OUTCOME_NONFINITE = 0, 1, 2, 4
+OUTCOME_NONE, OUTCOME_FALL, OUTCOME_TIMEOUT, OUTCOME_NONFINITE = 0, 1, 2, 4  # NONFINITE: or diverged
 
 
 @wp.struct
@@ -78,6 +78,9 @@ class LocoTask:
     reset_vel: float
     base_height: float
     base_contact_force: float
+    max_joint_speed: float
+    """Beyond these speeds [rad/s, m/s] the state counts as diverged (reset like a non-finite one)."""
+    max_base_speed: float
     collision_force: float
     foot_contact_force: float
     air_time_target: float
@@ -303,6 +306,10 @@ def post_step_kernel(
         if contact_f[i, k] > task.base_contact_force:
             fell = True
     finite = wp.isfinite(p) and wp.isfinite(v_b) and wp.isfinite(w_b) and wp.isfinite(r)
+    finite = finite and wp.length(v_b) <= task.max_base_speed
+    for j in range(NUM_JOINTS):
+        if not (wp.abs(joint_qd[i * DOFS + 6 + j]) <= task.max_joint_speed):  # also false for NaN
+            finite = False
     timed_out = steps >= task.max_steps
     code = OUTCOME_NONE
     if not finite:

@@ -95,6 +95,24 @@ def test_termination_on_base_contact_and_time_out(env):
     env.reset()
 
 
+def test_diverged_state_is_reset_like_a_non_finite_one(env):
+    """A robot the solver blew up (joint or base far beyond physical speeds) ends with the non-finite outcome and
+    a zero reward instead of flailing in the batch until its time-out."""
+    env.reset()
+    s = env.capture()
+    s[0, K.S_QD + 6 + 4] = 1.5 * env.cfg.max_joint_speed  # one knee
+    s[1, K.S_QD + 0] = 1.5 * env.cfg.max_base_speed  # base flying off
+    s[2, K.S_QD + 6 + 4] = 0.5 * env.cfg.max_joint_speed  # fast but within the bound
+    s[3, K.S_QD + 6 + 4] = float("nan")
+    env.restore(s, torch.ones(env.num_envs, dtype=torch.bool))
+    env.contact_forces.zero_()
+    env._post_step()
+    nf = K.OUTCOME_NONFINITE
+    np.testing.assert_array_equal(env.outcome.numpy(), [nf, nf, K.OUTCOME_NONE, nf])
+    assert env.rewards[[0, 1, 3]].abs().sum() == 0.0
+    env.reset()
+
+
 def yawed_state(env, e: int, yaw: float, lin_vel_world) -> torch.Tensor:
     """Env e's captured state moved to its tile centre, rotated by yaw, with a base velocity; a command set."""
     s = env.capture()
