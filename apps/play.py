@@ -1,9 +1,11 @@
-"""Run a trained policy: ``python -m apps.play RUN_DIR [--episodes 100] [--rerun play.rrd]``.
+"""Run a trained policy: ``python -m apps.play RUN_DIR [--episodes 100] [--rerun play.rrd] [--stand-still]``.
 
 Loads RUN_DIR/config.json (a drone-racing or quadruped run) and the newest readable checkpoint, runs the
 deterministic policy for one episode per env -- drone: from the nominal start; quadruped: robots at the tile centres,
 as in validation -- and prints the task's figures. With ``--rerun`` the trajectories and the scene (gates or
-terrain) are written to a Rerun recording (open it with ``rerun FILE.rrd``).
+terrain) are written to a Rerun recording (open it with ``rerun FILE.rrd``). ``--stand-still`` replaces the
+policy by zero actions (quadruped: PD targets at the default pose) on the same task -- the reference a trained
+policy must beat.
 """
 
 from __future__ import annotations
@@ -38,6 +40,18 @@ class PlayConfig:
     seed: int = 12345
     rerun: Path | None = None
     """Write the episodes' trajectories to this .rrd file."""
+    stand_still: bool = False
+    """Zero actions instead of the checkpoint's policy (a baseline on the run's task)."""
+
+
+class StandStill:
+    """Zero actions: the quadruped's PD targets stay at the default joint angles."""
+
+    def __init__(self, num_actions: int):
+        self.num_actions = num_actions
+
+    def act_inference(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.zeros(obs.shape[0], self.num_actions, device=obs.device)
 
 
 def run_task(run_dir: Path) -> str:
@@ -74,7 +88,7 @@ def load_policy(run_dir: Path, device: str) -> tuple[DroneTrainConfig | Quadrupe
 
 
 @torch.no_grad()
-def record_episodes(env, policy: ActorCritic, path: Path) -> None:
+def record_episodes(env, policy: ActorCritic | StandStill, path: Path) -> None:
     """Run one episode per env and write the trajectories (until each env's first episode ends) and the scene."""
     from buffer.recording import Recording
 
@@ -103,6 +117,8 @@ def main(argv: list[str] | None = None) -> None:
         device = resolve_device(cfg.device)
         train_cfg, policy = load_policy(cfg.run_dir, device)
         env = make_play_env(train_cfg, cfg.episodes, device, cfg.seed)
+        if cfg.stand_still:
+            policy = StandStill(env.num_actions)
     except ValueError as e:
         sys.exit(f"error: {e}")
     metrics = evaluate_first_episodes(env, policy)

@@ -245,9 +245,18 @@ def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
     if buffer == "none":  # play and export read the quadruped run
         from apps.export import main as export_main
         from apps.play import main as play_main
+        from apps.train_quadruped import QuadrupedTrainConfig, validation_config
+        from learn.config import load_config
+        from learn.evaluate import evaluate_first_episodes
 
         play_main([str(out), "--episodes", "4"])
         assert "return_hard=" in capsys.readouterr().out
+        play_main([str(out), "--episodes", "4", "--stand-still"])  # same task, zero actions
+        still = dict(kv.split("=") for kv in capsys.readouterr().out.split())
+        env = QuadrupedEnv(validation_config(load_config(QuadrupedTrainConfig, out / "config.json")), 4, "cpu", 12345)
+        zero = evaluate_first_episodes(env, type("Zero", (), {"act_inference": lambda _, o: torch.zeros(4, 12)})())
+        assert float(still["return"]) == pytest.approx(zero["eval/return"], rel=1e-4)
+        assert float(still["success_rate"]) == 1.0  # nobody falls off a tile centre platform in 0.2 s
         export_main([str(out)])
         import onnxruntime as ort
 
