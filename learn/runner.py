@@ -107,6 +107,9 @@ class OnPolicyRunner:
         self._ep_return = torch.zeros(n, device=self.device)
         self._ep_length = torch.zeros(n, device=self.device)
         self._ep_started = torch.ones(n, dtype=torch.bool, device=self.device)
+        # envs that expose their reward terms (the quadruped) get legged_gym's per-term episode log
+        self._term_names: tuple[str, ...] = tuple(getattr(env, "reward_term_names", ()))
+        self._ep_terms = torch.zeros(n, len(self._term_names), device=self.device)
         self.last_eval: dict[str, float] = {}
         self.hooks.bind(self)
 
@@ -117,7 +120,8 @@ class OnPolicyRunner:
         obs = env.get_observations()
         starts = torch.zeros(storage.num_steps, env.num_envs, dtype=torch.bool, device=self.device)
         # sums over the episodes that end in this rollout, kept on the device (no host sync per step)
-        sums = torch.zeros(5, device=self.device)  # episodes, return, length, successes, non-finite resets
+        # episodes, return, length, successes, non-finite resets, then one per reward term
+        sums = torch.zeros(5 + len(self._term_names), device=self.device)
         for t in range(storage.num_steps):
             obs = torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)  # the env resets such envs next step
             starts[t] = self._ep_started
@@ -129,6 +133,8 @@ class OnPolicyRunner:
             time_outs = extras["time_outs"]
             rewards = torch.nan_to_num(rewards, nan=0.0, posinf=0.0, neginf=0.0)
             self._ep_return += rewards
+            if self._term_names:
+                self._ep_terms += torch.nan_to_num(env.reward_terms, nan=0.0, posinf=0.0, neginf=0.0)
             # rsl_rl's bootstrap of time-outs: r += gamma * V(s_t) where the episode was cut by the time limit.
             boot = rewards + gamma * values * time_outs
             storage.add(obs_t, actions, boot, dones, time_outs, values, log_prob, dist.mean, dist.stddev, states)
@@ -136,6 +142,7 @@ class OnPolicyRunner:
             sums += self._finished_sums(dones, extras)
             self._ep_return.masked_fill_(dones, 0.0)
             self._ep_length.masked_fill_(dones, 0.0)
+            self._ep_terms.masked_fill_(dones[:, None], 0.0)
             self._ep_started = dones.clone()
             self.hooks.after_env_step(env, dones)
             obs = env.get_observations()
@@ -145,7 +152,8 @@ class OnPolicyRunner:
         return self._episode_stats(sums)
 
     def _finished_sums(self, dones: torch.Tensor, extras: dict) -> torch.Tensor:
-        """(episodes, return, length, successes, non-finite resets) summed over the envs whose episode ended."""
+        """(episodes, return, length, successes, non-finite resets, per-term rates) summed over the envs whose
+        episode ended; a term's rate is its episode sum per second of the episode."""
         d = dones.to(self._ep_return.dtype)
         out = [d.sum(), (self._ep_return * d).sum(), (self._ep_length * d).sum()]
         ep = extras.get("episode", {})
@@ -154,10 +162,13 @@ class OnPolicyRunner:
             out += [(m["success"] * d).sum(), (m.get("nonfinite", torch.zeros_like(d)) * d).sum()]
         else:
             out += [torch.full_like(d[0], float("nan")), torch.zeros_like(d[0])]
+        if self._term_names:
+            seconds = (self._ep_length * self.env.policy_dt).clamp_min(1e-9)
+            out += list(((self._ep_terms / seconds[:, None]) * d[:, None]).sum(0))
         return torch.stack(out)
 
     def _episode_stats(self, sums: torch.Tensor) -> dict[str, float]:
-        n, ret, length, success, nonfinite = sums.tolist()
+        n, ret, length, success, nonfinite, *terms = sums.tolist()
         if n == 0:
             return {}
         stats = {
@@ -168,6 +179,8 @@ class OnPolicyRunner:
         }
         if success == success:  # NaN: the env reports no outcomes
             stats["train/success_rate"] = success / n
+        for name, total in zip(self._term_names, terms, strict=True):
+            stats[f"rew/{name}"] = total / n  # mean over finished episodes, per second of episode
         return stats
 
     # --- loop ---------------------------------------------------------------------------------------------------
@@ -236,7 +249,8 @@ class OnPolicyRunner:
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
             "generator": self.generator.get_state(),
             "env": self.env.state_dict() if hasattr(self.env, "state_dict") else {},
-            "episodes": {"return": self._ep_return, "length": self._ep_length, "started": self._ep_started},
+            "episodes": {"return": self._ep_return, "length": self._ep_length, "started": self._ep_started,
+                         "terms": self._ep_terms},
         }
         self.metrics_log.sync()
         save_checkpoint(path, payload, keep_previous=self.out_dir / PREVIOUS_CHECKPOINT)
@@ -260,6 +274,8 @@ class OnPolicyRunner:
         self._ep_return.copy_(ck["episodes"]["return"])
         self._ep_length.copy_(ck["episodes"]["length"])
         self._ep_started.copy_(ck["episodes"]["started"])
+        if "terms" in ck["episodes"]:  # checkpoints before the per-term log have none
+            self._ep_terms.copy_(ck["episodes"]["terms"])
 
     def resume(self) -> Path:
         """Load the newest readable checkpoint of the run directory (falling back to the previous one with a

@@ -118,6 +118,7 @@ class QuadrupedEnv:
     num_obs = K.NUM_OBS
     num_actions = K.NUM_JOINTS
     state_dim = K.STATE_DIM
+    reward_term_names = K.REWARD_TERMS
 
     def __init__(self, cfg: QuadrupedEnvConfig, num_envs: int, device: str = "cpu", seed: int = 0,
                  terrain: Terrain | None = None):  # fmt: skip

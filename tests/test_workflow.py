@@ -129,3 +129,36 @@ def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
         from apps.train_drone import main
 
         main(["--resume", str(cfg.out)])
+
+
+class TermEnv:
+    """Two envs with fixed per-step reward terms (a, b): env 0 ends every 2 steps, env 1 every 4; dt 0.5 s."""
+
+    num_envs, num_obs, num_actions, state_dim, device, policy_dt = 2, 3, 1, 0, "cpu", 0.5
+    max_episode_length = 4
+    reward_term_names = ("a", "b")
+
+    def __init__(self):
+        self.t = 0
+        self.reward_terms = torch.tensor([[1.0, -2.0], [3.0, 0.0]])
+
+    def get_observations(self) -> torch.Tensor:
+        return torch.zeros(2, 3)
+
+    def step(self, actions):
+        self.t += 1
+        dones = torch.tensor([self.t % 2 == 0, self.t % 4 == 0])
+        return self.get_observations(), self.reward_terms.sum(1), dones, {"time_outs": torch.zeros(2, dtype=torch.bool)}
+
+
+def test_reward_terms_are_logged_per_second_of_finished_episodes(tmp_path):
+    """legged_gym's per-term episode log: env 0 finishes two 1-s episodes (a 2/s, b -4/s), env 1 one 2-s
+    episode (a 6/s, b 0/s) -> means over the three episodes."""
+    ppo = drone_ppo()
+    ppo.num_steps_per_env = 4
+    runner = OnPolicyRunner(TermEnv(), ppo, RunnerConfig(iterations=1, eval_every=0, progress=False), tmp_path)
+    stats = runner.rollout()
+    assert stats["train/episodes"] == 3
+    assert stats["rew/a"] == pytest.approx(10 / 3)
+    assert stats["rew/b"] == pytest.approx(-8 / 3)
+    assert stats["train/episode_return"] == pytest.approx((-2 - 2 + 12) / 3)
