@@ -30,6 +30,7 @@ DEFAULT_JOINT_ANGLES = (0.0, 0.4, -0.8, 0.0, 0.4, -0.8, 0.0, -0.4, 0.8, 0.0, -0.
 BASE_SHAPES = tuple(range(13))
 THIGH_SHAPES, SHANK_SHAPES, FOOT_SHAPES = (15, 23, 31, 39), (19, 27, 35, 43), (20, 28, 36, 44)
 SPAWN_MODES = ("middle", "tiles", "validation")
+ACTUATORS = ("pd", "dc_motor")
 
 
 @dataclass(kw_only=True)
@@ -56,9 +57,17 @@ class QuadrupedEnvConfig:
     """Physics step [s]."""
     decimation: int = 4
     """Physics steps per policy step (policy at 50 Hz)."""
+    actuator: str = "pd"
+    """pd: legged_gym's PD drive without its actuator network (MuJoCo position actuators, implicit, clipped at
+    effort_limit); dc_motor: Isaac Lab's simple ANYdrive 3 model (explicit PD each substep, limited by the
+    torque-speed line through saturation_effort and velocity_limit; Isaac Lab uses it with Kp 40, Kd 5)."""
     kp: float = 80.0
     kd: float = 2.0
     effort_limit: float = 80.0
+    saturation_effort: float = 120.0
+    """DC-motor stall torque [N m] (ANYdrive 3, Isaac Lab)."""
+    velocity_limit: float = 7.5
+    """DC-motor no-load speed [rad/s] (the URDF's joint velocity limit)."""
     """Joint torque limit [N m] (the URDF's)."""
     action_scale: float = 0.5
     clip_actions: float = 100.0
@@ -98,6 +107,10 @@ class QuadrupedEnvConfig:
     terrain: TerrainConfig = field(default_factory=TerrainConfig)
 
     def validate(self) -> None:
+        if self.actuator not in ACTUATORS:
+            raise ValueError(f"actuator must be one of {ACTUATORS}, got {self.actuator!r}")
+        if self.velocity_limit <= 0 or self.effort_limit <= 0:
+            raise ValueError("need velocity_limit > 0 and effort_limit > 0")
         if self.spawn not in SPAWN_MODES:
             raise ValueError(f"spawn must be one of {SPAWN_MODES}, got {self.spawn!r}")
         if self.decimation < 1 or self.sim_dt <= 0 or self.episode_length_s <= 0:
@@ -151,7 +164,8 @@ class QuadrupedEnv:
 
     # --- construction -------------------------------------------------------------------------------------------
     def _build_model(self, newton, rng: np.random.Generator):
-        robot = anymal_builder(self.cfg.kp, self.cfg.kd)
+        dc = self.cfg.actuator == "dc_motor"  # explicit torques: MuJoCo's position actuators get no gains
+        robot = anymal_builder(0.0 if dc else self.cfg.kp, 0.0 if dc else self.cfg.kd)
         keep = set(BASE_SHAPES + THIGH_SHAPES + SHANK_SHAPES + FOOT_SHAPES)
         collide = int(newton.ShapeFlags.COLLIDE_SHAPES)
         for s in range(len(robot.shape_flags)):
@@ -239,6 +253,8 @@ class QuadrupedEnv:
         t.dt, t.max_steps, t.bodies_per_world = dt, self.max_episode_length, self.bodies_per_world
         t.resample_steps = max(1, int(round(cfg.resampling_time_s / dt)))
         t.kp, t.kd, t.effort_limit = cfg.kp, cfg.kd, cfg.effort_limit
+        t.dc_motor = int(cfg.actuator == "dc_motor")
+        t.saturation_effort, t.velocity_limit = cfg.saturation_effort, cfg.velocity_limit
         t.action_scale, t.action_clip = cfg.action_scale, cfg.clip_actions
         t.default_q = wp.array(np.array(DEFAULT_JOINT_ANGLES, dtype=np.float32))
         scales = [getattr(cfg.rewards, name) * dt for name in K.REWARD_TERMS]
@@ -281,6 +297,11 @@ class QuadrupedEnv:
     def _simulate(self) -> None:
         """``decimation`` solver substeps with the PD targets in ``control``, then the contact-force table."""
         for _ in range(self.cfg.decimation):
+            if self.cfg.actuator == "dc_motor":
+                self._launch(K.dc_motor_kernel, (self.num_envs, K.NUM_JOINTS), [
+                    self.task, self.control.joint_target_q, self.state_0.joint_q, self.state_0.joint_qd,
+                    self.control.joint_f,
+                ])  # fmt: skip
             self.solver.step(self.state_0, self.state_1, self.control, self.contacts, self.cfg.sim_dt,
                              observables=self.observables)  # fmt: skip
             self.state_0, self.state_1 = self.state_1, self.state_0

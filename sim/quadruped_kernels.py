@@ -48,6 +48,10 @@ class LocoTask:
     kp: float
     kd: float
     effort_limit: float
+    dc_motor: int
+    """1: Isaac Lab's ANYdrive DC-motor model (torque-speed limits); 0: PD clipped at effort_limit."""
+    saturation_effort: float
+    velocity_limit: float
     action_scale: float
     action_clip: float
     default_q: wp.array(dtype=wp.float32)
@@ -126,6 +130,19 @@ def resample_command(task: LocoTask, rows: wp.array2d(dtype=wp.float32), i: int,
 
 
 @wp.func
+def motor_torque(task: LocoTask, target: float, q: float, qd: float) -> float:
+    """Joint torque [N m] of the PD drive: Kp (target - q) - Kd qd, clipped at +-effort_limit; with the DC-motor
+    model also by the torque-speed line: at speed qd the drive gives at most saturation (1 - qd / v_limit) in the
+    direction of motion (0 at the velocity limit), at least saturation (-1 - qd / v_limit) against it."""
+    tau = task.kp * (target - q) - task.kd * qd
+    if task.dc_motor != 0:
+        hi = wp.clamp(task.saturation_effort * (1.0 - qd / task.velocity_limit), 0.0, task.effort_limit)
+        lo = wp.clamp(task.saturation_effort * (-1.0 - qd / task.velocity_limit), -task.effort_limit, 0.0)
+        return wp.clamp(tau, lo, hi)
+    return wp.clamp(tau, -task.effort_limit, task.effort_limit)
+
+
+@wp.func
 def reward_terms(
     task: LocoTask,
     v_b: wp.vec3,
@@ -150,8 +167,7 @@ def reward_terms(
     for j in range(NUM_JOINTS):
         q = joint_q[i * COORDS + 7 + j]
         qd = joint_qd[i * DOFS + 6 + j]
-        tau = task.kp * (targets[i * COORDS + 7 + j] - q) - task.kd * qd
-        tau = wp.clamp(tau, -task.effort_limit, task.effort_limit)
+        tau = motor_torque(task, targets[i * COORDS + 7 + j], q, qd)
         torque_sq += tau * tau
         acc = (rows[i, T_LAST_DQ + j] - qd) / task.dt
         acc_sq += acc * acc
@@ -240,6 +256,21 @@ def apply_actions_kernel(
     a = wp.clamp(actions[i, j], -task.action_clip, task.action_clip)
     actions[i, j] = a
     targets[i * COORDS + 7 + j] = task.action_scale * a + task.default_q[j]
+
+
+@wp.kernel
+def dc_motor_kernel(
+    task: LocoTask,
+    targets: wp.array(dtype=wp.float32),
+    joint_q: wp.array(dtype=wp.float32),
+    joint_qd: wp.array(dtype=wp.float32),
+    joint_f: wp.array(dtype=wp.float32),
+):
+    """Explicit drive torques of one substep (DC-motor model) into Newton's joint_f; one thread per (env, joint)."""
+    i, j = wp.tid()
+    joint_f[i * DOFS + 6 + j] = motor_torque(
+        task, targets[i * COORDS + 7 + j], joint_q[i * COORDS + 7 + j], joint_qd[i * DOFS + 6 + j]
+    )
 
 
 @wp.kernel

@@ -289,3 +289,45 @@ def test_resume_continues_the_quadruped_run(tmp_path):
     assert [r["iteration"] for r in records] == [1, 2]
     assert int(saved["common_step"]) == 24
     assert int(load_checkpoint(out / "checkpoint.pt")["env"]["common_step"]) == 48
+
+
+@wp.kernel
+def motor_torque_kernel(task: K.LocoTask, x: wp.array2d(dtype=wp.float32), tau: wp.array(dtype=wp.float32)):
+    k = wp.tid()
+    tau[k] = K.motor_torque(task, x[k, 0], x[k, 1], x[k, 2])
+
+
+def motor_torques(task, cases) -> np.ndarray:
+    x = wp.array(np.array(cases, np.float32))
+    tau = wp.zeros(len(cases), dtype=wp.float32)
+    wp.launch(motor_torque_kernel, len(cases), inputs=[task, x, tau], device="cpu")
+    return tau.numpy()
+
+
+def test_motor_torque_pd_clip_and_dc_torque_speed_line(env):
+    """(target, q, qd) -> torque: PD clipped at 80 N m; the DC motor (Kp 40, Kd 5, stall 120 N m, 7.5 rad/s)
+    also caps drive torque along the motion at 120 (1 - qd / 7.5) and lets it brake up to 80."""
+    cases = [(2.0, 0.0, 0.0), (0.0, 0.1, 1.0), (2.0, 0.0, 6.0), (2.0, 0.0, 9.0), (-2.0, 0.0, 6.0), (0.5, 0.0, -7.0)]
+    task = env._make_task()
+    np.testing.assert_allclose(motor_torques(task, cases), [80.0, -10.0, 80.0, 80.0, -80.0, 54.0], rtol=1e-6)
+    task.dc_motor, task.kp, task.kd = 1, 40.0, 5.0
+    # case 3: 80 - 30 = 50 capped at 120 * (1 - 0.8) = 24; case 4: past the velocity limit no drive torque;
+    # case 5: braking -110 capped at -80; case 6: 20 + 35 = 55 < the cap 120 * (1 + 7 / 7.5) for motion against qd
+    expected = [80.0, -9.0, 24.0, 0.0, -80.0, 55.0]
+    np.testing.assert_allclose(motor_torques(task, cases), expected, rtol=1e-5)
+
+
+def test_dc_motor_env_stands_and_applies_its_torques():
+    """With ``--env.actuator dc_motor`` the drive torques go through Newton's joint_f (MuJoCo's actuators get no
+    gains); a robot at a tile centre stands on zero actions and every torque is inside the motor's limits."""
+    cfg = QuadrupedEnvConfig(spawn="validation", noise_level=0.0, push_interval_s=0.0, actuator="dc_motor", kp=40.0,
+                             kd=5.0, terrain=TerrainConfig(num_rows=2, types=TYPES))  # fmt: skip
+    env = QuadrupedEnv(cfg, 2, "cpu", seed=0)
+    for _ in range(25):
+        env.step(torch.zeros(2, K.NUM_JOINTS))
+    assert not env.dones.any() and env.episode_steps.tolist() == [25, 25]
+    f = wp.to_torch(env.control.joint_f).view(2, K.DOFS)
+    assert torch.all(f[:, :6] == 0.0)
+    assert torch.all(f[:, 6:].abs() <= 80.0) and f[:, 6:].abs().sum() > 100.0  # the legs carry ~50 kg
+    gain = env.solver.mjw_model.actuator_gainprm.numpy()[..., 0]
+    assert np.all(gain == 0.0)
