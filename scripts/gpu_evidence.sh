@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The GPU runs behind docs/RESULTS.md and docs/BENCHMARKS.md, as run on the device machine (bundle installed,
 # see ../shared/gpu/README.md). Resumable: call it again on the same machine and every run continues.
-#   [GRID_PARALLEL=N] scripts/gpu_evidence.sh TRAIN_SECONDS [BENCH_SIZES]   (GRID_PARALLEL=0: no drone grid)
+#   [GRID_PARALLEL=N] [QUAD_RUN=DIR] [QUAD_ARGS="..."] scripts/gpu_evidence.sh TRAIN_SECONDS [BENCH_SIZES]
+#   (GRID_PARALLEL=0: no drone grid; QUAD_RUN: the quadruped run directory, default runs/q_vanilla; QUAD_ARGS:
+#   extra flags of that run, e.g. "--env.actuator dc_motor --env.kp 40 --env.kd 5")
 # - the vanilla quadruped run (1024 envs, runs/q_vanilla) for at most TRAIN_SECONDS, and beside it on the
 #   machine's CPU cores (niced, so the GPU job's launching core stays free) the drone grid
 #   (none/random/obs/cl x 5 seeds, 100 envs each); if the quadruped run fails, the grid is stopped at once;
@@ -13,9 +15,9 @@ sizes=${2:-}
 out=${OUT:-/tmp/out}
 export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=1
 nvidia-smi -L; echo "cpus: $(nproc)"
-q=runs/q_vanilla
+q=${QUAD_RUN:-runs/q_vanilla}
 if [ -f $q/checkpoint.pt ]; then args="--resume $q"; else args="--out $q"; fi
-timeout "$budget" python -m apps.train_quadruped --device cuda:0 --iterations 2000 --eval-every 50 --save-every 25 --no-progress $args >> "$out/train.log" 2>&1 &
+timeout "$budget" python -m apps.train_quadruped --device cuda:0 --iterations 2000 --eval-every 50 --save-every 25 --no-progress ${QUAD_ARGS:-} $args >> "$out/train.log" 2>&1 &
 qpid=$!
 parallel=${GRID_PARALLEL:-$(( $(nproc) - 2 ))}
 [ "$parallel" -gt 0 ] && ( nice -n 10 python -m apps.train_drone --device cpu --num-envs 8 --iterations 1 --eval-every 0 --out runs/drone_warmup > "$out/grid.log" 2>&1 \
