@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# The quadruped settings in question (docs/RESULTS.md), side by side on one GPU: Vanilla with the default PD drive,
+# with --ppo.init-std 0.5, and with the DC-motor drive; 1024 envs each, validation every 50 iterations.
+# Run on the device machine after the bundle is installed (../shared/gpu/README.md); resumable: call it again on
+# the same machine and every run continues from its last checkpoint.
+#   scripts/gpu_quadruped_variants.sh TRAIN_SECONDS
+# Results go to $OUT: <variant>.log and <variant>_metrics.jsonl.
+set -u
+budget=${1:-480}
+out=${OUT:-/tmp/out}
+export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=1
+nvidia-smi -L
+declare -A variants=(
+  [q_pd]=""
+  [q_pd_std05]="--ppo.init-std 0.5"
+  [q_dc]="--env.actuator dc_motor --env.kp 40 --env.kd 5"
+)
+for name in "${!variants[@]}"; do
+  dir=runs/$name
+  if [ -f $dir/checkpoint.pt ]; then where="--resume $dir"; else where="--out $dir"; fi
+  timeout "$budget" python -m apps.train_quadruped --device cuda:0 --iterations 2000 --eval-every 50 \
+    --save-every 25 --no-progress ${variants[$name]} $where >> "$out/$name.log" 2>&1 &
+done
+wait
+for name in "${!variants[@]}"; do
+  cp runs/$name/metrics.jsonl "$out/${name}_metrics.jsonl" 2>/dev/null
+  echo "$name: $(tail -1 runs/$name/metrics.jsonl 2>/dev/null | cut -c1-160)"
+done
