@@ -80,6 +80,7 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
     for m in cfg.methods:
         method_flags(m)
     jobs = []
+    print(f"plan ({cfg.parallel} at a time; each run reports when it ends):")
     for method in cfg.methods:
         for seed in cfg.seeds:
             cmd = run_command(cfg, method, seed, extra)
