@@ -64,11 +64,11 @@ class QuadrupedEnvConfig:
     kp: float = 80.0
     kd: float = 2.0
     effort_limit: float = 80.0
+    """Joint torque limit [N m] (the URDF's)."""
     saturation_effort: float = 120.0
     """DC-motor stall torque [N m] (ANYdrive 3, Isaac Lab)."""
     velocity_limit: float = 7.5
     """DC-motor no-load speed [rad/s] (the URDF's joint velocity limit)."""
-    """Joint torque limit [N m] (the URDF's)."""
     action_scale: float = 0.5
     clip_actions: float = 100.0
     rewards: RewardScales = field(default_factory=RewardScales)
@@ -124,7 +124,8 @@ class QuadrupedEnv:
     """``num_envs`` ANYmal C robots; tensors are torch views of Warp memory, shapes [env, ...].
 
     ``obs`` (N, 235); ``rewards`` (N,); ``dones`` / ``time_outs`` (N,) bool; ``outcome`` (N,) int32 (0 running,
-    1 base contact, 2 time-out, 4 non-finite or diverged state reset) and ``episode_steps`` of episodes that ended this step;
+    1 base contact, 2 time-out, 4 non-finite or diverged state reset) and ``episode_steps`` of episodes that
+    ended this step;
     ``reward_terms`` (N, 9) the scaled terms of the last step (``sim.quadruped_kernels.REWARD_TERMS``).
     """
 

@@ -336,14 +336,15 @@ def post_step_kernel(
     for k in range(C_BASE, C_THIGH):
         if contact_f[i, k] > task.base_contact_force:
             fell = True
-    finite = wp.isfinite(p) and wp.isfinite(v_b) and wp.isfinite(w_b) and wp.isfinite(r)
-    finite = finite and wp.length(v_b) <= task.max_base_speed
+    # non-finite or diverged (speeds no solver step should produce)
+    healthy = wp.isfinite(p) and wp.isfinite(v_b) and wp.isfinite(w_b) and wp.isfinite(r)
+    healthy = healthy and wp.length(v_b) <= task.max_base_speed
     for j in range(NUM_JOINTS):
         if not (wp.abs(joint_qd[i * DOFS + 6 + j]) <= task.max_joint_speed):  # also false for NaN
-            finite = False
+            healthy = False
     timed_out = steps >= task.max_steps
     code = OUTCOME_NONE
-    if not finite:
+    if not healthy:
         code = OUTCOME_NONFINITE
         r = 0.0
     elif fell:
