@@ -16,8 +16,7 @@ out=${OUT:-/tmp/out}
 export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=1
 nvidia-smi -L; echo "cpus: $(nproc)"
 q=${QUAD_RUN:-runs/q_vanilla}
-if [ -f $q/checkpoint.pt ]; then args="--resume $q"; else args="--out $q"; fi
-timeout "$budget" python -m apps.train_quadruped --device cuda:0 --iterations 2000 --eval-every 50 --save-every 25 --no-progress ${QUAD_ARGS:-} $args >> "$out/train.log" 2>&1 &
+scripts/quadruped_gpu_run.sh "$budget" $q ${QUAD_ARGS:-} >> "$out/train.log" 2>&1 &
 qpid=$!
 parallel=${GRID_PARALLEL:-$(( $(nproc) - 2 ))}
 [ "$parallel" -gt 0 ] && ( nice -n 10 python -m apps.train_drone --device cpu --num-envs 8 --iterations 1 --eval-every 0 --out runs/drone_warmup > "$out/grid.log" 2>&1 \

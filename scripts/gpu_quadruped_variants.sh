@@ -16,10 +16,7 @@ declare -A variants=(
   [q_dc]="--env.actuator dc_motor --env.kp 40 --env.kd 5"
 )
 for name in "${!variants[@]}"; do
-  dir=runs/$name
-  if [ -f $dir/checkpoint.pt ]; then where="--resume $dir"; else where="--out $dir"; fi
-  timeout "$budget" python -m apps.train_quadruped --device cuda:0 --iterations 2000 --eval-every 50 \
-    --save-every 25 --no-progress ${variants[$name]} $where >> "$out/$name.log" 2>&1 &
+  scripts/quadruped_gpu_run.sh "$budget" runs/$name ${variants[$name]} >> "$out/$name.log" 2>&1 &
 done
 wait
 for name in "${!variants[@]}"; do
