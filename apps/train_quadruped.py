@@ -46,8 +46,9 @@ class QuadrupedTrainConfig(RunSettings):
     eval_episode_s: float | None = None
     """Length of a validation episode [s] (default: the training episode length)."""
     env: QuadrupedEnvConfig = field(default_factory=QuadrupedEnvConfig)
-    ppo: PPOConfig = field(default_factory=PPOConfig)
-    """rsl_rl's PPO defaults (legged_gym's ANYmal-C rough runner)."""
+    ppo: PPOConfig = field(default_factory=lambda: PPOConfig(normalize_obs=False))
+    """rsl_rl's PPO defaults (legged_gym's ANYmal-C rough runner); no observation normalisation, as the rsl_rl
+    of the paper's era runs it (legged_gym scales the observations itself)."""
     isb: Annotated[BufferConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=quadruped_buffer)
     """Initial-state buffer (flags without prefix: --buffer, --isb-mode, --isb-prob, ...)."""
 
@@ -83,7 +84,7 @@ def validate(cfg: QuadrupedTrainConfig) -> None:
 def validation_config(cfg: QuadrupedTrainConfig) -> QuadrupedEnvConfig:
     """The training task with robots at the tile centres (and the validation episode length)."""
     length = cfg.eval_episode_s if cfg.eval_episode_s is not None else cfg.env.episode_length_s
-    return dataclasses.replace(cfg.env, spawn="validation", episode_length_s=length)
+    return dataclasses.replace(cfg.env, spawn="validation", episode_length_s=length, random_initial_episode_length=False)
 
 
 def run_quadruped(cfg: QuadrupedTrainConfig) -> dict[str, float]:

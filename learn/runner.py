@@ -122,6 +122,7 @@ class OnPolicyRunner:
         # sums over the episodes that end in this rollout, kept on the device (no host sync per step)
         # episodes, return, length, successes, non-finite resets, then one per reward term
         sums = torch.zeros(5 + len(self._term_names), device=self.device)
+        rewarded = torch.zeros((), device=self.device)  # steps with reward > 0: what PPO can learn from
         for t in range(storage.num_steps):
             obs = torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)  # the env resets such envs next step
             starts[t] = self._ep_started
@@ -132,6 +133,7 @@ class OnPolicyRunner:
             obs, rewards, dones, extras = env.step(actions)
             time_outs = extras["time_outs"]
             rewards = torch.nan_to_num(rewards, nan=0.0, posinf=0.0, neginf=0.0)
+            rewarded += (rewards > 0).sum()
             self._ep_return += rewards
             if self._term_names:
                 self._ep_terms += torch.nan_to_num(env.reward_terms, nan=0.0, posinf=0.0, neginf=0.0)
@@ -149,7 +151,11 @@ class OnPolicyRunner:
         last_values = policy.evaluate(torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0))
         storage.compute_returns(last_values, gamma, self.ppo_cfg.lam)
         self.hooks.after_rollout(storage, starts)
-        return self._episode_stats(sums)
+        stats = self._episode_stats(sums)
+        stats["train/rewarded_step_share"] = float(rewarded) / (storage.num_steps * env.num_envs)
+        if hasattr(env, "log_metrics"):  # task figures of the iteration (the quadruped: terrain level, overflows)
+            stats.update(env.log_metrics())
+        return stats
 
     def _finished_sums(self, dones: torch.Tensor, extras: dict) -> torch.Tensor:
         """(episodes, return, length, successes, non-finite resets, per-term rates) summed over the envs whose

@@ -1,8 +1,8 @@
 """1024 ANYmal C on legged_gym terrain: Newton + MuJoCo Warp physics, Warp task kernels, torch views.
 
 One Newton model holds every robot as its own world (replicated without spacing, so joint_q positions are terrain
-coordinates) and one heightfield shared by all worlds. A policy step = PD targets -> ``decimation`` solver substeps
-(one CUDA graph on GPU) -> contact sensor -> post-step kernel (commands, rewards, termination, resets) -> masked FK
+coordinates) and one heightfield shared by all worlds. A policy step = joint targets -> ``decimation`` x (drive
+torques, solver substep) (one CUDA graph on GPU) -> contact sensor -> post-step kernel (commands, rewards, termination, resets) -> masked FK
 and solver reset of the reset worlds -> observation kernel. Implements ``sim.protocol.VecEnv``.
 """
 
@@ -16,6 +16,8 @@ import torch
 import warp as wp
 
 from sim import quadruped_kernels as K
+from sim.actuator_net import STATE_SIZE as ACTUATOR_STATE_SIZE
+from sim.actuator_net import actuator_net
 from sim.anymal import anymal_builder
 from sim.heightscan import HeightScanner
 from sim.protocol import resolve_device
@@ -29,8 +31,10 @@ DEFAULT_JOINT_ANGLES = (0.0, 0.4, -0.8, 0.0, 0.4, -0.8, 0.0, -0.4, 0.8, 0.0, -0.
 # termination, the collision penalty and air time need
 BASE_SHAPES = tuple(range(13))
 THIGH_SHAPES, SHANK_SHAPES, FOOT_SHAPES = (15, 23, 31, 39), (19, 27, 35, 43), (20, 28, 36, 44)
-SPAWN_MODES = ("middle", "tiles", "validation")
-ACTUATORS = ("pd", "dc_motor")
+SPAWN_MODES = ("middle", "tiles", "validation", "curriculum")
+ACTUATORS = {"actuator_net": K.ACTUATOR_NET, "pd": K.ACTUATOR_PD, "dc_motor": K.ACTUATOR_DC_MOTOR}
+CONES = ("elliptic", "pyramidal")
+FRICTION_COMBINE = ("average", "max")
 
 
 @dataclass(kw_only=True)
@@ -50,19 +54,24 @@ class RewardScales:
 
 @dataclass(kw_only=True)
 class QuadrupedEnvConfig:
-    """legged_gym's ANYmal-C rough-terrain task (no actuator network: PD with Kp 80, Kd 2)."""
+    """legged_gym's ANYmal-C rough-terrain task as legged_gym runs it: the ANYdrive actuator network, friction
+    averaged with a terrain of 1.0, a 25 m border; contacts as mjlab runs MuJoCo (elliptic cone, impratio 10)."""
 
     episode_length_s: float = 20.0
     sim_dt: float = 0.005
     """Physics step [s]."""
     decimation: int = 4
     """Physics steps per policy step (policy at 50 Hz)."""
-    actuator: str = "pd"
-    """pd: legged_gym's PD drive without its actuator network (MuJoCo position actuators, implicit, clipped at
-    effort_limit); dc_motor: Isaac Lab's simple ANYdrive 3 model (explicit PD each substep, limited by the
-    torque-speed line through saturation_effort and velocity_limit; Isaac Lab uses it with Kp 40, Kd 5)."""
+    actuator: str = "actuator_net"
+    """actuator_net: legged_gym's ANYdrive 3 LSTM (``use_actuator_network = True`` of its ANYmal C), explicit
+    torques every substep, clipped at effort_limit; pd: legged_gym's unused PD fallback with kp / kd (MuJoCo
+    position actuators, implicit, clipped at effort_limit); dc_motor: Isaac Lab's simple ANYdrive 3 model
+    (explicit PD each substep, limited by the torque-speed line through saturation_effort and velocity_limit;
+    Isaac Lab uses it with Kp 40, Kd 5)."""
     kp: float = 80.0
+    """PD stiffness [N m/rad] of the pd and dc_motor drives (the actuator net's is ~90)."""
     kd: float = 2.0
+    """PD damping [N m s/rad] of the pd and dc_motor drives (the actuator net's is ~5)."""
     effort_limit: float = 80.0
     """Joint torque limit [N m] (the URDF's)."""
     saturation_effort: float = 120.0
@@ -85,6 +94,17 @@ class QuadrupedEnvConfig:
     noise_level: float = 1.0
     """Scales legged_gym's observation noise (0 disables it)."""
     friction_range: tuple[float, float] = (0.5, 1.25)
+    """The robot's friction coefficient per env, U(low, high) (legged_gym)."""
+    terrain_friction: float = 1.0
+    """The terrain's friction coefficient (legged_gym's static and dynamic friction 1.0)."""
+    friction_combine: str = "average"
+    """How a foot's friction follows from the two materials: average (PhysX, as legged_gym runs it: a foot sees
+    U(0.75, 1.125)) or max (MuJoCo's own rule)."""
+    cone: str = "elliptic"
+    """MuJoCo friction cone: elliptic (mjlab's quadruped setting; feet do not creep) or pyramidal (MuJoCo's
+    default)."""
+    impratio: float = 10.0
+    """MuJoCo's frictional-to-normal impedance ratio (mjlab: 10; MuJoCo's default 1)."""
     added_mass_range: tuple[float, float] = (-5.0, 5.0)
     """Base mass change per env [kg]."""
     push_interval_s: float = 15.0
@@ -92,7 +112,14 @@ class QuadrupedEnvConfig:
     max_push_vel: float = 1.0
     spawn: str = "middle"
     """middle: every robot starts at the centre of the whole terrain (the paper's training setting);
-    tiles: at random tile centres; validation: env i at the centre of tile i mod (rows x types)."""
+    tiles: at random tile centres; validation: env i at the centre of tile i mod (rows x types);
+    curriculum: legged_gym's terrain curriculum (env i keeps column i // (N / types), starts at a random level
+    0..curriculum_max_init_level and moves up or down a level at each reset, see ``K.Curriculum``)."""
+    curriculum_max_init_level: int = 5
+    """Highest start level of the curriculum (legged_gym's max_init_terrain_level)."""
+    random_initial_episode_length: bool = True
+    """Start the first episodes at random points of their time limit (legged_gym's init_at_random_ep_len), so
+    that time-outs and command resamples do not come all at once."""
     max_joint_speed: float = 100.0
     """A joint faster than this [rad/s] (13x the URDF's 7.5) means the solver diverged: the env is reset as
     non-finite, so a blown-up robot never stays in the batch until its time-out."""
@@ -108,7 +135,15 @@ class QuadrupedEnvConfig:
 
     def validate(self) -> None:
         if self.actuator not in ACTUATORS:
-            raise ValueError(f"actuator must be one of {ACTUATORS}, got {self.actuator!r}")
+            raise ValueError(f"actuator must be one of {tuple(ACTUATORS)}, got {self.actuator!r}")
+        if self.cone not in CONES:
+            raise ValueError(f"cone must be one of {CONES}, got {self.cone!r}")
+        if self.friction_combine not in FRICTION_COMBINE:
+            raise ValueError(f"friction_combine must be one of {FRICTION_COMBINE}, got {self.friction_combine!r}")
+        if self.impratio <= 0 or self.terrain_friction < 0 or self.friction_range[0] < 0:
+            raise ValueError("need impratio > 0 and non-negative friction coefficients")
+        if self.curriculum_max_init_level < 0:
+            raise ValueError(f"curriculum_max_init_level must be >= 0, got {self.curriculum_max_init_level}")
         if self.velocity_limit <= 0 or self.effort_limit <= 0:
             raise ValueError("need velocity_limit > 0 and effort_limit > 0")
         if self.spawn not in SPAWN_MODES:
@@ -165,8 +200,8 @@ class QuadrupedEnv:
 
     # --- construction -------------------------------------------------------------------------------------------
     def _build_model(self, newton, rng: np.random.Generator):
-        dc = self.cfg.actuator == "dc_motor"  # explicit torques: MuJoCo's position actuators get no gains
-        robot = anymal_builder(0.0 if dc else self.cfg.kp, 0.0 if dc else self.cfg.kd)
+        explicit = self.cfg.actuator != "pd"  # explicit torques: MuJoCo's position actuators get no gains
+        robot = anymal_builder(0.0 if explicit else self.cfg.kp, 0.0 if explicit else self.cfg.kd)
         keep = set(BASE_SHAPES + THIGH_SHAPES + SHANK_SHAPES + FOOT_SHAPES)
         collide = int(newton.ShapeFlags.COLLIDE_SHAPES)
         for s in range(len(robot.shape_flags)):
@@ -177,7 +212,7 @@ class QuadrupedEnv:
         newton.solvers.SolverMuJoCo.register_custom_attributes(scene)
         scene.replicate(robot, self.num_envs, spacing=(0.0, 0.0, 0.0))
         n, spr, bpw = self.num_envs, self.shapes_per_robot, self.bodies_per_world
-        mu = rng.uniform(*self.cfg.friction_range, size=n)
+        mu = self._foot_friction(rng.uniform(*self.cfg.friction_range, size=n))
         for w in range(n):  # per-world friction and base mass (legged_gym's domain randomisation)
             for s in range(w * spr, (w + 1) * spr):
                 scene.shape_material_mu[s] = float(mu[w])
@@ -187,9 +222,17 @@ class QuadrupedEnv:
         self.friction = mu.astype(np.float32)
         terrain_shape = len(scene.shape_flags)
         self.terrain.add_to_builder(scene)
-        # MuJoCo combines friction by the max of the two geoms: the terrain takes the range's low end
-        scene.shape_material_mu[terrain_shape] = float(self.cfg.friction_range[0])
+        # MuJoCo takes the max of the two geoms' coefficients: with averaging the robot's shapes carry the
+        # combined value and the terrain a coefficient below any of them (MuJoCo warns of NaNs at 0)
+        average = self.cfg.friction_combine == "average"
+        scene.shape_material_mu[terrain_shape] = 1e-3 if average else float(self.cfg.terrain_friction)
         return scene.finalize(device=self.device)
+
+    def _foot_friction(self, robot_mu: np.ndarray) -> np.ndarray:
+        """Friction coefficient a foot of each env sees on the terrain, from the robot's drawn coefficients."""
+        if self.cfg.friction_combine == "average":
+            return 0.5 * (robot_mu + self.cfg.terrain_friction)
+        return np.maximum(robot_mu, self.cfg.terrain_friction)
 
     def _make_solver(self, newton) -> None:
         from newton.sensors import SensorContact
@@ -197,7 +240,8 @@ class QuadrupedEnv:
         cfg, model = self.cfg, self.model
         self.solver = newton.solvers.SolverMuJoCo(
             model, use_mujoco_contacts=True, solver="newton", iterations=cfg.solver_iterations,
-            ls_iterations=cfg.ls_iterations, njmax=cfg.njmax, nconmax=cfg.nconmax,
+            ls_iterations=cfg.ls_iterations, njmax=cfg.njmax, nconmax=cfg.nconmax, cone=cfg.cone,
+            impratio=cfg.impratio,
         )  # fmt: skip
         groups = (BASE_SHAPES, THIGH_SHAPES, SHANK_SHAPES, FOOT_SHAPES)
         local = [s for g in groups for s in g]  # slot order of the contact table
@@ -225,6 +269,10 @@ class QuadrupedEnv:
         self.state_0, self.state_1, self.control = model.state(), model.state(), model.control()
         self.scanner = HeightScanner(self.terrain, self.device)
         self.task = self._make_task()
+        self.net = actuator_net(self.device)
+        self._torques = wp.zeros((n, K.NUM_JOINTS), dtype=wp.float32)
+        self._actuator_state = wp.zeros((n, K.NUM_JOINTS, ACTUATOR_STATE_SIZE), dtype=wp.float32)
+        self.curriculum = self._make_curriculum(rng)
         self._origins = wp.array(self._spawn_origins(), dtype=wp.vec3)
         self._rows = wp.zeros((n, K.TASK_DIM), dtype=wp.float32)
         self._rng = wp.array(rng.integers(1, 2**32 - 1, size=n, dtype=np.uint32), dtype=wp.uint32)
@@ -245,6 +293,10 @@ class QuadrupedEnv:
         self.outcome, self.episode_steps = wp.to_torch(self._outcome), wp.to_torch(self._episode_steps)
         self.reward_terms, self.contact_forces = wp.to_torch(self._terms), wp.to_torch(self._contact_f)
         self.task_rows = wp.to_torch(self._rows)
+        self.torques, self.actuator_state = wp.to_torch(self._torques), wp.to_torch(self._actuator_state)
+        self.terrain_level = wp.to_torch(self.curriculum.level)
+        self._episode_length_rng = np.random.default_rng(rng.integers(2**63))
+        self._logged_overflows = 0
         self._actions_t = wp.to_torch(self._actions)
         self.overflow_count = wp.to_torch(self._overflow)
 
@@ -254,7 +306,7 @@ class QuadrupedEnv:
         t.dt, t.max_steps, t.bodies_per_world = dt, self.max_episode_length, self.bodies_per_world
         t.resample_steps = max(1, int(round(cfg.resampling_time_s / dt)))
         t.kp, t.kd, t.effort_limit = cfg.kp, cfg.kd, cfg.effort_limit
-        t.dc_motor = int(cfg.actuator == "dc_motor")
+        t.actuator = ACTUATORS[cfg.actuator]
         t.saturation_effort, t.velocity_limit = cfg.saturation_effort, cfg.velocity_limit
         t.action_scale, t.action_clip = cfg.action_scale, cfg.clip_actions
         t.default_q = wp.array(np.array(DEFAULT_JOINT_ANGLES, dtype=np.float32))
@@ -272,14 +324,31 @@ class QuadrupedEnv:
         t.max_joint_speed, t.max_base_speed = cfg.max_joint_speed, cfg.max_base_speed
         return t
 
+    def _make_curriculum(self, rng: np.random.Generator) -> K.Curriculum:
+        """legged_gym's terrain curriculum state: fixed column per env (types in equal shares), start levels
+        U{0..curriculum_max_init_level}; disabled (and unused) unless spawn is 'curriculum'."""
+        ter, n, cur = self.terrain, self.num_envs, K.Curriculum()
+        rows, cols = ter.cfg.num_rows, len(ter.cfg.types)
+        cur.enabled = int(self.cfg.spawn == "curriculum")
+        cur.tile_origins = wp.array(ter.tile_centers(), dtype=wp.vec3)
+        cur.column = wp.array((np.arange(n) * cols // n).astype(np.int32))
+        top = min(self.cfg.curriculum_max_init_level, rows - 1)
+        level = rng.integers(0, top + 1, size=n) if cur.enabled else np.zeros(n)
+        cur.level = wp.array(level.astype(np.int32))
+        cur.up_distance = ter.cfg.tile_size / 2
+        cur.episode_s = self.cfg.episode_length_s
+        return cur
+
     def _spawn_origins(self) -> np.ndarray:
         """(N, 3) env origins [m] of the nominal start (see ``QuadrupedEnvConfig.spawn``)."""
         ter, n = self.terrain, self.num_envs
         rows, cols = ter.cfg.num_rows, len(ter.cfg.types)
         if self.cfg.spawn == "middle":
-            nx, ny = ter.heights.shape
-            hs = ter.cfg.horizontal_scale
-            return np.tile(np.array([(nx - 1) * hs / 2, (ny - 1) * hs / 2, 0.0], np.float32), (n, 1))
+            x, y = ter.tiles_middle()
+            return np.tile(np.array([x, y, 0.0], np.float32), (n, 1))
+        if self.cfg.spawn == "curriculum":
+            centers = ter.tile_centers()
+            return centers[self.curriculum.level.numpy(), self.curriculum.column.numpy()]
         if self.cfg.spawn == "tiles":
             tiles = np.random.default_rng(ter.cfg.seed).integers(0, rows * cols, size=n)
             return np.stack([ter.tile_center(t // cols, t % cols) for t in tiles]).astype(np.float32)
@@ -296,13 +365,13 @@ class QuadrupedEnv:
         wp.launch(kernel, dim=dim, inputs=inputs, device=self._wp_device)
 
     def _simulate(self) -> None:
-        """``decimation`` solver substeps with the PD targets in ``control``, then the contact-force table."""
+        """``decimation`` x (drive torques from the targets in ``control``, solver substep), then the
+        contact-force table."""
         for _ in range(self.cfg.decimation):
-            if self.cfg.actuator == "dc_motor":
-                self._launch(K.dc_motor_kernel, (self.num_envs, K.NUM_JOINTS), [
-                    self.task, self.control.joint_target_q, self.state_0.joint_q, self.state_0.joint_qd,
-                    self.control.joint_f,
-                ])  # fmt: skip
+            self._launch(K.drive_kernel, (self.num_envs, K.NUM_JOINTS), [
+                self.task, self.net, self.control.joint_target_q, self.state_0.joint_q, self.state_0.joint_qd,
+                self._actuator_state, self.control.joint_f, self._torques,
+            ])  # fmt: skip
             self.solver.step(self.state_0, self.state_1, self.control, self.contacts, self.cfg.sim_dt,
                              observables=self.observables)  # fmt: skip
             self.state_0, self.state_1 = self.state_1, self.state_0
@@ -335,11 +404,13 @@ class QuadrupedEnv:
 
     def _refresh(self, mask: wp.array, world_mask: wp.array, observe: wp.array) -> None:
         """After joint states of masked envs were written: clear their MuJoCo warm start and applied forces (the
-        state itself is kept: flags=0), forward kinematics, then observations of the envs in ``observe``."""
+        state itself is kept: flags=0) and their actuator net's recurrent state, forward kinematics, then
+        observations of the envs in ``observe``."""
         import newton
 
         s = self.state_0
         self.solver.reset(s, world_mask=world_mask, flags=0)
+        self._launch(K.zero_actuator_state_kernel, (self.num_envs, K.NUM_JOINTS), [mask, self._actuator_state])
         newton.eval_fk(self.model, s.joint_q, s.joint_qd, s, mask=mask)
         self._observe(observe)
 
@@ -356,6 +427,9 @@ class QuadrupedEnv:
         self._launch(K.reset_kernel, self.num_envs,
                      [self.task, self.scanner.field, self._origins, self._all, s.joint_q, s.joint_qd, self._rows,
                       self._rng])  # fmt: skip
+        if self.cfg.random_initial_episode_length:
+            steps = self._episode_length_rng.integers(0, self.max_episode_length, size=self.num_envs)
+            self.task_rows[:, K.T_STEPS] = torch.as_tensor(steps, dtype=torch.float32, device=self.device)
         self.contact_forces.zero_()
         self._world_mask.fill_(True)
         self._refresh(self._all, self._world_mask, self._all)
@@ -384,8 +458,8 @@ class QuadrupedEnv:
         """Commands, rewards, termination and resets from the current physics state and contact table."""
         s = self.state_0
         self._launch(K.post_step_kernel, self.num_envs, [
-            self.task, self.scanner.field, self._origins, s.body_q, s.body_qd, s.joint_q, s.joint_qd,
-            self.control.joint_target_q, self._actions, self._contact_f, self._rows, self._rng, self._terms,
+            self.task, self.scanner.field, self.curriculum, self._origins, s.body_q, s.body_qd, s.joint_q,
+            s.joint_qd, self._torques, self._actions, self._contact_f, self._rows, self._rng, self._terms,
             self._reward, self._done, self._time_out, self._outcome, self._episode_steps, self._world_mask,
         ])  # fmt: skip
 
@@ -423,6 +497,17 @@ class QuadrupedEnv:
         self.common_step = int(d["common_step"])
 
     # --- task metrics and geometry -------------------------------------------------------------------------------
+    def log_metrics(self) -> dict[str, float]:
+        """Per-iteration figures for the run's log: ``env/contact_overflows`` (world-substeps whose contacts or
+        constraint rows overflowed their capacity since the last call) and, with the curriculum,
+        ``env/terrain_level`` (mean level of all envs)."""
+        total = int(self.overflow_count.item())
+        out = {"env/contact_overflows": float(total - self._logged_overflows)}
+        self._logged_overflows = total
+        if self.curriculum.enabled:
+            out["env/terrain_level"] = float(self.terrain_level.float().mean())
+        return out
+
     def episode_metrics(self, outcome: torch.Tensor, steps: torch.Tensor) -> dict[str, torch.Tensor]:
         """success: the episode ran to its time limit without a base contact."""
         return {"success": outcome == K.OUTCOME_TIMEOUT, "nonfinite": outcome == K.OUTCOME_NONFINITE}

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import warp as wp
 
+from sim.actuator_net import ActuatorNet, actuator_net_torque
 from sim.heightscan import HeightField, heading_rotate, sample_height
 
 NUM_JOINTS = 12
@@ -35,6 +36,7 @@ REWARD_TERMS = (
 NUM_TERMS = len(REWARD_TERMS)
 vec_terms = wp.types.vector(length=NUM_TERMS, dtype=wp.float32)
 OUTCOME_NONE, OUTCOME_FALL, OUTCOME_TIMEOUT, OUTCOME_NONFINITE = 0, 1, 2, 4  # NONFINITE: or diverged
+ACTUATOR_PD, ACTUATOR_DC_MOTOR, ACTUATOR_NET = 0, 1, 2
 
 
 @wp.struct
@@ -48,8 +50,9 @@ class LocoTask:
     kp: float
     kd: float
     effort_limit: float
-    dc_motor: int
-    """1: Isaac Lab's ANYdrive DC-motor model (torque-speed limits); 0: PD clipped at effort_limit."""
+    actuator: int
+    """ACTUATOR_PD: MuJoCo's implicit PD, clipped at effort_limit; ACTUATOR_DC_MOTOR: Isaac Lab's ANYdrive
+    DC-motor model (torque-speed limits); ACTUATOR_NET: legged_gym's ANYdrive LSTM (both explicit, joint_f)."""
     saturation_effort: float
     velocity_limit: float
     action_scale: float
@@ -88,6 +91,42 @@ class LocoTask:
     collision_force: float
     foot_contact_force: float
     air_time_target: float
+
+
+@wp.struct
+class Curriculum:
+    """legged_gym's terrain curriculum: env i trains on tile (level[i], column[i]) of the terrain; at each reset
+    it moves up a level after walking farther than ``up_distance`` [m] from its origin, down after walking less
+    than half of what its command asked for over a whole episode; past the top it goes to a random level."""
+
+    enabled: int
+    tile_origins: wp.array2d(dtype=wp.vec3)
+    """(rows, cols) platform centres [m]."""
+    column: wp.array(dtype=wp.int32)
+    level: wp.array(dtype=wp.int32)
+    up_distance: float
+    episode_s: float
+
+
+@wp.func
+def advance_level(
+    cur: Curriculum, p: wp.vec3, rows: wp.array2d(dtype=wp.float32), origins: wp.array(dtype=wp.vec3), i: int,
+    rng: wp.uint32,
+) -> wp.uint32:  # fmt: skip
+    """The curriculum step of env i whose episode ended at base position p; moves its origin to the new tile."""
+    o = origins[i]
+    dist = wp.sqrt((p[0] - o[0]) * (p[0] - o[0]) + (p[1] - o[1]) * (p[1] - o[1]))
+    cmd = wp.sqrt(rows[i, T_CMD + 0] * rows[i, T_CMD + 0] + rows[i, T_CMD + 1] * rows[i, T_CMD + 1])
+    up = dist > cur.up_distance
+    down = dist < cmd * cur.episode_s * 0.5 and not up
+    level = cur.level[i] + wp.where(up, 1, 0) - wp.where(down, 1, 0)
+    num_levels = cur.tile_origins.shape[0]
+    if level >= num_levels:
+        level = wp.randi(rng, 0, num_levels)
+    level = wp.max(level, 0)
+    cur.level[i] = level
+    origins[i] = cur.tile_origins[level, cur.column[i]]
+    return rng
 
 
 @wp.func
@@ -135,7 +174,7 @@ def motor_torque(task: LocoTask, target: float, q: float, qd: float) -> float:
     model also by the torque-speed line: at speed qd the drive gives at most saturation (1 - qd / v_limit) in the
     direction of motion (0 at the velocity limit), at least saturation (-1 - qd / v_limit) against it."""
     tau = task.kp * (target - q) - task.kd * qd
-    if task.dc_motor != 0:
+    if task.actuator == ACTUATOR_DC_MOTOR:
         hi = wp.clamp(task.saturation_effort * (1.0 - qd / task.velocity_limit), 0.0, task.effort_limit)
         lo = wp.clamp(task.saturation_effort * (-1.0 - qd / task.velocity_limit), -task.effort_limit, 0.0)
         return wp.clamp(tau, lo, hi)
@@ -149,8 +188,7 @@ def reward_terms(
     w_b: wp.vec3,
     cmd: wp.vec3,
     joint_qd: wp.array(dtype=wp.float32),
-    joint_q: wp.array(dtype=wp.float32),
-    targets: wp.array(dtype=wp.float32),
+    torques: wp.array2d(dtype=wp.float32),
     actions: wp.array2d(dtype=wp.float32),
     rows: wp.array2d(dtype=wp.float32),
     contact_f: wp.array2d(dtype=wp.float32),
@@ -158,6 +196,7 @@ def reward_terms(
     terms: wp.array2d(dtype=wp.float32),
 ) -> float:
     """legged_gym's reward terms of env i, scaled, into terms[i, :]; updates the feet air-time / contact memory.
+    ``torques`` [env, joint] are the drive's torques of the last substep (legged_gym's ``self.torques``).
     Returns the total (clipped at 0 when only_positive)."""
     e_lin = (cmd[0] - v_b[0]) * (cmd[0] - v_b[0]) + (cmd[1] - v_b[1]) * (cmd[1] - v_b[1])
     e_ang = (cmd[2] - w_b[2]) * (cmd[2] - w_b[2])
@@ -165,9 +204,8 @@ def reward_terms(
     acc_sq = float(0.0)
     rate_sq = float(0.0)
     for j in range(NUM_JOINTS):
-        q = joint_q[i * COORDS + 7 + j]
         qd = joint_qd[i * DOFS + 6 + j]
-        tau = motor_torque(task, targets[i * COORDS + 7 + j], q, qd)
+        tau = torques[i, j]
         torque_sq += tau * tau
         acc = (rows[i, T_LAST_DQ + j] - qd) / task.dt
         acc_sq += acc * acc
@@ -259,18 +297,40 @@ def apply_actions_kernel(
 
 
 @wp.kernel
-def dc_motor_kernel(
+def drive_kernel(
     task: LocoTask,
+    net: ActuatorNet,
     targets: wp.array(dtype=wp.float32),
     joint_q: wp.array(dtype=wp.float32),
     joint_qd: wp.array(dtype=wp.float32),
+    actuator_state: wp.array3d(dtype=wp.float32),
     joint_f: wp.array(dtype=wp.float32),
+    torques: wp.array2d(dtype=wp.float32),
 ):
-    """Explicit drive torques of one substep (DC-motor model) into Newton's joint_f; one thread per (env, joint)."""
+    """The drive torque [N m] of one substep from the state before it, into ``torques`` [env, joint] (what the
+    torque penalty sees); explicit actuators (DC motor, actuator net: clipped at effort_limit) also write it into
+    Newton's joint_f, while MuJoCo's implicit PD applies its own. One thread per (env, joint)."""
     i, j = wp.tid()
-    joint_f[i * DOFS + 6 + j] = motor_torque(
-        task, targets[i * COORDS + 7 + j], joint_q[i * COORDS + 7 + j], joint_qd[i * DOFS + 6 + j]
-    )
+    target = targets[i * COORDS + 7 + j]
+    q = joint_q[i * COORDS + 7 + j]
+    qd = joint_qd[i * DOFS + 6 + j]
+    if task.actuator == ACTUATOR_NET:
+        tau = actuator_net_torque(net, target - q, qd, actuator_state, i, j)
+        tau = wp.clamp(tau, -task.effort_limit, task.effort_limit)
+    else:
+        tau = motor_torque(task, target, q, qd)
+    torques[i, j] = tau
+    if task.actuator != ACTUATOR_PD:
+        joint_f[i * DOFS + 6 + j] = tau
+
+
+@wp.kernel
+def zero_actuator_state_kernel(mask: wp.array(dtype=wp.bool), actuator_state: wp.array3d(dtype=wp.float32)):
+    """Clear the recurrent drive state of the envs in mask (reset or restored); one thread per (env, joint)."""
+    i, j = wp.tid()
+    if mask[i]:
+        for k in range(actuator_state.shape[2]):
+            actuator_state[i, j, k] = 0.0
 
 
 @wp.kernel
@@ -299,12 +359,13 @@ def count_overflow_kernel(overflow: wp.array(dtype=wp.int32), bits: int, counter
 def post_step_kernel(
     task: LocoTask,
     hf: HeightField,
+    cur: Curriculum,
     origins: wp.array(dtype=wp.vec3),
     body_q: wp.array(dtype=wp.transform),
     body_qd: wp.array(dtype=wp.spatial_vector),
     joint_q: wp.array(dtype=wp.float32),
     joint_qd: wp.array(dtype=wp.float32),
-    targets: wp.array(dtype=wp.float32),
+    torques: wp.array2d(dtype=wp.float32),
     actions: wp.array2d(dtype=wp.float32),
     contact_f: wp.array2d(dtype=wp.float32),
     rows: wp.array2d(dtype=wp.float32),
@@ -317,8 +378,8 @@ def post_step_kernel(
     episode_steps: wp.array(dtype=wp.int32),
     reset_world_mask: wp.array(dtype=wp.bool),
 ):
-    """After the physics of one policy step: commands, reward terms, termination, time-out, and the reset of
-    ended envs (their new joint state is written; the caller runs masked FK on ``done`` and the solver reset on
+    """After the physics of one policy step: commands, reward terms, termination, time-out, the curriculum step
+    (when enabled) and the reset of ended envs (their new joint state is written; the caller runs masked FK on ``done`` and the solver reset on
     reset_world_mask, its copy with Newton's extra global-world entry)."""
     i = wp.tid()
     rng = rng_state[i]
@@ -331,7 +392,7 @@ def post_step_kernel(
         err = wrap_to_pi(rows[i, T_HEADING] - yaw_of(q))
         rows[i, T_CMD + 2] = wp.clamp(0.5 * err, -1.0, 1.0)
     cmd = wp.vec3(rows[i, T_CMD + 0], rows[i, T_CMD + 1], rows[i, T_CMD + 2])
-    r = reward_terms(task, v_b, w_b, cmd, joint_qd, joint_q, targets, actions, rows, contact_f, i, terms)
+    r = reward_terms(task, v_b, w_b, cmd, joint_qd, torques, actions, rows, contact_f, i, terms)
     fell = False
     for k in range(C_BASE, C_THIGH):
         if contact_f[i, k] > task.base_contact_force:
@@ -359,6 +420,8 @@ def post_step_kernel(
     episode_steps[i] = steps
     reset_world_mask[i] = ended
     if ended:
+        if cur.enabled != 0:
+            rng = advance_level(cur, p, rows, origins, i, rng)
         rng = draw_reset(task, hf, origins, joint_q, joint_qd, rows, i, rng)
     else:
         for j in range(NUM_JOINTS):

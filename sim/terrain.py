@@ -2,8 +2,8 @@
 
 Rows are difficulty levels (row i has difficulty d = i / num_rows, legged_gym's curriculum layout), columns are
 terrain types. Per difficulty d: slope 0.4 d; rough noise +-5 cm on top of the slope; stair height 0.05 + 0.18 d
-with 0.31 m treads; discrete obstacles 0.05 + 0.2 d high; every tile keeps a flat 3 m platform at its centre.
-Heights are metres, quantised to the vertical scale (0.005 m) on a 0.1 m grid, array [x index, y index].
+with 0.31 m treads; discrete obstacles 0.05 + 0.2 d high; every tile keeps a flat 3 m platform at its centre. A flat border (legged_gym: 25 m) at height 0 surrounds the
+tiles, so that no robot walks off the ground within an episode. Heights are metres, quantised to the vertical scale (0.005 m) on a 0.1 m grid, array [x index, y index].
 The world frame has x, y in metres from the height field's corner and z up.
 """
 
@@ -46,6 +46,9 @@ class TerrainConfig:
     obstacle_min_size: float = 1.0
     obstacle_max_size: float = 2.0
     num_obstacles: int = 20
+    border_size: float = 25.0
+    """Flat ground around the tiles [m] (legged_gym's border): at 1 m/s per axis a robot covers 28 m in a 20 s
+    episode, and every tile centre lies half a tile inside the border."""
     seed: int = 0
 
     def validate(self) -> None:
@@ -54,6 +57,8 @@ class TerrainConfig:
             raise ValueError(f"unknown terrain type(s) {unknown}; known: {', '.join(TERRAIN_TYPES)}")
         if self.num_rows <= 0 or not self.types:
             raise ValueError("terrain needs at least one row and one type")
+        if self.border_size < 0:
+            raise ValueError(f"border_size must be >= 0, got {self.border_size}")
 
 
 @dataclass
@@ -70,12 +75,27 @@ class Terrain:
     def tile_pixels(self) -> int:
         return int(round(self.cfg.tile_size / self.cfg.horizontal_scale))
 
+    @property
+    def border_pixels(self) -> int:
+        return int(round(self.cfg.border_size / self.cfg.horizontal_scale))
+
     def tile_center(self, row: int, col: int) -> np.ndarray:
         """World (x, y, z) [m] of the centre of tile (row, col), on its platform."""
-        p = self.tile_pixels
-        i, j = row * p + p // 2, col * p + p // 2
+        p, b = self.tile_pixels, self.border_pixels
+        i, j = b + row * p + p // 2, b + col * p + p // 2
         hs = self.cfg.horizontal_scale
         return np.array([i * hs, j * hs, self.heights[i, j]], dtype=np.float32)
+
+    def tile_centers(self) -> np.ndarray:
+        """(num_rows, num_types, 3) float32 centres of every tile (``tile_center``)."""
+        rows, cols = self.cfg.num_rows, len(self.cfg.types)
+        return np.array([[self.tile_center(r, c) for c in range(cols)] for r in range(rows)], dtype=np.float32)
+
+    def tiles_middle(self) -> np.ndarray:
+        """World (x, y) [m] of the middle of the tiled area (the border excluded, as it is symmetric)."""
+        b, p, hs = self.border_pixels, self.tile_pixels, self.cfg.horizontal_scale
+        rows, cols = self.cfg.num_rows, len(self.cfg.types)
+        return np.array([(b + rows * p / 2) * hs, (b + cols * p / 2) * hs], dtype=np.float32)
 
     def add_to_builder(self, builder) -> None:
         """Add the field to a ``newton.ModelBuilder`` as one heightfield shape shared by all worlds, placed so
@@ -123,11 +143,13 @@ def generate_terrain(cfg: TerrainConfig) -> Terrain:
     cfg.validate()
     rng = np.random.default_rng(cfg.seed)
     p = int(round(cfg.tile_size / cfg.horizontal_scale))
-    heights = np.zeros((cfg.num_rows * p, len(cfg.types) * p), dtype=np.float32)
+    b = int(round(cfg.border_size / cfg.horizontal_scale))
+    heights = np.zeros((cfg.num_rows * p + 2 * b, len(cfg.types) * p + 2 * b), dtype=np.float32)
     difficulty = np.arange(cfg.num_rows) / cfg.num_rows
     for row, d in enumerate(difficulty):
         for col, kind in enumerate(cfg.types):
-            heights[row * p : (row + 1) * p, col * p : (col + 1) * p] = make_tile(kind, float(d), cfg, rng)
+            i, j = b + row * p, b + col * p
+            heights[i : i + p, j : j + p] = make_tile(kind, float(d), cfg, rng)
     return Terrain(cfg=cfg, heights=heights, tile_difficulty=difficulty.astype(np.float32))
 
 

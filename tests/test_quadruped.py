@@ -20,29 +20,27 @@ TYPES = ("flat", "stairs_up")
 @pytest.fixture(scope="module")
 def env():
     cfg = QuadrupedEnvConfig(spawn="validation", noise_level=0.0, push_interval_s=0.0, friction_range=(1.0, 1.0),
-                             added_mass_range=(0.0, 0.0), terrain=TerrainConfig(num_rows=2, types=TYPES))  # fmt: skip
+                             added_mass_range=(0.0, 0.0), random_initial_episode_length=False,
+                             terrain=TerrainConfig(num_rows=2, types=TYPES, border_size=2.0))  # fmt: skip
     return QuadrupedEnv(cfg, 4, "cpu", seed=0)
 
 
 @wp.kernel
 def reward_terms_kernel(
     task: K.LocoTask, v_b: wp.vec3, w_b: wp.vec3, cmd: wp.vec3, joint_qd: wp.array(dtype=wp.float32),
-    joint_q: wp.array(dtype=wp.float32), targets: wp.array(dtype=wp.float32), actions: wp.array2d(dtype=wp.float32),
+    torques: wp.array2d(dtype=wp.float32), actions: wp.array2d(dtype=wp.float32),
     rows: wp.array2d(dtype=wp.float32), contact_f: wp.array2d(dtype=wp.float32), terms: wp.array2d(dtype=wp.float32),
     total: wp.array(dtype=wp.float32),
 ):  # fmt: skip
-    total[0] = K.reward_terms(task, v_b, w_b, cmd, joint_qd, joint_q, targets, actions, rows, contact_f, 0, terms)
+    total[0] = K.reward_terms(task, v_b, w_b, cmd, joint_qd, torques, actions, rows, contact_f, 0, terms)
 
 
 def crafted_reward(task):
-    """One env: q = default + 0.1, qd = 1, targets = default, actions 0.5 after 0; feet / collision as below."""
-    default = np.array(DEFAULT_JOINT_ANGLES, np.float32)
-    q = np.zeros(K.COORDS, np.float32)
-    q[7:] = default + 0.1
+    """One env: qd = 1, drive torques of the last substep -10 N m, actions 0.5 after 0; feet / collision as
+    below."""
     qd = np.zeros(K.DOFS, np.float32)
     qd[6:] = 1.0
-    targets = np.zeros(K.COORDS, np.float32)  # Newton's targets follow the joint_q layout
-    targets[7:] = default
+    torques = np.full((1, K.NUM_JOINTS), -10.0, np.float32)
     rows = np.zeros((1, K.TASK_DIM), np.float32)
     rows[0, K.T_AIR : K.T_AIR + 4] = [0.3, 0.1, 0.2, 0.0]
     rows[0, K.T_CONTACT : K.T_CONTACT + 4] = [0, 0, 1, 0]
@@ -50,12 +48,12 @@ def crafted_reward(task):
     contact[0, K.C_FOOT : K.C_FOOT + 4] = [50.0, 0.0, 0.5, 80.0]
     contact[0, K.C_THIGH : K.C_THIGH + 2] = [0.05, 0.2]
     contact[0, K.C_SHANK + 2] = 5.0
-    arrays = [wp.array(a) for a in (qd, q, targets, np.full((1, 12), 0.5, np.float32), rows, contact)]
+    arrays = [wp.array(a) for a in (qd, torques, np.full((1, 12), 0.5, np.float32), rows, contact)]
     terms = wp.zeros((1, K.NUM_TERMS), dtype=wp.float32)
     total = wp.zeros(1, dtype=wp.float32)
     wp.launch(reward_terms_kernel, 1, inputs=[task, wp.vec3(0.5, -0.2, 0.1), wp.vec3(0.3, -0.1, 0.4),
                                               wp.vec3(1.0, 0.0, 0.2), *arrays, terms, total], device="cpu")  # fmt: skip
-    return terms.numpy()[0], float(total.numpy()[0]), arrays[4].numpy()[0]
+    return terms.numpy()[0], float(total.numpy()[0]), arrays[3].numpy()[0]
 
 
 def test_reward_terms_match_hand_computed_values(env):
@@ -64,7 +62,7 @@ def test_reward_terms_match_hand_computed_values(env):
     # air time: foot 0 lands after 0.3 s (0.32 - 0.5), foot 2 counts through last contact (0.22 - 0.5)
     expected = dt * np.array([
         1.0 * math.exp(-(0.5**2 + 0.2**2) / 0.25), 0.5 * math.exp(-(0.2 - 0.4) ** 2 / 0.25), -2.0 * 0.1**2,
-        -0.05 * (0.3**2 + 0.1**2), -1e-5 * 12 * (80 * -0.1 - 2 * 1.0) ** 2, -2.5e-7 * 12 * (1.0 / dt) ** 2,
+        -0.05 * (0.3**2 + 0.1**2), -1e-5 * 12 * 10.0**2, -2.5e-7 * 12 * (1.0 / dt) ** 2,
         1.0 * ((0.32 - 0.5) + (0.22 - 0.5)), -1.0 * 2, -0.01 * 12 * 0.25,
     ])  # fmt: skip
     np.testing.assert_allclose(terms, expected, rtol=1e-5, atol=1e-7)
@@ -255,7 +253,7 @@ def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
         still = dict(kv.split("=") for kv in capsys.readouterr().out.split())
         env = QuadrupedEnv(validation_config(load_config(QuadrupedTrainConfig, out / "config.json")), 4, "cpu", 12345)
         zero = evaluate_first_episodes(env, type("Zero", (), {"act_inference": lambda _, o: torch.zeros(4, 12)})())
-        assert float(still["return"]) == pytest.approx(zero["eval/return"], rel=1e-4)
+        assert float(still["return"]) == pytest.approx(zero["eval/return"], rel=1e-3)  # printed to 4 digits
         assert float(still["success_rate"]) == 1.0  # nobody falls off a tile centre platform in 0.2 s
         export_main([str(out)])
         import onnxruntime as ort
@@ -267,7 +265,7 @@ def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
         assert last["buffer/visited"] > 0
         store = RrdReader(str(out / "train.rrd")).stream().collect()
         mesh = column(store, "/scene/terrain", "Mesh3D:vertex_positions")
-        assert len(mesh[None]) == 80 * 80  # 16 m x 16 m at 0.1 m, every 2nd sample
+        assert len(mesh[None]) == 330 * 330  # (16 m + 2 x 25 m border) a side at 0.1 m, every 2nd sample
         isb_points = column(store, "/buffer/isb", "Points3D:class_ids")
         assert isb_points and all(len(v) == 16 and 0 <= min(v) and max(v) < 4 for v in isb_points.values())
         hard = column(store, "/metrics/validation_return_hard", "Scalars:scalars")
@@ -309,8 +307,9 @@ def test_motor_torque_pd_clip_and_dc_torque_speed_line(env):
     also caps drive torque along the motion at 120 (1 - qd / 7.5) and lets it brake up to 80."""
     cases = [(2.0, 0.0, 0.0), (0.0, 0.1, 1.0), (2.0, 0.0, 6.0), (2.0, 0.0, 9.0), (-2.0, 0.0, 6.0), (0.5, 0.0, -7.0)]
     task = env._make_task()
+    task.actuator = K.ACTUATOR_PD
     np.testing.assert_allclose(motor_torques(task, cases), [80.0, -10.0, 80.0, 80.0, -80.0, 54.0], rtol=1e-6)
-    task.dc_motor, task.kp, task.kd = 1, 40.0, 5.0
+    task.actuator, task.kp, task.kd = K.ACTUATOR_DC_MOTOR, 40.0, 5.0
     # case 3: 80 - 30 = 50 capped at 120 * (1 - 0.8) = 24; case 4: past the velocity limit no drive torque;
     # case 5: braking -110 capped at -80; case 6: 20 + 35 = 55 < the cap 120 * (1 + 7 / 7.5) for motion against qd
     expected = [80.0, -9.0, 24.0, 0.0, -80.0, 55.0]

@@ -16,17 +16,24 @@ def terrain():
 
 
 def tile(terrain, row, kind):
-    p = terrain.tile_pixels
+    p, b = terrain.tile_pixels, terrain.border_pixels
     col = terrain.cfg.types.index(kind)
-    return terrain.heights[row * p : (row + 1) * p, col * p : (col + 1) * p]
+    return terrain.heights[b + row * p : b + (row + 1) * p, b + col * p : b + (col + 1) * p]
 
 
-def test_layout_and_difficulty(terrain):
-    assert terrain.heights.shape == (5 * 80, len(TERRAIN_TYPES) * 80)
+def test_layout_difficulty_and_border(terrain):
+    """5 rows x 6 types of 8 m tiles inside legged_gym's 25 m flat border (250 samples of 0.1 m a side)."""
+    assert terrain.heights.shape == (5 * 80 + 500, len(TERRAIN_TYPES) * 80 + 500)
     np.testing.assert_allclose(terrain.tile_difficulty, [0.0, 0.2, 0.4, 0.6, 0.8])
     np.testing.assert_array_equal(tile(terrain, 4, "flat"), 0.0)
     c = terrain.tile_center(2, 3)
-    np.testing.assert_allclose(c[:2], [2 * 8 + 4, 3 * 8 + 4])
+    np.testing.assert_allclose(c[:2], [25 + 2 * 8 + 4, 25 + 3 * 8 + 4])
+    np.testing.assert_allclose(terrain.tile_centers()[2, 3], c)
+    np.testing.assert_allclose(terrain.tiles_middle(), [25 + 5 * 8 / 2, 25 + 6 * 8 / 2])
+    h = terrain.heights
+    for border in (h[:250], h[-250:], h[:, :250], h[:, -250:]):
+        np.testing.assert_array_equal(border, 0.0)
+    assert np.abs(h[250:-250, 250:-250]).max() > 0.1  # the tiles are not flat
 
 
 @pytest.mark.parametrize("kind", TERRAIN_TYPES)
