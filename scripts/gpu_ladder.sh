@@ -1,0 +1,132 @@
+#!/usr/bin/env bash
+# The quadruped ladder, three 1024-env training runs side by side on one GPU, from easy to the paper's task:
+#   a  runs/ladder_a_flat          flat ground only (--env.terrain.types flat), 300 iterations
+#   b  runs/ladder_b_curriculum    the full terrain with --env.spawn curriculum, 1000 iterations
+#   c  runs/ladder_c_paper         the paper's protocol (defaults), 2000 iterations
+# then the stand-still reference on rung a's task (apps.play --stand-still; once per run dir, cached there).
+# Run on the device machine after the bundle is installed (../shared/gpu/README.md); resumable: call it again on
+# the same machine and every run continues from its checkpoint (a finished rung is skipped).
+#   [LADDER_ARGS="..."] [QUAD_DEVICE=cuda:0] scripts/gpu_ladder.sh SECONDS
+# LADDER_ARGS: extra train_quadruped flags for every rung; QUAD_DEVICE: e.g. cpu for a local smoke test.
+# Runs stop after SECONDS; the whole script ends within SECONDS + 100 s.
+# Results go to $OUT: <rung>.log (appended), <rung>_metrics.jsonl, <rung>_config.json, ladder_a_standstill.txt.
+set -u
+budget=${1:-240}
+deadline=$((SECONDS + budget + 100))
+out=${OUT:-/tmp/out}
+mkdir -p "$out"
+export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=1
+export WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/gpu/warp-cache}  # outlives the call while the machine stays warm
+mkdir -p "$WARP_CACHE_PATH"
+if [ -d /tmp/gpu/gpusite ]; then  # the bundle (install-on-device.sh), also when a later call forgot PYTHONPATH
+  case ":${PYTHONPATH:-}:" in *:/tmp/gpu/gpusite:*) ;; *) export PYTHONPATH=/tmp/gpu/gpusite${PYTHONPATH:+:$PYTHONPATH} ;; esac
+fi
+if [ -z "${WARP_ISB_ANYMAL_URDF:-}" ]; then  # the carried URDF without <visual> (.gpu/b travels with call 2 only)
+  if [ -f .gpu/b/anymal.urdf ]; then mkdir -p /tmp/gpu && cp .gpu/b/anymal.urdf /tmp/gpu/anymal.urdf; fi
+  if [ -f /tmp/gpu/anymal.urdf ]; then export WARP_ISB_ANYMAL_URDF=/tmp/gpu/anymal.urdf; fi
+fi
+nvidia-smi -L 2>/dev/null || echo "nvidia-smi: no GPU"
+echo "budget ${budget}s, WARP_ISB_ANYMAL_URDF=${WARP_ISB_ANYMAL_URDF:-<package>}, LADDER_ARGS=${LADDER_ARGS:-}"
+
+names=(ladder_a_flat ladder_b_curriculum ladder_c_paper)
+iters=(300 1000 2000)
+flags=("--env.terrain.types flat" "--env.spawn curriculum" "")
+
+last_iteration() {  # iteration of the last complete record of $1/metrics.jsonl (0 when none)
+  python - "$1/metrics.jsonl" <<'EOF' 2>/dev/null || echo 0
+import json, sys
+it = 0
+try:
+    for line in open(sys.argv[1]):
+        try:
+            it = json.loads(line).get("iteration", it)
+        except ValueError:
+            pass
+except OSError:
+    pass
+print(it)
+EOF
+}
+
+declare -A pids=()
+for i in "${!names[@]}"; do
+  name=${names[$i]} dir=runs/${names[$i]}
+  done_it=$(last_iteration "$dir")
+  if [ -f "$dir/checkpoint.pt" ] && [ "$done_it" -ge "${iters[$i]}" ]; then
+    echo "$name: finished ($done_it/${iters[$i]} iterations), skipped"; continue
+  fi
+  echo "$name: $([ -f "$dir/checkpoint.pt" ] && echo "resuming at iteration $done_it" || echo starting) (${iters[$i]} iterations)"
+  echo "=== $(date -u +%FT%TZ) ${budget}s: ${flags[$i]} ${LADDER_ARGS:-}" >> "$out/$name.log"
+  # shellcheck disable=SC2086  # the flags are word lists
+  ITERATIONS=${iters[$i]} scripts/quadruped_gpu_run.sh "$budget" "$dir" ${flags[$i]} ${LADDER_ARGS:-} \
+    >> "$out/$name.log" 2>&1 &
+  pids[$name]=$!
+done
+for name in "${names[@]}"; do
+  [ -n "${pids[$name]:-}" ] || continue
+  wait "${pids[$name]}"; rc=$?
+  case $rc in
+    0) echo "$name: finished (rc 0)" ;;
+    124|137) echo "$name: stopped at the time limit (rc $rc)" ;;
+    *) echo "$name: FAILED (rc $rc); its log ends:"; tail -8 "$out/$name.log" | cut -c1-300 ;;
+  esac
+done
+echo "runs over after $SECONDS s"
+
+for name in "${names[@]}"; do
+  dir=runs/$name
+  cp "$dir/metrics.jsonl" "$out/${name}_metrics.jsonl" 2>/dev/null
+  cp "$dir/config.json" "$out/${name}_config.json" 2>/dev/null
+  echo "$name last: $(tail -1 "$dir/metrics.jsonl" 2>/dev/null | cut -c1-300)"
+  python - "$dir/metrics.jsonl" <<'EOF'
+import json, sys
+recs = []
+try:
+    for line in open(sys.argv[1]):
+        try:
+            recs.append(json.loads(line))
+        except ValueError:
+            pass
+except OSError:
+    pass
+if not recs:
+    print("  (no metrics)")
+    sys.exit()
+last = recs[-1]
+def f(key):  # the newest value of key (not every iteration ends an episode), @iteration when older
+    r = next((r for r in reversed(recs) if isinstance(r.get(key), (int, float))), None)
+    if r is None:
+        return "-"
+    return f"{r[key]:.4g}" + ("" if r is last else f"@{r.get('iteration')}")
+ev = next((r for r in reversed(recs) if "eval/return" in r), {})
+parts = [f"iteration={last.get('iteration')}", f"env_steps={last.get('env_steps')}",
+         f"ep_len={f('train/episode_length')}", f"ep_return={f('train/episode_return')}",
+         f"steps/s={f('time/steps_per_s')}"]
+if any("env/terrain_level" in r for r in recs):
+    parts.append(f"terrain_level={f('env/terrain_level')}")
+if ev:
+    g = lambda r, k: f"{r[k]:.4g}" if isinstance(r.get(k), (int, float)) else "-"
+    parts.append(f"eval@{ev.get('iteration')}: return={g(ev, 'eval/return')} easy={g(ev, 'eval/return_easy')} "
+                 f"hard={g(ev, 'eval/return_hard')} ep_len={g(ev, 'eval/episode_length')}")
+print("  " + " ".join(parts))
+EOF
+done
+
+# the stand-still reference on rung a's task (zero actions: depends on the task only, so once per run dir)
+a=runs/ladder_a_flat
+if [ -s "$a/standstill.txt" ]; then
+  cp "$a/standstill.txt" "$out/ladder_a_standstill.txt"; echo "stand-still (cached): $(tail -1 "$a/standstill.txt")"
+elif [ -f "$a/checkpoint.pt" ] || [ -f "$a/checkpoint.prev.pt" ]; then
+  left=$((deadline - SECONDS - 5)); [ "$left" -gt 90 ] && left=90
+  if [ "$left" -ge 20 ]; then
+    timeout -k 5 "$left" python -m apps.play "$a" --episodes 60 --stand-still --device "${QUAD_DEVICE:-cuda:0}" \
+      > "$out/ladder_a_standstill.txt" 2>&1; rc=$?
+    echo "stand-still (rc $rc, ${left}s limit): $(tail -1 "$out/ladder_a_standstill.txt" | cut -c1-300)"
+    if [ $rc -eq 0 ]; then grep -E '^return=' "$out/ladder_a_standstill.txt" > "$a/standstill.txt"; fi
+  else
+    echo "stand-still: skipped, only ${left}s left"
+  fi
+else
+  echo "stand-still: skipped, $a has no checkpoint yet"
+fi
+echo "ladder done after $SECONDS s"
