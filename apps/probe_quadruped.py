@@ -2,9 +2,9 @@
 
 A random policy (actions ~ N(0, init_std^2), rsl_rl's initial policy) acts for ``--steps`` policy steps; the
 probe reports how many episodes end in a fall and the share of steps whose (clipped) reward is > 0 -- with
-legged_gym's only-positive rewards that share is all PPO can learn from at the start. Every env setting is a flag
-(``--env.actuator pd --env.kd 5``, ``--env.spawn tiles``, ...): settings can be compared on a CPU before a GPU
-minute is spent on them.
+legged_gym's only-positive rewards that share is all PPO can learn from at the start. Every env setting is a
+flag (``--env.actuator pd --env.kd 5``, ``--env.spawn tiles``, ...): settings can be compared on a CPU before
+a GPU minute is spent on them.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from sim.quadruped_env import QuadrupedEnv, QuadrupedEnvConfig
 
 @dataclass(kw_only=True)
 class ProbeConfig:
-    """A random policy in the quadruped task (defaults: the issue's CPU probe, robots at random tile centres)."""
+    """A random policy in the quadruped task (defaults: 32 robots at random tile centres for 3 s)."""
 
     num_envs: int = 32
     steps: int = 150
@@ -43,7 +43,8 @@ class ProbeConfig:
 
 def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[str, float]:
     """``falls`` (episodes ended by a base contact), ``nonfinite`` resets, ``env_steps`` and
-    ``rewarded_share`` (steps with reward > 0) of a random policy; ``env`` reuses a built env of that config."""
+    ``rewarded_share`` (steps with reward > 0) of a random policy; ``env``: a built env of that config to
+    reuse."""
     cfg.validate()
     env = env if env is not None else QuadrupedEnv(cfg.env, cfg.num_envs, cfg.device, seed=cfg.seed)
     env.reset()
