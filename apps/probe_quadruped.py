@@ -53,7 +53,8 @@ def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[s
     nonfinite = torch.zeros_like(falls)
     rewarded = torch.zeros_like(falls)
     for _ in range(cfg.steps):
-        actions = cfg.init_std * torch.randn(env.num_envs, env.num_actions, generator=gen, device=env.device)
+        noise = torch.randn(env.num_envs, env.num_actions, generator=gen, device=env.device)
+        actions = cfg.init_std * noise
         _, rewards, dones, _ = env.step(actions)
         falls += (dones & (env.outcome == K.OUTCOME_FALL)).sum()
         nonfinite += (dones & (env.outcome == K.OUTCOME_NONFINITE)).sum()
