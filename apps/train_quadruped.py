@@ -82,9 +82,11 @@ def validate(cfg: QuadrupedTrainConfig) -> None:
 
 
 def validation_config(cfg: QuadrupedTrainConfig) -> QuadrupedEnvConfig:
-    """The training task with robots at the tile centres (and the validation episode length)."""
+    """The training task with robots at the tile centres (and the validation episode length); every validation
+    episode starts at time 0."""
     length = cfg.eval_episode_s if cfg.eval_episode_s is not None else cfg.env.episode_length_s
-    return dataclasses.replace(cfg.env, spawn="validation", episode_length_s=length, random_initial_episode_length=False)
+    return dataclasses.replace(cfg.env, spawn="validation", episode_length_s=length,
+                               random_initial_episode_length=False)  # fmt: skip
 
 
 def run_quadruped(cfg: QuadrupedTrainConfig) -> dict[str, float]:
