@@ -1,15 +1,16 @@
 #!/usr/bin/env bash
 # The quadruped ladder, three 1024-env training runs side by side on one GPU, from easy to the paper's task:
-#   a  runs/ladder_a_flat          flat ground only (--env.terrain.types flat), 300 iterations
-#   b  runs/ladder_b_curriculum    the full terrain with --env.spawn curriculum, 1000 iterations
-#   c  runs/ladder_c_paper         the paper's protocol (defaults), 2000 iterations
+#   a  runs/ladder_a_flat          flat ground only (--env.terrain.types flat), 300 iterations, validation every 100
+#   b  runs/ladder_b_curriculum    the full terrain with --env.spawn curriculum, 1000 iterations, validation every 250
+#   c  runs/ladder_c_paper         the paper's protocol (defaults), 2000 iterations, validation every 250
 # then the stand-still reference on rung a's task (apps.play --stand-still; once per run dir, cached there).
 # Run on the device machine after the bundle is installed (../shared/gpu/README.md); resumable: call it again on
 # the same machine and every run continues from its checkpoint (a finished rung is skipped).
 #   [LADDER_ARGS="..."] [QUAD_DEVICE=cuda:0] scripts/gpu_ladder.sh SECONDS
 # LADDER_ARGS: extra train_quadruped flags for every rung; QUAD_DEVICE: e.g. cpu for a local smoke test.
 # Runs stop after SECONDS; the whole script ends within SECONDS + 100 s.
-# Results go to $OUT: <rung>.log (appended), <rung>_metrics.jsonl, <rung>_config.json, ladder_a_standstill.txt.
+# Results go to $OUT, 8 files (as many as a device call brings back: keep anything else out of $OUT; stdout is
+# short): <rung>.log (appended), <rung>_metrics.jsonl, ladder_configs.json ({rung: config}), ladder_a_standstill.txt.
 set -u
 budget=${1:-240}
 deadline=$((SECONDS + budget + 100))
@@ -30,7 +31,8 @@ echo "budget ${budget}s, WARP_ISB_ANYMAL_URDF=${WARP_ISB_ANYMAL_URDF:-<package>}
 
 names=(ladder_a_flat ladder_b_curriculum ladder_c_paper)
 iters=(300 1000 2000)
-flags=("--env.terrain.types flat" "--env.spawn curriculum" "")
+# validation (240 robots x 1000 steps) costs ~40 training iterations: every 100 on the short rung, 250 on the long
+flags=("--env.terrain.types flat --eval-every 100" "--env.spawn curriculum --eval-every 250" "--eval-every 250")
 
 last_iteration() {  # iteration of the last complete record of $1/metrics.jsonl (0 when none)
   python - "$1/metrics.jsonl" <<'EOF' 2>/dev/null || echo 0
@@ -55,10 +57,10 @@ for i in "${!names[@]}"; do
   if [ -f "$dir/checkpoint.pt" ] && [ "$done_it" -ge "${iters[$i]}" ]; then
     echo "$name: finished ($done_it/${iters[$i]} iterations), skipped"; continue
   fi
-  echo "$name: $([ -f "$dir/checkpoint.pt" ] && echo "resuming at iteration $done_it" || echo starting) (${iters[$i]} iterations)"
+  echo "$name: $([ -f "$dir/checkpoint.pt" ] && echo "resuming from its checkpoint (metrics reach iteration $done_it)" || echo starting) (${iters[$i]} iterations)"
   echo "=== $(date -u +%FT%TZ) ${budget}s: ${flags[$i]} ${LADDER_ARGS:-}" >> "$out/$name.log"
   # shellcheck disable=SC2086  # the flags are word lists
-  ITERATIONS=${iters[$i]} scripts/quadruped_gpu_run.sh "$budget" "$dir" ${flags[$i]} ${LADDER_ARGS:-} \
+  ITERATIONS=${iters[$i]} SAVE_EVERY=10 scripts/quadruped_gpu_run.sh "$budget" "$dir" ${flags[$i]} ${LADDER_ARGS:-} \
     >> "$out/$name.log" 2>&1 &
   pids[$name]=$!
 done
@@ -76,7 +78,6 @@ echo "runs over after $SECONDS s"
 for name in "${names[@]}"; do
   dir=runs/$name
   cp "$dir/metrics.jsonl" "$out/${name}_metrics.jsonl" 2>/dev/null
-  cp "$dir/config.json" "$out/${name}_config.json" 2>/dev/null
   echo "$name last: $(tail -1 "$dir/metrics.jsonl" 2>/dev/null | cut -c1-300)"
   python - "$dir/metrics.jsonl" <<'EOF'
 import json, sys
@@ -111,6 +112,18 @@ if ev:
 print("  " + " ".join(parts))
 EOF
 done
+
+# the three configs in one file (a call brings back at most 8 files from $OUT: 3 logs, 3 metrics, this, stand-still)
+python - "$out/ladder_configs.json" "${names[@]}" <<'EOF'
+import json, sys
+configs = {}
+for name in sys.argv[2:]:
+    try:
+        configs[name] = json.load(open(f"runs/{name}/config.json"))
+    except (OSError, ValueError):
+        pass
+json.dump(configs, open(sys.argv[1], "w"), indent=1)
+EOF
 
 # the stand-still reference on rung a's task (zero actions: depends on the task only, so once per run dir)
 a=runs/ladder_a_flat

@@ -320,7 +320,8 @@ def test_dc_motor_env_stands_and_applies_its_torques():
     """With ``--env.actuator dc_motor`` the drive torques go through Newton's joint_f (MuJoCo's actuators get no
     gains); a robot at a tile centre stands on zero actions and every torque is inside the motor's limits."""
     cfg = QuadrupedEnvConfig(spawn="validation", noise_level=0.0, push_interval_s=0.0, actuator="dc_motor", kp=40.0,
-                             kd=5.0, terrain=TerrainConfig(num_rows=2, types=TYPES))  # fmt: skip
+                             kd=5.0, random_initial_episode_length=False,
+                             terrain=TerrainConfig(num_rows=2, types=TYPES))  # fmt: skip
     env = QuadrupedEnv(cfg, 2, "cpu", seed=0)
     for _ in range(25):
         env.step(torch.zeros(2, K.NUM_JOINTS))
