@@ -54,7 +54,9 @@ class BufferConfig:
     min_steps_since_start: int = 0
     """Filter: only states at least this many steps into their episode enter V (paper, quadruped: 15)."""
     min_accumulated_reward: float | None = None
-    """Filter: only states whose episode has earned at least this much so far enter V (paper, quadruped: 0)."""
+    """Filter: only states whose episode has earned at least this much so far enter V (paper, quadruped: 0). The
+    sum is over the unclipped reward terms where the task exposes them (``env.reward_terms``, the quadruped), else
+    over the rewards PPO sees."""
     only_nominal_starts: bool = False
     """Filter: only states of episodes that began at the nominal start enter V (paper, drone)."""
     cl_lr: float = 1e-4
@@ -93,6 +95,8 @@ class _Rollout:
     """Per-step bookkeeping of the current rollout (which episodes began from the ISB)."""
 
     from_nominal: list[torch.Tensor] = field(default_factory=list)
+    unclipped_rewards: list[torch.Tensor] = field(default_factory=list)
+    """(N,) per step: the sum of the env's reward terms before any clipping (tasks that expose them)."""
     episodes: torch.Tensor | int = 0  # device scalars: no host sync per step
     from_isb: torch.Tensor | int = 0
 
@@ -146,6 +150,9 @@ class InitialStateBuffer(RunnerHooks):
     # --- during the rollout ----------------------------------------------------------------------------------
     def after_env_step(self, env: VecEnv, dones: torch.Tensor) -> None:
         self._roll.from_nominal.append(~self.episode_from_isb)
+        terms = getattr(env, "reward_terms", None)
+        if terms is not None:  # the step's terms, computed before the env reset any ended episode
+            self._roll.unclipped_rewards.append(torch.nan_to_num(terms.sum(dim=1), nan=0.0, posinf=0.0, neginf=0.0))
         if self.cfg.buffer == "none" or self.isb.shape[0] == 0:
             self.episode_from_isb = self.episode_from_isb & ~dones
             return
@@ -161,10 +168,13 @@ class InitialStateBuffer(RunnerHooks):
     # --- after the rollout -------------------------------------------------------------------------------------
     def after_rollout(self, storage: RolloutStorage, episode_starts: torch.Tensor) -> None:
         t0 = time.perf_counter()
+        # the reward filter sums the unclipped reward terms where the env has them: with only-positive rewards the
+        # clipped sum is never negative, and the paper drops states whose commands were not being followed
+        unclipped = self._roll.unclipped_rewards
         visits = RolloutVisits(
             states=storage.states,
             obs=storage.observations,
-            rewards=storage.rewards,
+            rewards=torch.stack(unclipped) if len(unclipped) == storage.num_steps else storage.rewards,
             dones=storage.dones,
             starts=episode_starts,
             from_nominal=torch.stack(self._roll.from_nominal),

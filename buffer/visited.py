@@ -27,7 +27,7 @@ class RolloutVisits:
 
     states: torch.Tensor  # (T, N, D)
     obs: torch.Tensor  # (T, N, O)
-    rewards: torch.Tensor  # (T, N) reward of the step taken from each state
+    rewards: torch.Tensor  # (T, N) reward of the step taken from each state, as the reward filter sums it
     dones: torch.Tensor  # (T, N) bool: the step taken from the state ended its episode
     starts: torch.Tensor  # (T, N) bool: the state is the first of its episode
     from_nominal: torch.Tensor  # (T, N) bool: its episode began at the nominal start

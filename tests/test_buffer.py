@@ -189,3 +189,39 @@ def test_cl_separates_two_skills_with_opposite_improvement():
     labels = res.labels
     purity = max((labels == skill).float().mean().item(), (labels != skill).float().mean().item())
     assert purity == 1.0
+
+
+class _TermsEnv:
+    """The least an env needs for the ISB's hooks: sizes and per-step reward terms (no capture/restore calls
+    happen while the ISB is empty)."""
+
+    num_envs, state_dim, num_obs, device = 2, 3, 3, "cpu"
+
+    def __init__(self):
+        self.reward_terms = torch.zeros(2, 4)
+
+
+def test_reward_filter_sums_the_unclipped_terms():
+    """Only-positive rewards clip every step at 0, so their sum never goes negative; the filter must see the terms:
+    env 0 earns +0.1 per step (kept), env 1 nets -0.05 per step (dropped from its second step on)."""
+    from types import SimpleNamespace
+
+    from buffer.isb import BufferConfig, InitialStateBuffer
+
+    env = _TermsEnv()
+    isb = InitialStateBuffer(BufferConfig(buffer="random", min_accumulated_reward=0.0), env)
+    T = 5
+    for _ in range(T):
+        env.reward_terms = torch.tensor([[0.2, -0.1, 0.0, 0.0], [0.1, -0.1, -0.05, 0.0]])
+        isb.after_env_step(env, torch.zeros(2, dtype=torch.bool))
+    clipped = torch.tensor([[0.1, 0.0]]).expand(T, 2)  # what PPO got: max(sum, 0)
+    r = rollout(T, 2)
+    storage = SimpleNamespace(states=r.states, observations=r.obs, rewards=clipped, dones=r.dones, num_steps=T)
+    starts = torch.zeros(T, 2, dtype=torch.bool)
+    starts[0] = True
+    isb.after_rollout(storage, starts)
+    v = isb.visited
+    assert v.env_id[: v.size].tolist().count(1) == 1  # env 1's first state (nothing accumulated yet) only
+    assert v.env_id[: v.size].tolist().count(0) == T
+    np.testing.assert_allclose(v.accumulated_reward[: v.size][v.env_id[: v.size] == 0].numpy(), [0, 0.1, 0.2, 0.3, 0.4],
+                               atol=1e-6)  # fmt: skip
