@@ -59,6 +59,11 @@ class BufferConfig:
     over the rewards PPO sees."""
     only_nominal_starts: bool = False
     """Filter: only states of episodes that began at the nominal start enter V (paper, drone)."""
+    terminal_window: tuple[int, int] = (10, 50)
+    """Terminal buffer: states this many policy steps (lo, hi) before an episode's failure end (time-outs are not
+    failures) are candidates -- the paper's "states close to the terminal states"."""
+    terminal_per_episode: int = 4
+    """Terminal buffer: at most this many candidates per failed episode, so that no single crash dominates."""
     cl_lr: float = 1e-4
     """Adam learning rate of the projection network."""
     cl_tau: float = 0.5
@@ -86,6 +91,10 @@ def validate_buffer(cfg: BufferConfig) -> None:
         raise ValueError(f"need 0 < num_clusters (K) <= isb_size (N), got K={cfg.num_clusters}, N={cfg.isb_size}")
     if cfg.isb_mode == "accumulate" and cfg.isb_capacity < cfg.isb_size:
         raise ValueError("isb_capacity must be >= isb_size in accumulate mode")
+    lo, hi = cfg.terminal_window
+    if not 0 <= lo <= hi or cfg.terminal_per_episode < 1:
+        raise ValueError(f"need 0 <= terminal_window lo <= hi and terminal_per_episode >= 1, got {cfg.terminal_window}, "
+                         f"{cfg.terminal_per_episode}")  # fmt: skip
     if cfg.cl_min_len < 1 or cfg.cl_max_len < cfg.cl_min_len:
         raise ValueError("need 1 <= cl_min_len <= cl_max_len")
 
@@ -177,6 +186,7 @@ class InitialStateBuffer(RunnerHooks):
             rewards=torch.stack(unclipped) if len(unclipped) == storage.num_steps else storage.rewards,
             dones=storage.dones,
             starts=episode_starts,
+            time_outs=storage.time_outs,
             from_nominal=torch.stack(self._roll.from_nominal),
         )
         self.visited.insert(visits)
@@ -206,7 +216,8 @@ class InitialStateBuffer(RunnerHooks):
         v = self.visited
         ctx = SelectionContext(
             obs=v.obs[: v.size],
-            steps_to_end=v.steps_to_end,
+            terminal_candidates=lambda: v.terminal_candidates(*self.cfg.terminal_window, self.cfg.terminal_per_episode,
+                                                              self.generator),  # fmt: skip
             values=lambda: self._critic_values(v.obs[: v.size]),
             embed=(lambda: self._embed(v.obs[: v.size])) if self.projection is not None else None,
             num_clusters=self.cfg.num_clusters,

@@ -16,8 +16,8 @@ class SelectionContext:
 
     obs: torch.Tensor
     """(M, O) observations of V."""
-    steps_to_end: Callable[[], torch.Tensor]
-    """() -> (M,) steps from each state to its episode's end (large where unknown)."""
+    terminal_candidates: Callable[[], torch.Tensor]
+    """() -> indices of the states in the Terminal buffer's window before a failure (a few per episode)."""
     values: Callable[[], torch.Tensor]
     """() -> (M,) critic values of the states."""
     embed: Callable[[], torch.Tensor] | None
@@ -59,8 +59,16 @@ def select(strategy: str, ctx: SelectionContext, n: int) -> tuple[torch.Tensor, 
         if ctx.embed is None:
             raise ValueError("the cl strategy needs a projection network")
         return _cluster_select(ctx.embed(), n, ctx)
-    if strategy == "terminal":
-        return (-ctx.steps_to_end()).topk(min(n, m)).indices, zeros
+    if strategy == "terminal":  # states close to failures: drawn from a window before the end, not its last step
+        cand = ctx.terminal_candidates()
+        k = cand.numel()
+        if k == 0:
+            return cand, cand
+        if k >= n:
+            draw = torch.randperm(k, generator=ctx.generator)[:n]
+        else:
+            draw = torch.randint(k, (n,), generator=ctx.generator)
+        return cand[draw.to(cand.device)], torch.zeros(n, dtype=torch.long, device=cand.device)
     if strategy == "value":
         return ctx.values().topk(min(n, m)).indices, zeros
     raise ValueError(f"unknown buffer strategy {strategy!r}")

@@ -2,7 +2,8 @@
 
 Per entry: the env's captured state, the policy observation, steps since its episode began, the episode's reward
 accumulated before that step, whether the episode began at the nominal start, the env id, the global step at which
-it was visited and -- once known -- the global step at which its episode ended (for the Terminal buffer).
+it was visited and -- once known -- the global step at which its episode ended and whether it ended in a failure
+rather than a time-out (for the Terminal buffer).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ class RolloutVisits:
     dones: torch.Tensor  # (T, N) bool: the step taken from the state ended its episode
     starts: torch.Tensor  # (T, N) bool: the state is the first of its episode
     from_nominal: torch.Tensor  # (T, N) bool: its episode began at the nominal start
+    time_outs: torch.Tensor | None = None  # (T, N) bool: the done at this step was a time-out (None: no time-outs)
 
 
 def episode_progress(
@@ -58,6 +60,16 @@ def steps_to_first_done(dones: torch.Tensor) -> torch.Tensor:
     return torch.where(first < T, first, torch.full_like(first, -1))
 
 
+def failed_at(index: torch.Tensor, dones: torch.Tensor, time_outs: torch.Tensor | None) -> torch.Tensor:
+    """Whether the done at time ``index`` ((T, N) or (N,), T for none) of each env was a failure, not a time-out."""
+    T = dones.shape[0]
+    failure = dones & ~time_outs if time_outs is not None else dones
+    padded = torch.cat([failure, torch.zeros_like(failure[:1])])  # row T: no done
+    if index.dim() == 1:
+        return padded.gather(0, index.clamp(0, T)[None, :])[0]
+    return padded.gather(0, index.clamp(0, T))
+
+
 def next_done_index(dones: torch.Tensor) -> torch.Tensor:
     """(T, N) index of the next done at or after each step, T where the episode outlives the rollout."""
     T = dones.shape[0]
@@ -81,6 +93,7 @@ class VisitedStates:
         self.env_id = torch.zeros(capacity, dtype=torch.int32, device=device)
         self.global_step = torch.zeros(capacity, dtype=torch.int64, device=device)
         self.end_step = torch.full((capacity,), -1, dtype=torch.int64, device=device)
+        self.end_failed = torch.zeros(capacity, dtype=torch.bool, device=device)
         self.ptr = 0
         self.size = 0
         self.last_keep: torch.Tensor | None = None  # (T, N) filter mask of the latest rollout
@@ -102,7 +115,9 @@ class VisitedStates:
         t = torch.arange(T, device=self.device)[:, None].expand(T, N)
         nd = next_done_index(r.dones)
         end = torch.where(nd < T, g0 + nd, torch.full_like(nd, -1))
-        self._resolve_open_episodes(g0 + steps_to_first_done(r.dones), steps_to_first_done(r.dones) >= 0)
+        first = steps_to_first_done(r.dones)
+        first_failed = failed_at(torch.where(first >= 0, first, torch.full_like(first, T)), r.dones, r.time_outs)
+        self._resolve_open_episodes(g0 + first, first >= 0, first_failed)
 
         env = torch.arange(N, device=self.device, dtype=torch.int32)[None, :].expand(T, N)
         sel = keep.flatten()
@@ -115,6 +130,7 @@ class VisitedStates:
             "env_id": env.flatten()[sel],
             "global_step": (g0 + t).flatten()[sel],
             "end_step": end.flatten()[sel],
+            "end_failed": failed_at(nd, r.dones, r.time_outs).flatten()[sel],
         }
         n = int(fields["obs"].shape[0])
         if n > self.capacity:  # only the newest `capacity` survive
@@ -133,27 +149,50 @@ class VisitedStates:
         self.steps_seen += T
         return n
 
-    def _resolve_open_episodes(self, end_global: torch.Tensor, ended: torch.Tensor) -> None:
-        """Entries of env e whose episode was still running get the end step of e's first done in this rollout."""
+    def _resolve_open_episodes(self, end_global: torch.Tensor, ended: torch.Tensor, failed: torch.Tensor) -> None:
+        """Entries of env e whose episode was still running get the end step (and kind) of e's first done in this
+        rollout."""
         if self.size == 0:
             return
         e = self.env_id[: self.size].long()
         open_ = (self.end_step[: self.size] < 0) & ended[e]
         self.end_step[: self.size] = torch.where(open_, end_global[e], self.end_step[: self.size])
+        self.end_failed[: self.size] = torch.where(open_, failed[e], self.end_failed[: self.size])
 
     def steps_to_end(self) -> torch.Tensor:
         """(size,) steps from each entry to the end of its episode; a large value where not yet known."""
         s = self.end_step[: self.size] - self.global_step[: self.size]
         return torch.where(self.end_step[: self.size] >= 0, s, torch.full_like(s, 2**40))
 
+    def terminal_candidates(self, lo: int, hi: int, per_episode: int, generator: torch.Generator) -> torch.Tensor:
+        """Indices of entries ``lo``..``hi`` steps before the end of an episode that ended in a failure (time-outs
+        excluded), at most ``per_episode`` of them (drawn at random) per episode."""
+        n = self.size
+        ste = self.steps_to_end()
+        ok = self.end_failed[:n] & (self.end_step[:n] >= 0) & (ste >= lo) & (ste <= hi)
+        idx = ok.nonzero().squeeze(1)
+        if idx.numel() == 0:
+            return idx
+        episode = self.env_id[idx].long() * 2**40 + self.end_step[idx]  # (env, end step) names an episode
+        shuffled = torch.randperm(idx.numel(), generator=generator).to(idx.device)
+        order = shuffled[torch.argsort(episode[shuffled], stable=True)]  # grouped by episode, random within
+        grouped = episode[order]
+        pos = torch.arange(order.numel(), device=idx.device)
+        new_group = torch.ones_like(grouped, dtype=torch.bool)
+        new_group[1:] = grouped[1:] != grouped[:-1]
+        rank = pos - torch.where(new_group, pos, torch.zeros_like(pos)).cummax(0).values
+        return idx[order[rank < per_episode]]
+
     def state_dict(self) -> dict:
         names = ["states", "obs", "steps_since_start", "accumulated_reward", "from_nominal", "env_id",
-                 "global_step", "end_step", "_steps_carry", "_reward_carry"]  # fmt: skip
+                 "global_step", "end_step", "end_failed", "_steps_carry", "_reward_carry"]  # fmt: skip
         d = {k: getattr(self, k) for k in names}
         d["meta"] = torch.tensor([self.ptr, self.size, self.steps_seen], dtype=torch.int64)
         return d
 
     def load_state_dict(self, d: dict) -> None:
+        if "end_failed" not in d:  # a checkpoint from before the Terminal buffer knew end kinds: unknown = failed
+            d = {**d, "end_failed": d["end_step"] >= 0}
         for k, v in d.items():
             if k != "meta":
                 getattr(self, k).copy_(v)

@@ -216,7 +216,8 @@ def test_reward_filter_sums_the_unclipped_terms():
         isb.after_env_step(env, torch.zeros(2, dtype=torch.bool))
     clipped = torch.tensor([[0.1, 0.0]]).expand(T, 2)  # what PPO got: max(sum, 0)
     r = rollout(T, 2)
-    storage = SimpleNamespace(states=r.states, observations=r.obs, rewards=clipped, dones=r.dones, num_steps=T)
+    storage = SimpleNamespace(states=r.states, observations=r.obs, rewards=clipped, dones=r.dones, time_outs=r.dones,
+                              num_steps=T)  # fmt: skip
     starts = torch.zeros(T, 2, dtype=torch.bool)
     starts[0] = True
     isb.after_rollout(storage, starts)
@@ -225,3 +226,31 @@ def test_reward_filter_sums_the_unclipped_terms():
     assert v.env_id[: v.size].tolist().count(0) == T
     np.testing.assert_allclose(v.accumulated_reward[: v.size][v.env_id[: v.size] == 0].numpy(), [0, 0.1, 0.2, 0.3, 0.4],
                                atol=1e-6)  # fmt: skip
+
+
+def test_terminal_buffer_draws_from_a_window_before_failures():
+    """8 envs x 100 steps: envs 0-5 crash at t = 80, envs 6-7 time out at t = 80. The Terminal buffer's states lie
+    10..50 steps before a crash (never at a time-out, never the last step), spread over the window, <= 4 per episode."""
+    from buffer.strategies import SelectionContext, select
+
+    T, N = 100, 8
+    dones = torch.zeros(T, N, dtype=torch.bool)
+    dones[80] = True
+    time_outs = torch.zeros(T, N, dtype=torch.bool)
+    time_outs[80, 6:] = True
+    r = rollout(T, N, dones=dones)
+    r.time_outs = time_outs
+    v = VisitedStates(10_000, 3, 3, N, "cpu", VisitFilter())
+    v.insert(r)
+    g = torch.Generator().manual_seed(0)
+    ctx = SelectionContext(obs=v.obs[: v.size], terminal_candidates=lambda: v.terminal_candidates(10, 50, 4, g),
+                           values=lambda: None, embed=None, num_clusters=1, kmeans_iters=1, kmeans_tol=0.0,
+                           kmeans_max_points=1, generator=g)  # fmt: skip
+    cand = ctx.terminal_candidates()
+    assert cand.numel() == 6 * 4  # 4 of the 41 window states of each crashed episode
+    assert set(v.env_id[cand].tolist()) == set(range(6))
+    idx, _ = select("terminal", ctx, 16)
+    before_end = 80 - v.states[idx, 0]  # the states carry their time step
+    assert before_end.min() >= 10 and before_end.max() <= 50
+    assert len(set(before_end.tolist())) >= 8  # spread over the window, not piled at the last step
+    assert set(v.env_id[idx].tolist()) <= set(range(6))
