@@ -4,8 +4,9 @@ Runs {task} x {methods} x {seeds} as separate training processes (``apps.train_<
 (several share one GPU, or the CPU cores). Each run lives in ``OUT/<method>_s<seed>``; a finished run (its
 metrics reached ``--iterations``) is never redone, an interrupted one resumes from its checkpoint, so the same
 command can be repeated until the grid is complete. Flags after ``--`` go to every run (e.g. ``-- --track circle``).
-Methods are buffer names, optionally with ablation tags: ``cl+argpartition`` (the authors' positive mining),
-``<buffer>+accumulate`` (ISB accumulate mode). ``python -m apps.report OUT`` turns the grid into tables and curves.
+Methods are buffer names (the paper's variants), optionally with ablation tags: ``cl+argpartition`` (the authors'
+mining slip), ``cl+allanchors`` (our SupCon-style loss, every positive an anchor), ``<buffer>+accumulate`` (ISB
+accumulate mode). ``python -m apps.report OUT`` turns the grid into tables and curves.
 """
 
 from __future__ import annotations
@@ -23,7 +24,9 @@ from learn.io import read_metrics
 from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT
 
 BUFFERS = ("none", "random", "obs", "cl", "terminal", "value")
-TAGS = {"argpartition": ["--cl-authors-argpartition"], "accumulate": ["--isb-mode", "accumulate"]}
+TAGS = {"argpartition": ["--cl-authors-argpartition"], "allanchors": ["--cl-anchors", "all"],
+        "accumulate": ["--isb-mode", "accumulate"]}
+CL_ONLY_TAGS = ("argpartition", "allanchors")
 
 
 @dataclass(kw_only=True)
@@ -47,7 +50,7 @@ def method_flags(method: str) -> list[str]:
         raise ValueError(f"unknown method {method!r}: buffer must be one of {', '.join(BUFFERS)}")
     flags = ["--buffer", buffer]
     for tag in tags:
-        if tag not in TAGS or buffer == "none" or (tag == "argpartition" and buffer != "cl"):
+        if tag not in TAGS or buffer == "none" or (tag in CL_ONLY_TAGS and buffer != "cl"):
             raise ValueError(f"unknown or inapplicable tag {tag!r} in method {method!r}")
         flags += TAGS[tag]
     return flags

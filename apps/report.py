@@ -54,6 +54,8 @@ def method_name(cfg: dict) -> str:
         name += f"+{isb['isb_mode']}"
     if name.startswith("cl") and isb.get("cl_authors_argpartition"):
         name += "+argpartition"
+    if name.startswith("cl") and isb.get("cl_anchors", "single") == "all":
+        name += "+allanchors"
     return name
 
 

@@ -4,19 +4,20 @@ lie close together (Messikommer et al. 2024, Sec. III).
 Per PPO gradient step: for a fixed set of sub-trajectories (segments) of the current rollout, the value improvement
 D(s) = sum_t gamma^t A_GAE(s_t) is evaluated with the critic before and after the step; the segments whose
 improvement g = D_after - D_before is largest form the positive set P, the smallest the negative set Nn, and one Adam
-step on the projection f lowers the supervised-contrastive loss
+step on the projection f lowers the paper's soft-nearest-neighbour loss (Eq. 7) for one anchor a in P (the state of
+largest improvement)
 
-    L = mean_{i in P} -log( sum_{j in P, j != i} exp(s_ij / tau) / sum_{k in P u Nn, k != i} exp(s_ik / tau) ),
+    L = -log( sum_{j in P, j != a} exp(s_aj / tau) / sum_{k in P u Nn, k != a} exp(s_ak / tau) ),
 
 with s_ij the cosine similarity of f(x_i) and f(x_j) (positive exponent: similar states attract; the paper's Eq. 7
-writes exp(-g/tau) with g a similarity, a sign slip). Only the first state of each segment is embedded.
+writes exp(-g/tau) with g a similarity, a sign slip). ``anchors="all"`` is our SupCon-style variant (an ablation):
+the mean of L over every i in P as anchor. Only the first state of each segment is embedded.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -37,8 +38,16 @@ class Projection(nn.Module):
         return nn.functional.normalize(self.net(x), dim=-1)
 
 
-def contrastive_loss(z: torch.Tensor, pos: torch.Tensor, neg: torch.Tensor, tau: float) -> torch.Tensor:
-    """The loss above for embeddings z (M, E) (unit rows) and index sets pos, neg into z."""
+ANCHORS = ("single", "all")
+
+
+def contrastive_loss(
+    z: torch.Tensor, pos: torch.Tensor, neg: torch.Tensor, tau: float, anchors: str = "single"
+) -> torch.Tensor:
+    """The loss above for embeddings z (M, E) (unit rows) and index sets pos, neg into z; the single anchor is
+    pos[0] (``mine`` lists positives by decreasing improvement)."""
+    if anchors not in ANCHORS:
+        raise ValueError(f"anchors must be one of {ANCHORS}, got {anchors!r}")
     zp, zn = z[pos], z[neg]
     sim_pp = zp @ zp.T / tau  # (P, P)
     sim_pn = zp @ zn.T / tau  # (P, Nn)
@@ -46,18 +55,30 @@ def contrastive_loss(z: torch.Tensor, pos: torch.Tensor, neg: torch.Tensor, tau:
     sim_pp = sim_pp.masked_fill(eye, float("-inf"))
     log_num = torch.logsumexp(sim_pp, dim=1)
     log_den = torch.logsumexp(torch.cat([sim_pp, sim_pn], dim=1), dim=1)
-    return (log_den - log_num).mean()
+    per_anchor = log_den - log_num
+    return per_anchor[0] if anchors == "single" else per_anchor.mean()
 
 
-def mine(g: torch.Tensor, k: int, authors_argpartition: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
-    """Indices of the k largest (positives) and k smallest (negatives) improvements.
+def mine(
+    g: torch.Tensor, k: int, authors_argpartition: bool = False, generator: torch.Generator | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices of the k largest (positives, by decreasing g) and k smallest (negatives) improvements.
 
-    ``authors_argpartition`` reproduces the public code's ``np.argpartition(g, k)[-k:]`` for the positives, which
-    returns k arbitrary elements above the k-th smallest, not the k largest (an ablation only)."""
-    if authors_argpartition:
-        part = np.argpartition(g.detach().cpu().numpy(), k)
-        return torch.as_tensor(part[-k:], device=g.device), torch.as_tensor(part[:k], device=g.device)
-    return g.topk(k).indices, (-g).topk(k).indices
+    ``authors_argpartition`` is the ablation of the public code's ``np.argpartition(g, k)[-k:]``: argpartition only
+    guarantees that what lies past index k is above the k-th smallest element, and on a plain introselect (numpy
+    without its SIMD sort, which happens to fully sort <= 256 floats) the last k are arbitrary ones of those. So the
+    positives are k drawn at random from outside the bottom k, and -- the same slip mirrored for the negatives -- the
+    negatives k drawn at random from outside the top k (and not positives)."""
+    if not authors_argpartition:
+        return g.topk(k).indices, (-g).topk(k).indices
+    n = g.numel()
+    order = g.argsort(descending=True)  # order[:k] top k, order[-k:] bottom k
+    above_bottom = order[: n - k]
+    pos = above_bottom[torch.randperm(above_bottom.numel(), generator=generator)[:k].to(g.device)]
+    below_top = order[k:]
+    below_top = below_top[~torch.isin(below_top, pos)]
+    neg = below_top[torch.randperm(below_top.numel(), generator=generator)[:k].to(g.device)]
+    return pos, neg
 
 
 @dataclass

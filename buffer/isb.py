@@ -77,7 +77,11 @@ class BufferConfig:
     cl_max_len: int = 64
     """Longest sub-trajectory (a cap on compute; the authors run to the episode end)."""
     cl_authors_argpartition: bool = False
-    """Ablation: mine positives with the authors' np.argpartition(g, k)[-k:] instead of the true top-k."""
+    """Ablation: mine as the authors' np.argpartition(g, k)[-k:] does on a plain introselect (positives drawn from
+    outside the bottom k, negatives from outside the top k) instead of the true top-k / bottom-k."""
+    cl_anchors: Literal["single", "all"] = "single"
+    """single: the paper's loss, one anchor (the positive of largest improvement) against the other positives and
+    the negatives; all: our SupCon-style ablation, the mean over every positive as anchor."""
     isb_log_every: int = 100
     """Save the ISB (states, positions, clusters) every this many iterations to RUN/isb/; 0 disables."""
 
@@ -271,10 +275,10 @@ class InitialStateBuffer(RunnerHooks):
             self._d_before = d_after
             k = min(c.cl_num_pos, g.numel() // 2)
             if k >= 2:
-                pos, neg = mine(g, k, c.cl_authors_argpartition)
+                pos, neg = mine(g, k, c.cl_authors_argpartition, self.generator)
                 with torch.no_grad():
                     x = self.policy.normalize(self._segments.first_obs)
-                loss = contrastive_loss(self.projection(x), pos, neg, c.cl_tau)
+                loss = contrastive_loss(self.projection(x), pos, neg, c.cl_tau, c.cl_anchors)
                 loss.backward()
                 self._cl_loss.append(loss.detach())  # read once per iteration, not per step (no host sync)
         distributed.average_gradients(self.projection.parameters())

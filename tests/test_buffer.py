@@ -118,27 +118,41 @@ def test_nearest_to_centers_on_hand_made_clusters():
 def test_true_top_k_mining_and_the_authors_ablation():
     g = torch.tensor([5.0, 0.0, 9.0, 1.0, 7.0, 3.0, 8.0, 2.0, 6.0, 4.0, -1.0, 10.0])
     pos, neg = mine(g, 3)
-    assert sorted(pos.tolist()) == [2, 6, 11] and sorted(neg.tolist()) == [1, 3, 10]
-    # np.argpartition(g, k)[-k:] only guarantees elements above the k-th smallest
-    pos_a, neg_a = mine(g, 3, authors_argpartition=True)
-    expected = np.argpartition(g.numpy(), 3)
-    assert pos_a.tolist() == expected[-3:].tolist() and neg_a.tolist() == expected[:3].tolist()
-    # with 1000 candidates numpy's introselect leaves other elements at the end: not the 10 largest (990..999)
-    g2 = torch.randperm(1000, generator=torch.Generator().manual_seed(0)).float()
-    p2, _ = mine(g2, 10, authors_argpartition=True)
-    assert g2[p2].min() < 990
+    assert pos.tolist() == [11, 2, 6] and sorted(neg.tolist()) == [1, 3, 10]  # positives by decreasing g
 
 
-def test_contrastive_loss_against_direct_formula():
+def test_authors_argpartition_ablation_differs_from_top_k_at_256():
+    """At the default 256 segments numpy's SIMD argpartition returns the true top 10 (the slip would vanish); the
+    ablation draws the positives from outside the bottom 10 and the negatives from outside the top 10."""
+    gen = torch.Generator().manual_seed(0)
+    g = torch.randperm(256, generator=torch.Generator().manual_seed(1)).float()
+    top, bottom = set(range(246, 256)), set(range(10))
+    differ = 0
+    for _ in range(20):
+        pos, neg = mine(g, 10, authors_argpartition=True, generator=gen)
+        p, n = set(g[pos].int().tolist()), set(g[neg].int().tolist())
+        assert len(p) == len(n) == 10 and not p & n
+        assert not p & bottom and not n & top
+        differ += p != top or n != bottom
+    assert differ == 20
+
+
+def test_contrastive_loss_single_anchor_and_all_anchors():
+    """The paper's loss: anchor pos[0] against the other positives and the negatives, by hand; the 'all' variant
+    averages that over every positive as anchor."""
     g = torch.Generator().manual_seed(0)
     z = torch.nn.functional.normalize(torch.randn(9, 4, generator=g), dim=1)
-    pos, neg, tau = torch.tensor([0, 3, 5, 7]), torch.tensor([1, 2, 8]), 0.5
-    total = 0.0
-    for i in pos.tolist():
+    pos, neg, tau = torch.tensor([3, 0, 5, 7]), torch.tensor([1, 2, 8]), 0.5
+
+    def anchored(i):
         num = sum(math.exp(float(z[i] @ z[j]) / tau) for j in pos.tolist() if j != i)
         den = sum(math.exp(float(z[i] @ z[k]) / tau) for k in pos.tolist() + neg.tolist() if k != i)
-        total += -math.log(num / den)
-    assert contrastive_loss(z, pos, neg, tau).item() == pytest.approx(total / len(pos), rel=1e-5)
+        return -math.log(num / den)
+
+    assert contrastive_loss(z, pos, neg, tau).item() == pytest.approx(anchored(3), rel=1e-5)
+    mean_all = sum(anchored(i) for i in pos.tolist()) / len(pos)
+    assert contrastive_loss(z, pos, neg, tau, anchors="all").item() == pytest.approx(mean_all, rel=1e-5)
+    assert abs(anchored(3) - mean_all) > 1e-3  # the two forms differ on this input
 
 
 def test_value_improvement_hand_computed():

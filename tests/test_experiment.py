@@ -11,8 +11,9 @@ TINY = ["--", "--device", "cpu", "--track", "circle", "--num-envs", "8", "--ppo.
 
 def test_method_flags():
     assert method_flags("cl+argpartition") == ["--buffer", "cl", "--cl-authors-argpartition"]
+    assert method_flags("cl+allanchors") == ["--buffer", "cl", "--cl-anchors", "all"]
     assert method_flags("random+accumulate") == ["--buffer", "random", "--isb-mode", "accumulate"]
-    for bad in ("bogus", "none+accumulate", "obs+argpartition", "cl+nope"):
+    for bad in ("bogus", "none+accumulate", "obs+argpartition", "random+allanchors", "cl+nope"):
         with pytest.raises(ValueError):
             method_flags(bad)
 
