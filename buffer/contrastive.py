@@ -99,17 +99,17 @@ def draw_segments(
     eligible: torch.Tensor,
     num: int,
     min_len: int,
-    max_len: int,
+    max_len: int | None,
     generator: torch.Generator,
 ) -> Segments | None:
     """Draw ``num`` segments from a rollout (obs (T, N, O), rewards/dones (T, N)) starting at eligible (T, N)
-    states: each runs to its episode's end or is truncated (at ``max_len`` or one step before the rollout's end, so
-    that V(s_L) exists for the bootstrap). Segments shorter than ``min_len`` are not drawn. None if none qualify."""
+    states: each runs to its episode's end or is truncated (at ``max_len`` when given, or one step before the
+    rollout's end, so that V(s_L) exists for the bootstrap). Segments shorter than ``min_len`` are not drawn. None if none qualify."""
     T, N = rewards.shape
     t = torch.arange(T, device=rewards.device)[:, None].expand(T, N)
     idx = next_done_index(dones)
     to_end = torch.where(idx < T, idx - t + 1, T - 1 - t)  # ends at a done, or truncated before T-1
-    length = to_end.clamp(max=max_len)
+    length = to_end.clamp(max=max_len) if max_len is not None else to_end
     ok = (eligible & (length >= min_len)).flatten().nonzero().squeeze(1)
     if ok.numel() == 0:
         return None

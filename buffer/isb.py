@@ -74,8 +74,10 @@ class BufferConfig:
     """Sub-trajectories drawn per policy update to measure value improvements."""
     cl_min_len: int = 16
     """Shortest sub-trajectory."""
-    cl_max_len: int = 64
-    """Longest sub-trajectory (a cap on compute; the authors run to the episode end)."""
+    cl_max_len: int | None = None
+    """Longest sub-trajectory; None: to the episode's end (the authors'), or one step before the rollout's end. A
+    cap (e.g. 64) saves critic passes on long rollouts (the drone's are 250 steps) at the cost of truncated value
+    improvements."""
     cl_authors_argpartition: bool = False
     """Ablation: mine as the authors' np.argpartition(g, k)[-k:] does on a plain introselect (positives drawn from
     outside the bottom k, negatives from outside the top k) instead of the true top-k / bottom-k."""
@@ -99,7 +101,7 @@ def validate_buffer(cfg: BufferConfig) -> None:
     if not 0 <= lo <= hi or cfg.terminal_per_episode < 1:
         raise ValueError(f"need 0 <= terminal_window lo <= hi and terminal_per_episode >= 1, got {cfg.terminal_window}, "
                          f"{cfg.terminal_per_episode}")  # fmt: skip
-    if cfg.cl_min_len < 1 or cfg.cl_max_len < cfg.cl_min_len:
+    if cfg.cl_min_len < 1 or (cfg.cl_max_len is not None and cfg.cl_max_len < cfg.cl_min_len):
         raise ValueError("need 1 <= cl_min_len <= cl_max_len")
 
 

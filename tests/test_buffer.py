@@ -177,6 +177,11 @@ def test_draw_segments_stop_at_episode_end():
     assert seg.lengths.tolist() == [4, 4, 4, 4]  # t = 2..5 inclusive
     assert seg.first_obs.squeeze(-1).tolist() == [2.0] * 4
     assert draw_segments(obs, torch.ones(T, N), dones, eligible, 4, 5, 20, torch.Generator()) is None
+    # no cap: a segment from t = 6 (after the done) runs to one step before the rollout's end; a cap of 2 cuts it
+    eligible[:] = False
+    eligible[6] = True
+    assert draw_segments(obs, torch.ones(T, N), dones, eligible, 1, 1, None, torch.Generator()).lengths.tolist() == [3]
+    assert draw_segments(obs, torch.ones(T, N), dones, eligible, 1, 1, 2, torch.Generator()).lengths.tolist() == [2]
 
 
 def test_cl_separates_two_skills_with_opposite_improvement():
