@@ -227,8 +227,8 @@ def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
     from tests.test_rerun import column
 
     out = tmp_path / buffer
-    isb = ["--isb-prob", "1.0", "--min-steps-since-start", "2", "--min-accumulated-reward", "-1e9", "--isb-size", "16", "--num-clusters", "4",
-           "--cl-num-segments", "16", "--cl-min-len", "4", "--rerun", "train.rrd", "--rerun-every", "1"]  # fmt: skip
+    isb = ["--isb-prob", "1.0", "--min-steps-since-start", "2", "--min-accumulated-reward", "-1e9", "--isb-size", "16",
+           "--num-clusters", "4", "--cl-num-segments", "16", "--cl-min-len", "4", "--rerun", "train.rrd", "--rerun-every", "1"]  # fmt: skip
     main(["--device", "cpu", "--num-envs", "4", "--iterations", "2", "--eval-every", "2", "--eval-episode-s", "0.2",
           "--env.terrain.num-rows", "2", "--env.terrain.types", *TYPES, "--no-progress", "--out", str(out),
           "--buffer", buffer, *(isb if buffer == "cl" else [])])  # fmt: skip
