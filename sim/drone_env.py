@@ -12,7 +12,7 @@ import warp as wp
 from sim import drone_kernels as K
 from sim.protocol import resolve_device
 from sim.quadrotor import QuadrotorParams
-from sim.state_io import gather_rows, restore_inputs, scatter_rows_masked
+from sim.state_io import capture_ids, gather_rows, restore_inputs, scatter_rows_masked
 from sim.tracks import Track, get_track, track_to_warp
 
 
@@ -150,7 +150,7 @@ class DroneRacingEnv:
     def capture(self, env_ids: torch.Tensor | None = None) -> torch.Tensor:
         if env_ids is None:
             return self.states.clone()
-        ids = env_ids.to(device=self.device, dtype=torch.int32)
+        ids = capture_ids(env_ids, self)
         out = torch.empty((ids.shape[0], self.state_dim), dtype=torch.float32, device=self.device)
         gather_rows(self._rows, wp.from_torch(ids), wp.from_torch(out))
         return out

@@ -21,7 +21,7 @@ from sim.actuator_net import actuator_net
 from sim.anymal import anymal_builder
 from sim.heightscan import HeightScanner
 from sim.protocol import resolve_device
-from sim.state_io import restore_inputs
+from sim.state_io import capture_ids, restore_inputs
 from sim.terrain import Terrain, TerrainConfig, generate_terrain
 
 # ANYmal C default joint angles [rad], legged_gym's order LF, RF, LH, RH x (HAA, HFE, KFE)
@@ -466,7 +466,7 @@ class QuadrupedEnv:
     def capture(self, env_ids: torch.Tensor | None = None) -> torch.Tensor:
         if env_ids is None:
             env_ids = torch.arange(self.num_envs, device=self.device)
-        ids = env_ids.to(device=self.device, dtype=torch.int32).contiguous()
+        ids = capture_ids(env_ids, self)
         out = torch.empty((ids.shape[0], self.state_dim), dtype=torch.float32, device=self.device)
         s = self.state_0
         self._launch(K.gather_state_kernel, tuple(out.shape),

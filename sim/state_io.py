@@ -39,9 +39,31 @@ def scatter_rows_masked(src: wp.array2d, mask: wp.array, dst: wp.array2d) -> Non
     wp.launch(scatter_rows_masked_kernel, dim=dst.shape, inputs=[src, mask, dst], device=dst.device)
 
 
+def capture_ids(env_ids: torch.Tensor, env) -> torch.Tensor:
+    """``capture``'s env ids as a contiguous int32 tensor on the env's device, after checking on the host that they
+    are a 1-D integer tensor within [0, num_envs) -- a gather kernel would read past its arrays otherwise.
+
+    The check reads the ids' min and max (one host sync on CUDA); the training loop never pays it: the runner and
+    the ISB capture all envs (``env_ids=None``) and restore through a per-env mask, which cannot address a
+    missing env."""
+    if not isinstance(env_ids, torch.Tensor) or env_ids.dim() != 1:
+        raise ValueError("capture: env_ids must be a 1-D tensor of env indices")
+    if env_ids.dtype == torch.bool or env_ids.dtype.is_floating_point or env_ids.dtype.is_complex:
+        raise ValueError(f"capture: env_ids must be an integer tensor, got {env_ids.dtype}")
+    if env_ids.numel():
+        lo, hi = (int(v) for v in torch.aminmax(env_ids))
+        if lo < 0 or hi >= env.num_envs:
+            raise ValueError(f"capture: env ids must lie in [0, {env.num_envs}), got {lo}..{hi}")
+    return env_ids.to(device=env.device, dtype=torch.int32).contiguous()
+
+
 def restore_inputs(states: torch.Tensor, mask: torch.Tensor, env) -> tuple[wp.array, wp.array]:
-    """Checked, contiguous Warp views of ``restore``'s states (num_envs, state_dim) and mask (num_envs,)."""
+    """Checked, contiguous Warp views of ``restore``'s states (num_envs, state_dim) and bool mask (num_envs,)."""
     if states.shape != (env.num_envs, env.state_dim) or mask.shape != (env.num_envs,):
         raise ValueError(f"restore: states {tuple(states.shape)} / mask {tuple(mask.shape)} do not match env")
+    if mask.dtype != torch.bool:
+        raise ValueError(f"restore: mask must be a bool tensor (one entry per env), got {mask.dtype}")
+    if not states.dtype.is_floating_point:
+        raise ValueError(f"restore: states must be a floating-point tensor, got {states.dtype}")
     src = wp.from_torch(states.to(device=env.device, dtype=torch.float32).contiguous())
     return src, wp.from_torch(mask.to(device=env.device, dtype=torch.bool).contiguous())

@@ -158,6 +158,26 @@ def test_restore_rejects_wrong_shapes(env):
         env.restore(torch.zeros(3, env.state_dim), torch.ones(3, dtype=torch.bool))
 
 
+@pytest.mark.parametrize("ids, message", [
+    (torch.tensor([0, 6]), r"\[0, 6\), got 0\.\.6"), (torch.tensor([1_000_000]), "must lie in"),
+    (torch.tensor([-1]), "must lie in"), (torch.tensor([0.0, 1.0]), "integer tensor"),
+    (torch.tensor([True, False]), "integer tensor"), (torch.tensor([[0, 1]]), "1-D"), ([0, 1], "1-D"),
+])  # fmt: skip
+def test_capture_rejects_ids_outside_the_env(env, ids, message):
+    """An id past num_envs used to read whatever lay past the arrays (1 000 000: a segmentation fault)."""
+    with pytest.raises(ValueError, match=message):
+        env.capture(ids)
+    assert env.capture(torch.tensor([5, 0], dtype=torch.int64)).shape == (2, env.state_dim)
+    assert env.capture(torch.tensor([], dtype=torch.int64)).shape == (0, env.state_dim)
+
+
+def test_restore_rejects_a_mask_that_is_not_bool(env):
+    with pytest.raises(ValueError, match="bool tensor"):
+        env.restore(env.capture(), torch.ones(env.num_envs, dtype=torch.int64))
+    with pytest.raises(ValueError, match="floating-point"):
+        env.restore(env.capture().long(), torch.ones(env.num_envs, dtype=torch.bool))
+
+
 def test_unknown_track_is_one_line_error():
     with pytest.raises(ValueError, match="unknown track 'nope'"):
         get_track("nope")

@@ -331,3 +331,13 @@ def test_dc_motor_env_stands_and_applies_its_torques():
     assert torch.all(f[:, 6:].abs() <= 80.0) and f[:, 6:].abs().sum() > 100.0  # the legs carry ~50 kg
     gain = env.solver.mjw_model.actuator_gainprm.numpy()[..., 0]
     assert np.all(gain == 0.0)
+
+
+def test_capture_and_restore_check_their_inputs(env):
+    """Ids outside [0, 4) or of a non-integer dtype, and a non-bool restore mask, are one-line errors."""
+    for ids in (torch.tensor([4]), torch.tensor([-1, 0]), torch.tensor([0.5])):
+        with pytest.raises(ValueError, match="capture"):
+            env.capture(ids)
+    with pytest.raises(ValueError, match="bool tensor"):
+        env.restore(env.capture(), torch.tensor([1, 0, 1, 0]))
+    assert torch.equal(env.capture(torch.tensor([3, 1]))[0], env.capture()[3])
