@@ -66,6 +66,7 @@ def validate(cfg: DroneTrainConfig) -> None:
     if cfg.num_eval_envs <= 0:
         raise ValueError(f"env counts must be positive (num_eval_envs={cfg.num_eval_envs})")
     get_track(cfg.track)
+    cfg.env.validate()
 
 
 def run_drone(cfg: DroneTrainConfig) -> dict[str, float]:

@@ -10,6 +10,7 @@ import torch
 import warp as wp
 
 from sim import drone_kernels as K
+from sim.checks import non_negative, positive, require
 from sim.protocol import resolve_device
 from sim.quadrotor import QuadrotorParams
 from sim.state_io import capture_ids, gather_rows, restore_inputs, scatter_rows_masked
@@ -42,6 +43,13 @@ class DroneEnvConfig:
     """Half-width of the uniform start-velocity noise per axis [m/s]."""
     quad: QuadrotorParams = field(default_factory=QuadrotorParams)
 
+    def validate(self) -> None:
+        positive(self, "episode_length_s", prefix="env.")
+        require("env.laps", self.laps, isinstance(self.laps, int) and self.laps >= 1, "an integer >= 1")
+        non_negative(self, "w_progress", "w_gate", "w_rate", "w_action_rate", "crash_penalty", "start_pos_noise",
+                     "start_yaw_noise", "start_vel_noise", prefix="env.")  # fmt: skip
+        self.quad.validate(prefix="env.quad.")
+
 
 class DroneRacingEnv:
     """``num_envs`` quadrotors racing one track; every buffer is allocated once and viewed by torch zero-copy.
@@ -61,6 +69,7 @@ class DroneRacingEnv:
     ):
         if num_envs <= 0:
             raise ValueError(f"num_envs must be positive, got {num_envs}")
+        cfg.validate()
         self.cfg = cfg
         self.track: Track = get_track(track)
         self.num_envs = num_envs

@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
+from sim.checks import finite, non_negative, positive, require
+
 
 @dataclass(kw_only=True)
 class QuadrotorParams:
@@ -58,6 +60,18 @@ class QuadrotorParams:
     """Duration of one policy step [s] (50 Hz)."""
     max_substep_dt: float = 0.0025
     """Upper bound on the integration substep [s]."""
+
+    def validate(self, prefix: str = "quad.") -> None:
+        """One-line errors for parameters no quadrotor has (non-positive masses, inertias, time constants...)."""
+        positive(self, "mass", "inertia", "thrust_coef", "motor_omega_max", "motor_thrust_max", "motor_tau",
+                 "rate_gain", "rate_max", "policy_dt", "max_substep_dt", prefix=prefix)  # fmt: skip
+        non_negative(self, "kappa", "motor_omega_min", "drag", "gravity", prefix=prefix)
+        finite(self, "arm_x", "arm_y", "spin", prefix=prefix)
+        require(prefix + "motor_omega_min", self.motor_omega_min, self.motor_omega_min < self.motor_omega_max,
+                f"< motor_omega_max ({self.motor_omega_max})")  # fmt: skip
+        hover = self.mass * self.gravity
+        require(prefix + "motor_thrust_max", self.motor_thrust_max, 4 * self.motor_thrust_max > hover,
+                f"> mass * gravity / 4 = {hover / 4:.3g} N (the drone must be able to hover)")  # fmt: skip
 
     @property
     def num_substeps(self) -> int:

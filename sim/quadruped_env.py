@@ -9,7 +9,7 @@ and solver reset of the reset worlds -> observation kernel. Implements ``sim.pro
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import torch
@@ -19,6 +19,7 @@ from sim import quadruped_kernels as K
 from sim.actuator_net import STATE_SIZE as ACTUATOR_STATE_SIZE
 from sim.actuator_net import actuator_net
 from sim.anymal import anymal_builder
+from sim.checks import finite, non_negative, ordered_range, positive, require
 from sim.heightscan import HeightScanner
 from sim.protocol import resolve_device
 from sim.state_io import capture_ids, restore_inputs
@@ -134,6 +135,18 @@ class QuadrupedEnvConfig:
     terrain: TerrainConfig = field(default_factory=TerrainConfig)
 
     def validate(self) -> None:
+        p = "env."
+        positive(self, "episode_length_s", "sim_dt", "effort_limit", "saturation_effort", "velocity_limit",
+                 "action_scale", "clip_actions", "tracking_sigma", "resampling_time_s", "max_joint_speed",
+                 "max_base_speed", "impratio", prefix=p)  # fmt: skip
+        non_negative(self, "kp", "kd", "noise_level", "push_interval_s", "max_push_vel", "terrain_friction",
+                     "command_vx", "command_vy", "command_yaw", prefix=p)  # fmt: skip
+        finite(self.rewards, *(f.name for f in fields(self.rewards)), prefix=p + "rewards.")
+        for name in ("decimation", "solver_iterations", "ls_iterations", "njmax", "nconmax"):
+            v = getattr(self, name)
+            require(p + name, v, isinstance(v, int) and v >= 1, "an integer >= 1")
+        ordered_range(self, "friction_range", prefix=p, low=0.0)
+        ordered_range(self, "added_mass_range", prefix=p)
         if self.actuator not in ACTUATORS:
             raise ValueError(f"actuator must be one of {tuple(ACTUATORS)}, got {self.actuator!r}")
         if self.cone not in CONES:

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import RegularGridInterpolator
 
+from sim.checks import non_negative, positive, require
+
 TERRAIN_TYPES = ("flat", "smooth_slope", "rough_slope", "stairs_up", "stairs_down", "discrete")
 
 
@@ -52,6 +54,22 @@ class TerrainConfig:
     seed: int = 0
 
     def validate(self) -> None:
+        p = "env.terrain."
+        positive(self, "tile_size", "horizontal_scale", "vertical_scale", "platform_size", "rough_downsample",
+                 "stair_width", "obstacle_min_size", "obstacle_max_size", prefix=p)  # fmt: skip
+        non_negative(self, "slope_per_difficulty", "rough_noise", "stair_height_base", "stair_height_per_difficulty",
+                     "obstacle_height_base", "obstacle_height_per_difficulty", prefix=p)  # fmt: skip
+        pixels = self.tile_size / self.horizontal_scale
+        require(p + "tile_size", self.tile_size, pixels >= 8 and abs(pixels - round(pixels)) < 1e-6,
+                f"a whole multiple (>= 8) of horizontal_scale {self.horizontal_scale}")  # fmt: skip
+        require(p + "platform_size", self.platform_size, self.platform_size <= self.tile_size,
+                f"<= tile_size {self.tile_size}")  # fmt: skip
+        require(p + "obstacle_max_size", self.obstacle_max_size, self.obstacle_min_size < self.obstacle_max_size
+                <= self.tile_size, "in (obstacle_min_size, tile_size]")  # fmt: skip
+        for name in ("num_rows", "num_obstacles"):
+            v = getattr(self, name)
+            require(p + name, v, isinstance(v, int) and v >= (1 if name == "num_rows" else 0), "a whole number"
+                    + (" >= 1" if name == "num_rows" else " >= 0"))  # fmt: skip
         unknown = [t for t in self.types if t not in TERRAIN_TYPES]
         if unknown:
             raise ValueError(f"unknown terrain type(s) {unknown}; known: {', '.join(TERRAIN_TYPES)}")
