@@ -17,11 +17,11 @@ from tempfile import TemporaryDirectory
 
 import numpy as np
 import torch
-import tyro
 from sklearn.cluster import KMeans
 
 from apps.train_drone import DroneTrainConfig, drone_buffer, drone_ppo, run_drone
 from buffer.kmeans import kmeans
+from learn.config import cli
 from learn.io import read_metrics
 from sim.protocol import resolve_device
 
@@ -89,7 +89,7 @@ def bench_strategy(cfg: BenchBufferConfig, device: str, strategy: str) -> dict[s
 
 
 def main(argv: list[str] | None = None) -> None:
-    cfg = tyro.cli(BenchBufferConfig, args=argv)
+    cfg = cli(BenchBufferConfig, argv)
     device = resolve_device(cfg.device)
     out: dict = {"device": device, "gpu": torch.cuda.get_device_name(0) if device.startswith("cuda") else None}
     out["kmeans"] = bench_kmeans(cfg, device)

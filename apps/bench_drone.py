@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import tyro
 import warp as wp
 
 from apps.train_drone import drone_ppo
+from learn.config import cli
 from learn.modules import ActorCritic
 from sim.drone_env import DroneEnvConfig, DroneRacingEnv
 from sim.quadrotor import QuadrotorBatch, QuadrotorParams
@@ -87,7 +87,7 @@ def bench_one(device: str, n: int, cfg: BenchConfig) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    cfg = tyro.cli(BenchConfig, args=argv)
+    cfg = cli(BenchConfig, argv)
     rows = []
     for device in cfg.devices:
         for n in cfg.sizes:

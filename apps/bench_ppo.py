@@ -17,9 +17,9 @@ from tempfile import TemporaryDirectory
 
 import numpy as np
 import torch
-import tyro
 
 from apps.train_drone import drone_ppo
+from learn.config import cli
 from learn.io import read_metrics
 from learn.runner import OnPolicyRunner, RunnerConfig
 from sim.drone_env import DroneEnvConfig, DroneRacingEnv
@@ -108,7 +108,7 @@ def run_rsl_rl(cfg: BenchPPOConfig, device: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    cfg = tyro.cli(BenchPPOConfig, args=argv)
+    cfg = cli(BenchPPOConfig, argv)
     device = resolve_device(cfg.device)
     res = {"config": {k: str(v) for k, v in vars(cfg).items()}, "ours": run_ours(cfg, device),
            "rsl_rl": run_rsl_rl(cfg, device)}  # fmt: skip

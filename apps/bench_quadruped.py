@@ -18,10 +18,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-import tyro
 import warp as wp
 
 from apps.bench_drone import timed
+from learn.config import cli
 from learn.ppo import PPOConfig
 from learn.runner import OnPolicyRunner, RunnerConfig
 from sim.protocol import resolve_device
@@ -77,7 +77,7 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    cfg = tyro.cli(BenchConfig, args=argv)
+    cfg = cli(BenchConfig, argv)
     device = resolve_device(cfg.device)
     name = torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"
     rows = [bench_size(n, cfg, device) for n in cfg.sizes]

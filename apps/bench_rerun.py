@@ -13,12 +13,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from tempfile import TemporaryDirectory
 
-import tyro
-
 from apps.train_drone import drone_buffer, drone_ppo
 from apps.train_quadruped import quadruped_buffer
 from buffer.isb import InitialStateBuffer
 from buffer.rerun_log import TrainingRecorder
+from learn.config import cli
 from learn.ppo import PPOConfig
 from learn.runner import OnPolicyRunner, RunnerConfig
 from sim.drone_env import DroneEnvConfig, DroneRacingEnv
@@ -38,7 +37,7 @@ class BenchRerunConfig:
 
 
 def main(argv: list[str] | None = None) -> None:
-    cfg = tyro.cli(BenchRerunConfig, args=argv)
+    cfg = cli(BenchRerunConfig, argv)
     device = resolve_device(cfg.device)
     if cfg.task == "drone":
         isb_cfg, ppo = drone_buffer(), drone_ppo()

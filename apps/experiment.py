@@ -18,8 +18,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import tyro
-
+from learn.config import cli
 from learn.io import read_metrics
 from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT
 
@@ -129,7 +128,7 @@ def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     extra = argv[argv.index("--") + 1 :] if "--" in argv else []
     own = argv[: argv.index("--")] if "--" in argv else argv
-    cfg = tyro.cli(ExperimentConfig, args=own)
+    cfg = cli(ExperimentConfig, own)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # run the cleanup in run_grid's finally
     try:
         failed = run_grid(cfg, extra)

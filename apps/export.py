@@ -14,6 +14,7 @@ from pathlib import Path
 import tyro
 
 from apps.play import TASKS, load_policy, run_task
+from learn.config import cli
 from learn.export import export_policy
 
 
@@ -24,7 +25,7 @@ class ExportConfig:
 
 
 def main(argv: list[str] | None = None) -> None:
-    cfg = tyro.cli(ExportConfig, args=argv)
+    cfg = cli(ExportConfig, argv)
     try:
         _, policy = load_policy(cfg.run_dir, "cpu")
         num_obs = TASKS[run_task(cfg.run_dir)][1].num_obs

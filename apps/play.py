@@ -20,7 +20,7 @@ import tyro
 
 from apps.train_drone import DroneTrainConfig
 from apps.train_quadruped import QuadrupedTrainConfig, validation_config
-from learn.config import load_config
+from learn.config import cli, load_config
 from learn.evaluate import evaluate_first_episodes
 from learn.modules import ActorCritic
 from learn.ppo import build_policy
@@ -110,7 +110,7 @@ def record_episodes(env, policy: ActorCritic | StandStill, path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    cfg = tyro.cli(PlayConfig, args=argv)
+    cfg = cli(PlayConfig, argv)
     try:
         if cfg.episodes <= 0:
             raise ValueError(f"episodes must be positive, got {cfg.episodes}")

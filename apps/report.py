@@ -20,6 +20,7 @@ import numpy as np
 import tyro
 
 from apps.play import run_task
+from learn.config import cli
 from learn.io import read_metrics, write_json
 
 METRICS = {
@@ -152,7 +153,7 @@ def markdown(summary: dict, images: dict[str, list[str]]) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    cfg = tyro.cli(ReportConfig, args=argv)
+    cfg = cli(ReportConfig, argv)
     runs = find_runs(cfg.roots)
     if not runs:
         sys.exit(f"error: no evaluated runs (config.json + metrics.jsonl) under {', '.join(map(str, cfg.roots))}")

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import tyro
 
+from learn.config import cli
+
 
 @dataclass(kw_only=True)
 class ViewConfig:
@@ -29,7 +31,7 @@ def find_recording(run_dir: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    cfg = tyro.cli(ViewConfig, args=argv)
+    cfg = cli(ViewConfig, argv)
     try:
         path = find_recording(cfg.run_dir)
     except ValueError as e:

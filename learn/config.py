@@ -5,8 +5,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import json
+import sys
 import types
 import typing
 from pathlib import Path
@@ -81,4 +84,34 @@ def parse_cli(cls: type[T], argv: list[str] | None = None) -> T:
             raise SystemExit(f"error: {e}") from None
         if flag == "--config":
             del args[i : i + 2]
-    return tyro.cli(cls, args=args, default=default)
+    return cli(cls, args, default)
+
+
+def cli(cls: type[T], args: list[str] | None = None, default: T | None = None) -> T:
+    """tyro.cli, with its boxed parse errors turned into the one-line ``error: ...`` every app prints."""
+    buf = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(buf), contextlib.redirect_stdout(buf):
+            cfg = tyro.cli(cls, args=args, default=default)
+    except SystemExit as e:
+        if e.code in (0, None):  # --help
+            sys.stdout.write(buf.getvalue())
+            raise
+        raise SystemExit(f"error: {tyro_message(buf.getvalue())}") from None
+    sys.stdout.write(buf.getvalue())
+    return cfg
+
+
+def tyro_message(text: str) -> str:
+    """The first message of a tyro error box (plain text when not on a terminal): the lines after its title up to
+    the next rule, joined into one."""
+    lines = [line.strip() for line in text.splitlines()]
+    rule = lambda s: bool(s) and set(s) <= set("-─━╌")  # noqa: E731
+    body = [s for s in lines if s]
+    start = next((i + 1 for i, s in enumerate(body) if rule(s)), 0)
+    message = []
+    for s in body[start:]:
+        if rule(s):
+            break
+        message.append(s)
+    return " ".join(message) or (body[0] if body else "bad command-line arguments")
