@@ -43,6 +43,11 @@ def validate_common(cfg: Any, num_envs: int) -> None:
         raise ValueError(f"env counts must be positive (num_envs={num_envs})")
     if cfg.iterations <= 0:
         raise ValueError(f"iterations must be positive, got {cfg.iterations}")
+    cfg.ppo.validate()
+    if cfg.seed < 0:
+        raise ValueError(f"seed must be >= 0, got {cfg.seed}")
+    if cfg.save_every <= 0 or cfg.eval_every < 0:
+        raise ValueError(f"need save_every >= 1 and eval_every >= 0 (got {cfg.save_every}, {cfg.eval_every})")
     if cfg.ppo.num_minibatches <= 0 or (num_envs * cfg.ppo.num_steps_per_env) < cfg.ppo.num_minibatches:
         raise ValueError("num_minibatches must be in [1, num_envs * num_steps_per_env]")
     validate_buffer(cfg.isb)

@@ -79,6 +79,8 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
         raise ValueError(f"task must be drone or quadruped, got {cfg.task!r}")
     if cfg.parallel < 1 or cfg.iterations < 1 or not cfg.seeds or not cfg.methods:
         raise ValueError("need parallel >= 1, iterations >= 1 and at least one method and seed")
+    if min(cfg.seeds) < 0 or len(set(cfg.seeds)) != len(cfg.seeds):
+        raise ValueError(f"seeds must be distinct and >= 0, got {cfg.seeds}")
     for m in cfg.methods:
         method_flags(m)
     jobs = []

@@ -6,7 +6,7 @@
 # then the stand-still reference on rung a's task (apps.play --stand-still; once per run dir, cached there).
 # Run on the device machine after the bundle is installed (../shared/gpu/README.md); resumable: call it again on
 # the same machine and every run continues from its checkpoint (a finished rung is skipped).
-#   [LADDER_ARGS="..."] [QUAD_DEVICE=cuda:0] scripts/gpu_ladder.sh SECONDS
+#   [LADDER_RUNGS="a b c"] [LADDER_ARGS="..."] [QUAD_DEVICE=cuda:0] scripts/gpu_ladder.sh SECONDS
 # LADDER_ARGS: extra train_quadruped flags for every rung; QUAD_DEVICE: e.g. cpu for a local smoke test.
 # Runs stop after SECONDS; the whole script ends within SECONDS + 100 s.
 # Results go to $OUT, 8 files (as many as a device call brings back: keep anything else out of $OUT; stdout is
@@ -53,6 +53,7 @@ EOF
 declare -A pids=()
 for i in "${!names[@]}"; do
   name=${names[$i]} dir=runs/${names[$i]}
+  case " ${LADDER_RUNGS:-a b c} " in *" ${name:7:1} "*) ;; *) echo "$name: not in LADDER_RUNGS, skipped"; continue ;; esac
   done_it=$(last_iteration "$dir")
   if [ -f "$dir/checkpoint.pt" ] && [ "$done_it" -ge "${iters[$i]}" ]; then
     echo "$name: finished ($done_it/${iters[$i]} iterations), skipped"; continue

@@ -15,14 +15,20 @@ import torch
 
 
 def resolve_device(device: str) -> str:
-    """'auto' -> 'cuda:0' when a CUDA device is present, else 'cpu'; a CUDA request without one is an error."""
+    """'auto' -> 'cuda:0' when a CUDA device is present, else 'cpu'; 'cuda' -> 'cuda:0'; 'cpu' and 'cuda:N' of an
+    existing device pass; anything else is a one-line error."""
     if device == "auto":
         return "cuda:0" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
+    if device == "cpu":
+        return device
+    index = device[5:] if device.startswith("cuda:") else ("0" if device == "cuda" else None)
+    if index is None or not index.isdigit():
+        raise ValueError(f"device must be auto, cpu, cuda or cuda:N, got {device!r}")
+    if not torch.cuda.is_available():
         raise ValueError(f"device {device!r} requested but no CUDA device is available")
-    if device == "cuda":
-        return "cuda:0"
-    return device
+    if int(index) >= torch.cuda.device_count():
+        raise ValueError(f"device {device!r} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
+    return f"cuda:{int(index)}"
 
 
 @runtime_checkable
