@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 import tyro
 
-from apps.train_drone import DroneTrainConfig
+from apps.train_drone import DroneTrainConfig, drone_track
 from apps.train_quadruped import QuadrupedTrainConfig, validation_config
 from learn.config import cli, load_config
 from learn.evaluate import evaluate_first_episodes
@@ -74,7 +74,7 @@ def load_run(run_dir: Path, device: str) -> tuple[DroneTrainConfig | QuadrupedTr
 
 def make_play_env(cfg: DroneTrainConfig | QuadrupedTrainConfig, num_envs: int, device: str, seed: int):
     if isinstance(cfg, DroneTrainConfig):
-        return DroneRacingEnv(cfg.env, num_envs, cfg.track, device, seed=seed)
+        return DroneRacingEnv(cfg.env, num_envs, drone_track(cfg), device, seed=seed)
     return QuadrupedEnv(validation_config(cfg), num_envs, device, seed=seed)
 
 

@@ -20,7 +20,7 @@ from buffer.isb import BufferConfig
 from learn.config import parse_cli
 from learn.ppo import PPOConfig
 from sim.drone_env import DroneEnvConfig, DroneRacingEnv
-from sim.tracks import get_track
+from sim.tracks import Track, get_track, track_from_json
 
 
 def drone_ppo() -> PPOConfig:
@@ -49,7 +49,9 @@ class DroneTrainConfig(RunSettings):
     num_envs: int = 100
     """Training envs."""
     track: str = "split_s"
-    """Race track: split_s | circle."""
+    """Race track: split_s | circle | PATH.json (a user-defined track, format in the README)."""
+    track_data: tyro.conf.Suppress[dict | None] = None
+    """A user track's contents, stored with the run so that play, resume and export need only the run directory."""
     out: Path = Path("runs/drone")
     """Run directory."""
     num_eval_envs: int = 100
@@ -65,17 +67,25 @@ def validate(cfg: DroneTrainConfig) -> None:
     validate_common(cfg, cfg.num_envs)
     if cfg.num_eval_envs <= 0:
         raise ValueError(f"env counts must be positive (num_eval_envs={cfg.num_eval_envs})")
-    get_track(cfg.track)
+    drone_track(cfg)
     cfg.env.validate()
+
+
+def drone_track(cfg: DroneTrainConfig) -> Track:
+    """The run's track: the user track stored in its config, else the built-in or file that ``--track`` names."""
+    return track_from_json(cfg.track_data, cfg.track) if cfg.track_data is not None else get_track(cfg.track)
 
 
 def run_drone(cfg: DroneTrainConfig) -> dict[str, float]:
     """Train a drone-racing policy (see ``apps.common.train``)."""
     validate(cfg)
+    track = drone_track(cfg)
+    if cfg.track_data is None and cfg.track.endswith(".json"):
+        cfg.track_data = track.to_json()
     return train(
         cfg,
-        lambda device, seed: DroneRacingEnv(cfg.env, cfg.num_envs, cfg.track, device, seed=seed),
-        lambda device: DroneRacingEnv(cfg.env, cfg.num_eval_envs, cfg.track, device, seed=cfg.seed + 10_000),
+        lambda device, seed: DroneRacingEnv(cfg.env, cfg.num_envs, track, device, seed=seed),
+        lambda device: DroneRacingEnv(cfg.env, cfg.num_eval_envs, track, device, seed=cfg.seed + 10_000),
         {"success": "eval/success_rate", "lap_s": "eval/lap_time", "isb": "buffer/isb_start_fraction"},
     )
 

@@ -65,13 +65,15 @@ class DroneRacingEnv:
     state_dim = K.STATE_DIM
 
     def __init__(
-        self, cfg: DroneEnvConfig, num_envs: int, track: str = "split_s", device: str = "cpu", seed: int = 0
-    ):
+        self, cfg: DroneEnvConfig, num_envs: int, track: str | Track = "split_s", device: str = "cpu",
+        seed: int = 0,
+    ):  # fmt: skip
         if num_envs <= 0:
             raise ValueError(f"num_envs must be positive, got {num_envs}")
         cfg.validate()
         self.cfg = cfg
-        self.track: Track = get_track(track)
+        self.track: Track = track if isinstance(track, Track) else get_track(track)
+        self.track.validate()
         self.num_envs = num_envs
         self.device = resolve_device(device)
         self.policy_dt = cfg.quad.policy_dt
@@ -193,13 +195,13 @@ class DroneRacingEnv:
     def scene(self) -> dict:
         """Static geometry for visualisation: the gates as boxes (centres [m], half sizes [m], xyzw rotations)."""
         t = self.track
-        outer = 0.5 * t.opening + t.frame_width
+        outer = t.half_sizes() + t.frame_width  # (G, 2)
         yaw = np.radians(np.array(t.gate_yaws_deg))
         quats = np.stack([np.zeros_like(yaw), np.zeros_like(yaw), np.sin(yaw / 2), np.cos(yaw / 2)], axis=1)
         return {
             "boxes": {
                 "centers": np.array(t.gate_centers, dtype=np.float32),
-                "half_sizes": np.tile(np.array([0.05, outer, outer], dtype=np.float32), (t.num_gates, 1)),
+                "half_sizes": np.concatenate([np.full((t.num_gates, 1), 0.05), outer], axis=1).astype(np.float32),
                 "quaternions": quats.astype(np.float32),
                 "labels": [f"G{i + 1}" for i in range(t.num_gates)],
             },

@@ -110,12 +110,11 @@ def gate_crossing(track: TrackData, gate: int, p0: wp.vec3, p1: wp.vec3) -> int:
         t = -l0[0] / (l1[0] - l0[0])
         y = wp.abs(l0[1] + t * (l1[1] - l0[1]))
         z = wp.abs(l0[2] + t * (l1[2] - l0[2]))
-        h = track.half_opening
-        outer = h + track.frame_width
-        if y <= h and z <= h:
+        h = track.half_sizes[gate]
+        if y <= h[0] and z <= h[1]:
             if forward:
                 result = 1
-        elif y <= outer and z <= outer:
+        elif y <= h[0] + track.frame_width and z <= h[1] + track.frame_width:
             result = 2
     return result
 
@@ -126,14 +125,14 @@ def write_observation(track: TrackData, s: DroneState, obs: wp.array2d(dtype=wp.
     body angular velocity [rad/s]). Corner order: (+y+z, -y+z, -y-z, +y-z) in the gate frame."""
     c = track.centers[s.gate]
     r = track.rotations[s.gate]
-    h = track.half_opening
+    h = track.half_sizes[s.gate]
     for k in range(4):
-        cy = h
+        cy = h[0]
         if k == 1 or k == 2:
-            cy = -h
-        cz = h
+            cy = -h[0]
+        cz = h[1]
         if k >= 2:
-            cz = -h
+            cz = -h[1]
         corner = c + wp.quat_rotate(r, wp.vec3(0.0, cy, cz))
         rel = wp.quat_rotate_inv(s.body.q, corner - s.body.p)
         for j in range(3):

@@ -1,4 +1,5 @@
-"""Race tracks: gates as (centre, yaw, opening), the start pose and the arena bounds.
+"""Race tracks: gates as (centre, yaw, opening width x height), the start pose and the arena bounds; built in
+(``TRACKS``) or read from a JSON file (``load_track_file``, format in the README).
 
 A gate's local frame has x along its normal (the passing direction, yaw about world z), y lateral and z up. A gate
 is passed when the drone's path crosses its plane from local x < 0 to x >= 0 inside the square opening. The frame
@@ -7,8 +8,10 @@ around the opening is ``frame_width`` wide on each side; crossing the plane thro
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import warp as wp
@@ -29,19 +32,30 @@ class Track:
     start: tuple[float, float, float]
     """Nominal start position [m]."""
     opening: float = GATE_OPENING
-    """Side of the square opening [m]."""
+    """Side of the square opening [m] of every gate without its own ``gate_sizes``."""
+    gate_sizes: tuple[tuple[float, float], ...] | None = None
+    """Per gate (width, height) of the opening [m]; None: every gate ``opening`` x ``opening``."""
     frame_width: float = 0.3
     """Width of the gate frame around the opening [m]."""
     margin: float = 4.0
     """Arena bounds: the box around gates and start, grown by this margin [m] (z from 0 up)."""
+    arena: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    """Explicit arena bounds (low corner, high corner) [m]; None: from ``margin``."""
 
     def __post_init__(self) -> None:
-        if len(self.gate_centers) != len(self.gate_yaws_deg) or len(self.gate_centers) < 2:
-            raise ValueError(f"track {self.name!r}: need >= 2 gates with one yaw each")
+        if len(self.gate_centers) != len(self.gate_yaws_deg) or len(self.gate_centers) < 1:
+            raise ValueError(f"track {self.name!r}: need >= 1 gate with one yaw each")
+        if self.gate_sizes is not None and len(self.gate_sizes) != len(self.gate_centers):
+            raise ValueError(f"track {self.name!r}: need one (width, height) per gate")
 
     @property
     def num_gates(self) -> int:
         return len(self.gate_centers)
+
+    def half_sizes(self) -> np.ndarray:
+        """(G, 2) half width and half height of each gate's opening [m]."""
+        sizes = self.gate_sizes if self.gate_sizes is not None else [(self.opening, self.opening)] * self.num_gates
+        return 0.5 * np.array(sizes, dtype=np.float32)
 
     def start_yaw(self) -> float:
         """Yaw [rad] that points the drone from the start towards the first gate."""
@@ -49,16 +63,91 @@ class Track:
         return math.atan2(d[1], d[0])
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        if self.arena is not None:
+            return np.array(self.arena[0], dtype=np.float64), np.array(self.arena[1], dtype=np.float64)
         pts = np.array([*self.gate_centers, self.start])
         lo = pts.min(axis=0) - self.margin
         hi = pts.max(axis=0) + self.margin
         lo[2] = 0.0
         return lo, hi
 
-    def corners_local(self) -> np.ndarray:
-        """The four opening corners in the gate frame, shape (4, 3) [m]: (+y+z, -y+z, -y-z, +y-z)."""
-        h = 0.5 * self.opening
-        return np.array([[0.0, h, h], [0.0, -h, h], [0.0, -h, -h], [0.0, h, -h]], dtype=np.float32)
+    def corners_local(self, gate: int = 0) -> np.ndarray:
+        """The four opening corners of a gate in its frame, shape (4, 3) [m]: (+y+z, -y+z, -y-z, +y-z)."""
+        hy, hz = self.half_sizes()[gate]
+        return np.array([[0.0, hy, hz], [0.0, -hy, hz], [0.0, -hy, -hz], [0.0, hy, -hz]], dtype=np.float32)
+
+    def validate(self) -> None:
+        """One-line errors for a track no drone can fly: non-positive sizes, gates or start outside the arena,
+        overlapping gates."""
+        name = f"track {self.name!r}"
+        vals = [*np.ravel(self.gate_centers), *self.gate_yaws_deg, *self.start, self.frame_width]
+        if not all(math.isfinite(v) for v in vals) or self.frame_width < 0:
+            raise ValueError(f"{name}: coordinates must be finite and frame_width >= 0")
+        half = self.half_sizes()
+        if not np.all(np.isfinite(half) & (half > 0)):
+            raise ValueError(f"{name}: gate openings must be positive, got {(2 * half).tolist()}")
+        lo, hi = self.bounds()
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
+            raise ValueError(f"{name}: arena must be (low corner, high corner) with low < high, got {lo}, {hi}")
+        reach = np.sqrt((half**2).sum(axis=1)) + self.frame_width  # a gate's frame fits in this sphere
+        for g, (c, r) in enumerate(zip(np.array(self.gate_centers), reach)):
+            if np.any(c - r < lo) or np.any(c + r > hi):
+                raise ValueError(f"{name}: gate {g} (centre {c.tolist()}, frame radius {r:.2f} m) leaves the arena")
+        if np.any(np.array(self.start) < lo) or np.any(np.array(self.start) > hi):
+            raise ValueError(f"{name}: start {list(self.start)} lies outside the arena")
+        centers = np.array(self.gate_centers)
+        for a in range(self.num_gates):
+            for b in range(a + 1, self.num_gates):
+                if np.linalg.norm(centers[a] - centers[b]) < reach[a] + reach[b]:
+                    raise ValueError(f"{name}: gates {a} and {b} overlap (centres closer than their frames)")
+
+    def to_json(self) -> dict:
+        """The track in the file format of ``load_track_file``."""
+        lo, hi = self.bounds()
+        half = self.half_sizes()
+        gates = [{"center": list(c), "yaw_deg": y, "width": float(2 * h[0]), "height": float(2 * h[1])}
+                 for c, y, h in zip(self.gate_centers, self.gate_yaws_deg, half)]  # fmt: skip
+        return {"name": self.name, "gates": gates, "start": list(self.start), "frame_width": self.frame_width,
+                "arena": {"low": lo.tolist(), "high": hi.tolist()}}  # fmt: skip
+
+
+def track_from_json(data: dict, name: str = "custom") -> Track:
+    """A validated Track from the JSON format (see ``load_track_file``); one-line errors for missing keys."""
+    try:
+        gates = data["gates"]
+        track = Track(
+            name=str(data.get("name", name)),
+            gate_centers=tuple(tuple(float(v) for v in g["center"]) for g in gates),
+            gate_yaws_deg=tuple(float(g["yaw_deg"]) for g in gates),
+            gate_sizes=tuple((float(g.get("width", GATE_OPENING)), float(g.get("height", GATE_OPENING)))
+                             for g in gates),  # fmt: skip
+            start=tuple(float(v) for v in data["start"]),
+            frame_width=float(data.get("frame_width", 0.3)),
+            arena=(tuple(float(v) for v in data["arena"]["low"]), tuple(float(v) for v in data["arena"]["high"])),
+        )  # fmt: skip
+    except (KeyError, TypeError, ValueError) as e:
+        if isinstance(e, ValueError) and str(e).startswith("track"):
+            raise
+        raise ValueError(f"track {name!r}: bad or missing field ({type(e).__name__}: {e})") from None
+    if any(len(c) != 3 for c in track.gate_centers) or len(track.start) != 3:
+        raise ValueError(f"track {name!r}: centres and start need 3 coordinates (x, y, z) [m]")
+    if any(len(v) != 3 for v in track.arena):
+        raise ValueError(f"track {name!r}: arena low / high need 3 coordinates")
+    track.validate()
+    return track
+
+
+def load_track_file(path: str | Path) -> Track:
+    """Read a user-defined track: ``{"name": ..., "gates": [{"center": [x, y, z], "yaw_deg": d, "width": w,
+    "height": h}, ...], "start": [x, y, z], "arena": {"low": [x, y, z], "high": [x, y, z]}, "frame_width": f}``
+    (metres, degrees; width / height default 1.5, frame_width 0.3)."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"cannot read track file {path}: {e}") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"track file {path}: expected a JSON object")
+    return track_from_json(data, name=Path(path).stem)
 
 
 def _yaw_quat(yaw_deg: float) -> tuple[float, float, float, float]:
@@ -99,9 +188,12 @@ TRACKS: dict[str, Track] = {"split_s": SPLIT_S, "circle": circle_track()}
 
 
 def get_track(name: str) -> Track:
-    """Look up a track by name; unknown names raise a one-line ValueError listing the known ones."""
+    """A built-in track by name, or the track file at ``name`` (a path ending in .json); unknown names raise a
+    one-line ValueError listing the known ones."""
+    if name.endswith(".json"):
+        return load_track_file(name)
     if name not in TRACKS:
-        raise ValueError(f"unknown track {name!r}; known tracks: {', '.join(sorted(TRACKS))}")
+        raise ValueError(f"unknown track {name!r}; known tracks: {', '.join(sorted(TRACKS))} or a PATH.json file")
     return TRACKS[name]
 
 
@@ -111,8 +203,9 @@ class TrackData:
 
     centers: wp.array(dtype=wp.vec3)
     rotations: wp.array(dtype=wp.quat)
+    half_sizes: wp.array(dtype=wp.vec2)
+    """Per gate: half width (gate y) and half height (gate z) of the opening [m]."""
     num_gates: int
-    half_opening: float
     frame_width: float
     bounds_lo: wp.vec3
     bounds_hi: wp.vec3
@@ -126,8 +219,8 @@ def track_to_warp(track: Track, device: str) -> TrackData:
     t.rotations = wp.array(
         np.array([_yaw_quat(y) for y in track.gate_yaws_deg], dtype=np.float32), dtype=wp.quat, device=device
     )
+    t.half_sizes = wp.array(track.half_sizes(), dtype=wp.vec2, device=device)
     t.num_gates = track.num_gates
-    t.half_opening = 0.5 * track.opening
     t.frame_width = track.frame_width
     lo, hi = track.bounds()
     t.bounds_lo = wp.vec3(*lo.tolist())
