@@ -66,6 +66,8 @@ def kmeans(
     if not 1 <= k <= x.shape[0]:
         raise ValueError(f"k-means: need 1 <= k <= number of points, got k={k}, points={x.shape[0]}")
     x = x.float()
+    if not bool(torch.isfinite(x).all()):  # one host sync per clustering, not per Lloyd iteration
+        raise ValueError("k-means: the points contain NaN or infinite values")
     if spherical:
         x = torch.nn.functional.normalize(x, dim=1)
     runs = [_lloyd(x, k, generator, max_iter, tol, spherical) for _ in range(n_init)]

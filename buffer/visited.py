@@ -110,6 +110,8 @@ class VisitedStates:
             keep &= acc >= self.filter.min_accumulated_reward
         if self.filter.only_nominal_starts:
             keep &= r.from_nominal
+        # a non-finite state (the env resets it at the next step) never enters V, so no restart or clustering sees it
+        keep &= torch.isfinite(r.states).all(-1) & torch.isfinite(r.obs).all(-1)
         self.last_keep = keep
         g0 = self.steps_seen
         t = torch.arange(T, device=self.device)[:, None].expand(T, N)

@@ -273,3 +273,15 @@ def test_terminal_buffer_draws_from_a_window_before_failures():
     assert before_end.min() >= 10 and before_end.max() <= 50
     assert len(set(before_end.tolist())) >= 8  # spread over the window, not piled at the last step
     assert set(v.env_id[idx].tolist()) <= set(range(6))
+
+
+def test_non_finite_states_never_enter_v_and_kmeans_rejects_them():
+    states = rollout(4, 2)
+    states.states[1, 0, 2] = float("nan")
+    states.obs[2, 1, 0] = float("inf")
+    v = VisitedStates(100, 3, 3, 2, "cpu", VisitFilter())
+    assert v.insert(states) == 6 and bool(torch.isfinite(v.states[: v.size]).all())
+    x = torch.randn(20, 3)
+    x[3, 1] = float("nan")
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        kmeans(x, 2, torch.Generator().manual_seed(0))
