@@ -7,6 +7,11 @@
 # Run on the device machine after the bundle is installed (../shared/gpu/README.md); resumable: call it again on
 # the same machine and every run continues from its checkpoint (a finished rung is skipped).
 #   [LADDER_RUNGS="a b c"] [LADDER_ARGS="..."] [QUAD_DEVICE=cuda:0] scripts/gpu_ladder.sh SECONDS
+# Device calls (after scripts/gpu_bundle.sh here): 1. carry [".gpu/a"]: mkdir -p /tmp/gpu && cp .gpu/a/part00 /tmp/gpu/
+# 2. at once, carry [".gpu/b"]: source .gpu/b/install-on-device.sh && cp .gpu/b/anymal.urdf /tmp/gpu/ &&
+#    export PYTHONPATH=/tmp/gpu/gpusite:. WARP_ISB_ANYMAL_URDF=/tmp/gpu/anymal.urdf && scripts/gpu_ladder.sh 300
+# 3+. same warm machine, carry []: export PYTHONPATH=/tmp/gpu/gpusite:. WARP_ISB_ANYMAL_URDF=/tmp/gpu/anymal.urdf &&
+#    scripts/gpu_ladder.sh 280
 # LADDER_ARGS: extra train_quadruped flags for every rung; QUAD_DEVICE: e.g. cpu for a local smoke test.
 # Runs stop after SECONDS; the whole script ends within SECONDS + 100 s.
 # Results go to $OUT, 8 files (as many as a device call brings back: keep anything else out of $OUT; stdout is
