@@ -50,7 +50,7 @@ class PPOConfig:
 
     def validate(self) -> None:
         """One-line errors for settings PPO cannot run with."""
-        from sim.checks import non_negative, positive, require
+        from sim.checks import integers, non_negative, positive, require
 
         p = "ppo."
         positive(self, "learning_rate", "desired_kl", "lr_min", "lr_max", "clip", "max_grad_norm", "init_std",
@@ -59,9 +59,7 @@ class PPOConfig:
         require(p + "gamma", self.gamma, 0.0 < self.gamma <= 1.0, "in (0, 1]")
         require(p + "lam", self.lam, 0.0 <= self.lam <= 1.0, "in [0, 1]")
         require(p + "lr_max", self.lr_max, self.lr_min <= self.lr_max, f">= lr_min ({self.lr_min})")
-        for name in ("num_steps_per_env", "num_epochs", "num_minibatches"):
-            v = getattr(self, name)
-            require(p + name, v, isinstance(v, int) and v >= 1, "an integer >= 1")
+        integers(self, "num_steps_per_env", "num_epochs", "num_minibatches", prefix=p)
         for name in ("actor_hidden", "critic_hidden"):
             v = getattr(self, name)
             require(p + name, v, len(v) >= 1 and all(isinstance(w, int) and w >= 1 for w in v), "widths >= 1")

@@ -37,6 +37,13 @@ def finite(obj, *names: str, prefix: str = "") -> None:
         require(prefix + name, v, all(math.isfinite(x) for x in _values(v)), "finite")
 
 
+def integers(obj, *names: str, minimum: int = 1, prefix: str = "") -> None:
+    """Every listed field an int >= ``minimum``."""
+    for name in names:
+        v = getattr(obj, name)
+        require(prefix + name, v, isinstance(v, int) and v >= minimum, f"an integer >= {minimum}")
+
+
 def ordered_range(obj, name: str, prefix: str = "", low: float = -math.inf) -> None:
     """A (low, high) field with low <= high, both finite and >= ``low``."""
     v = getattr(obj, name)

@@ -19,7 +19,7 @@ from sim import quadruped_kernels as K
 from sim.actuator_net import STATE_SIZE as ACTUATOR_STATE_SIZE
 from sim.actuator_net import actuator_net
 from sim.anymal import anymal_builder
-from sim.checks import finite, non_negative, ordered_range, positive, require
+from sim.checks import finite, integers, non_negative, ordered_range, positive
 from sim.heightscan import HeightScanner
 from sim.protocol import resolve_device
 from sim.state_io import capture_ids, restore_inputs
@@ -142,9 +142,7 @@ class QuadrupedEnvConfig:
         non_negative(self, "kp", "kd", "noise_level", "push_interval_s", "max_push_vel", "terrain_friction",
                      "command_vx", "command_vy", "command_yaw", prefix=p)  # fmt: skip
         finite(self.rewards, *(f.name for f in fields(self.rewards)), prefix=p + "rewards.")
-        for name in ("decimation", "solver_iterations", "ls_iterations", "njmax", "nconmax"):
-            v = getattr(self, name)
-            require(p + name, v, isinstance(v, int) and v >= 1, "an integer >= 1")
+        integers(self, "decimation", "solver_iterations", "ls_iterations", "njmax", "nconmax", prefix=p)
         ordered_range(self, "friction_range", prefix=p, low=0.0)
         ordered_range(self, "added_mass_range", prefix=p)
         if self.actuator not in ACTUATORS:

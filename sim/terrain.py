@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import RegularGridInterpolator
 
-from sim.checks import non_negative, positive, require
+from sim.checks import integers, non_negative, positive, require
 
 TERRAIN_TYPES = ("flat", "smooth_slope", "rough_slope", "stairs_up", "stairs_down", "discrete")
 
@@ -66,10 +66,8 @@ class TerrainConfig:
                 f"<= tile_size {self.tile_size}")  # fmt: skip
         require(p + "obstacle_max_size", self.obstacle_max_size, self.obstacle_min_size < self.obstacle_max_size
                 <= self.tile_size, "in (obstacle_min_size, tile_size]")  # fmt: skip
-        for name in ("num_rows", "num_obstacles"):
-            v = getattr(self, name)
-            require(p + name, v, isinstance(v, int) and v >= (1 if name == "num_rows" else 0), "a whole number"
-                    + (" >= 1" if name == "num_rows" else " >= 0"))  # fmt: skip
+        integers(self, "num_rows", prefix=p)
+        integers(self, "num_obstacles", minimum=0, prefix=p)
         unknown = [t for t in self.types if t not in TERRAIN_TYPES]
         if unknown:
             raise ValueError(f"unknown terrain type(s) {unknown}; known: {', '.join(TERRAIN_TYPES)}")
