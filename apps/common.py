@@ -35,6 +35,21 @@ class RunSettings:
     """Write a Rerun recording (ISB states and clusters, trajectories, scalars); a relative path goes in --out."""
     rerun_every: int = 10
     """Log the buffer to the recording every this many iterations."""
+    verbose: bool = False
+    """Print Warp's start-up banner and a line per kernel module it loads or compiles."""
+
+
+def quiet_warp(verbose: bool) -> None:
+    """Warp's per-module messages only with ``--verbose``; instead, one line when this machine's kernel cache holds
+    none of the project's modules yet (the first run compiles them)."""
+    import warp as wp
+
+    wp.config.log_level = wp.LOG_INFO if verbose else wp.LOG_WARNING
+    wp.init()
+    cache = Path(wp.config.kernel_cache_dir or "")
+    if not verbose and not any(cache.glob("wp_sim.*")):
+        print("note: compiling the Warp kernels for this machine (first run only: a few minutes, then cached in "
+              f"{cache})", flush=True)  # fmt: skip
 
 
 def validate_common(cfg: Any, num_envs: int) -> None:
@@ -67,6 +82,7 @@ def train(
     """Train ``cfg`` (a task's train config). ``make_env(device, seed)`` builds the training envs of one rank,
     ``make_eval_env(device)`` the evaluation envs (rank 0 only). Under ``torchrun --nproc-per-node K`` each
     process trains its own envs (learn/distributed.py); only rank 0 evaluates, logs and checkpoints."""
+    quiet_warp(cfg.verbose)
     rank_info, device = distributed.init_from_env(resolve_device(cfg.device))
     if cfg.resume is not None:
         cfg.out = cfg.resume

@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 import tyro
 
+from apps.common import quiet_warp
 from apps.train_drone import DroneTrainConfig, drone_track
 from apps.train_quadruped import QuadrupedTrainConfig, validation_config
 from learn.config import cli, load_config
@@ -116,6 +117,7 @@ def main(argv: list[str] | None = None) -> None:
             raise ValueError(f"episodes must be positive, got {cfg.episodes}")
         device = resolve_device(cfg.device)
         train_cfg, policy = load_policy(cfg.run_dir, device)
+        quiet_warp(getattr(train_cfg, "verbose", False))
         env = make_play_env(train_cfg, cfg.episodes, device, cfg.seed)
         if cfg.stand_still:
             policy = StandStill(env.num_actions)

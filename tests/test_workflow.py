@@ -162,3 +162,21 @@ def test_reward_terms_are_logged_per_second_of_finished_episodes(tmp_path):
     assert stats["rew/a"] == pytest.approx(10 / 3)
     assert stats["rew/b"] == pytest.approx(-8 / 3)
     assert stats["train/episode_return"] == pytest.approx((-2 - 2 + 12) / 3)
+
+
+def test_warp_is_quiet_unless_verbose(tmp_path, capsys):
+    """Warp's banner and per-module lines only with --verbose; a cold kernel cache gets one line instead."""
+    import warp as wp
+
+    from apps.common import quiet_warp
+
+    level, cache = wp.config.log_level, wp.config.kernel_cache_dir
+    try:
+        wp.config.kernel_cache_dir = str(tmp_path)  # holds none of the project's modules
+        quiet_warp(False)
+        assert wp.config.log_level == wp.LOG_WARNING
+        assert "compiling the Warp kernels" in capsys.readouterr().out
+        quiet_warp(True)
+        assert wp.config.log_level == wp.LOG_INFO and "compiling" not in capsys.readouterr().out
+    finally:
+        wp.config.log_level, wp.config.kernel_cache_dir = level, cache
