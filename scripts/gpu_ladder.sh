@@ -3,10 +3,11 @@
 #   a  runs/ladder_a_flat          flat ground only (--env.terrain.types flat), 300 iterations, validation every 100
 #   b  runs/ladder_b_curriculum    the full terrain with --env.spawn curriculum, 1000 iterations, validation every 250
 #   c  runs/ladder_c_paper         the paper's protocol (defaults), 2000 iterations, validation every 250
+#   s  runs/ladder_s_flat_std05    rung a with --ppo.init-std 0.5 (on the CPU the deviation that learns), 300
 # then the stand-still reference on rung a's task (apps.play --stand-still; once per run dir, cached there).
 # Run on the device machine after the bundle is installed (../shared/gpu/README.md); resumable: call it again on
 # the same machine and every run continues from its checkpoint (a finished rung is skipped).
-#   [LADDER_RUNGS="a b c"] [LADDER_ARGS="..."] [QUAD_DEVICE=cuda:0] scripts/gpu_ladder.sh SECONDS
+#   [LADDER_RUNGS="a b c s"] [LADDER_ARGS="..."] [QUAD_DEVICE=cuda:0] scripts/gpu_ladder.sh SECONDS
 # Device calls (after scripts/gpu_bundle.sh here): 1. carry [".gpu/a"]: mkdir -p /tmp/gpu && cp .gpu/a/part00 /tmp/gpu/
 # 2. at once, carry [".gpu/b"]: source .gpu/b/install-on-device.sh && cp .gpu/b/anymal.urdf /tmp/gpu/ &&
 #    export PYTHONPATH=/tmp/gpu/gpusite:. WARP_ISB_ANYMAL_URDF=/tmp/gpu/anymal.urdf && scripts/gpu_ladder.sh 300
@@ -14,13 +15,14 @@
 #    scripts/gpu_ladder.sh 280
 # LADDER_ARGS: extra train_quadruped flags for every rung; QUAD_DEVICE: e.g. cpu for a local smoke test.
 # Runs stop after SECONDS; the whole script ends within SECONDS + 100 s.
-# Results go to $OUT, 8 files (as many as a device call brings back: keep anything else out of $OUT; stdout is
-# short): <rung>.log (appended), <rung>_metrics.jsonl, ladder_configs.json ({rung: config}), ladder_a_standstill.txt.
+# Results go to $OUT, at most 7 files (a device call brings back 8: keep anything else out of $OUT; stdout is
+# short): <rung>_metrics.jsonl, ladder_logs.tgz (runs/<rung>.log, appended per call), ladder_configs.json
+# ({rung: config}), ladder_a_standstill.txt.
 set -u
 budget=${1:-240}
 deadline=$((SECONDS + budget + 100))
 out=${OUT:-/tmp/out}
-mkdir -p "$out"
+mkdir -p "$out" runs
 export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=1
 export WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/gpu/warp-cache}  # outlives the call while the machine stays warm
 mkdir -p "$WARP_CACHE_PATH"
@@ -34,10 +36,11 @@ fi
 nvidia-smi -L 2>/dev/null || echo "nvidia-smi: no GPU"
 echo "budget ${budget}s, WARP_ISB_ANYMAL_URDF=${WARP_ISB_ANYMAL_URDF:-<package>}, LADDER_ARGS=${LADDER_ARGS:-}"
 
-names=(ladder_a_flat ladder_b_curriculum ladder_c_paper)
-iters=(300 1000 2000)
+names=(ladder_a_flat ladder_b_curriculum ladder_c_paper ladder_s_flat_std05)
+iters=(300 1000 2000 300)
 # validation (240 robots x 1000 steps) costs ~40 training iterations: every 100 on the short rung, 250 on the long
-flags=("--env.terrain.types flat --eval-every 100" "--env.spawn curriculum --eval-every 250" "--eval-every 250")
+flags=("--env.terrain.types flat --eval-every 100" "--env.spawn curriculum --eval-every 250" "--eval-every 250"
+       "--env.terrain.types flat --eval-every 100 --ppo.init-std 0.5")
 
 last_iteration() {  # iteration of the last complete record of $1/metrics.jsonl (0 when none)
   python - "$1/metrics.jsonl" <<'EOF' 2>/dev/null || echo 0
@@ -58,16 +61,16 @@ EOF
 declare -A pids=()
 for i in "${!names[@]}"; do
   name=${names[$i]} dir=runs/${names[$i]}
-  case " ${LADDER_RUNGS:-a b c} " in *" ${name:7:1} "*) ;; *) echo "$name: not in LADDER_RUNGS, skipped"; continue ;; esac
+  case " ${LADDER_RUNGS:-a b c s} " in *" ${name:7:1} "*) ;; *) echo "$name: not in LADDER_RUNGS, skipped"; continue ;; esac
   done_it=$(last_iteration "$dir")
   if [ -f "$dir/checkpoint.pt" ] && [ "$done_it" -ge "${iters[$i]}" ]; then
     echo "$name: finished ($done_it/${iters[$i]} iterations), skipped"; continue
   fi
   echo "$name: $([ -f "$dir/checkpoint.pt" ] && echo "resuming from its checkpoint (metrics reach iteration $done_it)" || echo starting) (${iters[$i]} iterations)"
-  echo "=== $(date -u +%FT%TZ) ${budget}s: ${flags[$i]} ${LADDER_ARGS:-}" >> "$out/$name.log"
+  echo "=== $(date -u +%FT%TZ) ${budget}s: ${flags[$i]} ${LADDER_ARGS:-}" >> "runs/$name.log"
   # shellcheck disable=SC2086  # the flags are word lists
   ITERATIONS=${iters[$i]} SAVE_EVERY=10 scripts/quadruped_gpu_run.sh "$budget" "$dir" ${flags[$i]} ${LADDER_ARGS:-} \
-    >> "$out/$name.log" 2>&1 &
+    >> "runs/$name.log" 2>&1 &
   pids[$name]=$!
 done
 for name in "${names[@]}"; do
@@ -76,7 +79,7 @@ for name in "${names[@]}"; do
   case $rc in
     0) echo "$name: finished (rc 0)" ;;
     124|137) echo "$name: stopped at the time limit (rc $rc)" ;;
-    *) echo "$name: FAILED (rc $rc); its log ends:"; tail -8 "$out/$name.log" | cut -c1-300 ;;
+    *) echo "$name: FAILED (rc $rc); its log ends:"; tail -8 "runs/$name.log" | cut -c1-300 ;;
   esac
 done
 echo "runs over after $SECONDS s"
@@ -119,7 +122,9 @@ print("  " + " ".join(parts))
 EOF
 done
 
-# the three configs in one file (a call brings back at most 8 files from $OUT: 3 logs, 3 metrics, this, stand-still)
+# the logs in one tarball and the configs in one file (a call brings back at most 8 files from $OUT)
+tar czf "$out/ladder_logs.tgz" runs/ladder_*.log 2>/dev/null
+
 python - "$out/ladder_configs.json" "${names[@]}" <<'EOF'
 import json, sys
 configs = {}
