@@ -47,6 +47,14 @@ def heading_rotate(q: wp.quat, v: wp.vec2) -> wp.vec2:
     return wp.vec2(c * v[0] - s * v[1], s * v[0] + c * v[1])
 
 
+@wp.func
+def scan_height(hf: HeightField, p: wp.vec3, q: wp.quat, offset: wp.vec2) -> float:
+    """Terrain height [m] under the scan point ``offset`` (heading frame) of a base at p with attitude q: the one
+    function the observation and ``HeightScanner`` both use."""
+    d = heading_rotate(q, offset)
+    return sample_height(hf, p[0] + d[0], p[1] + d[1])
+
+
 @wp.kernel
 def height_scan_kernel(
     hf: HeightField,
@@ -57,9 +65,7 @@ def height_scan_kernel(
 ):
     """out[env, k] = terrain height [m] under scan point k of env (one thread per (env, point))."""
     i, k = wp.tid()
-    d = heading_rotate(base_quat[i], offsets[k])
-    p = base_pos[i]
-    out[i, k] = sample_height(hf, p[0] + d[0], p[1] + d[1])
+    out[i, k] = scan_height(hf, base_pos[i], base_quat[i], offsets[k])
 
 
 def scan_offsets() -> np.ndarray:

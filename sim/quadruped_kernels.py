@@ -13,7 +13,7 @@ from __future__ import annotations
 import warp as wp
 
 from sim.actuator_net import ActuatorNet, actuator_net_torque
-from sim.heightscan import HeightField, heading_rotate, sample_height
+from sim.heightscan import HeightField, sample_height, scan_height
 
 NUM_JOINTS = 12
 COORDS, DOFS = 19, 18  # joint_q / joint_qd entries per world
@@ -481,8 +481,7 @@ def observe_kernel(
         obs[i, 24 + j] = qd * task.obs_dof_vel
         obs[i, 36 + j] = rows[i, T_LAST_ACT + j]
     for k in range(NUM_SCAN):
-        d = heading_rotate(q, scan[k])
-        h = sample_height(hf, p[0] + d[0], p[1] + d[1])
+        h = scan_height(hf, p, q, scan[k])
         s = wp.clamp(p[2] - 0.5 - h, -1.0, 1.0) + wp.randf(rng, -1.0, 1.0) * task.noise_height * task.noise_level
         obs[i, NUM_PROPRIO + k] = s * task.obs_height
     for k in range(NUM_OBS):
