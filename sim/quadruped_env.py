@@ -2,8 +2,9 @@
 
 One Newton model holds every robot as its own world (replicated without spacing, so joint_q positions are terrain
 coordinates) and one heightfield shared by all worlds. A policy step = joint targets -> ``decimation`` x (drive
-torques, solver substep) (one CUDA graph on GPU) -> contact sensor -> post-step kernel (commands, rewards, termination, resets) -> masked FK
-and solver reset of the reset worlds -> observation kernel. Implements ``sim.protocol.VecEnv``.
+torques, solver substep) (one CUDA graph on GPU) -> contact sensor -> post-step kernel (commands, rewards,
+termination, curriculum, resets) -> masked FK and solver reset of the reset worlds -> observation kernel.
+Implements ``sim.protocol.VecEnv``.
 """
 
 from __future__ import annotations
@@ -143,6 +144,7 @@ class QuadrupedEnvConfig:
                      "command_vx", "command_vy", "command_yaw", prefix=p)  # fmt: skip
         finite(self.rewards, *(f.name for f in fields(self.rewards)), prefix=p + "rewards.")
         integers(self, "decimation", "solver_iterations", "ls_iterations", "njmax", "nconmax", prefix=p)
+        integers(self, "curriculum_max_init_level", minimum=0, prefix=p)
         ordered_range(self, "friction_range", prefix=p, low=0.0)
         ordered_range(self, "added_mass_range", prefix=p)
         if self.actuator not in ACTUATORS:
@@ -151,18 +153,8 @@ class QuadrupedEnvConfig:
             raise ValueError(f"cone must be one of {CONES}, got {self.cone!r}")
         if self.friction_combine not in FRICTION_COMBINE:
             raise ValueError(f"friction_combine must be one of {FRICTION_COMBINE}, got {self.friction_combine!r}")
-        if self.impratio <= 0 or self.terrain_friction < 0 or self.friction_range[0] < 0:
-            raise ValueError("need impratio > 0 and non-negative friction coefficients")
-        if self.curriculum_max_init_level < 0:
-            raise ValueError(f"curriculum_max_init_level must be >= 0, got {self.curriculum_max_init_level}")
-        if self.velocity_limit <= 0 or self.effort_limit <= 0:
-            raise ValueError("need velocity_limit > 0 and effort_limit > 0")
         if self.spawn not in SPAWN_MODES:
             raise ValueError(f"spawn must be one of {SPAWN_MODES}, got {self.spawn!r}")
-        if self.decimation < 1 or self.sim_dt <= 0 or self.episode_length_s <= 0:
-            raise ValueError("need decimation >= 1, sim_dt > 0 and episode_length_s > 0")
-        if self.friction_range[0] > self.friction_range[1] or self.added_mass_range[0] > self.added_mass_range[1]:
-            raise ValueError("randomisation ranges must be (low, high) with low <= high")
         self.terrain.validate()
 
 
@@ -475,9 +467,10 @@ class QuadrupedEnv:
         ])  # fmt: skip
 
     def capture(self, env_ids: torch.Tensor | None = None) -> torch.Tensor:
-        if env_ids is None:
-            env_ids = torch.arange(self.num_envs, device=self.device)
-        ids = capture_ids(env_ids, self)
+        if env_ids is None:  # every env: valid by construction, no host-side check (the rollout's hot path)
+            ids = torch.arange(self.num_envs, dtype=torch.int32, device=self.device)
+        else:
+            ids = capture_ids(env_ids, self)
         out = torch.empty((ids.shape[0], self.state_dim), dtype=torch.float32, device=self.device)
         s = self.state_0
         self._launch(K.gather_state_kernel, tuple(out.shape),

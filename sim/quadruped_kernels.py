@@ -379,8 +379,8 @@ def post_step_kernel(
     reset_world_mask: wp.array(dtype=wp.bool),
 ):
     """After the physics of one policy step: commands, reward terms, termination, time-out, the curriculum step
-    (when enabled) and the reset of ended envs (their new joint state is written; the caller runs masked FK on ``done`` and the solver reset on
-    reset_world_mask, its copy with Newton's extra global-world entry)."""
+    (when enabled) and the reset of ended envs (their new joint state is written; the caller runs masked FK on
+    ``done`` and the solver reset on reset_world_mask, its copy with Newton's extra global-world entry)."""
     i = wp.tid()
     rng = rng_state[i]
     p, q, v_b, w_b = base_frame(body_q, body_qd, i * task.bodies_per_world)

@@ -71,10 +71,9 @@ class TerrainConfig:
         unknown = [t for t in self.types if t not in TERRAIN_TYPES]
         if unknown:
             raise ValueError(f"unknown terrain type(s) {unknown}; known: {', '.join(TERRAIN_TYPES)}")
-        if self.num_rows <= 0 or not self.types:
-            raise ValueError("terrain needs at least one row and one type")
-        if self.border_size < 0:
-            raise ValueError(f"border_size must be >= 0, got {self.border_size}")
+        if not self.types:
+            raise ValueError("terrain needs at least one type")
+        non_negative(self, "border_size", prefix=p)
 
 
 @dataclass
