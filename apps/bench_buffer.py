@@ -22,7 +22,7 @@ from sklearn.cluster import KMeans
 from apps.train_drone import DroneTrainConfig, drone_buffer, drone_ppo, run_drone
 from buffer.kmeans import kmeans
 from learn.config import cli
-from learn.io import read_metrics
+from learn.io import read_metrics, write_json
 from sim.protocol import resolve_device
 
 
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> None:
         print(s, json.dumps(out["strategies"][s]), flush=True)
     if cfg.out is not None:
         cfg.out.parent.mkdir(parents=True, exist_ok=True)
-        cfg.out.write_text(json.dumps(out, indent=2))
+        write_json(cfg.out, out)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,6 @@ Results print as a table and go to ``--out`` as JSON.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,9 +21,10 @@ import warp as wp
 
 from apps.train_drone import drone_ppo
 from learn.config import cli
+from learn.io import write_json
 from learn.modules import ActorCritic
-from sim.drone_env import DroneEnvConfig, DroneRacingEnv
-from sim.quadrotor import QuadrotorBatch, QuadrotorParams
+from sim.drone.env import DroneEnvConfig, DroneRacingEnv
+from sim.drone.quadrotor import QuadrotorBatch, QuadrotorParams
 
 
 @dataclass(kw_only=True)
@@ -61,21 +61,20 @@ def bench_one(device: str, n: int, cfg: BenchConfig) -> dict[str, float]:
     res["physics"] = n * timed(phys.step, device, cfg.min_time_s)
 
     env = DroneRacingEnv(DroneEnvConfig(), n, "split_s", device, seed=0)
-    env._actions_t.copy_(torch.tensor(params.hover_action()))
+    env.actions.copy_(torch.tensor(params.hover_action()))
     res["env_step"] = n * timed(env.step_kernel, device, cfg.min_time_s)
-    if wp.get_device(device).is_cuda:
+    if env.is_cuda:
         wp.synchronize_device(device)
-        env._stream = wp.Stream(device)  # capture on a Warp-owned stream
-        with wp.ScopedCapture(device=device, stream=env._stream) as cap:
+        with wp.ScopedCapture(device=env.warp_device) as cap:  # the env's stream (a Warp stream torch also uses)
             for _ in range(cfg.graph_steps):
                 env.step_kernel()
-        res["env_step_graph"] = n * timed(lambda: wp.capture_launch(cap.graph, stream=env._stream), device,
-                                          cfg.min_time_s, per_call=cfg.graph_steps)  # fmt: skip
+        res["env_step_graph"] = n * timed(lambda: wp.capture_launch(cap.graph), device, cfg.min_time_s,
+                                          per_call=cfg.graph_steps)  # fmt: skip
     actions = torch.tensor(params.hover_action(), device=env.device).repeat(n, 1)
     res["env_step_torch"] = n * timed(lambda: env.step(actions), device, cfg.min_time_s)
 
     ppo = drone_ppo()
-    policy = ActorCritic(18, 4, ppo.actor_hidden, ppo.critic_hidden, ppo.activation).to(env.device)
+    policy = ActorCritic(env.num_obs, env.num_actions, ppo.actor_hidden, ppo.critic_hidden, ppo.activation).to(env.device)
     obs = env.obs
 
     @torch.no_grad()
@@ -100,7 +99,7 @@ def main(argv: list[str] | None = None) -> None:
         info["gpu"] = torch.cuda.get_device_name(0)
     if cfg.out is not None:
         cfg.out.parent.mkdir(parents=True, exist_ok=True)
-        cfg.out.write_text(json.dumps({"info": info, "results": rows}, indent=2))
+        write_json(cfg.out, {"info": info, "results": rows})
 
 
 if __name__ == "__main__":

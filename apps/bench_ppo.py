@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import io
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,9 +19,9 @@ import torch
 
 from apps.train_drone import drone_ppo
 from learn.config import cli
-from learn.io import read_metrics
+from learn.io import read_metrics, write_json
 from learn.runner import OnPolicyRunner, RunnerConfig
-from sim.drone_env import DroneEnvConfig, DroneRacingEnv
+from sim.drone.env import DroneEnvConfig, DroneRacingEnv
 from sim.protocol import resolve_device
 
 
@@ -119,7 +118,7 @@ def main(argv: list[str] | None = None) -> None:
               f"return(first) {r['curve'][0]:.2f}  return(last 5) {np.mean(tail):.2f}")  # fmt: skip
     if cfg.out is not None:
         cfg.out.parent.mkdir(parents=True, exist_ok=True)
-        cfg.out.write_text(json.dumps(res, indent=2))
+        write_json(cfg.out, res)
 
 
 if __name__ == "__main__":

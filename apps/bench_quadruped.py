@@ -11,7 +11,6 @@ and the ratios env_step/physics and iteration/physics. Table on stdout, JSON to 
 
 from __future__ import annotations
 
-import json
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -22,10 +21,11 @@ import warp as wp
 
 from apps.bench_drone import timed
 from learn.config import cli
+from learn.io import write_json
 from learn.ppo import PPOConfig
 from learn.runner import OnPolicyRunner, RunnerConfig
 from sim.protocol import resolve_device
-from sim.quadruped_env import QuadrupedEnv, QuadrupedEnvConfig
+from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
 
 
 @dataclass(kw_only=True)
@@ -50,7 +50,7 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
     env.step(actions)  # compiles (and captures the physics graph on CUDA)
     wp.synchronize_device(device)
     res["first_step_s"] = time.perf_counter() - t0
-    res["physics"] = n * timed(env._physics, device, cfg.min_time_s)
+    res["physics"] = n * timed(env.physics_step, device, cfg.min_time_s)
     res["env_step"] = n * timed(lambda: env.step(actions), device, cfg.min_time_s)
     with tempfile.TemporaryDirectory() as out:
         runner = OnPolicyRunner(env, cfg.ppo, RunnerConfig(iterations=10**6, eval_every=0, save_every=10**6,
@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{r['num_envs']:>6} " + " ".join(f"{r[k]:>22,.3f}" if "over" in k else f"{r[k]:>22,.0f}" for k in keys))
     if cfg.out is not None:
         cfg.out.parent.mkdir(parents=True, exist_ok=True)
-        cfg.out.write_text(json.dumps({"device": device, "name": name, "results": rows}, indent=2))
+        write_json(cfg.out, {"device": device, "name": name, "results": rows})
 
 
 if __name__ == "__main__":

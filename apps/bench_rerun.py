@@ -18,11 +18,12 @@ from apps.train_quadruped import quadruped_buffer
 from buffer.isb import InitialStateBuffer
 from buffer.rerun_log import TrainingRecorder
 from learn.config import cli
+from learn.io import write_json
 from learn.ppo import PPOConfig
 from learn.runner import OnPolicyRunner, RunnerConfig
-from sim.drone_env import DroneEnvConfig, DroneRacingEnv
+from sim.drone.env import DroneEnvConfig, DroneRacingEnv
 from sim.protocol import resolve_device
-from sim.quadruped_env import QuadrupedEnv, QuadrupedEnvConfig
+from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
 
 
 @dataclass(kw_only=True)
@@ -70,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
            "iteration_ms": 1e3 * sum(it_s) / len(it_s), "share": sum(rec_s) / sum(it_s), "rrd_bytes": size}  # fmt: skip
     print(json.dumps(res))
     if cfg.out is not None:
-        cfg.out.write_text(json.dumps(res, indent=2))
+        write_json(cfg.out, res)
 
 
 if __name__ == "__main__":

@@ -26,9 +26,9 @@ from learn.evaluate import evaluate_first_episodes
 from learn.modules import ActorCritic
 from learn.ppo import build_policy
 from learn.runner import load_latest_checkpoint
-from sim.drone_env import DroneRacingEnv
+from sim.drone.env import DroneRacingEnv
 from sim.protocol import resolve_device
-from sim.quadruped_env import QuadrupedEnv
+from sim.quadruped.env import QuadrupedEnv
 
 
 @dataclass(kw_only=True)

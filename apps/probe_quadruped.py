@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 import torch
 
 from learn.config import parse_cli
-from sim import quadruped_kernels as K
+from sim.quadruped import kernels as K
 from sim.protocol import resolve_device
-from sim.quadruped_env import QuadrupedEnv, QuadrupedEnvConfig
+from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
 
 
 @dataclass(kw_only=True)

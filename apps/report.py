@@ -21,7 +21,7 @@ import tyro
 
 from apps.play import run_task
 from learn.config import cli
-from learn.io import read_metrics, write_json
+from learn.io import read_metrics, write_json, write_text
 
 METRICS = {
     "quadruped": [("eval/return", "Overall"), ("eval/return_easy", "Easy"), ("eval/return_hard", "Hard")],
@@ -165,7 +165,7 @@ def main(argv: list[str] | None = None) -> None:
             plot_curves(runs, task, key, label, cfg.out / name)
             images[task].append(name)
     write_json(cfg.out / "summary.json", summary)
-    (cfg.out / "summary.md").write_text(markdown(summary, images))
+    write_text(cfg.out / "summary.md", markdown(summary, images))
     print(markdown(summary, images))
 
 

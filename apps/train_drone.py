@@ -19,8 +19,8 @@ from apps.common import RunSettings, train, validate_common
 from buffer.isb import BufferConfig
 from learn.config import parse_cli
 from learn.ppo import PPOConfig
-from sim.drone_env import DroneEnvConfig, DroneRacingEnv
-from sim.tracks import Track, get_track, track_from_json
+from sim.drone.env import DroneEnvConfig, DroneRacingEnv
+from sim.drone.tracks import Track, get_track, track_from_json
 
 
 def drone_ppo() -> PPOConfig:

@@ -22,8 +22,8 @@ from buffer.isb import BufferConfig
 from learn.config import parse_cli
 from learn.ppo import PPOConfig
 from sim.protocol import resolve_device
-from sim.quadruped_env import QuadrupedEnv, QuadrupedEnvConfig
-from sim.terrain import generate_terrain
+from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
+from sim.quadruped.terrain import generate_terrain
 
 GPU_NUM_ENVS, CPU_NUM_ENVS = 1024, 16
 

@@ -21,7 +21,7 @@ from learn import distributed
 from learn.ppo import PPO
 from learn.runner import RunnerHooks
 from learn.storage import RolloutStorage
-from sim.protocol import VecEnv
+from sim.protocol import RewardTerms, StatePositions, VecEnv
 
 Strategy = Literal["none", "random", "obs", "cl", "terminal", "value"]
 
@@ -165,9 +165,8 @@ class InitialStateBuffer(RunnerHooks):
     # --- during the rollout ----------------------------------------------------------------------------------
     def after_env_step(self, env: VecEnv, dones: torch.Tensor) -> None:
         self._roll.from_nominal.append(~self.episode_from_isb)
-        terms = getattr(env, "reward_terms", None)
-        if terms is not None:  # the step's terms, computed before the env reset any ended episode
-            self._roll.unclipped_rewards.append(torch.nan_to_num(terms.sum(dim=1), nan=0.0, posinf=0.0, neginf=0.0))
+        if isinstance(env, RewardTerms):  # the step's terms, computed before the env reset any ended episode
+            self._roll.unclipped_rewards.append(torch.nan_to_num(env.reward_terms.sum(dim=1), nan=0.0, posinf=0.0, neginf=0.0))
         if self.cfg.buffer == "none" or self.isb.shape[0] == 0:
             self.episode_from_isb = self.episode_from_isb & ~dones
             return
@@ -312,7 +311,7 @@ class InitialStateBuffer(RunnerHooks):
         folder.mkdir(parents=True, exist_ok=True)
         path = folder / f"iter_{self.iteration:06d}.npz"
         tmp = folder / f".{path.name}.tmp.npz"
-        positions = self.env.positions(self.isb) if hasattr(self.env, "positions") else self.isb[:, :3]
+        positions = self.env.positions(self.isb) if isinstance(self.env, StatePositions) else self.isb[:, :3]
         np.savez(tmp, states=self.isb.cpu().numpy(), positions=positions.cpu().numpy(),
                  labels=self.isb_labels.cpu().numpy(), iteration=self.iteration)  # fmt: skip
         tmp.replace(path)

@@ -23,6 +23,7 @@ import torch
 from buffer.isb import InitialStateBuffer
 from buffer.recording import Recording
 from learn.storage import RolloutStorage
+from sim.protocol import Scene
 
 SCALARS = {
     "train/episode_return": "metrics/train_return",
@@ -72,7 +73,7 @@ class TrainingRecorder:
         self.every, self.max_points, self.num_trajectories = every, max_points, num_trajectories
         self.generator = torch.Generator().manual_seed(seed)
         self.rec = Recording(path, "warp-isb-train", blueprint=default_blueprint())
-        if hasattr(env, "scene"):
+        if isinstance(env, Scene):
             self.rec.scene(env.scene())
         if isb is not None:
             import rerun as rr

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from learn.modules import ActorCritic
-from sim.protocol import VecEnv
+from sim.protocol import EvalGroups, VecEnv
 
 
 @torch.no_grad()
@@ -40,7 +40,7 @@ def evaluate_first_episodes(env: VecEnv, policy: ActorCritic) -> dict[str, float
         "eval/episode_length": lengths.mean().item(),
         "eval/success_rate": success.float().mean().item(),
     }
-    for name, group in (env.eval_groups() if hasattr(env, "eval_groups") else {}).items():
+    for name, group in (env.eval_groups() if isinstance(env, EvalGroups) else {}).items():
         if bool(group.any()):
             out[f"eval/return_{name}"] = returns[group].mean().item()
     lap = metrics.get("lap_time")

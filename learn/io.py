@@ -41,8 +41,14 @@ def load_checkpoint(path: Path, map_location: str = "cpu") -> dict[str, Any]:
         raise ValueError(f"checkpoint {path} is unreadable ({type(e).__name__}: {e})") from None
 
 
+def write_text(path: Path, text: str) -> None:
+    """Atomically replace ``path`` with ``text`` (UTF-8)."""
+    atomic_write_bytes(Path(path), text.encode())
+
+
 def write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(Path(path), (json.dumps(obj, indent=2, default=str) + "\n").encode())
+    """Atomically replace ``path`` with ``obj`` as indented JSON (non-JSON values as strings)."""
+    write_text(path, json.dumps(obj, indent=2, default=str) + "\n")
 
 
 class MetricsLog:

@@ -21,7 +21,7 @@ from learn import distributed
 from learn.io import MetricsLog, load_checkpoint, save_checkpoint
 from learn.ppo import PPO, GradStepHooks, PPOConfig, build_policy
 from learn.storage import RolloutStorage
-from sim.protocol import VecEnv
+from sim.protocol import EpisodeMetrics, LogMetrics, RewardTerms, Stateful, VecEnv
 
 
 CHECKPOINT = "checkpoint.pt"
@@ -108,7 +108,7 @@ class OnPolicyRunner:
         self._ep_length = torch.zeros(n, device=self.device)
         self._ep_started = torch.ones(n, dtype=torch.bool, device=self.device)
         # envs that expose their reward terms (the quadruped) get legged_gym's per-term episode log
-        self._term_names: tuple[str, ...] = tuple(getattr(env, "reward_term_names", ()))
+        self._term_names: tuple[str, ...] = tuple(env.reward_term_names) if isinstance(env, RewardTerms) else ()
         self._ep_terms = torch.zeros(n, len(self._term_names), device=self.device)
         self.last_eval: dict[str, float] = {}
         self.hooks.bind(self)
@@ -153,7 +153,7 @@ class OnPolicyRunner:
         self.hooks.after_rollout(storage, starts)
         stats = self._episode_stats(sums)
         stats["train/rewarded_step_share"] = float(rewarded) / (storage.num_steps * env.num_envs)
-        if hasattr(env, "log_metrics"):  # task figures of the iteration (the quadruped: terrain level, overflows)
+        if isinstance(env, LogMetrics):  # task figures of the iteration (the quadruped: terrain level, overflows)
             stats.update(env.log_metrics())
         return stats
 
@@ -163,7 +163,7 @@ class OnPolicyRunner:
         d = dones.to(self._ep_return.dtype)
         out = [d.sum(), (self._ep_return * d).sum(), (self._ep_length * d).sum()]
         ep = extras.get("episode", {})
-        if "outcome" in ep and hasattr(self.env, "episode_metrics"):
+        if "outcome" in ep and isinstance(self.env, EpisodeMetrics):
             m = self.env.episode_metrics(ep["outcome"], ep["steps"])
             out += [(m["success"] * d).sum(), (m.get("nonfinite", torch.zeros_like(d)) * d).sum()]
         else:
@@ -254,7 +254,7 @@ class OnPolicyRunner:
             "torch_rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
             "generator": self.generator.get_state(),
-            "env": self.env.state_dict() if hasattr(self.env, "state_dict") else {},
+            "env": self.env.state_dict() if isinstance(self.env, Stateful) else {},
             "episodes": {"return": self._ep_return, "length": self._ep_length, "started": self._ep_started,
                          "terms": self._ep_terms},
         }
@@ -275,7 +275,7 @@ class OnPolicyRunner:
         if ck["cuda_rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all([s.cpu() for s in ck["cuda_rng"]])
         self.generator.set_state(ck["generator"].cpu())
-        if ck["env"] and self.dist.is_main:  # the checkpoint holds rank 0's envs; other ranks keep their own
+        if ck["env"] and self.dist.is_main and isinstance(self.env, Stateful):  # the checkpoint holds rank 0's envs; other ranks keep their own
             self.env.load_state_dict(ck["env"])
         self._ep_return.copy_(ck["episodes"]["return"])
         self._ep_length.copy_(ck["episodes"]["length"])

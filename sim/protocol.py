@@ -72,3 +72,72 @@ class VecEnv(Protocol):
         ``new_episode``: the restored state begins a new episode (episode timer and per-episode progress are
         reset; the physical state is restored exactly) -- how the initial-state buffer restarts envs."""
         ...
+
+
+# --- optional capabilities -------------------------------------------------------------------------------------
+# What a task may offer beyond ``VecEnv``; the runner, the evaluation, the ISB and the recordings ask for a
+# capability with ``isinstance(env, <capability>)`` and fall back to the behaviour each docstring names.
+
+
+@runtime_checkable
+class EpisodeMetrics(Protocol):
+    """Per-episode outcomes of the task (without it: no success rate is logged)."""
+
+    def episode_metrics(self, outcome: torch.Tensor, steps: torch.Tensor) -> dict[str, torch.Tensor]:
+        """From extras["episode"]'s ``outcome`` / ``steps`` (M,) of ended episodes: ``success`` (M,) bool, and
+        optionally ``nonfinite`` (M,) bool (reset because the state blew up) and ``lap_time`` (M,) [s]."""
+        ...
+
+
+@runtime_checkable
+class RewardTerms(Protocol):
+    """The reward split into named terms (without it: no per-term episode log, and the ISB's reward filter uses
+    the env's returned reward)."""
+
+    reward_term_names: tuple[str, ...]
+    reward_terms: torch.Tensor
+    """(num_envs, len(reward_term_names)) the scaled terms of the last step, before any clipping."""
+
+
+@runtime_checkable
+class StatePositions(Protocol):
+    """Where captured states lie in the world (without it: the first three state entries are taken)."""
+
+    def positions(self, states: torch.Tensor) -> torch.Tensor:
+        """(M, state_dim) captured states -> (M, 3) world positions [m]."""
+        ...
+
+
+@runtime_checkable
+class Scene(Protocol):
+    """Static geometry for recordings (without it: a recording shows no scene)."""
+
+    def scene(self) -> dict:
+        """{"boxes": {centers, half_sizes, quaternions, labels}} and/or {"mesh": (vertices, faces, colours)}."""
+        ...
+
+
+@runtime_checkable
+class EvalGroups(Protocol):
+    """Subsets of the evaluation envs reported separately (without it: only the overall return)."""
+
+    def eval_groups(self) -> dict[str, torch.Tensor]:
+        """name -> (num_envs,) bool mask; the evaluation logs eval/return_<name> per group."""
+        ...
+
+
+@runtime_checkable
+class LogMetrics(Protocol):
+    """Task figures logged once per training iteration (without it: none)."""
+
+    def log_metrics(self) -> dict[str, float]: ...
+
+
+@runtime_checkable
+class Stateful(Protocol):
+    """Everything that determines the env's future, for exact resume (without it: a resumed run restarts the
+    envs from ``reset``)."""
+
+    def state_dict(self) -> dict[str, torch.Tensor]: ...
+
+    def load_state_dict(self, d: dict[str, torch.Tensor]) -> None: ...

@@ -4,7 +4,7 @@ LSTM equations, and the drive's stiffness and damping (CPU)."""
 import numpy as np
 import pytest
 
-from sim.actuator_net import actuator_net, reference_torques, run_sequences
+from sim.quadruped.actuator_net import actuator_net, reference_torques, run_sequences
 
 
 @pytest.fixture(scope="module")

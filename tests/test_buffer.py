@@ -215,6 +215,7 @@ class _TermsEnv:
     happen while the ISB is empty)."""
 
     num_envs, state_dim, num_obs, device = 2, 3, 3, "cpu"
+    reward_term_names = ("gain", "cost", "penalty", "unused")  # sim.protocol.RewardTerms
 
     def __init__(self):
         self.reward_terms = torch.zeros(2, 4)

@@ -111,7 +111,7 @@ def _train_parameters_worker(rank: int, world: int, port: int, out: str):
     from apps.train_drone import drone_ppo
     from buffer.isb import BufferConfig, InitialStateBuffer
     from learn.runner import OnPolicyRunner, RunnerConfig
-    from sim.drone_env import DroneEnvConfig, DroneRacingEnv
+    from sim.drone.env import DroneEnvConfig, DroneRacingEnv
 
     ppo = drone_ppo()
     ppo.num_steps_per_env = 20

@@ -7,9 +7,9 @@ import pytest
 import torch
 import warp as wp
 
-from sim import drone_kernels as K
-from sim.drone_env import DroneEnvConfig, DroneRacingEnv
-from sim.tracks import SPLIT_S, TrackData, circle_track, get_track, track_to_warp
+from sim.drone import kernels as K
+from sim.drone.env import DroneEnvConfig, DroneRacingEnv
+from sim.drone.tracks import SPLIT_S, TrackData, circle_track, get_track, track_to_warp
 
 
 @wp.kernel

@@ -8,8 +8,8 @@ from apps.train_drone import DroneTrainConfig, drone_ppo, run_drone
 from buffer.isb import BufferConfig, InitialStateBuffer, validate_buffer
 from learn.io import read_metrics
 from learn.runner import OnPolicyRunner, RunnerConfig
-from sim import drone_kernels as K
-from sim.drone_env import DroneEnvConfig, DroneRacingEnv
+from sim.drone import kernels as K
+from sim.drone.env import DroneEnvConfig, DroneRacingEnv
 
 EPISODE_COLS = [K.STEPS, K.PASSED]
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from sim.quadrotor import QuadModel, QuadrotorBatch, QuadrotorParams, RigidState, rk4_step
+from sim.drone.quadrotor import QuadModel, QuadrotorBatch, QuadrotorParams, RigidState, rk4_step
 
 
 def run(batch: QuadrotorBatch, action: np.ndarray, steps: int) -> None:

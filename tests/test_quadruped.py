@@ -9,10 +9,10 @@ import pytest
 import torch
 import warp as wp
 
-from sim import quadruped_kernels as K
-from sim.heightscan import scan_offsets
-from sim.quadruped_env import DEFAULT_JOINT_ANGLES, QuadrupedEnv, QuadrupedEnvConfig
-from sim.terrain import TerrainConfig
+from sim.quadruped import kernels as K
+from sim.quadruped.heightscan import scan_offsets
+from sim.quadruped.env import DEFAULT_JOINT_ANGLES, QuadrupedEnv, QuadrupedEnvConfig
+from sim.quadruped.terrain import TerrainConfig
 
 TYPES = ("flat", "stairs_up")
 

@@ -9,9 +9,9 @@ import torch
 import warp as wp
 
 from apps.probe_quadruped import ProbeConfig, learning_signal
-from sim import quadruped_kernels as K
-from sim.quadruped_env import DEFAULT_JOINT_ANGLES, QuadrupedEnv, QuadrupedEnvConfig
-from sim.terrain import TerrainConfig
+from sim.quadruped import kernels as K
+from sim.quadruped.env import DEFAULT_JOINT_ANGLES, QuadrupedEnv, QuadrupedEnvConfig
+from sim.quadruped.terrain import TerrainConfig
 
 QUIET = dict(noise_level=0.0, push_interval_s=0.0, added_mass_range=(0.0, 0.0), random_initial_episode_length=False)
 

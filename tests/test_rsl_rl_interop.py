@@ -8,7 +8,7 @@ import torch
 from apps.bench_ppo import EpisodeReturns
 from apps.train_drone import drone_ppo
 from learn.rsl_rl_interop import RslRlVecEnv, rsl_rl_train_cfg
-from sim.drone_env import DroneEnvConfig, DroneRacingEnv
+from sim.drone.env import DroneEnvConfig, DroneRacingEnv
 
 
 def test_adapter_follows_rsl_rl_contract():

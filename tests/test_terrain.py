@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import warp as wp
 
-from sim.heightscan import HeightScanner, scan_offsets
-from sim.terrain import TERRAIN_TYPES, TerrainConfig, generate_terrain
+from sim.quadruped.heightscan import HeightScanner, scan_offsets
+from sim.quadruped.terrain import TERRAIN_TYPES, TerrainConfig, generate_terrain
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +103,7 @@ def test_newton_heightfield_has_the_terrain_orientation():
     (Newton's rows run along y: the x-major array must go in transposed)."""
     import newton
 
-    from sim.terrain import Terrain
+    from sim.quadruped.terrain import Terrain
 
     h = np.zeros((160, 80), dtype=np.float32)
     h[80:, :] = 0.4

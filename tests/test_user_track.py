@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from sim.tracks import Track, load_track_file, track_from_json
+from sim.drone.tracks import Track, load_track_file, track_from_json
 from tests.test_drone_env import classify
 
 TRIANGLE = {

@@ -16,8 +16,8 @@ from buffer.isb import BufferConfig
 from learn.config import load_config, parse_cli
 from learn.io import load_checkpoint, read_metrics
 from learn.runner import OnPolicyRunner, RunnerConfig
-from sim import drone_kernels as K
-from sim.drone_env import DroneEnvConfig, DroneRacingEnv
+from sim.drone import kernels as K
+from sim.drone.env import DroneEnvConfig, DroneRacingEnv
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from sim.terrain import Terrain
+from sim.quadruped.terrain import Terrain
 
 SCAN_X = np.round(np.arange(-0.8, 0.8001, 0.1), 6)
 SCAN_Y = np.round(np.arange(-0.5, 0.5001, 0.1), 6)

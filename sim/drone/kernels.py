@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import warp as wp
 
-from sim.quadrotor import QuadModel, RigidState, quad_policy_step
-from sim.tracks import TrackData
+from sim.drone.quadrotor import QuadModel, RigidState, quad_policy_step
+from sim.drone.tracks import TrackData
 
 # Layout of a state row [env, STATE_DIM]; integers are stored as exact float32 values.
 POS, QUAT, VEL, OMEGA, MOTORS, PREV_ACTION = 0, 3, 7, 10, 13, 17

@@ -9,22 +9,21 @@ Implements ``sim.protocol.VecEnv``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field, fields
 
 import numpy as np
 import torch
 import warp as wp
 
-from sim import quadruped_kernels as K
-from sim.actuator_net import STATE_SIZE as ACTUATOR_STATE_SIZE
-from sim.actuator_net import actuator_net
-from sim.anymal import anymal_builder
+from sim.quadruped import kernels as K
+from sim.quadruped.actuator_net import STATE_SIZE as ACTUATOR_STATE_SIZE
+from sim.quadruped.actuator_net import actuator_net
+from sim.quadruped.anymal import anymal_builder
 from sim.checks import finite, integers, non_negative, ordered_range, positive
-from sim.heightscan import HeightScanner
-from sim.protocol import resolve_device
-from sim.state_io import capture_ids, restore_inputs
-from sim.terrain import Terrain, TerrainConfig, generate_terrain
+from sim.quadruped.heightscan import HeightScanner
+from sim.env_base import WarpVecEnv
+from sim.state_io import restore_inputs
+from sim.quadruped.terrain import Terrain, TerrainConfig, generate_terrain
 
 # ANYmal C default joint angles [rad], legged_gym's order LF, RF, LH, RH x (HAA, HFE, KFE)
 DEFAULT_JOINT_ANGLES = (0.0, 0.4, -0.8, 0.0, 0.4, -0.8, 0.0, -0.4, 0.8, 0.0, -0.4, 0.8)
@@ -158,13 +157,11 @@ class QuadrupedEnvConfig:
         self.terrain.validate()
 
 
-class QuadrupedEnv:
-    """``num_envs`` ANYmal C robots; tensors are torch views of Warp memory, shapes [env, ...].
-
-    ``obs`` (N, 235); ``rewards`` (N,); ``dones`` / ``time_outs`` (N,) bool; ``outcome`` (N,) int32 (0 running,
-    1 base contact, 2 time-out, 4 non-finite or diverged state reset) and ``episode_steps`` of episodes that
-    ended this step;
-    ``reward_terms`` (N, 9) the scaled terms of the last step (``sim.quadruped_kernels.REWARD_TERMS``).
+class QuadrupedEnv(WarpVecEnv):
+    """``num_envs`` ANYmal C robots; tensors as in ``WarpVecEnv``: ``obs`` (N, 235), ``actions`` (N, 12) joint
+    targets relative to the default angles (before ``action_scale``); ``outcome`` codes 1 base contact,
+    2 time-out, 4 non-finite or diverged state reset;
+    ``reward_terms`` (N, 9) the scaled terms of the last step (``sim.quadruped.kernels.REWARD_TERMS``).
     """
 
     num_obs = K.NUM_OBS
@@ -176,18 +173,11 @@ class QuadrupedEnv:
                  terrain: Terrain | None = None):  # fmt: skip
         import newton
 
-        if num_envs <= 0:
-            raise ValueError(f"num_envs must be positive, got {num_envs}")
         cfg.validate()
-        self.cfg, self.num_envs = cfg, num_envs
-        self.device = resolve_device(device)
-        self._wp_device = wp.get_device(self.device)
-        self.policy_dt = cfg.sim_dt * cfg.decimation
-        self.max_episode_length = int(math.ceil(cfg.episode_length_s / self.policy_dt))
+        self.cfg = cfg
+        self._init_device(num_envs, device, cfg.episode_length_s, cfg.sim_dt * cfg.decimation)
         self.terrain = terrain if terrain is not None else generate_terrain(cfg.terrain)
         rng = np.random.default_rng(seed)
-        if self.is_cuda:  # torch and Warp share Warp's stream, so their work stays ordered and graphs capture
-            torch.cuda.set_stream(wp.stream_to_torch(self._wp_device.stream))
         with wp.ScopedDevice(self._wp_device):
             self.model = self._build_model(newton, rng)
             self._make_solver(newton)
@@ -196,10 +186,6 @@ class QuadrupedEnv:
         self._push_every = int(round(cfg.push_interval_s / self.policy_dt)) if cfg.push_interval_s > 0 else 0
         self.common_step = 0
         self.reset()
-
-    @property
-    def is_cuda(self) -> bool:
-        return self._wp_device.is_cuda
 
     # --- construction -------------------------------------------------------------------------------------------
     def _build_model(self, newton, rng: np.random.Generator):
@@ -278,29 +264,18 @@ class QuadrupedEnv:
         self.curriculum = self._make_curriculum(rng)
         self._origins = wp.array(self._spawn_origins(), dtype=wp.vec3)
         self._rows = wp.zeros((n, K.TASK_DIM), dtype=wp.float32)
-        self._rng = wp.array(rng.integers(1, 2**32 - 1, size=n, dtype=np.uint32), dtype=wp.uint32)
-        self._actions = wp.zeros((n, K.NUM_JOINTS), dtype=wp.float32)
+        self._allocate_outputs(rng.integers(1, 2**32 - 1, size=n, dtype=np.uint32),
+                               wp.zeros((n, K.NUM_JOINTS), dtype=wp.float32))  # fmt: skip
         self._contact_f = wp.zeros((n, K.NUM_CONTACT_SLOTS), dtype=wp.float32)
         self._terms = wp.zeros((n, K.NUM_TERMS), dtype=wp.float32)
-        self._obs = wp.zeros((n, K.NUM_OBS), dtype=wp.float32)
-        self._reward = wp.zeros(n, dtype=wp.float32)
-        self._done = wp.zeros(n, dtype=wp.bool)
-        self._time_out = wp.zeros(n, dtype=wp.bool)
-        self._outcome = wp.zeros(n, dtype=wp.int32)
-        self._episode_steps = wp.zeros(n, dtype=wp.int32)
         self._world_mask = wp.zeros(n + 1, dtype=wp.bool)
-        self._all = wp.ones(n, dtype=wp.bool)
         self._overflow = wp.zeros(1, dtype=wp.int32)
-        self.obs, self.rewards = wp.to_torch(self._obs), wp.to_torch(self._reward)
-        self.dones, self.time_outs = wp.to_torch(self._done), wp.to_torch(self._time_out)
-        self.outcome, self.episode_steps = wp.to_torch(self._outcome), wp.to_torch(self._episode_steps)
         self.reward_terms, self.contact_forces = wp.to_torch(self._terms), wp.to_torch(self._contact_f)
         self.task_rows = wp.to_torch(self._rows)
         self.torques, self.actuator_state = wp.to_torch(self._torques), wp.to_torch(self._actuator_state)
         self.terrain_level = wp.to_torch(self.curriculum.level)
         self._episode_length_rng = np.random.default_rng(rng.integers(2**63))
         self._logged_overflows = 0
-        self._actions_t = wp.to_torch(self._actions)
         self.overflow_count = wp.to_torch(self._overflow)
 
     def _make_task(self) -> K.LocoTask:
@@ -364,9 +339,6 @@ class QuadrupedEnv:
         return t // cols, t % cols
 
     # --- physics ------------------------------------------------------------------------------------------------
-    def _launch(self, kernel, dim, inputs: list) -> None:
-        wp.launch(kernel, dim=dim, inputs=inputs, device=self._wp_device)
-
     def _simulate(self) -> None:
         """``decimation`` x (drive torques from the targets in ``control``, solver substep), then the
         contact-force table."""
@@ -384,9 +356,10 @@ class QuadrupedEnv:
         self._launch(K.contact_table_kernel, len(self.sensor.sensing_indices),
                      [self.sensor.total_force, self._sensor_env, self._sensor_slot, self._contact_f])  # fmt: skip
 
-    def _physics(self) -> None:
-        """Run ``_simulate`` -- replayed from a CUDA graph on GPU (decimation is even, so the state buffers swap
-        back to where they were captured)."""
+    def physics_step(self) -> None:
+        """One policy step of physics with the joint targets already in ``control`` (``_simulate``), replayed
+        from a CUDA graph on GPU (decimation is even, so the state buffers swap back to where they were
+        captured). Public for the benchmarks, which time the physics alone."""
         if not self.is_cuda or self.cfg.decimation % 2:
             self._simulate()
             return
@@ -436,26 +409,19 @@ class QuadrupedEnv:
         self.contact_forces.zero_()
         self._world_mask.fill_(True)
         self._refresh(self._all, self._world_mask, self._all)
-        self.dones.zero_()
-        self.time_outs.zero_()
-        self.outcome.zero_()
-        return self.obs
-
-    def get_observations(self) -> torch.Tensor:
-        return self.obs
+        return self._clear_outputs()
 
     def step(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
-        self._actions_t.copy_(actions)
+        self.actions.copy_(actions)
         n = self.num_envs
         self._launch(K.apply_actions_kernel, (n, K.NUM_JOINTS), [self.task, self._actions, self.control.joint_target_q])
-        self._physics()
+        self.physics_step()
         self._post_step()
         self.common_step += 1
         if self._push_every and self.common_step % self._push_every == 0:
             self._launch(K.push_kernel, n, [self.cfg.max_push_vel, self._done, self.state_0.joint_qd, self._rng])
         self._refresh(self._done, self._world_mask, self._all)  # the ended envs were just reset
-        extras = {"time_outs": self.time_outs, "episode": {"outcome": self.outcome, "steps": self.episode_steps}}
-        return self.obs, self.rewards, self.dones, extras
+        return self._step_result()
 
     def _post_step(self) -> None:
         """Commands, rewards, termination and resets from the current physics state and contact table."""
@@ -467,10 +433,7 @@ class QuadrupedEnv:
         ])  # fmt: skip
 
     def capture(self, env_ids: torch.Tensor | None = None) -> torch.Tensor:
-        if env_ids is None:  # every env: valid by construction, no host-side check (the rollout's hot path)
-            ids = torch.arange(self.num_envs, dtype=torch.int32, device=self.device)
-        else:
-            ids = capture_ids(env_ids, self)
+        ids = self._capture_ids(env_ids)
         out = torch.empty((ids.shape[0], self.state_dim), dtype=torch.float32, device=self.device)
         s = self.state_0
         self._launch(K.gather_state_kernel, tuple(out.shape),
@@ -490,14 +453,14 @@ class QuadrupedEnv:
         return {
             "rows": self.capture(),
             "obs": self.obs.clone(),
-            "rng": torch.from_numpy(self._rng.numpy().astype(np.int64)),
+            "rng": self.rng_state(),
             "common_step": torch.tensor(self.common_step),
         }
 
     def load_state_dict(self, d: dict[str, torch.Tensor]) -> None:
         self.restore(d["rows"].to(self.device), torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
         self.obs.copy_(d["obs"].to(self.device))  # the saved (noisy) observation, not a fresh draw
-        self._rng.assign(d["rng"].cpu().numpy().astype(np.uint32))
+        self.load_rng_state(d["rng"])
         self.common_step = int(d["common_step"])
 
     # --- task metrics and geometry -------------------------------------------------------------------------------

@@ -2,19 +2,18 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 import warp as wp
 
-from sim import drone_kernels as K
+from sim.drone import kernels as K
 from sim.checks import non_negative, positive, require
-from sim.protocol import resolve_device
-from sim.quadrotor import QuadrotorParams
-from sim.state_io import capture_ids, gather_rows, restore_inputs, scatter_rows_masked
-from sim.tracks import Track, get_track, track_to_warp
+from sim.env_base import WarpVecEnv
+from sim.drone.quadrotor import QuadrotorParams
+from sim.state_io import gather_rows, restore_inputs, scatter_rows_masked
+from sim.drone.tracks import Track, get_track, track_to_warp
 
 
 @dataclass(kw_only=True)
@@ -51,13 +50,12 @@ class DroneEnvConfig:
         self.quad.validate(prefix="env.quad.")
 
 
-class DroneRacingEnv:
+class DroneRacingEnv(WarpVecEnv):
     """``num_envs`` quadrotors racing one track; every buffer is allocated once and viewed by torch zero-copy.
 
-    Tensors (torch views of Warp memory, shapes [env, ...]):
-    ``obs`` (N, 18); ``rewards`` (N,); ``dones``/``time_outs`` (N,) bool; ``outcome`` (N,) int32 (0 running,
-    1 crash, 2 time-out, 3 lap completed, 4 non-finite state detected and reset) and ``episode_steps`` (N,) int32
-    of the episodes that ended this step.
+    Tensors as in ``WarpVecEnv``: ``obs`` (N, 18), ``actions`` (N, 4) normalised collective thrust and body rates;
+    ``outcome`` codes 1 crash, 2 time-out, 3 lap completed, 4 non-finite state detected and reset; ``states``
+    (N, state_dim) the flat state rows.
     """
 
     num_obs = K.NUM_OBS
@@ -68,46 +66,20 @@ class DroneRacingEnv:
         self, cfg: DroneEnvConfig, num_envs: int, track: str | Track = "split_s", device: str = "cpu",
         seed: int = 0,
     ):  # fmt: skip
-        if num_envs <= 0:
-            raise ValueError(f"num_envs must be positive, got {num_envs}")
         cfg.validate()
         self.cfg = cfg
         self.track: Track = track if isinstance(track, Track) else get_track(track)
         self.track.validate()
-        self.num_envs = num_envs
-        self.device = resolve_device(device)
-        self.policy_dt = cfg.quad.policy_dt
-        self.max_episode_length = int(math.ceil(cfg.episode_length_s / self.policy_dt))
-        self._wp_device = wp.get_device(self.device)
+        self._init_device(num_envs, device, cfg.episode_length_s, cfg.quad.policy_dt)
         self._model = cfg.quad.to_warp()
         self._track = track_to_warp(self.track, self.device)
         self._task = self._make_task(cfg)
-        n = num_envs
         with wp.ScopedDevice(self._wp_device):
-            self._rows = wp.zeros((n, K.STATE_DIM), dtype=wp.float32)
-            self._rng = wp.array(self._seed_rng(seed, n), dtype=wp.uint32)
-            self._actions = wp.zeros(n, dtype=wp.vec4)
-            self._obs = wp.zeros((n, K.NUM_OBS), dtype=wp.float32)
-            self._reward = wp.zeros(n, dtype=wp.float32)
-            self._done = wp.zeros(n, dtype=wp.bool)
-            self._time_out = wp.zeros(n, dtype=wp.bool)
-            self._outcome = wp.zeros(n, dtype=wp.int32)
-            self._episode_steps = wp.zeros(n, dtype=wp.int32)
-            self._all = wp.ones(n, dtype=wp.bool)
+            self._rows = wp.zeros((num_envs, K.STATE_DIM), dtype=wp.float32)
+            actions = wp.zeros(num_envs, dtype=wp.vec4)
+        self._allocate_outputs(self._seed_rng(seed, num_envs), actions)
         self.states = wp.to_torch(self._rows)
-        self.obs = wp.to_torch(self._obs)
-        self.rewards = wp.to_torch(self._reward)
-        self.dones = wp.to_torch(self._done)
-        self.time_outs = wp.to_torch(self._time_out)
-        self.outcome = wp.to_torch(self._outcome)
-        self.episode_steps = wp.to_torch(self._episode_steps)
-        self._actions_t = wp.to_torch(self._actions).view(n, 4)
-        self._stream = wp.stream_from_torch(torch.cuda.current_stream(self.device)) if self.is_cuda else None
         self.reset()
-
-    @property
-    def is_cuda(self) -> bool:
-        return self._wp_device.is_cuda
 
     def _make_task(self, cfg: DroneEnvConfig) -> K.RaceTask:
         t = K.RaceTask()
@@ -124,33 +96,23 @@ class DroneRacingEnv:
     def _seed_rng(seed: int, n: int) -> np.ndarray:
         return np.random.default_rng(seed).integers(1, 2**32 - 1, size=n, dtype=np.uint32)
 
-    def _launch(self, kernel, inputs: list) -> None:
-        """Launch over all envs on the torch stream (CUDA), so torch and Warp work stay ordered."""
-        wp.launch(kernel, dim=self.num_envs, inputs=inputs, device=self._wp_device, stream=self._stream)
+    def _launch_envs(self, kernel, inputs: list) -> None:
+        """One thread per env."""
+        self._launch(kernel, self.num_envs, inputs)
 
     # --- VecEnv protocol -------------------------------------------------------------------------------------
     def reset(self) -> torch.Tensor:
-        self._launch(K.drone_reset_kernel, [self._track, self._task, self._all, self._rows, self._rng, self._obs])
-        self.dones.zero_()
-        self.time_outs.zero_()
-        self.outcome.zero_()
-        return self.obs
-
-    def get_observations(self) -> torch.Tensor:
-        return self.obs
+        self._launch_envs(K.drone_reset_kernel, [self._track, self._task, self._all, self._rows, self._rng, self._obs])
+        return self._clear_outputs()
 
     def step(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
-        self._actions_t.copy_(actions)
+        self.actions.copy_(actions)
         self.step_kernel()
-        extras = {
-            "time_outs": self.time_outs,
-            "episode": {"outcome": self.outcome, "steps": self.episode_steps},
-        }
-        return self.obs, self.rewards, self.dones, extras
+        return self._step_result()
 
     def step_kernel(self) -> None:
         """Launch the fused step with the actions already in the action buffer (graph-capturable)."""
-        self._launch(
+        self._launch_envs(
             K.drone_step_kernel,
             [
                 self._model, self._track, self._task, self._actions, self._rows, self._rng, self._obs,
@@ -161,7 +123,7 @@ class DroneRacingEnv:
     def capture(self, env_ids: torch.Tensor | None = None) -> torch.Tensor:
         if env_ids is None:
             return self.states.clone()
-        ids = capture_ids(env_ids, self)
+        ids = self._capture_ids(env_ids)
         out = torch.empty((ids.shape[0], self.state_dim), dtype=torch.float32, device=self.device)
         gather_rows(self._rows, wp.from_torch(ids), wp.from_torch(out))
         return out
@@ -170,17 +132,17 @@ class DroneRacingEnv:
         src, m = restore_inputs(states, mask, self)
         scatter_rows_masked(src, m, self._rows)
         if new_episode:
-            self._launch(K.drone_begin_episode_kernel, [m, self._rows])
-        self._launch(K.drone_observe_kernel, [self._track, m, self._rows, self._obs])
+            self._launch_envs(K.drone_begin_episode_kernel, [m, self._rows])
+        self._launch_envs(K.drone_observe_kernel, [self._track, m, self._rows, self._obs])
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """Everything that determines the env's future: state rows and per-env RNG states (for exact resume)."""
-        return {"rows": self.states.clone(), "rng": torch.from_numpy(self._rng.numpy().astype(np.int64))}
+        return {"rows": self.states.clone(), "rng": self.rng_state()}
 
     def load_state_dict(self, d: dict[str, torch.Tensor]) -> None:
         self.states.copy_(d["rows"].to(self.device))
-        self._rng.assign(d["rng"].cpu().numpy().astype(np.uint32))
-        self._launch(K.drone_observe_kernel, [self._track, self._all, self._rows, self._obs])
+        self.load_rng_state(d["rng"])
+        self._launch_envs(K.drone_observe_kernel, [self._track, self._all, self._rows, self._obs])
 
     # --- task metrics -------------------------------------------------------------------------------------------
     def episode_metrics(self, outcome: torch.Tensor, steps: torch.Tensor) -> dict[str, torch.Tensor]:

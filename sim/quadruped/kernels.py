@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import warp as wp
 
-from sim.actuator_net import ActuatorNet, actuator_net_torque
-from sim.heightscan import HeightField, sample_height, scan_height
+from sim.quadruped.actuator_net import ActuatorNet, actuator_net_torque
+from sim.quadruped.heightscan import HeightField, sample_height, scan_height
 
 NUM_JOINTS = 12
 COORDS, DOFS = 19, 18  # joint_q / joint_qd entries per world

@@ -1,0 +1,1 @@
+"""Quadrotor racing through gates: dynamics, tracks, task kernels and the env."""
