@@ -21,6 +21,7 @@ from sklearn.cluster import KMeans
 
 from apps.train_drone import DroneTrainConfig, drone_buffer, drone_ppo, run_drone
 from buffer.kmeans import kmeans
+from buffer.strategies import STRATEGIES
 from learn.config import cli
 from learn.io import read_metrics, write_json
 from sim.protocol import resolve_device
@@ -34,7 +35,7 @@ class BenchBufferConfig:
     """Rollout length (rsl_rl's 24 at 1024 envs, the quadruped's batch shape)."""
     iterations: int = 30
     warmup: int = 5
-    strategies: list[str] = field(default_factory=lambda: ["none", "random", "obs", "cl", "terminal", "value"])
+    strategies: list[str] = field(default_factory=lambda: list(STRATEGIES))
     kmeans_points: int = 24576
     kmeans_dim: int = 64
     kmeans_k: int = 64

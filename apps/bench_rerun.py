@@ -13,23 +13,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from tempfile import TemporaryDirectory
 
-from apps.train_drone import drone_buffer, drone_ppo
-from apps.train_quadruped import quadruped_buffer
+from apps.tasks import get_task
 from buffer.isb import InitialStateBuffer
-from buffer.rerun_log import TrainingRecorder
+from viz.training import TrainingRecorder
 from learn.config import cli
 from learn.io import write_json
-from learn.ppo import PPOConfig
 from learn.runner import OnPolicyRunner, RunnerConfig
-from sim.drone.env import DroneEnvConfig, DroneRacingEnv
 from sim.protocol import resolve_device
-from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
 
 
 @dataclass(kw_only=True)
 class BenchRerunConfig:
     task: str = "drone"
-    """drone | quadruped."""
+    """A task of the registry (apps.tasks): drone | quadruped."""
     device: str = "cpu"
     num_envs: int = 100
     iterations: int = 30
@@ -39,19 +35,18 @@ class BenchRerunConfig:
 
 def main(argv: list[str] | None = None) -> None:
     cfg = cli(BenchRerunConfig, argv)
-    device = resolve_device(cfg.device)
-    if cfg.task == "drone":
-        isb_cfg, ppo = drone_buffer(), drone_ppo()
-        env = DroneRacingEnv(DroneEnvConfig(), cfg.num_envs, "split_s", device)
-    elif cfg.task == "quadruped":
-        isb_cfg, ppo = quadruped_buffer(), PPOConfig()
-        env = QuadrupedEnv(QuadrupedEnvConfig(), cfg.num_envs, device)
-    else:
-        raise SystemExit(f"error: task must be drone or quadruped, got {cfg.task!r}")
-    isb_cfg.buffer, isb_cfg.isb_log_every = "cl", 0
+    try:
+        device = resolve_device(cfg.device)
+        task = get_task(cfg.task)
+        run = task.config(device=device, num_envs=cfg.num_envs, eval_every=0)  # the task's PPO and buffer
+        run.isb.buffer, run.isb.isb_log_every = "cl", 0
+        task.prepare(run, device)
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    env, _ = task.make_envs(run, device, 0, False)
     with TemporaryDirectory() as tmp:
-        hooks = InitialStateBuffer(isb_cfg, env, None)
-        runner = OnPolicyRunner(env, ppo, RunnerConfig(iterations=cfg.iterations, eval_every=0,
+        hooks = InitialStateBuffer(run.isb, env, None)
+        runner = OnPolicyRunner(env, run.ppo, RunnerConfig(iterations=cfg.iterations, eval_every=0,
                                 save_every=10**9, progress=False), Path(tmp), hooks=hooks)  # fmt: skip
         t0 = time.perf_counter()
         recorder = TrainingRecorder(Path(tmp) / "bench.rrd", env, hooks, runner.storage, every=cfg.rerun_every)

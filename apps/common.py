@@ -1,10 +1,11 @@
-"""What every train app shares: settings validation and the train loop around ``OnPolicyRunner`` (buffer hooks,
-torchrun ranks, resume, Rerun recording). A task app supplies its config and how to build its envs."""
+"""What every train app shares: the settings every run has, the ``Task`` entry a task app fills in for the
+registry (``apps.tasks``), validation, and the train loop around ``OnPolicyRunner`` (buffer hooks, torchrun ranks,
+resume, Rerun recording)."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +40,34 @@ class RunSettings:
     """Print Warp's start-up banner and a line per kernel module it loads or compiles."""
 
 
+@dataclass(frozen=True)
+class Task:
+    """One task of the registry (``apps.tasks``): what train, play, export, experiment and report need of it.
+
+    The callables take the task's train config ``cfg`` (a ``RunSettings`` subclass) and the resolved device."""
+
+    name: str
+    app: str
+    """Module of its train CLI (``python -m <app>``; the experiment grid starts runs with it)."""
+    config: type
+    """Its train config dataclass (a ``RunSettings``); ``config.json`` of a run holds one."""
+    env: type
+    """Its env class (``num_obs``, ``num_actions`` as class attributes: a policy is built without an env)."""
+    prepare: Callable[[Any, str], None]
+    """(cfg, device): fill the device-dependent defaults (env counts), then reject bad settings with a one-line
+    ValueError -- before anything compiles."""
+    make_envs: Callable[[Any, str, int, bool], tuple[Any, Any]]
+    """(cfg, device, seed, evaluate) -> (training envs, evaluation envs or None unless evaluate)."""
+    make_play_env: Callable[[Any, int, str, int], Any]
+    """(cfg, num_envs, device, seed) -> the envs ``apps.play`` runs one episode each on."""
+    owns: Callable[[dict], bool]
+    """Whether a run's config.json (as a dict) was written by this task."""
+    progress_keys: dict[str, str] = field(default_factory=dict)
+    """Progress-bar label -> metric."""
+    report_metrics: tuple[tuple[str, str], ...] = ()
+    """(metric, column label) of the report's final table, the paper's figures first."""
+
+
 def quiet_warp(verbose: bool) -> None:
     """Warp's per-module messages only with ``--verbose``; instead, one line when this machine's kernel cache holds
     none of the project's modules yet (the first run compiles them)."""
@@ -53,7 +82,8 @@ def quiet_warp(verbose: bool) -> None:
 
 
 def validate_common(cfg: Any, num_envs: int) -> None:
-    """Checks shared by all train configs; a one-line ValueError before anything compiles."""
+    """Checks shared by all train configs (the device is resolved, and so checked, by ``train``); a one-line
+    ValueError before anything compiles."""
     if num_envs <= 0:
         raise ValueError(f"env counts must be positive (num_envs={num_envs})")
     if cfg.iterations <= 0:
@@ -70,40 +100,42 @@ def validate_common(cfg: Any, num_envs: int) -> None:
         raise ValueError(f"rerun_every must be positive, got {cfg.rerun_every}")
     if cfg.resume is not None and not any((cfg.resume / n).exists() for n in (CHECKPOINT, PREVIOUS_CHECKPOINT)):
         raise ValueError(f"no checkpoint to resume from in {cfg.resume}")
-    resolve_device(cfg.device)
 
 
-def train(
-    cfg: Any,
-    make_env: Callable[[str, int], Any],
-    make_eval_env: Callable[[str], Any],
-    progress_keys: dict[str, str],
-) -> dict[str, float]:
-    """Train ``cfg`` (a task's train config). ``make_env(device, seed)`` builds the training envs of one rank,
-    ``make_eval_env(device)`` the evaluation envs (rank 0 only). Under ``torchrun --nproc-per-node K`` each
-    process trains its own envs (learn/distributed.py); only rank 0 evaluates, logs and checkpoints."""
+def resolve_run(cfg: Any, task: Task) -> str:
+    """The settings of a run, resolved and checked once before any work: the device (returned), then
+    ``task.prepare`` (the defaults that depend on it, validation). A bad setting is a one-line ValueError."""
+    device = resolve_device(cfg.device)
+    task.prepare(cfg, device)
+    return device
+
+
+def train(cfg: Any, task: Task) -> dict[str, float]:
+    """Train ``cfg`` (``task``'s train config) after ``resolve_run``; then every rank builds its envs. Under
+    ``torchrun --nproc-per-node K`` each process trains its own envs (learn/distributed.py); only rank 0
+    evaluates, logs and checkpoints."""
+    device = resolve_run(cfg, task)
     quiet_warp(cfg.verbose)
-    rank_info, device = distributed.init_from_env(resolve_device(cfg.device))
+    rank_info, device = distributed.init_from_env(device)
     if cfg.resume is not None:
         cfg.out = cfg.resume
     if rank_info.is_main:
         cfg.out.mkdir(parents=True, exist_ok=True)
         save_config(cfg, cfg.out / "config.json")
     env_seed = cfg.seed + 1000 * rank_info.rank  # ranks explore different episodes
-    env = make_env(device, env_seed)
-    eval_env = make_eval_env(device) if rank_info.is_main and cfg.eval_every > 0 else None
+    env, eval_env = task.make_envs(cfg, device, env_seed, rank_info.is_main and cfg.eval_every > 0)
     hooks = InitialStateBuffer(cfg.isb, env, cfg.out, seed=env_seed) if cfg.isb.buffer != "none" else None
     schedule = RunnerConfig(
         iterations=cfg.iterations, eval_every=cfg.eval_every, save_every=cfg.save_every, progress=cfg.progress
     )
     runner = OnPolicyRunner(env, cfg.ppo, schedule, cfg.out, seed=cfg.seed, eval_env=eval_env, hooks=hooks,
-                            progress_keys=progress_keys)  # fmt: skip
+                            progress_keys=task.progress_keys)  # fmt: skip
     if cfg.resume is not None:
         used = runner.resume()
         print(f"resumed from {used} at iteration {runner.iteration}", flush=True)
     recorder = None
     if cfg.rerun is not None and rank_info.is_main:
-        from buffer.rerun_log import TrainingRecorder
+        from viz.training import TrainingRecorder
 
         path = cfg.rerun if cfg.rerun.is_absolute() else cfg.out / cfg.rerun
         recorder = TrainingRecorder(path, env, hooks, runner.storage, every=cfg.rerun_every, seed=cfg.seed)

@@ -18,11 +18,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from apps.tasks import get_task
+from buffer.strategies import STRATEGIES as BUFFERS
 from learn.config import cli
 from learn.io import read_metrics
 from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT
 
-BUFFERS = ("none", "random", "obs", "cl", "terminal", "value")
 TAGS = {"argpartition": ["--cl-authors-argpartition"], "allanchors": ["--cl-anchors", "all"],
         "accumulate": ["--isb-mode", "accumulate"]}
 CL_ONLY_TAGS = ("argpartition", "allanchors")
@@ -31,7 +32,7 @@ CL_ONLY_TAGS = ("argpartition", "allanchors")
 @dataclass(kw_only=True)
 class ExperimentConfig:
     task: str = "drone"
-    """drone | quadruped."""
+    """A task of the registry (apps.tasks): drone | quadruped."""
     methods: list[str] = field(default_factory=lambda: list(BUFFERS))
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
     iterations: int = 2000
@@ -67,7 +68,7 @@ def run_command(cfg: ExperimentConfig, method: str, seed: int, extra: list[str])
     has_checkpoint = any((run_dir / n).exists() for n in (CHECKPOINT, PREVIOUS_CHECKPOINT))
     if has_checkpoint and iterations_done(run_dir) >= cfg.iterations:
         return None
-    app = [sys.executable, "-m", f"apps.train_{cfg.task}", "--no-progress", "--iterations", str(cfg.iterations)]
+    app = [sys.executable, "-m", get_task(cfg.task).app, "--no-progress", "--iterations", str(cfg.iterations)]
     if has_checkpoint:
         return [*app, "--resume", str(run_dir)]
     return [*app, *method_flags(method), "--seed", str(seed), "--out", str(run_dir), *extra]
@@ -75,8 +76,7 @@ def run_command(cfg: ExperimentConfig, method: str, seed: int, extra: list[str])
 
 def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
     """Run every unfinished (method, seed), ``parallel`` at a time; returns the names of failed runs."""
-    if cfg.task not in ("drone", "quadruped"):
-        raise ValueError(f"task must be drone or quadruped, got {cfg.task!r}")
+    get_task(cfg.task)
     if cfg.parallel < 1 or cfg.iterations < 1 or not cfg.seeds or not cfg.methods:
         raise ValueError("need parallel >= 1, iterations >= 1 and at least one method and seed")
     if min(cfg.seeds) < 0 or len(set(cfg.seeds)) != len(cfg.seeds):

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import tyro
 
-from apps.play import TASKS, load_policy, run_task
+from apps.play import load_policy
 from learn.config import cli
 from learn.export import export_policy
 
@@ -27,8 +27,8 @@ class ExportConfig:
 def main(argv: list[str] | None = None) -> None:
     cfg = cli(ExportConfig, argv)
     try:
-        _, policy = load_policy(cfg.run_dir, "cpu")
-        num_obs = TASKS[run_task(cfg.run_dir)][1].num_obs
+        task, _, policy = load_policy(cfg.run_dir, "cpu")
+        num_obs = task.env.num_obs
     except ValueError as e:
         sys.exit(f"error: {e}")
     paths = export_policy(policy, num_obs, cfg.out or cfg.run_dir / "export")

@@ -10,7 +10,6 @@ policy must beat.
 
 from __future__ import annotations
 
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,17 +17,14 @@ from pathlib import Path
 import torch
 import tyro
 
-from apps.common import quiet_warp
-from apps.train_drone import DroneTrainConfig, drone_track
-from apps.train_quadruped import QuadrupedTrainConfig, validation_config
+from apps.common import Task, quiet_warp
+from apps.tasks import task_of_run
 from learn.config import cli, load_config
 from learn.evaluate import evaluate_first_episodes
 from learn.modules import ActorCritic
 from learn.ppo import build_policy
 from learn.runner import load_latest_checkpoint
-from sim.drone.env import DroneRacingEnv
 from sim.protocol import resolve_device
-from sim.quadruped.env import QuadrupedEnv
 
 
 @dataclass(kw_only=True)
@@ -55,43 +51,26 @@ class StandStill:
         return torch.zeros(obs.shape[0], self.num_actions, device=obs.device)
 
 
-def run_task(run_dir: Path) -> str:
-    """'drone' or 'quadruped': which app wrote the run (a drone config names its track)."""
-    try:
-        data = json.loads((run_dir / "config.json").read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"cannot read {run_dir / 'config.json'}: {e}") from None
-    return "drone" if "track" in data else "quadruped"
+def load_run(run_dir: Path, device: str) -> tuple[Task, object, dict]:
+    """The run's task, its config and its newest readable checkpoint (falls back to the previous one)."""
+    task = task_of_run(run_dir)
+    cfg = load_config(task.config, run_dir / "config.json")
+    return task, cfg, load_latest_checkpoint(run_dir, device)[1]
 
 
-TASKS = {"drone": (DroneTrainConfig, DroneRacingEnv), "quadruped": (QuadrupedTrainConfig, QuadrupedEnv)}
-
-
-def load_run(run_dir: Path, device: str) -> tuple[DroneTrainConfig | QuadrupedTrainConfig, dict]:
-    """The run's config and its newest readable checkpoint (falls back to the previous one)."""
-    cfg = load_config(TASKS[run_task(run_dir)][0], run_dir / "config.json")
-    return cfg, load_latest_checkpoint(run_dir, device)[1]
-
-
-def make_play_env(cfg: DroneTrainConfig | QuadrupedTrainConfig, num_envs: int, device: str, seed: int):
-    if isinstance(cfg, DroneTrainConfig):
-        return DroneRacingEnv(cfg.env, num_envs, drone_track(cfg), device, seed=seed)
-    return QuadrupedEnv(validation_config(cfg), num_envs, device, seed=seed)
-
-
-def load_policy(run_dir: Path, device: str) -> tuple[DroneTrainConfig | QuadrupedTrainConfig, ActorCritic]:
-    cfg, ck = load_run(run_dir, device)
-    env_cls = TASKS[run_task(run_dir)][1]
-    policy = build_policy(env_cls.num_obs, env_cls.num_actions, cfg.ppo).to(device)
+def load_policy(run_dir: Path, device: str) -> tuple[Task, object, ActorCritic]:
+    """The run's task and config, and its deterministic policy in eval mode."""
+    task, cfg, ck = load_run(run_dir, device)
+    policy = build_policy(task.env.num_obs, task.env.num_actions, cfg.ppo).to(device)
     policy.load_state_dict(ck["policy"])
     policy.eval()
-    return cfg, policy
+    return task, cfg, policy
 
 
 @torch.no_grad()
 def record_episodes(env, policy: ActorCritic | StandStill, path: Path) -> None:
     """Run one episode per env and write the trajectories (until each env's first episode ends) and the scene."""
-    from buffer.recording import Recording
+    from viz.recording import Recording
 
     rec = Recording(path, "warp-isb-play")
     rec.scene(env.scene())
@@ -116,9 +95,9 @@ def main(argv: list[str] | None = None) -> None:
         if cfg.episodes <= 0:
             raise ValueError(f"episodes must be positive, got {cfg.episodes}")
         device = resolve_device(cfg.device)
-        train_cfg, policy = load_policy(cfg.run_dir, device)
-        quiet_warp(getattr(train_cfg, "verbose", False))
-        env = make_play_env(train_cfg, cfg.episodes, device, cfg.seed)
+        task, train_cfg, policy = load_policy(cfg.run_dir, device)
+        quiet_warp(train_cfg.verbose)
+        env = task.make_play_env(train_cfg, cfg.episodes, device, cfg.seed)
         if cfg.stand_still:
             policy = StandStill(env.num_actions)
     except ValueError as e:

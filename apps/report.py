@@ -19,15 +19,12 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from apps.play import run_task
+from apps.tasks import TASKS, task_of_run
+from buffer.strategies import STRATEGIES
 from learn.config import cli
 from learn.io import read_metrics, write_json, write_text
 
-METRICS = {
-    "quadruped": [("eval/return", "Overall"), ("eval/return_easy", "Easy"), ("eval/return_hard", "Hard")],
-    "drone": [("eval/success_rate", "success rate"), ("eval/lap_time", "lap time [s]")],
-}
-METHOD_ORDER = ("none", "random", "obs", "cl", "terminal", "value")
+METHOD_ORDER = STRATEGIES
 
 
 @dataclass(kw_only=True)
@@ -62,11 +59,11 @@ def method_name(cfg: dict) -> str:
 
 def load_run(path: Path) -> Run | None:
     """A run directory's task, method, seed and evaluated curves; None when it has no evaluation yet."""
-    task = run_task(path)
+    task = task_of_run(path).name
     cfg = json.loads((path / "config.json").read_text())
     run = Run(path, task, method_name(cfg), int(cfg.get("seed", 0)))
     records = read_metrics(path / "metrics.jsonl")
-    for key, _ in METRICS[task]:
+    for key, _ in TASKS[task].report_metrics:
         pts = [(r["iteration"], r[key]) for r in records if r.get(key) is not None]
         if pts:
             it, v = np.array(pts, dtype=np.float64).T
@@ -95,7 +92,7 @@ def summarise(runs: list[Run]) -> dict:
     for r in runs:
         groups[(r.task, r.method)].append(r)
     for (task, method), group in sorted(groups.items(), key=lambda kv: (kv[0][0], _order(kv[0][1]))):
-        for key, _ in METRICS[task]:
+        for key, _ in TASKS[task].report_metrics:
             finals = [r.curves[key] for r in group if key in r.curves]
             vals = np.array([v[-1] for _, v in finals])
             vals = vals[np.isfinite(vals)]
@@ -141,7 +138,7 @@ def plot_curves(runs: list[Run], task: str, key: str, label: str, path: Path) ->
 def markdown(summary: dict, images: dict[str, list[str]]) -> str:
     lines = []
     for task, methods in summary.items():
-        cols = METRICS[task]
+        cols = TASKS[task].report_metrics
         lines += [f"## {task}", "", "| method | " + " | ".join(lbl for _, lbl in cols) + " | seeds | iteration |",
                   "|---" * (len(cols) + 3) + "|"]  # fmt: skip
         for method, stats in methods.items():
@@ -160,7 +157,7 @@ def main(argv: list[str] | None = None) -> None:
     summary = summarise(runs)
     images: dict[str, list[str]] = defaultdict(list)
     for task in summary:
-        for key, label in METRICS[task]:
+        for key, label in TASKS[task].report_metrics:
             name = f"{task}_{key.split('/')[-1]}.png"
             plot_curves(runs, task, key, label, cfg.out / name)
             images[task].append(name)

@@ -15,7 +15,7 @@ from typing import Annotated
 
 import tyro
 
-from apps.common import RunSettings, train, validate_common
+from apps.common import RunSettings, Task, train, validate_common
 from buffer.isb import BufferConfig
 from learn.config import parse_cli
 from learn.ppo import PPOConfig
@@ -71,6 +71,33 @@ def validate(cfg: DroneTrainConfig) -> None:
     cfg.env.validate()
 
 
+def prepare(cfg: DroneTrainConfig, device: str) -> None:
+    """Validate; a user track file's contents go into the config (saved with the run)."""
+    validate(cfg)
+    if cfg.track_data is None and cfg.track.endswith(".json"):
+        cfg.track_data = drone_track(cfg).to_json()
+
+
+def make_envs(cfg: DroneTrainConfig, device: str, seed: int, evaluate: bool):
+    track = drone_track(cfg)
+    env = DroneRacingEnv(cfg.env, cfg.num_envs, track, device, seed=seed)
+    eval_env = DroneRacingEnv(cfg.env, cfg.num_eval_envs, track, device, seed=cfg.seed + 10_000) if evaluate else None
+    return env, eval_env
+
+
+def make_play_env(cfg: DroneTrainConfig, num_envs: int, device: str, seed: int) -> DroneRacingEnv:
+    """Envs from the nominal start, as in evaluation."""
+    return DroneRacingEnv(cfg.env, num_envs, drone_track(cfg), device, seed=seed)
+
+
+DRONE = Task(
+    name="drone", app="apps.train_drone", config=DroneTrainConfig, env=DroneRacingEnv, prepare=prepare, make_envs=make_envs,
+    make_play_env=make_play_env, owns=lambda data: "track" in data,
+    progress_keys={"success": "eval/success_rate", "lap_s": "eval/lap_time", "isb": "buffer/isb_start_fraction"},
+    report_metrics=(("eval/success_rate", "success rate"), ("eval/lap_time", "lap time [s]")),
+)  # fmt: skip
+
+
 def drone_track(cfg: DroneTrainConfig) -> Track:
     """The run's track: the user track stored in its config, else the built-in or file that ``--track`` names."""
     return track_from_json(cfg.track_data, cfg.track) if cfg.track_data is not None else get_track(cfg.track)
@@ -78,16 +105,7 @@ def drone_track(cfg: DroneTrainConfig) -> Track:
 
 def run_drone(cfg: DroneTrainConfig) -> dict[str, float]:
     """Train a drone-racing policy (see ``apps.common.train``)."""
-    validate(cfg)
-    track = drone_track(cfg)
-    if cfg.track_data is None and cfg.track.endswith(".json"):
-        cfg.track_data = track.to_json()
-    return train(
-        cfg,
-        lambda device, seed: DroneRacingEnv(cfg.env, cfg.num_envs, track, device, seed=seed),
-        lambda device: DroneRacingEnv(cfg.env, cfg.num_eval_envs, track, device, seed=cfg.seed + 10_000),
-        {"success": "eval/success_rate", "lap_s": "eval/lap_time", "isb": "buffer/isb_start_fraction"},
-    )
+    return train(cfg, DRONE)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -17,11 +17,10 @@ from typing import Annotated
 
 import tyro
 
-from apps.common import RunSettings, train, validate_common
+from apps.common import RunSettings, Task, train, validate_common
 from buffer.isb import BufferConfig
 from learn.config import parse_cli
 from learn.ppo import PPOConfig
-from sim.protocol import resolve_device
 from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
 from sim.quadruped.terrain import generate_terrain
 
@@ -53,28 +52,34 @@ class QuadrupedTrainConfig(RunSettings):
     """Initial-state buffer (flags without prefix: --buffer, --isb-mode, --isb-prob, ...)."""
 
 
-def resolve_num_envs(cfg: QuadrupedTrainConfig) -> int:
+def resolve_num_envs(cfg: QuadrupedTrainConfig, device: str) -> int:
     """The explicit --num-envs, else 1024 on CUDA / 16 on CPU (with a note)."""
     if cfg.num_envs is not None:
         return cfg.num_envs
-    if resolve_device(cfg.device).startswith("cuda"):
+    if device.startswith("cuda"):
         return GPU_NUM_ENVS
     print(f"note: no CUDA device, training {CPU_NUM_ENVS} envs on the CPU (the paper uses {GPU_NUM_ENVS}); "
           "pass --num-envs to change", flush=True)  # fmt: skip
     return CPU_NUM_ENVS
 
 
-def resolve_eval_envs_per_tile(cfg: QuadrupedTrainConfig) -> int:
+def resolve_eval_envs_per_tile(cfg: QuadrupedTrainConfig, device: str) -> int:
     if cfg.eval_envs_per_tile is not None:
         return cfg.eval_envs_per_tile
-    return 4 if resolve_device(cfg.device).startswith("cuda") else 1
+    return 4 if device.startswith("cuda") else 1
+
+
+def prepare(cfg: QuadrupedTrainConfig, device: str) -> None:
+    """Fill the env counts the device decides, then validate."""
+    cfg.num_envs = resolve_num_envs(cfg, device)
+    cfg.eval_envs_per_tile = resolve_eval_envs_per_tile(cfg, device)
+    validate(cfg)
 
 
 def validate(cfg: QuadrupedTrainConfig) -> None:
-    """Reject bad settings with a one-line error before anything compiles."""
-    resolve_device(cfg.device)
-    validate_common(cfg, cfg.num_envs if cfg.num_envs is not None else 1)
-    if cfg.eval_envs_per_tile is not None and cfg.eval_envs_per_tile <= 0:
+    """Reject bad settings with a one-line error before anything compiles (env counts resolved)."""
+    validate_common(cfg, cfg.num_envs)
+    if cfg.eval_envs_per_tile <= 0:
         raise ValueError(f"eval_envs_per_tile must be positive, got {cfg.eval_envs_per_tile}")
     if cfg.eval_episode_s is not None and cfg.eval_episode_s <= 0:
         raise ValueError(f"eval_episode_s must be positive, got {cfg.eval_episode_s}")
@@ -89,19 +94,34 @@ def validation_config(cfg: QuadrupedTrainConfig) -> QuadrupedEnvConfig:
                                random_initial_episode_length=False)  # fmt: skip
 
 
-def run_quadruped(cfg: QuadrupedTrainConfig) -> dict[str, float]:
-    validate(cfg)
-    cfg.num_envs = resolve_num_envs(cfg)
-    cfg.eval_envs_per_tile = resolve_eval_envs_per_tile(cfg)
-    terrain = generate_terrain(cfg.env.terrain)  # one terrain for the training and validation envs
+def make_envs(cfg: QuadrupedTrainConfig, device: str, seed: int, evaluate: bool):
+    """The training robots and (with ``evaluate``) the validation robots, on one terrain."""
+    terrain = generate_terrain(cfg.env.terrain)
+    env = QuadrupedEnv(cfg.env, cfg.num_envs, device, seed=seed, terrain=terrain)
+    if not evaluate:
+        return env, None
     tiles = terrain.cfg.num_rows * len(terrain.cfg.types)
-    return train(
-        cfg,
-        lambda device, seed: QuadrupedEnv(cfg.env, cfg.num_envs, device, seed=seed, terrain=terrain),
-        lambda device: QuadrupedEnv(validation_config(cfg), cfg.eval_envs_per_tile * tiles, device,
-                                    seed=cfg.seed + 10_000, terrain=terrain),  # fmt: skip
-        {"easy": "eval/return_easy", "hard": "eval/return_hard", "isb": "buffer/isb_start_fraction"},
-    )
+    eval_env = QuadrupedEnv(validation_config(cfg), cfg.eval_envs_per_tile * tiles, device, seed=cfg.seed + 10_000,
+                            terrain=terrain)  # fmt: skip
+    return env, eval_env
+
+
+def make_play_env(cfg: QuadrupedTrainConfig, num_envs: int, device: str, seed: int) -> QuadrupedEnv:
+    """Robots at the tile centres, as in validation."""
+    return QuadrupedEnv(validation_config(cfg), num_envs, device, seed=seed)
+
+
+QUADRUPED = Task(
+    name="quadruped", app="apps.train_quadruped", config=QuadrupedTrainConfig, env=QuadrupedEnv, prepare=prepare, make_envs=make_envs,
+    make_play_env=make_play_env, owns=lambda data: "track" not in data,
+    progress_keys={"easy": "eval/return_easy", "hard": "eval/return_hard", "isb": "buffer/isb_start_fraction"},
+    report_metrics=(("eval/return", "Overall"), ("eval/return_easy", "Easy"), ("eval/return_hard", "Hard")),
+)  # fmt: skip
+
+
+def run_quadruped(cfg: QuadrupedTrainConfig) -> dict[str, float]:
+    """Train ANYmal C (see ``apps.common.train``)."""
+    return train(cfg, QUADRUPED)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -15,15 +15,13 @@ import numpy as np
 import torch
 
 from buffer.contrastive import Projection, contrastive_loss, draw_segments, mine, value_improvement
-from buffer.strategies import SelectionContext, select
+from buffer.strategies import SelectionContext, Strategy, select
 from buffer.visited import RolloutVisits, VisitedStates, VisitFilter
 from learn import distributed
+from learn.hooks import RunnerHooks
 from learn.ppo import PPO
-from learn.runner import RunnerHooks
 from learn.storage import RolloutStorage
 from sim.protocol import RewardTerms, StatePositions, VecEnv
-
-Strategy = Literal["none", "random", "obs", "cl", "terminal", "value"]
 
 
 @dataclass(kw_only=True)

@@ -4,10 +4,16 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import torch
 
 from buffer.kmeans import kmeans, nearest_to_centers
+
+Strategy = Literal["none", "random", "obs", "cl", "terminal", "value"]
+"""The buffers: none (Vanilla PPO), the paper's Random-, Obs- and CL-Buffer, and its Terminal and Value
+baselines."""
+STRATEGIES: tuple[str, ...] = get_args(Strategy)
 
 
 @dataclass

@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from learn.distributed import all_mean, average_gradients
+from learn.hooks import GradStepHooks
 from learn.modules import ActorCritic
 from learn.storage import RolloutStorage
 
@@ -89,14 +90,6 @@ def build_policy(num_obs: int, num_actions: int, cfg: PPOConfig) -> ActorCritic:
     return ActorCritic(
         num_obs, num_actions, cfg.actor_hidden, cfg.critic_hidden, cfg.activation, cfg.init_std, cfg.normalize_obs
     )
-
-
-class GradStepHooks:
-    """Called around every optimiser step of the PPO update (the CL buffer measures the critic here)."""
-
-    def before_grad_step(self, ppo: PPO) -> None: ...
-
-    def after_grad_step(self, ppo: PPO) -> None: ...
 
 
 class PPO:

@@ -1,6 +1,6 @@
 """On-policy runner: rollout -> hooks -> PPO update -> log -> evaluate -> checkpoint.
 
-The hook points are where an initial-state buffer plugs in (see ``RunnerHooks``); the runner itself knows nothing
+The hook points are where an initial-state buffer plugs in (``learn.hooks.RunnerHooks``); the runner itself knows nothing
 about buffers or tasks beyond the ``VecEnv`` protocol.
 """
 
@@ -19,7 +19,8 @@ from tqdm import tqdm
 from learn.evaluate import evaluate_first_episodes
 from learn import distributed
 from learn.io import MetricsLog, load_checkpoint, save_checkpoint
-from learn.ppo import PPO, GradStepHooks, PPOConfig, build_policy
+from learn.hooks import RunnerHooks
+from learn.ppo import PPO, PPOConfig, build_policy
 from learn.storage import RolloutStorage
 from sim.protocol import EpisodeMetrics, LogMetrics, RewardTerms, Stateful, VecEnv
 
@@ -40,36 +41,6 @@ class RunnerConfig:
     """Write a checkpoint every this many iterations (and after the last one)."""
     progress: bool = True
     """Show a progress bar."""
-
-
-class RunnerHooks(GradStepHooks):
-    """No-op hooks; a buffer overrides what it needs.
-
-    ``needs_states``: the runner captures every env's state at every rollout step into ``storage.states``."""
-
-    needs_states: bool = False
-
-    def bind(self, runner: OnPolicyRunner) -> None:
-        """Called once by the runner after it built the policy (hooks may keep a reference to it)."""
-
-    def after_env_step(self, env: VecEnv, dones: torch.Tensor) -> None:
-        """After each env.step (resets already applied to nominal); may restore some envs from stored states."""
-
-    def after_rollout(self, storage: RolloutStorage, episode_starts: torch.Tensor) -> None:
-        """After returns/advantages are computed. ``episode_starts`` (T, N) bool marks steps that began an
-        episode (the first step of the rollout counts as a start only where it truly began one)."""
-
-    def before_update(self, ppo: PPO, storage: RolloutStorage) -> None: ...
-
-    def after_update(self, ppo: PPO) -> None: ...
-
-    def metrics(self) -> dict[str, float]:
-        return {}
-
-    def state_dict(self) -> dict[str, Any]:
-        return {}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None: ...
 
 
 class OnPolicyRunner:

@@ -23,7 +23,7 @@ def run_dir(tmp_path_factory):
 
 def test_export_matches_torch_outputs(run_dir, tmp_path):
     export_main([str(run_dir), "--out", str(tmp_path)])
-    _, policy = load_policy(run_dir, "cpu")
+    _, _, policy = load_policy(run_dir, "cpu")
     obs = torch.randn(7, 18, generator=torch.Generator().manual_seed(0)) * 3
     with torch.no_grad():
         expected = policy.act_inference(obs).numpy()

@@ -8,7 +8,7 @@ from rerun.chunk import RrdReader
 from apps.train_drone import DroneTrainConfig, drone_ppo, run_drone
 from apps.view_clusters import find_recording, main as view_main
 from buffer.isb import BufferConfig
-from buffer.recording import Recording
+from viz.recording import Recording
 
 
 def column(store, entity, component):

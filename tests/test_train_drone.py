@@ -5,7 +5,8 @@ import json
 import pytest
 import torch
 
-from apps.train_drone import DroneTrainConfig, drone_ppo, run_drone, validate
+from apps.common import resolve_run
+from apps.train_drone import DRONE, DroneTrainConfig, drone_ppo, run_drone
 from learn.io import read_metrics
 
 
@@ -42,4 +43,4 @@ def test_bad_config_is_rejected_before_work(change, message):
         pytest.skip("this machine has a CUDA device")
     cfg = DroneTrainConfig(**change)
     with pytest.raises(ValueError, match=message):
-        validate(cfg)
+        resolve_run(cfg, DRONE)

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from buffer.isb import InitialStateBuffer
-from buffer.recording import Recording
+from viz.recording import Recording
 from learn.storage import RolloutStorage
 from sim.protocol import Scene
 
