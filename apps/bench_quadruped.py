@@ -69,7 +69,7 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
         runner.learn()
         wp.synchronize_device(device)
         res["iteration"] = samples * cfg.iterations / (time.perf_counter() - t0)
-        runner.metrics_log.close()
+        runner.close_logs()
     res["overflowed_world_substeps"] = int(env.overflow_count.item())
     res["env_step_over_physics"] = res["physics"] / res["env_step"]
     res["iteration_over_physics"] = res["physics"] / res["iteration"]

@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"error: {e}") from None
     env, _ = task.make_envs(run, device, 0, False)
     with TemporaryDirectory() as tmp:
-        hooks = InitialStateBuffer(run.isb, env, None)
+        hooks = InitialStateBuffer(run.isb, env, None, gamma=run.ppo.gamma, lam=run.ppo.lam)
         runner = OnPolicyRunner(env, run.ppo, RunnerConfig(iterations=cfg.iterations, eval_every=0,
                                 save_every=10**9, progress=False), Path(tmp), hooks=hooks)  # fmt: skip
         t0 = time.perf_counter()

@@ -11,27 +11,21 @@ from typing import Any
 
 from buffer.isb import InitialStateBuffer, validate_buffer
 from learn import distributed
-from learn.config import save_config
+from learn.config import save_config, to_dict
 from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT, OnPolicyRunner, RunnerConfig
 from sim.protocol import resolve_device
 
 
 @dataclass(kw_only=True)
-class RunSettings:
-    """Settings every train app has (a task's config adds its envs, PPO, buffer and output folder)."""
+class RunSettings(RunnerConfig):
+    """Settings every train app has: the runner's schedule and logging (``RunnerConfig``, so the runner takes
+    the train config itself) and these; a task's config adds its envs, PPO, buffer and output folder."""
 
     device: str = "auto"
     """auto (CUDA when present) | cpu | cuda | cuda:N."""
-    iterations: int = 2000
-    """PPO iterations."""
     seed: int = 0
     resume: Path | None = None
     """Continue the run in this directory from its checkpoint (its config.json supplies the defaults)."""
-    eval_every: int = 100
-    """Evaluate every this many iterations (and after the last); 0 disables."""
-    save_every: int = 100
-    """Checkpoint every this many iterations (and after the last)."""
-    progress: bool = True
     rerun: Path | None = None
     """Write a Rerun recording (ISB states and clusters, trajectories, scalars); a relative path goes in --out."""
     rerun_every: int = 10
@@ -86,13 +80,10 @@ def validate_common(cfg: Any, num_envs: int) -> None:
     ValueError before anything compiles."""
     if num_envs <= 0:
         raise ValueError(f"env counts must be positive (num_envs={num_envs})")
-    if cfg.iterations <= 0:
-        raise ValueError(f"iterations must be positive, got {cfg.iterations}")
+    cfg.validate_schedule()
     cfg.ppo.validate()
     if cfg.seed < 0:
         raise ValueError(f"seed must be >= 0, got {cfg.seed}")
-    if cfg.save_every <= 0 or cfg.eval_every < 0:
-        raise ValueError(f"need save_every >= 1 and eval_every >= 0 (got {cfg.save_every}, {cfg.eval_every})")
     if cfg.ppo.num_minibatches <= 0 or (num_envs * cfg.ppo.num_steps_per_env) < cfg.ppo.num_minibatches:
         raise ValueError("num_minibatches must be in [1, num_envs * num_steps_per_env]")
     validate_buffer(cfg.isb)
@@ -124,11 +115,8 @@ def train(cfg: Any, task: Task) -> dict[str, float]:
         save_config(cfg, cfg.out / "config.json")
     env_seed = cfg.seed + 1000 * rank_info.rank  # ranks explore different episodes
     env, eval_env = task.make_envs(cfg, device, env_seed, rank_info.is_main and cfg.eval_every > 0)
-    hooks = InitialStateBuffer(cfg.isb, env, cfg.out, seed=env_seed) if cfg.isb.buffer != "none" else None
-    schedule = RunnerConfig(
-        iterations=cfg.iterations, eval_every=cfg.eval_every, save_every=cfg.save_every, progress=cfg.progress
-    )
-    runner = OnPolicyRunner(env, cfg.ppo, schedule, cfg.out, seed=cfg.seed, eval_env=eval_env, hooks=hooks,
+    hooks = InitialStateBuffer(cfg.isb, env, cfg.out, seed=env_seed, gamma=cfg.ppo.gamma, lam=cfg.ppo.lam) if cfg.isb.buffer != "none" else None
+    runner = OnPolicyRunner(env, cfg.ppo, cfg, cfg.out, seed=cfg.seed, eval_env=eval_env, hooks=hooks,
                             progress_keys=task.progress_keys)  # fmt: skip
     if cfg.resume is not None:
         used = runner.resume()
@@ -140,8 +128,10 @@ def train(cfg: Any, task: Task) -> dict[str, float]:
         path = cfg.rerun if cfg.rerun.is_absolute() else cfg.out / cfg.rerun
         recorder = TrainingRecorder(path, env, hooks, runner.storage, every=cfg.rerun_every, seed=cfg.seed)
     try:
+        runner.open_logs(to_dict(cfg))
         final = runner.learn(on_iteration=recorder.on_iteration if recorder else None)
     finally:
+        runner.close_logs()
         if recorder is not None:
             recorder.close()
     summary = {k: v for k, v in {**final, **runner.last_eval}.items() if k.startswith(("eval/", "train/"))}

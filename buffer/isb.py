@@ -115,10 +115,19 @@ class _Rollout:
 
 
 class InitialStateBuffer(RunnerHooks):
+    """The ISB as runner hooks: fills V during rollouts, selects N states after each and restarts envs from them.
+
+    ``gamma`` / ``lam``: the discount and GAE lambda of the PPO it trains beside (the CL-Buffer's value
+    improvement uses them; ``bind`` checks that they match the runner's)."""
+
     needs_states = True
 
-    def __init__(self, cfg: BufferConfig, env: VecEnv, run_dir: Path | None = None, seed: int = 0):
+    def __init__(self, cfg: BufferConfig, env: VecEnv, run_dir: Path | None = None, seed: int = 0, *,
+                 gamma: float, lam: float):  # fmt: skip
         validate_buffer(cfg)
+        if not (0.0 < gamma <= 1.0 and 0.0 <= lam <= 1.0):
+            raise ValueError(f"need 0 < gamma <= 1 and 0 <= lam <= 1, got {gamma}, {lam}")
+        self.gamma, self.lam = gamma, lam
         self.cfg, self.env, self.device = cfg, env, env.device
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.generator = torch.Generator().manual_seed(seed + 7919)
@@ -144,7 +153,6 @@ class InitialStateBuffer(RunnerHooks):
             torch.optim.Adam(self.projection.parameters(), lr=cfg.cl_lr) if self.projection is not None else None
         )
         self.policy = None
-        self.gamma, self.lam = 0.99, 0.95
         self.iteration = 0
         self._roll = _Rollout()
         self._timing: dict[str, float] = {}
@@ -158,7 +166,9 @@ class InitialStateBuffer(RunnerHooks):
         self.policy = runner.policy
         if self.projection is not None:
             distributed.broadcast_module(self.projection)  # one projection net, kept in sync like the policy
-        self.gamma, self.lam = runner.ppo_cfg.gamma, runner.ppo_cfg.lam
+        if (self.gamma, self.lam) != (runner.ppo_cfg.gamma, runner.ppo_cfg.lam):
+            raise ValueError(f"the buffer's gamma/lam {self.gamma}/{self.lam} differ from PPO's "
+                             f"{runner.ppo_cfg.gamma}/{runner.ppo_cfg.lam}")  # fmt: skip
 
     # --- during the rollout ----------------------------------------------------------------------------------
     def after_env_step(self, env: VecEnv, dones: torch.Tensor) -> None:

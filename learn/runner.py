@@ -18,7 +18,8 @@ from tqdm import tqdm
 
 from learn.evaluate import evaluate_first_episodes
 from learn import distributed
-from learn.io import MetricsLog, load_checkpoint, save_checkpoint
+from learn.io import load_checkpoint, save_checkpoint
+from learn.loggers import LoggerName, RunLoggers, check_logger
 from learn.hooks import RunnerHooks
 from learn.ppo import PPO, PPOConfig, build_policy
 from learn.storage import RolloutStorage
@@ -31,7 +32,7 @@ PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
 
 @dataclass(kw_only=True)
 class RunnerConfig:
-    """Schedule of a training run."""
+    """Schedule and logging of a training run (every train config is one: ``apps.common.RunSettings``)."""
 
     iterations: int = 2000
     """PPO iterations (rollout + update)."""
@@ -41,6 +42,18 @@ class RunnerConfig:
     """Write a checkpoint every this many iterations (and after the last one)."""
     progress: bool = True
     """Show a progress bar."""
+    logger: LoggerName = "jsonl"
+    """Besides metrics.jsonl (always written): tensorboard (event files in RUN/tensorboard) or wandb (needs the
+    wandb package)."""
+    wandb_project: str = "warp-isb"
+
+    def validate_schedule(self) -> None:
+        """One-line ValueErrors for a schedule that cannot run."""
+        if not isinstance(self.iterations, int) or self.iterations <= 0:
+            raise ValueError(f"iterations must be positive, got {self.iterations}")
+        if self.save_every <= 0 or self.eval_every < 0:
+            raise ValueError(f"need save_every >= 1 and eval_every >= 0 (got {self.save_every}, {self.eval_every})")
+        check_logger(self.logger)
 
 
 class OnPolicyRunner:
@@ -55,6 +68,7 @@ class OnPolicyRunner:
         hooks: RunnerHooks | None = None,
         progress_keys: dict[str, str] | None = None,
     ):
+        runner_cfg.validate_schedule()
         self.env, self.eval_env = env, eval_env
         self.cfg, self.ppo_cfg = runner_cfg, ppo_cfg
         self.out_dir = Path(out_dir)
@@ -73,7 +87,8 @@ class OnPolicyRunner:
             ppo_cfg.num_steps_per_env, env.num_envs, env.num_obs, env.num_actions, self.device, state_dim
         )
         self.iteration = 0
-        self.metrics_log = MetricsLog(self.out_dir / "metrics.jsonl") if self.dist.is_main else None
+        self.metrics_log: RunLoggers | None = None  # opened by learn(), after a resume picked the iteration
+        self._resumed = False
         n = env.num_envs
         self._ep_return = torch.zeros(n, device=self.device)
         self._ep_length = torch.zeros(n, device=self.device)
@@ -164,6 +179,7 @@ class OnPolicyRunner:
     def learn(self, on_iteration: Callable[[dict], None] | None = None) -> dict[str, float]:
         total = self.cfg.iterations
         main = self.dist.is_main
+        self.open_logs()
         bar = tqdm(total=total, initial=self.iteration, disable=not (self.cfg.progress and main), dynamic_ncols=True)
         record: dict[str, float] = {}
         while self.iteration < total:
@@ -205,6 +221,8 @@ class OnPolicyRunner:
             if on_iteration is not None:
                 on_iteration(record)
         bar.close()
+        if self.metrics_log is not None:
+            self.metrics_log.sync()
         return record
 
     def _postfix(self, record: dict) -> dict[str, str]:
@@ -229,7 +247,8 @@ class OnPolicyRunner:
             "episodes": {"return": self._ep_return, "length": self._ep_length, "started": self._ep_started,
                          "terms": self._ep_terms},
         }
-        self.metrics_log.sync()
+        if self.metrics_log is not None:
+            self.metrics_log.sync()
         save_checkpoint(path, payload, keep_previous=self.out_dir / PREVIOUS_CHECKPOINT)
         return path
 
@@ -259,9 +278,21 @@ class OnPolicyRunner:
         warning) and drop metrics records written after it. Returns the checkpoint used."""
         path, ck = load_latest_checkpoint(self.out_dir, self.device)
         self.load(ck)
-        if self.metrics_log is not None:
-            self.metrics_log.truncate_after(self.iteration)
+        self._resumed = True
         return path
+
+    def open_logs(self, config: dict | None = None) -> None:
+        """Open metrics.jsonl (and the configured logger) on rank 0; after ``resume``, records past the resumed
+        iteration are dropped. ``learn`` calls it when nothing did before."""
+        if self.metrics_log is None and self.dist.is_main:
+            self.metrics_log = RunLoggers(self.out_dir, self.cfg.logger, config,
+                                          resume_iteration=self.iteration if self._resumed else None,
+                                          wandb_project=self.cfg.wandb_project)  # fmt: skip
+
+    def close_logs(self) -> None:
+        if self.metrics_log is not None:
+            self.metrics_log.close()
+            self.metrics_log = None
 
 
 def load_latest_checkpoint(run_dir: Path, map_location: str = "cpu") -> tuple[Path, dict]:

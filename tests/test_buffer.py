@@ -229,7 +229,7 @@ def test_reward_filter_sums_the_unclipped_terms():
     from buffer.isb import BufferConfig, InitialStateBuffer
 
     env = _TermsEnv()
-    isb = InitialStateBuffer(BufferConfig(buffer="random", min_accumulated_reward=0.0), env)
+    isb = InitialStateBuffer(BufferConfig(buffer="random", min_accumulated_reward=0.0), env, gamma=0.99, lam=0.95)
     T = 5
     for _ in range(T):
         env.reward_terms = torch.tensor([[0.2, -0.1, 0.0, 0.0], [0.1, -0.1, -0.05, 0.0]])

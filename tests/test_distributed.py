@@ -119,7 +119,7 @@ def _train_parameters_worker(rank: int, world: int, port: int, out: str):
     isb = BufferConfig(buffer="cl", isb_size=16, num_clusters=4, visited_capacity=1000, only_nominal_starts=True,
                        cl_num_segments=16, cl_min_len=4, isb_log_every=0)  # fmt: skip
     torch.manual_seed(rank)  # different global RNG per rank: the broadcast must make the nets agree
-    hooks = InitialStateBuffer(isb, env, None, seed=1000 * rank)
+    hooks = InitialStateBuffer(isb, env, None, seed=1000 * rank, gamma=ppo.gamma, lam=ppo.lam)
     runner = OnPolicyRunner(env, ppo, RunnerConfig(iterations=3, eval_every=0, progress=False),
                             Path(out) / "run", seed=rank, hooks=hooks)  # fmt: skip
     runner.learn()

@@ -43,8 +43,8 @@ class CheckedBuffer(InitialStateBuffer):
 
 def test_cl_run_restarts_about_p_of_episodes_from_isb(tmp_path):
     env = DroneRacingEnv(DroneEnvConfig(), 32, "circle", "cpu", seed=1)
-    hooks = CheckedBuffer(small_buffer("cl"), env, tmp_path, seed=1)
     ppo = drone_ppo()
+    hooks = CheckedBuffer(small_buffer("cl"), env, tmp_path, seed=1, gamma=ppo.gamma, lam=ppo.lam)
     ppo.num_steps_per_env = 50
     runner = OnPolicyRunner(env, ppo, RunnerConfig(iterations=12, eval_every=0, progress=False), tmp_path,
                             seed=1, hooks=hooks)  # fmt: skip
@@ -80,8 +80,9 @@ def test_every_strategy_trains_and_records_where_its_states_lie(tmp_path, strate
 
 def test_accumulate_mode_grows_the_isb(tmp_path):
     env = DroneRacingEnv(DroneEnvConfig(), 32, "circle", "cpu", seed=2)
-    hooks = InitialStateBuffer(small_buffer("random", isb_mode="accumulate", isb_capacity=80), env, None, seed=2)
     ppo = drone_ppo()
+    hooks = InitialStateBuffer(small_buffer("random", isb_mode="accumulate", isb_capacity=80), env, None, seed=2,
+                               gamma=ppo.gamma, lam=ppo.lam)  # fmt: skip
     ppo.num_steps_per_env = 40
     runner = OnPolicyRunner(env, ppo, RunnerConfig(iterations=3, eval_every=0, progress=False), tmp_path,
                             hooks=hooks)  # fmt: skip
