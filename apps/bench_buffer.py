@@ -92,7 +92,10 @@ def bench_strategy(cfg: BenchBufferConfig, device: str, strategy: str) -> dict[s
 def main(argv: list[str] | None = None) -> None:
     cfg = cli(BenchBufferConfig, argv)
     device = resolve_device(cfg.device)
-    out: dict = {"device": device, "gpu": torch.cuda.get_device_name(0) if device.startswith("cuda") else None}
+    out: dict = {
+        "device": device,
+        "gpu": torch.cuda.get_device_name(0) if device.startswith("cuda") else None,
+    }
     out["kmeans"] = bench_kmeans(cfg, device)
     print("kmeans", json.dumps(out["kmeans"]), flush=True)
     out["strategies"] = {}

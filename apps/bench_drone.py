@@ -29,7 +29,9 @@ from sim.drone.quadrotor import QuadrotorBatch, QuadrotorParams
 
 @dataclass(kw_only=True)
 class BenchConfig:
-    devices: list[str] = field(default_factory=lambda: ["cpu"] + (["cuda:0"] if torch.cuda.is_available() else []))
+    devices: list[str] = field(
+        default_factory=lambda: ["cpu"] + (["cuda:0"] if torch.cuda.is_available() else [])
+    )
     sizes: list[int] = field(default_factory=lambda: [100, 4096, 262144])
     min_time_s: float = 1.0
     """Repeat each measurement until at least this long has passed."""
@@ -65,7 +67,9 @@ def bench_one(device: str, n: int, cfg: BenchConfig) -> dict[str, float]:
     res["env_step"] = n * timed(env.step_kernel, device, cfg.min_time_s)
     if env.is_cuda:
         wp.synchronize_device(device)
-        with wp.ScopedCapture(device=env.warp_device) as cap:  # the env's stream (a Warp stream torch also uses)
+        with wp.ScopedCapture(
+            device=env.warp_device
+        ) as cap:  # the env's stream (a Warp stream torch also uses)
             for _ in range(cfg.graph_steps):
                 env.step_kernel()
         res["env_step_graph"] = n * timed(lambda: wp.capture_launch(cap.graph), device, cfg.min_time_s,
@@ -74,7 +78,9 @@ def bench_one(device: str, n: int, cfg: BenchConfig) -> dict[str, float]:
     res["env_step_torch"] = n * timed(lambda: env.step(actions), device, cfg.min_time_s)
 
     ppo = drone_ppo()
-    policy = ActorCritic(env.num_obs, env.num_actions, ppo.actor_hidden, ppo.critic_hidden, ppo.activation).to(env.device)
+    policy = ActorCritic(
+        env.num_obs, env.num_actions, ppo.actor_hidden, ppo.critic_hidden, ppo.activation
+    ).to(env.device)
     obs = env.obs
 
     @torch.no_grad()

@@ -56,6 +56,7 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
         runner = OnPolicyRunner(env, cfg.ppo, RunnerConfig(iterations=10**6, eval_every=0, save_every=10**6,
                                                            progress=False), Path(out))  # fmt: skip
         samples = cfg.ppo.num_steps_per_env * n
+
         def rollout() -> None:
             runner.rollout()
             runner.storage.clear()
@@ -85,7 +86,10 @@ def main(argv: list[str] | None = None) -> None:
     keys = ["physics", "env_step", "rollout", "iteration", "env_step_over_physics", "iteration_over_physics"]
     print(f"{'envs':>6} " + " ".join(f"{k:>22}" for k in keys))
     for r in rows:
-        print(f"{r['num_envs']:>6} " + " ".join(f"{r[k]:>22,.3f}" if "over" in k else f"{r[k]:>22,.0f}" for k in keys))
+        print(
+            f"{r['num_envs']:>6} "
+            + " ".join(f"{r[k]:>22,.3f}" if "over" in k else f"{r[k]:>22,.0f}" for k in keys)
+        )
     if cfg.out is not None:
         cfg.out.parent.mkdir(parents=True, exist_ok=True)
         write_json(cfg.out, {"device": device, "name": name, "results": rows})

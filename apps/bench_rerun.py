@@ -15,11 +15,11 @@ from tempfile import TemporaryDirectory
 
 from apps.tasks import get_task
 from buffer.isb import InitialStateBuffer
-from viz.training import TrainingRecorder
 from learn.config import cli
 from learn.io import write_json
 from learn.runner import OnPolicyRunner, RunnerConfig
 from sim.protocol import resolve_device
+from viz.training import TrainingRecorder
 
 
 @dataclass(kw_only=True)
@@ -49,7 +49,9 @@ def main(argv: list[str] | None = None) -> None:
         runner = OnPolicyRunner(env, run.ppo, RunnerConfig(iterations=cfg.iterations, eval_every=0,
                                 save_every=10**9, progress=False), Path(tmp), hooks=hooks)  # fmt: skip
         t0 = time.perf_counter()
-        recorder = TrainingRecorder(Path(tmp) / "bench.rrd", env, hooks, runner.storage, every=cfg.rerun_every)
+        recorder = TrainingRecorder(
+            Path(tmp) / "bench.rrd", env, hooks, runner.storage, every=cfg.rerun_every
+        )
         scene_ms = 1e3 * (time.perf_counter() - t0)
         rec_s, it_s = [], []
 

@@ -89,7 +89,9 @@ def validate_common(cfg: Any, num_envs: int) -> None:
     validate_buffer(cfg.isb)
     if cfg.rerun_every <= 0:
         raise ValueError(f"rerun_every must be positive, got {cfg.rerun_every}")
-    if cfg.resume is not None and not any((cfg.resume / n).exists() for n in (CHECKPOINT, PREVIOUS_CHECKPOINT)):
+    if cfg.resume is not None and not any(
+        (cfg.resume / n).exists() for n in (CHECKPOINT, PREVIOUS_CHECKPOINT)
+    ):
         raise ValueError(f"no checkpoint to resume from in {cfg.resume}")
 
 
@@ -115,7 +117,11 @@ def train(cfg: Any, task: Task) -> dict[str, float]:
         save_config(cfg, cfg.out / "config.json")
     env_seed = cfg.seed + 1000 * rank_info.rank  # ranks explore different episodes
     env, eval_env = task.make_envs(cfg, device, env_seed, rank_info.is_main and cfg.eval_every > 0)
-    hooks = InitialStateBuffer(cfg.isb, env, cfg.out, seed=env_seed, gamma=cfg.ppo.gamma, lam=cfg.ppo.lam) if cfg.isb.buffer != "none" else None
+    hooks = (
+        InitialStateBuffer(cfg.isb, env, cfg.out, seed=env_seed, gamma=cfg.ppo.gamma, lam=cfg.ppo.lam)
+        if cfg.isb.buffer != "none"
+        else None
+    )
     runner = OnPolicyRunner(env, cfg.ppo, cfg, cfg.out, seed=cfg.seed, eval_env=eval_env, hooks=hooks,
                             progress_keys=task.progress_keys)  # fmt: skip
     if cfg.resume is not None:

@@ -24,8 +24,11 @@ from learn.config import cli
 from learn.io import read_metrics
 from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT
 
-TAGS = {"argpartition": ["--cl-authors-argpartition"], "allanchors": ["--cl-anchors", "all"],
-        "accumulate": ["--isb-mode", "accumulate"]}
+TAGS = {
+    "argpartition": ["--cl-authors-argpartition"],
+    "allanchors": ["--cl-anchors", "all"],
+    "accumulate": ["--isb-mode", "accumulate"],
+}
 CL_ONLY_TAGS = ("argpartition", "allanchors")
 
 

@@ -76,14 +76,18 @@ def record_episodes(env, policy: ActorCritic | StandStill, path: Path) -> None:
     rec.scene(env.scene())
     obs = env.reset()
     positions = [env.positions(env.capture())]  # (N, 3) per step
-    length = torch.full((env.num_envs,), env.max_episode_length + 1, device=env.device)  # points per trajectory
+    length = torch.full(
+        (env.num_envs,), env.max_episode_length + 1, device=env.device
+    )  # points per trajectory
     for t in range(env.max_episode_length):
         obs, _, dones, _ = env.step(policy.act_inference(obs))
         positions.append(env.positions(env.capture()))
         length = torch.where(dones & (length > t + 1), torch.full_like(length, t + 1), length)
         if bool((length <= t + 1).all()):
             break
-    pos = torch.stack(positions, dim=1).cpu().numpy()  # (N, T+1, 3); after a done the row holds the reset state
+    pos = (
+        torch.stack(positions, dim=1).cpu().numpy()
+    )  # (N, T+1, 3); after a done the row holds the reset state
     traj = [pos[i, : int(n)] for i, n in enumerate(length.tolist())]
     rec.trajectories("episodes/trajectories", traj)
     rec.close()

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 import torch
 
 from learn.config import parse_cli
-from sim.quadruped import kernels as K
 from sim.protocol import resolve_device
+from sim.quadruped import kernels as K
 from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
 
 
@@ -60,7 +60,12 @@ def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[s
         nonfinite += (dones & (env.outcome == K.OUTCOME_NONFINITE)).sum()
         rewarded += (rewards > 0).sum()
     n = cfg.steps * env.num_envs
-    return {"env_steps": n, "falls": int(falls), "nonfinite": int(nonfinite), "rewarded_share": int(rewarded) / n}
+    return {
+        "env_steps": n,
+        "falls": int(falls),
+        "nonfinite": int(nonfinite),
+        "rewarded_share": int(rewarded) / n,
+    }
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -119,7 +119,12 @@ def plot_curves(runs: list[Run], task: str, key: str, label: str, path: Path) ->
         if not curves:
             continue
         common = sorted(set().union(*(it.tolist() for it, _ in curves)))
-        vals = np.array([[dict(zip(it.tolist(), v.tolist())).get(c, np.nan) for c in common] for it, v in curves])
+        vals = np.array(
+            [
+                [dict(zip(it.tolist(), v.tolist(), strict=True)).get(c, np.nan) for c in common]
+                for it, v in curves
+            ]
+        )
         mean, std = np.nanmean(vals, axis=0), np.nanstd(vals, axis=0)
         ax.plot(common, mean, marker="o", markersize=3, label=f"{method} (n={len(curves)})")
         ax.fill_between(common, mean - std, mean + std, alpha=0.2)
@@ -153,7 +158,9 @@ def main(argv: list[str] | None = None) -> None:
     cfg = cli(ReportConfig, argv)
     runs = find_runs(cfg.roots)
     if not runs:
-        sys.exit(f"error: no evaluated runs (config.json + metrics.jsonl) under {', '.join(map(str, cfg.roots))}")
+        sys.exit(
+            f"error: no evaluated runs (config.json + metrics.jsonl) under {', '.join(map(str, cfg.roots))}"
+        )
     summary = summarise(runs)
     images: dict[str, list[str]] = defaultdict(list)
     for task in summary:

@@ -81,7 +81,11 @@ def prepare(cfg: DroneTrainConfig, device: str) -> None:
 def make_envs(cfg: DroneTrainConfig, device: str, seed: int, evaluate: bool):
     track = drone_track(cfg)
     env = DroneRacingEnv(cfg.env, cfg.num_envs, track, device, seed=seed)
-    eval_env = DroneRacingEnv(cfg.env, cfg.num_eval_envs, track, device, seed=cfg.seed + 10_000) if evaluate else None
+    eval_env = (
+        DroneRacingEnv(cfg.env, cfg.num_eval_envs, track, device, seed=cfg.seed + 10_000)
+        if evaluate
+        else None
+    )
     return env, eval_env
 
 

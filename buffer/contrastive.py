@@ -24,7 +24,6 @@ from torch import nn
 from buffer.visited import next_done_index
 
 
-
 class Projection(nn.Module):
     """f: obs -> 64 -> 64 -> 64 with Tanh, output L2-normalised (the authors' 3-layer MLP)."""
 

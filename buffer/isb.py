@@ -90,9 +90,13 @@ def validate_buffer(cfg: BufferConfig) -> None:
     if not 0.0 <= cfg.isb_prob <= 1.0:
         raise ValueError(f"isb_prob must be in [0, 1], got {cfg.isb_prob}")
     if cfg.isb_size <= 0 or cfg.visited_capacity < cfg.isb_size:
-        raise ValueError(f"need 0 < isb_size <= visited_capacity (got {cfg.isb_size}, {cfg.visited_capacity})")
+        raise ValueError(
+            f"need 0 < isb_size <= visited_capacity (got {cfg.isb_size}, {cfg.visited_capacity})"
+        )
     if cfg.buffer in ("obs", "cl") and not 0 < cfg.num_clusters <= cfg.isb_size:
-        raise ValueError(f"need 0 < num_clusters (K) <= isb_size (N), got K={cfg.num_clusters}, N={cfg.isb_size}")
+        raise ValueError(
+            f"need 0 < num_clusters (K) <= isb_size (N), got K={cfg.num_clusters}, N={cfg.isb_size}"
+        )
     if cfg.isb_mode == "accumulate" and cfg.isb_capacity < cfg.isb_size:
         raise ValueError("isb_capacity must be >= isb_size in accumulate mode")
     lo, hi = cfg.terminal_window
@@ -137,7 +141,9 @@ class InitialStateBuffer(RunnerHooks):
             min_accumulated_reward=cfg.min_accumulated_reward,
             only_nominal_starts=cfg.only_nominal_starts,
         )
-        self.visited = VisitedStates(cfg.visited_capacity, env.state_dim, env.num_obs, env.num_envs, self.device, filt)
+        self.visited = VisitedStates(
+            cfg.visited_capacity, env.state_dim, env.num_obs, env.num_envs, self.device, filt
+        )
         self.isb = torch.zeros(0, env.state_dim, device=self.device)
         self.isb_labels = torch.zeros(0, dtype=torch.long, device=self.device)
         self.centers: torch.Tensor | None = None
@@ -146,11 +152,15 @@ class InitialStateBuffer(RunnerHooks):
         self.episode_from_isb = torch.zeros(env.num_envs, dtype=torch.bool, device=self.device)
         self.projection = None
         if cfg.buffer == "cl":
-            with torch.random.fork_rng(devices=[]):  # initialise from the run's seed, not the global RNG state
+            with torch.random.fork_rng(
+                devices=[]
+            ):  # initialise from the run's seed, not the global RNG state
                 torch.manual_seed(seed + 15485863)
                 self.projection = Projection(env.num_obs).to(self.device)
         self.proj_optimizer = (
-            torch.optim.Adam(self.projection.parameters(), lr=cfg.cl_lr) if self.projection is not None else None
+            torch.optim.Adam(self.projection.parameters(), lr=cfg.cl_lr)
+            if self.projection is not None
+            else None
         )
         self.policy = None
         self.iteration = 0
@@ -174,7 +184,9 @@ class InitialStateBuffer(RunnerHooks):
     def after_env_step(self, env: VecEnv, dones: torch.Tensor) -> None:
         self._roll.from_nominal.append(~self.episode_from_isb)
         if isinstance(env, RewardTerms):  # the step's terms, computed before the env reset any ended episode
-            self._roll.unclipped_rewards.append(torch.nan_to_num(env.reward_terms.sum(dim=1), nan=0.0, posinf=0.0, neginf=0.0))
+            self._roll.unclipped_rewards.append(
+                torch.nan_to_num(env.reward_terms.sum(dim=1), nan=0.0, posinf=0.0, neginf=0.0)
+            )
         if self.cfg.buffer == "none" or self.isb.shape[0] == 0:
             self.episode_from_isb = self.episode_from_isb & ~dones
             return
@@ -212,7 +224,11 @@ class InitialStateBuffer(RunnerHooks):
         self._last_rollout = (int(self._roll.episodes), int(self._roll.from_isb))
         self._roll = _Rollout()
         self.iteration += 1
-        if self.cfg.isb_log_every > 0 and self.run_dir is not None and self.iteration % self.cfg.isb_log_every == 0:
+        if (
+            self.cfg.isb_log_every > 0
+            and self.run_dir is not None
+            and self.iteration % self.cfg.isb_log_every == 0
+        ):
             self.save_snapshot()
 
     def features(self, obs: torch.Tensor) -> torch.Tensor:
@@ -229,8 +245,9 @@ class InitialStateBuffer(RunnerHooks):
         v = self.visited
         ctx = SelectionContext(
             obs=v.obs[: v.size],
-            terminal_candidates=lambda: v.terminal_candidates(*self.cfg.terminal_window, self.cfg.terminal_per_episode,
-                                                              self.generator),  # fmt: skip
+            terminal_candidates=lambda: v.terminal_candidates(
+                *self.cfg.terminal_window, self.cfg.terminal_per_episode, self.generator
+            ),
             values=lambda: self._critic_values(v.obs[: v.size]),
             embed=(lambda: self._embed(v.obs[: v.size])) if self.projection is not None else None,
             num_clusters=self.cfg.num_clusters,

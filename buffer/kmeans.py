@@ -75,7 +75,12 @@ def kmeans(
 
 
 def _lloyd(
-    x: torch.Tensor, k: int, generator: torch.Generator, max_iter: int, tol: float, spherical: bool,
+    x: torch.Tensor,
+    k: int,
+    generator: torch.Generator,
+    max_iter: int,
+    tol: float,
+    spherical: bool,
     check_every: int = 5,
 ) -> KMeansResult:
     x_sq = (x * x).sum(1)
@@ -99,7 +104,9 @@ def _lloyd(
             new = torch.nn.functional.normalize(new, dim=1)
         shift = ((new - centers) ** 2).sum()
         centers = new
-        if it % check_every == 0 and shift.item() <= tol_abs:  # a host sync: only every check_every iterations
+        if (
+            it % check_every == 0 and shift.item() <= tol_abs
+        ):  # a host sync: only every check_every iterations
             break
     d2 = _sq_dists(x, centers, x_sq)
     labels = d2.argmin(1)
@@ -107,7 +114,9 @@ def _lloyd(
     return KMeansResult(centers=centers, labels=labels, inertia=inertia, iterations=it)
 
 
-def nearest_to_centers(x: torch.Tensor, centers: torch.Tensor, per_center: int, spherical: bool) -> torch.Tensor:
+def nearest_to_centers(
+    x: torch.Tensor, centers: torch.Tensor, per_center: int, spherical: bool
+) -> torch.Tensor:
     """Indices (K * per_center,) of the ``per_center`` points nearest to each centre, over all points (a point may
     serve several centres, as in the authors' code); ordered centre by centre. Cosine similarity if spherical."""
     if spherical:

@@ -32,7 +32,9 @@ class RolloutVisits:
     dones: torch.Tensor  # (T, N) bool: the step taken from the state ended its episode
     starts: torch.Tensor  # (T, N) bool: the state is the first of its episode
     from_nominal: torch.Tensor  # (T, N) bool: its episode began at the nominal start
-    time_outs: torch.Tensor | None = None  # (T, N) bool: the done at this step was a time-out (None: no time-outs)
+    time_outs: torch.Tensor | None = (
+        None  # (T, N) bool: the done at this step was a time-out (None: no time-outs)
+    )
 
 
 def episode_progress(
@@ -81,7 +83,9 @@ def next_done_index(dones: torch.Tensor) -> torch.Tensor:
 class VisitedStates:
     """FIFO ring of capacity ``capacity``; ``size`` valid entries in ``[:size]`` (order: ring order)."""
 
-    def __init__(self, capacity: int, state_dim: int, obs_dim: int, num_envs: int, device: str, filt: VisitFilter):
+    def __init__(
+        self, capacity: int, state_dim: int, obs_dim: int, num_envs: int, device: str, filt: VisitFilter
+    ):
         if capacity <= 0:
             raise ValueError(f"visited-state capacity must be positive, got {capacity}")
         self.capacity, self.filter, self.device = capacity, filt, device
@@ -118,7 +122,9 @@ class VisitedStates:
         nd = next_done_index(r.dones)
         end = torch.where(nd < T, g0 + nd, torch.full_like(nd, -1))
         first = steps_to_first_done(r.dones)
-        first_failed = failed_at(torch.where(first >= 0, first, torch.full_like(first, T)), r.dones, r.time_outs)
+        first_failed = failed_at(
+            torch.where(first >= 0, first, torch.full_like(first, T)), r.dones, r.time_outs
+        )
         self._resolve_open_episodes(g0 + first, first >= 0, first_failed)
 
         env = torch.arange(N, device=self.device, dtype=torch.int32)[None, :].expand(T, N)
@@ -151,7 +157,9 @@ class VisitedStates:
         self.steps_seen += T
         return n
 
-    def _resolve_open_episodes(self, end_global: torch.Tensor, ended: torch.Tensor, failed: torch.Tensor) -> None:
+    def _resolve_open_episodes(
+        self, end_global: torch.Tensor, ended: torch.Tensor, failed: torch.Tensor
+    ) -> None:
         """Entries of env e whose episode was still running get the end step (and kind) of e's first done in this
         rollout."""
         if self.size == 0:
@@ -166,7 +174,9 @@ class VisitedStates:
         s = self.end_step[: self.size] - self.global_step[: self.size]
         return torch.where(self.end_step[: self.size] >= 0, s, torch.full_like(s, 2**40))
 
-    def terminal_candidates(self, lo: int, hi: int, per_episode: int, generator: torch.Generator) -> torch.Tensor:
+    def terminal_candidates(
+        self, lo: int, hi: int, per_episode: int, generator: torch.Generator
+    ) -> torch.Tensor:
         """Indices of entries ``lo``..``hi`` steps before the end of an episode that ended in a failure (time-outs
         excluded), at most ``per_episode`` of them (drawn at random) per episode."""
         n = self.size
@@ -193,7 +203,9 @@ class VisitedStates:
         return d
 
     def load_state_dict(self, d: dict) -> None:
-        if "end_failed" not in d:  # a checkpoint from before the Terminal buffer knew end kinds: unknown = failed
+        if (
+            "end_failed" not in d
+        ):  # a checkpoint from before the Terminal buffer knew end kinds: unknown = failed
             d = {**d, "end_failed": d["end_step"] >= 0}
         for k, v in d.items():
             if k != "meta":

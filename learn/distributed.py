@@ -33,7 +33,9 @@ def active() -> bool:
 def info() -> DistInfo:
     if not active():
         return DistInfo()
-    return DistInfo(dist.get_rank(), int(os.environ.get("LOCAL_RANK", dist.get_rank())), dist.get_world_size())
+    return DistInfo(
+        dist.get_rank(), int(os.environ.get("LOCAL_RANK", dist.get_rank())), dist.get_world_size()
+    )
 
 
 def init_from_env(device: str) -> tuple[DistInfo, str]:

@@ -37,7 +37,7 @@ def load_checkpoint(path: Path, map_location: str = "cpu") -> dict[str, Any]:
     """Load a checkpoint with ``weights_only=True``; a corrupt file raises a one-line ValueError."""
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as e:  # noqa: BLE001 - torch raises many types for corrupt files
+    except Exception as e:
         raise ValueError(f"checkpoint {path} is unreadable ({type(e).__name__}: {e})") from None
 
 
@@ -56,7 +56,7 @@ class MetricsLog:
 
     def __init__(self, path: Path):
         self.path = Path(path)
-        self._f = open(self.path, "a", buffering=1)
+        self._f = open(self.path, "a", buffering=1)  # noqa: SIM115 -- held open for the whole run
 
     def write(self, record: dict[str, Any]) -> None:
         self._f.write(json.dumps(record) + "\n")
@@ -70,7 +70,7 @@ class MetricsLog:
         self._f.close()
         keep = [r for r in read_metrics(self.path) if r.get("iteration", 0) <= iteration]
         atomic_write_bytes(self.path, "".join(json.dumps(r) + "\n" for r in keep).encode())
-        self._f = open(self.path, "a", buffering=1)
+        self._f = open(self.path, "a", buffering=1)  # noqa: SIM115 -- held open for the whole run
 
     def close(self) -> None:
         self._f.close()

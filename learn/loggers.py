@@ -49,9 +49,9 @@ def scalars(record: dict[str, Any]) -> dict[str, float]:
     """The record's finite numbers except the step itself (what a curve can show)."""
     out = {}
     for key, value in record.items():
-        if key != "iteration" and isinstance(value, (int, float)) and not isinstance(value, bool):
-            if math.isfinite(value):
-                out[key] = float(value)
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if key != "iteration" and number and math.isfinite(value):
+            out[key] = float(value)
     return out
 
 
@@ -64,7 +64,9 @@ class TensorBoardLogger:
         try:
             from torch.utils.tensorboard import SummaryWriter
         except ImportError:  # torch's writer needs the tensorboard package
-            raise ValueError("--logger tensorboard needs the tensorboard package: pip install tensorboard") from None
+            raise ValueError(
+                "--logger tensorboard needs the tensorboard package: pip install tensorboard"
+            ) from None
         purge = None if resume_iteration is None else resume_iteration + 1
         self.writer = SummaryWriter(log_dir=str(Path(run_dir) / TENSORBOARD_DIR), purge_step=purge)
 

@@ -88,7 +88,13 @@ def gaussian_kl(mu_old, sigma_old, mu_new, sigma_new) -> torch.Tensor:
 def build_policy(num_obs: int, num_actions: int, cfg: PPOConfig) -> ActorCritic:
     """The actor-critic that ``cfg`` describes."""
     return ActorCritic(
-        num_obs, num_actions, cfg.actor_hidden, cfg.critic_hidden, cfg.activation, cfg.init_std, cfg.normalize_obs
+        num_obs,
+        num_actions,
+        cfg.actor_hidden,
+        cfg.critic_hidden,
+        cfg.activation,
+        cfg.init_std,
+        cfg.normalize_obs,
     )
 
 
@@ -120,10 +126,14 @@ class PPO:
 
             ratio = torch.exp(log_prob - batch["log_probs"])
             adv = batch["advantages"]
-            surrogate = -torch.min(ratio * adv, torch.clamp(ratio, 1.0 - cfg.clip, 1.0 + cfg.clip) * adv).mean()
+            surrogate = -torch.min(
+                ratio * adv, torch.clamp(ratio, 1.0 - cfg.clip, 1.0 + cfg.clip) * adv
+            ).mean()
             if cfg.use_clipped_value_loss:
                 clipped = batch["values"] + (values - batch["values"]).clamp(-cfg.clip, cfg.clip)
-                value_loss = torch.max((values - batch["returns"]).square(), (clipped - batch["returns"]).square())
+                value_loss = torch.max(
+                    (values - batch["returns"]).square(), (clipped - batch["returns"]).square()
+                )
                 value_loss = value_loss.mean()
             else:
                 value_loss = (values - batch["returns"]).square().mean()

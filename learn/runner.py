@@ -11,20 +11,18 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 from tqdm import tqdm
 
-from learn.evaluate import evaluate_first_episodes
 from learn import distributed
+from learn.evaluate import evaluate_first_episodes
+from learn.hooks import RunnerHooks
 from learn.io import load_checkpoint, save_checkpoint
 from learn.loggers import LoggerName, RunLoggers, check_logger
-from learn.hooks import RunnerHooks
 from learn.ppo import PPO, PPOConfig, build_policy
 from learn.storage import RolloutStorage
 from sim.protocol import EpisodeMetrics, LogMetrics, RewardTerms, Stateful, VecEnv
-
 
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
@@ -52,7 +50,9 @@ class RunnerConfig:
         if not isinstance(self.iterations, int) or self.iterations <= 0:
             raise ValueError(f"iterations must be positive, got {self.iterations}")
         if self.save_every <= 0 or self.eval_every < 0:
-            raise ValueError(f"need save_every >= 1 and eval_every >= 0 (got {self.save_every}, {self.eval_every})")
+            raise ValueError(
+                f"need save_every >= 1 and eval_every >= 0 (got {self.save_every}, {self.eval_every})"
+            )
         check_logger(self.logger)
 
 
@@ -94,7 +94,9 @@ class OnPolicyRunner:
         self._ep_length = torch.zeros(n, device=self.device)
         self._ep_started = torch.ones(n, dtype=torch.bool, device=self.device)
         # envs that expose their reward terms (the quadruped) get legged_gym's per-term episode log
-        self._term_names: tuple[str, ...] = tuple(env.reward_term_names) if isinstance(env, RewardTerms) else ()
+        self._term_names: tuple[str, ...] = (
+            tuple(env.reward_term_names) if isinstance(env, RewardTerms) else ()
+        )
         self._ep_terms = torch.zeros(n, len(self._term_names), device=self.device)
         self.last_eval: dict[str, float] = {}
         self.hooks.bind(self)
@@ -125,7 +127,9 @@ class OnPolicyRunner:
                 self._ep_terms += torch.nan_to_num(env.reward_terms, nan=0.0, posinf=0.0, neginf=0.0)
             # rsl_rl's bootstrap of time-outs: r += gamma * V(s_t) where the episode was cut by the time limit.
             boot = rewards + gamma * values * time_outs
-            storage.add(obs_t, actions, boot, dones, time_outs, values, log_prob, dist.mean, dist.stddev, states)
+            storage.add(
+                obs_t, actions, boot, dones, time_outs, values, log_prob, dist.mean, dist.stddev, states
+            )
             self._ep_length += 1
             sums += self._finished_sums(dones, extras)
             self._ep_return.masked_fill_(dones, 0.0)
@@ -139,7 +143,9 @@ class OnPolicyRunner:
         self.hooks.after_rollout(storage, starts)
         stats = self._episode_stats(sums)
         stats["train/rewarded_step_share"] = float(rewarded) / (storage.num_steps * env.num_envs)
-        if isinstance(env, LogMetrics):  # task figures of the iteration (the quadruped: terrain level, overflows)
+        if isinstance(
+            env, LogMetrics
+        ):  # task figures of the iteration (the quadruped: terrain level, overflows)
             stats.update(env.log_metrics())
         return stats
 
@@ -180,7 +186,9 @@ class OnPolicyRunner:
         total = self.cfg.iterations
         main = self.dist.is_main
         self.open_logs()
-        bar = tqdm(total=total, initial=self.iteration, disable=not (self.cfg.progress and main), dynamic_ncols=True)
+        bar = tqdm(
+            total=total, initial=self.iteration, disable=not (self.cfg.progress and main), dynamic_ncols=True
+        )
         record: dict[str, float] = {}
         while self.iteration < total:
             t0 = time.perf_counter()
@@ -207,8 +215,11 @@ class OnPolicyRunner:
                 **self.hooks.metrics(),
             }
             last = self.iteration == total
-            if main and self.eval_env is not None and self.cfg.eval_every > 0 and (
-                self.iteration % self.cfg.eval_every == 0 or last
+            if (
+                main
+                and self.eval_env is not None
+                and self.cfg.eval_every > 0
+                and (self.iteration % self.cfg.eval_every == 0 or last)
             ):
                 self.last_eval = evaluate_first_episodes(self.eval_env, self.policy)
                 record.update(self.last_eval)
@@ -244,8 +255,12 @@ class OnPolicyRunner:
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
             "generator": self.generator.get_state(),
             "env": self.env.state_dict() if isinstance(self.env, Stateful) else {},
-            "episodes": {"return": self._ep_return, "length": self._ep_length, "started": self._ep_started,
-                         "terms": self._ep_terms},
+            "episodes": {
+                "return": self._ep_return,
+                "length": self._ep_length,
+                "started": self._ep_started,
+                "terms": self._ep_terms,
+            },
         }
         if self.metrics_log is not None:
             self.metrics_log.sync()
@@ -265,7 +280,9 @@ class OnPolicyRunner:
         if ck["cuda_rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all([s.cpu() for s in ck["cuda_rng"]])
         self.generator.set_state(ck["generator"].cpu())
-        if ck["env"] and self.dist.is_main and isinstance(self.env, Stateful):  # the checkpoint holds rank 0's envs; other ranks keep their own
+        if (
+            ck["env"] and self.dist.is_main and isinstance(self.env, Stateful)
+        ):  # the checkpoint holds rank 0's envs; other ranks keep their own
             self.env.load_state_dict(ck["env"])
         self._ep_return.copy_(ck["episodes"]["return"])
         self._ep_length.copy_(ck["episodes"]["length"])

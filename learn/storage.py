@@ -48,7 +48,10 @@ class RolloutStorage:
         state_dim: int = 0,
     ):
         self.num_steps, self.num_envs = num_steps, num_envs
-        z = lambda *shape, dtype=torch.float32: torch.zeros(num_steps, num_envs, *shape, dtype=dtype, device=device)  # noqa: E731
+
+        def z(*shape: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+            return torch.zeros(num_steps, num_envs, *shape, dtype=dtype, device=device)
+
         self.observations = z(num_obs)
         self.actions = z(num_actions)
         self.rewards = z()
@@ -92,7 +95,9 @@ class RolloutStorage:
         std = ((ss - n * mean * mean) / (n - 1)).clamp_min(0.0).sqrt()  # over all ranks' rollouts
         self.advantages = ((a - mean) / (std + 1e-8)).to(adv.dtype)
 
-    def minibatches(self, num_minibatches: int, num_epochs: int, generator: torch.Generator) -> Iterator[dict]:
+    def minibatches(
+        self, num_minibatches: int, num_epochs: int, generator: torch.Generator
+    ) -> Iterator[dict]:
         """Shuffled minibatches over all T*N samples, ``num_epochs`` passes."""
         total = self.num_steps * self.num_envs
         size = total // num_minibatches

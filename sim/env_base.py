@@ -83,7 +83,10 @@ class WarpVecEnv:
 
     def _step_result(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
         """``step``'s return value from the output buffers the step kernels just wrote."""
-        extras = {"time_outs": self.time_outs, "episode": {"outcome": self.outcome, "steps": self.episode_steps}}
+        extras = {
+            "time_outs": self.time_outs,
+            "episode": {"outcome": self.outcome, "steps": self.episode_steps},
+        }
         return self.obs, self.rewards, self.dones, extras
 
     def _capture_ids(self, env_ids: torch.Tensor | None) -> torch.Tensor:

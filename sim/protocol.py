@@ -27,7 +27,9 @@ def resolve_device(device: str) -> str:
     if not torch.cuda.is_available():
         raise ValueError(f"device {device!r} requested but no CUDA device is available")
     if int(index) >= torch.cuda.device_count():
-        raise ValueError(f"device {device!r} requested but only {torch.cuda.device_count()} CUDA device(s) exist")
+        raise ValueError(
+            f"device {device!r} requested but only {torch.cuda.device_count()} CUDA device(s) exist"
+        )
     return f"cuda:{int(index)}"
 
 

@@ -2,7 +2,14 @@
 
 import xml.etree.ElementTree as ET
 
-from sim.quadruped.anymal import NUM_BODIES, NUM_DOFS, URDF_MASS, anymal_builder, anymal_urdf_path, urdf_without_visuals
+from sim.quadruped.anymal import (
+    NUM_BODIES,
+    NUM_DOFS,
+    URDF_MASS,
+    anymal_builder,
+    anymal_urdf_path,
+    urdf_without_visuals,
+)
 
 
 def test_urdf_ships_with_example_robot_data(tmp_path):

@@ -22,7 +22,20 @@ def test_bench_rerun_quadruped_writes_json(tmp_path):
     from apps.bench_rerun import main
 
     out = tmp_path / "rr.json"
-    main(["--task", "quadruped", "--num-envs", "4", "--iterations", "2", "--rerun-every", "1", "--out", str(out)])
+    main(
+        [
+            "--task",
+            "quadruped",
+            "--num-envs",
+            "4",
+            "--iterations",
+            "2",
+            "--rerun-every",
+            "1",
+            "--out",
+            str(out),
+        ]
+    )
     res = json.loads(out.read_text())
     assert res["task"] == "quadruped" and res["rrd_bytes"] > 0
     assert 0 < res["share"] < 1 and res["scene_ms"] > 0

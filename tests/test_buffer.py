@@ -158,7 +158,9 @@ def test_contrastive_loss_single_anchor_and_all_anchors():
 def test_value_improvement_hand_computed():
     gamma, lam = 0.9, 0.5
     obs = torch.tensor([[[0.0]], [[1.0]], [[2.0]]])  # (L+1, M=1, O=1); V(o) = o
-    seg = Segments(obs, torch.tensor([[1.0], [1.0]]), torch.tensor([[False], [False]]), torch.tensor([2]), obs[0])
+    seg = Segments(
+        obs, torch.tensor([[1.0], [1.0]]), torch.tensor([[False], [False]]), torch.tensor([2]), obs[0]
+    )
     d = value_improvement(lambda o: o.squeeze(-1), seg, gamma, lam)
     delta1 = 1.0 + 0.9 * 2.0 - 1.0  # truncated: bootstraps V(s_2) = 2
     delta0 = 1.0 + 0.9 * 1.0 - 0.0
@@ -180,8 +182,12 @@ def test_draw_segments_stop_at_episode_end():
     # no cap: a segment from t = 6 (after the done) runs to one step before the rollout's end; a cap of 2 cuts it
     eligible[:] = False
     eligible[6] = True
-    assert draw_segments(obs, torch.ones(T, N), dones, eligible, 1, 1, None, torch.Generator()).lengths.tolist() == [3]
-    assert draw_segments(obs, torch.ones(T, N), dones, eligible, 1, 1, 2, torch.Generator()).lengths.tolist() == [2]
+    assert draw_segments(
+        obs, torch.ones(T, N), dones, eligible, 1, 1, None, torch.Generator()
+    ).lengths.tolist() == [3]
+    assert draw_segments(
+        obs, torch.ones(T, N), dones, eligible, 1, 1, 2, torch.Generator()
+    ).lengths.tolist() == [2]
 
 
 def test_cl_separates_two_skills_with_opposite_improvement():
@@ -229,7 +235,9 @@ def test_reward_filter_sums_the_unclipped_terms():
     from buffer.isb import BufferConfig, InitialStateBuffer
 
     env = _TermsEnv()
-    isb = InitialStateBuffer(BufferConfig(buffer="random", min_accumulated_reward=0.0), env, gamma=0.99, lam=0.95)
+    isb = InitialStateBuffer(
+        BufferConfig(buffer="random", min_accumulated_reward=0.0), env, gamma=0.99, lam=0.95
+    )
     T = 5
     for _ in range(T):
         env.reward_terms = torch.tensor([[0.2, -0.1, 0.0, 0.0], [0.1, -0.1, -0.05, 0.0]])

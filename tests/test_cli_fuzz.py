@@ -41,7 +41,10 @@ def assert_one_line_error(main, argv):
     with pytest.raises(SystemExit) as e:
         main(argv)
     message = e.value.code
-    assert isinstance(message, str) and message.startswith("error: ") and "\n" not in message.strip(), (argv, message)
+    assert isinstance(message, str) and message.startswith("error: ") and "\n" not in message.strip(), (
+        argv,
+        message,
+    )
 
 
 @st.composite

@@ -88,7 +88,9 @@ def test_two_processes_match_one_process_with_twice_the_envs(tmp_path):
     from learn.ppo import PPOConfig, build_policy
 
     before = build_policy(5, 2, PPOConfig(actor_hidden=(16,), critic_hidden=(16,))).state_dict()
-    assert not torch.equal(before["actor.0.weight"], single["params"]["actor.0.weight"])  # the update did move
+    assert not torch.equal(
+        before["actor.0.weight"], single["params"]["actor.0.weight"]
+    )  # the update did move
 
 
 def test_training_keeps_parameters_identical_across_ranks(tmp_path):

@@ -36,7 +36,10 @@ def test_gate_crossing_on_crafted_segments():
     up = np.array([0.0, 0.0, 1.0])
     segments = [
         (c - 0.2 * y, c + 0.2 * y),  # through the centre, forward -> pass
-        (c - 0.2 * y + 0.7 * lat + 0.7 * up, c + 0.2 * y + 0.7 * lat + 0.7 * up),  # near the corner, inside -> pass
+        (
+            c - 0.2 * y + 0.7 * lat + 0.7 * up,
+            c + 0.2 * y + 0.7 * lat + 0.7 * up,
+        ),  # near the corner, inside -> pass
         (c + 0.2 * y, c - 0.2 * y),  # backwards through the opening -> nothing
         (c - 0.2 * y + 0.9 * lat, c + 0.2 * y + 0.9 * lat),  # through the frame (0.75..1.05) -> crash
         (c - 0.2 * y + 2.0 * up, c + 0.2 * y + 2.0 * up),  # well above the gate -> nothing
@@ -67,7 +70,9 @@ def test_nominal_reset_and_observation(env):
     corners_body = env.obs[0, :12].numpy().reshape(4, 3)
     corners_world = corners_body @ rot.T + pos[0]
     g_yaw = math.radians(track.gate_yaws_deg[0])
-    g_rot = np.array([[math.cos(g_yaw), -math.sin(g_yaw), 0], [math.sin(g_yaw), math.cos(g_yaw), 0], [0, 0, 1]])
+    g_rot = np.array(
+        [[math.cos(g_yaw), -math.sin(g_yaw), 0], [math.sin(g_yaw), math.cos(g_yaw), 0], [0, 0, 1]]
+    )
     expected = track.corners_local() @ g_rot.T + np.array(track.gate_centers[0])
     np.testing.assert_allclose(corners_world, expected, atol=1e-5)
     assert env.obs.shape == (6, 18)

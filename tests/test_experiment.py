@@ -20,7 +20,19 @@ def test_method_flags():
 
 def test_grid_runs_in_parallel_resumes_and_skips_finished(tmp_path, capsys):
     out = tmp_path / "grid"
-    base = ["--task", "drone", "--methods", "none", "random", "--seeds", "0", "--parallel", "2", "--out", str(out)]
+    base = [
+        "--task",
+        "drone",
+        "--methods",
+        "none",
+        "random",
+        "--seeds",
+        "0",
+        "--parallel",
+        "2",
+        "--out",
+        str(out),
+    ]
     main([*base, "--iterations", "2", *TINY])
     for name in ("none_s0", "random_s0"):
         assert [r["iteration"] for r in read_metrics(out / name / "metrics.jsonl")] == [1, 2]

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from apps.export import main as export_main
-from apps.play import load_policy, main as play_main
+from apps.play import load_policy
+from apps.play import main as play_main
 from apps.train_drone import DroneTrainConfig, drone_ppo, run_drone
 from learn.export import DeployedActor
 

@@ -53,8 +53,9 @@ def test_gaussian_kl_closed_form():
     torch.testing.assert_close(gaussian_kl(mu0, s0, mu1, s1), expected.reshape(1), atol=1e-4, rtol=0)
     p = torch.distributions.Normal(mu0, s0)
     q = torch.distributions.Normal(mu1, s1)
-    torch.testing.assert_close(gaussian_kl(mu0, s0, mu1, s1), torch.distributions.kl_divergence(p, q).sum(-1),
-                               atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        gaussian_kl(mu0, s0, mu1, s1), torch.distributions.kl_divergence(p, q).sum(-1), atol=1e-4, rtol=0
+    )
 
 
 def test_running_normaliser_matches_batch_statistics():

@@ -71,7 +71,9 @@ def test_motor_lag_matches_closed_form():
 
 
 @wp.kernel
-def spin_kernel(model: QuadModel, q0: wp.quat, w0: wp.vec3, steps: int, dt: float, out: wp.array(dtype=wp.quat)):
+def spin_kernel(
+    model: QuadModel, q0: wp.quat, w0: wp.vec3, steps: int, dt: float, out: wp.array(dtype=wp.quat)
+):
     s = RigidState()
     s.p = wp.vec3(0.0)
     s.q = q0

@@ -10,8 +10,8 @@ import torch
 import warp as wp
 
 from sim.quadruped import kernels as K
-from sim.quadruped.heightscan import scan_offsets
 from sim.quadruped.env import DEFAULT_JOINT_ANGLES, QuadrupedEnv, QuadrupedEnvConfig
+from sim.quadruped.heightscan import scan_offsets
 from sim.quadruped.terrain import TerrainConfig
 
 TYPES = ("flat", "stairs_up")
@@ -162,7 +162,9 @@ def test_restore_round_trip_and_untouched_envs(env):
     assert torch.equal(after[~mask], before[~mask])
     body = env.state_0.body_q.numpy().reshape(4, -1, 7)
     np.testing.assert_array_equal(body[[1, 3]], body_mid.reshape(4, -1, 7)[[1, 3]])
-    np.testing.assert_allclose(body[[0, 2]], body_before.reshape(4, -1, 7)[[0, 2]], atol=1e-5)  # FK of the store
+    np.testing.assert_allclose(
+        body[[0, 2]], body_before.reshape(4, -1, 7)[[0, 2]], atol=1e-5
+    )  # FK of the store
     new = env.capture(torch.tensor([0, 2]))
     env.restore(stored, mask, new_episode=True)
     assert torch.equal(env.task_rows[[0, 2], K.T_STEPS], torch.zeros(2))
@@ -251,8 +253,12 @@ def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
         assert "return_hard=" in capsys.readouterr().out
         play_main([str(out), "--episodes", "4", "--stand-still"])  # same task, zero actions
         still = dict(kv.split("=") for kv in capsys.readouterr().out.split())
-        env = QuadrupedEnv(validation_config(load_config(QuadrupedTrainConfig, out / "config.json")), 4, "cpu", 12345)
-        zero = evaluate_first_episodes(env, type("Zero", (), {"act_inference": lambda _, o: torch.zeros(4, 12)})())
+        env = QuadrupedEnv(
+            validation_config(load_config(QuadrupedTrainConfig, out / "config.json")), 4, "cpu", 12345
+        )
+        zero = evaluate_first_episodes(
+            env, type("Zero", (), {"act_inference": lambda _, o: torch.zeros(4, 12)})()
+        )
         assert float(still["return"]) == pytest.approx(zero["eval/return"], rel=1e-3)  # printed to 4 digits
         assert float(still["success_rate"]) == 1.0  # nobody falls off a tile centre platform in 0.2 s
         export_main([str(out)])
@@ -267,7 +273,7 @@ def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
         mesh = column(store, "/scene/terrain", "Mesh3D:vertex_positions")
         assert len(mesh[None]) == 330 * 330  # (16 m + 2 x 25 m border) a side at 0.1 m, every 2nd sample
         isb_points = column(store, "/buffer/isb", "Points3D:class_ids")
-        assert isb_points and all(len(v) == 16 and 0 <= min(v) and max(v) < 4 for v in isb_points.values())
+        assert isb_points and all(len(v) == 16 and min(v) >= 0 and max(v) < 4 for v in isb_points.values())
         hard = column(store, "/metrics/validation_return_hard", "Scalars:scalars")
         assert sorted(hard) == [2]
 
@@ -305,7 +311,14 @@ def motor_torques(task, cases) -> np.ndarray:
 def test_motor_torque_pd_clip_and_dc_torque_speed_line(env):
     """(target, q, qd) -> torque: PD clipped at 80 N m; the DC motor (Kp 40, Kd 5, stall 120 N m, 7.5 rad/s)
     also caps drive torque along the motion at 120 (1 - qd / 7.5) and lets it brake up to 80."""
-    cases = [(2.0, 0.0, 0.0), (0.0, 0.1, 1.0), (2.0, 0.0, 6.0), (2.0, 0.0, 9.0), (-2.0, 0.0, 6.0), (0.5, 0.0, -7.0)]
+    cases = [
+        (2.0, 0.0, 0.0),
+        (0.0, 0.1, 1.0),
+        (2.0, 0.0, 6.0),
+        (2.0, 0.0, 9.0),
+        (-2.0, 0.0, 6.0),
+        (0.5, 0.0, -7.0),
+    ]
     task = env._make_task()
     task.actuator = K.ACTUATOR_PD
     np.testing.assert_allclose(motor_torques(task, cases), [80.0, -10.0, 80.0, 80.0, -80.0, 54.0], rtol=1e-6)

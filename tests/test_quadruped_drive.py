@@ -13,7 +13,12 @@ from sim.quadruped import kernels as K
 from sim.quadruped.env import DEFAULT_JOINT_ANGLES, QuadrupedEnv, QuadrupedEnvConfig
 from sim.quadruped.terrain import TerrainConfig
 
-QUIET = dict(noise_level=0.0, push_interval_s=0.0, added_mass_range=(0.0, 0.0), random_initial_episode_length=False)
+QUIET = {
+    "noise_level": 0.0,
+    "push_interval_s": 0.0,
+    "added_mass_range": (0.0, 0.0),
+    "random_initial_episode_length": False,
+}
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +48,9 @@ def test_default_contact_settings_reach_mujoco(flat_env):
     assert int(opt.cone) == int(mujoco.mjtCone.mjCONE_ELLIPTIC)
     assert float(np.ravel(opt.impratio_invsqrt.numpy())[0]) == pytest.approx(1 / math.sqrt(10.0), rel=1e-6)
     np.testing.assert_allclose(flat_env.friction, 0.75)
-    assert np.all(flat_env.solver.mjw_model.actuator_gainprm.numpy()[..., 0] == 0.0)  # torques via joint_f only
+    assert np.all(
+        flat_env.solver.mjw_model.actuator_gainprm.numpy()[..., 0] == 0.0
+    )  # torques via joint_f only
 
 
 def test_robot_stands_five_seconds_at_the_lowest_friction(flat_env):
@@ -51,7 +58,9 @@ def test_robot_stands_five_seconds_at_the_lowest_friction(flat_env):
     creep apart), nobody falls, and the drive's torques are what Newton applies (joint_f), inside 80 N m."""
     env = flat_env
     c = env.terrain.tile_center(0, 0)
-    env.restore(standing_states(env, [(c[0] + dx, c[1]) for dx in (-1.0, -0.3, 0.3, 1.0)]), torch.ones(4, dtype=bool))
+    env.restore(
+        standing_states(env, [(c[0] + dx, c[1]) for dx in (-1.0, -0.3, 0.3, 1.0)]), torch.ones(4, dtype=bool)
+    )
     zero, lowest = torch.zeros(4, K.NUM_JOINTS), []
     for _ in range(250):
         env.step(zero)
@@ -84,7 +93,9 @@ def test_border_carries_a_robot_as_far_as_an_episode_takes_it(flat_env):
 def test_actuator_state_is_zeroed_on_reset_and_restore_only(flat_env):
     env = flat_env
     c = env.terrain.tile_center(0, 0)
-    env.restore(standing_states(env, [(c[0], c[1] + dy) for dy in (-1.0, -0.3, 0.3, 1.0)]), torch.ones(4, dtype=bool))
+    env.restore(
+        standing_states(env, [(c[0], c[1] + dy) for dy in (-1.0, -0.3, 0.3, 1.0)]), torch.ones(4, dtype=bool)
+    )
     assert float(env.actuator_state.abs().sum()) == 0.0
     actions = 0.2 * torch.ones(4, K.NUM_JOINTS)
     for _ in range(3):
@@ -130,7 +141,7 @@ def test_curriculum_moves_levels_at_reset(curriculum_env):
     env.terrain_level.copy_(torch.tensor([0, 1, 2, 1], dtype=torch.int32))
     origins = env.terrain.tile_centers()[env.terrain_level.numpy(), env.curriculum.column.numpy()]
     env._origins.assign(origins)
-    s = standing_states(env, [(o[0] + dx, o[1]) for o, dx in zip(origins, (5.0, 0.0, 5.0, 5.0))])
+    s = standing_states(env, [(o[0] + dx, o[1]) for o, dx in zip(origins, (5.0, 0.0, 5.0, 5.0), strict=True)])
     s[:, K.S_TASK + K.T_CMD] = 1.0
     s[:3, K.S_TASK + K.T_STEPS] = env.max_episode_length - 1
     env.restore(s, torch.ones(4, dtype=bool))
@@ -151,4 +162,6 @@ def test_learning_signal_of_a_random_policy():
     pd = learning_signal(ProbeConfig(env=QuadrupedEnvConfig(spawn="tiles", actuator="pd")))
     assert net["rewarded_share"] >= 0.05, net
     assert net["falls"] <= pd["falls"] / 2, (net, pd)
-    assert pd["falls"] > 4 and pd["rewarded_share"] < 0.03, pd  # the PD drive is the weak signal the issue saw
+    assert pd["falls"] > 4 and pd["rewarded_share"] < 0.03, (
+        pd
+    )  # the PD drive is the weak signal the issue saw

@@ -6,7 +6,8 @@ import pytest
 from rerun.chunk import RrdReader
 
 from apps.train_drone import DroneTrainConfig, drone_ppo, run_drone
-from apps.view_clusters import find_recording, main as view_main
+from apps.view_clusters import find_recording
+from apps.view_clusters import main as view_main
 from buffer.isb import BufferConfig
 from viz.recording import Recording
 
@@ -17,7 +18,7 @@ def column(store, entity, component):
     for ch in store.stream().filter(content=entity, components=component):
         rb = ch.to_record_batch()
         its = rb.column("iteration").to_pylist() if "iteration" in rb.schema.names else [None] * rb.num_rows
-        for it, v in zip(its, rb.column(component).to_pylist()):
+        for it, v in zip(its, rb.column(component).to_pylist(), strict=True):
             out[it] = v
     return out
 
@@ -42,7 +43,7 @@ def test_isb_points_per_logged_iteration(recorded):
     assert sorted(pos) == [2, 4]  # every --rerun-every iterations
     for it in pos:
         assert len(pos[it]) == 32  # N
-        assert 0 <= min(ids[it]) and max(ids[it]) < 8  # cluster ids in [0, K)
+        assert min(ids[it]) >= 0 and max(ids[it]) < 8  # cluster ids in [0, K)
     centers = column(store, "/embedding/centers", "Points2D:positions")
     assert all(len(c) == 8 for c in centers.values())
     assert all(len(v) == 32 for v in column(store, "/embedding/isb", "Points2D:positions").values())

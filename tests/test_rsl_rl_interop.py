@@ -42,5 +42,5 @@ def test_rsl_rl_runner_trains_our_env():
             runner.learn(1)
             curve.append(returns.pop_mean())
     after = list(runner.alg.actor.parameters())
-    assert any(not torch.equal(a, b) for a, b in zip(before, after))
+    assert any(not torch.equal(a, b) for a, b in zip(before, after, strict=True))
     assert sum(curve[-3:]) / 3 > sum(curve[:3]) / 3 + 1.0, curve  # deterministic on CPU (fixed seeds)

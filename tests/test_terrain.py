@@ -50,7 +50,9 @@ def test_stairs_have_the_parametrised_step_height(terrain):
     down = tile(terrain, 4, "stairs_down")[:, 40]
     rise = np.diff(up[:40])
     steps = rise[np.abs(rise) > 1e-6]
-    np.testing.assert_allclose(steps, -round(step / 0.005) * 0.005, atol=1e-6)  # stairs up: the centre is lowest
+    np.testing.assert_allclose(
+        steps, -round(step / 0.005) * 0.005, atol=1e-6
+    )  # stairs up: the centre is lowest
     assert down[40] > down[0] and np.allclose(np.diff(down[:40])[np.abs(np.diff(down[:40])) > 1e-6],
                                               round(step / 0.005) * 0.005, atol=1e-6)  # fmt: skip
     treads = np.diff(np.flatnonzero(np.abs(rise) > 1e-6))
@@ -85,7 +87,9 @@ def test_unknown_terrain_type_is_rejected():
 def test_height_scan_matches_numpy_reference(terrain):
     rng = np.random.default_rng(0)
     n = 16
-    pos = np.stack([rng.uniform(1, 39, n), rng.uniform(1, 47, n), rng.uniform(0, 1, n)], axis=1).astype(np.float32)
+    pos = np.stack([rng.uniform(1, 39, n), rng.uniform(1, 47, n), rng.uniform(0, 1, n)], axis=1).astype(
+        np.float32
+    )
     yaw = rng.uniform(-math.pi, math.pi, n)
     quat = np.stack([np.zeros(n), np.zeros(n), np.sin(yaw / 2), np.cos(yaw / 2)], axis=1).astype(np.float32)
     scanner = HeightScanner(terrain, "cpu")

@@ -58,7 +58,12 @@ def test_track_file_round_trip_and_bad_files(tmp_path):
 def test_wide_gate_passes_and_crashes_by_its_own_size():
     """Gate 0 of the triangle is 2.5 m wide and 1 m high: 1.1 m to the side passes, 0.6 m up hits the frame."""
     track = track_from_json(TRIANGLE)
-    c, normal, lateral, up = np.array([4.0, 0.0, 2.0]), np.array([0.0, 1.0, 0.0]), np.array([-1.0, 0, 0]), np.eye(3)[2]
+    c, normal, lateral, up = (
+        np.array([4.0, 0.0, 2.0]),
+        np.array([0.0, 1.0, 0.0]),
+        np.array([-1.0, 0, 0]),
+        np.eye(3)[2],
+    )
     segments = [
         (c - 0.2 * normal + 1.1 * lateral, c + 0.2 * normal + 1.1 * lateral),  # inside the 1.25 m half width
         (c - 0.2 * normal + 0.6 * up, c + 0.2 * normal + 0.6 * up),  # above the 0.5 m half height: frame
@@ -66,7 +71,11 @@ def test_wide_gate_passes_and_crashes_by_its_own_size():
     ]
     assert classify(track, segments) == [1, 2, 2]
     square = Track(name="sq", gate_centers=((4.0, 0.0, 2.0),), gate_yaws_deg=(90.0,), start=(0.0, 0.0, 2.0))
-    assert classify(square, segments) == [0, 1, 0]  # a 1.5 m gate (frame to 1.05 m): 1.1 m misses, 0.6 m up passes
+    assert classify(square, segments) == [
+        0,
+        1,
+        0,
+    ]  # a 1.5 m gate (frame to 1.05 m): 1.1 m misses, 0.6 m up passes
 
 
 def test_user_track_run_works_from_the_run_directory_alone(tmp_path, capsys):
@@ -77,7 +86,17 @@ def test_user_track_run_works_from_the_run_directory_alone(tmp_path, capsys):
     path = tmp_path / "triangle.json"
     path.write_text(json.dumps(TRIANGLE))
     out = tmp_path / "run"
-    common = ["--device", "cpu", "--num-envs", "8", "--num-eval-envs", "8", "--eval-every", "0", "--no-progress"]
+    common = [
+        "--device",
+        "cpu",
+        "--num-envs",
+        "8",
+        "--num-eval-envs",
+        "8",
+        "--eval-every",
+        "0",
+        "--no-progress",
+    ]
     train([*common, "--track", str(path), "--iterations", "1", "--save-every", "1", "--out", str(out)])
     saved = json.loads((out / "config.json").read_text())
     assert saved["track_data"]["name"] == "triangle" and len(saved["track_data"]["gates"]) == 3

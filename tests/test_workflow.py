@@ -148,7 +148,12 @@ class TermEnv:
     def step(self, actions):
         self.t += 1
         dones = torch.tensor([self.t % 2 == 0, self.t % 4 == 0])
-        return self.get_observations(), self.reward_terms.sum(1), dones, {"time_outs": torch.zeros(2, dtype=torch.bool)}
+        return (
+            self.get_observations(),
+            self.reward_terms.sum(1),
+            dones,
+            {"time_outs": torch.zeros(2, dtype=torch.bool)},
+        )
 
 
 def test_reward_terms_are_logged_per_second_of_finished_episodes(tmp_path):
@@ -156,7 +161,9 @@ def test_reward_terms_are_logged_per_second_of_finished_episodes(tmp_path):
     episode (a 6/s, b 0/s) -> means over the three episodes."""
     ppo = drone_ppo()
     ppo.num_steps_per_env = 4
-    runner = OnPolicyRunner(TermEnv(), ppo, RunnerConfig(iterations=1, eval_every=0, progress=False), tmp_path)
+    runner = OnPolicyRunner(
+        TermEnv(), ppo, RunnerConfig(iterations=1, eval_every=0, progress=False), tmp_path
+    )
     stats = runner.rollout()
     assert stats["train/episodes"] == 3
     assert stats["rew/a"] == pytest.approx(10 / 3)

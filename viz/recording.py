@@ -33,9 +33,11 @@ class Recording:
             return
         try:
             fn(*args, **kwargs)
-        except Exception as e:  # noqa: BLE001 - a recording must never stop training
+        except Exception as e:
             self.failed = True
-            print(f"warning: rerun recording {self.path} failed ({type(e).__name__}: {e}); continuing without it")
+            print(
+                f"warning: rerun recording {self.path} failed ({type(e).__name__}: {e}); continuing without it"
+            )
 
     def set_time(self, timeline: str, value: int) -> None:
         self._guard(self.rec.set_time, timeline, sequence=int(value))
@@ -61,7 +63,9 @@ class Recording:
 
     def trajectories(self, entity: str, strips: list[np.ndarray]) -> None:
         """Line strips, one (L_i, 3) array of positions [m] per trajectory."""
-        self.log(entity, self.rr.LineStrips3D([np.asarray(s, dtype=np.float32) for s in strips if len(s) > 1]))
+        self.log(
+            entity, self.rr.LineStrips3D([np.asarray(s, dtype=np.float32) for s in strips if len(s) > 1])
+        )
 
     def scalar(self, entity: str, value: float) -> None:
         if value is not None and np.isfinite(value):
@@ -72,5 +76,5 @@ class Recording:
             try:
                 self.rec.flush()
                 self.rec.disconnect()
-            except Exception:  # noqa: BLE001
+            except Exception:
                 pass

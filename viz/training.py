@@ -21,9 +21,9 @@ import numpy as np
 import torch
 
 from buffer.isb import InitialStateBuffer
-from viz.recording import Recording
 from learn.storage import RolloutStorage
 from sim.protocol import Scene
+from viz.recording import Recording
 
 SCALARS = {
     "train/episode_return": "metrics/train_return",
@@ -109,8 +109,10 @@ class TrainingRecorder:
             feats = isb.features(v.obs[sub])
             sel = isb.features(isb.selected_obs)
             f2, s2, c2 = pca_2d(feats, sel, isb.centers)
-            sel_labels = labels[-sel.shape[0]:]
-            self.rec.log("embedding/visited", rr.Points2D(f2.cpu().numpy(), radii=0.005, colors=[160, 160, 160]))
+            sel_labels = labels[-sel.shape[0] :]
+            self.rec.log(
+                "embedding/visited", rr.Points2D(f2.cpu().numpy(), radii=0.005, colors=[160, 160, 160])
+            )
             self.rec.log("embedding/isb", rr.Points2D(s2.cpu().numpy(), radii=0.02, class_ids=sel_labels))
             self.rec.log("embedding/centers", rr.Points2D(c2.cpu().numpy(), radii=0.04,
                                                           class_ids=np.arange(c2.shape[0])))  # fmt: skip
@@ -123,7 +125,7 @@ class TrainingRecorder:
         t_idx, e_idx = torch.nonzero(starts, as_tuple=True)
         out = []
         dones = self.storage.dones
-        for t0, e in list(zip(t_idx.tolist(), e_idx.tolist()))[: self.num_trajectories]:
+        for t0, e in list(zip(t_idx.tolist(), e_idx.tolist(), strict=True))[: self.num_trajectories]:
             after = torch.nonzero(dones[t0:, e]).flatten()
             t1 = t0 + (int(after[0]) + 1 if after.numel() else dones.shape[0] - t0)
             out.append(self.env.positions(states[t0:t1, e]).cpu().numpy())

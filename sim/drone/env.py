@@ -8,12 +8,12 @@ import numpy as np
 import torch
 import warp as wp
 
-from sim.drone import kernels as K
 from sim.checks import non_negative, positive, require
-from sim.env_base import WarpVecEnv
+from sim.drone import kernels as K
 from sim.drone.quadrotor import QuadrotorParams
-from sim.state_io import gather_rows, restore_inputs, scatter_rows_masked
 from sim.drone.tracks import Track, get_track, track_to_warp
+from sim.env_base import WarpVecEnv
+from sim.state_io import gather_rows, restore_inputs, scatter_rows_masked
 
 
 @dataclass(kw_only=True)
@@ -102,7 +102,9 @@ class DroneRacingEnv(WarpVecEnv):
 
     # --- VecEnv protocol -------------------------------------------------------------------------------------
     def reset(self) -> torch.Tensor:
-        self._launch_envs(K.drone_reset_kernel, [self._track, self._task, self._all, self._rows, self._rng, self._obs])
+        self._launch_envs(
+            K.drone_reset_kernel, [self._track, self._task, self._all, self._rows, self._rng, self._obs]
+        )
         return self._clear_outputs()
 
     def step(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
@@ -163,7 +165,9 @@ class DroneRacingEnv(WarpVecEnv):
         return {
             "boxes": {
                 "centers": np.array(t.gate_centers, dtype=np.float32),
-                "half_sizes": np.concatenate([np.full((t.num_gates, 1), 0.05), outer], axis=1).astype(np.float32),
+                "half_sizes": np.concatenate([np.full((t.num_gates, 1), 0.05), outer], axis=1).astype(
+                    np.float32
+                ),
                 "quaternions": quats.astype(np.float32),
                 "labels": [f"G{i + 1}" for i in range(t.num_gates)],
             },

@@ -105,7 +105,7 @@ def gate_crossing(track: TrackData, gate: int, p0: wp.vec3, p1: wp.vec3) -> int:
     l1 = wp.quat_rotate_inv(r, p1 - c)
     forward = l0[0] < 0.0 and l1[0] >= 0.0
     backward = l0[0] >= 0.0 and l1[0] < 0.0
-    result = int(0)
+    result = 0
     if forward or backward:
         t = -l0[0] / (l1[0] - l0[0])
         y = wp.abs(l0[1] + t * (l1[1] - l0[1]))
@@ -164,7 +164,9 @@ def nominal_state(track: TrackData, task: RaceTask, rng: wp.uint32):
 
 
 @wp.func
-def draw_nominal(track: TrackData, task: RaceTask, rng_state: wp.array(dtype=wp.uint32), i: int) -> DroneState:
+def draw_nominal(
+    track: TrackData, task: RaceTask, rng_state: wp.array(dtype=wp.uint32), i: int
+) -> DroneState:
     """nominal_state with env i's persistent RNG state (advanced in place)."""
     rng = rng_state[i]
     s, rng = nominal_state(track, task, rng)
@@ -279,7 +281,10 @@ def drone_reset_kernel(
 
 @wp.kernel
 def drone_observe_kernel(
-    track: TrackData, mask: wp.array(dtype=wp.bool), rows: wp.array2d(dtype=wp.float32), obs: wp.array2d(dtype=wp.float32)
+    track: TrackData,
+    mask: wp.array(dtype=wp.bool),
+    rows: wp.array2d(dtype=wp.float32),
+    obs: wp.array2d(dtype=wp.float32),
 ):
     """Recompute the observation of masked envs from their state rows (after a restore)."""
     tid = wp.tid()

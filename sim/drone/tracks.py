@@ -54,7 +54,11 @@ class Track:
 
     def half_sizes(self) -> np.ndarray:
         """(G, 2) half width and half height of each gate's opening [m]."""
-        sizes = self.gate_sizes if self.gate_sizes is not None else [(self.opening, self.opening)] * self.num_gates
+        sizes = (
+            self.gate_sizes
+            if self.gate_sizes is not None
+            else [(self.opening, self.opening)] * self.num_gates
+        )
         return 0.5 * np.array(sizes, dtype=np.float32)
 
     def start_yaw(self) -> float:
@@ -88,11 +92,15 @@ class Track:
             raise ValueError(f"{name}: gate openings must be positive, got {(2 * half).tolist()}")
         lo, hi = self.bounds()
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo < hi)):
-            raise ValueError(f"{name}: arena must be (low corner, high corner) with low < high, got {lo}, {hi}")
+            raise ValueError(
+                f"{name}: arena must be (low corner, high corner) with low < high, got {lo}, {hi}"
+            )
         reach = np.sqrt((half**2).sum(axis=1)) + self.frame_width  # a gate's frame fits in this sphere
-        for g, (c, r) in enumerate(zip(np.array(self.gate_centers), reach)):
+        for g, (c, r) in enumerate(zip(np.array(self.gate_centers), reach, strict=True)):
             if np.any(c - r < lo) or np.any(c + r > hi):
-                raise ValueError(f"{name}: gate {g} (centre {c.tolist()}, frame radius {r:.2f} m) leaves the arena")
+                raise ValueError(
+                    f"{name}: gate {g} (centre {c.tolist()}, frame radius {r:.2f} m) leaves the arena"
+                )
         if np.any(np.array(self.start) < lo) or np.any(np.array(self.start) > hi):
             raise ValueError(f"{name}: start {list(self.start)} lies outside the arena")
         centers = np.array(self.gate_centers)
@@ -106,7 +114,7 @@ class Track:
         lo, hi = self.bounds()
         half = self.half_sizes()
         gates = [{"center": list(c), "yaw_deg": y, "width": float(2 * h[0]), "height": float(2 * h[1])}
-                 for c, y, h in zip(self.gate_centers, self.gate_yaws_deg, half)]  # fmt: skip
+                 for c, y, h in zip(self.gate_centers, self.gate_yaws_deg, half, strict=True)]  # fmt: skip
         return {"name": self.name, "gates": gates, "start": list(self.start), "frame_width": self.frame_width,
                 "arena": {"low": lo.tolist(), "high": hi.tolist()}}  # fmt: skip
 
@@ -119,12 +127,16 @@ def track_from_json(data: dict, name: str = "custom") -> Track:
             name=str(data.get("name", name)),
             gate_centers=tuple(tuple(float(v) for v in g["center"]) for g in gates),
             gate_yaws_deg=tuple(float(g["yaw_deg"]) for g in gates),
-            gate_sizes=tuple((float(g.get("width", GATE_OPENING)), float(g.get("height", GATE_OPENING)))
-                             for g in gates),  # fmt: skip
+            gate_sizes=tuple(
+                (float(g.get("width", GATE_OPENING)), float(g.get("height", GATE_OPENING))) for g in gates
+            ),
             start=tuple(float(v) for v in data["start"]),
             frame_width=float(data.get("frame_width", 0.3)),
-            arena=(tuple(float(v) for v in data["arena"]["low"]), tuple(float(v) for v in data["arena"]["high"])),
-        )  # fmt: skip
+            arena=(
+                tuple(float(v) for v in data["arena"]["low"]),
+                tuple(float(v) for v in data["arena"]["high"]),
+            ),
+        )
     except (KeyError, TypeError, ValueError) as e:
         if isinstance(e, ValueError) and str(e).startswith("track"):
             raise
@@ -181,7 +193,9 @@ def circle_track(num_gates: int = 4, radius: float = 3.0, height: float = 2.0) -
         yaws.append(math.degrees(a) + 90.0)
     start_angle = -0.5 * 2.0 * math.pi / num_gates
     start = (radius * math.cos(start_angle), radius * math.sin(start_angle), height)
-    return Track(name="circle", gate_centers=tuple(centers), gate_yaws_deg=tuple(yaws), start=start, margin=3.0)
+    return Track(
+        name="circle", gate_centers=tuple(centers), gate_yaws_deg=tuple(yaws), start=start, margin=3.0
+    )
 
 
 TRACKS: dict[str, Track] = {"split_s": SPLIT_S, "circle": circle_track()}
@@ -193,7 +207,9 @@ def get_track(name: str) -> Track:
     if name.endswith(".json"):
         return load_track_file(name)
     if name not in TRACKS:
-        raise ValueError(f"unknown track {name!r}; known tracks: {', '.join(sorted(TRACKS))} or a PATH.json file")
+        raise ValueError(
+            f"unknown track {name!r}; known tracks: {', '.join(sorted(TRACKS))} or a PATH.json file"
+        )
     return TRACKS[name]
 
 

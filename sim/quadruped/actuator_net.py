@@ -85,9 +85,13 @@ def lstm_layer(
     for k in range(HIDDEN):
         g = wp.vec4(b[k], b[HIDDEN + k], b[2 * HIDDEN + k], b[3 * HIDDEN + k])  # i, f, g, o
         for m in range(num_in):
-            g += x[m] * wp.vec4(w_ih[k, m], w_ih[HIDDEN + k, m], w_ih[2 * HIDDEN + k, m], w_ih[3 * HIDDEN + k, m])
+            g += x[m] * wp.vec4(
+                w_ih[k, m], w_ih[HIDDEN + k, m], w_ih[2 * HIDDEN + k, m], w_ih[3 * HIDDEN + k, m]
+            )
         for m in range(HIDDEN):
-            g += h[m] * wp.vec4(w_hh[k, m], w_hh[HIDDEN + k, m], w_hh[2 * HIDDEN + k, m], w_hh[3 * HIDDEN + k, m])
+            g += h[m] * wp.vec4(
+                w_hh[k, m], w_hh[HIDDEN + k, m], w_hh[2 * HIDDEN + k, m], w_hh[3 * HIDDEN + k, m]
+            )
         c = sigmoid(g[1]) * state[e, j, offset + HIDDEN + k] + sigmoid(g[0]) * wp.tanh(g[2])
         h_new[k] = sigmoid(g[3]) * wp.tanh(c)
         state[e, j, offset + HIDDEN + k] = c

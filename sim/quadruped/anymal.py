@@ -14,7 +14,10 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 URDF_RELATIVE = "cmeel.prefix/share/example-robot-data/robots/anymal_c_simple_description/urdf/anymal.urdf"
-NUM_BODIES, NUM_DOFS = 13, 18  # base + 12 leg links after collapsing fixed joints; 6 free-joint + 12 joint DoF
+NUM_BODIES, NUM_DOFS = (
+    13,
+    18,
+)  # base + 12 leg links after collapsing fixed joints; 6 free-joint + 12 joint DoF
 URDF_MASS = 52.13485  # [kg], the sum of the URDF's <inertial> masses
 
 

@@ -15,15 +15,15 @@ import numpy as np
 import torch
 import warp as wp
 
+from sim.checks import finite, integers, non_negative, ordered_range, positive
+from sim.env_base import WarpVecEnv
 from sim.quadruped import kernels as K
 from sim.quadruped.actuator_net import STATE_SIZE as ACTUATOR_STATE_SIZE
 from sim.quadruped.actuator_net import actuator_net
 from sim.quadruped.anymal import anymal_builder
-from sim.checks import finite, integers, non_negative, ordered_range, positive
 from sim.quadruped.heightscan import HeightScanner
-from sim.env_base import WarpVecEnv
-from sim.state_io import restore_inputs
 from sim.quadruped.terrain import Terrain, TerrainConfig, generate_terrain
+from sim.state_io import restore_inputs
 
 # ANYmal C default joint angles [rad], legged_gym's order LF, RF, LH, RH x (HAA, HFE, KFE)
 DEFAULT_JOINT_ANGLES = (0.0, 0.4, -0.8, 0.0, 0.4, -0.8, 0.0, -0.4, 0.8, 0.0, -0.4, 0.8)
@@ -151,7 +151,9 @@ class QuadrupedEnvConfig:
         if self.cone not in CONES:
             raise ValueError(f"cone must be one of {CONES}, got {self.cone!r}")
         if self.friction_combine not in FRICTION_COMBINE:
-            raise ValueError(f"friction_combine must be one of {FRICTION_COMBINE}, got {self.friction_combine!r}")
+            raise ValueError(
+                f"friction_combine must be one of {FRICTION_COMBINE}, got {self.friction_combine!r}"
+            )
         if self.spawn not in SPAWN_MODES:
             raise ValueError(f"spawn must be one of {SPAWN_MODES}, got {self.spawn!r}")
         self.terrain.validate()
@@ -245,12 +247,18 @@ class QuadrupedEnv(WarpVecEnv):
 
         iters = int(mjw.OverflowType.ITERATIONS) | int(mjw.OverflowType.LS_ITERATIONS)
         # capacity overflows (dropped contacts / constraint rows) are counted; solver iteration limits are not
-        self._capacity_bits = (int(mjw.OverflowType.ALL) & ~iters & ~int(mjw.OverflowType.CCD)
-                               & ~int(mjw.OverflowType.EPA_HORIZON)) | int(self.solver.OverflowBits.SOLVER_NCONMAX)
+        self._capacity_bits = (
+            int(mjw.OverflowType.ALL)
+            & ~iters
+            & ~int(mjw.OverflowType.CCD)
+            & ~int(mjw.OverflowType.EPA_HORIZON)
+        ) | int(self.solver.OverflowBits.SOLVER_NCONMAX)
         opt = self.solver.mjw_model.opt
         if hasattr(opt, "warn_overflow"):
             opt.warn_overflow = int(opt.warn_overflow) & ~iters
-        kinds = set(self.sensor.solver_observable_kinds) | {newton.solvers.SolverMuJoCo.ObservableKind.OVERFLOW}
+        kinds = set(self.sensor.solver_observable_kinds) | {
+            newton.solvers.SolverMuJoCo.ObservableKind.OVERFLOW
+        }
         self.observables = self.solver.observables(kinds=kinds, contacts=self.contacts)
 
     def _allocate(self, rng: np.random.Generator) -> None:
@@ -330,7 +338,9 @@ class QuadrupedEnv(WarpVecEnv):
         if self.cfg.spawn == "tiles":
             tiles = np.random.default_rng(ter.cfg.seed).integers(0, rows * cols, size=n)
             return np.stack([ter.tile_center(t // cols, t % cols) for t in tiles]).astype(np.float32)
-        return np.stack([ter.tile_center(r, c) for r, c in zip(*self.tile_of_env())]).astype(np.float32)
+        return np.stack([ter.tile_center(r, c) for r, c in zip(*self.tile_of_env(), strict=True)]).astype(
+            np.float32
+        )
 
     def tile_of_env(self) -> tuple[np.ndarray, np.ndarray]:
         """(row, col) of each env's spawn tile (validation layout)."""
@@ -369,8 +379,11 @@ class QuadrupedEnv(WarpVecEnv):
                 with wp.ScopedCapture(device=self._wp_device) as cap:
                     self._simulate()
                 self._graph = cap.graph
-            except Exception as e:  # noqa: BLE001 -- a solver that cannot be captured still runs eagerly
-                print(f"note: CUDA graph capture of the physics failed ({e}); stepping without a graph", flush=True)
+            except Exception as e:
+                print(
+                    f"note: CUDA graph capture of the physics failed ({e}); stepping without a graph",
+                    flush=True,
+                )
                 self._graph = False
             return
         if self._graph is False:
@@ -386,7 +399,9 @@ class QuadrupedEnv(WarpVecEnv):
 
         s = self.state_0
         self.solver.reset(s, world_mask=world_mask, flags=0)
-        self._launch(K.zero_actuator_state_kernel, (self.num_envs, K.NUM_JOINTS), [mask, self._actuator_state])
+        self._launch(
+            K.zero_actuator_state_kernel, (self.num_envs, K.NUM_JOINTS), [mask, self._actuator_state]
+        )
         newton.eval_fk(self.model, s.joint_q, s.joint_qd, s, mask=mask)
         self._observe(observe)
 
@@ -414,12 +429,16 @@ class QuadrupedEnv(WarpVecEnv):
     def step(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
         self.actions.copy_(actions)
         n = self.num_envs
-        self._launch(K.apply_actions_kernel, (n, K.NUM_JOINTS), [self.task, self._actions, self.control.joint_target_q])
+        self._launch(
+            K.apply_actions_kernel, (n, K.NUM_JOINTS), [self.task, self._actions, self.control.joint_target_q]
+        )
         self.physics_step()
         self._post_step()
         self.common_step += 1
         if self._push_every and self.common_step % self._push_every == 0:
-            self._launch(K.push_kernel, n, [self.cfg.max_push_vel, self._done, self.state_0.joint_qd, self._rng])
+            self._launch(
+                K.push_kernel, n, [self.cfg.max_push_vel, self._done, self.state_0.joint_qd, self._rng]
+            )
         self._refresh(self._done, self._world_mask, self._all)  # the ended envs were just reset
         return self._step_result()
 
@@ -458,7 +477,9 @@ class QuadrupedEnv(WarpVecEnv):
         }
 
     def load_state_dict(self, d: dict[str, torch.Tensor]) -> None:
-        self.restore(d["rows"].to(self.device), torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
+        self.restore(
+            d["rows"].to(self.device), torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+        )
         self.obs.copy_(d["obs"].to(self.device))  # the saved (noisy) observation, not a fresh draw
         self.load_rng_state(d["rng"])
         self.common_step = int(d["common_step"])

@@ -140,8 +140,11 @@ def base_frame(body_q: wp.array(dtype=wp.transform), body_qd: wp.array(dtype=wp.
     x = body_q[b]
     q = wp.transform_get_rotation(x)
     v = body_qd[b]
-    return wp.transform_get_translation(x), q, wp.quat_rotate_inv(q, wp.spatial_top(v)), wp.quat_rotate_inv(
-        q, wp.spatial_bottom(v)
+    return (
+        wp.transform_get_translation(x),
+        q,
+        wp.quat_rotate_inv(q, wp.spatial_top(v)),
+        wp.quat_rotate_inv(q, wp.spatial_bottom(v)),
     )
 
 
@@ -200,9 +203,9 @@ def reward_terms(
     Returns the total (clipped at 0 when only_positive)."""
     e_lin = (cmd[0] - v_b[0]) * (cmd[0] - v_b[0]) + (cmd[1] - v_b[1]) * (cmd[1] - v_b[1])
     e_ang = (cmd[2] - w_b[2]) * (cmd[2] - w_b[2])
-    torque_sq = float(0.0)
-    acc_sq = float(0.0)
-    rate_sq = float(0.0)
+    torque_sq = 0.0
+    acc_sq = 0.0
+    rate_sq = 0.0
     for j in range(NUM_JOINTS):
         qd = joint_qd[i * DOFS + 6 + j]
         tau = torques[i, j]
@@ -211,7 +214,7 @@ def reward_terms(
         acc_sq += acc * acc
         da = rows[i, T_LAST_ACT + j] - actions[i, j]
         rate_sq += da * da
-    air_reward = float(0.0)
+    air_reward = 0.0
     for f in range(4):
         contact = contact_f[i, C_FOOT + f] > task.foot_contact_force
         filt = contact or rows[i, T_CONTACT + f] > 0.5
@@ -225,7 +228,7 @@ def reward_terms(
         rows[i, T_CONTACT + f] = wp.where(contact, 1.0, 0.0)
     if wp.sqrt(cmd[0] * cmd[0] + cmd[1] * cmd[1]) <= 0.1:
         air_reward = 0.0
-    collisions = float(0.0)
+    collisions = 0.0
     for k in range(C_THIGH, C_FOOT):
         if contact_f[i, k] > task.collision_force:
             collisions += 1.0
@@ -233,7 +236,7 @@ def reward_terms(
         wp.exp(-e_lin / task.tracking_sigma), wp.exp(-e_ang / task.tracking_sigma), v_b[2] * v_b[2],
         w_b[0] * w_b[0] + w_b[1] * w_b[1], torque_sq, acc_sq, air_reward, collisions, rate_sq,
     )  # fmt: skip
-    total = float(0.0)
+    total = 0.0
     for k in range(NUM_TERMS):
         r = raw[k] * task.scales[k]
         terms[i, k] = r
@@ -469,20 +472,31 @@ def observe_kernel(
     p, q, v_b, w_b = base_frame(body_q, body_qd, i * task.bodies_per_world)
     g = wp.quat_rotate_inv(q, wp.vec3(0.0, 0.0, -1.0))
     for k in range(3):
-        obs[i, k] = (v_b[k] + wp.randf(rng, -1.0, 1.0) * task.noise_lin_vel * task.noise_level) * task.obs_lin_vel
-        obs[i, 3 + k] = (w_b[k] + wp.randf(rng, -1.0, 1.0) * task.noise_ang_vel * task.noise_level) * task.obs_ang_vel
+        obs[i, k] = (
+            v_b[k] + wp.randf(rng, -1.0, 1.0) * task.noise_lin_vel * task.noise_level
+        ) * task.obs_lin_vel
+        obs[i, 3 + k] = (
+            w_b[k] + wp.randf(rng, -1.0, 1.0) * task.noise_ang_vel * task.noise_level
+        ) * task.obs_ang_vel
         obs[i, 6 + k] = g[k] + wp.randf(rng, -1.0, 1.0) * task.noise_gravity * task.noise_level
     obs[i, 9] = rows[i, T_CMD + 0] * task.obs_lin_vel
     obs[i, 10] = rows[i, T_CMD + 1] * task.obs_lin_vel
     obs[i, 11] = rows[i, T_CMD + 2] * task.obs_ang_vel
     for j in range(NUM_JOINTS):
-        obs[i, 12 + j] = joint_q[i * COORDS + 7 + j] - task.default_q[j] + wp.randf(rng, -1.0, 1.0) * task.noise_dof_pos * task.noise_level
+        obs[i, 12 + j] = (
+            joint_q[i * COORDS + 7 + j]
+            - task.default_q[j]
+            + wp.randf(rng, -1.0, 1.0) * task.noise_dof_pos * task.noise_level
+        )
         qd = joint_qd[i * DOFS + 6 + j] + wp.randf(rng, -1.0, 1.0) * task.noise_dof_vel * task.noise_level
         obs[i, 24 + j] = qd * task.obs_dof_vel
         obs[i, 36 + j] = rows[i, T_LAST_ACT + j]
     for k in range(NUM_SCAN):
         h = scan_height(hf, p, q, scan[k])
-        s = wp.clamp(p[2] - 0.5 - h, -1.0, 1.0) + wp.randf(rng, -1.0, 1.0) * task.noise_height * task.noise_level
+        s = (
+            wp.clamp(p[2] - 0.5 - h, -1.0, 1.0)
+            + wp.randf(rng, -1.0, 1.0) * task.noise_height * task.noise_level
+        )
         obs[i, NUM_PROPRIO + k] = s * task.obs_height
     for k in range(NUM_OBS):
         obs[i, k] = wp.clamp(obs[i, k], -task.obs_clip, task.obs_clip)

@@ -104,7 +104,9 @@ class Terrain:
     def tile_centers(self) -> np.ndarray:
         """(num_rows, num_types, 3) float32 centres of every tile (``tile_center``)."""
         rows, cols = self.cfg.num_rows, len(self.cfg.types)
-        return np.array([[self.tile_center(r, c) for c in range(cols)] for r in range(rows)], dtype=np.float32)
+        return np.array(
+            [[self.tile_center(r, c) for c in range(cols)] for r in range(rows)], dtype=np.float32
+        )
 
     def tiles_middle(self) -> np.ndarray:
         """World (x, y) [m] of the middle of the tiled area (the border excluded, as it is symmetric)."""
@@ -127,7 +129,9 @@ class Terrain:
         lo, hi = float(self.heights.min()), float(self.heights.max())
         field = newton.Heightfield(data=np.ascontiguousarray(self.heights.T), nrow=ny, ncol=nx, hx=hx, hy=hy,
                                    min_z=lo, max_z=max(hi, lo + 1e-3))  # fmt: skip
-        builder.add_shape_heightfield(xform=wp.transform(wp.vec3(hx, hy, 0.0), wp.quat_identity()), heightfield=field)
+        builder.add_shape_heightfield(
+            xform=wp.transform(wp.vec3(hx, hy, 0.0), wp.quat_identity()), heightfield=field
+        )
 
     def mesh(self, stride: int = 2) -> dict[str, np.ndarray]:
         """Triangle mesh of the field for visualisation, every ``stride``-th sample: ``vertices`` (V, 3) [m],
