@@ -5,8 +5,10 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
-from sim.drone.tracks import Track, load_track_file, track_from_json
+from sim.drone.env import DroneEnvConfig, DroneRacingEnv
+from sim.drone.tracks import TRACKS, Track, load_track_file, track_from_json
 from tests.test_drone_env import classify
 
 TRIANGLE = {
@@ -31,7 +33,7 @@ def with_gates(**changes):
 @pytest.mark.parametrize("data, message", [
     (with_gates(gates=[]), ">= 1 gate"),
     (with_gates(gates=TRIANGLE["gates"] + [{"center": [4.3, 0.2, 2.0], "yaw_deg": 0.0}]), "overlap"),
-    (with_gates(gates=[{"center": [7.9, 0.0, 2.0], "yaw_deg": 0.0}]), "leaves the arena"),
+    (with_gates(gates=[{"center": [0.0, 7.5, 2.0], "yaw_deg": 0.0}]), "leaves the arena"),  # frame to y = 8.55
     (with_gates(start=[0.0, 0.0, 9.0]), "start"),
     (with_gates(gates=[{"center": [4.0, 0.0, 2.0], "yaw_deg": 0.0, "width": 0.0}]), "positive"),
     (with_gates(arena={"low": [0, 0, 0], "high": [0, 1, 1]}), "low < high"),
@@ -109,3 +111,15 @@ def test_user_track_run_works_from_the_run_directory_alone(tmp_path, capsys):
     assert "success_rate=" in capsys.readouterr().out
     export([str(out)])
     assert (out / "export" / "policy.onnx").exists()
+
+
+@pytest.mark.parametrize("name", sorted(TRACKS))
+def test_every_built_in_track_passes_validation_and_flies(name):
+    """The built-in tracks are what a user gets by default (split_s is the paper's): each must pass the checks a
+    user track passes (frames inside the arena, no overlap: split_s' G1 frame reaches to 3 cm above the ground and
+    G4 hangs 0.3 m above G5's frame) and give an env that steps."""
+    track = TRACKS[name]
+    track.validate()
+    env = DroneRacingEnv(DroneEnvConfig(), 4, name, "cpu", seed=0)
+    obs, _, _, _ = env.step(torch.zeros(4, 4))
+    assert torch.isfinite(obs).all()

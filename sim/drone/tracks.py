@@ -95,19 +95,32 @@ class Track:
             raise ValueError(
                 f"{name}: arena must be (low corner, high corner) with low < high, got {lo}, {hi}"
             )
-        reach = np.sqrt((half**2).sum(axis=1)) + self.frame_width  # a gate's frame fits in this sphere
-        for g, (c, r) in enumerate(zip(np.array(self.gate_centers), reach, strict=True)):
-            if np.any(c - r < lo) or np.any(c + r > hi):
+        box_lo, box_hi = self.frame_boxes()
+        for g in range(self.num_gates):
+            if np.any(box_lo[g] < lo) or np.any(box_hi[g] > hi):
                 raise ValueError(
-                    f"{name}: gate {g} (centre {c.tolist()}, frame radius {r:.2f} m) leaves the arena"
+                    f"{name}: gate {g} (centre {list(self.gate_centers[g])}, frame "
+                    f"{box_lo[g].round(2).tolist()}..{box_hi[g].round(2).tolist()}) leaves the arena"
                 )
         if np.any(np.array(self.start) < lo) or np.any(np.array(self.start) > hi):
             raise ValueError(f"{name}: start {list(self.start)} lies outside the arena")
-        centers = np.array(self.gate_centers)
         for a in range(self.num_gates):
             for b in range(a + 1, self.num_gates):
-                if np.linalg.norm(centers[a] - centers[b]) < reach[a] + reach[b]:
-                    raise ValueError(f"{name}: gates {a} and {b} overlap (centres closer than their frames)")
+                if np.all(box_lo[a] < box_hi[b]) and np.all(box_lo[b] < box_hi[a]):
+                    raise ValueError(f"{name}: gates {a} and {b} overlap (their frames' boxes intersect)")
+
+    def frame_boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(G, 3) low and high corners [m] of the axis-aligned box around each gate's frame: the opening plus
+        frame_width on every side, in the vertical plane the gate's yaw turns (its thickness neglected)."""
+        half = self.half_sizes().astype(np.float64)
+        yaw = np.radians(np.array(self.gate_yaws_deg, dtype=np.float64))
+        lateral = half[:, 0] + self.frame_width  # along the gate's local y axis (-sin yaw, cos yaw, 0)
+        extent = np.stack(
+            [np.abs(np.sin(yaw)) * lateral, np.abs(np.cos(yaw)) * lateral, half[:, 1] + self.frame_width],
+            axis=1,
+        )
+        centers = np.array(self.gate_centers, dtype=np.float64)
+        return centers - extent, centers + extent
 
     def to_json(self) -> dict:
         """The track in the file format of ``load_track_file``."""

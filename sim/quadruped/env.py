@@ -54,6 +54,52 @@ class RewardScales:
 
 
 @dataclass(kw_only=True)
+class ObservationScales:
+    """legged_gym's ``normalization``: what the observation multiplies each quantity by, and its clip."""
+
+    lin_vel: float = 2.0
+    """Base linear velocity and the vx, vy commands."""
+    ang_vel: float = 0.25
+    """Base angular velocity and the yaw-rate command."""
+    dof_vel: float = 0.05
+    height_measurements: float = 5.0
+    clip: float = 100.0
+    """Every observation entry is clipped to +-clip."""
+
+
+@dataclass(kw_only=True)
+class ObservationNoise:
+    """legged_gym's ``noise_scales``: half-widths of the uniform observation noise in physical units, before the
+    observation scale (multiplied by ``noise_level``)."""
+
+    dof_pos: float = 0.01
+    """[rad]"""
+    dof_vel: float = 1.5
+    """[rad/s]"""
+    lin_vel: float = 0.1
+    """[m/s]"""
+    ang_vel: float = 0.2
+    """[rad/s]"""
+    gravity: float = 0.05
+    height_measurements: float = 0.1
+    """[m]"""
+
+
+@dataclass(kw_only=True)
+class ResetRanges:
+    """legged_gym's reset of an episode's start state (``reset_dofs`` / ``reset_root_states``)."""
+
+    joint_scale: tuple[float, float] = (0.5, 1.5)
+    """Joint angles = default angle x U(low, high), at rest."""
+    xy: float = 1.0
+    """Base position U(+-xy) [m] around the env origin, in x and y."""
+    base_velocity: float = 0.5
+    """Base linear [m/s] and angular [rad/s] velocities U(+-base_velocity)."""
+    base_height: float = 0.6
+    """Base height [m] above the highest terrain under the body."""
+
+
+@dataclass(kw_only=True)
 class QuadrupedEnvConfig:
     """legged_gym's ANYmal-C rough-terrain task as legged_gym runs it: the ANYdrive actuator network, friction
     averaged with a terrain of 1.0, a 25 m border; contacts as mjlab runs MuJoCo (elliptic cone, impratio 10)."""
@@ -82,6 +128,19 @@ class QuadrupedEnvConfig:
     action_scale: float = 0.5
     clip_actions: float = 100.0
     rewards: RewardScales = field(default_factory=RewardScales)
+    obs_scales: ObservationScales = field(default_factory=ObservationScales)
+    noise: ObservationNoise = field(default_factory=ObservationNoise)
+    reset: ResetRanges = field(default_factory=ResetRanges)
+    base_contact_force: float = 1.0
+    """A base contact above this force [N] ends the episode (legged_gym's termination)."""
+    collision_force: float = 0.1
+    """A thigh or shank contact above this force [N] counts as a collision (penalised)."""
+    foot_contact_force: float = 1.0
+    """A foot is in contact above this vertical force [N] (air time)."""
+    air_time_target: float = 0.5
+    """Feet air time [s] the air-time reward pays for beyond (legged_gym: each step in the air over 0.5 s)."""
+    min_command_norm: float = 0.2
+    """Planar commands slower than this [m/s] become standing still."""
     tracking_sigma: float = 0.25
     only_positive_rewards: bool = True
     command_vx: float = 1.0
@@ -142,6 +201,13 @@ class QuadrupedEnvConfig:
         non_negative(self, "kp", "kd", "noise_level", "push_interval_s", "max_push_vel", "terrain_friction",
                      "command_vx", "command_vy", "command_yaw", prefix=p)  # fmt: skip
         finite(self.rewards, *(f.name for f in fields(self.rewards)), prefix=p + "rewards.")
+        positive(self.obs_scales, *(f.name for f in fields(self.obs_scales)), prefix=p + "obs_scales.")
+        non_negative(self.noise, *(f.name for f in fields(self.noise)), prefix=p + "noise.")
+        ordered_range(self.reset, "joint_scale", prefix=p + "reset.", low=0.0)
+        non_negative(self.reset, "xy", "base_velocity", prefix=p + "reset.")
+        positive(self.reset, "base_height", prefix=p + "reset.")
+        non_negative(self, "base_contact_force", "collision_force", "foot_contact_force", "air_time_target",
+                     "min_command_norm", prefix=p)  # fmt: skip
         integers(self, "decimation", "solver_iterations", "ls_iterations", "njmax", "nconmax", prefix=p)
         integers(self, "curriculum_max_init_level", minimum=0, prefix=p)
         ordered_range(self, "friction_range", prefix=p, low=0.0)
@@ -278,6 +344,7 @@ class QuadrupedEnv(WarpVecEnv):
         self._terms = wp.zeros((n, K.NUM_TERMS), dtype=wp.float32)
         self._world_mask = wp.zeros(n + 1, dtype=wp.bool)
         self._overflow = wp.zeros(1, dtype=wp.int32)
+        self._step_outputs = self._make_step_outputs()
         self.reward_terms, self.contact_forces = wp.to_torch(self._terms), wp.to_torch(self._contact_f)
         self.task_rows = wp.to_torch(self._rows)
         self.torques, self.actuator_state = wp.to_torch(self._torques), wp.to_torch(self._actuator_state)
@@ -285,6 +352,17 @@ class QuadrupedEnv(WarpVecEnv):
         self._episode_length_rng = np.random.default_rng(rng.integers(2**63))
         self._logged_overflows = 0
         self.overflow_count = wp.to_torch(self._overflow)
+
+    def _make_step_outputs(self) -> K.StepOutputs:
+        """The post-step kernel's output arrays in one struct (the same arrays the torch views show)."""
+        out = K.StepOutputs()
+        out.terms, out.reward, out.done, out.time_out = self._terms, self._reward, self._done, self._time_out
+        out.outcome, out.episode_steps, out.reset_world_mask = (
+            self._outcome,
+            self._episode_steps,
+            self._world_mask,
+        )
+        return out
 
     def _make_task(self) -> K.LocoTask:
         cfg, t = self.cfg, K.LocoTask()
@@ -300,13 +378,17 @@ class QuadrupedEnv(WarpVecEnv):
         t.scales = wp.array(np.array(scales, dtype=np.float32))
         t.tracking_sigma, t.only_positive = cfg.tracking_sigma, int(cfg.only_positive_rewards)
         t.cmd_vx, t.cmd_vy, t.cmd_yaw = cfg.command_vx, cfg.command_vy, cfg.command_yaw
-        t.heading_mode, t.min_cmd_norm = int(cfg.heading_command), 0.2
-        t.obs_lin_vel, t.obs_ang_vel, t.obs_dof_vel, t.obs_height, t.obs_clip = 2.0, 0.25, 0.05, 5.0, 100.0
+        t.heading_mode, t.min_cmd_norm = int(cfg.heading_command), cfg.min_command_norm
+        o, z, r = cfg.obs_scales, cfg.noise, cfg.reset
+        t.obs_lin_vel, t.obs_ang_vel, t.obs_dof_vel = o.lin_vel, o.ang_vel, o.dof_vel
+        t.obs_height, t.obs_clip = o.height_measurements, o.clip
         t.noise_level = cfg.noise_level
-        t.noise_dof_pos, t.noise_dof_vel, t.noise_lin_vel = 0.01, 1.5, 0.1
-        t.noise_ang_vel, t.noise_gravity, t.noise_height = 0.2, 0.05, 0.1
-        t.reset_dof_lo, t.reset_dof_hi, t.reset_xy, t.reset_vel, t.base_height = 0.5, 1.5, 1.0, 0.5, 0.6
-        t.base_contact_force, t.collision_force, t.foot_contact_force, t.air_time_target = 1.0, 0.1, 1.0, 0.5
+        t.noise_dof_pos, t.noise_dof_vel, t.noise_lin_vel = z.dof_pos, z.dof_vel, z.lin_vel
+        t.noise_ang_vel, t.noise_gravity, t.noise_height = z.ang_vel, z.gravity, z.height_measurements
+        (t.reset_dof_lo, t.reset_dof_hi), t.reset_xy = r.joint_scale, r.xy
+        t.reset_vel, t.base_height = r.base_velocity, r.base_height
+        t.base_contact_force, t.collision_force = cfg.base_contact_force, cfg.collision_force
+        t.foot_contact_force, t.air_time_target = cfg.foot_contact_force, cfg.air_time_target
         t.max_joint_speed, t.max_base_speed = cfg.max_joint_speed, cfg.max_base_speed
         return t
 
@@ -447,8 +529,7 @@ class QuadrupedEnv(WarpVecEnv):
         s = self.state_0
         self._launch(K.post_step_kernel, self.num_envs, [
             self.task, self.scanner.field, self.curriculum, self._origins, s.body_q, s.body_qd, s.joint_q,
-            s.joint_qd, self._torques, self._actions, self._contact_f, self._rows, self._rng, self._terms,
-            self._reward, self._done, self._time_out, self._outcome, self._episode_steps, self._world_mask,
+            s.joint_qd, self._torques, self._actions, self._contact_f, self._rows, self._rng, self._step_outputs,
         ])  # fmt: skip
 
     def capture(self, env_ids: torch.Tensor | None = None) -> torch.Tensor:

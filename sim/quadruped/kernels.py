@@ -17,6 +17,7 @@ from sim.quadruped.heightscan import HeightField, sample_height, scan_height
 
 NUM_JOINTS = 12
 COORDS, DOFS = 19, 18  # joint_q / joint_qd entries per world
+JOINT_Q0, JOINT_QD0 = 7, 6  # where the 12 joints start in a world's joint_q / joint_qd (after the base)
 # task row layout
 T_CMD, T_HEADING, T_STEPS, T_AIR, T_CONTACT, T_LAST_ACT, T_LAST_DQ = 0, 3, 4, 5, 9, 13, 25
 TASK_DIM = 37
@@ -37,6 +38,12 @@ NUM_TERMS = len(REWARD_TERMS)
 vec_terms = wp.types.vector(length=NUM_TERMS, dtype=wp.float32)
 OUTCOME_NONE, OUTCOME_FALL, OUTCOME_TIMEOUT, OUTCOME_NONFINITE = 0, 1, 2, 4  # NONFINITE: or diverged
 ACTUATOR_PD, ACTUATOR_DC_MOTOR, ACTUATOR_NET = 0, 1, 2
+# legged_gym's fixed numbers (code, not config): no air-time reward for planar commands up to 0.1 m/s; the height
+# scan reads base height - 0.5 m - terrain height, clipped to +-1 m
+AIR_TIME_MIN_COMMAND = 0.1
+SCAN_BASE_OFFSET = 0.5
+# half length / width [m] of the base footprint whose corners the reset keeps above the terrain
+BASE_HALF_LENGTH, BASE_HALF_WIDTH = 0.4, 0.3
 
 
 @wp.struct
@@ -106,6 +113,30 @@ class Curriculum:
     level: wp.array(dtype=wp.int32)
     up_distance: float
     episode_s: float
+
+
+@wp.func
+def q_index(env: int, k: int) -> int:
+    """Index in Newton's flat joint_q of coordinate k of env's world (0-2 base position, 3-6 xyzw, 7+ joints)."""
+    return env * COORDS + k
+
+
+@wp.func
+def qd_index(env: int, k: int) -> int:
+    """Index in joint_qd of velocity k of env's world (0-2 base linear, 3-5 angular, 6+ joint rates)."""
+    return env * DOFS + k
+
+
+@wp.func
+def joint_q_index(env: int, j: int) -> int:
+    """Index in joint_q of joint j's angle (legged_gym's joint order)."""
+    return q_index(env, JOINT_Q0 + j)
+
+
+@wp.func
+def joint_qd_index(env: int, j: int) -> int:
+    """Index in joint_qd (and joint_f) of joint j's rate."""
+    return qd_index(env, JOINT_QD0 + j)
 
 
 @wp.func
@@ -207,7 +238,7 @@ def reward_terms(
     acc_sq = 0.0
     rate_sq = 0.0
     for j in range(NUM_JOINTS):
-        qd = joint_qd[i * DOFS + 6 + j]
+        qd = joint_qd[joint_qd_index(i, j)]
         tau = torques[i, j]
         torque_sq += tau * tau
         acc = (rows[i, T_LAST_DQ + j] - qd) / task.dt
@@ -226,7 +257,7 @@ def reward_terms(
             air = 0.0
         rows[i, T_AIR + f] = air
         rows[i, T_CONTACT + f] = wp.where(contact, 1.0, 0.0)
-    if wp.sqrt(cmd[0] * cmd[0] + cmd[1] * cmd[1]) <= 0.1:
+    if wp.sqrt(cmd[0] * cmd[0] + cmd[1] * cmd[1]) <= AIR_TIME_MIN_COMMAND:
         air_reward = 0.0
     collisions = 0.0
     for k in range(C_THIGH, C_FOOT):
@@ -265,22 +296,22 @@ def draw_reset(
     h = sample_height(hf, x, y)
     for cx in range(-1, 2, 2):
         for cy in range(-1, 2, 2):
-            h = wp.max(h, sample_height(hf, x + 0.4 * float(cx), y + 0.3 * float(cy)))
-    c = i * COORDS
-    joint_q[c + 0] = x
-    joint_q[c + 1] = y
-    joint_q[c + 2] = h + task.base_height
-    joint_q[c + 3] = 0.0
-    joint_q[c + 4] = 0.0
-    joint_q[c + 5] = 0.0
-    joint_q[c + 6] = 1.0
+            h = wp.max(
+                h, sample_height(hf, x + BASE_HALF_LENGTH * float(cx), y + BASE_HALF_WIDTH * float(cy))
+            )
+    joint_q[q_index(i, 0)] = x
+    joint_q[q_index(i, 1)] = y
+    joint_q[q_index(i, 2)] = h + task.base_height
+    joint_q[q_index(i, 3)] = 0.0
+    joint_q[q_index(i, 4)] = 0.0
+    joint_q[q_index(i, 5)] = 0.0
+    joint_q[q_index(i, 6)] = 1.0
     for j in range(NUM_JOINTS):
-        joint_q[c + 7 + j] = task.default_q[j] * wp.randf(rng, task.reset_dof_lo, task.reset_dof_hi)
-    d = i * DOFS
-    for k in range(6):
-        joint_qd[d + k] = wp.randf(rng, -task.reset_vel, task.reset_vel)
+        joint_q[joint_q_index(i, j)] = task.default_q[j] * wp.randf(rng, task.reset_dof_lo, task.reset_dof_hi)
+    for k in range(JOINT_QD0):
+        joint_qd[qd_index(i, k)] = wp.randf(rng, -task.reset_vel, task.reset_vel)
     for j in range(NUM_JOINTS):
-        joint_qd[d + 6 + j] = 0.0
+        joint_qd[joint_qd_index(i, j)] = 0.0
     for k in range(TASK_DIM):
         rows[i, k] = 0.0
     return resample_command(task, rows, i, rng)
@@ -296,7 +327,7 @@ def apply_actions_kernel(
     i, j = wp.tid()
     a = wp.clamp(actions[i, j], -task.action_clip, task.action_clip)
     actions[i, j] = a
-    targets[i * COORDS + 7 + j] = task.action_scale * a + task.default_q[j]
+    targets[joint_q_index(i, j)] = task.action_scale * a + task.default_q[j]
 
 
 @wp.kernel
@@ -314,9 +345,9 @@ def drive_kernel(
     torque penalty sees); explicit actuators (DC motor, actuator net: clipped at effort_limit) also write it into
     Newton's joint_f, while MuJoCo's implicit PD applies its own. One thread per (env, joint)."""
     i, j = wp.tid()
-    target = targets[i * COORDS + 7 + j]
-    q = joint_q[i * COORDS + 7 + j]
-    qd = joint_qd[i * DOFS + 6 + j]
+    target = targets[joint_q_index(i, j)]
+    q = joint_q[joint_q_index(i, j)]
+    qd = joint_qd[joint_qd_index(i, j)]
     if task.actuator == ACTUATOR_NET:
         tau = actuator_net_torque(net, target - q, qd, actuator_state, i, j)
         tau = wp.clamp(tau, -task.effort_limit, task.effort_limit)
@@ -324,7 +355,7 @@ def drive_kernel(
         tau = motor_torque(task, target, q, qd)
     torques[i, j] = tau
     if task.actuator != ACTUATOR_PD:
-        joint_f[i * DOFS + 6 + j] = tau
+        joint_f[joint_qd_index(i, j)] = tau
 
 
 @wp.kernel
@@ -358,6 +389,76 @@ def count_overflow_kernel(overflow: wp.array(dtype=wp.int32), bits: int, counter
         wp.atomic_add(counter, 0, 1)
 
 
+@wp.struct
+class StepOutputs:
+    """What the post-step kernel writes per env: the scaled reward terms [env, term], the reward, done /
+    time-out flags, the outcome code and length of an episode that ended, and the solver-reset mask (Newton's
+    per-world mask, one entry longer than the env count)."""
+
+    terms: wp.array2d(dtype=wp.float32)
+    reward: wp.array(dtype=wp.float32)
+    done: wp.array(dtype=wp.bool)
+    time_out: wp.array(dtype=wp.bool)
+    outcome: wp.array(dtype=wp.int32)
+    episode_steps: wp.array(dtype=wp.int32)
+    reset_world_mask: wp.array(dtype=wp.bool)
+
+
+@wp.func
+def step_command(task: LocoTask, rows: wp.array2d(dtype=wp.float32), i: int, q: wp.quat, steps: int,
+                 rng: wp.uint32) -> wp.uint32:  # fmt: skip
+    """The command of this step: a new one every resample_steps; in heading mode the yaw-rate command is
+    clip(0.5 x heading error, +-1) [rad/s] (legged_gym). Returns the advanced RNG state."""
+    if steps % task.resample_steps == 0:
+        rng = resample_command(task, rows, i, rng)
+    if task.heading_mode != 0:
+        err = wrap_to_pi(rows[i, T_HEADING] - yaw_of(q))
+        rows[i, T_CMD + 2] = wp.clamp(0.5 * err, -1.0, 1.0)
+    return rng
+
+
+@wp.func
+def episode_outcome(
+    task: LocoTask,
+    p: wp.vec3,
+    v_b: wp.vec3,
+    w_b: wp.vec3,
+    reward: float,
+    joint_qd: wp.array(dtype=wp.float32),
+    contact_f: wp.array2d(dtype=wp.float32),
+    i: int,
+    steps: int,
+) -> int:
+    """How env i's episode stands after this step: OUTCOME_NONFINITE when the state is non-finite or diverged
+    (speeds no solver step should produce), else OUTCOME_FALL on a base contact, else OUTCOME_TIMEOUT at the time
+    limit, else OUTCOME_NONE (running)."""
+    healthy = wp.isfinite(p) and wp.isfinite(v_b) and wp.isfinite(w_b) and wp.isfinite(reward)
+    healthy = healthy and wp.length(v_b) <= task.max_base_speed
+    for j in range(NUM_JOINTS):
+        if not (wp.abs(joint_qd[joint_qd_index(i, j)]) <= task.max_joint_speed):  # also false for NaN
+            healthy = False
+    if not healthy:
+        return OUTCOME_NONFINITE
+    for k in range(C_BASE, C_THIGH):
+        if contact_f[i, k] > task.base_contact_force:
+            return OUTCOME_FALL
+    if steps >= task.max_steps:
+        return OUTCOME_TIMEOUT
+    return OUTCOME_NONE
+
+
+@wp.func
+def write_outputs(out: StepOutputs, i: int, reward: float, code: int, steps: int):
+    """Env i's step outputs (a non-finite step earns no reward)."""
+    ended = code != OUTCOME_NONE
+    out.reward[i] = wp.where(code == OUTCOME_NONFINITE, 0.0, reward)
+    out.done[i] = ended
+    out.time_out[i] = code == OUTCOME_TIMEOUT
+    out.outcome[i] = code
+    out.episode_steps[i] = steps
+    out.reset_world_mask[i] = ended
+
+
 @wp.kernel
 def post_step_kernel(
     task: LocoTask,
@@ -373,63 +474,29 @@ def post_step_kernel(
     contact_f: wp.array2d(dtype=wp.float32),
     rows: wp.array2d(dtype=wp.float32),
     rng_state: wp.array(dtype=wp.uint32),
-    terms: wp.array2d(dtype=wp.float32),
-    reward: wp.array(dtype=wp.float32),
-    done: wp.array(dtype=wp.bool),
-    time_out: wp.array(dtype=wp.bool),
-    outcome: wp.array(dtype=wp.int32),
-    episode_steps: wp.array(dtype=wp.int32),
-    reset_world_mask: wp.array(dtype=wp.bool),
+    out: StepOutputs,
 ):
-    """After the physics of one policy step: commands, reward terms, termination, time-out, the curriculum step
-    (when enabled) and the reset of ended envs (their new joint state is written; the caller runs masked FK on
-    ``done`` and the solver reset on reset_world_mask, its copy with Newton's extra global-world entry)."""
+    """After the physics of one policy step: command, reward terms, outcome, the curriculum step (when enabled)
+    and the reset of ended envs (their new joint state is written; the caller runs masked FK on ``out.done`` and
+    the solver reset on ``out.reset_world_mask``)."""
     i = wp.tid()
     rng = rng_state[i]
     p, q, v_b, w_b = base_frame(body_q, body_qd, i * task.bodies_per_world)
     steps = int(rows[i, T_STEPS]) + 1
     rows[i, T_STEPS] = float(steps)
-    if steps % task.resample_steps == 0:
-        rng = resample_command(task, rows, i, rng)
-    if task.heading_mode != 0:
-        err = wrap_to_pi(rows[i, T_HEADING] - yaw_of(q))
-        rows[i, T_CMD + 2] = wp.clamp(0.5 * err, -1.0, 1.0)
+    rng = step_command(task, rows, i, q, steps, rng)
     cmd = wp.vec3(rows[i, T_CMD + 0], rows[i, T_CMD + 1], rows[i, T_CMD + 2])
-    r = reward_terms(task, v_b, w_b, cmd, joint_qd, torques, actions, rows, contact_f, i, terms)
-    fell = False
-    for k in range(C_BASE, C_THIGH):
-        if contact_f[i, k] > task.base_contact_force:
-            fell = True
-    # non-finite or diverged (speeds no solver step should produce)
-    healthy = wp.isfinite(p) and wp.isfinite(v_b) and wp.isfinite(w_b) and wp.isfinite(r)
-    healthy = healthy and wp.length(v_b) <= task.max_base_speed
-    for j in range(NUM_JOINTS):
-        if not (wp.abs(joint_qd[i * DOFS + 6 + j]) <= task.max_joint_speed):  # also false for NaN
-            healthy = False
-    timed_out = steps >= task.max_steps
-    code = OUTCOME_NONE
-    if not healthy:
-        code = OUTCOME_NONFINITE
-        r = 0.0
-    elif fell:
-        code = OUTCOME_FALL
-    elif timed_out:
-        code = OUTCOME_TIMEOUT
-    ended = code != OUTCOME_NONE
-    reward[i] = r
-    done[i] = ended
-    time_out[i] = code == OUTCOME_TIMEOUT
-    outcome[i] = code
-    episode_steps[i] = steps
-    reset_world_mask[i] = ended
-    if ended:
+    r = reward_terms(task, v_b, w_b, cmd, joint_qd, torques, actions, rows, contact_f, i, out.terms)
+    code = episode_outcome(task, p, v_b, w_b, r, joint_qd, contact_f, i, steps)
+    write_outputs(out, i, r, code, steps)
+    if code != OUTCOME_NONE:
         if cur.enabled != 0:
             rng = advance_level(cur, p, rows, origins, i, rng)
         rng = draw_reset(task, hf, origins, joint_q, joint_qd, rows, i, rng)
     else:
         for j in range(NUM_JOINTS):
             rows[i, T_LAST_ACT + j] = actions[i, j]
-            rows[i, T_LAST_DQ + j] = joint_qd[i * DOFS + 6 + j]
+            rows[i, T_LAST_DQ + j] = joint_qd[joint_qd_index(i, j)]
     rng_state[i] = rng
 
 
@@ -484,17 +551,17 @@ def observe_kernel(
     obs[i, 11] = rows[i, T_CMD + 2] * task.obs_ang_vel
     for j in range(NUM_JOINTS):
         obs[i, 12 + j] = (
-            joint_q[i * COORDS + 7 + j]
+            joint_q[joint_q_index(i, j)]
             - task.default_q[j]
             + wp.randf(rng, -1.0, 1.0) * task.noise_dof_pos * task.noise_level
         )
-        qd = joint_qd[i * DOFS + 6 + j] + wp.randf(rng, -1.0, 1.0) * task.noise_dof_vel * task.noise_level
+        qd = joint_qd[joint_qd_index(i, j)] + wp.randf(rng, -1.0, 1.0) * task.noise_dof_vel * task.noise_level
         obs[i, 24 + j] = qd * task.obs_dof_vel
         obs[i, 36 + j] = rows[i, T_LAST_ACT + j]
     for k in range(NUM_SCAN):
         h = scan_height(hf, p, q, scan[k])
         s = (
-            wp.clamp(p[2] - 0.5 - h, -1.0, 1.0)
+            wp.clamp(p[2] - SCAN_BASE_OFFSET - h, -1.0, 1.0)
             + wp.randf(rng, -1.0, 1.0) * task.noise_height * task.noise_level
         )
         obs[i, NUM_PROPRIO + k] = s * task.obs_height
@@ -513,8 +580,8 @@ def push_kernel(
     if mask[i]:
         return
     rng = rng_state[i]
-    joint_qd[i * DOFS + 0] = wp.randf(rng, -push_vel, push_vel)
-    joint_qd[i * DOFS + 1] = wp.randf(rng, -push_vel, push_vel)
+    joint_qd[qd_index(i, 0)] = wp.randf(rng, -push_vel, push_vel)
+    joint_qd[qd_index(i, 1)] = wp.randf(rng, -push_vel, push_vel)
     rng_state[i] = rng
 
 
@@ -530,9 +597,9 @@ def gather_state_kernel(
     k, c = wp.tid()
     e = env_ids[k]
     if c < S_QD:
-        out[k, c] = joint_q[e * COORDS + c]
+        out[k, c] = joint_q[q_index(e, c)]
     elif c < S_TASK:
-        out[k, c] = joint_qd[e * DOFS + c - S_QD]
+        out[k, c] = joint_qd[qd_index(e, c - S_QD)]
     else:
         out[k, c] = rows[e, c - S_TASK]
 
@@ -552,9 +619,9 @@ def scatter_state_kernel(
         return
     v = states[e, c]
     if c < S_QD:
-        joint_q[e * COORDS + c] = v
+        joint_q[q_index(e, c)] = v
     elif c < S_TASK:
-        joint_qd[e * DOFS + c - S_QD] = v
+        joint_qd[qd_index(e, c - S_QD)] = v
     else:
         if new_episode != 0 and c == S_TASK + T_STEPS:
             v = 0.0
