@@ -20,6 +20,7 @@ import torch
 import warp as wp
 
 from apps.bench_drone import timed
+from apps.train_quadruped import quadruped_ppo
 from learn.config import cli
 from learn.io import write_json
 from learn.ppo import PPOConfig
@@ -37,7 +38,8 @@ class BenchConfig:
     iterations: int = 3
     """Training iterations timed (after one warm-up iteration)."""
     env: QuadrupedEnvConfig = field(default_factory=QuadrupedEnvConfig)
-    ppo: PPOConfig = field(default_factory=PPOConfig)
+    ppo: PPOConfig = field(default_factory=quadruped_ppo)
+    """The quadruped's training PPO (apps.train_quadruped)."""
     out: Path | None = None
 
 

@@ -4,6 +4,7 @@ resume, Rerun recording)."""
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -11,7 +12,7 @@ from typing import Any
 
 from buffer.isb import InitialStateBuffer, validate_buffer
 from learn import distributed
-from learn.config import save_config, to_dict
+from learn.config import parse_cli, save_config, to_dict
 from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT, OnPolicyRunner, RunnerConfig
 from sim.protocol import resolve_device
 
@@ -144,3 +145,13 @@ def train(cfg: Any, task: Task) -> dict[str, float]:
     if rank_info.is_main:
         print("final:", " ".join(f"{k}={v:.4g}" for k, v in summary.items() if v is not None), flush=True)
     return final
+
+
+def train_main(task: Task, argv: list[str] | None = None) -> None:
+    """A task's train CLI: its config from the command line (``learn.config.parse_cli``), then ``train``; a bad
+    setting exits with one ``error: ...`` line."""
+    cfg = parse_cli(task.config, argv)
+    try:
+        train(cfg, task)
+    except ValueError as e:
+        sys.exit(f"error: {e}")

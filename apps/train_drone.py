@@ -8,16 +8,14 @@ Every field of ``DroneTrainConfig`` (and its nested sections) is a flag; ``--hel
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
 
 import tyro
 
-from apps.common import RunSettings, Task, train, validate_common
+from apps.common import RunSettings, Task, train, train_main, validate_common
 from buffer.isb import BufferConfig
-from learn.config import parse_cli
 from learn.ppo import PPOConfig
 from sim.drone.env import DroneEnvConfig, DroneRacingEnv
 from sim.drone.tracks import Track, get_track, track_from_json
@@ -113,11 +111,7 @@ def run_drone(cfg: DroneTrainConfig) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    cfg = parse_cli(DroneTrainConfig, argv)
-    try:
-        run_drone(cfg)
-    except ValueError as e:
-        sys.exit(f"error: {e}")
+    train_main(DRONE, argv)
 
 
 if __name__ == "__main__":

@@ -10,21 +10,25 @@ Every field of ``QuadrupedTrainConfig`` is a flag (``--help``); ``--config`` / `
 from __future__ import annotations
 
 import dataclasses
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
 
 import tyro
 
-from apps.common import RunSettings, Task, train, validate_common
+from apps.common import RunSettings, Task, train, train_main, validate_common
 from buffer.isb import BufferConfig
-from learn.config import parse_cli
 from learn.ppo import PPOConfig
 from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
 from sim.quadruped.terrain import generate_terrain
 
 GPU_NUM_ENVS, CPU_NUM_ENVS = 1024, 16
+
+
+def quadruped_ppo() -> PPOConfig:
+    """rsl_rl's PPO defaults (legged_gym's ANYmal-C rough runner); no observation normalisation, as the rsl_rl of
+    the paper's era runs it (legged_gym scales the observations itself)."""
+    return PPOConfig(normalize_obs=False)
 
 
 def quadruped_buffer() -> BufferConfig:
@@ -45,9 +49,8 @@ class QuadrupedTrainConfig(RunSettings):
     eval_episode_s: float | None = None
     """Length of a validation episode [s] (default: the training episode length)."""
     env: QuadrupedEnvConfig = field(default_factory=QuadrupedEnvConfig)
-    ppo: PPOConfig = field(default_factory=lambda: PPOConfig(normalize_obs=False))
-    """rsl_rl's PPO defaults (legged_gym's ANYmal-C rough runner); no observation normalisation, as the rsl_rl
-    of the paper's era runs it (legged_gym scales the observations itself)."""
+    ppo: PPOConfig = field(default_factory=lambda: quadruped_ppo())
+    """rsl_rl's PPO defaults (legged_gym's ANYmal-C rough runner) without observation normalisation."""
     isb: Annotated[BufferConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=quadruped_buffer)
     """Initial-state buffer (flags without prefix: --buffer, --isb-mode, --isb-prob, ...)."""
 
@@ -125,11 +128,7 @@ def run_quadruped(cfg: QuadrupedTrainConfig) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    cfg = parse_cli(QuadrupedTrainConfig, argv)
-    try:
-        run_quadruped(cfg)
-    except ValueError as e:
-        sys.exit(f"error: {e}")
+    train_main(QUADRUPED, argv)
 
 
 if __name__ == "__main__":

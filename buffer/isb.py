@@ -6,6 +6,7 @@ Task-agnostic: it touches the env only through ``capture``/``restore`` of ``sim.
 
 from __future__ import annotations
 
+import io
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +20,7 @@ from buffer.strategies import SelectionContext, Strategy, select
 from buffer.visited import RolloutVisits, VisitedStates, VisitFilter
 from learn import distributed
 from learn.hooks import RunnerHooks
+from learn.io import atomic_write_bytes
 from learn.ppo import PPO
 from learn.storage import RolloutStorage
 from sim.protocol import RewardTerms, StatePositions, VecEnv
@@ -335,11 +337,11 @@ class InitialStateBuffer(RunnerHooks):
         folder = self.run_dir / "isb"
         folder.mkdir(parents=True, exist_ok=True)
         path = folder / f"iter_{self.iteration:06d}.npz"
-        tmp = folder / f".{path.name}.tmp.npz"
         positions = self.env.positions(self.isb) if isinstance(self.env, StatePositions) else self.isb[:, :3]
-        np.savez(tmp, states=self.isb.cpu().numpy(), positions=positions.cpu().numpy(),
+        data = io.BytesIO()
+        np.savez(data, states=self.isb.cpu().numpy(), positions=positions.cpu().numpy(),
                  labels=self.isb_labels.cpu().numpy(), iteration=self.iteration)  # fmt: skip
-        tmp.replace(path)
+        atomic_write_bytes(path, data.getvalue())
         return path
 
     def state_dict(self) -> dict:
