@@ -1,0 +1,228 @@
+"""Many training runs on one device at once: ``python -m apps.bench_grid --task quadruped --runs 1 4 8 [--mps]``.
+
+For each K in ``--runs`` it starts K training processes of the task side by side (design (a) of the grid issue:
+concurrent processes; ``--mps`` runs them under a CUDA MPS daemon it starts and stops), each with its own seed and
+run directory, and reports
+- ``aggregate_env_steps_per_s``: env-steps of all K runs per second of wall clock, counted over the window in which
+  every run is past its ``--warmup`` iterations (compile, graph capture) and none has finished;
+- ``iteration_s``: each run's median iteration time (rollout + update) after the warm-up;
+- ``physics_env_steps_per_s`` (``--floor``): the task's bare physics at K x num_envs envs, measured in this
+  process before the runs start -- what the device can do, the ceiling of the aggregate.
+Flags after ``--`` go to every run (e.g. ``-- --track circle``). Table on stdout, JSON to ``--out``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from apps.common import quiet_warp
+from apps.tasks import get_task
+from learn.config import cli
+from learn.io import write_json
+from sim.protocol import resolve_device
+
+
+@dataclass(kw_only=True)
+class BenchGridConfig:
+    task: str = "quadruped"
+    """A task of the registry (apps.tasks): drone | quadruped."""
+    runs: list[int] = field(default_factory=lambda: [1, 4, 8])
+    """Numbers of runs side by side, one measurement each."""
+    num_envs: int | None = None
+    """Envs per run (default: the task's training default on the device)."""
+    iterations: int = 30
+    """Training iterations per run."""
+    warmup: int = 5
+    """First iterations of every run left out of the figures."""
+    device: str = "auto"
+    mps: bool = False
+    """Run the processes under a CUDA MPS daemon (started and stopped by the benchmark)."""
+    floor: bool = True
+    """Measure the task's bare physics at runs x num_envs envs first."""
+    out: Path | None = None
+
+
+@dataclass
+class _Run:
+    name: str
+    proc: subprocess.Popen
+    metrics: Path
+    log: Path
+    records: list[tuple[float, dict]] = field(default_factory=list)
+    """(arrival time [s], record) of every metrics line, stamped when it appeared."""
+    _read: int = 0
+
+    def poll_metrics(self, now: float) -> None:
+        if not self.metrics.exists():
+            return
+        text = self.metrics.read_text()
+        while True:
+            end = text.find("\n", self._read)
+            if end < 0:
+                return
+            self.records.append((now, json.loads(text[self._read : end])))
+            self._read = end + 1
+
+
+def validate(cfg: BenchGridConfig) -> None:
+    get_task(cfg.task)
+    if not cfg.runs or min(cfg.runs) < 1:
+        raise ValueError(f"runs must be positive counts, got {cfg.runs}")
+    if cfg.num_envs is not None and cfg.num_envs < 1:
+        raise ValueError(f"num_envs must be positive, got {cfg.num_envs}")
+    if not 0 <= cfg.warmup < cfg.iterations:
+        raise ValueError(f"need 0 <= warmup < iterations, got {cfg.warmup}, {cfg.iterations}")
+    if cfg.mps and shutil.which("nvidia-cuda-mps-control") is None:
+        raise ValueError("--mps needs nvidia-cuda-mps-control on PATH")
+
+
+def run_command(cfg: BenchGridConfig, device: str, num_envs: int, seed: int, out: Path, extra: list[str]):
+    """One training process of the benchmark: no evaluation, one checkpoint at the end, no progress bar."""
+    task = get_task(cfg.task)
+    return [sys.executable, "-m", task.app, "--device", device, "--num-envs", str(num_envs), "--iterations",
+            str(cfg.iterations), "--eval-every", "0", "--save-every", str(cfg.iterations), "--no-progress",
+            "--seed", str(seed), "--out", str(out), *extra]  # fmt: skip
+
+
+def measure_group(
+    cfg: BenchGridConfig, k: int, device: str, num_envs: int, extra: list[str], env: dict
+) -> dict:
+    """Run k processes side by side to the end; their throughput figures."""
+    with tempfile.TemporaryDirectory() as tmp:
+        runs = []
+        for i in range(k):
+            out = Path(tmp) / f"run{i}"
+            out.mkdir()
+            log = out / "train.log"
+            with open(log, "w") as f:
+                proc = subprocess.Popen(run_command(cfg, device, num_envs, i, out, extra), stdout=f,
+                                        stderr=subprocess.STDOUT, env=env)  # fmt: skip
+            runs.append(_Run(f"run{i}", proc, out / "metrics.jsonl", log))
+        try:
+            while any(r.proc.poll() is None for r in runs):
+                now = time.perf_counter()
+                for r in runs:
+                    r.poll_metrics(now)
+                time.sleep(0.2)
+        finally:
+            for r in runs:
+                if r.proc.poll() is None:
+                    r.proc.kill()
+        now = time.perf_counter()
+        for r in runs:
+            r.poll_metrics(now)
+            if r.proc.returncode != 0:
+                tail = r.log.read_text().strip().splitlines()[-3:]
+                raise ValueError(f"{r.name} failed (exit {r.proc.returncode}): {' | '.join(tail)}")
+        return group_figures(cfg, runs)
+
+
+def group_figures(cfg: BenchGridConfig, runs: list[_Run]) -> dict:
+    """Aggregate env-steps/s over the window where every run is past its warm-up and none has finished (falls
+    back to the sum of the runs' own post-warm-up rates when the runs never overlapped), per-run iteration time."""
+    per_run, start, end = [], 0.0, float("inf")
+    for r in runs:
+        recs = [(t, rec) for t, rec in r.records if rec["iteration"] > cfg.warmup]
+        steps = recs[0][1]["env_steps"] // recs[0][1]["iteration"]
+        warm_end = (
+            next(t for t, rec in r.records if rec["iteration"] == cfg.warmup)
+            if cfg.warmup
+            else r.records[0][0]
+        )
+        start, end = max(start, warm_end), min(end, recs[-1][0])
+        per_run.append({
+            "steps_per_iteration": steps,
+            "iteration_s": statistics.median(rec["time/rollout_s"] + rec["time/update_s"] for _, rec in recs),
+            "env_steps_per_s": len(recs) * steps / max(recs[-1][0] - warm_end, 1e-9),
+        })  # fmt: skip
+    if end > start:
+        total = sum(p["steps_per_iteration"] * sum(1 for t, rec in r.records if start < t <= end
+                                                   and rec["iteration"] > cfg.warmup)
+                    for p, r in zip(per_run, runs, strict=True))  # fmt: skip
+        aggregate, overlapped = total / (end - start), True
+    else:
+        aggregate, overlapped = sum(p["env_steps_per_s"] for p in per_run), False
+    return {"runs": len(runs), "aggregate_env_steps_per_s": aggregate, "overlapped": overlapped,
+            "window_s": max(end - start, 0.0), "per_run": per_run}  # fmt: skip
+
+
+def physics_floor(task: str, n: int, device: str) -> float:
+    """env-steps/s of the task's bare physics at n envs (quadruped: the solver substeps of a policy step; drone:
+    the fused quadrotor kernel), measured here."""
+    from apps.bench_drone import timed
+
+    if task == "quadruped":
+        from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
+
+        env = QuadrupedEnv(QuadrupedEnvConfig(), n, device, seed=0)
+        return n * timed(env.physics_step, device, 1.0)
+    import numpy as np
+
+    from sim.drone.quadrotor import QuadrotorBatch, QuadrotorParams
+
+    params = QuadrotorParams()
+    phys = QuadrotorBatch(params, n, device)
+    phys.actions.assign(np.tile(params.hover_action(), (n, 1)))
+    return n * timed(phys.step, device, 1.0)
+
+
+@contextlib.contextmanager
+def mps_daemon(enabled: bool):
+    """The environment for the runs: under a fresh CUDA MPS daemon (pipe and log in a temp folder) when enabled."""
+    env = dict(os.environ)
+    if not enabled:
+        yield env
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        env["CUDA_MPS_PIPE_DIRECTORY"], env["CUDA_MPS_LOG_DIRECTORY"] = f"{tmp}/pipe", f"{tmp}/log"
+        os.makedirs(env["CUDA_MPS_PIPE_DIRECTORY"]), os.makedirs(env["CUDA_MPS_LOG_DIRECTORY"])
+        subprocess.run(["nvidia-cuda-mps-control", "-d"], env=env, check=True)
+        try:
+            yield env
+        finally:
+            subprocess.run(["nvidia-cuda-mps-control"], input=b"quit\n", env=env, check=False)
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
+    cfg = cli(BenchGridConfig, argv[: argv.index("--")] if "--" in argv else argv)
+    try:
+        validate(cfg)
+        device = resolve_device(cfg.device)
+        quiet_warp(False)
+        num_envs = cfg.num_envs or (
+            100 if cfg.task == "drone" else (1024 if device.startswith("cuda") else 16)
+        )
+        rows = []
+        with mps_daemon(cfg.mps) as env:
+            for k in cfg.runs:
+                floor_rate = physics_floor(cfg.task, k * num_envs, device) if cfg.floor else None
+                row = measure_group(cfg, k, device, num_envs, extra, env)
+                if floor_rate is not None:
+                    row["physics_env_steps_per_s"] = floor_rate
+                rows.append(row)
+                floor = f" physics {row['physics_env_steps_per_s']:,.0f}" if cfg.floor else ""
+                per_it = statistics.median(p["iteration_s"] for p in row["per_run"])
+                print(f"{cfg.task} {k:>3} x {num_envs} envs: aggregate {row['aggregate_env_steps_per_s']:,.0f} "
+                      f"env-steps/s, iteration {per_it:.3f} s{floor}", flush=True)  # fmt: skip
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+    if cfg.out is not None:
+        cfg.out.parent.mkdir(parents=True, exist_ok=True)
+        write_json(cfg.out, {"task": cfg.task, "device": device, "num_envs": num_envs, "mps": cfg.mps,
+                             "iterations": cfg.iterations, "warmup": cfg.warmup, "results": rows})  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
