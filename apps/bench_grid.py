@@ -1,8 +1,9 @@
 """Many training runs on one device at once: ``python -m apps.bench_grid --task quadruped --runs 1 4 8 [--mps]``.
 
 For each K in ``--runs`` it starts K training processes of the task side by side (design (a) of the grid issue:
-concurrent processes; ``--mps`` runs them under a CUDA MPS daemon it starts and stops), each with its own seed and
-run directory, and reports
+concurrent processes; ``--mps`` runs them under a CUDA MPS daemon it starts and stops) -- or, with ``--pack``,
+one ``apps.train_pack`` process holding all K runs on one batched env (design (b)) -- each run with its own seed
+and run directory, and reports
 - ``aggregate_env_steps_per_s``: env-steps of all K runs per second of wall clock, counted over the window in which
   every run is past its ``--warmup`` iterations (compile, graph capture) and none has finished;
 - ``iteration_s``: each run's median iteration time (rollout + update) after the warm-up;
@@ -47,6 +48,8 @@ class BenchGridConfig:
     device: str = "auto"
     mps: bool = False
     """Run the processes under a CUDA MPS daemon (started and stopped by the benchmark)."""
+    pack: bool = False
+    """Design (b): the K runs in one process on one batched env (apps.train_pack) instead of K processes."""
     floor: bool = True
     """Measure the task's bare physics at runs x num_envs envs first."""
     out: Path | None = None
@@ -82,6 +85,8 @@ def validate(cfg: BenchGridConfig) -> None:
         raise ValueError(f"num_envs must be positive, got {cfg.num_envs}")
     if not 0 <= cfg.warmup < cfg.iterations:
         raise ValueError(f"need 0 <= warmup < iterations, got {cfg.warmup}, {cfg.iterations}")
+    if cfg.pack and get_task(cfg.task).make_pack_env is None:
+        raise ValueError(f"the {cfg.task} task cannot pack runs into one env yet (no --pack)")
     if cfg.mps and shutil.which("nvidia-cuda-mps-control") is None:
         raise ValueError("--mps needs nvidia-cuda-mps-control on PATH")
 
@@ -94,13 +99,29 @@ def run_command(cfg: BenchGridConfig, device: str, num_envs: int, seed: int, out
             "--seed", str(seed), "--out", str(out), *extra]  # fmt: skip
 
 
+def pack_command(cfg: BenchGridConfig, device: str, num_envs: int, k: int, out: Path, extra: list[str]):
+    """One ``apps.train_pack`` process holding k Vanilla runs (seeds 0..k-1), settings as in ``run_command``."""
+    names = [f"none_s{i}" for i in range(k)]
+    return [sys.executable, "-m", "apps.train_pack", "--task", cfg.task, "--device", device, "--iterations",
+            str(cfg.iterations), "--out", str(out), "--no-progress", "--runs", *names, "--", "--num-envs",
+            str(num_envs), "--eval-every", "0", "--save-every", str(cfg.iterations), *extra]  # fmt: skip
+
+
 def measure_group(
     cfg: BenchGridConfig, k: int, device: str, num_envs: int, extra: list[str], env: dict
 ) -> dict:
     """Run k processes side by side to the end; their throughput figures."""
     with tempfile.TemporaryDirectory() as tmp:
         runs = []
-        for i in range(k):
+        if cfg.pack:  # one process, k runs none_s0 .. none_s{k-1} in its folder
+            log = Path(tmp) / "pack.log"
+            with open(log, "w") as f:
+                proc = subprocess.Popen(pack_command(cfg, device, num_envs, k, Path(tmp), extra), stdout=f,
+                                        stderr=subprocess.STDOUT, env=env)  # fmt: skip
+            runs = [
+                _Run(f"none_s{i}", proc, Path(tmp) / f"none_s{i}" / "metrics.jsonl", log) for i in range(k)
+            ]
+        for i in range(0 if cfg.pack else k):
             out = Path(tmp) / f"run{i}"
             out.mkdir()
             log = out / "train.log"
@@ -220,7 +241,7 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(f"error: {e}")
     if cfg.out is not None:
         cfg.out.parent.mkdir(parents=True, exist_ok=True)
-        write_json(cfg.out, {"task": cfg.task, "device": device, "num_envs": num_envs, "mps": cfg.mps,
+        write_json(cfg.out, {"task": cfg.task, "device": device, "num_envs": num_envs, "mps": cfg.mps, "pack": cfg.pack,
                              "iterations": cfg.iterations, "warmup": cfg.warmup, "results": rows})  # fmt: skip
 
 

@@ -57,6 +57,9 @@ class Task:
     """(cfg, num_envs, device, seed) -> the envs ``apps.play`` runs one episode each on."""
     owns: Callable[[dict], bool]
     """Whether a run's config.json (as a dict) was written by this task."""
+    make_pack_env: Callable[[list, str], Any] | None = None
+    """(cfgs, device) -> one batched env whose k-th block of num_envs envs behaves like run k's training env alone
+    (``apps.train_pack``); None: the task's runs cannot share an env yet."""
     progress_keys: dict[str, str] = field(default_factory=dict)
     """Progress-bar label -> metric."""
     report_metrics: tuple[tuple[str, str], ...] = ()

@@ -1,7 +1,8 @@
 """Experiment grid: ``python -m apps.experiment --task quadruped --methods none random obs cl --seeds 0 1 2``.
 
 Runs {task} x {methods} x {seeds} as separate training processes (``apps.train_<task>``), ``--parallel`` at a time
-(several share one GPU, or the CPU cores). Each run lives in ``OUT/<method>_s<seed>``; a finished run (its
+(several share one GPU, or the CPU cores); with ``--pack K`` up to K runs share one process and one batched env
+(``apps.train_pack``). Each run lives in ``OUT/<method>_s<seed>``; a finished run (its
 metrics reached ``--iterations``) is never redone, an interrupted one resumes from its checkpoint, so the same
 command can be repeated until the grid is complete. Flags after ``--`` go to every run (e.g. ``-- --track circle``).
 Methods are buffer names (the paper's variants), optionally with ablation tags: ``cl+argpartition`` (the authors'
@@ -40,7 +41,10 @@ class ExperimentConfig:
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
     iterations: int = 2000
     parallel: int = 1
-    """Runs at the same time."""
+    """Processes at the same time."""
+    pack: int = 1
+    """Runs per process, sharing one batched env (apps.train_pack: the same numbers as alone, one simulator for
+    all); runs at different iterations go to different packs. 1: one process per run."""
     out: Path = Path("runs/grid")
     dry_run: bool = False
     """Print what would run and stop."""
@@ -80,8 +84,10 @@ def run_command(cfg: ExperimentConfig, method: str, seed: int, extra: list[str])
 def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
     """Run every unfinished (method, seed), ``parallel`` at a time; returns the names of failed runs."""
     get_task(cfg.task)
-    if cfg.parallel < 1 or cfg.iterations < 1 or not cfg.seeds or not cfg.methods:
-        raise ValueError("need parallel >= 1, iterations >= 1 and at least one method and seed")
+    if cfg.parallel < 1 or cfg.pack < 1 or cfg.iterations < 1 or not cfg.seeds or not cfg.methods:
+        raise ValueError("need parallel >= 1, pack >= 1, iterations >= 1 and at least one method and seed")
+    if cfg.pack > 1 and get_task(cfg.task).make_pack_env is None:
+        raise ValueError(f"the {cfg.task} task cannot pack runs into one env yet (--pack 1)")
     if min(cfg.seeds) < 0 or len(set(cfg.seeds)) != len(cfg.seeds):
         raise ValueError(f"seeds must be distinct and >= 0, got {cfg.seeds}")
     for m in cfg.methods:
@@ -94,9 +100,11 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
             name = f"{method}_s{seed}"
             print(f"{name}: {'finished' if cmd is None else ('resume' if '--resume' in cmd else 'start')}")
             if cmd is not None:
-                jobs.append((name, cmd))
+                jobs.append((name, cmd, cfg.out / name / "train.log"))
+    if cfg.pack > 1:
+        jobs = pack_jobs(cfg, [name for name, _, _ in jobs], extra)
     if cfg.dry_run:
-        for name, cmd in jobs:
+        for name, cmd, _ in jobs:
             print(name, " ".join(cmd))
         return []
     failed: list[str] = []
@@ -111,19 +119,43 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
     return failed
 
 
+def pack_jobs(cfg: ExperimentConfig, names: list[str], extra: list[str]) -> list[tuple[str, list[str], Path]]:
+    """The unfinished runs as ``apps.train_pack`` processes of up to ``cfg.pack`` runs each, runs resuming from
+    the same checkpoint iteration together; a pack's log is OUT/packs/<first run>.log."""
+    from learn.runner import load_latest_checkpoint
+
+    def start_iteration(name: str) -> int:
+        try:
+            return int(load_latest_checkpoint(cfg.out / name)[1]["iteration"])
+        except ValueError:  # no checkpoint: a fresh start
+            return 0
+
+    by_start: dict[int, list[str]] = {}
+    for name in names:
+        by_start.setdefault(start_iteration(name), []).append(name)
+    jobs = []
+    for group in by_start.values():
+        for i in range(0, len(group), cfg.pack):
+            members = group[i : i + cfg.pack]
+            cmd = [sys.executable, "-m", "apps.train_pack", "--task", cfg.task, "--iterations", str(cfg.iterations),
+                   "--out", str(cfg.out), "--no-progress", "--runs", *members, "--", *extra]  # fmt: skip
+            jobs.append(("+".join(members), cmd, cfg.out / "packs" / f"{members[0]}.log"))
+    return jobs
+
+
 def _drain(cfg: ExperimentConfig, jobs: list, running: list, failed: list[str]) -> None:
     while jobs or running:
         while jobs and len(running) < cfg.parallel:
-            name, cmd = jobs.pop(0)
-            (cfg.out / name).mkdir(parents=True, exist_ok=True)
-            log = open(cfg.out / name / "train.log", "a")  # noqa: SIM115 -- owned by the child process
+            name, cmd, log_path = jobs.pop(0)
+            log_path.parent.mkdir(parents=True, exist_ok=True)
+            log = open(log_path, "a")  # noqa: SIM115 -- owned by the child process
             running.append((name, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), time.time()))
         time.sleep(0.5)
         for item in list(running):
             name, proc, t0 = item
             if proc.poll() is not None:
                 running.remove(item)
-                status = "done" if proc.returncode == 0 else f"FAILED (exit {proc.returncode}, see train.log)"
+                status = "done" if proc.returncode == 0 else f"FAILED (exit {proc.returncode}, see its log)"
                 print(f"{name}: {status} in {time.time() - t0:.0f} s", flush=True)
                 if proc.returncode != 0:
                     failed.append(name)

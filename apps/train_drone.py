@@ -87,6 +87,14 @@ def make_envs(cfg: DroneTrainConfig, device: str, seed: int, evaluate: bool):
     return env, eval_env
 
 
+def make_pack_env(cfgs: list[DroneTrainConfig], device: str) -> DroneRacingEnv:
+    """The runs' training envs as blocks of one env, block k seeded with run k's seed."""
+    n = cfgs[0].num_envs
+    return DroneRacingEnv(
+        cfgs[0].env, n * len(cfgs), drone_track(cfgs[0]), device, seed=tuple(c.seed for c in cfgs)
+    )
+
+
 def make_play_env(cfg: DroneTrainConfig, num_envs: int, device: str, seed: int) -> DroneRacingEnv:
     """Envs from the nominal start, as in evaluation."""
     return DroneRacingEnv(cfg.env, num_envs, drone_track(cfg), device, seed=seed)
@@ -94,7 +102,7 @@ def make_play_env(cfg: DroneTrainConfig, num_envs: int, device: str, seed: int) 
 
 DRONE = Task(
     name="drone", app="apps.train_drone", config=DroneTrainConfig, env=DroneRacingEnv, prepare=prepare, make_envs=make_envs,
-    make_play_env=make_play_env, owns=lambda data: "track" in data,
+    make_play_env=make_play_env, make_pack_env=make_pack_env, owns=lambda data: "track" in data,
     progress_keys={"success": "eval/success_rate", "lap_s": "eval/lap_time", "isb": "buffer/isb_start_fraction"},
     report_metrics=(("eval/success_rate", "success rate"), ("eval/lap_time", "lap time [s]")),
 )  # fmt: skip

@@ -109,6 +109,13 @@ def make_envs(cfg: QuadrupedTrainConfig, device: str, seed: int, evaluate: bool)
     return env, eval_env
 
 
+def make_pack_env(cfgs: list[QuadrupedTrainConfig], device: str) -> QuadrupedEnv:
+    """The runs' training robots as blocks of one env on one terrain, block k drawn with run k's seed."""
+    n = cfgs[0].num_envs
+    terrain = generate_terrain(cfgs[0].env.terrain)
+    return QuadrupedEnv(cfgs[0].env, n * len(cfgs), device, seed=tuple(c.seed for c in cfgs), terrain=terrain)
+
+
 def make_play_env(cfg: QuadrupedTrainConfig, num_envs: int, device: str, seed: int) -> QuadrupedEnv:
     """Robots at the tile centres, as in validation."""
     return QuadrupedEnv(validation_config(cfg), num_envs, device, seed=seed)
@@ -116,7 +123,7 @@ def make_play_env(cfg: QuadrupedTrainConfig, num_envs: int, device: str, seed: i
 
 QUADRUPED = Task(
     name="quadruped", app="apps.train_quadruped", config=QuadrupedTrainConfig, env=QuadrupedEnv, prepare=prepare, make_envs=make_envs,
-    make_play_env=make_play_env, owns=lambda data: "track" not in data,
+    make_play_env=make_play_env, make_pack_env=make_pack_env, owns=lambda data: "track" not in data,
     progress_keys={"easy": "eval/return_easy", "hard": "eval/return_hard", "isb": "buffer/isb_start_fraction"},
     report_metrics=(("eval/return", "Overall"), ("eval/return_easy", "Easy"), ("eval/return_hard", "Hard")),
 )  # fmt: skip

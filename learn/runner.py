@@ -24,6 +24,19 @@ from learn.ppo import PPO, PPOConfig, build_policy
 from learn.storage import RolloutStorage
 from sim.protocol import EpisodeMetrics, LogMetrics, RewardTerms, Stateful, VecEnv
 
+
+@dataclass
+class _RolloutSums:
+    """What a rollout accumulates between ``begin_rollout`` and ``end_rollout``."""
+
+    starts: torch.Tensor
+    sums: torch.Tensor
+    rewarded: torch.Tensor
+    t: int = 0
+    pending: tuple = ()
+    """(obs, actions, log_prob, dist, values, states) of the step ``act`` began."""
+
+
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
 
@@ -104,45 +117,70 @@ class OnPolicyRunner:
     # --- rollout ------------------------------------------------------------------------------------------------
     @torch.no_grad()
     def rollout(self) -> dict[str, float]:
-        env, storage, policy, gamma = self.env, self.storage, self.policy, self.ppo_cfg.gamma
+        """``num_steps_per_env`` env steps into the storage, then returns/advantages; the iteration's episode
+        statistics. The steps are ``act`` / ``observe`` pairs (a pack of runs interleaves them, ``learn.pack``)."""
+        self.begin_rollout()
+        for _ in range(self.storage.num_steps):
+            self.observe(*self.env.step(self.act()))
+        return self.end_rollout()
+
+    def begin_rollout(self) -> None:
+        n, device = self.env.num_envs, self.device
+        self._roll = _RolloutSums(
+            starts=torch.zeros(self.storage.num_steps, n, dtype=torch.bool, device=device),
+            # over the episodes that end in this rollout, on the device (no host sync per step): episodes, return,
+            # length, successes, non-finite resets, then one per reward term
+            sums=torch.zeros(5 + len(self._term_names), device=device),
+            rewarded=torch.zeros((), device=device),  # steps with reward > 0: what PPO can learn from
+        )
+
+    @torch.no_grad()
+    def act(self) -> torch.Tensor:
+        """The policy's actions for the env's current observations (the rollout step's first half)."""
+        r = self._roll
+        obs = torch.nan_to_num(
+            self.env.get_observations(), nan=0.0, posinf=0.0, neginf=0.0
+        )  # reset next step
+        r.starts[r.t] = self._ep_started
+        states = self.env.capture() if self.hooks.needs_states else None
+        actions, log_prob, dist = self.policy.act(obs)
+        r.pending = (obs, actions, log_prob, dist, self.policy.evaluate(obs), states)
+        return actions
+
+    @torch.no_grad()
+    def observe(self, obs: torch.Tensor, rewards: torch.Tensor, dones: torch.Tensor, extras: dict) -> None:
+        """The env step's result for the actions of ``act``: storage, episode bookkeeping, buffer hooks."""
+        r, env, gamma = self._roll, self.env, self.ppo_cfg.gamma
+        obs_t, actions, log_prob, dist, values, states = r.pending
+        time_outs = extras["time_outs"]
+        rewards = torch.nan_to_num(rewards, nan=0.0, posinf=0.0, neginf=0.0)
+        r.rewarded += (rewards > 0).sum()
+        self._ep_return += rewards
+        if self._term_names:
+            self._ep_terms += torch.nan_to_num(env.reward_terms, nan=0.0, posinf=0.0, neginf=0.0)
+        # rsl_rl's bootstrap of time-outs: r += gamma * V(s_t) where the episode was cut by the time limit.
+        boot = rewards + gamma * values * time_outs
+        self.storage.add(
+            obs_t, actions, boot, dones, time_outs, values, log_prob, dist.mean, dist.stddev, states
+        )
+        self._ep_length += 1
+        r.sums += self._finished_sums(dones, extras)
+        self._ep_return.masked_fill_(dones, 0.0)
+        self._ep_length.masked_fill_(dones, 0.0)
+        self._ep_terms.masked_fill_(dones[:, None], 0.0)
+        self._ep_started = dones.clone()
+        self.hooks.after_env_step(env, dones)
+        r.t += 1
+
+    @torch.no_grad()
+    def end_rollout(self) -> dict[str, float]:
+        r, env, storage = self._roll, self.env, self.storage
         obs = env.get_observations()
-        starts = torch.zeros(storage.num_steps, env.num_envs, dtype=torch.bool, device=self.device)
-        # sums over the episodes that end in this rollout, kept on the device (no host sync per step)
-        # episodes, return, length, successes, non-finite resets, then one per reward term
-        sums = torch.zeros(5 + len(self._term_names), device=self.device)
-        rewarded = torch.zeros((), device=self.device)  # steps with reward > 0: what PPO can learn from
-        for t in range(storage.num_steps):
-            obs = torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0)  # the env resets such envs next step
-            starts[t] = self._ep_started
-            states = env.capture() if self.hooks.needs_states else None
-            actions, log_prob, dist = policy.act(obs)
-            values = policy.evaluate(obs)
-            obs_t = obs.clone()
-            obs, rewards, dones, extras = env.step(actions)
-            time_outs = extras["time_outs"]
-            rewards = torch.nan_to_num(rewards, nan=0.0, posinf=0.0, neginf=0.0)
-            rewarded += (rewards > 0).sum()
-            self._ep_return += rewards
-            if self._term_names:
-                self._ep_terms += torch.nan_to_num(env.reward_terms, nan=0.0, posinf=0.0, neginf=0.0)
-            # rsl_rl's bootstrap of time-outs: r += gamma * V(s_t) where the episode was cut by the time limit.
-            boot = rewards + gamma * values * time_outs
-            storage.add(
-                obs_t, actions, boot, dones, time_outs, values, log_prob, dist.mean, dist.stddev, states
-            )
-            self._ep_length += 1
-            sums += self._finished_sums(dones, extras)
-            self._ep_return.masked_fill_(dones, 0.0)
-            self._ep_length.masked_fill_(dones, 0.0)
-            self._ep_terms.masked_fill_(dones[:, None], 0.0)
-            self._ep_started = dones.clone()
-            self.hooks.after_env_step(env, dones)
-            obs = env.get_observations()
-        last_values = policy.evaluate(torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0))
-        storage.compute_returns(last_values, gamma, self.ppo_cfg.lam)
-        self.hooks.after_rollout(storage, starts)
-        stats = self._episode_stats(sums)
-        stats["train/rewarded_step_share"] = float(rewarded) / (storage.num_steps * env.num_envs)
+        last_values = self.policy.evaluate(torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0))
+        storage.compute_returns(last_values, self.ppo_cfg.gamma, self.ppo_cfg.lam)
+        self.hooks.after_rollout(storage, r.starts)
+        stats = self._episode_stats(r.sums)
+        stats["train/rewarded_step_share"] = float(r.rewarded) / (storage.num_steps * env.num_envs)
         if isinstance(
             env, LogMetrics
         ):  # task figures of the iteration (the quadruped: terrain level, overflows)
@@ -193,40 +231,7 @@ class OnPolicyRunner:
         while self.iteration < total:
             t0 = time.perf_counter()
             stats = self.rollout()
-            t1 = time.perf_counter()
-            self.hooks.before_update(self.ppo, self.storage)
-            losses = self.ppo.update(self.storage, self.hooks)
-            # like rsl-rl-lib 5: the normaliser moves once per iteration, after the update, so that acting, the
-            # stored log-probs and the update all see the same normalisation
-            self.policy.update_normalizer(self.storage.observations.flatten(0, 1))
-            self.hooks.after_update(self.ppo)
-            self.storage.clear()
-            t2 = time.perf_counter()
-            self.iteration += 1
-            steps = self.storage.num_steps * self.env.num_envs * self.dist.world_size  # all ranks' samples
-            record = {
-                "iteration": self.iteration,
-                "env_steps": self.iteration * steps,
-                **stats,
-                **{f"loss/{k}": v for k, v in losses.items()},
-                "time/rollout_s": t1 - t0,
-                "time/update_s": t2 - t1,
-                "time/steps_per_s": steps / max(t2 - t0, 1e-9),
-                **self.hooks.metrics(),
-            }
-            last = self.iteration == total
-            if (
-                main
-                and self.eval_env is not None
-                and self.cfg.eval_every > 0
-                and (self.iteration % self.cfg.eval_every == 0 or last)
-            ):
-                self.last_eval = evaluate_first_episodes(self.eval_env, self.policy)
-                record.update(self.last_eval)
-            if main:
-                self.metrics_log.write(_finite(record))
-            if main and (self.iteration % self.cfg.save_every == 0 or last):
-                self.save()
+            record = self.finish_iteration(stats, time.perf_counter() - t0)
             bar.set_postfix(self._postfix(record), refresh=False)
             bar.update(1)
             if on_iteration is not None:
@@ -234,6 +239,42 @@ class OnPolicyRunner:
         bar.close()
         if self.metrics_log is not None:
             self.metrics_log.sync()
+        return record
+
+    def finish_iteration(self, stats: dict[str, float], rollout_s: float) -> dict[str, float]:
+        """After a rollout: the PPO update, the iteration's record (logged on rank 0), evaluation and checkpoint
+        when due. Returns the record."""
+        main, total = self.dist.is_main, self.cfg.iterations
+        t1 = time.perf_counter()
+        self.hooks.before_update(self.ppo, self.storage)
+        losses = self.ppo.update(self.storage, self.hooks)
+        # like rsl-rl-lib 5: the normaliser moves once per iteration, after the update, so that acting, the
+        # stored log-probs and the update all see the same normalisation
+        self.policy.update_normalizer(self.storage.observations.flatten(0, 1))
+        self.hooks.after_update(self.ppo)
+        self.storage.clear()
+        update_s = time.perf_counter() - t1
+        self.iteration += 1
+        steps = self.storage.num_steps * self.env.num_envs * self.dist.world_size  # all ranks' samples
+        record = {
+            "iteration": self.iteration,
+            "env_steps": self.iteration * steps,
+            **stats,
+            **{f"loss/{k}": v for k, v in losses.items()},
+            "time/rollout_s": rollout_s,
+            "time/update_s": update_s,
+            "time/steps_per_s": steps / max(rollout_s + update_s, 1e-9),
+            **self.hooks.metrics(),
+        }
+        last = self.iteration == total
+        due = self.cfg.eval_every > 0 and (self.iteration % self.cfg.eval_every == 0 or last)
+        if main and self.eval_env is not None and due:
+            self.last_eval = evaluate_first_episodes(self.eval_env, self.policy)
+            record.update(self.last_eval)
+        if main:
+            self.metrics_log.write(_finite(record))
+        if main and (self.iteration % self.cfg.save_every == 0 or last):
+            self.save()
         return record
 
     def _postfix(self, record: dict) -> dict[str, str]:

@@ -99,6 +99,15 @@ class WarpVecEnv:
     def get_observations(self) -> torch.Tensor:
         return self.obs
 
+    def capture_range(self, start: int, stop: int) -> torch.Tensor:
+        """``capture`` of the envs start..stop-1 (a block of a batched env, ``sim.env_slice``), without the
+        host-side id check (the range is checked once by the caller)."""
+        return self._gather(torch.arange(start, stop, dtype=torch.int32, device=self.device))
+
+    def _gather(self, ids: torch.Tensor) -> torch.Tensor:
+        """(len(ids), state_dim) state rows of the (valid, int32) env ids."""
+        raise NotImplementedError
+
     def rng_state(self) -> torch.Tensor:
         """The per-env RNG states (N,) as int64 on the CPU (uint32 values), for ``state_dict``."""
         return torch.from_numpy(self._rng.numpy().astype(np.int64))

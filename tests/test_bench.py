@@ -59,3 +59,21 @@ def test_bench_grid_runs_drone_processes_side_by_side(tmp_path):
         assert row["aggregate_env_steps_per_s"] > 0 and row["physics_env_steps_per_s"] > 0
         if row["overlapped"]:  # counted over a window in which both ran: at most the sum of their own rates
             assert row["aggregate_env_steps_per_s"] <= 1.5 * sum(p["env_steps_per_s"] for p in row["per_run"])
+
+
+def test_bench_grid_pack_holds_the_runs_in_one_process(tmp_path):
+    """--pack: two runs of 8 drones in one apps.train_pack process; each run's iteration holds 8 x 20 env-steps
+    and both are counted in the aggregate."""
+    import json
+
+    from apps.bench_grid import main
+
+    out = tmp_path / "pack.json"
+    main(["--task", "drone", "--runs", "2", "--pack", "--num-envs", "8", "--iterations", "4", "--warmup", "1",
+          "--device", "cpu", "--no-floor", "--out", str(out), "--", "--track", "circle",
+          "--ppo.num-steps-per-env", "20"])  # fmt: skip
+    res = json.loads(out.read_text())
+    (row,) = res["results"]
+    assert res["pack"] and row["runs"] == 2 and len(row["per_run"]) == 2
+    assert all(p["steps_per_iteration"] == 160 for p in row["per_run"])
+    assert row["overlapped"] and row["aggregate_env_steps_per_s"] > 0

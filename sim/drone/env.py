@@ -64,7 +64,7 @@ class DroneRacingEnv(WarpVecEnv):
 
     def __init__(
         self, cfg: DroneEnvConfig, num_envs: int, track: str | Track = "split_s", device: str = "cpu",
-        seed: int = 0,
+        seed: int | tuple[int, ...] = 0,
     ):  # fmt: skip
         cfg.validate()
         self.cfg = cfg
@@ -93,8 +93,16 @@ class DroneRacingEnv(WarpVecEnv):
         return t
 
     @staticmethod
-    def _seed_rng(seed: int, n: int) -> np.ndarray:
-        return np.random.default_rng(seed).integers(1, 2**32 - 1, size=n, dtype=np.uint32)
+    def _seed_rng(seed: int | tuple[int, ...], n: int) -> np.ndarray:
+        """Per-env RNG seeds; a tuple of R seeds gives R equal blocks of envs, block k seeded like an env of n / R
+        envs with seed k (the runs of ``learn.pack`` share one batched env)."""
+        seeds = seed if isinstance(seed, tuple) else (seed,)
+        if n % len(seeds):
+            raise ValueError(f"num_envs {n} is not a multiple of the {len(seeds)} seeds")
+        block = n // len(seeds)
+        return np.concatenate([
+            np.random.default_rng(s).integers(1, 2**32 - 1, size=block, dtype=np.uint32) for s in seeds
+        ])  # fmt: skip
 
     def _launch_envs(self, kernel, inputs: list) -> None:
         """One thread per env."""
@@ -125,7 +133,12 @@ class DroneRacingEnv(WarpVecEnv):
     def capture(self, env_ids: torch.Tensor | None = None) -> torch.Tensor:
         if env_ids is None:
             return self.states.clone()
-        ids = self._capture_ids(env_ids)
+        return self._gather(self._capture_ids(env_ids))
+
+    def capture_range(self, start: int, stop: int) -> torch.Tensor:
+        return self.states[start:stop].clone()
+
+    def _gather(self, ids: torch.Tensor) -> torch.Tensor:
         out = torch.empty((ids.shape[0], self.state_dim), dtype=torch.float32, device=self.device)
         gather_rows(self._rows, wp.from_torch(ids), wp.from_torch(out))
         return out

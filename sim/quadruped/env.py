@@ -237,26 +237,60 @@ class QuadrupedEnv(WarpVecEnv):
     state_dim = K.STATE_DIM
     reward_term_names = K.REWARD_TERMS
 
-    def __init__(self, cfg: QuadrupedEnvConfig, num_envs: int, device: str = "cpu", seed: int = 0,
-                 terrain: Terrain | None = None):  # fmt: skip
+    def __init__(self, cfg: QuadrupedEnvConfig, num_envs: int, device: str = "cpu",
+                 seed: int | tuple[int, ...] = 0, terrain: Terrain | None = None):  # fmt: skip
+        """``seed``: one seed, or a tuple of R seeds for R equal blocks of envs, block k drawn like an env of
+        num_envs / R envs with seed k (the runs of ``learn.pack`` share one batched env)."""
         import newton
 
         cfg.validate()
         self.cfg = cfg
         self._init_device(num_envs, device, cfg.episode_length_s, cfg.sim_dt * cfg.decimation)
         self.terrain = terrain if terrain is not None else generate_terrain(cfg.terrain)
-        rng = np.random.default_rng(seed)
+        self.block_size, self._draws = self._draw(seed if isinstance(seed, tuple) else (seed,))
         with wp.ScopedDevice(self._wp_device):
-            self.model = self._build_model(newton, rng)
+            self.model = self._build_model(newton)
             self._make_solver(newton)
-            self._allocate(rng)
+            self._allocate()
         self._graph = None
         self._push_every = int(round(cfg.push_interval_s / self.policy_dt)) if cfg.push_interval_s > 0 else 0
         self.common_step = 0
         self.reset()
 
     # --- construction -------------------------------------------------------------------------------------------
-    def _build_model(self, newton, rng: np.random.Generator):
+    def _draw(self, seeds: tuple[int, ...]) -> tuple[int, dict]:
+        """Every random draw of the env's construction, per block of envs in the order an env of the block's size
+        draws them from ``default_rng(seed)``: robot friction, base mass changes, curriculum start levels, the
+        per-env Warp RNG seeds, and the generator of the random first episode lengths."""
+        if self.num_envs % len(seeds):
+            raise ValueError(f"num_envs {self.num_envs} is not a multiple of the {len(seeds)} seeds")
+        cfg, block = self.cfg, self.num_envs // len(seeds)
+        top = min(cfg.curriculum_max_init_level, self.terrain.cfg.num_rows - 1)
+        parts: dict[str, list] = {
+            "friction": [],
+            "mass": [],
+            "level": [],
+            "rng": [],
+            "episode_length_rngs": [],
+        }
+        for s in seeds:
+            rng = np.random.default_rng(s)
+            parts["friction"].append(rng.uniform(*cfg.friction_range, size=block))
+            parts["mass"].append(np.array([rng.uniform(*cfg.added_mass_range) for _ in range(block)]))
+            curriculum = cfg.spawn == "curriculum"
+            parts["level"].append(
+                rng.integers(0, top + 1, size=block) if curriculum else np.zeros(block, np.int64)
+            )
+            parts["rng"].append(rng.integers(1, 2**32 - 1, size=block, dtype=np.uint32))
+            parts["episode_length_rngs"].append(np.random.default_rng(rng.integers(2**63)))
+        draws = {k: (v if k == "episode_length_rngs" else np.concatenate(v)) for k, v in parts.items()}
+        return block, draws
+
+    def _block_index(self) -> np.ndarray:
+        """(N,) each env's index within its block (the layout an env of the block's size gives it)."""
+        return np.arange(self.num_envs) % self.block_size
+
+    def _build_model(self, newton):
         explicit = self.cfg.actuator != "pd"  # explicit torques: MuJoCo's position actuators get no gains
         robot = anymal_builder(0.0 if explicit else self.cfg.kp, 0.0 if explicit else self.cfg.kd)
         keep = set(BASE_SHAPES + THIGH_SHAPES + SHANK_SHAPES + FOOT_SHAPES)
@@ -269,12 +303,12 @@ class QuadrupedEnv(WarpVecEnv):
         newton.solvers.SolverMuJoCo.register_custom_attributes(scene)
         scene.replicate(robot, self.num_envs, spacing=(0.0, 0.0, 0.0))
         n, spr, bpw = self.num_envs, self.shapes_per_robot, self.bodies_per_world
-        mu = self._foot_friction(rng.uniform(*self.cfg.friction_range, size=n))
+        mu = self._foot_friction(self._draws["friction"])
         for w in range(n):  # per-world friction and base mass (legged_gym's domain randomisation)
             for s in range(w * spr, (w + 1) * spr):
                 scene.shape_material_mu[s] = float(mu[w])
             b = w * bpw
-            scene.body_mass[b] += float(rng.uniform(*self.cfg.added_mass_range))
+            scene.body_mass[b] += float(self._draws["mass"][w])
             scene.body_inv_mass[b] = 1.0 / scene.body_mass[b]
         self.friction = mu.astype(np.float32)
         terrain_shape = len(scene.shape_flags)
@@ -327,7 +361,7 @@ class QuadrupedEnv(WarpVecEnv):
         }
         self.observables = self.solver.observables(kinds=kinds, contacts=self.contacts)
 
-    def _allocate(self, rng: np.random.Generator) -> None:
+    def _allocate(self) -> None:
         n, model = self.num_envs, self.model
         self.state_0, self.state_1, self.control = model.state(), model.state(), model.control()
         self.scanner = HeightScanner(self.terrain, self.device)
@@ -335,10 +369,10 @@ class QuadrupedEnv(WarpVecEnv):
         self.net = actuator_net(self.device)
         self._torques = wp.zeros((n, K.NUM_JOINTS), dtype=wp.float32)
         self._actuator_state = wp.zeros((n, K.NUM_JOINTS, ACTUATOR_STATE_SIZE), dtype=wp.float32)
-        self.curriculum = self._make_curriculum(rng)
+        self.curriculum = self._make_curriculum()
         self._origins = wp.array(self._spawn_origins(), dtype=wp.vec3)
         self._rows = wp.zeros((n, K.TASK_DIM), dtype=wp.float32)
-        self._allocate_outputs(rng.integers(1, 2**32 - 1, size=n, dtype=np.uint32),
+        self._allocate_outputs(self._draws["rng"],
                                wp.zeros((n, K.NUM_JOINTS), dtype=wp.float32))  # fmt: skip
         self._contact_f = wp.zeros((n, K.NUM_CONTACT_SLOTS), dtype=wp.float32)
         self._terms = wp.zeros((n, K.NUM_TERMS), dtype=wp.float32)
@@ -349,7 +383,6 @@ class QuadrupedEnv(WarpVecEnv):
         self.task_rows = wp.to_torch(self._rows)
         self.torques, self.actuator_state = wp.to_torch(self._torques), wp.to_torch(self._actuator_state)
         self.terrain_level = wp.to_torch(self.curriculum.level)
-        self._episode_length_rng = np.random.default_rng(rng.integers(2**63))
         self._logged_overflows = 0
         self.overflow_count = wp.to_torch(self._overflow)
 
@@ -392,17 +425,15 @@ class QuadrupedEnv(WarpVecEnv):
         t.max_joint_speed, t.max_base_speed = cfg.max_joint_speed, cfg.max_base_speed
         return t
 
-    def _make_curriculum(self, rng: np.random.Generator) -> K.Curriculum:
+    def _make_curriculum(self) -> K.Curriculum:
         """legged_gym's terrain curriculum state: fixed column per env (types in equal shares), start levels
         U{0..curriculum_max_init_level}; disabled (and unused) unless spawn is 'curriculum'."""
-        ter, n, cur = self.terrain, self.num_envs, K.Curriculum()
-        rows, cols = ter.cfg.num_rows, len(ter.cfg.types)
+        ter, cur = self.terrain, K.Curriculum()
+        cols = len(ter.cfg.types)
         cur.enabled = int(self.cfg.spawn == "curriculum")
         cur.tile_origins = wp.array(ter.tile_centers(), dtype=wp.vec3)
-        cur.column = wp.array((np.arange(n) * cols // n).astype(np.int32))
-        top = min(self.cfg.curriculum_max_init_level, rows - 1)
-        level = rng.integers(0, top + 1, size=n) if cur.enabled else np.zeros(n)
-        cur.level = wp.array(level.astype(np.int32))
+        cur.column = wp.array((self._block_index() * cols // self.block_size).astype(np.int32))
+        cur.level = wp.array(self._draws["level"].astype(np.int32))
         cur.up_distance = ter.cfg.tile_size / 2
         cur.episode_s = self.cfg.episode_length_s
         return cur
@@ -418,7 +449,8 @@ class QuadrupedEnv(WarpVecEnv):
             centers = ter.tile_centers()
             return centers[self.curriculum.level.numpy(), self.curriculum.column.numpy()]
         if self.cfg.spawn == "tiles":
-            tiles = np.random.default_rng(ter.cfg.seed).integers(0, rows * cols, size=n)
+            tiles = np.tile(np.random.default_rng(ter.cfg.seed).integers(0, rows * cols, size=self.block_size),
+                            n // self.block_size)  # fmt: skip
             return np.stack([ter.tile_center(t // cols, t % cols) for t in tiles]).astype(np.float32)
         return np.stack([ter.tile_center(r, c) for r, c in zip(*self.tile_of_env(), strict=True)]).astype(
             np.float32
@@ -427,7 +459,7 @@ class QuadrupedEnv(WarpVecEnv):
     def tile_of_env(self) -> tuple[np.ndarray, np.ndarray]:
         """(row, col) of each env's spawn tile (validation layout)."""
         cols = len(self.terrain.cfg.types)
-        t = np.arange(self.num_envs) % (self.terrain.cfg.num_rows * cols)
+        t = self._block_index() % (self.terrain.cfg.num_rows * cols)
         return t // cols, t % cols
 
     # --- physics ------------------------------------------------------------------------------------------------
@@ -501,7 +533,10 @@ class QuadrupedEnv(WarpVecEnv):
                      [self.task, self.scanner.field, self._origins, self._all, s.joint_q, s.joint_qd, self._rows,
                       self._rng])  # fmt: skip
         if self.cfg.random_initial_episode_length:
-            steps = self._episode_length_rng.integers(0, self.max_episode_length, size=self.num_envs)
+            steps = np.concatenate([
+                g.integers(0, self.max_episode_length, size=self.block_size)
+                for g in self._draws["episode_length_rngs"]
+            ])  # fmt: skip
             self.task_rows[:, K.T_STEPS] = torch.as_tensor(steps, dtype=torch.float32, device=self.device)
         self.contact_forces.zero_()
         self._world_mask.fill_(True)
@@ -533,7 +568,9 @@ class QuadrupedEnv(WarpVecEnv):
         ])  # fmt: skip
 
     def capture(self, env_ids: torch.Tensor | None = None) -> torch.Tensor:
-        ids = self._capture_ids(env_ids)
+        return self._gather(self._capture_ids(env_ids))
+
+    def _gather(self, ids: torch.Tensor) -> torch.Tensor:
         out = torch.empty((ids.shape[0], self.state_dim), dtype=torch.float32, device=self.device)
         s = self.state_0
         self._launch(K.gather_state_kernel, tuple(out.shape),

@@ -1,0 +1,139 @@
+"""Several runs of a grid in one process on one batched env:
+``python -m apps.train_pack --task drone --runs none_s0 cl_s0 cl_s1 --out runs/grid [--iterations N] [-- FLAGS]``.
+
+Each name METHOD_sSEED is a run of ``apps.experiment``'s grid (same method specs, same folders ``OUT/<name>``):
+its config is what ``apps.experiment`` would start it with (the method's flags, ``--seed``, ``--out`` and the flags
+after ``--``), or, when the folder holds a checkpoint, the run resumed. The runs must differ only in method, seed
+and folder, and be at the same iteration; they train in lockstep (``learn.pack``), each with its own run
+directory, metrics, checkpoints and resume, and each gives the numbers it gives alone with the same seed (a run's
+``time/rollout_s`` is the whole pack's rollout, so its ``time/steps_per_s`` is its share of the pack's).
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from apps.common import Task, quiet_warp, resolve_run
+from apps.experiment import method_flags
+from apps.tasks import get_task
+from buffer.isb import InitialStateBuffer
+from learn.config import cli, parse_cli, save_config, to_dict
+from learn.pack import RunPack, TorchRng
+from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT, OnPolicyRunner
+from sim.env_slice import EnvSlice
+
+PER_RUN = ("seed", "out", "resume", "isb", "progress")
+"""Config fields in which the runs of a pack may differ."""
+
+
+@dataclass(kw_only=True)
+class PackConfig:
+    task: str = "drone"
+    """A task of the registry (apps.tasks): drone | quadruped."""
+    runs: list[str]
+    """Run names METHOD_sSEED (as apps.experiment names them), e.g. none_s0 cl+argpartition_s3."""
+    out: Path = Path("runs/grid")
+    """Grid folder: run NAME lives in OUT/NAME."""
+    iterations: int = 2000
+    device: str = "auto"
+    progress: bool = True
+
+
+def split_name(name: str) -> tuple[str, int]:
+    """'cl+allanchors_s3' -> ('cl+allanchors', 3); a one-line ValueError for anything else."""
+    method, sep, seed = name.rpartition("_s")
+    if not sep or not method or not seed.isdigit():
+        raise ValueError(f"run name {name!r} is not METHOD_sSEED")
+    method_flags(method)
+    return method, int(seed)
+
+
+def run_config(task: Task, cfg: PackConfig, name: str, extra: list[str]):
+    """A run's train config: resumed from OUT/NAME when it holds a checkpoint, else started as the grid would."""
+    method, seed = split_name(name)
+    run_dir = cfg.out / name
+    common = ["--iterations", str(cfg.iterations), "--device", cfg.device, "--no-progress"]
+    if any((run_dir / n).exists() for n in (CHECKPOINT, PREVIOUS_CHECKPOINT)):
+        return parse_cli(task.config, ["--resume", str(run_dir), *common])
+    return parse_cli(
+        task.config, [*method_flags(method), "--seed", str(seed), "--out", str(run_dir), *common, *extra]
+    )
+
+
+def check_compatible(cfgs: list) -> None:
+    """The runs of a pack share their env and schedule: every config field but ``PER_RUN`` must agree."""
+    ref = {k: v for k, v in to_dict(cfgs[0]).items() if k not in PER_RUN}
+    for c in cfgs[1:]:
+        other = {k: v for k, v in to_dict(c).items() if k not in PER_RUN}
+        diff = sorted(k for k in ref if ref[k] != other.get(k))
+        if diff:
+            raise ValueError(f"runs {cfgs[0].out.name} and {c.out.name} differ in {', '.join(diff)}")
+    if any(c.rerun is not None for c in cfgs):
+        raise ValueError("a pack does not write Rerun recordings; train the run alone for --rerun")
+
+
+def build_pack(task: Task, cfgs: list, device: str, progress: bool = True) -> RunPack:
+    """One batched env for the runs (``task.make_pack_env``), each run on its block with its evaluation envs,
+    buffer and runner built in the order a run alone builds them, then its RNG state set aside."""
+    if task.make_pack_env is None:
+        raise ValueError(f"the {task.name} task cannot pack runs into one env yet")
+    check_compatible(cfgs)
+    env = task.make_pack_env(cfgs, device)
+    n = cfgs[0].num_envs
+    runners, rngs = [], []
+    for k, cfg in enumerate(cfgs):
+        if cfg.resume is not None:
+            cfg.out = cfg.resume
+        cfg.out.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, cfg.out / "config.json")
+        block = EnvSlice(env, k * n, (k + 1) * n)
+        _, eval_env = task.make_envs(cfg, device, cfg.seed, cfg.eval_every > 0)
+        hooks = None
+        if cfg.isb.buffer != "none":
+            hooks = InitialStateBuffer(
+                cfg.isb, block, cfg.out, seed=cfg.seed, gamma=cfg.ppo.gamma, lam=cfg.ppo.lam
+            )
+        runner = OnPolicyRunner(block, cfg.ppo, cfg, cfg.out, seed=cfg.seed, eval_env=eval_env, hooks=hooks,
+                                progress_keys=task.progress_keys)  # fmt: skip
+        if cfg.resume is not None:
+            runner.resume()
+        runner.open_logs(to_dict(cfg))
+        runners.append(runner)
+        rngs.append(TorchRng(device))
+    return RunPack(env, runners, rngs, progress=progress)
+
+
+def run_pack(cfg: PackConfig, extra: list[str]) -> list[dict[str, float]]:
+    """Build the runs' configs, check them, train them in lockstep; every run's last record."""
+    task = get_task(cfg.task)
+    if not cfg.runs or len(set(cfg.runs)) != len(cfg.runs):
+        raise ValueError(f"need distinct run names, got {cfg.runs}")
+    cfgs = [run_config(task, cfg, name, extra) for name in cfg.runs]
+    devices = {resolve_run(c, task) for c in cfgs}
+    device = devices.pop()
+    quiet_warp(cfgs[0].verbose)
+    pack = build_pack(task, cfgs, device, progress=cfg.progress)
+    try:
+        return pack.learn()
+    finally:
+        pack.close()
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    extra = argv[argv.index("--") + 1 :] if "--" in argv else []
+    cfg = cli(PackConfig, argv[: argv.index("--")] if "--" in argv else argv)
+    try:
+        records = run_pack(cfg, extra)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
+    for name, rec in zip(cfg.runs, records, strict=True):
+        print(
+            f"{name}: iteration {rec.get('iteration')} return {rec.get('train/episode_return', float('nan')):.4g}"
+        )
+
+
+if __name__ == "__main__":
+    main()

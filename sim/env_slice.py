@@ -1,0 +1,94 @@
+"""A block of a batched env seen as an env of its own: how several training runs share one simulator.
+
+``EnvSlice(env, start, stop)`` is the ``sim.protocol.VecEnv`` of envs start..stop-1 of ``env`` (views of its
+outputs, capture / restore confined to the block) and forwards the optional capabilities ``env`` has. It cannot
+step alone: the pack (``learn.pack``) steps the whole env once with every block's actions and hands each run its
+block of the result (``split_step``).
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+class EnvSlice:
+    """Envs start..stop-1 of a batched ``WarpVecEnv``; tensors are views of the batched env's buffers."""
+
+    def __init__(self, env, start: int, stop: int):
+        if not 0 <= start < stop <= env.num_envs:
+            raise ValueError(f"env block {start}..{stop} does not lie in the env's {env.num_envs} envs")
+        self.base, self.start, self.stop = env, start, stop
+        self.sl = slice(start, stop)
+        self.num_envs = stop - start
+        self.num_obs, self.num_actions, self.state_dim = env.num_obs, env.num_actions, env.state_dim
+        self.max_episode_length, self.device, self.policy_dt = (
+            env.max_episode_length,
+            env.device,
+            env.policy_dt,
+        )
+
+    def __getattr__(self, name: str):
+        """The batched env's optional capabilities (``sim.protocol``): per-env tensors sliced, methods forwarded;
+        an attribute the batched env lacks is missing here too."""
+        if name in ("base", "sl"):  # not set yet (unpickling): no recursion
+            raise AttributeError(name)
+        if name == "reward_terms":
+            return self.base.reward_terms[self.sl]
+        if name in ("reward_term_names", "episode_metrics", "positions", "scene", "log_metrics"):
+            return getattr(self.base, name)
+        raise AttributeError(f"{type(self).__name__} has no attribute {name!r}")
+
+    # --- VecEnv protocol ----------------------------------------------------------------------------------------
+    def get_observations(self) -> torch.Tensor:
+        return self.base.obs[self.sl]
+
+    def reset(self) -> torch.Tensor:
+        raise RuntimeError("an env block cannot reset alone; reset the batched env")
+
+    def step(self, actions: torch.Tensor):
+        raise RuntimeError("an env block cannot step alone; the pack steps the batched env (learn.pack)")
+
+    def split_step(self, result: tuple) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+        """This block's part of the batched env's step result (obs, rewards, dones, extras)."""
+        obs, rewards, dones, extras = result
+        episode = {k: v[self.sl] for k, v in extras.get("episode", {}).items()}
+        return obs[self.sl], rewards[self.sl], dones[self.sl], {"time_outs": extras["time_outs"][self.sl],
+                                                                 "episode": episode}  # fmt: skip
+
+    def capture(self, env_ids: torch.Tensor | None = None) -> torch.Tensor:
+        if env_ids is None:
+            return self.base.capture_range(self.start, self.stop)
+        if not isinstance(env_ids, torch.Tensor) or env_ids.dim() != 1:
+            raise ValueError("capture: env_ids must be a 1-D tensor of env indices")
+        return self.base.capture(env_ids.to(self.device) + self.start)  # the batched env checks the range
+
+    def restore(self, states: torch.Tensor, mask: torch.Tensor, new_episode: bool = False) -> None:
+        if states.shape != (self.num_envs, self.state_dim) or mask.shape != (self.num_envs,):
+            raise ValueError(
+                f"restore: states {tuple(states.shape)} / mask {tuple(mask.shape)} do not match env"
+            )
+        if mask.dtype != torch.bool:
+            raise ValueError(f"restore: mask must be a bool tensor (one entry per env), got {mask.dtype}")
+        full = torch.zeros(self.base.num_envs, self.state_dim, dtype=torch.float32, device=self.device)
+        full_mask = torch.zeros(self.base.num_envs, dtype=torch.bool, device=self.device)
+        full[self.sl] = states.to(device=self.device, dtype=torch.float32)
+        full_mask[self.sl] = mask.to(self.device)
+        self.base.restore(full, full_mask, new_episode=new_episode)
+
+    # --- exact resume of the block ------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The batched env's state dict with every per-env entry cut to this block."""
+        n = self.base.num_envs
+        return {
+            k: (v[self.sl].clone() if v.dim() and v.shape[0] == n else v)
+            for k, v in self.base.state_dict().items()
+        }
+
+    def load_state_dict(self, d: dict[str, torch.Tensor]) -> None:
+        """Write this block's saved state into the batched env (the other blocks keep theirs)."""
+        full = self.base.state_dict()
+        n = self.base.num_envs
+        for k, v in d.items():
+            if full[k].dim() and full[k].shape[0] == n:
+                full[k][self.sl] = v.to(full[k].device)
+        self.base.load_state_dict(full)
