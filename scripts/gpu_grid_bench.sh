@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# Issue 15's measurement on one GPU (bundle installed, ../shared/gpu/README.md): many runs at once, as K processes
+# (design a, with and without CUDA MPS when the machine has it) and as one pack (design b, apps.train_pack), for
+#   quadruped: K = 1 4 8 of 1024 envs (processes), K = 4 8 20 (pack); drone: K = 40 of 100 envs (pack and processes).
+# Every measurement trains --iterations ITER (first WARMUP left out) and measures the physics floor in the same
+# process first. Each JSON goes to $OUT; the table lines to stdout. Stops starting new measurements after SECONDS.
+#   [BENCH_ITER=15] [BENCH_WARMUP=5] [BENCH_PARTS="qproc qpack dpack dproc qmps"] scripts/gpu_grid_bench.sh SECONDS
+# Device calls: as in scripts/gpu_ladder.sh's header, with this script in place of the ladder.
+set -u
+budget=${1:-500}
+out=${OUT:-/tmp/out}
+iter=${BENCH_ITER:-15}
+warm=${BENCH_WARMUP:-5}
+export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=1
+export WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/gpu/warp-cache}
+mkdir -p "$out" "$WARP_CACHE_PATH"
+if [ -d /tmp/gpu/gpusite ]; then
+  case ":${PYTHONPATH:-}:" in *:/tmp/gpu/gpusite:*) ;; *) export PYTHONPATH=/tmp/gpu/gpusite${PYTHONPATH:+:$PYTHONPATH} ;; esac
+fi
+[ -z "${WARP_ISB_ANYMAL_URDF:-}" ] && [ -f /tmp/gpu/anymal.urdf ] && export WARP_ISB_ANYMAL_URDF=/tmp/gpu/anymal.urdf
+nvidia-smi -L 2>/dev/null || echo "nvidia-smi: no GPU"
+start=$SECONDS
+
+part() {  # name, then apps.bench_grid arguments
+  local name=$1; shift
+  if [ $((SECONDS - start)) -ge "$budget" ]; then echo "$name: skipped (budget spent)"; return; fi
+  case " ${BENCH_PARTS:-qproc qpack dpack dproc qmps} " in *" $name "*) ;; *) return ;; esac
+  echo "== $name: $*"
+  timeout -k 10 $((budget - (SECONDS - start) + 60)) python -m apps.bench_grid --iterations "$iter" --warmup "$warm" \
+    --out "$out/grid_$name.json" "$@" 2>&1 | grep -v "^Module\|^Warning\|^To disable" | tail -6
+}
+
+part qproc --task quadruped --runs 1 4 8
+part qpack --task quadruped --runs 4 8 20 --pack
+part dpack --task drone --runs 40 --pack -- --track split_s
+part dproc --task drone --runs 40 -- --track split_s
+if command -v nvidia-cuda-mps-control > /dev/null; then
+  part qmps --task quadruped --runs 4 8 --mps
+else
+  echo "qmps: no nvidia-cuda-mps-control on this machine"
+fi
+echo "done after $((SECONDS - start)) s"
