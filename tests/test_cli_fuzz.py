@@ -13,8 +13,9 @@ NON_NUMBERS = st.sampled_from(["", "abc", "1e", "--", "0x", "None", "[]", "1,2",
 NEGATIVE = st.integers(max_value=-1).map(str) | st.floats(max_value=-1e-6, allow_nan=False).map(repr)
 NOT_POSITIVE = st.integers(max_value=0).map(str) | NEGATIVE | st.sampled_from(["nan", "-inf", "inf"])
 # flag -> values that must be rejected (for both training apps unless the flag is task-specific)
+# (--num-envs: the quadruped's is optional, where "None" means its default -- a valid value)
 BAD_TRAIN = {
-    "--num-envs": NOT_POSITIVE | NON_NUMBERS, "--iterations": NOT_POSITIVE | NON_NUMBERS,
+    "--num-envs": NOT_POSITIVE | NON_NUMBERS.filter(lambda s: s != "None"), "--iterations": NOT_POSITIVE | NON_NUMBERS,
     "--save-every": st.integers(max_value=0).map(str), "--eval-every": st.integers(max_value=-1).map(str),
     "--isb-prob": st.floats(min_value=1.0001, allow_nan=False, allow_infinity=False).map(repr) | NEGATIVE,
     "--isb-size": st.integers(max_value=0).map(str), "--buffer": st.sampled_from(["", "cl2", "CL", "0"]),
@@ -38,7 +39,12 @@ def snapshot(folder):
 
 
 def assert_one_line_error(main, argv):
-    with pytest.raises(SystemExit) as e:
+    """main(argv) exits with one error line; reaching the work after validation (where train() turns to Warp)
+    fails the test at once instead of training."""
+    from unittest import mock
+
+    reached = AssertionError(f"accepted and started training: {argv}")
+    with mock.patch("apps.common.quiet_warp", side_effect=reached), pytest.raises(SystemExit) as e:
         main(argv)
     message = e.value.code
     assert isinstance(message, str) and message.startswith("error: ") and "\n" not in message.strip(), (
