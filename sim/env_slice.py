@@ -21,16 +21,15 @@ class EnvSlice:
         self.sl = slice(start, stop)
         self.num_envs = stop - start
         self.num_obs, self.num_actions, self.state_dim = env.num_obs, env.num_actions, env.state_dim
-        self.max_episode_length, self.device, self.policy_dt = (
-            env.max_episode_length,
-            env.device,
-            env.policy_dt,
-        )
+        self.max_episode_length, self.device = env.max_episode_length, env.device
+        self.policy_dt = env.policy_dt
+        self._full: torch.Tensor | None = None
+        self._full_mask: torch.Tensor | None = None
 
     def __getattr__(self, name: str):
         """The batched env's optional capabilities (``sim.protocol``): per-env tensors sliced, methods forwarded;
         an attribute the batched env lacks is missing here too."""
-        if name in ("base", "sl"):  # not set yet (unpickling): no recursion
+        if name in ("base", "sl", "_full", "_full_mask"):  # not set yet: no recursion
             raise AttributeError(name)
         if name == "reward_terms":
             return self.base.reward_terms[self.sl]
@@ -69,11 +68,14 @@ class EnvSlice:
             )
         if mask.dtype != torch.bool:
             raise ValueError(f"restore: mask must be a bool tensor (one entry per env), got {mask.dtype}")
-        full = torch.zeros(self.base.num_envs, self.state_dim, dtype=torch.float32, device=self.device)
-        full_mask = torch.zeros(self.base.num_envs, dtype=torch.bool, device=self.device)
-        full[self.sl] = states.to(device=self.device, dtype=torch.float32)
-        full_mask[self.sl] = mask.to(self.device)
-        self.base.restore(full, full_mask, new_episode=new_episode)
+        if self._full is None:  # batched-env-sized inputs, allocated once: the other blocks' mask stays false
+            self._full = torch.zeros(
+                self.base.num_envs, self.state_dim, dtype=torch.float32, device=self.device
+            )
+            self._full_mask = torch.zeros(self.base.num_envs, dtype=torch.bool, device=self.device)
+        self._full[self.sl] = states.to(device=self.device, dtype=torch.float32)
+        self._full_mask[self.sl] = mask.to(self.device)
+        self.base.restore(self._full, self._full_mask, new_episode=new_episode)
 
     # --- exact resume of the block ------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, torch.Tensor]:
