@@ -15,6 +15,7 @@ Flags after ``--`` go to every run (e.g. ``-- --track circle``). Table on stdout
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import os
 import shutil
@@ -44,7 +45,7 @@ class BenchGridConfig:
     iterations: int = 30
     """Training iterations per run."""
     warmup: int = 5
-    """First iterations of every run left out of the figures."""
+    """First iterations of every run left out of the figures (at least 1: the first one compiles)."""
     device: str = "auto"
     mps: bool = False
     """Run the processes under a CUDA MPS daemon (started and stopped by the benchmark)."""
@@ -62,7 +63,7 @@ class _Run:
     metrics: Path
     log: Path
     records: list[tuple[float, dict]] = field(default_factory=list)
-    """(arrival time [s], record) of every metrics line, stamped when it appeared."""
+    """(arrival time [s], record) of every metrics line, stamped when it appeared (polled every 50 ms)."""
     _read: int = 0
 
     def poll_metrics(self, now: float) -> None:
@@ -83,8 +84,8 @@ def validate(cfg: BenchGridConfig) -> None:
         raise ValueError(f"runs must be positive counts, got {cfg.runs}")
     if cfg.num_envs is not None and cfg.num_envs < 1:
         raise ValueError(f"num_envs must be positive, got {cfg.num_envs}")
-    if not 0 <= cfg.warmup < cfg.iterations:
-        raise ValueError(f"need 0 <= warmup < iterations, got {cfg.warmup}, {cfg.iterations}")
+    if not 1 <= cfg.warmup < cfg.iterations:
+        raise ValueError(f"need 1 <= warmup < iterations, got {cfg.warmup}, {cfg.iterations}")
     if cfg.pack and get_task(cfg.task).make_pack_env is None:
         raise ValueError(f"the {cfg.task} task cannot pack runs into one env yet (no --pack)")
     if cfg.mps and shutil.which("nvidia-cuda-mps-control") is None:
@@ -134,7 +135,7 @@ def measure_group(
                 now = time.perf_counter()
                 for r in runs:
                     r.poll_metrics(now)
-                time.sleep(0.2)
+                time.sleep(0.05)
         finally:
             for r in runs:
                 if r.proc.poll() is None:
@@ -148,28 +149,38 @@ def measure_group(
         return group_figures(cfg, runs)
 
 
+def _spans(run: _Run, warmup: int) -> list[tuple[float, float]]:
+    """(start, end) wall-clock stamps of each iteration after the warm-up: from the previous record's arrival to
+    its own."""
+    stamps = [t for t, rec in run.records if rec["iteration"] >= warmup]
+    return list(itertools.pairwise(stamps))
+
+
 def group_figures(cfg: BenchGridConfig, runs: list[_Run]) -> dict:
-    """Aggregate env-steps/s over the window where every run is past its warm-up and none has finished (falls
-    back to the sum of the runs' own post-warm-up rates when the runs never overlapped), per-run iteration time."""
-    per_run, start, end = [], 0.0, float("inf")
+    """Aggregate env-steps/s over the window where every run is past its warm-up and none has finished -- each
+    iteration's steps credited to the window in proportion to the part of the iteration inside it (falls back to
+    the sum of the runs' own post-warm-up rates when the runs never overlapped) -- and per-run iteration time."""
+    per_run, spans, start, end = [], [], 0.0, float("inf")
     for r in runs:
-        recs = [(t, rec) for t, rec in r.records if rec["iteration"] > cfg.warmup]
-        steps = recs[0][1]["env_steps"] // recs[0][1]["iteration"]
-        warm_end = (
-            next(t for t, rec in r.records if rec["iteration"] == cfg.warmup)
-            if cfg.warmup
-            else r.records[0][0]
-        )
-        start, end = max(start, warm_end), min(end, recs[-1][0])
+        recs = [rec for _, rec in r.records if rec["iteration"] > cfg.warmup]
+        steps = recs[0]["env_steps"] // recs[0]["iteration"]
+        run_spans = _spans(r, cfg.warmup)
+        spans.append(run_spans)
+        start, end = max(start, run_spans[0][0]), min(end, run_spans[-1][1])
         per_run.append({
             "steps_per_iteration": steps,
-            "iteration_s": statistics.median(rec["time/rollout_s"] + rec["time/update_s"] for _, rec in recs),
-            "env_steps_per_s": len(recs) * steps / max(recs[-1][0] - warm_end, 1e-9),
+            "iteration_s": statistics.median(rec["time/rollout_s"] + rec["time/update_s"] for rec in recs),
+            "env_steps_per_s": len(run_spans) * steps / max(run_spans[-1][1] - run_spans[0][0], 1e-9),
         })  # fmt: skip
     if end > start:
-        total = sum(p["steps_per_iteration"] * sum(1 for t, rec in r.records if start < t <= end
-                                                   and rec["iteration"] > cfg.warmup)
-                    for p, r in zip(per_run, runs, strict=True))  # fmt: skip
+        total = 0.0
+        for p, run_spans in zip(per_run, spans, strict=True):
+            for t0, t1 in run_spans:
+                if t1 - t0 > 1e-6:
+                    share = max(0.0, min(t1, end) - max(t0, start)) / (t1 - t0)
+                else:  # two records seen in one poll: the iteration counts where it was seen
+                    share = float(start < t1 <= end)
+                total += p["steps_per_iteration"] * share
         aggregate, overlapped = total / (end - start), True
     else:
         aggregate, overlapped = sum(p["env_steps_per_s"] for p in per_run), False

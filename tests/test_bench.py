@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 
 def test_bench_quadruped_writes_json(tmp_path):
     from apps.bench_quadruped import main
@@ -57,8 +59,28 @@ def test_bench_grid_runs_drone_processes_side_by_side(tmp_path):
         assert len(row["per_run"]) == row["runs"]
         assert all(p["steps_per_iteration"] == 160 and p["iteration_s"] > 0 for p in row["per_run"])
         assert row["aggregate_env_steps_per_s"] > 0 and row["physics_env_steps_per_s"] > 0
-        if row["overlapped"]:  # counted over a window in which both ran: at most the sum of their own rates
-            assert row["aggregate_env_steps_per_s"] <= 1.5 * sum(p["env_steps_per_s"] for p in row["per_run"])
+
+
+def test_bench_grid_credits_each_iteration_to_the_common_window_pro_rata():
+    """Run A ends its warm-up at t = 0 and its iterations at 1, 2, 3 s; run B at 0.5 and 1.5, 2.5, 3.5 s; 100
+    env-steps each. Both run in 0.5..3 s, where each did 2.5 iterations: 2 x 250 steps / 2.5 s = 200 env-steps/s,
+    the sum of their rates (100 each); iteration times come from the records."""
+    from apps.bench_grid import BenchGridConfig, _Run, group_figures
+
+    def run(stamps):
+        r = _Run("r", None, None, None)
+        r.records = [(t, {"iteration": k + 1, "env_steps": 100 * (k + 1), "time/rollout_s": 0.7,
+                          "time/update_s": 0.2}) for k, t in enumerate(stamps)]  # fmt: skip
+        return r
+
+    fig = group_figures(
+        BenchGridConfig(iterations=4, warmup=1), [run([0, 1, 2, 3]), run([0.5, 1.5, 2.5, 3.5])]
+    )
+    assert fig["overlapped"] and fig["window_s"] == 2.5
+    assert fig["aggregate_env_steps_per_s"] == 200.0
+    assert [p["env_steps_per_s"] for p in fig["per_run"]] == [100.0, 100.0]
+    assert [p["iteration_s"] for p in fig["per_run"]] == pytest.approx([0.9, 0.9])
+    assert [p["steps_per_iteration"] for p in fig["per_run"]] == [100, 100]
 
 
 def test_bench_grid_pack_holds_the_runs_in_one_process(tmp_path):
