@@ -86,50 +86,54 @@ def validate(cfg: BenchGridConfig) -> None:
         raise ValueError(f"num_envs must be positive, got {cfg.num_envs}")
     if not 1 <= cfg.warmup < cfg.iterations:
         raise ValueError(f"need 1 <= warmup < iterations, got {cfg.warmup}, {cfg.iterations}")
-    if cfg.pack and get_task(cfg.task).make_pack_env is None:
-        raise ValueError(f"the {cfg.task} task cannot pack runs into one env yet (no --pack)")
     if cfg.mps and shutil.which("nvidia-cuda-mps-control") is None:
         raise ValueError("--mps needs nvidia-cuda-mps-control on PATH")
 
 
+def _run_flags(cfg: BenchGridConfig, num_envs: int) -> list[str]:
+    """Every benchmark run's settings: num_envs envs, no evaluation, one checkpoint at the end."""
+    return ["--num-envs", str(num_envs), "--eval-every", "0", "--save-every", str(cfg.iterations)]
+
+
 def run_command(cfg: BenchGridConfig, device: str, num_envs: int, seed: int, out: Path, extra: list[str]):
-    """One training process of the benchmark: no evaluation, one checkpoint at the end, no progress bar."""
+    """One training process of the benchmark (``_run_flags``, no progress bar)."""
     task = get_task(cfg.task)
-    return [sys.executable, "-m", task.app, "--device", device, "--num-envs", str(num_envs), "--iterations",
-            str(cfg.iterations), "--eval-every", "0", "--save-every", str(cfg.iterations), "--no-progress",
-            "--seed", str(seed), "--out", str(out), *extra]  # fmt: skip
+    return [sys.executable, "-m", task.app, "--device", device, "--iterations", str(cfg.iterations),
+            "--no-progress", "--seed", str(seed), "--out", str(out), *_run_flags(cfg, num_envs), *extra]  # fmt: skip
 
 
-def pack_command(cfg: BenchGridConfig, device: str, num_envs: int, k: int, out: Path, extra: list[str]):
-    """One ``apps.train_pack`` process holding k Vanilla runs (seeds 0..k-1), settings as in ``run_command``."""
-    names = [f"none_s{i}" for i in range(k)]
+def pack_command(
+    cfg: BenchGridConfig, device: str, num_envs: int, names: list[str], out: Path, extra: list[str]
+):
+    """One ``apps.train_pack`` process holding the runs ``names``, settings as in ``run_command``."""
     return [sys.executable, "-m", "apps.train_pack", "--task", cfg.task, "--device", device, "--iterations",
-            str(cfg.iterations), "--out", str(out), "--no-progress", "--runs", *names, "--", "--num-envs",
-            str(num_envs), "--eval-every", "0", "--save-every", str(cfg.iterations), *extra]  # fmt: skip
+            str(cfg.iterations), "--out", str(out), "--no-progress", "--runs", *names, "--",
+            *_run_flags(cfg, num_envs), *extra]  # fmt: skip
+
+
+def _start(cmd: list[str], log: Path, env: dict) -> subprocess.Popen:
+    """``cmd`` in the background, its output to ``log``."""
+    with open(log, "w") as f:
+        return subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env)
 
 
 def measure_group(
     cfg: BenchGridConfig, k: int, device: str, num_envs: int, extra: list[str], env: dict
 ) -> dict:
-    """Run k processes side by side to the end; their throughput figures."""
+    """Run k runs side by side to the end (k processes, or one pack of k Vanilla runs with seeds 0..k-1); their
+    throughput figures."""
     with tempfile.TemporaryDirectory() as tmp:
-        runs = []
-        if cfg.pack:  # one process, k runs none_s0 .. none_s{k-1} in its folder
-            log = Path(tmp) / "pack.log"
-            with open(log, "w") as f:
-                proc = subprocess.Popen(pack_command(cfg, device, num_envs, k, Path(tmp), extra), stdout=f,
-                                        stderr=subprocess.STDOUT, env=env)  # fmt: skip
-            runs = [
-                _Run(f"none_s{i}", proc, Path(tmp) / f"none_s{i}" / "metrics.jsonl", log) for i in range(k)
-            ]
-        for i in range(0 if cfg.pack else k):
-            out = Path(tmp) / f"run{i}"
-            out.mkdir()
-            log = out / "train.log"
-            with open(log, "w") as f:
-                proc = subprocess.Popen(run_command(cfg, device, num_envs, i, out, extra), stdout=f,
-                                        stderr=subprocess.STDOUT, env=env)  # fmt: skip
-            runs.append(_Run(f"run{i}", proc, out / "metrics.jsonl", log))
+        if cfg.pack:
+            names, log = [f"none_s{i}" for i in range(k)], Path(tmp) / "pack.log"
+            proc = _start(pack_command(cfg, device, num_envs, names, Path(tmp), extra), log, env)
+            runs = [_Run(name, proc, Path(tmp) / name / "metrics.jsonl", log) for name in names]
+        else:
+            runs = []
+            for i in range(k):
+                out = Path(tmp) / f"run{i}"
+                out.mkdir()
+                proc = _start(run_command(cfg, device, num_envs, i, out, extra), out / "train.log", env)
+                runs.append(_Run(f"run{i}", proc, out / "metrics.jsonl", out / "train.log"))
         try:
             while any(r.proc.poll() is None for r in runs):
                 now = time.perf_counter()

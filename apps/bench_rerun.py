@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> None:
         task.prepare(run, device)
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
-    env, _ = task.make_envs(run, device, 0, False)
+    env, _ = task.make_envs([run], device, (0,), False)
     with TemporaryDirectory() as tmp:
         hooks = InitialStateBuffer(run.isb, env, None, gamma=run.ppo.gamma, lam=run.ppo.lam)
         runner = OnPolicyRunner(env, run.ppo, RunnerConfig(iterations=cfg.iterations, eval_every=0,

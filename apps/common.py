@@ -51,15 +51,14 @@ class Task:
     prepare: Callable[[Any, str], None]
     """(cfg, device): fill the device-dependent defaults (env counts), then reject bad settings with a one-line
     ValueError -- before anything compiles."""
-    make_envs: Callable[[Any, str, int, bool], tuple[Any, Any]]
-    """(cfg, device, seed, evaluate) -> (training envs, evaluation envs or None unless evaluate)."""
+    make_envs: Callable[[list, str, tuple[int, ...], bool], tuple[Any, list]]
+    """(cfgs, device, seeds, evaluate) -> (training envs, [evaluation envs of each run, or None unless
+    evaluate]): the training envs of the runs ``cfgs`` as one env, run k's block of num_envs envs seeded with
+    seeds[k] like an env of its own (one run alone, or a pack: ``apps.train_pack``)."""
     make_play_env: Callable[[Any, int, str, int], Any]
     """(cfg, num_envs, device, seed) -> the envs ``apps.play`` runs one episode each on."""
     owns: Callable[[dict], bool]
     """Whether a run's config.json (as a dict) was written by this task."""
-    make_pack_env: Callable[[list, str], Any] | None = None
-    """(cfgs, device) -> one batched env whose k-th block of num_envs envs behaves like run k's training env alone
-    (``apps.train_pack``); None: the task's runs cannot share an env yet."""
     progress_keys: dict[str, str] = field(default_factory=dict)
     """Progress-bar label -> metric."""
     report_metrics: tuple[tuple[str, str], ...] = ()
@@ -107,6 +106,26 @@ def resolve_run(cfg: Any, task: Task) -> str:
     return device
 
 
+def start_runner(cfg: Any, task: Task, env, eval_env, env_seed: int, is_main: bool = True) -> OnPolicyRunner:
+    """A run's runner on ``env``: the run directory and its config.json (rank 0), the buffer hooks (seeded with
+    ``env_seed``), the runner, the resume from the run's checkpoint when ``cfg.resume`` is set, the open logs."""
+    if cfg.resume is not None:
+        cfg.out = cfg.resume
+    if is_main:
+        cfg.out.mkdir(parents=True, exist_ok=True)
+        save_config(cfg, cfg.out / "config.json")
+    hooks = None
+    if cfg.isb.buffer != "none":
+        hooks = InitialStateBuffer(cfg.isb, env, cfg.out, seed=env_seed, gamma=cfg.ppo.gamma, lam=cfg.ppo.lam)
+    runner = OnPolicyRunner(env, cfg.ppo, cfg, cfg.out, seed=cfg.seed, eval_env=eval_env, hooks=hooks,
+                            progress_keys=task.progress_keys)  # fmt: skip
+    if cfg.resume is not None:
+        used = runner.resume()
+        print(f"resumed from {used} at iteration {runner.iteration}", flush=True)
+    runner.open_logs(to_dict(cfg))
+    return runner
+
+
 def train(cfg: Any, task: Task) -> dict[str, float]:
     """Train ``cfg`` (``task``'s train config) after ``resolve_run``; then every rank builds its envs. Under
     ``torchrun --nproc-per-node K`` each process trains its own envs (learn/distributed.py); only rank 0
@@ -114,23 +133,10 @@ def train(cfg: Any, task: Task) -> dict[str, float]:
     device = resolve_run(cfg, task)
     quiet_warp(cfg.verbose)
     rank_info, device = distributed.init_from_env(device)
-    if cfg.resume is not None:
-        cfg.out = cfg.resume
-    if rank_info.is_main:
-        cfg.out.mkdir(parents=True, exist_ok=True)
-        save_config(cfg, cfg.out / "config.json")
     env_seed = cfg.seed + 1000 * rank_info.rank  # ranks explore different episodes
-    env, eval_env = task.make_envs(cfg, device, env_seed, rank_info.is_main and cfg.eval_every > 0)
-    hooks = (
-        InitialStateBuffer(cfg.isb, env, cfg.out, seed=env_seed, gamma=cfg.ppo.gamma, lam=cfg.ppo.lam)
-        if cfg.isb.buffer != "none"
-        else None
-    )
-    runner = OnPolicyRunner(env, cfg.ppo, cfg, cfg.out, seed=cfg.seed, eval_env=eval_env, hooks=hooks,
-                            progress_keys=task.progress_keys)  # fmt: skip
-    if cfg.resume is not None:
-        used = runner.resume()
-        print(f"resumed from {used} at iteration {runner.iteration}", flush=True)
+    env, (eval_env,) = task.make_envs([cfg], device, (env_seed,), rank_info.is_main and cfg.eval_every > 0)
+    runner = start_runner(cfg, task, env, eval_env, env_seed, rank_info.is_main)
+    hooks = runner.hooks if cfg.isb.buffer != "none" else None
     recorder = None
     if cfg.rerun is not None and rank_info.is_main:
         from viz.training import TrainingRecorder
@@ -138,7 +144,6 @@ def train(cfg: Any, task: Task) -> dict[str, float]:
         path = cfg.rerun if cfg.rerun.is_absolute() else cfg.out / cfg.rerun
         recorder = TrainingRecorder(path, env, hooks, runner.storage, every=cfg.rerun_every, seed=cfg.seed)
     try:
-        runner.open_logs(to_dict(cfg))
         final = runner.learn(on_iteration=recorder.on_iteration if recorder else None)
     finally:
         runner.close_logs()

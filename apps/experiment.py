@@ -86,8 +86,6 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
     get_task(cfg.task)
     if cfg.parallel < 1 or cfg.pack < 1 or cfg.iterations < 1 or not cfg.seeds or not cfg.methods:
         raise ValueError("need parallel >= 1, pack >= 1, iterations >= 1 and at least one method and seed")
-    if cfg.pack > 1 and get_task(cfg.task).make_pack_env is None:
-        raise ValueError(f"the {cfg.task} task cannot pack runs into one env yet (--pack 1)")
     if min(cfg.seeds) < 0 or len(set(cfg.seeds)) != len(cfg.seeds):
         raise ValueError(f"seeds must be distinct and >= 0, got {cfg.seeds}")
     for m in cfg.methods:

@@ -76,23 +76,16 @@ def prepare(cfg: DroneTrainConfig, device: str) -> None:
         cfg.track_data = drone_track(cfg).to_json()
 
 
-def make_envs(cfg: DroneTrainConfig, device: str, seed: int, evaluate: bool):
-    track = drone_track(cfg)
-    env = DroneRacingEnv(cfg.env, cfg.num_envs, track, device, seed=seed)
-    eval_env = (
-        DroneRacingEnv(cfg.env, cfg.num_eval_envs, track, device, seed=cfg.seed + 10_000)
-        if evaluate
-        else None
-    )
-    return env, eval_env
-
-
-def make_pack_env(cfgs: list[DroneTrainConfig], device: str) -> DroneRacingEnv:
-    """The runs' training envs as blocks of one env, block k seeded with run k's seed."""
-    n = cfgs[0].num_envs
-    return DroneRacingEnv(
-        cfgs[0].env, n * len(cfgs), drone_track(cfgs[0]), device, seed=tuple(c.seed for c in cfgs)
-    )
+def make_envs(cfgs: list[DroneTrainConfig], device: str, seeds: tuple[int, ...], evaluate: bool):
+    """The runs' training envs as one env (block k seeded with seeds[k]) and, with ``evaluate``, each run's
+    evaluation envs (seeded with its seed + 10000)."""
+    track = drone_track(cfgs[0])
+    env = DroneRacingEnv(cfgs[0].env, cfgs[0].num_envs * len(cfgs), track, device, seed=tuple(seeds))
+    evals = [
+        DroneRacingEnv(c.env, c.num_eval_envs, track, device, seed=c.seed + 10_000) if evaluate else None
+        for c in cfgs
+    ]
+    return env, evals
 
 
 def make_play_env(cfg: DroneTrainConfig, num_envs: int, device: str, seed: int) -> DroneRacingEnv:
@@ -102,7 +95,7 @@ def make_play_env(cfg: DroneTrainConfig, num_envs: int, device: str, seed: int) 
 
 DRONE = Task(
     name="drone", app="apps.train_drone", config=DroneTrainConfig, env=DroneRacingEnv, prepare=prepare, make_envs=make_envs,
-    make_play_env=make_play_env, make_pack_env=make_pack_env, owns=lambda data: "track" in data,
+    make_play_env=make_play_env, owns=lambda data: "track" in data,
     progress_keys={"success": "eval/success_rate", "lap_s": "eval/lap_time", "isb": "buffer/isb_start_fraction"},
     report_metrics=(("eval/success_rate", "success rate"), ("eval/lap_time", "lap time [s]")),
 )  # fmt: skip

@@ -15,13 +15,12 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from apps.common import Task, quiet_warp, resolve_run
+from apps.common import Task, quiet_warp, resolve_run, start_runner
 from apps.experiment import method_flags
 from apps.tasks import get_task
-from buffer.isb import InitialStateBuffer
-from learn.config import cli, parse_cli, save_config, to_dict
+from learn.config import cli, parse_cli, to_dict
 from learn.pack import RunPack, TorchRng
-from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT, OnPolicyRunner
+from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT
 from sim.env_slice import EnvSlice
 
 PER_RUN = ("seed", "out", "resume", "isb", "progress")
@@ -75,32 +74,15 @@ def check_compatible(cfgs: list) -> None:
 
 
 def build_pack(task: Task, cfgs: list, device: str, progress: bool = True) -> RunPack:
-    """One batched env for the runs (``task.make_pack_env``), each run on its block with its evaluation envs,
-    buffer and runner built in the order a run alone builds them, then its RNG state set aside."""
-    if task.make_pack_env is None:
-        raise ValueError(f"the {task.name} task cannot pack runs into one env yet")
+    """One env for the runs' training envs and each run's evaluation envs (``task.make_envs``); each run's
+    runner on its block, built as a run alone builds it (``apps.common.start_runner``), then its RNG state set
+    aside."""
     check_compatible(cfgs)
-    env = task.make_pack_env(cfgs, device)
+    env, eval_envs = task.make_envs(cfgs, device, tuple(c.seed for c in cfgs), cfgs[0].eval_every > 0)
     n = cfgs[0].num_envs
     runners, rngs = [], []
-    for k, cfg in enumerate(cfgs):
-        if cfg.resume is not None:
-            cfg.out = cfg.resume
-        cfg.out.mkdir(parents=True, exist_ok=True)
-        save_config(cfg, cfg.out / "config.json")
-        block = EnvSlice(env, k * n, (k + 1) * n)
-        _, eval_env = task.make_envs(cfg, device, cfg.seed, cfg.eval_every > 0)
-        hooks = None
-        if cfg.isb.buffer != "none":
-            hooks = InitialStateBuffer(
-                cfg.isb, block, cfg.out, seed=cfg.seed, gamma=cfg.ppo.gamma, lam=cfg.ppo.lam
-            )
-        runner = OnPolicyRunner(block, cfg.ppo, cfg, cfg.out, seed=cfg.seed, eval_env=eval_env, hooks=hooks,
-                                progress_keys=task.progress_keys)  # fmt: skip
-        if cfg.resume is not None:
-            runner.resume()
-        runner.open_logs(to_dict(cfg))
-        runners.append(runner)
+    for k, (cfg, eval_env) in enumerate(zip(cfgs, eval_envs, strict=True)):
+        runners.append(start_runner(cfg, task, EnvSlice(env, k * n, (k + 1) * n), eval_env, cfg.seed))
         rngs.append(TorchRng(device))
     return RunPack(env, runners, rngs, progress=progress)
 
@@ -111,8 +93,8 @@ def run_pack(cfg: PackConfig, extra: list[str]) -> list[dict[str, float]]:
     if not cfg.runs or len(set(cfg.runs)) != len(cfg.runs):
         raise ValueError(f"need distinct run names, got {cfg.runs}")
     cfgs = [run_config(task, cfg, name, extra) for name in cfg.runs]
-    devices = {resolve_run(c, task) for c in cfgs}
-    device = devices.pop()
+    for c in cfgs:  # the same --device for every run
+        device = resolve_run(c, task)
     quiet_warp(cfgs[0].verbose)
     pack = build_pack(task, cfgs, device, progress=cfg.progress)
     try:

@@ -49,7 +49,7 @@ class QuadrupedTrainConfig(RunSettings):
     eval_episode_s: float | None = None
     """Length of a validation episode [s] (default: the training episode length)."""
     env: QuadrupedEnvConfig = field(default_factory=QuadrupedEnvConfig)
-    ppo: PPOConfig = field(default_factory=lambda: quadruped_ppo())
+    ppo: PPOConfig = field(default_factory=quadruped_ppo)
     """rsl_rl's PPO defaults (legged_gym's ANYmal-C rough runner) without observation normalisation."""
     isb: Annotated[BufferConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=quadruped_buffer)
     """Initial-state buffer (flags without prefix: --buffer, --isb-mode, --isb-prob, ...)."""
@@ -97,23 +97,22 @@ def validation_config(cfg: QuadrupedTrainConfig) -> QuadrupedEnvConfig:
                                random_initial_episode_length=False)  # fmt: skip
 
 
-def make_envs(cfg: QuadrupedTrainConfig, device: str, seed: int, evaluate: bool):
-    """The training robots and (with ``evaluate``) the validation robots, on one terrain."""
-    terrain = generate_terrain(cfg.env.terrain)
-    env = QuadrupedEnv(cfg.env, cfg.num_envs, device, seed=seed, terrain=terrain)
-    if not evaluate:
-        return env, None
-    tiles = terrain.cfg.num_rows * len(terrain.cfg.types)
-    eval_env = QuadrupedEnv(validation_config(cfg), cfg.eval_envs_per_tile * tiles, device, seed=cfg.seed + 10_000,
-                            terrain=terrain)  # fmt: skip
-    return env, eval_env
-
-
-def make_pack_env(cfgs: list[QuadrupedTrainConfig], device: str) -> QuadrupedEnv:
-    """The runs' training robots as blocks of one env on one terrain, block k drawn with run k's seed."""
-    n = cfgs[0].num_envs
+def make_envs(cfgs: list[QuadrupedTrainConfig], device: str, seeds: tuple[int, ...], evaluate: bool):
+    """The runs' training robots as one env (block k drawn with seeds[k]) and, with ``evaluate``, each run's
+    validation robots (seeded with its seed + 10000), all on one terrain."""
     terrain = generate_terrain(cfgs[0].env.terrain)
-    return QuadrupedEnv(cfgs[0].env, n * len(cfgs), device, seed=tuple(c.seed for c in cfgs), terrain=terrain)
+    n = cfgs[0].num_envs * len(cfgs)
+    env = QuadrupedEnv(cfgs[0].env, n, device, seed=tuple(seeds), terrain=terrain)
+    tiles = terrain.cfg.num_rows * len(terrain.cfg.types)
+    evals = [
+        QuadrupedEnv(
+            validation_config(c), c.eval_envs_per_tile * tiles, device, seed=c.seed + 10_000, terrain=terrain
+        )
+        if evaluate
+        else None
+        for c in cfgs
+    ]
+    return env, evals
 
 
 def make_play_env(cfg: QuadrupedTrainConfig, num_envs: int, device: str, seed: int) -> QuadrupedEnv:
@@ -123,7 +122,7 @@ def make_play_env(cfg: QuadrupedTrainConfig, num_envs: int, device: str, seed: i
 
 QUADRUPED = Task(
     name="quadruped", app="apps.train_quadruped", config=QuadrupedTrainConfig, env=QuadrupedEnv, prepare=prepare, make_envs=make_envs,
-    make_play_env=make_play_env, make_pack_env=make_pack_env, owns=lambda data: "track" not in data,
+    make_play_env=make_play_env, owns=lambda data: "track" not in data,
     progress_keys={"easy": "eval/return_easy", "hard": "eval/return_hard", "isb": "buffer/isb_start_fraction"},
     report_metrics=(("eval/return", "Overall"), ("eval/return_easy", "Easy"), ("eval/return_hard", "Hard")),
 )  # fmt: skip

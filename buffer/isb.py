@@ -154,9 +154,8 @@ class InitialStateBuffer(RunnerHooks):
         self.episode_from_isb = torch.zeros(env.num_envs, dtype=torch.bool, device=self.device)
         self.projection = None
         if cfg.buffer == "cl":
-            with torch.random.fork_rng(
-                devices=[]
-            ):  # initialise from the run's seed, not the global RNG state
+            # initialise from the run's seed, not the global RNG state
+            with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(seed + 15485863)
                 self.projection = Projection(env.num_obs).to(self.device)
         self.proj_optimizer = (

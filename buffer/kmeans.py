@@ -104,9 +104,8 @@ def _lloyd(
             new = torch.nn.functional.normalize(new, dim=1)
         shift = ((new - centers) ** 2).sum()
         centers = new
-        if (
-            it % check_every == 0 and shift.item() <= tol_abs
-        ):  # a host sync: only every check_every iterations
+        # shift.item() is a host sync: only every check_every iterations
+        if it % check_every == 0 and shift.item() <= tol_abs:
             break
     d2 = _sq_dists(x, centers, x_sq)
     labels = d2.argmin(1)

@@ -65,9 +65,8 @@ def select(strategy: str, ctx: SelectionContext, n: int) -> tuple[torch.Tensor, 
         if ctx.embed is None:
             raise ValueError("the cl strategy needs a projection network")
         return _cluster_select(ctx.embed(), n, ctx)
-    if (
-        strategy == "terminal"
-    ):  # states close to failures: drawn from a window before the end, not its last step
+    # terminal: states close to failures, drawn from a window before the end, not its last step
+    if strategy == "terminal":
         cand = ctx.terminal_candidates()
         k = cand.numel()
         if k == 0:

@@ -203,9 +203,8 @@ class VisitedStates:
         return d
 
     def load_state_dict(self, d: dict) -> None:
-        if (
-            "end_failed" not in d
-        ):  # a checkpoint from before the Terminal buffer knew end kinds: unknown = failed
+        # a checkpoint from before the Terminal buffer knew end kinds: unknown = failed
+        if "end_failed" not in d:
             d = {**d, "end_failed": d["end_step"] >= 0}
         for k, v in d.items():
             if k != "meta":

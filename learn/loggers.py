@@ -18,19 +18,15 @@ LOGGERS: tuple[str, ...] = get_args(LoggerName)
 TENSORBOARD_DIR = "tensorboard"
 
 
-PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb"}
-"""The package each optional logger needs."""
-
-
 def check_logger(name: str) -> None:
-    """A one-line ValueError, before any work, for an unknown logger or one whose package is not installed."""
+    """A one-line ValueError, before any work, for an unknown logger or one whose package (named like the logger)
+    is not installed."""
     import importlib.util
 
     if name not in LOGGERS:
         raise ValueError(f"logger must be one of {', '.join(LOGGERS)}, got {name!r}")
-    package = PACKAGES.get(name)
-    if package is not None and importlib.util.find_spec(package) is None:
-        raise ValueError(f"--logger {name} needs the {package} package: pip install {package}")
+    if name != "jsonl" and importlib.util.find_spec(name) is None:
+        raise ValueError(f"--logger {name} needs the {name} package: pip install {name}")
 
 
 class Logger(Protocol):
@@ -58,15 +54,11 @@ def scalars(record: dict[str, Any]) -> dict[str, float]:
 class TensorBoardLogger:
     """Event files under ``RUN/tensorboard`` (``tensorboard --logdir RUN``), one scalar per record key, the
     iteration as step. On resume from iteration k, events past k that an earlier process wrote are purged,
-    like the metrics.jsonl records past k."""
+    like the metrics.jsonl records past k. Needs the tensorboard package (``check_logger``)."""
 
     def __init__(self, run_dir: Path, resume_iteration: int | None = None):
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-        except ImportError:  # torch's writer needs the tensorboard package
-            raise ValueError(
-                "--logger tensorboard needs the tensorboard package: pip install tensorboard"
-            ) from None
+        from torch.utils.tensorboard import SummaryWriter
+
         purge = None if resume_iteration is None else resume_iteration + 1
         self.writer = SummaryWriter(log_dir=str(Path(run_dir) / TENSORBOARD_DIR), purge_step=purge)
 
@@ -83,13 +75,12 @@ class TensorBoardLogger:
 
 
 class WandbLogger:
-    """A W&B run named after the run directory (resumed under the same id), the config attached."""
+    """A W&B run named after the run directory (resumed under the same id), the config attached. Needs the wandb
+    package (``check_logger``)."""
 
     def __init__(self, run_dir: Path, config: dict[str, Any] | None, project: str):
-        try:
-            import wandb
-        except ImportError:
-            raise ValueError("--logger wandb needs the wandb package: pip install wandb") from None
+        import wandb
+
         run_dir = Path(run_dir)
         self.run = wandb.init(project=project, name=run_dir.name, id=_wandb_id(run_dir), resume="allow",
                               dir=str(run_dir), config=config)  # fmt: skip

@@ -62,20 +62,19 @@ class RunPack:
         gaps = any(a[1] != b[0] for a, b in itertools.pairwise(bounds))
         if bounds[0][0] != 0 or bounds[-1][1] != env.num_envs or gaps:
             raise ValueError("the runs' env blocks must tile the pack's env in order")
-        for field in ("iteration", "num_steps"):
-            values = {(r.iteration if field == "iteration" else r.storage.num_steps) for r in runners}
-            if len(values) != 1:
-                raise ValueError(f"the runs of a pack must share their {field}, got {sorted(values)}")
-        if len({r.cfg.iterations for r in runners}) != 1:
-            raise ValueError("the runs of a pack must train for the same number of iterations")
+        shared = {"iteration": [r.iteration for r in runners], "rollout length": [r.storage.num_steps for r in runners],
+                  "iteration target": [r.cfg.iterations for r in runners]}  # fmt: skip
+        for what, values in shared.items():
+            if len(set(values)) != 1:
+                raise ValueError(f"the runs of a pack must share their {what}, got {sorted(set(values))}")
         self.env, self.runners, self.rngs, self.progress = env, runners, rngs, progress
 
-    def _each(self, fn):
-        """fn(runner) for every run under its own RNG state; the results in run order."""
+    def _each(self, fn, *per_run: list) -> list:
+        """fn(runner, *its entries of per_run) for every run under its own RNG state; the results in run order."""
         out = []
-        for runner, rng in zip(self.runners, self.rngs, strict=True):
+        for runner, rng, *args in zip(self.runners, self.rngs, *per_run, strict=True):
             with rng.active():
-                out.append(fn(runner))
+                out.append(fn(runner, *args))
         return out
 
     @torch.no_grad()
@@ -97,18 +96,11 @@ class RunPack:
             t0 = time.perf_counter()
             stats = self.rollout()
             rollout_s = time.perf_counter() - t0
-            records = self._each_with(stats, lambda r, st, s=rollout_s: r.finish_iteration(st, s))
+            records = self._each(lambda r, st, s=rollout_s: r.finish_iteration(st, s), stats)
             bar.update(1)
         bar.close()
-        self._each(lambda r: r.metrics_log.sync() if r.metrics_log is not None else None)
+        self._each(lambda r: r.sync_logs())
         return records
-
-    def _each_with(self, values: list, fn) -> list:
-        out = []
-        for runner, rng, value in zip(self.runners, self.rngs, values, strict=True):
-            with rng.active():
-                out.append(fn(runner, value))
-        return out
 
     def close(self) -> None:
         self._each(lambda r: r.close_logs())

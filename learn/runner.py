@@ -181,9 +181,7 @@ class OnPolicyRunner:
         self.hooks.after_rollout(storage, r.starts)
         stats = self._episode_stats(r.sums)
         stats["train/rewarded_step_share"] = float(r.rewarded) / (storage.num_steps * env.num_envs)
-        if isinstance(
-            env, LogMetrics
-        ):  # task figures of the iteration (the quadruped: terrain level, overflows)
+        if isinstance(env, LogMetrics):  # the task's figures (the quadruped: terrain level, overflows)
             stats.update(env.log_metrics())
         return stats
 
@@ -237,8 +235,7 @@ class OnPolicyRunner:
             if on_iteration is not None:
                 on_iteration(record)
         bar.close()
-        if self.metrics_log is not None:
-            self.metrics_log.sync()
+        self.sync_logs()
         return record
 
     def finish_iteration(self, stats: dict[str, float], rollout_s: float) -> dict[str, float]:
@@ -303,8 +300,7 @@ class OnPolicyRunner:
                 "terms": self._ep_terms,
             },
         }
-        if self.metrics_log is not None:
-            self.metrics_log.sync()
+        self.sync_logs()
         save_checkpoint(path, payload, keep_previous=self.out_dir / PREVIOUS_CHECKPOINT)
         return path
 
@@ -321,9 +317,8 @@ class OnPolicyRunner:
         if ck["cuda_rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all([s.cpu() for s in ck["cuda_rng"]])
         self.generator.set_state(ck["generator"].cpu())
-        if (
-            ck["env"] and self.dist.is_main and isinstance(self.env, Stateful)
-        ):  # the checkpoint holds rank 0's envs; other ranks keep their own
+        # the checkpoint holds rank 0's envs; other ranks keep their own
+        if ck["env"] and self.dist.is_main and isinstance(self.env, Stateful):
             self.env.load_state_dict(ck["env"])
         self._ep_return.copy_(ck["episodes"]["return"])
         self._ep_length.copy_(ck["episodes"]["length"])
@@ -346,6 +341,11 @@ class OnPolicyRunner:
             self.metrics_log = RunLoggers(self.out_dir, self.cfg.logger, config,
                                           resume_iteration=self.iteration if self._resumed else None,
                                           wandb_project=self.cfg.wandb_project)  # fmt: skip
+
+    def sync_logs(self) -> None:
+        """Make every record logged so far durable (rank 0; before a checkpoint and at the end of ``learn``)."""
+        if self.metrics_log is not None:
+            self.metrics_log.sync()
 
     def close_logs(self) -> None:
         if self.metrics_log is not None:

@@ -61,6 +61,14 @@ class WarpVecEnv:
         self.outcome, self.episode_steps = wp.to_torch(self._outcome), wp.to_torch(self._episode_steps)
         self.actions = wp.to_torch(actions).view(n, self.num_actions)
 
+    def _seed_blocks(self, seed: int | tuple[int, ...]) -> tuple[tuple[int, ...], int]:
+        """``seed`` as R seeds and the size of R equal blocks of envs: block k is drawn like an env of num_envs / R
+        envs with seed k (the runs of ``learn.pack`` share one batched env); one seed is one block."""
+        seeds = seed if isinstance(seed, tuple) else (seed,)
+        if self.num_envs % len(seeds):
+            raise ValueError(f"num_envs {self.num_envs} is not a multiple of the {len(seeds)} seeds")
+        return seeds, self.num_envs // len(seeds)
+
     @property
     def is_cuda(self) -> bool:
         return self._wp_device.is_cuda

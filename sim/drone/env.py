@@ -77,7 +77,7 @@ class DroneRacingEnv(WarpVecEnv):
         with wp.ScopedDevice(self._wp_device):
             self._rows = wp.zeros((num_envs, K.STATE_DIM), dtype=wp.float32)
             actions = wp.zeros(num_envs, dtype=wp.vec4)
-        self._allocate_outputs(self._seed_rng(seed, num_envs), actions)
+        self._allocate_outputs(self._seed_rng(seed), actions)
         self.states = wp.to_torch(self._rows)
         self.reset()
 
@@ -92,14 +92,9 @@ class DroneRacingEnv(WarpVecEnv):
         t.hover_action = wp.vec4(*cfg.quad.hover_action().tolist())
         return t
 
-    @staticmethod
-    def _seed_rng(seed: int | tuple[int, ...], n: int) -> np.ndarray:
-        """Per-env RNG seeds; a tuple of R seeds gives R equal blocks of envs, block k seeded like an env of n / R
-        envs with seed k (the runs of ``learn.pack`` share one batched env)."""
-        seeds = seed if isinstance(seed, tuple) else (seed,)
-        if n % len(seeds):
-            raise ValueError(f"num_envs {n} is not a multiple of the {len(seeds)} seeds")
-        block = n // len(seeds)
+    def _seed_rng(self, seed: int | tuple[int, ...]) -> np.ndarray:
+        """Per-env RNG seeds, per block of envs (``WarpVecEnv._seed_blocks``)."""
+        seeds, block = self._seed_blocks(seed)
         return np.concatenate([
             np.random.default_rng(s).integers(1, 2**32 - 1, size=block, dtype=np.uint32) for s in seeds
         ])  # fmt: skip

@@ -247,7 +247,7 @@ class QuadrupedEnv(WarpVecEnv):
         self.cfg = cfg
         self._init_device(num_envs, device, cfg.episode_length_s, cfg.sim_dt * cfg.decimation)
         self.terrain = terrain if terrain is not None else generate_terrain(cfg.terrain)
-        self.block_size, self._draws = self._draw(seed if isinstance(seed, tuple) else (seed,))
+        self.block_size, self._draws = self._draw(seed)
         with wp.ScopedDevice(self._wp_device):
             self.model = self._build_model(newton)
             self._make_solver(newton)
@@ -258,14 +258,15 @@ class QuadrupedEnv(WarpVecEnv):
         self.reset()
 
     # --- construction -------------------------------------------------------------------------------------------
-    def _draw(self, seeds: tuple[int, ...]) -> tuple[int, dict]:
-        """Every random draw of the env's construction, per block of envs in the order an env of the block's size
-        draws them from ``default_rng(seed)``: robot friction, base mass changes, curriculum start levels, the
-        per-env Warp RNG seeds, and the generator of the random first episode lengths."""
-        if self.num_envs % len(seeds):
-            raise ValueError(f"num_envs {self.num_envs} is not a multiple of the {len(seeds)} seeds")
-        cfg, block = self.cfg, self.num_envs // len(seeds)
+    def _draw(self, seed: int | tuple[int, ...]) -> tuple[int, dict]:
+        """Every random draw of the env's construction, per block of envs (``WarpVecEnv._seed_blocks``) in the
+        order an env of the block's size draws them from ``default_rng(seed)``: robot friction, base mass
+        changes, curriculum start levels, the per-env Warp RNG seeds, and the generator of the random first
+        episode lengths."""
+        seeds, block = self._seed_blocks(seed)
+        cfg = self.cfg
         top = min(cfg.curriculum_max_init_level, self.terrain.cfg.num_rows - 1)
+        curriculum = cfg.spawn == "curriculum"
         parts: dict[str, list] = {
             "friction": [],
             "mass": [],
@@ -277,7 +278,6 @@ class QuadrupedEnv(WarpVecEnv):
             rng = np.random.default_rng(s)
             parts["friction"].append(rng.uniform(*cfg.friction_range, size=block))
             parts["mass"].append(np.array([rng.uniform(*cfg.added_mass_range) for _ in range(block)]))
-            curriculum = cfg.spawn == "curriculum"
             parts["level"].append(
                 rng.integers(0, top + 1, size=block) if curriculum else np.zeros(block, np.int64)
             )
