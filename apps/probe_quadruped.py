@@ -43,7 +43,8 @@ class ProbeConfig:
 
 def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[str, float]:
     """``falls`` (episodes ended by a base contact), ``nonfinite`` resets, ``env_steps`` and
-    ``rewarded_share`` (steps with reward > 0) of a random policy; ``env``: a built env of that config to
+    ``rewarded_share`` (steps with reward > 0) and ``knee_contact_share`` (steps with a thigh or shank on
+    something: the collision penalty) of a random policy; ``env``: a built env of that config to
     reuse."""
     cfg.validate()
     env = env if env is not None else QuadrupedEnv(cfg.env, cfg.num_envs, cfg.device, seed=cfg.seed)
@@ -52,6 +53,8 @@ def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[s
     falls = torch.zeros((), dtype=torch.int64, device=env.device)
     nonfinite = torch.zeros_like(falls)
     rewarded = torch.zeros_like(falls)
+    knee_contact = torch.zeros_like(falls)
+    collision = K.REWARD_TERMS.index("collision")
     for _ in range(cfg.steps):
         noise = torch.randn(env.num_envs, env.num_actions, generator=gen, device=env.device)
         actions = cfg.init_std * noise
@@ -59,12 +62,14 @@ def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[s
         falls += (dones & (env.outcome == K.OUTCOME_FALL)).sum()
         nonfinite += (dones & (env.outcome == K.OUTCOME_NONFINITE)).sum()
         rewarded += (rewards > 0).sum()
+        knee_contact += (env.reward_terms[:, collision] != 0).sum()
     n = cfg.steps * env.num_envs
     return {
         "env_steps": n,
         "falls": int(falls),
         "nonfinite": int(nonfinite),
         "rewarded_share": int(rewarded) / n,
+        "knee_contact_share": int(knee_contact) / n,
     }
 
 

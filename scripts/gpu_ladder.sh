@@ -15,9 +15,11 @@
 #    scripts/gpu_ladder.sh 280
 # LADDER_ARGS: extra train_quadruped flags for every rung; QUAD_DEVICE: e.g. cpu for a local smoke test.
 # Runs stop after SECONDS; the whole script ends within SECONDS + 100 s.
-# Results go to $OUT, at most 7 files (a device call brings back 8: keep anything else out of $OUT; stdout is
-# short): <rung>_metrics.jsonl, ladder_logs.tgz (runs/<rung>.log, appended per call), ladder_configs.json
-# ({rung: config}), ladder_a_standstill.txt.
+# Results go to $OUT (a device call brings back 8 files: run at most two rungs per call when checkpoints come back;
+# stdout is short): <rung>_metrics.jsonl, <rung>_checkpoint.pt (the rungs in LADDER_RUNGS), ladder_logs.tgz
+# (runs/<rung>.log, appended per call), ladder_configs.json ({rung: config}), ladder_a_standstill.txt.
+# LADDER_MPS=1 runs the rungs under a CUDA MPS daemon; LADDER_SEED_DIR=DIR starts a rung that has no run directory
+# from DIR/<rung>_checkpoint.pt and DIR/<rung>_metrics.jsonl (what an earlier session brought back).
 set -u
 budget=${1:-240}
 deadline=$((SECONDS + budget + 100))
@@ -57,6 +59,25 @@ except OSError:
 print(it)
 EOF
 }
+
+if [ "${LADDER_MPS:-0}" = 1 ]; then  # the runs under one CUDA MPS daemon (kept running while the machine stays warm)
+  export CUDA_MPS_PIPE_DIRECTORY=/tmp/gpu/mps/pipe CUDA_MPS_LOG_DIRECTORY=/tmp/gpu/mps/log
+  mkdir -p "$CUDA_MPS_PIPE_DIRECTORY" "$CUDA_MPS_LOG_DIRECTORY"
+  if [ -S "$CUDA_MPS_PIPE_DIRECTORY/control" ]; then echo "MPS: daemon already running"
+  elif nvidia-cuda-mps-control -d; then echo "MPS: daemon started"
+  else echo "MPS: daemon did not start, running without"; unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
+  fi
+fi
+if [ -n "${LADDER_SEED_DIR:-}" ]; then  # carried checkpoints of an earlier session: <name>_checkpoint.pt, _metrics.jsonl
+  for name in "${names[@]}"; do
+    if [ ! -f "runs/$name/checkpoint.pt" ] && [ -f "$LADDER_SEED_DIR/${name}_checkpoint.pt" ]; then
+      mkdir -p "runs/$name"
+      cp "$LADDER_SEED_DIR/${name}_checkpoint.pt" "runs/$name/checkpoint.pt"
+      cp "$LADDER_SEED_DIR/${name}_metrics.jsonl" "runs/$name/metrics.jsonl" 2>/dev/null
+      echo "$name: seeded from $LADDER_SEED_DIR"
+    fi
+  done
+fi
 
 declare -A pids=()
 for i in "${!names[@]}"; do
@@ -120,6 +141,12 @@ if ev:
                  f"hard={g(ev, 'eval/return_hard')} ep_len={g(ev, 'eval/episode_length')}")
 print("  " + " ".join(parts))
 EOF
+done
+
+# the checkpoints of the rungs that ran (a later session resumes them: LADDER_SEED_DIR)
+for name in "${names[@]}"; do
+  case " ${LADDER_RUNGS:-a b c s} " in *" ${name:7:1} "*) ;; *) continue ;; esac
+  cp "runs/$name/checkpoint.pt" "$out/${name}_checkpoint.pt" 2>/dev/null
 done
 
 # the logs in one tarball and the configs in one file (a call brings back at most 8 files from $OUT)
