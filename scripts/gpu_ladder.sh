@@ -18,7 +18,7 @@
 # Results go to $OUT (a device call brings back 8 files: run at most two rungs per call when checkpoints come back;
 # stdout is short): <rung>_metrics.jsonl, <rung>_checkpoint.pt (the rungs in LADDER_RUNGS), ladder_logs.tgz
 # (runs/<rung>.log, appended per call), ladder_configs.json ({rung: config}), ladder_a_standstill.txt.
-# LADDER_MPS=1 runs the rungs under a CUDA MPS daemon; LADDER_SEED_DIR=DIR starts a rung that has no run directory
+# LADDER_KEEP="b c": the rungs whose checkpoints come back (default LADDER_RUNGS). LADDER_MPS=1 runs the rungs under a CUDA MPS daemon; LADDER_SEED_DIR=DIR starts a rung that has no run directory
 # from DIR/<rung>_checkpoint.pt and DIR/<rung>_metrics.jsonl (what an earlier session brought back).
 set -u
 budget=${1:-240}
@@ -145,7 +145,7 @@ done
 
 # the checkpoints of the rungs that ran (a later session resumes them: LADDER_SEED_DIR)
 for name in "${names[@]}"; do
-  case " ${LADDER_RUNGS:-a b c s} " in *" ${name:7:1} "*) ;; *) continue ;; esac
+  case " ${LADDER_KEEP:-${LADDER_RUNGS:-a b c s}} " in *" ${name:7:1} "*) ;; *) continue ;; esac
   cp "runs/$name/checkpoint.pt" "$out/${name}_checkpoint.pt" 2>/dev/null
 done
 

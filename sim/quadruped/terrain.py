@@ -48,6 +48,10 @@ class TerrainConfig:
     obstacle_min_size: float = 1.0
     obstacle_max_size: float = 2.0
     num_obstacles: int = 20
+    ground_depth: float = 1.0
+    """Solid ground below the field's lowest point [m]. MuJoCo collides with a height field as prisms that reach
+    this far below the lowest sample (its hfield "base"); Newton's default (0.1 mm) leaves a flat field a skin
+    that feet sink through (feet below the surface, shanks resting on it)."""
     border_size: float = 25.0
     """Flat ground around the tiles [m] (legged_gym's border): at 1 m/s per axis a robot covers 28 m in a 20 s
     episode, and every tile centre lies half a tile inside the border."""
@@ -56,7 +60,7 @@ class TerrainConfig:
     def validate(self) -> None:
         p = "env.terrain."
         positive(self, "tile_size", "horizontal_scale", "vertical_scale", "platform_size", "rough_downsample",
-                 "stair_width", "obstacle_min_size", "obstacle_max_size", prefix=p)  # fmt: skip
+                 "stair_width", "obstacle_min_size", "obstacle_max_size", "ground_depth", prefix=p)  # fmt: skip
         non_negative(self, "slope_per_difficulty", "rough_noise", "stair_height_base", "stair_height_per_difficulty",
                      "obstacle_height_base", "obstacle_height_per_difficulty", prefix=p)  # fmt: skip
         pixels = self.tile_size / self.horizontal_scale
@@ -115,8 +119,9 @@ class Terrain:
         return np.array([(b + rows * p / 2) * hs, (b + cols * p / 2) * hs], dtype=np.float32)
 
     def add_to_builder(self, builder) -> None:
-        """Add the field to a ``newton.ModelBuilder`` as one heightfield shape shared by all worlds, placed so
-        that sample (i, j) sits at world (i * spacing, j * spacing).
+        """Add the field to a ``newton.ModelBuilder`` (with SolverMuJoCo's custom attributes registered) as one
+        heightfield shape shared by all worlds, ``ground_depth`` deep, placed so that sample (i, j) sits at world
+        (i * spacing, j * spacing).
 
         Newton's ``Heightfield`` takes data (nrow, ncol) with rows along y and columns along x, spanning
         [-hx, hx] x [-hy, hy] around the shape's origin, so the [x, y] array goes in transposed."""
@@ -130,7 +135,9 @@ class Terrain:
         field = newton.Heightfield(data=np.ascontiguousarray(self.heights.T), nrow=ny, ncol=nx, hx=hx, hy=hy,
                                    min_z=lo, max_z=max(hi, lo + 1e-3))  # fmt: skip
         builder.add_shape_heightfield(
-            xform=wp.transform(wp.vec3(hx, hy, 0.0), wp.quat_identity()), heightfield=field
+            xform=wp.transform(wp.vec3(hx, hy, 0.0), wp.quat_identity()),
+            heightfield=field,
+            custom_attributes={"mujoco:hfield_base": self.cfg.ground_depth},
         )
 
     def mesh(self, stride: int = 2) -> dict[str, np.ndarray]:
