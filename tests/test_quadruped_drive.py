@@ -165,3 +165,16 @@ def test_learning_signal_of_a_random_policy():
     assert pd["falls"] > 4 and pd["rewarded_share"] < 0.03, (
         pd
     )  # the PD drive is the weak signal the issue saw
+
+
+def test_flat_ground_is_solid():
+    """On flat ground N(0, 1) actions keep thighs and shanks off the ground on >= 90 % of steps and earn reward on
+    >= 8 % of them (measured: 3 %, 12 %); on Newton's default 0.1 mm height-field skin the same robots touched it
+    on 41 % of steps and earned reward on 7 % -- the flat rung's failure."""
+    flat = TerrainConfig(types=("flat",))
+    solid = learning_signal(ProbeConfig(env=QuadrupedEnvConfig(spawn="middle", terrain=flat)))
+    skin = learning_signal(
+        ProbeConfig(env=QuadrupedEnvConfig(spawn="middle", terrain=TerrainConfig(types=("flat",), ground_depth=1e-4)))
+    )
+    assert solid["knee_contact_share"] < 0.1 and solid["rewarded_share"] >= 0.08, solid
+    assert skin["knee_contact_share"] > 0.25, skin
