@@ -67,6 +67,25 @@ if [ "${LADDER_MPS:-0}" = 1 ]; then  # the runs under one CUDA MPS daemon (kept 
   elif nvidia-cuda-mps-control -d; then echo "MPS: daemon started"
   else echo "MPS: daemon did not start, running without"; unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
   fi
+  # a Warp kernel captured in a CUDA graph and replayed under the daemon, before minutes of compile depend on it
+  if [ -n "${CUDA_MPS_PIPE_DIRECTORY:-}" ] && ! timeout 120 python - <<'EOF'
+import warp as wp
+@wp.kernel
+def add_one(a: wp.array(dtype=float)):
+    a[wp.tid()] += 1.0
+wp.init()
+a = wp.zeros(1024, device="cuda:0")
+with wp.ScopedCapture(device="cuda:0") as capture:
+    wp.launch(add_one, dim=1024, inputs=[a], device="cuda:0")
+wp.capture_launch(capture.graph)
+wp.synchronize()
+assert float(a.numpy().sum()) == 1024.0
+print("MPS: Warp graph replay ok")
+EOF
+  then
+    echo "MPS: Warp check failed, running without"; echo quit | nvidia-cuda-mps-control
+    unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
+  fi
 fi
 if [ -n "${LADDER_SEED_DIR:-}" ]; then  # carried checkpoints of an earlier session: <name>_checkpoint.pt, _metrics.jsonl
   for name in "${names[@]}"; do
