@@ -68,7 +68,8 @@ if [ "${LADDER_MPS:-0}" = 1 ]; then  # the runs under one CUDA MPS daemon (kept 
   else echo "MPS: daemon did not start, running without"; unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
   fi
   # a Warp kernel captured in a CUDA graph and replayed under the daemon, before minutes of compile depend on it
-  if [ -n "${CUDA_MPS_PIPE_DIRECTORY:-}" ] && ! timeout 120 python - <<'EOF'
+  # (from a file: Warp reads a kernel's source)
+  cat > /tmp/gpu/mps_check.py <<'EOF'
 import warp as wp
 @wp.kernel
 def add_one(a: wp.array(dtype=float)):
@@ -82,7 +83,7 @@ wp.synchronize()
 assert float(a.numpy().sum()) == 1024.0
 print("MPS: Warp graph replay ok")
 EOF
-  then
+  if [ -n "${CUDA_MPS_PIPE_DIRECTORY:-}" ] && ! timeout 120 python /tmp/gpu/mps_check.py; then
     echo "MPS: Warp check failed, running without"; echo quit | nvidia-cuda-mps-control
     unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
   fi
