@@ -101,13 +101,17 @@ def test_diverged_state_is_reset_like_a_non_finite_one(env):
     s[0, K.S_QD + 6 + 4] = 1.5 * env.cfg.max_joint_speed  # one knee
     s[1, K.S_QD + 0] = 1.5 * env.cfg.max_base_speed  # base flying off
     s[2, K.S_QD + 6 + 4] = 0.5 * env.cfg.max_joint_speed  # fast but within the bound
-    s[3, K.S_QD + 6 + 4] = float("nan")
+    s[3, K.S_QD + 1] = float("nan")  # a non-finite base velocity
     env.restore(s, torch.ones(env.num_envs, dtype=torch.bool))
     env.contact_forces.zero_()
+    env.log_metrics()  # the counters' deltas start here
     env._post_step()
     nf = K.OUTCOME_NONFINITE
     np.testing.assert_array_equal(env.outcome.numpy(), [nf, nf, K.OUTCOME_NONE, nf])
     assert env.rewards[[0, 1, 3]].abs().sum() == 0.0
+    logged = env.log_metrics()  # by cause: the NaN, the base, the knee
+    assert [logged[f"env/diverged_{c}"] for c in K.DIVERGED_CAUSES] == [1.0, 1.0, 1.0]
+    assert env.log_metrics()["env/diverged_joint_speed"] == 0.0
     env.reset()
 
 

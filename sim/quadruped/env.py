@@ -378,12 +378,15 @@ class QuadrupedEnv(WarpVecEnv):
         self._terms = wp.zeros((n, K.NUM_TERMS), dtype=wp.float32)
         self._world_mask = wp.zeros(n + 1, dtype=wp.bool)
         self._overflow = wp.zeros(1, dtype=wp.int32)
+        self._diverged = wp.zeros(len(K.DIVERGED_CAUSES), dtype=wp.int32)
         self._step_outputs = self._make_step_outputs()
         self.reward_terms, self.contact_forces = wp.to_torch(self._terms), wp.to_torch(self._contact_f)
         self.task_rows = wp.to_torch(self._rows)
         self.torques, self.actuator_state = wp.to_torch(self._torques), wp.to_torch(self._actuator_state)
         self.terrain_level = wp.to_torch(self.curriculum.level)
         self._logged_overflows = 0
+        self.diverged_count = wp.to_torch(self._diverged)
+        self._logged_diverged = np.zeros(len(K.DIVERGED_CAUSES), dtype=np.int64)
         self.overflow_count = wp.to_torch(self._overflow)
 
     def _make_step_outputs(self) -> K.StepOutputs:
@@ -395,6 +398,7 @@ class QuadrupedEnv(WarpVecEnv):
             self._episode_steps,
             self._world_mask,
         )
+        out.diverged = self._diverged
         return out
 
     def _make_task(self) -> K.LocoTask:
@@ -605,11 +609,17 @@ class QuadrupedEnv(WarpVecEnv):
     # --- task metrics and geometry -------------------------------------------------------------------------------
     def log_metrics(self) -> dict[str, float]:
         """Per-iteration figures for the run's log: ``env/contact_overflows`` (world-substeps whose contacts or
-        constraint rows overflowed their capacity since the last call) and, with the curriculum,
+        constraint rows overflowed their capacity since the last call), ``env/diverged_<cause>`` (envs reset as
+        diverged since the last call, by the first check they failed: ``nonfinite`` values, ``base_speed``,
+        ``joint_speed``) and, with the curriculum,
         ``env/terrain_level`` (mean level of all envs)."""
         total = int(self.overflow_count.item())
         out = {"env/contact_overflows": float(total - self._logged_overflows)}
         self._logged_overflows = total
+        diverged = self.diverged_count.cpu().numpy().astype(np.int64)
+        for name, n in zip(K.DIVERGED_CAUSES, diverged - self._logged_diverged, strict=True):
+            out[f"env/diverged_{name}"] = float(n)
+        self._logged_diverged = diverged
         if self.curriculum.enabled:
             out["env/terrain_level"] = float(self.terrain_level.float().mean())
         return out

@@ -392,8 +392,8 @@ def count_overflow_kernel(overflow: wp.array(dtype=wp.int32), bits: int, counter
 @wp.struct
 class StepOutputs:
     """What the post-step kernel writes per env: the scaled reward terms [env, term], the reward, done /
-    time-out flags, the outcome code and length of an episode that ended, and the solver-reset mask (Newton's
-    per-world mask, one entry longer than the env count)."""
+    time-out flags, the outcome code and length of an episode that ended, the solver-reset mask (Newton's
+    per-world mask, one entry longer than the env count) and the divergence counters."""
 
     terms: wp.array2d(dtype=wp.float32)
     reward: wp.array(dtype=wp.float32)
@@ -402,6 +402,8 @@ class StepOutputs:
     outcome: wp.array(dtype=wp.int32)
     episode_steps: wp.array(dtype=wp.int32)
     reset_world_mask: wp.array(dtype=wp.bool)
+    diverged: wp.array(dtype=wp.int32)
+    """Diverged envs counted by cause (``DIVERGED_CAUSES``) since the env was built."""
 
 
 @wp.func
@@ -417,27 +419,31 @@ def step_command(task: LocoTask, rows: wp.array2d(dtype=wp.float32), i: int, q: 
     return rng
 
 
+DIVERGED_CAUSES = ("nonfinite", "base_speed", "joint_speed")  # slots of StepOutputs.diverged
+
+
 @wp.func
-def episode_outcome(
-    task: LocoTask,
-    p: wp.vec3,
-    v_b: wp.vec3,
-    w_b: wp.vec3,
-    reward: float,
-    joint_qd: wp.array(dtype=wp.float32),
-    contact_f: wp.array2d(dtype=wp.float32),
-    i: int,
-    steps: int,
-) -> int:
-    """How env i's episode stands after this step: OUTCOME_NONFINITE when the state is non-finite or diverged
-    (speeds no solver step should produce), else OUTCOME_FALL on a base contact, else OUTCOME_TIMEOUT at the time
-    limit, else OUTCOME_NONE (running)."""
-    healthy = wp.isfinite(p) and wp.isfinite(v_b) and wp.isfinite(w_b) and wp.isfinite(reward)
-    healthy = healthy and wp.length(v_b) <= task.max_base_speed
+def divergence_cause(task: LocoTask, p: wp.vec3, v_b: wp.vec3, w_b: wp.vec3, reward: float,
+                     joint_qd: wp.array(dtype=wp.float32), i: int) -> int:  # fmt: skip
+    """-1 for a healthy state, else the slot in ``DIVERGED_CAUSES`` of the first check it fails: a non-finite
+    base state or reward, a base faster than max_base_speed, a joint faster than max_joint_speed (or NaN)."""
+    if not (wp.isfinite(p) and wp.isfinite(v_b) and wp.isfinite(w_b) and wp.isfinite(reward)):
+        return 0
+    if wp.length(v_b) > task.max_base_speed:
+        return 1
     for j in range(NUM_JOINTS):
-        if not (wp.abs(joint_qd[joint_qd_index(i, j)]) <= task.max_joint_speed):  # also false for NaN
-            healthy = False
-    if not healthy:
+        if not (wp.abs(joint_qd[joint_qd_index(i, j)]) <= task.max_joint_speed):  # also true for NaN
+            return 2
+    return -1
+
+
+@wp.func
+def episode_outcome(task: LocoTask, cause: int, contact_f: wp.array2d(dtype=wp.float32), i: int,
+                    steps: int) -> int:  # fmt: skip
+    """How env i's episode stands after this step: OUTCOME_NONFINITE when the state is non-finite or diverged
+    (``cause`` >= 0: speeds no solver step should produce), else OUTCOME_FALL on a base contact, else
+    OUTCOME_TIMEOUT at the time limit, else OUTCOME_NONE (running)."""
+    if cause >= 0:
         return OUTCOME_NONFINITE
     for k in range(C_BASE, C_THIGH):
         if contact_f[i, k] > task.base_contact_force:
@@ -487,7 +493,10 @@ def post_step_kernel(
     rng = step_command(task, rows, i, q, steps, rng)
     cmd = wp.vec3(rows[i, T_CMD + 0], rows[i, T_CMD + 1], rows[i, T_CMD + 2])
     r = reward_terms(task, v_b, w_b, cmd, joint_qd, torques, actions, rows, contact_f, i, out.terms)
-    code = episode_outcome(task, p, v_b, w_b, r, joint_qd, contact_f, i, steps)
+    cause = divergence_cause(task, p, v_b, w_b, r, joint_qd, i)
+    if cause >= 0:
+        wp.atomic_add(out.diverged, cause, 1)
+    code = episode_outcome(task, cause, contact_f, i, steps)
     write_outputs(out, i, r, code, steps)
     if code != OUTCOME_NONE:
         if cur.enabled != 0:
