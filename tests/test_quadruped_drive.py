@@ -174,7 +174,9 @@ def test_flat_ground_is_solid():
     flat = TerrainConfig(types=("flat",))
     solid = learning_signal(ProbeConfig(env=QuadrupedEnvConfig(spawn="middle", terrain=flat)))
     skin = learning_signal(
-        ProbeConfig(env=QuadrupedEnvConfig(spawn="middle", terrain=TerrainConfig(types=("flat",), ground_depth=1e-4)))
+        ProbeConfig(
+            env=QuadrupedEnvConfig(spawn="middle", terrain=TerrainConfig(types=("flat",), ground_depth=1e-4))
+        )
     )
     assert solid["knee_contact_share"] < 0.1 and solid["rewarded_share"] >= 0.08, solid
     assert skin["knee_contact_share"] > 0.25, skin

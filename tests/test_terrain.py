@@ -127,4 +127,3 @@ def test_newton_heightfield_has_the_terrain_orientation():
         s0, s1 = s1, s0
     z = s0.body_q.numpy()[:, 2]
     np.testing.assert_allclose(z, [0.1, 0.5], atol=0.01)
-
