@@ -63,6 +63,8 @@ class Task:
     """Progress-bar label -> metric."""
     report_metrics: tuple[tuple[str, str], ...] = ()
     """(metric, column label) of the report's final table, the paper's figures first."""
+    training_curves: tuple[tuple[str, str], ...] = ()
+    """(metric, axis label) of per-iteration training figures the report also plots, where a run logs them."""
 
 
 def quiet_warp(verbose: bool) -> None:

@@ -4,7 +4,8 @@ Finds every run (a folder with config.json and metrics.jsonl) under the given ro
 method (the ``--buffer`` of the run, with ablation tags), and writes to ``--out``:
 - ``summary.md``: per task a table of the final validation figures, mean ± std over seeds (quadruped:
   Overall / Easy / Hard validation reward, like the paper's Table I; drone: success rate and lap time);
-- ``<task>_<metric>.png``: validation curves over iterations, one line per method with a ±std band;
+- ``<task>_<metric>.png``: validation curves over iterations, one line per method with a ±std band, and the
+  task's training curves (the quadruped's terrain level and episode length) where the runs log them;
 - ``summary.json``: the same numbers, machine-readable.
 """
 
@@ -41,7 +42,7 @@ class Run:
     method: str
     seed: int
     curves: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
-    """metric -> (iterations, values) of the evaluated iterations."""
+    """metric -> (iterations, values) of the iterations that logged it (validation: the evaluated ones)."""
 
 
 def method_name(cfg: dict) -> str:
@@ -63,12 +64,13 @@ def load_run(path: Path) -> Run | None:
     cfg = json.loads((path / "config.json").read_text())
     run = Run(path, task, method_name(cfg), int(cfg.get("seed", 0)))
     records = read_metrics(path / "metrics.jsonl")
-    for key, _ in TASKS[task].report_metrics:
+    for key, _ in TASKS[task].report_metrics + TASKS[task].training_curves:
         pts = [(r["iteration"], r[key]) for r in records if r.get(key) is not None]
         if pts:
             it, v = np.array(pts, dtype=np.float64).T
             run.curves[key] = (it, v)
-    return run if run.curves else None
+    evaluated = any(key in run.curves for key, _ in TASKS[task].report_metrics)
+    return run if evaluated else None
 
 
 def find_runs(roots: list[Path]) -> list[Run]:
@@ -105,8 +107,8 @@ def summarise(runs: list[Run]) -> dict:
     return out
 
 
-def plot_curves(runs: list[Run], task: str, key: str, label: str, path: Path) -> None:
-    """Mean +- std over the seeds evaluated at each iteration, one line per method."""
+def plot_curves(runs: list[Run], task: str, key: str, label: str, path: Path, kind: str = "validation") -> None:
+    """Mean +- std over the seeds that logged ``key`` at each iteration, one line per method."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -126,11 +128,12 @@ def plot_curves(runs: list[Run], task: str, key: str, label: str, path: Path) ->
             ]
         )
         mean, std = np.nanmean(vals, axis=0), np.nanstd(vals, axis=0)
-        ax.plot(common, mean, marker="o", markersize=3, label=f"{method} (n={len(curves)})")
+        marker = "o" if len(common) <= 50 else None  # evaluations get points, per-iteration curves a line
+        ax.plot(common, mean, marker=marker, markersize=3, label=f"{method} (n={len(curves)})")
         ax.fill_between(common, mean - std, mean + std, alpha=0.2)
     ax.set_xlabel("iteration")
     ax.set_ylabel(label)
-    ax.set_title(f"{task}: validation {label}")
+    ax.set_title(f"{task}: {kind} {label}")
     ax.grid(alpha=0.3)
     if ax.lines:
         ax.legend()
@@ -168,6 +171,11 @@ def main(argv: list[str] | None = None) -> None:
             name = f"{task}_{key.split('/')[-1]}.png"
             plot_curves(runs, task, key, label, cfg.out / name)
             images[task].append(name)
+        for key, label in TASKS[task].training_curves:
+            if any(key in r.curves for r in runs if r.task == task):
+                name = f"{task}_train_{key.split('/')[-1]}.png"
+                plot_curves(runs, task, key, label, cfg.out / name, kind="training")
+                images[task].append(name)
     write_json(cfg.out / "summary.json", summary)
     write_text(cfg.out / "summary.md", markdown(summary, images))
     print(markdown(summary, images))

@@ -125,6 +125,8 @@ QUADRUPED = Task(
     make_play_env=make_play_env, owns=lambda data: "track" not in data,
     progress_keys={"easy": "eval/return_easy", "hard": "eval/return_hard", "isb": "buffer/isb_start_fraction"},
     report_metrics=(("eval/return", "Overall"), ("eval/return_easy", "Easy"), ("eval/return_hard", "Hard")),
+    training_curves=(("env/terrain_level", "mean terrain level"),
+                     ("train/episode_length", "episode length [steps]")),
 )  # fmt: skip
 
 

@@ -16,7 +16,7 @@ def fake_run(root, name, task, buffer, seed, finals, **isb):
     (d / "config.json").write_text(json.dumps(cfg))
     lines = []
     for it in (1, 50, 100):
-        rec = {"iteration": it}
+        rec = {"iteration": it, "train/episode_length": 10.0 * it}
         if it % 50 == 0:
             frac = it / 100
             for k, v in finals.items():
@@ -52,8 +52,11 @@ def test_report_writes_table_and_curves(grid, tmp_path):
     main([str(grid), "--out", str(out)])
     md = (out / "summary.md").read_text()
     assert "| cl | 10.000 ± 1.000 | 11.000 ± 1.000 | 9.000 ± 1.000 | 2 | 100 |" in md
-    for name in ("quadruped_return.png", "quadruped_return_hard.png", "drone_success_rate.png"):
+    for name in ("quadruped_return.png", "quadruped_return_hard.png", "drone_success_rate.png",
+                 "quadruped_train_episode_length.png"):  # fmt: skip
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
+    assert not (out / "quadruped_train_terrain_level.png").exists()  # no run logged a terrain level
+    assert "![quadruped](quadruped_train_episode_length.png)" in md
     assert json.loads((out / "summary.json").read_text())["quadruped"]["none"]["eval/return"]["mean"] == 5.0
 
 

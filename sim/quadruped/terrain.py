@@ -50,8 +50,8 @@ class TerrainConfig:
     num_obstacles: int = 20
     ground_depth: float = 1.0
     """Solid ground below the field's lowest point [m]. MuJoCo collides with a height field as prisms that reach
-    this far below the lowest sample (its hfield "base"); Newton's default (0.1 mm) leaves a flat field a skin
-    that feet sink through (feet below the surface, shanks resting on it)."""
+    this far below the lowest sample (its hfield "base"); with Newton's default (0.1 mm) a flat field is a skin on
+    which the thighs and shanks of robots standing at normal height register contacts on most steps."""
     border_size: float = 25.0
     """Flat ground around the tiles [m] (legged_gym's border): at 1 m/s per axis a robot covers 28 m in a 20 s
     episode, and every tile centre lies half a tile inside the border."""
