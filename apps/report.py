@@ -107,7 +107,9 @@ def summarise(runs: list[Run]) -> dict:
     return out
 
 
-def plot_curves(runs: list[Run], task: str, key: str, label: str, path: Path, kind: str = "validation") -> None:
+def plot_curves(
+    runs: list[Run], task: str, key: str, label: str, path: Path, kind: str = "validation"
+) -> None:
     """Mean +- std over the seeds that logged ``key`` at each iteration, one line per method."""
     import matplotlib
 

@@ -112,6 +112,49 @@ def test_actuator_state_is_zeroed_on_reset_and_restore_only(flat_env):
     assert torch.all(env.actuator_state[[0, 1, 3]].abs().sum(dim=(1, 2)) > 0)
 
 
+def drive_torques(env, task, err: float, qd: float, substeps: int = 8) -> np.ndarray:
+    """(envs, joints) torques [N m] of the drive kernel after ``substeps`` calls with every joint held at target
+    error ``err`` [rad] and speed ``qd`` [rad/s], from a zero actuator-net state (the env's own state untouched)."""
+    q = wp.clone(env.state_0.joint_q)
+    qd_arr = wp.clone(env.state_0.joint_qd)
+    target = wp.clone(env.control.joint_target_q)
+    qi = np.array([[w * K.COORDS + K.JOINT_Q0 + j for j in range(K.NUM_JOINTS)] for w in range(env.num_envs)])
+    di = np.array([[w * K.DOFS + K.JOINT_QD0 + j for j in range(K.NUM_JOINTS)] for w in range(env.num_envs)])
+    t, v = target.numpy(), qd_arr.numpy()
+    t[qi] = q.numpy()[qi] + err
+    v[di] = qd
+    target.assign(t)
+    qd_arr.assign(v)
+    state = wp.zeros_like(env._actuator_state)
+    joint_f, torques = wp.zeros_like(env.control.joint_f), wp.zeros_like(env._torques)
+    for _ in range(substeps):
+        wp.launch(K.drive_kernel, (env.num_envs, K.NUM_JOINTS), device=env.warp_device,
+                  inputs=[task, env.net, target, q, qd_arr, state, joint_f, torques])  # fmt: skip
+    return torques.numpy()
+
+
+def test_actuator_net_obeys_the_torque_speed_line(flat_env):
+    """At 20 rad/s (the drive's no-load speed is 7.5) with the target 3 rad ahead, the net alone pushes on with
+    ~78 N m -- the runaway that made a quarter of the GPU episodes end diverged; clipped by the torque-speed line
+    (the default, as Isaac Lab does) the drive can only brake. Within the drive's speeds the clip changes nothing."""
+    env = flat_env
+    clipped = drive_torques(env, env.task, err=3.0, qd=20.0)
+    env.cfg.actuator_net_torque_speed = False
+    try:
+        legged_gym = env._make_task()
+    finally:
+        env.cfg.actuator_net_torque_speed = True
+    raw = drive_torques(env, legged_gym, err=3.0, qd=20.0)
+    assert np.all(raw > 70.0), raw
+    assert np.all(clipped <= 0.0), clipped
+    slow_clipped, slow_raw = (
+        drive_torques(env, env.task, 0.05, 1.0),
+        drive_torques(env, legged_gym, 0.05, 1.0),
+    )
+    np.testing.assert_array_equal(slow_clipped, slow_raw)
+    assert np.all(np.abs(slow_raw) > 0.1)
+
+
 @pytest.fixture(scope="module")
 def curriculum_env():
     cfg = QuadrupedEnvConfig(spawn="curriculum", **{**QUIET, "random_initial_episode_length": True},
@@ -169,8 +212,9 @@ def test_learning_signal_of_a_random_policy():
 
 def test_flat_ground_is_solid():
     """On flat ground N(0, 1) actions keep thighs and shanks off the ground on >= 90 % of steps and earn reward on
-    >= 8 % of them (measured: 3 %, 12 %); on Newton's default 0.1 mm height-field skin the same robots touched it
-    on 41 % of steps and earned reward on 7 % -- the flat rung's failure."""
+    >= 8 % of them (measured: 3 %, 13 %); on Newton's default 0.1 mm height-field skin the same robots touch it
+    more than twice as often (measured: 8 %; 41 % before the drive's torque-speed clip) -- the flat rung's
+    failure."""
     flat = TerrainConfig(types=("flat",))
     solid = learning_signal(ProbeConfig(env=QuadrupedEnvConfig(spawn="middle", terrain=flat)))
     skin = learning_signal(
@@ -179,4 +223,4 @@ def test_flat_ground_is_solid():
         )
     )
     assert solid["knee_contact_share"] < 0.1 and solid["rewarded_share"] >= 0.08, solid
-    assert skin["knee_contact_share"] > 0.25, skin
+    assert skin["knee_contact_share"] > 2 * solid["knee_contact_share"], (skin, solid)

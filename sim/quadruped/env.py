@@ -111,7 +111,7 @@ class QuadrupedEnvConfig:
     """Physics steps per policy step (policy at 50 Hz)."""
     actuator: str = "actuator_net"
     """actuator_net: legged_gym's ANYdrive 3 LSTM (``use_actuator_network = True`` of its ANYmal C), explicit
-    torques every substep, clipped at effort_limit; pd: legged_gym's unused PD fallback with kp / kd (MuJoCo
+    torques every substep, clipped as ``actuator_net_torque_speed`` says; pd: legged_gym's unused PD fallback with kp / kd (MuJoCo
     position actuators, implicit, clipped at effort_limit); dc_motor: Isaac Lab's simple ANYdrive 3 model
     (explicit PD each substep, limited by the torque-speed line through saturation_effort and velocity_limit;
     Isaac Lab uses it with Kp 40, Kd 5)."""
@@ -125,6 +125,11 @@ class QuadrupedEnvConfig:
     """DC-motor stall torque [N m] (ANYdrive 3, Isaac Lab)."""
     velocity_limit: float = 7.5
     """DC-motor no-load speed [rad/s] (the URDF's joint velocity limit)."""
+    actuator_net_torque_speed: bool = True
+    """Clip the actuator net's torque by the DC motor's torque-speed line (saturation_effort, velocity_limit), as
+    Isaac Lab's ActuatorNetLSTM does; off: at +-effort_limit only, as legged_gym does. The net was trained on the
+    drive's real speeds; off, a joint it drives beyond them can run away (hundreds of rad/s within a few policy
+    steps, then non-finite states)."""
     action_scale: float = 0.5
     clip_actions: float = 100.0
     rewards: RewardScales = field(default_factory=RewardScales)
@@ -409,6 +414,7 @@ class QuadrupedEnv(WarpVecEnv):
         t.kp, t.kd, t.effort_limit = cfg.kp, cfg.kd, cfg.effort_limit
         t.actuator = ACTUATORS[cfg.actuator]
         t.saturation_effort, t.velocity_limit = cfg.saturation_effort, cfg.velocity_limit
+        t.net_torque_speed = int(cfg.actuator_net_torque_speed)
         t.action_scale, t.action_clip = cfg.action_scale, cfg.clip_actions
         t.default_q = wp.array(np.array(DEFAULT_JOINT_ANGLES, dtype=np.float32))
         scales = [getattr(cfg.rewards, name) * dt for name in K.REWARD_TERMS]

@@ -62,6 +62,8 @@ class LocoTask:
     DC-motor model (torque-speed limits); ACTUATOR_NET: legged_gym's ANYdrive LSTM (both explicit, joint_f)."""
     saturation_effort: float
     velocity_limit: float
+    net_torque_speed: int
+    """1: the actuator net's torque is clipped by the torque-speed line too (Isaac Lab), 0: at +-effort_limit."""
     action_scale: float
     action_clip: float
     default_q: wp.array(dtype=wp.float32)
@@ -203,15 +205,22 @@ def resample_command(task: LocoTask, rows: wp.array2d(dtype=wp.float32), i: int,
 
 
 @wp.func
+def torque_speed_clip(task: LocoTask, tau: float, qd: float) -> float:
+    """``tau`` [N m] within the DC motor's torque-speed line and +-effort_limit: at speed qd the drive gives at
+    most saturation (1 - qd / v_limit) in the direction of motion (0 at the velocity limit), at least
+    saturation (-1 - qd / v_limit) against it (Isaac Lab's DCMotor clip)."""
+    hi = wp.clamp(task.saturation_effort * (1.0 - qd / task.velocity_limit), 0.0, task.effort_limit)
+    lo = wp.clamp(task.saturation_effort * (-1.0 - qd / task.velocity_limit), -task.effort_limit, 0.0)
+    return wp.clamp(tau, lo, hi)
+
+
+@wp.func
 def motor_torque(task: LocoTask, target: float, q: float, qd: float) -> float:
     """Joint torque [N m] of the PD drive: Kp (target - q) - Kd qd, clipped at +-effort_limit; with the DC-motor
-    model also by the torque-speed line: at speed qd the drive gives at most saturation (1 - qd / v_limit) in the
-    direction of motion (0 at the velocity limit), at least saturation (-1 - qd / v_limit) against it."""
+    model by the torque-speed line instead (``torque_speed_clip``)."""
     tau = task.kp * (target - q) - task.kd * qd
     if task.actuator == ACTUATOR_DC_MOTOR:
-        hi = wp.clamp(task.saturation_effort * (1.0 - qd / task.velocity_limit), 0.0, task.effort_limit)
-        lo = wp.clamp(task.saturation_effort * (-1.0 - qd / task.velocity_limit), -task.effort_limit, 0.0)
-        return wp.clamp(tau, lo, hi)
+        return torque_speed_clip(task, tau, qd)
     return wp.clamp(tau, -task.effort_limit, task.effort_limit)
 
 
@@ -342,7 +351,8 @@ def drive_kernel(
     torques: wp.array2d(dtype=wp.float32),
 ):
     """The drive torque [N m] of one substep from the state before it, into ``torques`` [env, joint] (what the
-    torque penalty sees); explicit actuators (DC motor, actuator net: clipped at effort_limit) also write it into
+    torque penalty sees); explicit actuators (DC motor, actuator net: clipped by the torque-speed line, or at
+    effort_limit) also write it into
     Newton's joint_f, while MuJoCo's implicit PD applies its own. One thread per (env, joint)."""
     i, j = wp.tid()
     target = targets[joint_q_index(i, j)]
@@ -350,7 +360,10 @@ def drive_kernel(
     qd = joint_qd[joint_qd_index(i, j)]
     if task.actuator == ACTUATOR_NET:
         tau = actuator_net_torque(net, target - q, qd, actuator_state, i, j)
-        tau = wp.clamp(tau, -task.effort_limit, task.effort_limit)
+        if task.net_torque_speed != 0:
+            tau = torque_speed_clip(task, tau, qd)
+        else:
+            tau = wp.clamp(tau, -task.effort_limit, task.effort_limit)
     else:
         tau = motor_torque(task, target, q, qd)
     torques[i, j] = tau
