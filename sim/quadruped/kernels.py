@@ -352,8 +352,8 @@ def drive_kernel(
 ):
     """The drive torque [N m] of one substep from the state before it, into ``torques`` [env, joint] (what the
     torque penalty sees); explicit actuators (DC motor, actuator net: clipped by the torque-speed line, or at
-    effort_limit) also write it into
-    Newton's joint_f, while MuJoCo's implicit PD applies its own. One thread per (env, joint)."""
+    effort_limit) also write it into Newton's joint_f, while MuJoCo's implicit PD applies its own. One thread per
+    (env, joint)."""
     i, j = wp.tid()
     target = targets[joint_q_index(i, j)]
     q = joint_q[joint_q_index(i, j)]
