@@ -111,10 +111,10 @@ class QuadrupedEnvConfig:
     """Physics steps per policy step (policy at 50 Hz)."""
     actuator: str = "actuator_net"
     """actuator_net: legged_gym's ANYdrive 3 LSTM (``use_actuator_network = True`` of its ANYmal C), explicit
-    torques every substep, clipped as ``actuator_net_torque_speed`` says; pd: legged_gym's unused PD fallback with kp / kd (MuJoCo
-    position actuators, implicit, clipped at effort_limit); dc_motor: Isaac Lab's simple ANYdrive 3 model
-    (explicit PD each substep, limited by the torque-speed line through saturation_effort and velocity_limit;
-    Isaac Lab uses it with Kp 40, Kd 5)."""
+    torques every substep, clipped as ``actuator_net_torque_speed`` says; pd: legged_gym's unused PD fallback
+    with kp / kd (MuJoCo position actuators, implicit, clipped at effort_limit); dc_motor: Isaac Lab's simple
+    ANYdrive 3 model (explicit PD each substep, limited by the torque-speed line through saturation_effort and
+    velocity_limit; Isaac Lab uses it with Kp 40, Kd 5)."""
     kp: float = 80.0
     """PD stiffness [N m/rad] of the pd and dc_motor drives (the actuator net's is ~90)."""
     kd: float = 2.0

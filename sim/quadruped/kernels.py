@@ -215,13 +215,20 @@ def torque_speed_clip(task: LocoTask, tau: float, qd: float) -> float:
 
 
 @wp.func
-def motor_torque(task: LocoTask, target: float, q: float, qd: float) -> float:
-    """Joint torque [N m] of the PD drive: Kp (target - q) - Kd qd, clipped at +-effort_limit; with the DC-motor
-    model by the torque-speed line instead (``torque_speed_clip``)."""
-    tau = task.kp * (target - q) - task.kd * qd
-    if task.actuator == ACTUATOR_DC_MOTOR:
+def drive_clip(task: LocoTask, tau: float, qd: float, speed_line: bool) -> float:
+    """``tau`` [N m] clipped by the torque-speed line (``torque_speed_clip``) when ``speed_line``, else at
+    +-effort_limit."""
+    if speed_line:
         return torque_speed_clip(task, tau, qd)
     return wp.clamp(tau, -task.effort_limit, task.effort_limit)
+
+
+@wp.func
+def motor_torque(task: LocoTask, target: float, q: float, qd: float) -> float:
+    """Joint torque [N m] of the PD drive: Kp (target - q) - Kd qd, clipped at +-effort_limit; with the DC-motor
+    model by the torque-speed line instead (``drive_clip``)."""
+    tau = task.kp * (target - q) - task.kd * qd
+    return drive_clip(task, tau, qd, task.actuator == ACTUATOR_DC_MOTOR)
 
 
 @wp.func
@@ -360,10 +367,7 @@ def drive_kernel(
     qd = joint_qd[joint_qd_index(i, j)]
     if task.actuator == ACTUATOR_NET:
         tau = actuator_net_torque(net, target - q, qd, actuator_state, i, j)
-        if task.net_torque_speed != 0:
-            tau = torque_speed_clip(task, tau, qd)
-        else:
-            tau = wp.clamp(tau, -task.effort_limit, task.effort_limit)
+        tau = drive_clip(task, tau, qd, task.net_torque_speed != 0)
     else:
         tau = motor_torque(task, target, q, qd)
     torques[i, j] = tau
