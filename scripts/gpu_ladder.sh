@@ -23,8 +23,10 @@
 # .gpu/seed/ here (ignored) and carry [".gpu/seed"] in call 3 with LADDER_SEED_DIR=.gpu/seed: with .gpu/b the
 # working tree would pass the 64 MiB a call may carry. Call 2 then installs the bundle and compiles (e.g. a
 # short run of another rung) while the seeded rung waits for call 3.
-# LADDER_CACHE_OUT=1 brings Warp's kernel cache back as warp_cache.tgz.partNN (two of the 8 files); a later machine
-# restores it with LADDER_CACHE_DIR=DIR (carry it in call 3 as .gpu/cache) and skips the first compile.
+# LADDER_CACHE_OUT=1 brings Warp's kernel cache back as warp_cache.txz.partNN (two of the 8 files); a later machine
+# restores it with LADDER_CACHE_DIR=DIR and skips most of the first compile. scripts/warp_aot_cache.py builds such a
+# cache on the CPU (1.4 MB: it travels with .gpu/a in call 1, carry [".gpu/a", ".gpu/cache"], then
+# cp -r .gpu/cache /tmp/gpu/ and LADDER_CACHE_DIR=/tmp/gpu/cache in call 2).
 set -u
 budget=${1:-240}
 deadline=$((SECONDS + budget + 100))
@@ -40,9 +42,10 @@ if [ -z "${WARP_ISB_ANYMAL_URDF:-}" ]; then  # the carried URDF without <visual>
   if [ -f .gpu/b/anymal.urdf ]; then mkdir -p /tmp/gpu && cp .gpu/b/anymal.urdf /tmp/gpu/anymal.urdf; fi
   if [ -f /tmp/gpu/anymal.urdf ]; then export WARP_ISB_ANYMAL_URDF=/tmp/gpu/anymal.urdf; fi
 fi
-if [ -n "${LADDER_CACHE_DIR:-}" ] && ls "$LADDER_CACHE_DIR"/warp_cache.tgz.part* >/dev/null 2>&1; then
-  # Warp's compiled kernels of an earlier machine (LADDER_CACHE_OUT below): skips minutes of first compile
-  cat "$LADDER_CACHE_DIR"/warp_cache.tgz.part* | tar xz -C "$WARP_CACHE_PATH" && echo "warp cache: restored $(du -sh "$WARP_CACHE_PATH" | cut -f1) from $LADDER_CACHE_DIR"
+if [ -n "${LADDER_CACHE_DIR:-}" ] && ls "$LADDER_CACHE_DIR"/warp_cache.txz.part* >/dev/null 2>&1; then
+  # Warp's compiled kernels of an earlier machine (LADDER_CACHE_OUT below, scripts/warp_aot_cache.py): skips
+  # minutes of first compile
+  cat "$LADDER_CACHE_DIR"/warp_cache.txz.part* | tar xJ -C "$WARP_CACHE_PATH" && echo "warp cache: restored $(du -sh "$WARP_CACHE_PATH" | cut -f1) from $LADDER_CACHE_DIR"
 fi
 nvidia-smi -L 2>/dev/null || echo "nvidia-smi: no GPU"
 echo "budget ${budget}s, WARP_ISB_ANYMAL_URDF=${WARP_ISB_ANYMAL_URDF:-<package>}, LADDER_ARGS=${LADDER_ARGS:-}"
@@ -210,9 +213,10 @@ else
   echo "stand-still: skipped, $a has no checkpoint yet"
 fi
 if [ "${LADDER_CACHE_OUT:-0}" = 1 ]; then  # Warp's kernel cache back in <= 2 parts of 15 MB (LADDER_CACHE_DIR)
-  tar czf /tmp/gpu/warp_cache.tgz -C "$WARP_CACHE_PATH" . && size=$(stat -c %s /tmp/gpu/warp_cache.tgz)
+  tar cJf /tmp/gpu/warp_cache.txz -C "$WARP_CACHE_PATH" --exclude='*.cu' --exclude='*.o' . &&
+    size=$(stat -c %s /tmp/gpu/warp_cache.txz)
   if [ "${size:-0}" -le 31457280 ]; then
-    split -b 15M -d /tmp/gpu/warp_cache.tgz "$out/warp_cache.tgz.part" && echo "warp cache: $size bytes back in $out"
+    split -b 15M -d /tmp/gpu/warp_cache.txz "$out/warp_cache.txz.part" && echo "warp cache: $size bytes back in $out"
   else echo "warp cache: $size bytes, too big to bring back"
   fi
 fi
