@@ -19,7 +19,7 @@
 # stdout is short): <rung>_metrics.jsonl, <rung>_checkpoint.pt (the rungs in LADDER_RUNGS), ladder_logs.tgz
 # (runs/<rung>.log, appended per call), ladder_configs.json ({rung: config}), ladder_a_standstill.txt.
 # LADDER_KEEP="b c": the rungs whose checkpoints come back (default LADDER_RUNGS). LADDER_MPS=1 runs the rungs under a CUDA MPS daemon; LADDER_SEED_DIR=DIR starts a rung that has no run directory
-# from DIR/<rung>_checkpoint.pt and DIR/<rung>_metrics.jsonl (what an earlier session brought back). Keep them in
+# from DIR/<rung>_checkpoint.pt, DIR/<rung>_metrics.jsonl and DIR/<rung>_config.json (from ladder_configs.json). Keep them in
 # .gpu/seed/ here (ignored) and carry [".gpu/seed"] in call 3 with LADDER_SEED_DIR=.gpu/seed: with .gpu/b the
 # working tree would pass the 64 MiB a call may carry. Call 2 then installs the bundle and compiles (e.g. a
 # short run of another rung) while the seeded rung waits for call 3.
@@ -106,6 +106,7 @@ if [ -n "${LADDER_SEED_DIR:-}" ]; then  # carried checkpoints of an earlier sess
       mkdir -p "runs/$name"
       cp "$LADDER_SEED_DIR/${name}_checkpoint.pt" "runs/$name/checkpoint.pt"
       cp "$LADDER_SEED_DIR/${name}_metrics.jsonl" "runs/$name/metrics.jsonl" 2>/dev/null
+      cp "$LADDER_SEED_DIR/${name}_config.json" "runs/$name/config.json" 2>/dev/null  # --resume reads it
       echo "$name: seeded from $LADDER_SEED_DIR"
     fi
   done
