@@ -619,15 +619,18 @@ class QuadrupedEnv(WarpVecEnv):
         diverged since the last call, by the first check they failed: ``nonfinite`` values, ``base_speed``,
         ``joint_speed``) and, with the curriculum,
         ``env/terrain_level`` (mean level of all envs)."""
-        total = int(self.overflow_count.item())
+        parts = [self.overflow_count.reshape(-1)[:1].long(), self.diverged_count.long()]
+        if self.curriculum.enabled:
+            parts.append(self.terrain_level.long().sum().reshape(1))
+        host = torch.cat(parts).cpu().numpy()  # one device->host copy per iteration
+        total, diverged = int(host[0]), host[1 : 1 + len(K.DIVERGED_CAUSES)]
         out = {"env/contact_overflows": float(total - self._logged_overflows)}
         self._logged_overflows = total
-        diverged = self.diverged_count.cpu().numpy().astype(np.int64)
         for name, n in zip(K.DIVERGED_CAUSES, diverged - self._logged_diverged, strict=True):
             out[f"env/diverged_{name}"] = float(n)
         self._logged_diverged = diverged
         if self.curriculum.enabled:
-            out["env/terrain_level"] = float(self.terrain_level.float().mean())
+            out["env/terrain_level"] = float(host[-1]) / self.terrain_level.numel()
         return out
 
     def episode_metrics(self, outcome: torch.Tensor, steps: torch.Tensor) -> dict[str, torch.Tensor]:
