@@ -8,25 +8,27 @@
 # Run on the device machine after the bundle is installed (../shared/gpu/README.md); resumable: call it again on
 # the same machine and every run continues from its checkpoint (a finished rung is skipped).
 #   [LADDER_RUNGS="a b c s"] [LADDER_ARGS="..."] [QUAD_DEVICE=cuda:0] scripts/gpu_ladder.sh SECONDS
-# Device calls (after scripts/gpu_bundle.sh here): 1. carry [".gpu/a"]: mkdir -p /tmp/gpu && cp .gpu/a/part00 /tmp/gpu/
+# Device calls (after scripts/gpu_bundle.sh and scripts/warp_aot_cache.py here, see below):
+# 1. carry [".gpu/a", ".gpu/cache"]: mkdir -p /tmp/gpu && cp .gpu/a/part00 /tmp/gpu/ && cp -r .gpu/cache /tmp/gpu/
 # 2. at once, carry [".gpu/b"]: source .gpu/b/install-on-device.sh && cp .gpu/b/anymal.urdf /tmp/gpu/ &&
-#    export PYTHONPATH=/tmp/gpu/gpusite:. WARP_ISB_ANYMAL_URDF=/tmp/gpu/anymal.urdf && scripts/gpu_ladder.sh 300
-# 3+. same warm machine, carry []: export PYTHONPATH=/tmp/gpu/gpusite:. WARP_ISB_ANYMAL_URDF=/tmp/gpu/anymal.urdf &&
-#    scripts/gpu_ladder.sh 280
+#    export PYTHONPATH=/tmp/gpu/gpusite:. WARP_ISB_ANYMAL_URDF=/tmp/gpu/anymal.urdf &&
+#    LADDER_CACHE_DIR=/tmp/gpu/cache LADDER_CACHE_OUT=1 LADDER_MPS=1 scripts/gpu_ladder.sh 450
+# 3+. same warm machine, carry [] (or [".gpu/seed"]): export PYTHONPATH=/tmp/gpu/gpusite:.
+#    WARP_ISB_ANYMAL_URDF=/tmp/gpu/anymal.urdf && LADDER_MPS=1 scripts/gpu_ladder.sh 480
 # LADDER_ARGS: extra train_quadruped flags for every rung; QUAD_DEVICE: e.g. cpu for a local smoke test.
-# Runs stop after SECONDS; the whole script ends within SECONDS + 100 s.
+# Runs stop after SECONDS; the whole script ends within SECONDS + 100 s (the stand-still run is most of the 100).
 # Results go to $OUT (a device call brings back 8 files: run at most two rungs per call when checkpoints come back;
 # stdout is short): <rung>_metrics.jsonl, <rung>_checkpoint.pt (the rungs in LADDER_RUNGS), ladder_logs.tgz
 # (runs/<rung>.log, appended per call), ladder_configs.json ({rung: config}), ladder_a_standstill.txt.
-# LADDER_KEEP="b c": the rungs whose checkpoints come back (default LADDER_RUNGS). LADDER_MPS=1 runs the rungs under a CUDA MPS daemon; LADDER_SEED_DIR=DIR starts a rung that has no run directory
-# from DIR/<rung>_checkpoint.pt, DIR/<rung>_metrics.jsonl and DIR/<rung>_config.json (from ladder_configs.json). Keep them in
-# .gpu/seed/ here (ignored) and carry [".gpu/seed"] in call 3 with LADDER_SEED_DIR=.gpu/seed: with .gpu/b the
-# working tree would pass the 64 MiB a call may carry. Call 2 then installs the bundle and compiles (e.g. a
-# short run of another rung) while the seeded rung waits for call 3.
+# LADDER_KEEP="b c": the rungs whose checkpoints come back (default LADDER_RUNGS).
+# LADDER_MPS=1 runs the rungs under a CUDA MPS daemon (two runs together ~2x one run's throughput on an H100).
+# LADDER_SEED_DIR=DIR starts a rung that has no run directory from DIR/<rung>_checkpoint.pt,
+# DIR/<rung>_metrics.jsonl and DIR/<rung>_config.json (from ladder_configs.json): what an earlier session brought
+# back. Keep them in .gpu/seed/ here (ignored) and carry [".gpu/seed"] in call 3 with LADDER_SEED_DIR=.gpu/seed
+# (with .gpu/b the working tree would pass the 64 MiB a call may carry); call 2 installs and compiles meanwhile.
 # LADDER_CACHE_OUT=1 brings Warp's kernel cache back as warp_cache.txz.partNN (two of the 8 files); a later machine
-# restores it with LADDER_CACHE_DIR=DIR and skips most of the first compile. scripts/warp_aot_cache.py builds such a
-# cache on the CPU (1.4 MB: it travels with .gpu/a in call 1, carry [".gpu/a", ".gpu/cache"], then
-# cp -r .gpu/cache /tmp/gpu/ and LADDER_CACHE_DIR=/tmp/gpu/cache in call 2).
+# restores it with LADDER_CACHE_DIR=DIR and skips most of the first compile. scripts/warp_aot_cache.py builds such
+# a cache on the CPU (~1.5 MB, into .gpu/cache/warp_cache.txz.part00: small enough to travel with .gpu/a).
 set -u
 budget=${1:-240}
 deadline=$((SECONDS + budget + 100))
