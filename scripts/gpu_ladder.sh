@@ -21,7 +21,7 @@
 # stdout is short): <rung>_metrics.jsonl, <rung>_checkpoint.pt (the rungs in LADDER_RUNGS), ladder_logs.tgz
 # (runs/<rung>.log, appended per call), ladder_configs.json ({rung: config}), ladder_a_standstill.txt.
 # LADDER_KEEP="b c": the rungs whose checkpoints come back (default LADDER_RUNGS).
-# LADDER_MPS=1 runs the rungs under a CUDA MPS daemon (two runs together ~2x one run's throughput on an H100).
+# LADDER_MPS=1 runs the rungs under a CUDA MPS daemon (H100: two runs ~133k env-steps/s together, one ~74k).
 # LADDER_SEED_DIR=DIR starts a rung that has no run directory from DIR/<rung>_checkpoint.pt,
 # DIR/<rung>_metrics.jsonl and DIR/<rung>_config.json (from ladder_configs.json): what an earlier session brought
 # back. Keep them in .gpu/seed/ here (ignored) and carry [".gpu/seed"] in call 3 with LADDER_SEED_DIR=.gpu/seed
