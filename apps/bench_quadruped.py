@@ -7,10 +7,19 @@ For each env count, in one process on one device, env-steps/s of
 - ``rollout``: the runner's rollout (env steps + policy inference + storage + GAE),
 - ``iteration``: a full PPO training iteration (rollout + update), i.e. end-to-end training throughput,
 and the ratios env_step/physics and iteration/physics. Table on stdout, JSON to ``--out``.
+
+``--profile DIR`` then runs one more training iteration per size under ``torch.profiler`` with its phases labelled
+(``rollout/act``: policy and capture, ``env/step``, ``rollout/observe``: storage and episode sums,
+``rollout/end``: returns and advantages, ``update``: the PPO epochs) and writes ``DIR/profile_<envs>.txt`` (the
+phases' host and device time, then the top ops) and ``DIR/trace_<envs>.json.gz`` (a Chrome / Perfetto trace):
+where an iteration's time goes beyond the physics (the grid issue's targets).
 """
 
 from __future__ import annotations
 
+import contextlib
+import gzip
+import shutil
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -41,6 +50,69 @@ class BenchConfig:
     ppo: PPOConfig = field(default_factory=quadruped_ppo)
     """The quadruped's training PPO (apps.train_quadruped)."""
     out: Path | None = None
+    profile: Path | None = None
+    """Write a profile of one training iteration per size into this folder (see the module docstring)."""
+
+
+PHASES = ("rollout/act", "env/step", "rollout/observe", "rollout/end", "update")
+
+
+@contextlib.contextmanager
+def labelled_phases(runner: OnPolicyRunner):
+    """The runner's rollout and update steps inside ``torch.profiler.record_function`` ranges named ``PHASES``
+    (instance attributes shadow the methods; removed on exit)."""
+    owners = [(runner, "act"), (runner.env, "step"), (runner, "observe"), (runner, "end_rollout"),
+              (runner.ppo, "update")]  # fmt: skip
+
+    def label(fn, name):
+        def wrapped(*args, **kwargs):
+            with torch.profiler.record_function(name):
+                return fn(*args, **kwargs)
+
+        return wrapped
+
+    for (owner, attr), name in zip(owners, PHASES, strict=True):
+        setattr(owner, attr, label(getattr(owner, attr), name))
+    try:
+        yield
+    finally:
+        for owner, attr in owners:
+            delattr(owner, attr)
+
+
+def profile_iteration(runner: OnPolicyRunner, device: str, out_dir: Path, n: int) -> dict[str, float]:
+    """One training iteration under ``torch.profiler``: writes ``profile_<n>.txt`` and ``trace_<n>.json.gz`` into
+    ``out_dir``; returns each phase's host time [ms] as ``profile/<phase>_ms``."""
+    activities = [torch.profiler.ProfilerActivity.CPU]
+    if device.startswith("cuda"):
+        activities.append(torch.profiler.ProfilerActivity.CUDA)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with labelled_phases(runner), torch.profiler.profile(activities=activities) as prof:
+        runner.cfg.iterations = runner.iteration + 1
+        runner.learn()
+        wp.synchronize_device(device)
+    events = prof.key_averages()
+    by_name = {e.key: e for e in events}
+    lines = [
+        f"one training iteration, {n} envs on {device}",
+        "phase: host ms, device ms (the kernels launched inside it)",
+    ]
+    res = {}
+    for name in PHASES:
+        e = by_name.get(name)
+        host = e.cpu_time_total / 1e3 if e is not None else 0.0
+        dev = getattr(e, "device_time_total", 0.0) / 1e3 if e is not None else 0.0
+        res[f"profile/{name}_ms"] = host
+        lines.append(f"  {name:<16} {host:10.1f} {dev:10.1f}")
+    sort = "self_cuda_time_total" if len(activities) > 1 else "self_cpu_time_total"
+    lines += ["", events.table(sort_by=sort, row_limit=40)]
+    (out_dir / f"profile_{n}.txt").write_text("\n".join(lines) + "\n")
+    trace = out_dir / f"trace_{n}.json"
+    prof.export_chrome_trace(str(trace))
+    with open(trace, "rb") as src, gzip.open(f"{trace}.gz", "wb") as dst:
+        shutil.copyfileobj(src, dst)
+    trace.unlink()
+    return res
 
 
 def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
@@ -72,6 +144,8 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
         runner.learn()
         wp.synchronize_device(device)
         res["iteration"] = samples * cfg.iterations / (time.perf_counter() - t0)
+        if cfg.profile is not None:
+            res.update(profile_iteration(runner, device, cfg.profile, n))
         runner.close_logs()
     res["overflowed_world_substeps"] = int(env.overflow_count.item())
     res["env_step_over_physics"] = res["physics"] / res["env_step"]

@@ -10,7 +10,8 @@ def test_bench_quadruped_writes_json(tmp_path):
 
     out = tmp_path / "bench.json"
     main(["--device", "cpu", "--sizes", "4", "--min-time-s", "0.05", "--iterations", "1", "--ppo.num-steps-per-env",
-          "4", "--env.terrain.num-rows", "2", "--env.terrain.types", "flat", "stairs_up", "--out", str(out)])  # fmt: skip
+          "4", "--env.terrain.num-rows", "2", "--env.terrain.types", "flat", "stairs_up", "--out", str(out),
+          "--profile", str(tmp_path / "prof")])  # fmt: skip
     res = json.loads(out.read_text())
     row = res["results"][0]
     assert res["device"] == "cpu" and row["num_envs"] == 4
@@ -18,6 +19,17 @@ def test_bench_quadruped_writes_json(tmp_path):
         assert row[key] > 0
     assert row["physics"] >= row["iteration"]  # a training iteration does the physics and more
     assert row["env_step_over_physics"] == row["physics"] / row["env_step"]
+    # the profiled iteration: every phase seen, the env steps (4 of them) inside the rollout's time
+    from apps.bench_quadruped import PHASES
+
+    phases = {p: row[f"profile/{p}_ms"] for p in PHASES}
+    assert all(ms > 0 for ms in phases.values()), phases
+    assert (
+        phases["env/step"] / 1e3 > 0.5 * (4 * 4) / row["physics"]
+    )  # 4 steps of 4 envs: at least their physics
+    text = (tmp_path / "prof" / "profile_4.txt").read_text()
+    assert all(p in text for p in PHASES)
+    assert (tmp_path / "prof" / "trace_4.json.gz").stat().st_size > 0
 
 
 def test_bench_rerun_quadruped_writes_json(tmp_path):
