@@ -104,7 +104,7 @@ def profile_iteration(runner: OnPolicyRunner, device: str, out_dir: Path, n: int
         dev = getattr(e, "device_time_total", 0.0) / 1e3 if e is not None else 0.0
         res[f"profile/{name}_ms"] = host
         lines.append(f"  {name:<16} {host:10.1f} {dev:10.1f}")
-    sort = "self_cuda_time_total" if len(activities) > 1 else "self_cpu_time_total"
+    sort = "self_device_time_total" if len(activities) > 1 else "self_cpu_time_total"
     lines += ["", events.table(sort_by=sort, row_limit=40)]
     (out_dir / f"profile_{n}.txt").write_text("\n".join(lines) + "\n")
     trace = out_dir / f"trace_{n}.json"
