@@ -16,6 +16,7 @@ The device must pick cubins of this arch: it does when its driver's CUDA is olde
 from __future__ import annotations
 
 import argparse
+import inspect
 import os
 import sys
 import tarfile
@@ -37,13 +38,14 @@ def record_launches(wp) -> dict:
     launch runs with block size 1. Returns the dict the wrappers fill, values (module, block size)."""
     seen: dict = {}
     launch, launch_tiled = wp.launch, wp.launch_tiled
+    launch_signature = inspect.signature(launch)
 
     def note(kernel, block_dim) -> None:
         block_dim = 256 if block_dim is None or block_dim <= 0 else int(block_dim)
         seen.setdefault((id(kernel.module), block_dim), (kernel.module, block_dim))
 
     def recording_launch(kernel, *a, **kw):
-        note(kernel, kw.get("block_dim", a[11] if len(a) > 11 else None))
+        note(kernel, launch_signature.bind(kernel, *a, **kw).arguments.get("block_dim"))
         return launch(kernel, *a, **kw)
 
     def recording_launch_tiled(kernel, *a, **kw):

@@ -24,9 +24,8 @@ def test_bench_quadruped_writes_json(tmp_path):
 
     phases = {p: row[f"profile/{p}_ms"] for p in PHASES}
     assert all(ms > 0 for ms in phases.values()), phases
-    assert (
-        phases["env/step"] / 1e3 > 0.5 * (4 * 4) / row["physics"]
-    )  # 4 steps of 4 envs: at least their physics
+    physics_s = (4 * 4) / row["physics"]  # 4 steps of 4 envs at the measured physics rate
+    assert phases["env/step"] / 1e3 > 0.5 * physics_s
     text = (tmp_path / "prof" / "profile_4.txt").read_text()
     assert all(p in text for p in PHASES)
     assert (tmp_path / "prof" / "trace_4.json.gz").stat().st_size > 0

@@ -619,7 +619,7 @@ class QuadrupedEnv(WarpVecEnv):
         diverged since the last call, by the first check they failed: ``nonfinite`` values, ``base_speed``,
         ``joint_speed``) and, with the curriculum,
         ``env/terrain_level`` (mean level of all envs)."""
-        parts = [self.overflow_count.reshape(-1)[:1].long(), self.diverged_count.long()]
+        parts = [self.overflow_count.long(), self.diverged_count.long()]  # (1,), (causes,)
         if self.curriculum.enabled:
             parts.append(self.terrain_level.long().sum().reshape(1))
         host = torch.cat(parts).cpu().numpy()  # one device->host copy per iteration
