@@ -1,6 +1,6 @@
 """Paper-style results from run directories: ``python -m apps.report runs/grid --out docs/results``.
 
-Finds every run (a folder with config.json and metrics.jsonl) under the given roots, groups them by task and
+Finds every run (a folder with config.json and metrics.jsonl or metrics.jsonl.gz) under the given roots, groups them by task and
 method (the ``--buffer`` of the run, with ablation tags), and writes to ``--out``:
 - ``summary.md``: per task a table of the final validation figures, mean ± std over seeds (quadruped:
   Overall / Easy / Hard validation reward, like the paper's Table I; drone: success rate and lap time);
@@ -23,7 +23,7 @@ import tyro
 from apps.tasks import TASKS, task_of_run
 from buffer.strategies import STRATEGIES
 from learn.config import cli
-from learn.io import read_metrics, write_json, write_text
+from learn.io import metrics_file, read_metrics, write_json, write_text
 
 METHOD_ORDER = STRATEGIES
 
@@ -77,7 +77,7 @@ def find_runs(roots: list[Path]) -> list[Run]:
     runs = []
     for root in roots:
         for cfg in sorted(Path(root).rglob("config.json")):
-            if (cfg.parent / "metrics.jsonl").exists() and (run := load_run(cfg.parent)) is not None:
+            if metrics_file(cfg.parent / "metrics.jsonl") is not None and (run := load_run(cfg.parent)) is not None:
                 runs.append(run)
     return runs
 
@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> None:
     runs = find_runs(cfg.roots)
     if not runs:
         sys.exit(
-            f"error: no evaluated runs (config.json + metrics.jsonl) under {', '.join(map(str, cfg.roots))}"
+            f"error: no evaluated runs (config.json + metrics.jsonl[.gz]) under {', '.join(map(str, cfg.roots))}"
         )
     summary = summarise(runs)
     images: dict[str, list[str]] = defaultdict(list)

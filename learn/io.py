@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gzip
 import json
 import os
 from pathlib import Path
@@ -76,11 +77,28 @@ class MetricsLog:
         self._f.close()
 
 
+def metrics_file(path: Path) -> Path | None:
+    """``path`` if it exists, else its gzipped copy ``path.gz`` (how docs/data keeps finished runs small), else None."""
+    path = Path(path)
+    for candidate in (path, path.with_name(path.name + ".gz")):
+        if candidate.exists():
+            return candidate
+    return None
+
+
 def read_metrics(path: Path) -> list[dict[str, Any]]:
-    """All complete records of a metrics file (a torn last line is ignored)."""
+    """All complete records of a metrics file or of its ``.gz`` copy (a torn last line is ignored)."""
     out = []
-    if not Path(path).exists():
+    found = metrics_file(path)
+    if found is None:
         return out
+    text = gzip.decompress(found.read_bytes()).decode() if found.suffix == ".gz" else found.read_text()
+    for line in text.splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
     for line in Path(path).read_text().splitlines():
         try:
             out.append(json.loads(line))

@@ -198,6 +198,22 @@ def test_curriculum_moves_levels_at_reset(curriculum_env):
     np.testing.assert_allclose(env._origins.numpy()[3], origins[3])
 
 
+def test_resume_keeps_the_curriculum_levels(curriculum_env):
+    """The env's state dict carries each env's level and origin: a second env loading it continues from the
+    levels the first reached instead of fresh start levels (rung b's resume fell from 4.3 to 2.5 without it)."""
+    env = curriculum_env
+    env.terrain_level.copy_(torch.tensor([2, 0, 1, 2], dtype=torch.int32))
+    origins = env.terrain.tile_centers()[env.terrain_level.numpy(), env.curriculum.column.numpy()]
+    env._origins.assign(origins)
+    saved = env.state_dict()
+    other = QuadrupedEnv(env.cfg, 4, "cpu", seed=4)
+    assert other.terrain_level.tolist() != [2, 0, 1, 2]
+    other.load_state_dict(saved)
+    assert other.terrain_level.tolist() == [2, 0, 1, 2]
+    np.testing.assert_allclose(other._origins.numpy(), origins)
+    np.testing.assert_allclose(other.capture().numpy(), env.capture().numpy(), atol=1e-6)
+
+
 def test_learning_signal_of_a_random_policy():
     """At tile centres, N(0, 1) actions with the default drive earn reward > 0 on >= 5 % of steps and fall at most
     half as often as with legged_gym's PD 80/2 fallback (measured: ~11 % vs ~1 %, 1 vs 23 falls in 4800 steps)."""

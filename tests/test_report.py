@@ -63,3 +63,15 @@ def test_report_writes_table_and_curves(grid, tmp_path):
 def test_no_runs_is_a_one_line_error(tmp_path):
     with pytest.raises(SystemExit, match="no evaluated runs"):
         main([str(tmp_path)])
+
+
+def test_gzipped_metrics_read_like_plain_ones(grid):
+    """docs/data keeps finished runs as metrics.jsonl.gz: the report finds them and reads the same records."""
+    import gzip
+
+    plain = summarise(find_runs([grid]))
+    for path in grid.rglob("metrics.jsonl"):
+        path.with_name("metrics.jsonl.gz").write_bytes(gzip.compress(path.read_bytes()))
+        path.unlink()
+    assert summarise(find_runs([grid])) == plain
+    assert plain["quadruped"]["cl"]["eval/return"]["mean"] == pytest.approx(10.0)

@@ -596,15 +596,21 @@ class QuadrupedEnv(WarpVecEnv):
         self._refresh(m, self._world_mask, m)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
-        """Joint and task state, observation, RNGs and the push counter (MuJoCo's warm start is not saved)."""
+        """Joint and task state, observation, RNGs, the push counter and the curriculum's per-env level and origin
+        (a resumed curriculum run goes on from the levels it reached; MuJoCo's warm start is not saved)."""
         return {
             "rows": self.capture(),
             "obs": self.obs.clone(),
             "rng": self.rng_state(),
             "common_step": torch.tensor(self.common_step),
+            "terrain_level": self.terrain_level.clone(),
+            "origins": wp.to_torch(self._origins).clone(),
         }
 
     def load_state_dict(self, d: dict[str, torch.Tensor]) -> None:
+        if "terrain_level" in d:  # checkpoints written before 2026-12-14 lack the curriculum
+            self.terrain_level.copy_(d["terrain_level"].to(self.device))
+            wp.to_torch(self._origins).copy_(d["origins"].to(self.device))
         self.restore(
             d["rows"].to(self.device), torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
         )
