@@ -1,6 +1,6 @@
 """Paper-style results from run directories: ``python -m apps.report runs/grid --out docs/results``.
 
-Finds every run (a folder with config.json and metrics.jsonl or metrics.jsonl.gz) under the given roots, groups them by task and
+Finds every run (a folder with config.json and metrics.jsonl or .jsonl.gz) under the given roots, groups them by task and
 method (the ``--buffer`` of the run, with ablation tags), and writes to ``--out``:
 - ``summary.md``: per task a table of the final validation figures, mean ± std over seeds (quadruped:
   Overall / Easy / Hard validation reward, like the paper's Table I; drone: success rate and lap time);
@@ -77,7 +77,10 @@ def find_runs(roots: list[Path]) -> list[Run]:
     runs = []
     for root in roots:
         for cfg in sorted(Path(root).rglob("config.json")):
-            if metrics_file(cfg.parent / "metrics.jsonl") is not None and (run := load_run(cfg.parent)) is not None:
+            if (
+                metrics_file(cfg.parent / "metrics.jsonl") is not None
+                and (run := load_run(cfg.parent)) is not None
+            ):
                 runs.append(run)
     return runs
 
