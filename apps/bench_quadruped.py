@@ -92,16 +92,18 @@ def profile_iteration(runner: OnPolicyRunner, device: str, out_dir: Path, n: int
         runner.learn()
         wp.synchronize_device(device)
     events = prof.key_averages()
-    by_name = {e.key: e for e in events}
+    by_name: dict[str, list] = {}
+    for e in events:  # on CUDA a range is two entries: the host's and its gpu_user_annotation (host time 0)
+        by_name.setdefault(e.key, []).append(e)
     lines = [
         f"one training iteration, {n} envs on {device}",
         "phase: host ms, device ms (the kernels launched inside it)",
     ]
     res = {}
     for name in PHASES:
-        e = by_name.get(name)
-        host = e.cpu_time_total / 1e3 if e is not None else 0.0
-        dev = getattr(e, "device_time_total", 0.0) / 1e3 if e is not None else 0.0
+        found = by_name.get(name, [])
+        host = max((e.cpu_time_total for e in found), default=0.0) / 1e3
+        dev = max((getattr(e, "device_time_total", 0.0) for e in found), default=0.0) / 1e3
         res[f"profile/{name}_ms"] = host
         lines.append(f"  {name:<16} {host:10.1f} {dev:10.1f}")
     sort = "self_device_time_total" if len(activities) > 1 else "self_cpu_time_total"
