@@ -88,8 +88,10 @@ class ActorCritic(nn.Module):
         return self.obs_normalizer(obs)
 
     def distribution(self, obs: torch.Tensor) -> Normal:
+        """N(actor(obs), exp(log_std)) without torch's argument checks (as rsl_rl): each check reads the device,
+        three host syncs per rollout step on a GPU. Non-finite losses are stopped in ``PPO.update``."""
         mu = self.actor(self.normalize(obs))
-        return Normal(mu, self.log_std.exp().expand_as(mu))
+        return Normal(mu, self.log_std.exp().expand_as(mu), validate_args=False)
 
     def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, Normal]:
         """Sample actions; returns (actions, log-prob summed over action dims, distribution)."""

@@ -107,22 +107,20 @@ class PPO:
         self.generator = generator
 
     def update(self, storage: RolloutStorage, hooks: GradStepHooks | None = None) -> dict[str, float]:
-        """Minibatch epochs of the clipped surrogate + clipped value loss - entropy bonus; returns mean losses."""
+        """Minibatch epochs of the clipped surrogate + clipped value loss - entropy bonus; returns mean losses.
+
+        One host sync per minibatch (the KL that sets the learning rate and the loss's finiteness, read
+        together); the loss statistics are summed on the device and read once at the end."""
         cfg = self.cfg
-        sums = {"value_loss": 0.0, "surrogate_loss": 0.0, "entropy": 0.0, "kl": 0.0}
+        sums = None
         n = 0
         for batch in storage.minibatches(cfg.num_minibatches, cfg.num_epochs, self.generator):
             dist = self.policy.distribution(batch["obs"])
             log_prob = dist.log_prob(batch["actions"]).sum(-1)
             values = self.policy.evaluate(batch["obs"])
             entropy = dist.entropy().sum(-1)
-
             with torch.no_grad():
                 kl = all_mean(gaussian_kl(batch["mu"], batch["sigma"], dist.mean, dist.stddev).mean())
-            if cfg.schedule == "adaptive":
-                self.learning_rate = adapt_learning_rate(self.learning_rate, kl.item(), cfg)
-                for group in self.optimizer.param_groups:
-                    group["lr"] = self.learning_rate
 
             ratio = torch.exp(log_prob - batch["log_probs"])
             adv = batch["advantages"]
@@ -139,8 +137,13 @@ class PPO:
                 value_loss = (values - batch["returns"]).square().mean()
             loss = surrogate + cfg.value_loss_coef * value_loss - cfg.entropy_coef * entropy.mean()
 
-            if not torch.isfinite(loss):
+            kl_value, finite = torch.stack([kl, torch.isfinite(loss).to(kl.dtype)]).tolist()
+            if not finite:
                 raise FloatingPointError("non-finite PPO loss; refusing to step the optimiser")
+            if cfg.schedule == "adaptive":
+                self.learning_rate = adapt_learning_rate(self.learning_rate, kl_value, cfg)
+                for group in self.optimizer.param_groups:
+                    group["lr"] = self.learning_rate
             if hooks is not None:
                 hooks.before_grad_step(self)
             self.optimizer.zero_grad()
@@ -154,11 +157,14 @@ class PPO:
             if hooks is not None:
                 hooks.after_grad_step(self)
 
-            sums["value_loss"] += value_loss.item()
-            sums["surrogate_loss"] += surrogate.item()
-            sums["entropy"] += entropy.mean().item()
-            sums["kl"] += kl.item()
+            stats = torch.stack(
+                [value_loss.detach(), surrogate.detach(), entropy.mean().detach(), kl]
+            ).double()
+            sums = stats if sums is None else sums + stats
             n += 1
+        names = ("value_loss", "surrogate_loss", "entropy", "kl")
+        totals = sums.tolist() if sums is not None else [0.0] * len(names)
+        sums = dict(zip(names, totals, strict=True))
         out = {k: v / max(n, 1) for k, v in sums.items()}
         out["learning_rate"] = self.learning_rate
         return out

@@ -111,8 +111,11 @@ class RolloutStorage:
             "mu": self.mu.flatten(0, 1),
             "sigma": self.sigma.flatten(0, 1),
         }
-        for _ in range(num_epochs):
-            perm = torch.randperm(total, generator=generator, device="cpu").to(self.observations.device)
+        # every epoch's permutation up front, one host-to-device copy: a copy from pageable host memory waits for
+        # the device, so one per epoch would stall the update five times (same draws, same order)
+        perms = torch.stack([torch.randperm(total, generator=generator) for _ in range(num_epochs)])
+        perms = perms.to(self.observations.device)
+        for perm in perms:
             for i in range(num_minibatches):
                 idx = perm[i * size : (i + 1) * size]
                 yield {k: v[idx] for k, v in flat.items()}

@@ -66,3 +66,63 @@ def test_running_normaliser_matches_batch_statistics():
         norm.update(chunk)
     torch.testing.assert_close(norm.mean, x.mean(0), atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(norm.var, x.var(0, unbiased=False), atol=1e-4, rtol=1e-4)
+
+
+def filled_storage(num_steps=4, num_envs=8, num_obs=3, num_actions=2):
+    from learn.storage import RolloutStorage
+
+    g = torch.Generator().manual_seed(0)
+    s = RolloutStorage(num_steps, num_envs, num_obs, num_actions, "cpu")
+    for _ in range(num_steps):
+        z = torch.randn(num_envs, generator=g)
+        s.add(torch.randn(num_envs, num_obs, generator=g), torch.randn(num_envs, num_actions, generator=g), z,
+              z > 1.0, torch.zeros(num_envs, dtype=torch.bool), z * 0.5, -z.abs(),
+              torch.zeros(num_envs, num_actions), torch.ones(num_envs, num_actions))  # fmt: skip
+    s.compute_returns(torch.zeros(num_envs), 0.99, 0.95)
+    return s
+
+
+def test_update_reads_the_device_once_per_minibatch(monkeypatch):
+    """The update's host syncs (each one idles a GPU): one per minibatch for the KL and the loss's finiteness,
+    plus one for the statistics at the end -- counted as Tensor.item / tolist / bool calls outside torch.optim
+    (Adam's step counters are host tensors: reading them costs no sync)."""
+    import traceback
+
+    from learn.ppo import PPO, build_policy
+
+    cfg = PPOConfig(num_epochs=2, num_minibatches=3, actor_hidden=[8], critic_hidden=[8])
+    ppo = PPO(build_policy(3, 2, cfg), cfg, torch.Generator().manual_seed(1))
+    storage = filled_storage()
+    reads = []
+
+    def counting(name, original):
+        def read(self, *args, **kwargs):
+            caller = traceback.extract_stack()[-2].filename
+            if "torch/optim" not in caller:
+                reads.append((name, caller))
+            return original(self, *args, **kwargs)
+
+        return read
+
+    for name in ("item", "tolist", "__bool__"):
+        monkeypatch.setattr(torch.Tensor, name, counting(name, getattr(torch.Tensor, name)))
+    out = ppo.update(storage)
+    monkeypatch.undo()
+    assert len(reads) == 2 * 3 + 1, reads
+    assert set(out) == {"value_loss", "surrogate_loss", "entropy", "kl", "learning_rate"}
+    assert all(v == v for v in out.values()) and out["value_loss"] > 0.0
+
+
+def test_minibatch_permutations_are_drawn_per_epoch_in_order():
+    """The permutations, drawn up front, are the ones a per-epoch draw from the same generator gives."""
+    storage = filled_storage()
+    g = torch.Generator().manual_seed(5)
+    seen = [b["obs"] for b in storage.minibatches(2, 3, g)]
+    g2 = torch.Generator().manual_seed(5)
+    flat = storage.observations.flatten(0, 1)
+    expected = []
+    for _ in range(3):
+        perm = torch.randperm(flat.shape[0], generator=g2)
+        expected += [flat[perm[:16]], flat[perm[16:]]]
+    for a, b in zip(seen, expected, strict=True):
+        torch.testing.assert_close(a, b)
