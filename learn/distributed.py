@@ -88,6 +88,7 @@ def all_sum(t: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def all_mean(x: float | torch.Tensor, device: str | torch.device = "cpu") -> torch.Tensor:
-    t = torch.as_tensor(x, dtype=torch.float64, device=device)
+def all_mean(x: torch.Tensor) -> torch.Tensor:
+    """Mean of ``x`` over ranks, as float64 on ``x``'s device (NCCL reduces device tensors; no host copy)."""
+    t = x.detach().to(torch.float64)
     return all_sum(t) / (dist.get_world_size() if active() else 1)

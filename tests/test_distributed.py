@@ -142,3 +142,13 @@ def test_torchrun_launches_the_train_app(tmp_path):
     assert [r["iteration"] for r in records] == [1, 2]  # rank 0 alone writes
     assert records[-1]["env_steps"] == 2 * 20 * 8 * 2
     assert "eval/success_rate" in records[-1] and (out / "checkpoint.pt").exists()
+
+
+def test_all_mean_stays_on_the_tensors_device():
+    """The KL of the adaptive learning rate is averaged where it lives: a host copy would sync a GPU per minibatch
+    and mix devices (it broke the update on CUDA once); the meta device stands in for a GPU here."""
+    from learn.distributed import all_mean
+
+    out = all_mean(torch.ones((), device="meta"))
+    assert out.device.type == "meta" and out.dtype == torch.float64
+    assert all_mean(torch.tensor(0.25)).item() == 0.25
