@@ -14,11 +14,8 @@ Flags after ``--`` go to every run (e.g. ``-- --track circle``). Table on stdout
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import json
-import os
-import shutil
 import statistics
 import subprocess
 import sys
@@ -28,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from apps.common import quiet_warp
+from apps.mps import check_mps_available, mps_daemon
 from apps.tasks import get_task
 from learn.config import cli
 from learn.io import write_json
@@ -86,8 +84,8 @@ def validate(cfg: BenchGridConfig) -> None:
         raise ValueError(f"num_envs must be positive, got {cfg.num_envs}")
     if not 1 <= cfg.warmup < cfg.iterations:
         raise ValueError(f"need 1 <= warmup < iterations, got {cfg.warmup}, {cfg.iterations}")
-    if cfg.mps and shutil.which("nvidia-cuda-mps-control") is None:
-        raise ValueError("--mps needs nvidia-cuda-mps-control on PATH")
+    if cfg.mps:
+        check_mps_available()
 
 
 def _run_flags(cfg: BenchGridConfig, num_envs: int) -> list[str]:
@@ -210,23 +208,6 @@ def physics_floor(task: str, n: int, device: str) -> float:
     phys = QuadrotorBatch(params, n, device)
     phys.actions.assign(np.tile(params.hover_action(), (n, 1)))
     return n * timed(phys.step, device, 1.0)
-
-
-@contextlib.contextmanager
-def mps_daemon(enabled: bool):
-    """The environment for the runs: under a fresh CUDA MPS daemon (pipe and log in a temp folder) when enabled."""
-    env = dict(os.environ)
-    if not enabled:
-        yield env
-        return
-    with tempfile.TemporaryDirectory() as tmp:
-        env["CUDA_MPS_PIPE_DIRECTORY"], env["CUDA_MPS_LOG_DIRECTORY"] = f"{tmp}/pipe", f"{tmp}/log"
-        os.makedirs(env["CUDA_MPS_PIPE_DIRECTORY"]), os.makedirs(env["CUDA_MPS_LOG_DIRECTORY"])
-        subprocess.run(["nvidia-cuda-mps-control", "-d"], env=env, check=True)
-        try:
-            yield env
-        finally:
-            subprocess.run(["nvidia-cuda-mps-control"], input=b"quit\n", env=env, check=False)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -19,6 +19,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from apps.mps import check_mps_available, mps_daemon
 from apps.tasks import get_task
 from buffer.strategies import STRATEGIES as BUFFERS
 from learn.config import cli
@@ -45,6 +46,9 @@ class ExperimentConfig:
     pack: int = 1
     """Runs per process, sharing one batched env (apps.train_pack: the same numbers as alone, one simulator for
     all); runs at different iterations go to different packs. 1: one process per run."""
+    mps: bool = False
+    """Run the processes under a CUDA MPS daemon (started and stopped here): on one GPU they then run at the same
+    time instead of taking turns (apps.mps)."""
     out: Path = Path("runs/grid")
     dry_run: bool = False
     """Print what would run and stop."""
@@ -90,6 +94,8 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
         raise ValueError(f"seeds must be distinct and >= 0, got {cfg.seeds}")
     for m in cfg.methods:
         method_flags(m)
+    if cfg.mps:
+        check_mps_available()
     jobs = []
     print(f"plan ({cfg.parallel} at a time; each run reports when it ends):")
     for method in cfg.methods:
@@ -108,7 +114,8 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
     failed: list[str] = []
     running: list[tuple[str, subprocess.Popen, float]] = []
     try:
-        _drain(cfg, jobs, running, failed)
+        with mps_daemon(cfg.mps) as env:
+            _drain(cfg, jobs, running, failed, env)
     finally:  # interrupted (Ctrl-C, SIGTERM): stop the children; their last checkpoints stay resumable
         for _, proc, _ in running:
             proc.terminate()
@@ -141,13 +148,15 @@ def pack_jobs(cfg: ExperimentConfig, names: list[str], extra: list[str]) -> list
     return jobs
 
 
-def _drain(cfg: ExperimentConfig, jobs: list, running: list, failed: list[str]) -> None:
+def _drain(cfg: ExperimentConfig, jobs: list, running: list, failed: list[str], env: dict) -> None:
     while jobs or running:
         while jobs and len(running) < cfg.parallel:
             name, cmd, log_path = jobs.pop(0)
             log_path.parent.mkdir(parents=True, exist_ok=True)
             log = open(log_path, "a")  # noqa: SIM115 -- owned by the child process
-            running.append((name, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT), time.time()))
+            running.append(
+                (name, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), time.time())
+            )
         time.sleep(0.5)
         for item in list(running):
             name, proc, t0 = item

@@ -8,17 +8,9 @@
 # Device calls: as in scripts/gpu_ladder.sh's header, with this script in place of the ladder.
 set -u
 budget=${1:-500}
-out=${OUT:-/tmp/out}
 iter=${BENCH_ITER:-15}
 warm=${BENCH_WARMUP:-5}
-export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=1
-export WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/gpu/warp-cache}
-mkdir -p "$out" "$WARP_CACHE_PATH"
-if [ -d /tmp/gpu/gpusite ]; then
-  case ":${PYTHONPATH:-}:" in *:/tmp/gpu/gpusite:*) ;; *) export PYTHONPATH=/tmp/gpu/gpusite${PYTHONPATH:+:$PYTHONPATH} ;; esac
-fi
-[ -z "${WARP_ISB_ANYMAL_URDF:-}" ] && [ -f /tmp/gpu/anymal.urdf ] && export WARP_ISB_ANYMAL_URDF=/tmp/gpu/anymal.urdf
-nvidia-smi -L 2>/dev/null || echo "nvidia-smi: no GPU"
+source "$(dirname "$0")/gpu_env.sh"  # out, WARP_CACHE_PATH, PYTHONPATH, the URDF, GPU_CACHE_DIR in
 start=$SECONDS
 
 part() {  # name, then apps.bench_grid arguments

@@ -32,24 +32,8 @@
 set -u
 budget=${1:-240}
 deadline=$((SECONDS + budget + 100))
-out=${OUT:-/tmp/out}
-mkdir -p "$out" runs
-export PYTHONUNBUFFERED=1 OMP_NUM_THREADS=1
-export WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/gpu/warp-cache}  # outlives the call while the machine stays warm
-mkdir -p "$WARP_CACHE_PATH"
-if [ -d /tmp/gpu/gpusite ]; then  # the bundle (install-on-device.sh), also when a later call forgot PYTHONPATH
-  case ":${PYTHONPATH:-}:" in *:/tmp/gpu/gpusite:*) ;; *) export PYTHONPATH=/tmp/gpu/gpusite${PYTHONPATH:+:$PYTHONPATH} ;; esac
-fi
-if [ -z "${WARP_ISB_ANYMAL_URDF:-}" ]; then  # the carried URDF without <visual> (.gpu/b travels with call 2 only)
-  if [ -f .gpu/b/anymal.urdf ]; then mkdir -p /tmp/gpu && cp .gpu/b/anymal.urdf /tmp/gpu/anymal.urdf; fi
-  if [ -f /tmp/gpu/anymal.urdf ]; then export WARP_ISB_ANYMAL_URDF=/tmp/gpu/anymal.urdf; fi
-fi
-if [ -n "${LADDER_CACHE_DIR:-}" ] && ls "$LADDER_CACHE_DIR"/warp_cache.txz.part* >/dev/null 2>&1; then
-  # Warp's compiled kernels of an earlier machine (LADDER_CACHE_OUT below, scripts/warp_aot_cache.py): skips
-  # minutes of first compile
-  cat "$LADDER_CACHE_DIR"/warp_cache.txz.part* | tar xJ -C "$WARP_CACHE_PATH" && echo "warp cache: restored $(du -sh "$WARP_CACHE_PATH" | cut -f1) from $LADDER_CACHE_DIR"
-fi
-nvidia-smi -L 2>/dev/null || echo "nvidia-smi: no GPU"
+mkdir -p runs
+source "$(dirname "$0")/gpu_env.sh"  # out, WARP_CACHE_PATH, PYTHONPATH, the URDF, LADDER_CACHE_DIR in
 echo "budget ${budget}s, WARP_ISB_ANYMAL_URDF=${WARP_ISB_ANYMAL_URDF:-<package>}, LADDER_ARGS=${LADDER_ARGS:-}"
 
 names=(ladder_a_flat ladder_b_curriculum ladder_c_paper ladder_s_flat_std05)
@@ -215,12 +199,5 @@ elif [ -f "$a/checkpoint.pt" ] || [ -f "$a/checkpoint.prev.pt" ]; then
 else
   echo "stand-still: skipped, $a has no checkpoint yet"
 fi
-if [ "${LADDER_CACHE_OUT:-0}" = 1 ]; then  # Warp's kernel cache back in <= 2 parts of 15 MB (LADDER_CACHE_DIR)
-  tar cJf /tmp/gpu/warp_cache.txz -C "$WARP_CACHE_PATH" --exclude='*.cu' --exclude='*.o' . &&
-    size=$(stat -c %s /tmp/gpu/warp_cache.txz)
-  if [ "${size:-0}" -le 31457280 ]; then
-    split -b 15M -d /tmp/gpu/warp_cache.txz "$out/warp_cache.txz.part" && echo "warp cache: $size bytes back in $out"
-  else echo "warp cache: $size bytes, too big to bring back"
-  fi
-fi
+if [ "${LADDER_CACHE_OUT:-0}" = 1 ]; then gpu_cache_out; fi  # the kernel cache back (LADDER_CACHE_DIR next time)
 echo "ladder done after $SECONDS s"

@@ -1,5 +1,7 @@
 """The grid runner on CPU with tiny drone runs: parallel processes, resume of unfinished runs, no rework."""
 
+import os
+
 import pytest
 
 from apps.experiment import main, method_flags
@@ -50,3 +52,74 @@ def test_grid_runs_in_parallel_resumes_and_skips_finished(tmp_path, capsys):
 def test_bad_grid_is_rejected(tmp_path):
     with pytest.raises(SystemExit, match="unknown method"):
         main(["--methods", "nope", "--out", str(tmp_path)])
+
+
+@pytest.fixture
+def fake_mps_control(tmp_path, monkeypatch):
+    """An nvidia-cuda-mps-control on PATH that logs how it was called (arguments, stdin, its pipe folder)."""
+    bin_dir, log = tmp_path / "bin", tmp_path / "mps.log"
+    bin_dir.mkdir()
+    tool = bin_dir / "nvidia-cuda-mps-control"
+    tool.write_text(f'#!/bin/sh\necho "args=$* stdin=$(cat) pipe=$CUDA_MPS_PIPE_DIRECTORY" >> {log}\n')
+    tool.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}:{os.environ['PATH']}")
+    return log
+
+
+def test_mps_grid_starts_a_daemon_its_runs_share(tmp_path, monkeypatch, fake_mps_control):
+    """--mps: one daemon started before the runs and told to quit after them; every run process gets its pipe."""
+    import apps.experiment as experiment
+
+    envs, real_popen = [], experiment.subprocess.Popen
+
+    class Finished:
+        returncode = 0
+
+        def poll(self):
+            return 0
+
+    def popen(
+        cmd, *args, env=None, **kwargs
+    ):  # the daemon's control tool runs; the training runs only "finish"
+        if cmd[0] == "nvidia-cuda-mps-control":
+            return real_popen(cmd, *args, env=env, **kwargs)
+        envs.append(env)
+        return Finished()
+
+    monkeypatch.setattr(experiment.subprocess, "Popen", popen)
+    main(["--task", "drone", "--methods", "none", "random", "--seeds", "0", "--parallel", "2", "--mps",
+          "--out", str(tmp_path / "grid"), "--iterations", "1", *TINY])  # fmt: skip
+    calls = fake_mps_control.read_text().splitlines()
+    pipe = calls[0].split("pipe=")[1]
+    assert [c.split(" pipe=")[0] for c in calls] == ["args=-d stdin=", "args= stdin=quit"]
+    assert len(envs) == 2 and all(e["CUDA_MPS_PIPE_DIRECTORY"] == pipe for e in envs)
+
+
+def test_mps_without_the_driver_tools_is_a_one_line_error(tmp_path, monkeypatch):
+    monkeypatch.setenv("PATH", str(tmp_path))
+    with pytest.raises(SystemExit, match="--mps needs nvidia-cuda-mps-control"):
+        main(["--task", "drone", "--methods", "none", "--seeds", "0", "--mps", "--out", str(tmp_path / "g")])
+
+
+def test_gpu_grid_script_brings_back_every_runs_metrics(tmp_path):
+    """scripts/gpu_grid.sh (the device's grid call) on the CPU: the runs train, and grid_runs.tgz holds each run's
+    config.json and metrics.jsonl, what apps.report reads."""
+    import subprocess
+    import sys
+    import tarfile
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "OUT": str(tmp_path / "out"), "GRID_TASK": "drone", "GRID_METHODS": "none random",
+           "GRID_SEEDS": "1", "GRID_DEVICE": "cpu", "GRID_ITERATIONS": "2", "GRID_OUT": str(tmp_path / "g" / "grid"),
+           "GRID_ARGS": " ".join(TINY[3:]), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}  # fmt: skip
+    done = subprocess.run(["bash", str(root / "scripts" / "gpu_grid.sh"), "120"], cwd=root, env=env,
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert "grid: every run finished" in done.stdout, done.stdout + done.stderr
+    with tarfile.open(tmp_path / "out" / "grid_runs.tgz") as tar:
+        names = sorted(tar.getnames())
+        assert names == [
+            f"grid/{r}_s1/{f}" for r in ("none", "random") for f in ("config.json", "metrics.jsonl")
+        ]
+        records = tar.extractfile("grid/random_s1/metrics.jsonl").read().decode().splitlines()
+    assert len(records) == 2

@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# The paper's grid (issue 15) on the GPU machine, a part of it per lease: apps.experiment trains GRID_METHODS x
+# GRID_SEEDS of GRID_TASK side by side under one CUDA MPS daemon, for at most SECONDS; the runs checkpoint every
+# 10 iterations, so calling it again on the same warm machine resumes them (a finished run is skipped). A run
+# has to finish within one lease: 20 quadruped checkpoints (8 MB each) cannot travel to the next machine, so
+# give a lease as many runs as it can finish (two 1024-env quadruped runs take ~13 minutes of training together on
+# an H100) and start the next lease with the next seeds.
+#   [GRID_TASK=quadruped] [GRID_METHODS="none random obs cl"] [GRID_SEEDS="0"] [GRID_PARALLEL=#runs]
+#   [GRID_ITERATIONS=2000] [GRID_ARGS="--eval-every 250 --save-every 10"] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
+#   [GPU_CACHE_DIR=DIR] scripts/gpu_grid.sh SECONDS
+# Device calls: 1. carry [".gpu/a", ".gpu/cache"]: mkdir -p /tmp/gpu && cp .gpu/a/part00 /tmp/gpu/ && cp -r .gpu/cache /tmp/gpu/
+# 2. at once, carry [".gpu/b"]: source .gpu/b/install-on-device.sh && GPU_CACHE_DIR=/tmp/gpu/cache GRID_SEEDS=0 \
+#    GRID_METHODS="random cl" scripts/gpu_grid.sh 450     3+. the same on the warm machine, without the install.
+# Back in $OUT: grid_runs.tgz (config.json and metrics.jsonl of every run; unpack it under docs/data/ and run
+# python -m apps.report on that folder), grid_logs.tgz (the runs' train.log), the experiment's stdout below.
+set -u
+budget=${1:-450}
+source "$(dirname "$0")/gpu_env.sh"
+task=${GRID_TASK:-quadruped}
+methods=${GRID_METHODS:-none random obs cl}
+seeds=${GRID_SEEDS:-0}
+grid=${GRID_OUT:-runs/grid_$task}
+n_runs=$(( $(wc -w <<< "$methods") * $(wc -w <<< "$seeds") ))
+mps=--mps
+command -v nvidia-cuda-mps-control > /dev/null || { mps=; echo "MPS: no nvidia-cuda-mps-control, runs take turns"; }
+echo "grid: $task, methods [$methods], seeds [$seeds], ${GRID_PARALLEL:-$n_runs} at a time, ${budget}s, into $grid"
+# shellcheck disable=SC2086  # word lists
+timeout -k 20 "$budget" python -m apps.experiment --task "$task" --methods $methods --seeds $seeds --iterations "${GRID_ITERATIONS:-2000}" \
+  --parallel "${GRID_PARALLEL:-$n_runs}" $mps --out "$grid" -- --device "${GRID_DEVICE:-cuda:0}" --no-progress \
+  ${GRID_ARGS:---eval-every 250 --save-every 10}
+rc=$?
+case $rc in 0) echo "grid: every run finished" ;; 124|137|143) echo "grid: stopped at the time limit" ;;
+  *) echo "grid: rc $rc" ;; esac
+python - "$grid" <<'PY'
+import sys
+from pathlib import Path
+from learn.io import read_metrics
+for run in sorted(p.parent for p in Path(sys.argv[1]).glob("*/config.json")):
+    recs = read_metrics(run / "metrics.jsonl")
+    ev = [r for r in recs if "eval/return" in r]
+    last = f" eval@{ev[-1]['iteration']} {ev[-1]['eval/return']:.2f}" if ev else ""
+    print(f"{run.name}: iteration {recs[-1]['iteration'] if recs else 0}{last}")
+PY
+tar czf "$out/grid_runs.tgz" -C "$(dirname "$grid")" $(cd "$(dirname "$grid")" && ls -d "$(basename "$grid")"/*/config.json "$(basename "$grid")"/*/metrics.jsonl 2>/dev/null)
+tar czf "$out/grid_logs.tgz" -C "$(dirname "$grid")" $(cd "$(dirname "$grid")" && ls -d "$(basename "$grid")"/*/train.log "$(basename "$grid")"/packs 2>/dev/null)
+if [ "${GRID_CACHE_OUT:-0}" = 1 ]; then gpu_cache_out; fi
+echo "gpu_grid done after $SECONDS s"
