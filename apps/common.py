@@ -65,6 +65,10 @@ class Task:
     """(metric, column label) of the report's final table, the paper's figures first."""
     training_curves: tuple[tuple[str, str], ...] = ()
     """(metric, axis label) of per-iteration training figures the report also plots, where a run logs them."""
+    paper_results: dict[str, dict[str, tuple[float, float | None]]] = field(default_factory=dict)
+    """method -> metric -> (mean, std or None) as the paper reports them, shown beside ours by ``apps.report``."""
+    paper_note: str = ""
+    """What the paper's figures are and how they differ from ours (printed under the report's table)."""
 
 
 def quiet_warp(verbose: bool) -> None:

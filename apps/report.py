@@ -11,6 +11,7 @@ method (the ``--buffer`` of the run, with ablation tags), and writes to ``--out`
 
 from __future__ import annotations
 
+import itertools
 import json
 import sys
 from collections import defaultdict
@@ -26,6 +27,8 @@ from learn.config import cli
 from learn.io import metrics_file, read_metrics, write_json, write_text
 
 METHOD_ORDER = STRATEGIES
+PAPER_CLAIM = ("none", "random", "obs", "cl")
+"""The paper's finding, worst to best: CL-Buffer > Obs-Buffer > Random-Buffer > Vanilla."""
 
 
 @dataclass(kw_only=True)
@@ -110,6 +113,30 @@ def summarise(runs: list[Run]) -> dict:
     return out
 
 
+def ordering(methods: dict, key: str) -> dict:
+    """Whether the paper's order (``PAPER_CLAIM``) holds for ``key`` among the methods present: each method's
+    mean - std above the mean + std of the one before it (non-overlapping +-1 std). ``holds`` needs two methods."""
+    present = [m for m in PAPER_CLAIM if m in methods and methods[m][key]["n"] > 0]
+    pairs = []
+    for lower, upper in itertools.pairwise(present):
+        lo, hi = methods[lower][key], methods[upper][key]
+        pairs.append({"lower": lower, "upper": upper, "higher": hi["mean"] > lo["mean"],
+                      "separated": hi["mean"] - hi["std"] > lo["mean"] + lo["std"]})  # fmt: skip
+    return {"metric": key, "methods": present, "pairs": pairs,
+            "holds": len(present) >= 2 and all(p["separated"] for p in pairs)}  # fmt: skip
+
+
+def ordering_line(result: dict) -> str:
+    if len(result["methods"]) < 2:
+        return "The paper's order (CL > Obs > Random > Vanilla): needs at least two of these methods."
+    chain = " > ".join(reversed(result["methods"]))
+    if result["holds"]:
+        return f"The paper's order holds for {chain} with non-overlapping ±1 std."
+    failed = [f"{p['upper']} vs {p['lower']} ({'overlapping ±1 std' if p['higher'] else 'lower'})"
+              for p in result["pairs"] if not p["separated"]]  # fmt: skip
+    return f"The paper's order {chain} does not hold with non-overlapping ±1 std: {', '.join(failed)}."
+
+
 def plot_curves(
     runs: list[Run], task: str, key: str, label: str, path: Path, kind: str = "validation"
 ) -> None:
@@ -148,16 +175,33 @@ def plot_curves(
     plt.close(fig)
 
 
+def _cell(mean: float, std: float | None) -> str:
+    return f"{mean:.3f}" if std is None else f"{mean:.3f} ± {std:.3f}"
+
+
 def markdown(summary: dict, images: dict[str, list[str]]) -> str:
+    """Per task: our final figures (mean ± std over seeds), the paper's beside them where it gives them, and
+    whether the paper's order of the methods holds."""
     lines = []
     for task, methods in summary.items():
-        cols = TASKS[task].report_metrics
-        lines += [f"## {task}", "", "| method | " + " | ".join(lbl for _, lbl in cols) + " | seeds | iteration |",
-                  "|---" * (len(cols) + 3) + "|"]  # fmt: skip
+        cols, paper = TASKS[task].report_metrics, TASKS[task].paper_results
+        paper_cols = [(k, lbl) for k, lbl in cols if any(k in v for v in paper.values())]
+        header = [lbl for _, lbl in cols] + ["seeds", "iteration"] + [f"paper {lbl}" for _, lbl in paper_cols]
+        lines += [
+            f"## {task}",
+            "",
+            "| method | " + " | ".join(header) + " |",
+            "|---" * (len(header) + 1) + "|",
+        ]
         for method, stats in methods.items():
-            cells = [f"{stats[k]['mean']:.3f} ± {stats[k]['std']:.3f}" for k, _ in cols]
+            cells = [_cell(stats[k]["mean"], stats[k]["std"]) for k, _ in cols]
             first = stats[cols[0][0]]
-            lines.append(f"| {method} | " + " | ".join(cells) + f" | {first['n']} | {first['iteration']} |")
+            cells += [str(first["n"]), str(first["iteration"])]
+            cells += [_cell(*paper[method][k]) if k in paper.get(method, {}) else "–" for k, _ in paper_cols]
+            lines.append(f"| {method} | " + " | ".join(cells) + " |")
+        lines += ["", ordering_line(ordering(methods, cols[0][0]))]
+        if TASKS[task].paper_note:
+            lines += ["", TASKS[task].paper_note]
         lines += [""] + [f"![{task}]({name})" for name in images.get(task, [])] + [""]
     return "\n".join(lines)
 
@@ -181,7 +225,9 @@ def main(argv: list[str] | None = None) -> None:
                 name = f"{task}_train_{key.split('/')[-1]}.png"
                 plot_curves(runs, task, key, label, cfg.out / name, kind="training")
                 images[task].append(name)
-    write_json(cfg.out / "summary.json", summary)
+    summary_json = {task: {**methods, "paper_order": ordering(methods, TASKS[task].report_metrics[0][0])}
+                    for task, methods in summary.items()}  # fmt: skip
+    write_json(cfg.out / "summary.json", summary_json)
     write_text(cfg.out / "summary.md", markdown(summary, images))
     print(markdown(summary, images))
 

@@ -120,6 +120,17 @@ def make_play_env(cfg: QuadrupedTrainConfig, num_envs: int, device: str, seed: i
     return QuadrupedEnv(validation_config(cfg), num_envs, device, seed=seed)
 
 
+PAPER_TABLE_I = {  # validation reward Overall / Easy / Hard, 5 seeds (Messikommer et al. 2024, Table I)
+    method: dict(zip(("eval/return", "eval/return_easy", "eval/return_hard"), cells, strict=True))
+    for method, cells in {
+        "none": ((9.21, 0.43), (10.19, 0.46), (7.62, 0.44)),
+        "random": ((9.58, 0.36), (10.45, 0.35), (8.14, 0.43)),
+        "obs": ((10.40, 0.33), (11.13, 0.30), (9.19, 0.38)),
+        "cl": ((10.90, 0.15), (11.81, 0.08), (9.46, 0.36)),
+    }.items()
+}
+
+
 QUADRUPED = Task(
     name="quadruped", app="apps.train_quadruped", config=QuadrupedTrainConfig, env=QuadrupedEnv, prepare=prepare, make_envs=make_envs,
     make_play_env=make_play_env, owns=lambda data: "track" not in data,
@@ -127,6 +138,9 @@ QUADRUPED = Task(
     report_metrics=(("eval/return", "Overall"), ("eval/return_easy", "Easy"), ("eval/return_hard", "Hard")),
     training_curves=(("env/terrain_level", "mean terrain level"),
                      ("train/episode_length", "episode length [steps]")),
+    paper_results=PAPER_TABLE_I,
+    paper_note="paper: Table I, mean ± std over 5 seeds at iteration 2000. Our validation sums the dt-scaled reward "
+               "over 20 s episodes, so the absolute scale differs; compare ratios and the order of the methods.",
 )  # fmt: skip
 
 
