@@ -113,14 +113,14 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
         return []
     failed: list[str] = []
     running: list[tuple[str, subprocess.Popen, float]] = []
-    try:
-        with mps_daemon(cfg.mps) as env:
+    with mps_daemon(cfg.mps) as env:  # the daemon quits only after its clients, the runs, have ended
+        try:
             _drain(cfg, jobs, running, failed, env)
-    finally:  # interrupted (Ctrl-C, SIGTERM): stop the children; their last checkpoints stay resumable
-        for _, proc, _ in running:
-            proc.terminate()
-        for _, proc, _ in running:
-            proc.wait()
+        finally:  # interrupted (Ctrl-C, SIGTERM): stop the children; their last checkpoints stay resumable
+            for _, proc, _ in running:
+                proc.terminate()
+            for _, proc, _ in running:
+                proc.wait()
     return failed
 
 

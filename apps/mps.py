@@ -30,7 +30,8 @@ def mps_daemon(enabled: bool):
     with tempfile.TemporaryDirectory() as tmp:
         env["CUDA_MPS_PIPE_DIRECTORY"], env["CUDA_MPS_LOG_DIRECTORY"] = f"{tmp}/pipe", f"{tmp}/log"
         os.makedirs(env["CUDA_MPS_PIPE_DIRECTORY"]), os.makedirs(env["CUDA_MPS_LOG_DIRECTORY"])
-        subprocess.run([CONTROL, "-d"], env=env, check=True)
+        if subprocess.run([CONTROL, "-d"], env=env).returncode != 0:
+            raise ValueError(f"{CONTROL} -d could not start an MPS daemon")
         try:
             yield env
         finally:

@@ -6,7 +6,8 @@ method (the ``--buffer`` of the run, with ablation tags), and writes to ``--out`
   Overall / Easy / Hard validation reward, like the paper's Table I; drone: success rate and lap time);
 - ``<task>_<metric>.png``: validation curves over iterations, one line per method with a ±std band, and the
   task's training curves (the quadruped's terrain level and episode length) where the runs log them;
-- ``summary.json``: the same numbers, machine-readable.
+- ``summary.json``: the same numbers, machine-readable; ``paper_order.json``: per task, whether the paper's order
+  of the methods holds (see ``ordering``).
 """
 
 from __future__ import annotations
@@ -115,21 +116,30 @@ def summarise(runs: list[Run]) -> dict:
 
 def ordering(methods: dict, key: str) -> dict:
     """Whether the paper's order (``PAPER_CLAIM``) holds for ``key`` among the methods present: each method's
-    mean - std above the mean + std of the one before it (non-overlapping +-1 std). ``holds`` needs two methods."""
+    mean - std above the mean + std of the one before it (non-overlapping +-1 std). Decided (``holds`` true or
+    false) only for two or more methods, each with at least two seeds, all at the same iteration; else None."""
     present = [m for m in PAPER_CLAIM if m in methods and methods[m][key]["n"] > 0]
     pairs = []
     for lower, upper in itertools.pairwise(present):
         lo, hi = methods[lower][key], methods[upper][key]
         pairs.append({"lower": lower, "upper": upper, "higher": hi["mean"] > lo["mean"],
                       "separated": hi["mean"] - hi["std"] > lo["mean"] + lo["std"]})  # fmt: skip
-    return {"metric": key, "methods": present, "pairs": pairs,
-            "holds": len(present) >= 2 and all(p["separated"] for p in pairs)}  # fmt: skip
+    stats = [methods[m][key] for m in present]
+    why_undecided = None
+    if len(present) < 2:
+        why_undecided = "needs at least two of these methods"
+    elif min(st["n"] for st in stats) < 2:
+        why_undecided = "needs at least two seeds per method"
+    elif len({st["iteration"] for st in stats}) > 1:
+        why_undecided = "the methods' last evaluations are at different iterations"
+    holds = None if why_undecided else all(p["separated"] for p in pairs)
+    return {"metric": key, "methods": present, "pairs": pairs, "holds": holds, "undecided": why_undecided}
 
 
 def ordering_line(result: dict) -> str:
-    if len(result["methods"]) < 2:
-        return "The paper's order (CL > Obs > Random > Vanilla): needs at least two of these methods."
-    chain = " > ".join(reversed(result["methods"]))
+    chain = " > ".join(reversed(result["methods"])) or "CL > Obs > Random > Vanilla"
+    if result["holds"] is None:
+        return f"The paper's order ({chain}): undecided, {result['undecided']}."
     if result["holds"]:
         return f"The paper's order holds for {chain} with non-overlapping ±1 std."
     failed = [f"{p['upper']} vs {p['lower']} ({'overlapping ±1 std' if p['higher'] else 'lower'})"
@@ -225,9 +235,9 @@ def main(argv: list[str] | None = None) -> None:
                 name = f"{task}_train_{key.split('/')[-1]}.png"
                 plot_curves(runs, task, key, label, cfg.out / name, kind="training")
                 images[task].append(name)
-    summary_json = {task: {**methods, "paper_order": ordering(methods, TASKS[task].report_metrics[0][0])}
-                    for task, methods in summary.items()}  # fmt: skip
-    write_json(cfg.out / "summary.json", summary_json)
+    write_json(cfg.out / "summary.json", summary)
+    write_json(cfg.out / "paper_order.json",
+               {task: ordering(methods, TASKS[task].report_metrics[0][0]) for task, methods in summary.items()})  # fmt: skip
     write_text(cfg.out / "summary.md", markdown(summary, images))
     print(markdown(summary, images))
 

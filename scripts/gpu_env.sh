@@ -26,9 +26,12 @@ fi
 nvidia-smi -L 2>/dev/null || echo "nvidia-smi: no GPU"
 
 gpu_cache_out() {  # Warp's kernel cache into $out as warp_cache.txz.part* (<= 2 parts of 15 MB: 2 of a call's 8 files)
-  tar cJf /tmp/gpu/warp_cache.txz -C "$WARP_CACHE_PATH" --exclude='*.cu' --exclude='*.o' . &&
-    size=$(stat -c %s /tmp/gpu/warp_cache.txz)
-  if [ "${size:-0}" -le 31457280 ]; then
+  mkdir -p /tmp/gpu && rm -f /tmp/gpu/warp_cache.txz
+  if ! tar cJf /tmp/gpu/warp_cache.txz -C "$WARP_CACHE_PATH" --exclude='*.cu' --exclude='*.o' .; then
+    echo "warp cache: packing failed, nothing brought back"; return
+  fi
+  local size; size=$(stat -c %s /tmp/gpu/warp_cache.txz)
+  if [ "$size" -le 31457280 ]; then
     split -b 15M -d /tmp/gpu/warp_cache.txz "$out/warp_cache.txz.part" && echo "warp cache: $size bytes back in $out"
   else echo "warp cache: $size bytes, too big to bring back"
   fi

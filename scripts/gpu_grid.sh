@@ -6,7 +6,7 @@
 # give a lease as many runs as it can finish (two 1024-env quadruped runs take ~13 minutes of training together on
 # an H100) and start the next lease with the next seeds.
 #   [GRID_TASK=quadruped] [GRID_METHODS="none random obs cl"] [GRID_SEEDS="0"] [GRID_PARALLEL=#runs]
-#   [GRID_ITERATIONS=2000] [GRID_ARGS="--eval-every 250 --save-every 10"] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
+#   [GRID_ITERATIONS=2000] [GRID_ARGS="--eval-every 250 --save-every 10" (empty: no flags)] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
 #   [GPU_CACHE_DIR=DIR] scripts/gpu_grid.sh SECONDS
 # Device calls: 1. carry [".gpu/a", ".gpu/cache"]: mkdir -p /tmp/gpu && cp .gpu/a/part00 /tmp/gpu/ && cp -r .gpu/cache /tmp/gpu/
 # 2. at once, carry [".gpu/b"]: source .gpu/b/install-on-device.sh && GPU_CACHE_DIR=/tmp/gpu/cache GRID_SEEDS=0 \
@@ -27,7 +27,7 @@ echo "grid: $task, methods [$methods], seeds [$seeds], ${GRID_PARALLEL:-$n_runs}
 # shellcheck disable=SC2086  # word lists
 timeout -k 20 "$budget" python -m apps.experiment --task "$task" --methods $methods --seeds $seeds --iterations "${GRID_ITERATIONS:-2000}" \
   --parallel "${GRID_PARALLEL:-$n_runs}" $mps --out "$grid" -- --device "${GRID_DEVICE:-cuda:0}" --no-progress \
-  ${GRID_ARGS:---eval-every 250 --save-every 10}
+  ${GRID_ARGS---eval-every 250 --save-every 10}
 rc=$?
 case $rc in 0) echo "grid: every run finished" ;; 124|137|143) echo "grid: stopped at the time limit" ;;
   *) echo "grid: rc $rc" ;; esac
@@ -41,7 +41,14 @@ for run in sorted(p.parent for p in Path(sys.argv[1]).glob("*/config.json")):
     last = f" eval@{ev[-1]['iteration']} {ev[-1]['eval/return']:.2f}" if ev else ""
     print(f"{run.name}: iteration {recs[-1]['iteration'] if recs else 0}{last}")
 PY
-tar czf "$out/grid_runs.tgz" -C "$(dirname "$grid")" $(cd "$(dirname "$grid")" && ls -d "$(basename "$grid")"/*/config.json "$(basename "$grid")"/*/metrics.jsonl 2>/dev/null)
-tar czf "$out/grid_logs.tgz" -C "$(dirname "$grid")" $(cd "$(dirname "$grid")" && ls -d "$(basename "$grid")"/*/train.log "$(basename "$grid")"/packs 2>/dev/null)
+bring_back() {  # tarball $1 of the files under the grid folder matching the patterns $2...; none: no tarball
+  local name=$1; shift
+  local files; files=$(cd "$(dirname "$grid")" && for p in "$@"; do ls -d "$(basename "$grid")"/$p 2>/dev/null; done)
+  if [ -z "$files" ]; then echo "$name: nothing to bring back"; return; fi
+  # shellcheck disable=SC2086  # a word list of paths without spaces (run names)
+  tar czf "$out/$name" -C "$(dirname "$grid")" $files
+}
+bring_back grid_runs.tgz "*/config.json" "*/metrics.jsonl"
+bring_back grid_logs.tgz "*/train.log" packs
 if [ "${GRID_CACHE_OUT:-0}" = 1 ]; then gpu_cache_out; fi
 echo "gpu_grid done after $SECONDS s"

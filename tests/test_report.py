@@ -78,8 +78,8 @@ def test_gzipped_metrics_read_like_plain_ones(grid):
 
 
 def test_paper_figures_beside_ours_and_the_order_check(grid, tmp_path):
-    """The quadruped table carries Table I's figures; CL (10 ± 1) above Vanilla (5 ± 0) with no overlap holds the
-    paper's order; a third method inside CL's band breaks it."""
+    """The quadruped table carries Table I's figures; CL (10 ± 1, 2 seeds) above Vanilla (5, 1 seed) is
+    undecided (one seed); with two Vanilla seeds it holds, and a third method inside CL's band breaks it."""
     from apps.report import ordering
 
     out = tmp_path / "report"
@@ -87,12 +87,19 @@ def test_paper_figures_beside_ours_and_the_order_check(grid, tmp_path):
     md = (out / "summary.md").read_text()
     assert "| paper Overall | paper Easy | paper Hard |" in md
     assert "| cl | 10.000 ± 1.000 | 11.000 ± 1.000 | 9.000 ± 1.000 | 2 | 100 | 10.900 ± 0.150 |" in md
-    assert "The paper's order holds for cl > none with non-overlapping ±1 std." in md
+    assert "The paper's order (cl > none): undecided, needs at least two seeds per method." in md
     assert "| cl+accumulate+argpartition | 0.500 ± 0.000 | 10.000 ± 0.000 | 1 | 100 | – |" in md  # drone
     s = summarise(find_runs([grid]))
+    s["quadruped"]["none"]["eval/return"]["n"] = 2
+    assert ordering(s["quadruped"], "eval/return")["holds"] is True
     s["quadruped"]["obs"] = {"eval/return": {"mean": 9.5, "std": 0.2, "n": 2, "iteration": 100}}
     result = ordering(s["quadruped"], "eval/return")
-    assert result["methods"] == ["none", "obs", "cl"] and not result["holds"]
+    assert result["methods"] == ["none", "obs", "cl"] and result["holds"] is False
     assert [(p["lower"], p["upper"], p["separated"]) for p in result["pairs"]] == [
         ("none", "obs", True), ("obs", "cl", False)]  # fmt: skip
-    assert json.loads((out / "summary.json").read_text())["quadruped"]["paper_order"]["holds"] is True
+    s["quadruped"]["obs"]["eval/return"]["iteration"] = 50
+    assert (
+        ordering(s["quadruped"], "eval/return")["undecided"]
+        == "the methods' last evaluations are at different iterations"
+    )
+    assert json.loads((out / "paper_order.json").read_text())["quadruped"]["methods"] == ["none", "cl"]
