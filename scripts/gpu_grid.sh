@@ -43,7 +43,7 @@ for run in sorted(p.parent for p in Path(sys.argv[1]).glob("*/config.json")):
 PY
 bring_back() {  # tarball $1 of the files under the grid folder matching the patterns $2...; none: no tarball
   local name=$1; shift
-  local files; files=$(cd "$(dirname "$grid")" && for p in "$@"; do ls -d "$(basename "$grid")"/$p 2>/dev/null; done)
+  local files; files=$(cd "$(dirname "$grid")" 2>/dev/null && for p in "$@"; do ls -d "$(basename "$grid")"/$p 2>/dev/null; done)
   if [ -z "$files" ]; then echo "$name: nothing to bring back"; return; fi
   # shellcheck disable=SC2086  # a word list of paths without spaces (run names)
   tar czf "$out/$name" -C "$(dirname "$grid")" $files
