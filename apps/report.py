@@ -189,9 +189,14 @@ def _cell(mean: float, std: float | None) -> str:
     return f"{mean:.3f}" if std is None else f"{mean:.3f} ± {std:.3f}"
 
 
-def markdown(summary: dict, images: dict[str, list[str]]) -> str:
+def paper_orders(summary: dict) -> dict:
+    """task -> ``ordering`` of its methods on the task's first report metric (the paper's headline figure)."""
+    return {task: ordering(methods, TASKS[task].report_metrics[0][0]) for task, methods in summary.items()}
+
+
+def markdown(summary: dict, images: dict[str, list[str]], orders: dict) -> str:
     """Per task: our final figures (mean ± std over seeds), the paper's beside them where it gives them, and
-    whether the paper's order of the methods holds."""
+    whether the paper's order of the methods holds (``orders``: ``paper_orders(summary)``)."""
     lines = []
     for task, methods in summary.items():
         cols, paper = TASKS[task].report_metrics, TASKS[task].paper_results
@@ -209,7 +214,7 @@ def markdown(summary: dict, images: dict[str, list[str]]) -> str:
             cells += [str(first["n"]), str(first["iteration"])]
             cells += [_cell(*paper[method][k]) if k in paper.get(method, {}) else "–" for k, _ in paper_cols]
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
-        lines += ["", ordering_line(ordering(methods, cols[0][0]))]
+        lines += ["", ordering_line(orders[task])]
         if TASKS[task].paper_note:
             lines += ["", TASKS[task].paper_note]
         lines += [""] + [f"![{task}]({name})" for name in images.get(task, [])] + [""]
@@ -235,11 +240,12 @@ def main(argv: list[str] | None = None) -> None:
                 name = f"{task}_train_{key.split('/')[-1]}.png"
                 plot_curves(runs, task, key, label, cfg.out / name, kind="training")
                 images[task].append(name)
+    orders = paper_orders(summary)
+    text = markdown(summary, images, orders)
     write_json(cfg.out / "summary.json", summary)
-    write_json(cfg.out / "paper_order.json",
-               {task: ordering(methods, TASKS[task].report_metrics[0][0]) for task, methods in summary.items()})  # fmt: skip
-    write_text(cfg.out / "summary.md", markdown(summary, images))
-    print(markdown(summary, images))
+    write_json(cfg.out / "paper_order.json", orders)
+    write_text(cfg.out / "summary.md", text)
+    print(text)
 
 
 if __name__ == "__main__":

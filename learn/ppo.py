@@ -112,7 +112,8 @@ class PPO:
         One host sync per minibatch (the KL that sets the learning rate and the loss's finiteness, read
         together); the loss statistics are summed on the device and read once at the end."""
         cfg = self.cfg
-        sums = None
+        names = ("value_loss", "surrogate_loss", "entropy", "kl")
+        sums = None  # (4,) float64 on the device, in the order of names
         n = 0
         for batch in storage.minibatches(cfg.num_minibatches, cfg.num_epochs, self.generator):
             dist = self.policy.distribution(batch["obs"])
@@ -162,9 +163,7 @@ class PPO:
             ).double()
             sums = stats if sums is None else sums + stats
             n += 1
-        names = ("value_loss", "surrogate_loss", "entropy", "kl")
         totals = sums.tolist() if sums is not None else [0.0] * len(names)
-        sums = dict(zip(names, totals, strict=True))
-        out = {k: v / max(n, 1) for k, v in sums.items()}
+        out = {name: total / max(n, 1) for name, total in zip(names, totals, strict=True)}
         out["learning_rate"] = self.learning_rate
         return out
