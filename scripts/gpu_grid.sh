@@ -6,7 +6,7 @@
 # give a lease as many runs as it can finish (two 1024-env quadruped runs take ~13 minutes of training together on
 # an H100) and start the next lease with the next seeds.
 #   [GRID_TASK=quadruped] [GRID_METHODS="none random obs cl"] [GRID_SEEDS="0"] [GRID_PARALLEL=#runs]
-#   [GRID_ITERATIONS=2000] [GRID_ARGS="--eval-every 250 --save-every 10" (empty: no flags)] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
+#   [GRID_PACK=1 (runs per process, apps.train_pack)] [GRID_ITERATIONS=2000] [GRID_ARGS="--eval-every 250 --save-every 10" (empty: no flags)] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
 #   [GPU_CACHE_DIR=DIR] scripts/gpu_grid.sh SECONDS
 # Device calls: 1. carry [".gpu/a", ".gpu/cache"]: mkdir -p /tmp/gpu && cp .gpu/a/part00 /tmp/gpu/ && cp -r .gpu/cache /tmp/gpu/
 # 2. at once, carry [".gpu/b"]: source .gpu/b/install-on-device.sh && GPU_CACHE_DIR=/tmp/gpu/cache GRID_SEEDS=0 \
@@ -26,7 +26,7 @@ command -v nvidia-cuda-mps-control > /dev/null || { mps=; echo "MPS: no nvidia-c
 echo "grid: $task, methods [$methods], seeds [$seeds], ${GRID_PARALLEL:-$n_runs} at a time, ${budget}s, into $grid"
 # shellcheck disable=SC2086  # word lists
 timeout -k 20 "$budget" python -m apps.experiment --task "$task" --methods $methods --seeds $seeds --iterations "${GRID_ITERATIONS:-2000}" \
-  --parallel "${GRID_PARALLEL:-$n_runs}" $mps --out "$grid" -- --device "${GRID_DEVICE:-cuda:0}" --no-progress \
+  --parallel "${GRID_PARALLEL:-$n_runs}" --pack "${GRID_PACK:-1}" $mps --out "$grid" -- --device "${GRID_DEVICE:-cuda:0}" --no-progress \
   ${GRID_ARGS---eval-every 250 --save-every 10}
 rc=$?
 case $rc in 0) echo "grid: every run finished" ;; 124|137|143) echo "grid: stopped at the time limit" ;;

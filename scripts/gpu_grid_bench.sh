@@ -23,12 +23,12 @@ part() {  # name, then apps.bench_grid arguments
 }
 
 part qproc --task quadruped --runs 1 4 8
-part qpack --task quadruped --runs 4 8 20 --pack
-part dpack --task drone --runs 40 --pack -- --track split_s
-part dproc --task drone --runs 40 -- --track split_s
 if command -v nvidia-cuda-mps-control > /dev/null; then
   part qmps --task quadruped --runs 4 8 --mps
 else
   echo "qmps: no nvidia-cuda-mps-control on this machine"
 fi
+part qpack --task quadruped --runs 4 8 20 --pack
+part dpack --task drone --runs 40 --pack -- --track split_s
+part dproc --task drone --runs 40 -- --track split_s
 echo "done after $((SECONDS - start)) s"
