@@ -18,6 +18,7 @@ where an iteration's time goes beyond the physics (the grid issue's targets).
 from __future__ import annotations
 
 import contextlib
+import copy
 import gzip
 import shutil
 import tempfile
@@ -117,6 +118,52 @@ def profile_iteration(runner: OnPolicyRunner, device: str, out_dir: Path, n: int
     return res
 
 
+def compare_updates(runner: OnPolicyRunner, device: str, repeats: int = 3) -> dict[str, float]:
+    """One rollout, then the PPO update from the same state (policy, Adam, learning rate, minibatch draws)
+    eagerly and as a CUDA graph (``PPOConfig.cuda_graph``): each one's best time of ``repeats`` [ms], after a
+    warm-up (the capture), and the largest parameter difference between the two results."""
+    ppo = runner.ppo
+    runner.rollout()
+    policy0 = copy.deepcopy(ppo.policy.state_dict())
+    adam0 = {
+        id(p): {k: v.detach().clone() for k, v in ppo.optimizer.state[p].items()}
+        for p in ppo.policy.parameters()
+    }
+    lr0, gen0, graph0 = ppo.learning_rate, ppo.generator.get_state(), ppo.cfg.cuda_graph
+
+    def restore() -> None:
+        ppo.policy.load_state_dict(policy0)  # in place: the graph keeps its tensors
+        for p in ppo.policy.parameters():
+            for k, v in adam0[id(p)].items():
+                ppo.optimizer.state[p][k].copy_(v)
+        ppo.learning_rate = lr0
+        for group in ppo.optimizer.param_groups:
+            if not isinstance(group["lr"], torch.Tensor):
+                group["lr"] = lr0
+        ppo.generator.set_state(gen0)
+
+    res, after = {}, {}
+    for name, graph in (("eager", False), ("graph", True)):
+        ppo.cfg.cuda_graph = graph
+        times = []
+        for _ in range(repeats + 1):
+            restore()
+            wp.synchronize_device(device)
+            t0 = time.perf_counter()
+            ppo.update(runner.storage, runner.hooks)
+            wp.synchronize_device(device)
+            times.append(time.perf_counter() - t0)
+        res[f"update_{name}_ms"] = 1e3 * min(times[1:])
+        after[name] = [p.detach().clone() for p in ppo.policy.parameters()]
+    res["update_graph_max_param_diff"] = max(
+        float((a - b).abs().max()) for a, b in zip(after["eager"], after["graph"], strict=True)
+    )
+    ppo.cfg.cuda_graph = graph0
+    restore()
+    runner.storage.clear()
+    return res
+
+
 def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
     t0 = time.perf_counter()
     env = QuadrupedEnv(cfg.env, n, device, seed=0)
@@ -146,6 +193,22 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
         runner.learn()
         wp.synchronize_device(device)
         res["iteration"] = samples * cfg.iterations / (time.perf_counter() - t0)
+        if device.startswith("cuda"):
+            try:
+                res.update(compare_updates(runner, device))
+            except RuntimeError as e:  # a capture that fails is a result too; the rest of the benchmark goes on
+                res["update_graph_error"] = f"{type(e).__name__}: {e}"[:500]
+                print(f"update graph: {res['update_graph_error']}", flush=True)
+                runner.ppo.cfg.cuda_graph, runner.ppo.captured = False, None
+                runner.storage.clear()
+            graph0, runner.ppo.cfg.cuda_graph = runner.ppo.cfg.cuda_graph, not runner.ppo.cfg.cuda_graph
+            t0 = time.perf_counter()
+            runner.cfg.iterations = runner.iteration + cfg.iterations
+            runner.learn()
+            wp.synchronize_device(device)
+            other = "iteration_graph" if runner.ppo.cfg.cuda_graph else "iteration_eager"
+            res[other] = samples * cfg.iterations / (time.perf_counter() - t0)
+            runner.ppo.cfg.cuda_graph = graph0
         if cfg.profile is not None:
             res.update(profile_iteration(runner, device, cfg.profile, n))
         runner.close_logs()

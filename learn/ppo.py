@@ -8,6 +8,7 @@ from typing import Literal
 import torch
 from torch import nn
 
+from learn.distributed import active as distributed_active
 from learn.distributed import all_mean, average_gradients
 from learn.hooks import GradStepHooks
 from learn.modules import ActorCritic
@@ -48,6 +49,9 @@ class PPOConfig:
     """Initial action standard deviation."""
     normalize_obs: bool = True
     """Running mean/std observation normalisation."""
+    cuda_graph: bool = False
+    """On CUDA, replay the update's minibatch step as one CUDA graph without host syncs (the update is
+    launch-bound); off where a hook watches the grad steps (the CL buffer) or under torchrun."""
 
     def validate(self) -> None:
         """One-line errors for settings PPO cannot run with."""
@@ -64,6 +68,10 @@ class PPOConfig:
         for name in ("actor_hidden", "critic_hidden"):
             v = getattr(self, name)
             require(p + name, v, len(v) >= 1 and all(isinstance(w, int) and w >= 1 for w in v), "widths >= 1")
+
+
+LOSS_NAMES = ("value_loss", "surrogate_loss", "entropy", "kl")
+"""The update's statistics, averaged over its minibatches."""
 
 
 def adapt_learning_rate(lr: float, kl: float, cfg: PPOConfig) -> float:
@@ -105,40 +113,27 @@ class PPO:
         self.learning_rate = cfg.learning_rate
         self.optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate)
         self.generator = generator
+        self.captured = None  # learn.captured_update.CapturedUpdate, built at the first graphed update
 
     def update(self, storage: RolloutStorage, hooks: GradStepHooks | None = None) -> dict[str, float]:
         """Minibatch epochs of the clipped surrogate + clipped value loss - entropy bonus; returns mean losses.
 
         One host sync per minibatch (the KL that sets the learning rate and the loss's finiteness, read
-        together); the loss statistics are summed on the device and read once at the end."""
+        together); the loss statistics are summed on the device and read once at the end. On CUDA with
+        ``cfg.cuda_graph`` (and no hook watching the grad steps, one process) the steps replay as one CUDA graph
+        without host syncs instead (``learn.captured_update``)."""
+        if self._use_graph(hooks):
+            if self.captured is None:
+                from learn.captured_update import CapturedUpdate
+
+                self.captured = CapturedUpdate(self, capture=True)
+            return self.captured.update(storage)
         cfg = self.cfg
-        names = ("value_loss", "surrogate_loss", "entropy", "kl")
-        sums = None  # (4,) float64 on the device, in the order of names
+        sums = None  # (4,) float64 on the device, in the order of LOSS_NAMES
         n = 0
         for batch in storage.minibatches(cfg.num_minibatches, cfg.num_epochs, self.generator):
-            dist = self.policy.distribution(batch["obs"])
-            log_prob = dist.log_prob(batch["actions"]).sum(-1)
-            values = self.policy.evaluate(batch["obs"])
-            entropy = dist.entropy().sum(-1)
-            with torch.no_grad():
-                kl = all_mean(gaussian_kl(batch["mu"], batch["sigma"], dist.mean, dist.stddev).mean())
-
-            ratio = torch.exp(log_prob - batch["log_probs"])
-            adv = batch["advantages"]
-            surrogate = -torch.min(
-                ratio * adv, torch.clamp(ratio, 1.0 - cfg.clip, 1.0 + cfg.clip) * adv
-            ).mean()
-            if cfg.use_clipped_value_loss:
-                clipped = batch["values"] + (values - batch["values"]).clamp(-cfg.clip, cfg.clip)
-                value_loss = torch.max(
-                    (values - batch["returns"]).square(), (clipped - batch["returns"]).square()
-                )
-                value_loss = value_loss.mean()
-            else:
-                value_loss = (values - batch["returns"]).square().mean()
-            loss = surrogate + cfg.value_loss_coef * value_loss - cfg.entropy_coef * entropy.mean()
-
-            kl_value, finite = torch.stack([kl, torch.isfinite(loss).to(kl.dtype)]).tolist()
+            loss, stats = self.minibatch_losses(batch)
+            kl_value, finite = torch.stack([stats[3], torch.isfinite(loss).to(stats.dtype)]).tolist()
             if not finite:
                 raise FloatingPointError("non-finite PPO loss; refusing to step the optimiser")
             if cfg.schedule == "adaptive":
@@ -150,20 +145,65 @@ class PPO:
             self.optimizer.zero_grad()
             loss.backward()
             average_gradients(self.policy.parameters())
-            # actor and critic are clipped separately (rsl-rl-lib 5): the value loss's large gradients must not
-            # shrink the policy's step
-            nn.utils.clip_grad_norm_(self.policy.actor_parameters(), cfg.max_grad_norm)
-            nn.utils.clip_grad_norm_(self.policy.critic.parameters(), cfg.max_grad_norm)
+            self.clip_gradients()
             self.optimizer.step()
             if hooks is not None:
                 hooks.after_grad_step(self)
-
-            stats = torch.stack(
-                [value_loss.detach(), surrogate.detach(), entropy.mean().detach(), kl]
-            ).double()
             sums = stats if sums is None else sums + stats
             n += 1
-        totals = sums.tolist() if sums is not None else [0.0] * len(names)
-        out = {name: total / max(n, 1) for name, total in zip(names, totals, strict=True)}
+        totals = sums.tolist() if sums is not None else [0.0] * len(LOSS_NAMES)
+        return self.loss_means(totals, n)
+
+    def minibatch_losses(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """The minibatch's PPO loss and its statistics (LOSS_NAMES, float64 on the device)."""
+        cfg = self.cfg
+        dist = self.policy.distribution(batch["obs"])
+        log_prob = dist.log_prob(batch["actions"]).sum(-1)
+        values = self.policy.evaluate(batch["obs"])
+        entropy = dist.entropy().sum(-1)
+        with torch.no_grad():
+            kl = all_mean(gaussian_kl(batch["mu"], batch["sigma"], dist.mean, dist.stddev).mean())
+
+        ratio = torch.exp(log_prob - batch["log_probs"])
+        adv = batch["advantages"]
+        surrogate = -torch.min(ratio * adv, torch.clamp(ratio, 1.0 - cfg.clip, 1.0 + cfg.clip) * adv).mean()
+        if cfg.use_clipped_value_loss:
+            clipped = batch["values"] + (values - batch["values"]).clamp(-cfg.clip, cfg.clip)
+            value_loss = torch.max(
+                (values - batch["returns"]).square(), (clipped - batch["returns"]).square()
+            )
+            value_loss = value_loss.mean()
+        else:
+            value_loss = (values - batch["returns"]).square().mean()
+        loss = surrogate + cfg.value_loss_coef * value_loss - cfg.entropy_coef * entropy.mean()
+        stats = torch.stack([value_loss.detach(), surrogate.detach(), entropy.mean().detach(), kl]).double()
+        return loss, stats
+
+    def clip_gradients(self) -> None:
+        """Actor and critic clipped separately (rsl-rl-lib 5): the value loss's large gradients must not shrink
+        the policy's step."""
+        nn.utils.clip_grad_norm_(self.policy.actor_parameters(), self.cfg.max_grad_norm)
+        nn.utils.clip_grad_norm_(self.policy.critic.parameters(), self.cfg.max_grad_norm)
+
+    def loss_means(self, totals: list[float], n: int) -> dict[str, float]:
+        out = {name: total / max(n, 1) for name, total in zip(LOSS_NAMES, totals, strict=True)}
         out["learning_rate"] = self.learning_rate
         return out
+
+    def _use_graph(self, hooks: GradStepHooks | None) -> bool:
+        on_cuda = next(self.policy.parameters()).device.type == "cuda"
+        watched = hooks is not None and hooks.watches_grad_steps
+        return self.cfg.cuda_graph and on_cuda and not watched and not distributed_active()
+
+    def load_optimizer(self, state: dict, learning_rate: float) -> None:
+        """Adam's state from a checkpoint, in the eager form (float lr, host step counts) whichever form saved
+        it; a captured update is rebuilt around the new state tensors at its next use."""
+        self.optimizer.load_state_dict(state)
+        self.learning_rate = float(learning_rate)
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.learning_rate
+            group["capturable"] = False
+        for st in self.optimizer.state.values():
+            if "step" in st:
+                st["step"] = st["step"].detach().to("cpu", torch.float32)
+        self.captured = None

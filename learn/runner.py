@@ -308,10 +308,7 @@ class OnPolicyRunner:
         """Restore everything ``save`` wrote, so that training continues exactly (CPU, fixed seed)."""
         self.iteration = int(ck["iteration"])
         self.policy.load_state_dict(ck["policy"])
-        self.ppo.optimizer.load_state_dict(ck["optimizer"])
-        self.ppo.learning_rate = float(ck["learning_rate"])
-        for group in self.ppo.optimizer.param_groups:
-            group["lr"] = self.ppo.learning_rate
+        self.ppo.load_optimizer(ck["optimizer"], ck["learning_rate"])
         self.hooks.load_state_dict(ck["hooks"])
         torch.set_rng_state(ck["torch_rng"].cpu())
         if ck["cuda_rng"] and torch.cuda.is_available():

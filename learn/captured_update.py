@@ -1,0 +1,147 @@
+"""PPO's update without host syncs, its minibatch step replayed as one CUDA graph (grid issue: the update is
+launch-bound, ~220 ms of launches around ~30 ms of kernels at 1024 quadruped envs on an H100).
+
+The eager update (``PPO.update``) reads the device once per minibatch: the KL that sets the learning rate and the
+loss's finiteness. Here both stay on the device:
+- the adaptive learning rate is a device scalar that Adam reads (``capturable=True`` on CUDA), updated by the same
+  rule as ``learn.ppo.adapt_learning_rate``;
+- a minibatch whose loss is not finite is stepped and then undone: every parameter and Adam state tensor goes back
+  to its value before the step, and so do all later minibatches' steps; the update then raises
+  ``FloatingPointError`` with the policy and optimiser as they were before the bad minibatch, as the eager update
+  leaves them.
+The statistics, the learning rate and the finiteness flag are read once, after the last minibatch.
+
+Capturing needs a few warm-up steps (cuBLAS handles, autograd's buffers); they run on copies' worth of state: the
+parameters and Adam's state are saved before and restored after, so the warm-up leaves no trace. On the CPU the
+same step runs eagerly (``capture=False``): the tests compare it with the eager update there.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import torch
+
+from learn.ppo import LOSS_NAMES
+
+if TYPE_CHECKING:
+    from learn.ppo import PPO, PPOConfig
+    from learn.storage import RolloutStorage
+
+WARMUP_STEPS = 3
+"""Eager steps on a side stream before capturing (torch's CUDA-graph recipe)."""
+
+
+def adapted_learning_rate(lr: torch.Tensor, kl: torch.Tensor, cfg: PPOConfig) -> torch.Tensor:
+    """``learn.ppo.adapt_learning_rate`` on device scalars (no host sync)."""
+    shrink = (lr / 1.5).clamp_min(cfg.lr_min)
+    grow = (lr * 1.5).clamp_max(cfg.lr_max)
+    small = (kl > 0.0) & (kl < 0.5 * cfg.desired_kl)
+    return torch.where(kl > 2.0 * cfg.desired_kl, shrink, torch.where(small, grow, lr))
+
+
+class CapturedUpdate:
+    """The update of ``ppo`` (its policy, Adam and config) as static-shape device steps; ``capture`` on CUDA."""
+
+    def __init__(self, ppo: PPO, capture: bool):
+        self.ppo = ppo
+        opt = ppo.optimizer
+        self.params = [p for group in opt.param_groups for p in group["params"]]
+        self.device = self.params[0].device
+        if capture and self.device.type != "cuda":
+            raise ValueError(f"a CUDA graph needs the policy on CUDA, it is on {self.device}")
+        self.capture = capture
+        self.lr = torch.tensor(float(ppo.learning_rate), device=self.device)
+        for group in opt.param_groups:
+            group["lr"] = self.lr
+            group["capturable"] = capture
+        self.state = self._adam_state(opt, capture)
+        self.guarded = self.params + self.state
+        self.saved = [torch.empty_like(t) for t in self.guarded]
+        self.bad = torch.zeros((), dtype=torch.bool, device=self.device)
+        self.sums = torch.zeros(len(LOSS_NAMES), dtype=torch.float64, device=self.device)
+        self.batch: dict[str, torch.Tensor] | None = None
+        self.graph: torch.cuda.CUDAGraph | None = None
+
+    def _adam_state(self, opt: torch.optim.Adam, capture: bool) -> list[torch.Tensor]:
+        """Adam's per-parameter tensors, created now where the first step would (zero moments, step 0), so that
+        the guard and the graph see all of them; step counts on the device when captured."""
+        if any(g["amsgrad"] or g["weight_decay"] or g["maximize"] for g in opt.param_groups):
+            raise ValueError("the captured update expects PPO's plain Adam")
+        tensors = []
+        for p in self.params:
+            st = opt.state[p]
+            if not st:
+                st["step"] = torch.tensor(0.0)
+                st["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                st["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+            st["step"] = st["step"].detach().to(self.device if capture else "cpu", torch.float32)
+            tensors += [st["step"], st["exp_avg"], st["exp_avg_sq"]]
+        return tensors
+
+    def update(self, storage: RolloutStorage) -> dict[str, float]:
+        """``PPO.update`` (same minibatches, same draws of the PPO's generator) with one host sync at the end."""
+        ppo, cfg = self.ppo, self.ppo.cfg
+        self.bad.zero_()
+        self.sums.zero_()
+        self.lr.fill_(ppo.learning_rate)
+        n = 0
+        for batch in storage.minibatches(cfg.num_minibatches, cfg.num_epochs, ppo.generator):
+            self._load(batch)
+            if self.capture and self.graph is None:
+                self._capture()
+            if self.graph is not None:
+                self.graph.replay()
+            else:
+                self._step()
+            n += 1
+        bad, lr, *totals = torch.cat([self.bad.double()[None], self.lr.double()[None], self.sums]).tolist()
+        if bad:
+            raise FloatingPointError("non-finite PPO loss; refusing to step the optimiser")
+        ppo.learning_rate = lr
+        return ppo.loss_means(totals, n)
+
+    def _load(self, batch: dict[str, torch.Tensor]) -> None:
+        if self.batch is None:
+            self.batch = {k: torch.empty_like(v) for k, v in batch.items()}
+        for k, v in batch.items():
+            if v.shape != self.batch[k].shape:
+                raise ValueError(
+                    f"minibatch {k} changed shape {tuple(self.batch[k].shape)} -> {tuple(v.shape)}"
+                )
+            self.batch[k].copy_(v)
+
+    def _step(self) -> None:
+        """One minibatch: the loss, the learning rate from its KL, the clipped Adam step, undone if not finite."""
+        ppo = self.ppo
+        loss, stats = ppo.minibatch_losses(self.batch)
+        ok = torch.isfinite(loss) & ~self.bad
+        self.bad |= ~ok
+        if ppo.cfg.schedule == "adaptive":
+            self.lr.copy_(torch.where(ok, adapted_learning_rate(self.lr, stats[3], ppo.cfg), self.lr))
+        ppo.optimizer.zero_grad()
+        loss.backward()
+        ppo.clip_gradients()
+        torch._foreach_copy_(self.saved, self.guarded)
+        ppo.optimizer.step()
+        with torch.no_grad():
+            for t, before in zip(self.guarded, self.saved, strict=True):
+                t.copy_(torch.where(ok, t, before))
+        self.sums += torch.where(ok, stats, torch.zeros_like(stats))
+
+    def _capture(self) -> None:
+        """Warm up on a side stream, restore what the warm-up changed, then record ``_step`` as the graph."""
+        keep = [t.detach().clone() for t in (*self.guarded, self.lr, self.bad, self.sums)]
+        side = torch.cuda.Stream(self.device)
+        side.wait_stream(torch.cuda.current_stream(self.device))
+        with torch.cuda.stream(side):
+            for _ in range(WARMUP_STEPS):
+                self._step()
+        torch.cuda.current_stream(self.device).wait_stream(side)
+        with torch.no_grad():
+            for t, v in zip((*self.guarded, self.lr, self.bad, self.sums), keep, strict=True):
+                t.copy_(v)
+        self.ppo.optimizer.zero_grad(set_to_none=True)
+        self.graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(self.graph):
+            self._step()
