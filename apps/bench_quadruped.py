@@ -201,6 +201,7 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
                 print(f"update graph: {res['update_graph_error']}", flush=True)
                 runner.ppo.cfg.cuda_graph, runner.ppo.captured = False, None
                 runner.storage.clear()
+        if device.startswith("cuda") and "update_graph_error" not in res:
             graph0, runner.ppo.cfg.cuda_graph = runner.ppo.cfg.cuda_graph, not runner.ppo.cfg.cuda_graph
             t0 = time.perf_counter()
             runner.cfg.iterations = runner.iteration + cfg.iterations
