@@ -232,6 +232,11 @@ def main(argv: list[str] | None = None) -> None:
             f"{r['num_envs']:>6} "
             + " ".join(f"{r[k]:>22,.3f}" if "over" in k else f"{r[k]:>22,.0f}" for k in keys)
         )
+    for r in rows:
+        extra = {k: v for k, v in r.items() if k.startswith(("update_", "iteration_graph", "iteration_eager"))}
+        if extra:
+            print(f"{r['num_envs']:>6} " + ", ".join(f"{k} {v:,.6g}" if isinstance(v, float) else f"{k} {v}"
+                                                   for k, v in extra.items()))  # fmt: skip
     if cfg.out is not None:
         cfg.out.parent.mkdir(parents=True, exist_ok=True)
         write_json(cfg.out, {"device": device, "name": name, "results": rows})
