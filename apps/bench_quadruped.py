@@ -196,7 +196,7 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
         if device.startswith("cuda"):
             try:
                 res.update(compare_updates(runner, device))
-            except RuntimeError as e:  # a capture that fails is a result too; the rest of the benchmark goes on
+            except RuntimeError as e:  # a failed capture is a result too: the benchmark goes on
                 res["update_graph_error"] = f"{type(e).__name__}: {e}"[:500]
                 print(f"update graph: {res['update_graph_error']}", flush=True)
                 runner.ppo.cfg.cuda_graph, runner.ppo.captured = False, None
@@ -233,7 +233,7 @@ def main(argv: list[str] | None = None) -> None:
             + " ".join(f"{r[k]:>22,.3f}" if "over" in k else f"{r[k]:>22,.0f}" for k in keys)
         )
     for r in rows:
-        extra = {k: v for k, v in r.items() if k.startswith(("update_", "iteration_graph", "iteration_eager"))}
+        extra = {k: v for k, v in r.items() if k.startswith(("update_", "iteration_graph", "iteration_e"))}
         if extra:
             print(f"{r['num_envs']:>6} " + ", ".join(f"{k} {v:,.6g}" if isinstance(v, float) else f"{k} {v}"
                                                    for k, v in extra.items()))  # fmt: skip
