@@ -10,11 +10,10 @@
 #   [LADDER_RUNGS="a b c s"] [LADDER_ARGS="..."] [QUAD_DEVICE=cuda:0] scripts/gpu_ladder.sh SECONDS
 # Device calls (after scripts/gpu_bundle.sh and scripts/warp_aot_cache.py here, see below):
 # 1. carry [".gpu/a", ".gpu/cache"]: mkdir -p /tmp/gpu && cp .gpu/a/part00 /tmp/gpu/ && cp -r .gpu/cache /tmp/gpu/
-# 2. at once, carry [".gpu/b"]: source .gpu/b/install-on-device.sh && cp .gpu/b/anymal.urdf /tmp/gpu/ &&
-#    export PYTHONPATH=/tmp/gpu/gpusite:. WARP_ISB_ANYMAL_URDF=/tmp/gpu/anymal.urdf &&
+# 2. at once, carry [".gpu/b"]: source .gpu/b/install-on-device.sh &&
 #    LADDER_CACHE_DIR=/tmp/gpu/cache LADDER_CACHE_OUT=1 LADDER_MPS=1 scripts/gpu_ladder.sh 450
-# 3+. same warm machine, carry [] (or [".gpu/seed"]): export PYTHONPATH=/tmp/gpu/gpusite:.
-#    WARP_ISB_ANYMAL_URDF=/tmp/gpu/anymal.urdf && LADDER_MPS=1 scripts/gpu_ladder.sh 480
+# 3+. same warm machine, carry [] (or [".gpu/seed"]): LADDER_MPS=1 scripts/gpu_ladder.sh 480
+# (scripts/gpu_env.sh, sourced below, puts the bundle on PYTHONPATH and copies the carried URDF to /tmp/gpu.)
 # LADDER_ARGS: extra train_quadruped flags for every rung; QUAD_DEVICE: e.g. cpu for a local smoke test.
 # Runs stop after SECONDS; the whole script ends within SECONDS + 100 s (the stand-still run is most of the 100).
 # Results go to $OUT (a device call brings back 8 files: run at most two rungs per call when checkpoints come back;
