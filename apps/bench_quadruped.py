@@ -118,12 +118,18 @@ def profile_iteration(runner: OnPolicyRunner, device: str, out_dir: Path, n: int
     return res
 
 
+def eager_optimizer(ppo) -> None:
+    """Adam back in its eager form (float lr, host step counts); a captured update is dropped."""
+    ppo.load_optimizer(copy.deepcopy(ppo.optimizer.state_dict()), ppo.learning_rate)
+
+
 def compare_updates(runner: OnPolicyRunner, device: str, repeats: int = 3) -> dict[str, float]:
     """One rollout, then the PPO update from the same state (policy, Adam, learning rate, minibatch draws)
     eagerly and as a CUDA graph (``PPOConfig.cuda_graph``): each one's best time of ``repeats`` [ms], after a
     warm-up (the capture), and the largest parameter difference between the two results."""
     ppo = runner.ppo
     runner.rollout()
+    eager_optimizer(ppo)  # the eager arm steps the eager Adam, whatever the runs before used
     policy0 = copy.deepcopy(ppo.policy.state_dict())
     adam0 = {
         id(p): {k: v.detach().clone() for k, v in ppo.optimizer.state[p].items()}
@@ -154,10 +160,11 @@ def compare_updates(runner: OnPolicyRunner, device: str, repeats: int = 3) -> di
             wp.synchronize_device(device)
             times.append(time.perf_counter() - t0)
         res[f"update_{name}_ms"] = 1e3 * min(times[1:])
+        res[f"update_{name}_learning_rate"] = ppo.learning_rate
         after[name] = [p.detach().clone() for p in ppo.policy.parameters()]
-    res["update_graph_max_param_diff"] = max(
-        float((a - b).abs().max()) for a, b in zip(after["eager"], after["graph"], strict=True)
-    )
+    pairs = list(zip(after["eager"], after["graph"], strict=True))
+    res["update_graph_max_param_diff"] = max(float((a - b).abs().max()) for a, b in pairs)
+    res["update_graph_max_rel_diff"] = max(float(((a - b).abs() / (a.abs() + 1e-6)).max()) for a, b in pairs)
     ppo.cfg.cuda_graph = graph0
     restore()
     runner.storage.clear()
@@ -203,6 +210,8 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
                 runner.storage.clear()
         if device.startswith("cuda") and "update_graph_error" not in res:
             graph0, runner.ppo.cfg.cuda_graph = runner.ppo.cfg.cuda_graph, not runner.ppo.cfg.cuda_graph
+            if not runner.ppo.cfg.cuda_graph:
+                eager_optimizer(runner.ppo)
             t0 = time.perf_counter()
             runner.cfg.iterations = runner.iteration + cfg.iterations
             runner.learn()
@@ -210,6 +219,8 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
             other = "iteration_graph" if runner.ppo.cfg.cuda_graph else "iteration_eager"
             res[other] = samples * cfg.iterations / (time.perf_counter() - t0)
             runner.ppo.cfg.cuda_graph = graph0
+            if not graph0:
+                eager_optimizer(runner.ppo)
         if cfg.profile is not None:
             res.update(profile_iteration(runner, device, cfg.profile, n))
         runner.close_logs()

@@ -96,9 +96,9 @@ class CapturedUpdate:
                 self._step()
             n += 1
         bad, lr, *totals = torch.cat([self.bad.double()[None], self.lr.double()[None], self.sums]).tolist()
+        ppo.learning_rate = lr  # after a bad minibatch: adapted up to the last good one, as the eager update
         if bad:
             raise FloatingPointError("non-finite PPO loss; refusing to step the optimiser")
-        ppo.learning_rate = lr
         return ppo.loss_means(totals, n)
 
     def _load(self, batch: dict[str, torch.Tensor]) -> None:
@@ -122,7 +122,8 @@ class CapturedUpdate:
         ppo.optimizer.zero_grad()
         loss.backward()
         ppo.clip_gradients()
-        torch._foreach_copy_(self.saved, self.guarded)
+        with torch.no_grad():
+            torch._foreach_copy_(self.saved, self.guarded)
         ppo.optimizer.step()
         with torch.no_grad():
             for t, before in zip(self.guarded, self.saved, strict=True):
@@ -130,18 +131,24 @@ class CapturedUpdate:
         self.sums += torch.where(ok, stats, torch.zeros_like(stats))
 
     def _capture(self) -> None:
-        """Warm up on a side stream, restore what the warm-up changed, then record ``_step`` as the graph."""
-        keep = [t.detach().clone() for t in (*self.guarded, self.lr, self.bad, self.sums)]
-        side = torch.cuda.Stream(self.device)
-        side.wait_stream(torch.cuda.current_stream(self.device))
-        with torch.cuda.stream(side):
-            for _ in range(WARMUP_STEPS):
+        """Warm up on a side stream, restore what the warm-up changed, then record ``_step`` as the graph (on the
+        policy's device: the capture stream is the current device's)."""
+        tracked = (*self.guarded, self.lr, self.bad, self.sums)
+        keep = [t.detach().clone() for t in tracked]
+        with torch.cuda.device(self.device):
+            side = torch.cuda.Stream()
+            side.wait_stream(torch.cuda.current_stream())
+            try:
+                with torch.cuda.stream(side):
+                    for _ in range(WARMUP_STEPS):
+                        self._step()
+            finally:
+                torch.cuda.current_stream().wait_stream(side)
+                with torch.no_grad():
+                    for t, v in zip(tracked, keep, strict=True):
+                        t.copy_(v)
+            self.ppo.optimizer.zero_grad(set_to_none=True)
+            graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(graph):
                 self._step()
-        torch.cuda.current_stream(self.device).wait_stream(side)
-        with torch.no_grad():
-            for t, v in zip((*self.guarded, self.lr, self.bad, self.sums), keep, strict=True):
-                t.copy_(v)
-        self.ppo.optimizer.zero_grad(set_to_none=True)
-        self.graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(self.graph):
-            self._step()
+        self.graph = graph  # only a capture that completed is replayed

@@ -19,7 +19,9 @@ def twin_ppos(cfg: PPOConfig, updates_before: int = 0) -> tuple[PPO, PPO]:
         a.update(filled_storage())
     b = PPO(copy.deepcopy(a.policy), cfg, torch.Generator())
     b.generator.set_state(a.generator.get_state())
-    b.optimizer.load_state_dict(copy.deepcopy(a.optimizer.state_dict()))  # not shared: its tensors are the originals
+    b.optimizer.load_state_dict(
+        copy.deepcopy(a.optimizer.state_dict())
+    )  # not shared: its tensors are the originals
     b.learning_rate = a.learning_rate
     return a, b
 
@@ -45,7 +47,7 @@ def test_captured_update_matches_the_eager_update(updates_before):
 def test_a_non_finite_minibatch_leaves_the_state_of_the_step_before(monkeypatch):
     """A NaN loss in the third minibatch: FloatingPointError, and policy + Adam exactly where the eager update
     stops (after two steps), not where the later minibatches would have taken them."""
-    cfg = PPOConfig(num_epochs=2, num_minibatches=3, actor_hidden=[8], critic_hidden=[8])
+    cfg = PPOConfig(num_epochs=2, num_minibatches=3, actor_hidden=[8], critic_hidden=[8], desired_kl=1e-4)
     eager, resident = twin_ppos(cfg)
     captured = CapturedUpdate(resident, capture=False)
     for ppo in (eager, resident):
@@ -61,6 +63,8 @@ def test_a_non_finite_minibatch_leaves_the_state_of_the_step_before(monkeypatch)
         eager.update(filled_storage())
     with pytest.raises(FloatingPointError):
         captured.update(filled_storage())
+    assert eager.learning_rate < cfg.learning_rate  # adapted by the two good minibatches
+    assert resident.learning_rate == pytest.approx(eager.learning_rate, rel=1e-6)
     for p, q in zip(eager.policy.parameters(), resident.policy.parameters(), strict=True):
         assert torch.isfinite(q).all()
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
