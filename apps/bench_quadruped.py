@@ -165,6 +165,27 @@ def compare_updates(runner: OnPolicyRunner, device: str, repeats: int = 3) -> di
     pairs = list(zip(after["eager"], after["graph"], strict=True))
     res["update_graph_max_param_diff"] = max(float((a - b).abs().max()) for a, b in pairs)
     res["update_graph_max_rel_diff"] = max(float(((a - b).abs() / (a.abs() + 1e-6)).max()) for a, b in pairs)
+    # the guard: one NaN advantage spoils the first minibatch that draws it; both must raise and leave the same state
+    adv = runner.storage.advantages
+    clean = adv.clone()
+    adv.view(-1)[0] = float("nan")
+    for name, graph in (("eager", False), ("graph", True)):
+        ppo.cfg.cuda_graph = graph
+        restore()
+        try:
+            ppo.update(runner.storage, runner.hooks)
+            after[name] = None
+        except FloatingPointError:
+            after[name] = [p.detach().clone() for p in ppo.policy.parameters()]
+    adv.copy_(clean)
+    res["update_nan_guard_same"] = (
+        after["eager"] is not None
+        and after["graph"] is not None
+        and all(
+            torch.allclose(a, b, rtol=1e-4, atol=1e-6)
+            for a, b in zip(after["eager"], after["graph"], strict=True)
+        )
+    )
     ppo.cfg.cuda_graph = graph0
     restore()
     runner.storage.clear()
