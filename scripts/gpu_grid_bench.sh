@@ -1,12 +1,16 @@
 #!/usr/bin/env bash
 # Issue 15's measurement on one GPU (bundle installed, ../shared/gpu/README.md): many runs at once, as K processes
 # (design a, with and without CUDA MPS when the machine has it) and as one pack (design b, apps.train_pack), for
-#   quadruped: K = 1 4 8 of 1024 envs (processes), K = 4 8 20 (pack); drone: K = 40 of 100 envs (pack and processes).
-# Every measurement trains --iterations ITER (first WARMUP left out) and measures the physics floor in the same
-# process first. Each JSON goes to $OUT; the table lines to stdout. Stops starting new measurements after SECONDS.
-#   [BENCH_ITER=15] [BENCH_WARMUP=5] [BENCH_PARTS="qproc qmps qpack dpack dproc"] [BENCH_QPACK="4 8 20"]
-#   [BENCH_QMPS="4 8"] [BENCH_TRAIN_ARGS="--ppo.cuda-graph" (train flags for every run)] [BENCH_TAG=_graph (JSON name suffix)]
-#   scripts/gpu_grid_bench.sh SECONDS
+#   quadruped: K = 1 4 8 of 1024 envs (processes), K = 4 8 20 (pack); drone: K = 40 of 100 envs (pack and processes);
+# and one run's throughput (part "single": apps.bench_quadruped at 1024 and 4096 envs, the update eager and as a
+# CUDA graph; part "base": the same at 1024 envs from an older checkout in BENCH_BASE_DIR, for a side-by-side).
+# Every grid measurement trains --iterations ITER (first WARMUP left out) and measures the physics floor in the
+# same process first. Each JSON goes to $OUT; the table lines to stdout. Stops starting new measurements after
+# SECONDS. A part measured by an earlier call on the same warm machine is skipped (its JSON is kept in
+# /tmp/gpu/bench_done), so every call can be the same command: it goes on where the last one stopped.
+#   [BENCH_ITER=15] [BENCH_WARMUP=5] [BENCH_PARTS="single base qproc qmps qpack dpack dproc"] [BENCH_QPACK="4 8 20"]
+#   [BENCH_QMPS="4 8"] [BENCH_TRAIN_ARGS="--ppo.cuda-graph" (train flags for every run)] [BENCH_TAG=_graph (JSON name
+#   suffix)] [BENCH_BASE_DIR=DIR (part "base")] scripts/gpu_grid_bench.sh SECONDS
 # Device calls: as in scripts/gpu_ladder.sh's header, with this script in place of the ladder.
 set -u
 budget=${1:-500}
@@ -15,19 +19,48 @@ warm=${BENCH_WARMUP:-5}
 source "$(dirname "$0")/gpu_env.sh"  # out, WARP_CACHE_PATH, PYTHONPATH, the URDF, GPU_CACHE_DIR in
 start=$SECONDS
 
+done_dir=/tmp/gpu/bench_done
+mkdir -p "$done_dir"
+
+wanted() {  # name, json: 0 when the part is to run now (listed, budget left, not measured before)
+  case " ${BENCH_PARTS:-single base qproc qmps qpack dpack dproc} " in *" $1 "*) ;; *) return 1 ;; esac
+  if [ -f "$done_dir/$2" ]; then echo "$1: measured by an earlier call ($2)"; return 1; fi
+  if [ $((SECONDS - start)) -ge "$budget" ]; then echo "$1: skipped (budget spent)"; return 1; fi
+}
+
+finish() {  # json: keep it for later calls when the part wrote it
+  if [ -s "$out/$1" ]; then cp "$out/$1" "$done_dir/$1"; else echo "$1: not written"; fi
+}
+
+left() { echo $((budget - (SECONDS - start) + 60)); }
+
+single() {  # name, json, then apps.bench_quadruped arguments
+  local name=$1 json=$2; shift 2
+  wanted "$name" "$json" || return
+  echo "== $name: bench_quadruped $*"
+  timeout -k 10 "$(left)" python -m apps.bench_quadruped --out "$out/$json" "$@" 2>&1 | grep -v "^Module\|^Warning\|^To disable" | tail -8
+  finish "$json"
+}
+
 part() {  # name, then apps.bench_grid arguments
   local name=$1; shift
-  if [ $((SECONDS - start)) -ge "$budget" ]; then echo "$name: skipped (budget spent)"; return; fi
-  case " ${BENCH_PARTS:-qproc qmps qpack dpack dproc} " in *" $name "*) ;; *) return ;; esac
+  local json="grid_$name${BENCH_TAG:-}.json"
+  wanted "$name" "$json" || return
   local train=()  # BENCH_TRAIN_ARGS after the part's own train flags (after its "--", or a new one)
   if [ -n "${BENCH_TRAIN_ARGS:-}" ]; then
     case " $* " in *" -- "*) ;; *) train=(--) ;; esac
     read -r -a more <<< "$BENCH_TRAIN_ARGS"; train+=("${more[@]}")
   fi
   echo "== $name: $* ${train[*]}"
-  timeout -k 10 $((budget - (SECONDS - start) + 60)) python -m apps.bench_grid --iterations "$iter" --warmup "$warm" \
-    --out "$out/grid_$name${BENCH_TAG:-}.json" "$@" "${train[@]}" 2>&1 | grep -v "^Module\|^Warning\|^To disable" | tail -6
+  timeout -k 10 "$(left)" python -m apps.bench_grid --iterations "$iter" --warmup "$warm" \
+    --out "$out/$json" "$@" "${train[@]}" 2>&1 | grep -v "^Module\|^Warning\|^To disable" | tail -6
+  finish "$json"
 }
+
+single single bench_quadruped.json --sizes 1024 4096
+if [ -n "${BENCH_BASE_DIR:-}" ]; then  # the older checkout's own apps, sim and learn come first on the path
+  (cd "$BENCH_BASE_DIR" && export PYTHONPATH="$PWD:${PYTHONPATH:-}" && single base bench_quadruped_base.json --sizes 1024)
+fi
 
 part qproc --task quadruped --runs 1 4 8
 if command -v nvidia-cuda-mps-control > /dev/null; then
