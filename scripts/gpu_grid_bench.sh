@@ -19,7 +19,7 @@ warm=${BENCH_WARMUP:-5}
 source "$(dirname "$0")/gpu_env.sh"  # out, WARP_CACHE_PATH, PYTHONPATH, the URDF, GPU_CACHE_DIR in
 start=$SECONDS
 
-done_dir=/tmp/gpu/bench_done
+done_dir=${BENCH_DONE_DIR:-/tmp/gpu/bench_done}
 mkdir -p "$done_dir"
 
 wanted() {  # name, json: 0 when the part is to run now (listed, budget left, not measured before)

@@ -123,3 +123,37 @@ def test_gpu_grid_script_brings_back_every_runs_metrics(tmp_path):
         ]
         records = tar.extractfile("grid/random_s1/metrics.jsonl").read().decode().splitlines()
     assert len(records) == 2
+
+
+def test_gpu_grid_bench_script_goes_on_where_the_last_call_stopped(tmp_path):
+    """scripts/gpu_grid_bench.sh with a stand-in python that only writes its --out JSON: the first call measures
+    the parts that fit its budget (1 s, and a part takes 2: just the first), the second skips what the first measured and runs the
+    rest, with the train flags after the part's own."""
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    shim = tmp_path / "bin"
+    shim.mkdir()
+    (shim / "python").write_text(
+        '#!/bin/bash\necho "ran $*"\nfor a in "$@"; do [ "$prev" = --out ] && echo "{}" > "$a"; prev=$a; done\nsleep 2\n'
+    )
+    (shim / "python").chmod(0o755)
+    env = {**os.environ, "OUT": str(tmp_path / "out"), "BENCH_DONE_DIR": str(tmp_path / "done"),
+           "BENCH_PARTS": "single dpack", "BENCH_TRAIN_ARGS": "--ppo.cuda-graph", "BENCH_TAG": "_graph",
+           "WARP_CACHE_PATH": str(tmp_path / "cache"), "PATH": f"{shim}:{os.environ['PATH']}"}  # fmt: skip
+
+    def call(seconds: str) -> str:
+        done = subprocess.run(["bash", str(root / "scripts" / "gpu_grid_bench.sh"), seconds], cwd=root, env=env,
+                              capture_output=True, text=True, timeout=60)  # fmt: skip
+        return done.stdout
+
+    first = call("1")
+    assert "ran -m apps.bench_quadruped --out" in first and "dpack: skipped (budget spent)" in first, first
+    second = call("100")
+    assert "single: measured by an earlier call (bench_quadruped.json)" in second, second
+    assert "--task drone --runs 40 --pack -- --track split_s --ppo.cuda-graph" in second, second
+    assert sorted(p.name for p in (tmp_path / "done").iterdir()) == [
+        "bench_quadruped.json",
+        "grid_dpack_graph.json",
+    ]
