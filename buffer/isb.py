@@ -272,10 +272,6 @@ class InitialStateBuffer(RunnerHooks):
             return torch.cat([self.policy.evaluate(chunk) for chunk in obs.split(65536)])
 
     # --- around the PPO update (CL only) -----------------------------------------------------------------------
-    @property
-    def watches_grad_steps(self) -> bool:
-        return self.projection is not None
-
     def before_update(self, ppo: PPO, storage: RolloutStorage) -> None:
         self._segments = None
         self._cl_loss = []

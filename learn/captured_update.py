@@ -25,6 +25,7 @@ import torch
 from learn.ppo import LOSS_NAMES
 
 if TYPE_CHECKING:
+    from learn.hooks import GradStepHooks
     from learn.ppo import PPO, PPOConfig
     from learn.storage import RolloutStorage
 
@@ -79,8 +80,11 @@ class CapturedUpdate:
             tensors += [st["step"], st["exp_avg"], st["exp_avg_sq"]]
         return tensors
 
-    def update(self, storage: RolloutStorage) -> dict[str, float]:
-        """``PPO.update`` (same minibatches, same draws of the PPO's generator) with one host sync at the end."""
+    def update(self, storage: RolloutStorage, hooks: GradStepHooks | None = None) -> dict[str, float]:
+        """``PPO.update`` (same minibatches, same draws of the PPO's generator) with one host sync at the end.
+
+        ``hooks`` run eagerly around every step, as in the eager update (the CL-Buffer trains its projection
+        there): they see the parameters before and after the step; ``ppo.learning_rate`` moves only at the end."""
         ppo, cfg = self.ppo, self.ppo.cfg
         self.bad.zero_()
         self.sums.zero_()
@@ -90,10 +94,14 @@ class CapturedUpdate:
             self._load(batch)
             if self.capture and self.graph is None:
                 self._capture()
+            if hooks is not None:
+                hooks.before_grad_step(ppo)
             if self.graph is not None:
                 self.graph.replay()
             else:
                 self._step()
+            if hooks is not None:
+                hooks.after_grad_step(ppo)
             n += 1
         bad, lr, *totals = torch.cat([self.bad.double()[None], self.lr.double()[None], self.sums]).tolist()
         ppo.learning_rate = lr  # after a bad minibatch: adapted up to the last good one, as the eager update

@@ -21,9 +21,6 @@ if TYPE_CHECKING:
 class GradStepHooks:
     """Called around every optimiser step of the PPO update (the CL buffer measures the critic here)."""
 
-    watches_grad_steps: bool = False
-    """True where the methods below do something: the PPO update then steps eagerly, not as a CUDA graph."""
-
     def before_grad_step(self, ppo: PPO) -> None: ...
 
     def after_grad_step(self, ppo: PPO) -> None: ...

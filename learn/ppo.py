@@ -51,7 +51,7 @@ class PPOConfig:
     """Running mean/std observation normalisation."""
     cuda_graph: bool = False
     """On CUDA, replay the update's minibatch step as one CUDA graph without host syncs (the update is
-    launch-bound); off where a hook watches the grad steps (the CL buffer) or under torchrun."""
+    launch-bound); not under torchrun (the gradients are averaged across ranks between backward and step)."""
 
     def validate(self) -> None:
         """One-line errors for settings PPO cannot run with."""
@@ -120,14 +120,14 @@ class PPO:
 
         One host sync per minibatch (the KL that sets the learning rate and the loss's finiteness, read
         together); the loss statistics are summed on the device and read once at the end. On CUDA with
-        ``cfg.cuda_graph`` (and no hook watching the grad steps, one process) the steps replay as one CUDA graph
-        without host syncs instead (``learn.captured_update``)."""
-        if self._use_graph(hooks):
+        ``cfg.cuda_graph`` (one process) the steps replay as one CUDA graph without host syncs instead
+        (``learn.captured_update``)."""
+        if self._use_graph():
             if self.captured is None:
                 from learn.captured_update import CapturedUpdate
 
                 self.captured = CapturedUpdate(self, capture=True)
-            return self.captured.update(storage)
+            return self.captured.update(storage, hooks)
         cfg = self.cfg
         sums = None  # (4,) float64 on the device, in the order of LOSS_NAMES
         n = 0
@@ -190,10 +190,9 @@ class PPO:
         out["learning_rate"] = self.learning_rate
         return out
 
-    def _use_graph(self, hooks: GradStepHooks | None) -> bool:
+    def _use_graph(self) -> bool:
         on_cuda = next(self.policy.parameters()).device.type == "cuda"
-        watched = hooks is not None and hooks.watches_grad_steps
-        return self.cfg.cuda_graph and on_cuda and not watched and not distributed_active()
+        return self.cfg.cuda_graph and on_cuda and not distributed_active()
 
     def load_optimizer(self, state: dict, learning_rate: float) -> None:
         """Adam's state from a checkpoint, in the eager form (float lr, host step counts) whichever form saved

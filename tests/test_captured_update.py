@@ -44,6 +44,34 @@ def test_captured_update_matches_the_eager_update(updates_before):
     assert torch.equal(eager.generator.get_state(), resident.generator.get_state())
 
 
+class CriticProbe:
+    """Grad-step hooks that record the critic's value of a fixed observation before and after every step (what
+    the CL-Buffer's projection step reads)."""
+
+    def __init__(self):
+        self.obs = torch.linspace(-1.0, 1.0, 6).reshape(2, 3)
+        self.seen: list[tuple[str, torch.Tensor]] = []
+
+    def before_grad_step(self, ppo):
+        self.seen.append(("before", ppo.policy.evaluate(self.obs).detach().clone()))
+
+    def after_grad_step(self, ppo):
+        self.seen.append(("after", ppo.policy.evaluate(self.obs).detach().clone()))
+
+
+def test_grad_step_hooks_see_the_same_steps_as_in_the_eager_update():
+    cfg = PPOConfig(num_epochs=2, num_minibatches=2, actor_hidden=[8], critic_hidden=[8])
+    eager, resident = twin_ppos(cfg)
+    probes = CriticProbe(), CriticProbe()
+    eager.update(filled_storage(), probes[0])
+    CapturedUpdate(resident, capture=False).update(filled_storage(), probes[1])
+    assert [k for k, _ in probes[0].seen] == ["before", "after"] * 4
+    assert [k for k, _ in probes[1].seen] == [k for k, _ in probes[0].seen]
+    for (_, a), (_, b) in zip(*(p.seen for p in probes), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert not torch.equal(probes[0].seen[0][1], probes[0].seen[1][1])  # the step moved the critic
+
+
 def test_a_non_finite_minibatch_leaves_the_state_of_the_step_before(monkeypatch):
     """A NaN loss in the third minibatch: FloatingPointError, and policy + Adam exactly where the eager update
     stops (after two steps), not where the later minibatches would have taken them."""
