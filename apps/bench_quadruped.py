@@ -13,6 +13,12 @@ and the ratios env_step/physics and iteration/physics. Table on stdout, JSON to 
 ``rollout/end``: returns and advantages, ``update``: the PPO epochs) and writes ``DIR/profile_<envs>.txt`` (the
 phases' host and device time, then the top ops) and ``DIR/trace_<envs>.json.gz`` (a Chrome / Perfetto trace):
 where an iteration's time goes beyond the physics (the grid issue's targets).
+
+On CUDA it also runs the PPO update eagerly and as a CUDA graph (``--ppo.cuda-graph``) from the same state:
+``update_eager_ms`` / ``update_graph_ms``, their host syncs (``update_*_syncs``), the largest absolute and
+relative parameter difference and both final learning rates, whether a NaN advantage makes both raise with the
+same parameters (``update_nan_guard_same``), and the iteration with the other setting (``iteration_graph`` or
+``iteration_eager``); a capture that fails is reported as ``update_graph_error``.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ import gzip
 import shutil
 import tempfile
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -123,6 +130,19 @@ def eager_optimizer(ppo) -> None:
     ppo.load_optimizer(copy.deepcopy(ppo.optimizer.state_dict()), ppo.learning_rate)
 
 
+def host_syncs(fn) -> int:
+    """How many host syncs torch reports while ``fn`` runs (``torch.cuda.set_sync_debug_mode('warn')``; Warp's own
+    are not seen)."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        torch.cuda.set_sync_debug_mode("warn")
+        try:
+            fn()
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+    return sum("synchroniz" in str(w.message) for w in caught)
+
+
 def compare_updates(runner: OnPolicyRunner, device: str, repeats: int = 3) -> dict[str, float]:
     """One rollout, then the PPO update from the same state (policy, Adam, learning rate, minibatch draws)
     eagerly and as a CUDA graph (``PPOConfig.cuda_graph``): each one's best time of ``repeats`` [ms], after a
@@ -160,6 +180,9 @@ def compare_updates(runner: OnPolicyRunner, device: str, repeats: int = 3) -> di
             wp.synchronize_device(device)
             times.append(time.perf_counter() - t0)
         res[f"update_{name}_ms"] = 1e3 * min(times[1:])
+        if device.startswith("cuda"):
+            restore()
+            res[f"update_{name}_syncs"] = host_syncs(lambda: ppo.update(runner.storage, runner.hooks))
         res[f"update_{name}_learning_rate"] = ppo.learning_rate
         after[name] = [p.detach().clone() for p in ppo.policy.parameters()]
     pairs = list(zip(after["eager"], after["graph"], strict=True))
