@@ -125,6 +125,10 @@ def profile_iteration(runner: OnPolicyRunner, device: str, out_dir: Path, n: int
     return res
 
 
+UPDATE_MODES = (("eager", False), ("graph", True))
+"""(name, PPOConfig.cuda_graph) of the two updates compare_updates runs."""
+
+
 def eager_optimizer(ppo) -> None:
     """Adam back in its eager form (float lr, host step counts); a captured update is dropped."""
     ppo.load_optimizer(copy.deepcopy(ppo.optimizer.state_dict()), ppo.learning_rate)
@@ -157,8 +161,10 @@ def compare_updates(runner: OnPolicyRunner, device: str, repeats: int = 3) -> di
     }
     lr0, gen0, graph0 = ppo.learning_rate, ppo.generator.get_state(), ppo.cfg.cuda_graph
 
-    def restore() -> None:
-        ppo.policy.load_state_dict(policy0)  # in place: the graph keeps its tensors
+    def start(graph: bool) -> None:
+        """The saved state back (in place: a graph keeps its tensors), the update set eager or graphed."""
+        ppo.cfg.cuda_graph = graph
+        ppo.policy.load_state_dict(policy0)
         for p in ppo.policy.parameters():
             for k, v in adam0[id(p)].items():
                 ppo.optimizer.state[p][k].copy_(v)
@@ -168,21 +174,23 @@ def compare_updates(runner: OnPolicyRunner, device: str, repeats: int = 3) -> di
                 group["lr"] = lr0
         ppo.generator.set_state(gen0)
 
+    def update() -> None:
+        ppo.update(runner.storage, runner.hooks)
+
     res, after = {}, {}
-    for name, graph in (("eager", False), ("graph", True)):
-        ppo.cfg.cuda_graph = graph
+    for name, graph in UPDATE_MODES:
         times = []
         for _ in range(repeats + 1):
-            restore()
+            start(graph)
             wp.synchronize_device(device)
             t0 = time.perf_counter()
-            ppo.update(runner.storage, runner.hooks)
+            update()
             wp.synchronize_device(device)
             times.append(time.perf_counter() - t0)
         res[f"update_{name}_ms"] = 1e3 * min(times[1:])
         if device.startswith("cuda"):
-            restore()
-            res[f"update_{name}_syncs"] = host_syncs(lambda: ppo.update(runner.storage, runner.hooks))
+            start(graph)
+            res[f"update_{name}_syncs"] = host_syncs(update)
         res[f"update_{name}_learning_rate"] = ppo.learning_rate
         after[name] = [p.detach().clone() for p in ppo.policy.parameters()]
     pairs = list(zip(after["eager"], after["graph"], strict=True))
@@ -192,11 +200,10 @@ def compare_updates(runner: OnPolicyRunner, device: str, repeats: int = 3) -> di
     adv = runner.storage.advantages
     clean = adv.clone()
     adv.view(-1)[0] = float("nan")
-    for name, graph in (("eager", False), ("graph", True)):
-        ppo.cfg.cuda_graph = graph
-        restore()
+    for name, graph in UPDATE_MODES:
+        start(graph)
         try:
-            ppo.update(runner.storage, runner.hooks)
+            update()
             after[name] = None
         except FloatingPointError:
             after[name] = [p.detach().clone() for p in ppo.policy.parameters()]
@@ -209,10 +216,35 @@ def compare_updates(runner: OnPolicyRunner, device: str, repeats: int = 3) -> di
             for a, b in zip(after["eager"], after["graph"], strict=True)
         )
     )
-    ppo.cfg.cuda_graph = graph0
-    restore()
+    start(graph0)
     runner.storage.clear()
     return res
+
+
+def iteration_rate(runner: OnPolicyRunner, device: str, iterations: int, samples: int) -> float:
+    """Env-steps/s of ``iterations`` more training iterations of ``runner`` (``samples`` env-steps each)."""
+    t0 = time.perf_counter()
+    runner.cfg.iterations = runner.iteration + iterations
+    runner.learn()
+    wp.synchronize_device(device)
+    return samples * iterations / (time.perf_counter() - t0)
+
+
+def time_other_setting(
+    runner: OnPolicyRunner, device: str, iterations: int, samples: int
+) -> dict[str, float]:
+    """Training iterations with the other ``--ppo.cuda-graph`` setting than the run's: ``iteration_graph`` or
+    ``iteration_eager`` [env-steps/s]; the run's own setting (and, for eager, Adam's eager form) comes back after."""
+    ppo = runner.ppo
+    own = ppo.cfg.cuda_graph
+    ppo.cfg.cuda_graph = not own
+    if own:
+        eager_optimizer(ppo)
+    rate = iteration_rate(runner, device, iterations, samples)
+    ppo.cfg.cuda_graph = own
+    if not own:
+        eager_optimizer(ppo)
+    return {"iteration_eager" if own else "iteration_graph": rate}
 
 
 def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
@@ -239,11 +271,7 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
         runner.cfg.iterations = runner.iteration + 1
         runner.learn()  # warm-up iteration
         wp.synchronize_device(device)
-        t0 = time.perf_counter()
-        runner.cfg.iterations = runner.iteration + cfg.iterations
-        runner.learn()
-        wp.synchronize_device(device)
-        res["iteration"] = samples * cfg.iterations / (time.perf_counter() - t0)
+        res["iteration"] = iteration_rate(runner, device, cfg.iterations, samples)
         if device.startswith("cuda"):
             try:
                 res.update(compare_updates(runner, device))
@@ -253,18 +281,7 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
                 runner.ppo.cfg.cuda_graph, runner.ppo.captured = False, None
                 runner.storage.clear()
         if device.startswith("cuda") and "update_graph_error" not in res:
-            graph0, runner.ppo.cfg.cuda_graph = runner.ppo.cfg.cuda_graph, not runner.ppo.cfg.cuda_graph
-            if not runner.ppo.cfg.cuda_graph:
-                eager_optimizer(runner.ppo)
-            t0 = time.perf_counter()
-            runner.cfg.iterations = runner.iteration + cfg.iterations
-            runner.learn()
-            wp.synchronize_device(device)
-            other = "iteration_graph" if runner.ppo.cfg.cuda_graph else "iteration_eager"
-            res[other] = samples * cfg.iterations / (time.perf_counter() - t0)
-            runner.ppo.cfg.cuda_graph = graph0
-            if not graph0:
-                eager_optimizer(runner.ppo)
+            res.update(time_other_setting(runner, device, cfg.iterations, samples))
         if cfg.profile is not None:
             res.update(profile_iteration(runner, device, cfg.profile, n))
         runner.close_logs()
