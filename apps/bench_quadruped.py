@@ -18,7 +18,10 @@ On CUDA it also runs the PPO update eagerly and as a CUDA graph (``--ppo.cuda-gr
 ``update_eager_ms`` / ``update_graph_ms``, their host syncs (``update_*_syncs``), the largest absolute and
 relative parameter difference and both final learning rates, whether a NaN advantage makes both raise with the
 same parameters (``update_nan_guard_same``), and the iteration with the other setting (``iteration_graph`` or
-``iteration_eager``); a capture that fails is reported as ``update_graph_error``.
+``iteration_eager``); a capture that fails is reported as ``update_graph_error``. Then the rollout eagerly and
+as one CUDA graph (``--rollout-graph``) from the same state (``collect_eager`` / ``collect_graph``, the first
+step's difference, ``rollout_graph_error`` on a failed capture) and the iteration with both graphs
+(``iteration_rollout_graph``).
 """
 
 from __future__ import annotations
@@ -221,6 +224,55 @@ def compare_updates(runner: OnPolicyRunner, device: str, repeats: int = 3) -> di
     return res
 
 
+def compare_rollouts(runner: OnPolicyRunner, device: str, samples: int, repeats: int = 3) -> dict[str, float]:
+    """The rollout's device work (``OnPolicyRunner.collect``) eagerly and replayed as one CUDA graph
+    (``--rollout-graph``, ``learn.captured_rollout``), each from the same env state, episode sums and CUDA RNG state:
+    ``collect_eager`` / ``collect_graph`` [env-steps/s, best of ``repeats``; the graph's first run, its capture,
+    not timed], the largest difference of the first step's observations, actions, values and log-probs (before any
+    physics: the same numbers in both), and both rollouts' mean reward (later steps differ: the solver's warm
+    start is not part of the saved state). The graph stays with the runner (``runner.captured_rollout``)."""
+    from learn.captured_rollout import EAGER_ROLLOUTS, CapturedRollout
+
+    env, st = runner.env, runner.storage
+    episodes = [runner._ep_return, runner._ep_length, runner._ep_started, runner._ep_terms]
+    env0, episodes0 = env.state_dict(), [t.clone() for t in episodes]
+    rng0 = torch.cuda.get_rng_state(device)
+
+    def start() -> None:
+        env.load_state_dict(env0)
+        for t, v in zip(episodes, episodes0, strict=True):
+            t.copy_(v)
+        torch.cuda.set_rng_state(rng0, device)
+        st.clear()
+        wp.synchronize_device(device)
+
+    def run(fn) -> tuple[float, list[torch.Tensor], float]:
+        times = []
+        for _ in range(repeats + 1):
+            start()
+            t0 = time.perf_counter()
+            fn()
+            wp.synchronize_device(device)
+            times.append(time.perf_counter() - t0)
+        first = [t[0].clone() for t in (st.observations, st.actions, st.values, st.log_probs)]
+        return samples / min(times[1:]), first, float(st.rewards.mean())
+
+    res: dict[str, float] = {}
+    res["collect_eager"], eager_first, res["collect_eager_mean_reward"] = run(runner.collect)
+    captured = CapturedRollout(runner)
+    captured.rollouts = EAGER_ROLLOUTS  # the runner's earlier rollouts were the warm-up
+    rate, graph_first, mean_reward = run(captured.run)
+    st.clear()
+    if captured.failed is not None:
+        return {**res, "rollout_graph_error": captured.failed[:500]}
+    res["collect_graph"], res["collect_graph_mean_reward"] = rate, mean_reward
+    res["collect_graph_first_step_diff"] = max(
+        float((a - b).abs().max()) for a, b in zip(eager_first, graph_first, strict=True)
+    )
+    runner.captured_rollout = captured
+    return res
+
+
 def iteration_rate(runner: OnPolicyRunner, device: str, iterations: int, samples: int) -> float:
     """Env-steps/s of ``iterations`` more training iterations of ``runner`` (``samples`` env-steps each)."""
     t0 = time.perf_counter()
@@ -282,6 +334,15 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
                 runner.storage.clear()
         if device.startswith("cuda") and "update_graph_error" not in res:
             res.update(time_other_setting(runner, device, cfg.iterations, samples))
+        if device.startswith("cuda"):
+            res.update(compare_rollouts(runner, device, samples))
+        if runner.captured_rollout is not None:  # both graphs: the fastest training iteration there is
+            own = runner.ppo.cfg.cuda_graph
+            runner.ppo.cfg.cuda_graph = "update_graph_error" not in res
+            res["iteration_rollout_graph"] = iteration_rate(runner, device, cfg.iterations, samples)
+            runner.ppo.cfg.cuda_graph, runner.captured_rollout = own, None
+            if not own:
+                eager_optimizer(runner.ppo)
         if cfg.profile is not None:
             res.update(profile_iteration(runner, device, cfg.profile, n))
         runner.close_logs()
@@ -305,7 +366,8 @@ def main(argv: list[str] | None = None) -> None:
             + " ".join(f"{r[k]:>22,.3f}" if "over" in k else f"{r[k]:>22,.0f}" for k in keys)
         )
     for r in rows:
-        extra = {k: v for k, v in r.items() if k.startswith(("update_", "iteration_graph", "iteration_e"))}
+        extra = {k: v for k, v in r.items()
+                 if k.startswith(("update_", "iteration_graph", "iteration_e", "iteration_r", "collect_", "rollout_g"))}  # fmt: skip
         if extra:
             print(f"{r['num_envs']:>6} " + ", ".join(f"{k} {v:,.6g}" if isinstance(v, float) else f"{k} {v}"
                                                    for k, v in extra.items()))  # fmt: skip

@@ -84,6 +84,7 @@ class RunPack:
             actions = torch.cat(self._each(lambda r: r.act()))
             result = self.env.step(actions)
             self._each(lambda r, result=result: r.observe(*r.env.split_step(result)))
+        self._each(lambda r: r.compute_returns())
         return self._each(lambda r: r.end_rollout())
 
     def learn(self) -> list[dict[str, float]]:

@@ -16,6 +16,7 @@ import torch
 from tqdm import tqdm
 
 from learn import distributed
+from learn.captured_rollout import captured_rollout_for
 from learn.evaluate import evaluate_first_episodes
 from learn.hooks import RunnerHooks
 from learn.io import load_checkpoint, save_checkpoint
@@ -27,7 +28,8 @@ from sim.protocol import EpisodeMetrics, LogMetrics, RewardTerms, Stateful, VecE
 
 @dataclass
 class _RolloutSums:
-    """What a rollout accumulates between ``begin_rollout`` and ``end_rollout``."""
+    """What a rollout accumulates between ``begin_rollout`` and ``end_rollout``; allocated once and zeroed in
+    place by every ``begin_rollout`` (fixed addresses, for ``learn.captured_rollout``)."""
 
     starts: torch.Tensor
     sums: torch.Tensor
@@ -47,6 +49,10 @@ class RunnerConfig:
 
     iterations: int = 2000
     """PPO iterations (rollout + update)."""
+    rollout_graph: bool = False
+    """On CUDA, replay the rollout (policy, env steps, storage writes, returns) as one CUDA graph from the
+    second iteration on (``learn.captured_rollout``); one process, and only where the env and the buffer hooks
+    allow it (else the rollout runs eagerly, with a note)."""
     eval_every: int = 100
     """Evaluate from the nominal start every this many iterations (and after the last one); 0 disables."""
     save_every: int = 100
@@ -111,28 +117,42 @@ class OnPolicyRunner:
             tuple(env.reward_term_names) if isinstance(env, RewardTerms) else ()
         )
         self._ep_terms = torch.zeros(n, len(self._term_names), device=self.device)
+        self._roll = _RolloutSums(
+            starts=torch.zeros(self.storage.num_steps, n, dtype=torch.bool, device=self.device),
+            # over the episodes that end in this rollout, on the device (no host sync per step): episodes, return,
+            # length, successes, non-finite resets, then one per reward term
+            sums=torch.zeros(5 + len(self._term_names), device=self.device),
+            rewarded=torch.zeros((), device=self.device),  # steps with reward > 0: what PPO can learn from
+        )
         self.last_eval: dict[str, float] = {}
         self.hooks.bind(self)
+        self.captured_rollout = captured_rollout_for(self) if runner_cfg.rollout_graph else None
 
     # --- rollout ------------------------------------------------------------------------------------------------
     @torch.no_grad()
     def rollout(self) -> dict[str, float]:
         """``num_steps_per_env`` env steps into the storage, then returns/advantages; the iteration's episode
         statistics. The steps are ``act`` / ``observe`` pairs (a pack of runs interleaves them, ``learn.pack``)."""
+        if self.captured_rollout is not None:
+            self.captured_rollout.run()
+        else:
+            self.collect()
+        return self.end_rollout()
+
+    @torch.no_grad()
+    def collect(self) -> None:
+        """The rollout's device work: ``begin_rollout``, the steps, the returns (what a rollout graph records)."""
         self.begin_rollout()
         for _ in range(self.storage.num_steps):
             self.observe(*self.env.step(self.act()))
-        return self.end_rollout()
+        self.compute_returns()
 
     def begin_rollout(self) -> None:
-        n, device = self.env.num_envs, self.device
-        self._roll = _RolloutSums(
-            starts=torch.zeros(self.storage.num_steps, n, dtype=torch.bool, device=device),
-            # over the episodes that end in this rollout, on the device (no host sync per step): episodes, return,
-            # length, successes, non-finite resets, then one per reward term
-            sums=torch.zeros(5 + len(self._term_names), device=device),
-            rewarded=torch.zeros((), device=device),  # steps with reward > 0: what PPO can learn from
-        )
+        r = self._roll
+        r.starts.zero_()
+        r.sums.zero_()
+        r.rewarded.zero_()
+        r.t, r.pending = 0, ()
 
     @torch.no_grad()
     def act(self) -> torch.Tensor:
@@ -168,16 +188,21 @@ class OnPolicyRunner:
         self._ep_return.masked_fill_(dones, 0.0)
         self._ep_length.masked_fill_(dones, 0.0)
         self._ep_terms.masked_fill_(dones[:, None], 0.0)
-        self._ep_started = dones.clone()
+        self._ep_started.copy_(dones)
         self.hooks.after_env_step(env, dones)
         r.t += 1
 
     @torch.no_grad()
-    def end_rollout(self) -> dict[str, float]:
-        r, env, storage = self._roll, self.env, self.storage
-        obs = env.get_observations()
+    def compute_returns(self) -> None:
+        """Returns and advantages of the rollout in the storage, bootstrapped from V of the last observation."""
+        obs = self.env.get_observations()
         last_values = self.policy.evaluate(torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0))
-        storage.compute_returns(last_values, self.ppo_cfg.gamma, self.ppo_cfg.lam)
+        self.storage.compute_returns(last_values, self.ppo_cfg.gamma, self.ppo_cfg.lam)
+
+    @torch.no_grad()
+    def end_rollout(self) -> dict[str, float]:
+        """After the returns (``compute_returns``): the buffer's hooks and the rollout's episode statistics."""
+        r, env, storage = self._roll, self.env, self.storage
         self.hooks.after_rollout(storage, r.starts)
         stats = self._episode_stats(r.sums)
         stats["train/rewarded_step_share"] = float(r.rewarded) / (storage.num_steps * env.num_envs)

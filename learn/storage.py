@@ -87,13 +87,15 @@ class RolloutStorage:
         self.step = 0
 
     def compute_returns(self, last_values: torch.Tensor, gamma: float, lam: float) -> None:
-        """GAE over the rollout; advantages are then normalised over the whole rollout (rsl_rl)."""
-        adv, self.returns = gae(self.rewards, self.values, self.dones, last_values, gamma, lam)
+        """GAE over the rollout; advantages are then normalised over the whole rollout (rsl_rl). Written into the
+        storage's own tensors (fixed addresses: ``learn.captured_rollout`` records this into a CUDA graph)."""
+        adv, returns = gae(self.rewards, self.values, self.dones, last_values, gamma, lam)
+        self.returns.copy_(returns)
         a = adv.double()
         n, s, ss = all_sum(torch.stack([a.new_tensor(float(a.numel())), a.sum(), (a * a).sum()])).unbind()
         mean = s / n
         std = ((ss - n * mean * mean) / (n - 1)).clamp_min(0.0).sqrt()  # over all ranks' rollouts
-        self.advantages = ((a - mean) / (std + 1e-8)).to(adv.dtype)
+        self.advantages.copy_((a - mean) / (std + 1e-8))
 
     def minibatches(
         self, num_minibatches: int, num_epochs: int, generator: torch.Generator

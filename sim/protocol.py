@@ -143,3 +143,12 @@ class Stateful(Protocol):
     def state_dict(self) -> dict[str, torch.Tensor]: ...
 
     def load_state_dict(self, d: dict[str, torch.Tensor]) -> None: ...
+
+
+@runtime_checkable
+class GraphSafeStep(Protocol):
+    """``step`` does no host work -- no reads of the device, no Python-side state that later steps depend on, every
+    output written into the same buffers -- so a CUDA graph may record many steps and replay them
+    (``learn.captured_rollout``; without it, or when it is False: the rollout runs eagerly)."""
+
+    graph_safe_step: bool

@@ -358,3 +358,43 @@ def test_capture_and_restore_check_their_inputs(env):
     with pytest.raises(ValueError, match="bool tensor"):
         env.restore(env.capture(), torch.tensor([1, 0, 1, 0]))
     assert torch.equal(env.capture(torch.tensor([3, 1]))[0], env.capture()[3])
+
+
+def test_push_clock_runs_on_the_device_and_resumes(env):
+    """legged_gym's push every N steps, counted on the device (a CUDA graph of many steps keeps the clock): with
+    N = 2 the first step is the unpushed env's, the second sets only the base's horizontal velocity, within
+    +-max_push_vel; the clock travels with the env's state."""
+    from dataclasses import replace
+
+    cfg = replace(env.cfg, push_interval_s=2 * env.policy_dt)
+    pushed, plain = (QuadrupedEnv(c, 4, "cpu", seed=0) for c in (cfg, replace(cfg, push_interval_s=0.0)))
+    zero = torch.zeros(4, K.NUM_JOINTS)
+
+    def qd(e):
+        return e.state_0.joint_qd.numpy().reshape(4, K.DOFS)
+
+    for e in (pushed, plain):
+        e.step(zero)
+    np.testing.assert_array_equal(qd(pushed), qd(plain))
+    for e in (pushed, plain):
+        e.step(zero)
+    assert not plain.dones.any()
+    a, b = qd(pushed), qd(plain)
+    np.testing.assert_array_equal(a[:, 2:], b[:, 2:])
+    assert (a[:, :2] != b[:, :2]).all() and (np.abs(a[:, :2]) <= cfg.max_push_vel).all()
+    saved = pushed.state_dict()
+    assert pushed.common_step == 2 and int(saved["common_step"]) == 2
+    pushed.step(zero)
+    assert pushed.common_step == 3
+    pushed.load_state_dict(saved)
+    assert pushed.common_step == 2
+
+
+def test_quadruped_rollout_changes_nothing_on_the_host(env, tmp_path):
+    """What a rollout graph needs of the task (learn.captured_rollout): the runner's rollout on the quadruped
+    writes every buffer in place and keeps no step state in Python."""
+    from learn.runner import OnPolicyRunner, RunnerConfig
+    from tests.test_captured_rollout import PPO_SMALL, assert_rollout_is_static
+
+    cfg = RunnerConfig(iterations=3, eval_every=0, save_every=100, progress=False)
+    assert_rollout_is_static(OnPolicyRunner(env, PPO_SMALL, cfg, tmp_path, seed=0))

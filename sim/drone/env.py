@@ -61,6 +61,8 @@ class DroneRacingEnv(WarpVecEnv):
     num_obs = K.NUM_OBS
     num_actions = 4
     state_dim = K.STATE_DIM
+    graph_safe_step = True
+    """``step`` is an action copy and one kernel, no host work: a CUDA graph may record many steps."""
 
     def __init__(
         self, cfg: DroneEnvConfig, num_envs: int, track: str | Track = "split_s", device: str = "cpu",

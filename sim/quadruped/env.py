@@ -241,6 +241,8 @@ class QuadrupedEnv(WarpVecEnv):
     num_actions = K.NUM_JOINTS
     state_dim = K.STATE_DIM
     reward_term_names = K.REWARD_TERMS
+    graph_safe_step = True
+    """``step`` needs no host work (its counters live on the device): a CUDA graph may record many steps."""
 
     def __init__(self, cfg: QuadrupedEnvConfig, num_envs: int, device: str = "cpu",
                  seed: int | tuple[int, ...] = 0, terrain: Terrain | None = None):  # fmt: skip
@@ -259,7 +261,6 @@ class QuadrupedEnv(WarpVecEnv):
             self._allocate()
         self._graph = None
         self._push_every = int(round(cfg.push_interval_s / self.policy_dt)) if cfg.push_interval_s > 0 else 0
-        self.common_step = 0
         self.reset()
 
     # --- construction -------------------------------------------------------------------------------------------
@@ -383,6 +384,7 @@ class QuadrupedEnv(WarpVecEnv):
         self._terms = wp.zeros((n, K.NUM_TERMS), dtype=wp.float32)
         self._world_mask = wp.zeros(n + 1, dtype=wp.bool)
         self._overflow = wp.zeros(1, dtype=wp.int32)
+        self._common_step = wp.zeros(1, dtype=wp.int32)  # steps since construction (legged_gym's push clock)
         self._diverged = wp.zeros(len(K.DIVERGED_CAUSES), dtype=wp.int32)
         self._step_outputs = self._make_step_outputs()
         self.reward_terms, self.contact_forces = wp.to_torch(self._terms), wp.to_torch(self._contact_f)
@@ -497,6 +499,14 @@ class QuadrupedEnv(WarpVecEnv):
         if not self.is_cuda or self.cfg.decimation % 2:
             self._simulate()
             return
+        if self._wp_device.is_capturing:  # in a caller's graph (learn.captured_rollout): record the substeps
+            s0, s1 = self.state_0, self.state_1
+            try:
+                self._simulate()
+            except BaseException:  # a failed capture ran nothing: the buffers stay where they were
+                self.state_0, self.state_1 = s0, s1
+                raise
+            return
         if self._graph is None:
             self._simulate()  # compile every kernel outside the capture
             try:
@@ -561,11 +571,10 @@ class QuadrupedEnv(WarpVecEnv):
         )
         self.physics_step()
         self._post_step()
-        self.common_step += 1
-        if self._push_every and self.common_step % self._push_every == 0:
-            self._launch(
-                K.push_kernel, n, [self.cfg.max_push_vel, self._done, self.state_0.joint_qd, self._rng]
-            )
+        self._launch(K.advance_step_kernel, 1, [self._common_step])
+        if self._push_every:
+            self._launch(K.push_kernel, n, [self.cfg.max_push_vel, self._push_every, self._common_step,
+                                            self._done, self.state_0.joint_qd, self._rng])  # fmt: skip
         self._refresh(self._done, self._world_mask, self._all)  # the ended envs were just reset
         return self._step_result()
 
@@ -616,7 +625,12 @@ class QuadrupedEnv(WarpVecEnv):
         )
         self.obs.copy_(d["obs"].to(self.device))  # the saved (noisy) observation, not a fresh draw
         self.load_rng_state(d["rng"])
-        self.common_step = int(d["common_step"])
+        self._common_step.fill_(int(d["common_step"]))
+
+    @property
+    def common_step(self) -> int:
+        """Env steps since construction (or since the loaded checkpoint's); reads the device."""
+        return int(self._common_step.numpy()[0])
 
     # --- task metrics and geometry -------------------------------------------------------------------------------
     def log_metrics(self) -> dict[str, float]:

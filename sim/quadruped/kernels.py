@@ -597,13 +597,20 @@ def observe_kernel(
 
 
 @wp.kernel
+def advance_step_kernel(step: wp.array(dtype=wp.int32)):
+    """The env's step counter (one thread): on the device, so that a CUDA graph of many steps keeps counting."""
+    step[0] = step[0] + 1
+
+
+@wp.kernel
 def push_kernel(
-    push_vel: float, mask: wp.array(dtype=wp.bool), joint_qd: wp.array(dtype=wp.float32),
-    rng_state: wp.array(dtype=wp.uint32),
+    push_vel: float, every: int, step: wp.array(dtype=wp.int32), mask: wp.array(dtype=wp.bool),
+    joint_qd: wp.array(dtype=wp.float32), rng_state: wp.array(dtype=wp.uint32),
 ):  # fmt: skip
-    """legged_gym's push: set the base's horizontal velocity to U(+-push_vel) [m/s] (envs not just reset)."""
+    """legged_gym's push, at every ``every``-th step of the counter: set the base's horizontal velocity to
+    U(+-push_vel) [m/s] (envs not just reset)."""
     i = wp.tid()
-    if mask[i]:
+    if step[0] % every != 0 or mask[i]:
         return
     rng = rng_state[i]
     joint_qd[qd_index(i, 0)] = wp.randf(rng, -push_vel, push_vel)

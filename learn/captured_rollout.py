@@ -1,0 +1,156 @@
+"""The runner's rollout replayed as one CUDA graph: policy, env steps, storage writes and returns (grid issue: at
+1024 quadruped envs the rollout's torch ops cost ~4 ms per step around the physics, and the drone's 100-env step
+is nothing but launches).
+
+What a replay does is what ``OnPolicyRunner.collect`` does: ``begin_rollout``, ``num_steps`` act / env step /
+observe, ``compute_returns``. The graph is recorded from that code at the second rollout (the first runs eagerly:
+it compiles the env's kernels and sets up cuBLAS), on the env's stream, which torch already uses (the stream policy
+of ``sim.env_base``); Warp is told of the capture so that its solvers record into it too. A replay reads and writes
+fixed addresses, so everything the rollout touches lives in buffers allocated once and written in place: the
+env's outputs and state, the storage, the runner's episode sums, the policy's parameters and normaliser. The
+action noise comes from torch's CUDA generator, which a graph advances at every replay.
+
+Only where nothing in the rollout needs the host between steps: one process (no torchrun), an env that declares
+``graph_safe_step`` (``sim.protocol.GraphSafeStep``), and buffer hooks without per-step work (Vanilla PPO). Otherwise, or when the capture fails,
+the rollout runs eagerly and a note says why.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from learn import distributed
+from learn.hooks import RunnerHooks
+from sim.protocol import GraphSafeStep
+
+if TYPE_CHECKING:
+    from learn.runner import OnPolicyRunner
+
+EAGER_ROLLOUTS = 1
+"""Rollouts run eagerly before the capture (kernel compilation, cuBLAS set-up, first allocations)."""
+
+_noted: set[str] = set()
+
+
+def _note(text: str) -> None:
+    """Print a note once per process (a pack of runs would print it once per run)."""
+    if text not in _noted:
+        _noted.add(text)
+        print(f"note: {text}", flush=True)
+
+
+PER_ROLLOUT = {"rollout.t", "rollout.pending", "storage.step"}
+"""Host-side values a rollout may change: its step counters (set again after every replay) and the pending step."""
+
+
+def host_footprint(runner: OnPolicyRunner) -> dict[str, tuple]:
+    """What a recorded rollout relies on staying put on the host, by name: every attribute of the runner, its
+    rollout sums, storage and env, and the policy's tensors -- tensors and Warp arrays by identity and address,
+    plain values by value, anything else (NumPy arrays: "host") by identity. A replay runs no Python, so a rollout that changes any of
+    these (beyond ``PER_ROLLOUT``) cannot be replayed."""
+    import warp as wp
+
+    def mark(v) -> tuple:
+        if isinstance(v, torch.Tensor):
+            return ("tensor", id(v), v.data_ptr())
+        if isinstance(v, wp.array):
+            return ("array", id(v), v.ptr)
+        if isinstance(v, np.ndarray):
+            return ("host", id(v))
+        if v is None or isinstance(v, (bool, int, float, str)):
+            return ("value", v)
+        return ("object", id(v))
+
+    parts = {"runner": runner, "rollout": runner._roll, "storage": runner.storage, "env": runner.env}
+    out = {f"{part}.{k}": mark(v) for part, obj in parts.items() for k, v in vars(obj).items()}
+    out.update({f"policy.{k}": mark(t) for k, t in runner.policy.state_dict(keep_vars=True).items()})
+    return out
+
+
+def footprint_changes(before: dict[str, tuple], after: dict[str, tuple]) -> list[str]:
+    """Names whose footprint differs (or appeared / went), ``PER_ROLLOUT`` aside."""
+    names = (before.keys() | after.keys()) - PER_ROLLOUT
+    return sorted(k for k in names if before.get(k) != after.get(k))
+
+
+def rollout_graph_blocker(runner: OnPolicyRunner) -> str | None:
+    """Why the runner's rollout cannot be one CUDA graph, or None when it can."""
+    if torch.device(runner.device).type != "cuda":
+        return f"the rollout graph needs CUDA; the run is on {runner.device}"
+    if distributed.active():
+        return "no rollout graph under torchrun"
+    if not (isinstance(runner.env, GraphSafeStep) and runner.env.graph_safe_step):
+        return f"{type(runner.env).__name__} does not declare a graph-safe step"
+    hooks = runner.hooks
+    if hooks.needs_states or type(hooks).after_env_step is not RunnerHooks.after_env_step:
+        return f"the buffer hooks ({type(hooks).__name__}) work between env steps"
+    return None
+
+
+def captured_rollout_for(runner: OnPolicyRunner) -> CapturedRollout | None:
+    """A ``CapturedRollout`` of the runner where its rollout can be one graph; else None, with a note."""
+    reason = rollout_graph_blocker(runner)
+    if reason is not None:
+        _note(f"{reason}: the rollout runs eagerly")
+        return None
+    return CapturedRollout(runner)
+
+
+class CapturedRollout:
+    """Runs ``runner.collect`` eagerly ``EAGER_ROLLOUTS`` times, then records it and replays the graph."""
+
+    def __init__(self, runner: OnPolicyRunner):
+        reason = rollout_graph_blocker(runner)
+        if reason is not None:
+            raise ValueError(reason)
+        self.runner = runner
+        self.graph: torch.cuda.CUDAGraph | None = None
+        self.failed: str | None = None
+        """The capture's error, after which the rollout stays eager."""
+        self.rollouts = 0
+        self._warp_graph = None  # Warp's record of the capture (keeps what its kernels allocated in it alive)
+
+    def run(self) -> None:
+        """One rollout's device work into the runner's storage and episode sums."""
+        runner = self.runner
+        if self.graph is None and self.failed is None and self.rollouts >= EAGER_ROLLOUTS:
+            self._capture()
+        if self.graph is not None:
+            self.graph.replay()
+            runner.storage.step = runner.storage.num_steps  # the Python side of the steps ran at the capture
+        else:
+            runner.collect()
+        self.rollouts += 1
+
+    def _capture(self) -> None:
+        """Record ``collect`` (a capture runs nothing on the device); on failure keep the rollout eager."""
+        import warp as wp
+
+        runner = self.runner
+        wp_device = runner.env.warp_device
+        stream = torch.cuda.current_stream(runner.device)  # the env's stream (sim.env_base's stream policy)
+        graph = torch.cuda.CUDAGraph()
+        before = host_footprint(runner)
+        try:
+            with (
+                torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"),
+                wp.ScopedCapture(device=wp_device, stream=wp_device.stream, external=True) as cap,
+            ):
+                runner.collect()
+        except Exception as e:  # any capture error means: stay eager
+            self._give_up(f"{type(e).__name__}: {e}")
+            return
+        changed = footprint_changes(before, host_footprint(runner))
+        if changed:
+            self._give_up(f"the rollout changed host-side state a replay would not: {', '.join(changed)}")
+            return
+        self.graph, self._warp_graph = graph, cap.graph
+
+    def _give_up(self, why: str) -> None:
+        """No graph: the capture ran nothing on the device, so the storage is empty and the rollout runs eagerly."""
+        self.failed = why
+        self.runner.storage.clear()
+        _note(f"CUDA graph capture of the rollout failed ({why}); the rollout runs eagerly")
