@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import io
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
@@ -109,15 +109,38 @@ def validate_buffer(cfg: BufferConfig) -> None:
         raise ValueError("need 1 <= cl_min_len <= cl_max_len")
 
 
-@dataclass
 class _Rollout:
-    """Per-step bookkeeping of the current rollout (which episodes began from the ISB)."""
+    """Per-step bookkeeping of the current rollout (which episodes began from the ISB), in buffers allocated once
+    and written in place (a CUDA graph of the rollout records them: ``learn.captured_rollout``).
 
-    from_nominal: list[torch.Tensor] = field(default_factory=list)
-    unclipped_rewards: list[torch.Tensor] = field(default_factory=list)
-    """(N,) per step: the sum of the env's reward terms before any clipping (tasks that expose them)."""
-    episodes: torch.Tensor | int = 0  # device scalars: no host sync per step
-    from_isb: torch.Tensor | int = 0
+    ``from_nominal`` (steps, N) bool: the step's episode began at the nominal start; ``unclipped`` (steps, N): the
+    sum of the env's reward terms before any clipping (tasks that expose them, else None); ``episodes`` /
+    ``from_isb``: episodes ended / restarted from the ISB (device scalars: no host sync per step)."""
+
+    def __init__(self, steps: int, num_envs: int, device: str, terms: bool):
+        self.from_nominal = torch.zeros(steps, num_envs, dtype=torch.bool, device=device)
+        self.unclipped = torch.zeros(steps, num_envs, device=device) if terms else None
+        self.episodes = torch.zeros((), dtype=torch.long, device=device)
+        self.from_isb = torch.zeros((), dtype=torch.long, device=device)
+        self.t = 0
+        """The next step's row (host-side; a replayed rollout writes the rows its capture counted)."""
+
+    def reserve(self, steps: int) -> None:
+        """Room for ``steps`` rows: the runner's rollout length from ``bind``; more only for hooks driven by hand."""
+        if steps > self.from_nominal.shape[0]:
+            grow = steps - self.from_nominal.shape[0]
+            self.from_nominal = torch.cat(
+                [self.from_nominal, self.from_nominal.new_zeros(grow, *self.from_nominal.shape[1:])]
+            )
+            if self.unclipped is not None:
+                self.unclipped = torch.cat(
+                    [self.unclipped, self.unclipped.new_zeros(grow, *self.unclipped.shape[1:])]
+                )
+
+    def clear(self) -> None:
+        self.t = 0
+        self.episodes.zero_()
+        self.from_isb.zero_()
 
 
 class InitialStateBuffer(RunnerHooks):
@@ -165,7 +188,7 @@ class InitialStateBuffer(RunnerHooks):
         )
         self.policy = None
         self.iteration = 0
-        self._roll = _Rollout()
+        self._roll = _Rollout(0, env.num_envs, self.device, isinstance(env, RewardTerms))
         self._timing: dict[str, float] = {}
         self._last_rollout = (0, 0)  # (episodes ended, of which restarted from the ISB) in the latest rollout
         self._cl_time = 0.0
@@ -175,6 +198,7 @@ class InitialStateBuffer(RunnerHooks):
 
     def bind(self, runner) -> None:
         self.policy = runner.policy
+        self._roll.reserve(runner.storage.num_steps)
         if self.projection is not None:
             distributed.broadcast_module(self.projection)  # one projection net, kept in sync like the policy
         if (self.gamma, self.lam) != (runner.ppo_cfg.gamma, runner.ppo_cfg.lam):
@@ -183,37 +207,53 @@ class InitialStateBuffer(RunnerHooks):
 
     # --- during the rollout ----------------------------------------------------------------------------------
     def after_env_step(self, env: VecEnv, dones: torch.Tensor) -> None:
-        self._roll.from_nominal.append(~self.episode_from_isb)
-        if isinstance(env, RewardTerms):  # the step's terms, computed before the env reset any ended episode
-            self._roll.unclipped_rewards.append(
-                torch.nan_to_num(env.reward_terms.sum(dim=1), nan=0.0, posinf=0.0, neginf=0.0)
-            )
+        r = self._roll
+        r.reserve(r.t + 1)
+        r.from_nominal[r.t] = ~self.episode_from_isb
+        if r.unclipped is not None:  # the step's terms, computed before the env reset any ended episode
+            r.unclipped[r.t] = torch.nan_to_num(env.reward_terms.sum(dim=1), nan=0.0, posinf=0.0, neginf=0.0)
+        r.t += 1
         if self.cfg.buffer == "none" or self.isb.shape[0] == 0:
-            self.episode_from_isb = self.episode_from_isb & ~dones
+            self.episode_from_isb &= ~dones
             return
         n = env.num_envs
         u = torch.rand(n, generator=self.device_generator, device=self.device)
         use = dones & (u < self.cfg.isb_prob)
         pick = torch.randint(self.isb.shape[0], (n,), generator=self.device_generator, device=self.device)
         env.restore(self.isb[pick], use, new_episode=True)
-        self.episode_from_isb = torch.where(dones, use, self.episode_from_isb)
-        self._roll.episodes = self._roll.episodes + dones.sum()
-        self._roll.from_isb = self._roll.from_isb + use.sum()
+        self.episode_from_isb.copy_(torch.where(dones, use, self.episode_from_isb))
+        r.episodes += dones.sum()
+        r.from_isb += use.sum()
+
+    def steps_graph_safe(self) -> bool:
+        """The per-step work above is device-only; a subclass that adds its own is not known to be."""
+        return type(self).after_env_step is InitialStateBuffer.after_env_step
+
+    def graph_key(self) -> tuple:
+        """What the per-step work was recorded with: whether it restarts envs, and the ISB tensor it draws from."""
+        return (
+            self.cfg.buffer != "none" and self.isb.shape[0] > 0,
+            tuple(self.isb.shape),
+            self.isb.data_ptr(),
+        )
+
+    def graph_generators(self) -> list[torch.Generator]:
+        return [self.device_generator]
 
     # --- after the rollout -------------------------------------------------------------------------------------
     def after_rollout(self, storage: RolloutStorage, episode_starts: torch.Tensor) -> None:
         t0 = time.perf_counter()
         # the reward filter sums the unclipped reward terms where the env has them: with only-positive rewards the
         # clipped sum is never negative, and the paper drops states whose commands were not being followed
-        unclipped = self._roll.unclipped_rewards
+        r, steps = self._roll, storage.num_steps  # not r.t: a replayed rollout does not count on the host
         visits = RolloutVisits(
             states=storage.states,
             obs=storage.observations,
-            rewards=torch.stack(unclipped) if len(unclipped) == storage.num_steps else storage.rewards,
+            rewards=r.unclipped[:steps] if r.unclipped is not None else storage.rewards,
             dones=storage.dones,
             starts=episode_starts,
             time_outs=storage.time_outs,
-            from_nominal=torch.stack(self._roll.from_nominal),
+            from_nominal=r.from_nominal[:steps],
         )
         self.visited.insert(visits)
         self.last_isb_starts = episode_starts & ~visits.from_nominal  # (T, N): episodes begun from the ISB
@@ -222,8 +262,8 @@ class InitialStateBuffer(RunnerHooks):
             self._select()
         t2 = time.perf_counter()
         self._timing = {"buffer/insert_s": t1 - t0, "buffer/select_s": t2 - t1}
-        self._last_rollout = (int(self._roll.episodes), int(self._roll.from_isb))
-        self._roll = _Rollout()
+        self._last_rollout = tuple(torch.stack([r.episodes, r.from_isb]).tolist())
+        r.clear()
         self.iteration += 1
         if (
             self.cfg.isb_log_every > 0
@@ -262,10 +302,20 @@ class InitialStateBuffer(RunnerHooks):
         self.selected_obs = v.obs[idx]
         chosen = v.states[idx]
         if self.cfg.isb_mode == "replace":
-            self.isb, self.isb_labels = chosen, labels
+            self._set_isb(chosen, labels)
         else:
-            self.isb = torch.cat([self.isb, chosen])[-self.cfg.isb_capacity :]
-            self.isb_labels = torch.cat([self.isb_labels, labels])[-self.cfg.isb_capacity :]
+            self._set_isb(torch.cat([self.isb, chosen])[-self.cfg.isb_capacity :],
+                          torch.cat([self.isb_labels, labels])[-self.cfg.isb_capacity :])  # fmt: skip
+
+    def _set_isb(self, states: torch.Tensor, labels: torch.Tensor) -> None:
+        """The ISB's new states and labels, into the same tensors while the size stays (a recorded rollout reads
+        them there; a new size is a new ``graph_key``)."""
+        states, labels = states.to(self.device), labels.to(self.device)
+        if states.shape == self.isb.shape:
+            self.isb.copy_(states)
+            self.isb_labels.copy_(labels)
+        else:
+            self.isb, self.isb_labels = states.clone(), labels.clone()
 
     def _critic_values(self, obs: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():
@@ -360,8 +410,8 @@ class InitialStateBuffer(RunnerHooks):
 
     def load_state_dict(self, d: dict) -> None:
         self.visited.load_state_dict(d["visited"])
-        self.isb, self.isb_labels = d["isb"].to(self.device), d["isb_labels"].to(self.device)
-        self.episode_from_isb = d["episode_from_isb"].to(self.device)
+        self._set_isb(d["isb"], d["isb_labels"])
+        self.episode_from_isb.copy_(d["episode_from_isb"])
         self.generator.set_state(d["generator"].cpu())
         self.device_generator.set_state(d["device_generator"].cpu())
         self.iteration = int(d["iteration"])

@@ -11,7 +11,9 @@ env's outputs and state, the storage, the runner's episode sums, the policy's pa
 action noise comes from torch's CUDA generator, which a graph advances at every replay.
 
 Only where nothing in the rollout needs the host between steps: one process (no torchrun), an env that declares
-``graph_safe_step`` (``sim.protocol.GraphSafeStep``), and buffer hooks without per-step work (Vanilla PPO). Otherwise, or when the capture fails,
+``graph_safe_step`` (``sim.protocol.GraphSafeStep``), and buffer hooks whose per-step work is device-only
+(``RunnerHooks.steps_graph_safe``: none, or the ISB's restarts, which draw from a generator the graph advances and
+an ISB tensor it reads in place; a new ISB size records the rollout again). Otherwise, or when the capture fails,
 the rollout runs eagerly and a note says why.
 """
 
@@ -23,7 +25,6 @@ import numpy as np
 import torch
 
 from learn import distributed
-from learn.hooks import RunnerHooks
 from sim.protocol import GraphSafeStep
 
 if TYPE_CHECKING:
@@ -64,7 +65,8 @@ def host_footprint(runner: OnPolicyRunner) -> dict[str, tuple]:
             return ("value", v)
         return ("object", id(v))
 
-    parts = {"runner": runner, "rollout": runner._roll, "storage": runner.storage, "env": runner.env}
+    parts = {"runner": runner, "rollout": runner._roll, "storage": runner.storage, "env": runner.env,
+             "hooks": runner.hooks}  # fmt: skip
     out = {f"{part}.{k}": mark(v) for part, obj in parts.items() for k, v in vars(obj).items()}
     out.update({f"policy.{k}": mark(t) for k, t in runner.policy.state_dict(keep_vars=True).items()})
     return out
@@ -84,9 +86,8 @@ def rollout_graph_blocker(runner: OnPolicyRunner) -> str | None:
         return "no rollout graph under torchrun"
     if not (isinstance(runner.env, GraphSafeStep) and runner.env.graph_safe_step):
         return f"{type(runner.env).__name__} does not declare a graph-safe step"
-    hooks = runner.hooks
-    if hooks.needs_states or type(hooks).after_env_step is not RunnerHooks.after_env_step:
-        return f"the buffer hooks ({type(hooks).__name__}) work between env steps"
+    if not runner.hooks.steps_graph_safe():
+        return f"the buffer hooks ({type(runner.hooks).__name__}) do host work between env steps"
     return None
 
 
@@ -109,23 +110,41 @@ class CapturedRollout:
         self.runner = runner
         self.graph: torch.cuda.CUDAGraph | None = None
         self.failed: str | None = None
-        """The capture's error, after which the rollout stays eager."""
+        """Why the graph was given up (capture or replay error), after which the rollout stays eager."""
         self.rollouts = 0
+        self.key: tuple = ()
+        """The hooks' ``graph_key`` the graph was recorded with."""
+        self.recaptures = 0
         self._warp_graph = None  # Warp's record of the capture (keeps what its kernels allocated in it alive)
 
     def run(self) -> None:
-        """One rollout's device work into the runner's storage and episode sums."""
+        """One rollout's device work into the runner's storage and episode sums; recorded again when the hooks'
+        ``graph_key`` moved since the capture (the ISB's first selection)."""
         runner = self.runner
+        key = runner.hooks.graph_key()
+        if self.graph is not None and key != self.key:
+            self.graph, self._warp_graph = None, None
+            self.recaptures += 1
         if self.graph is None and self.failed is None and self.rollouts >= EAGER_ROLLOUTS:
-            self._capture()
-        if self.graph is not None:
-            self.graph.replay()
-            runner.storage.step = runner.storage.num_steps  # the Python side of the steps ran at the capture
-        else:
+            self._capture(key)
+        if self.graph is not None and not self._replay():
+            self.graph = None
+        if self.graph is None:
             runner.collect()
         self.rollouts += 1
 
-    def _capture(self) -> None:
+    def _replay(self) -> bool:
+        """Launch the graph; a launch the driver refuses (the first one tells) ends the graph for the run."""
+        try:
+            self.graph.replay()
+        except RuntimeError as e:
+            self._give_up(f"replay: {type(e).__name__}: {e}")
+            return False
+        storage = self.runner.storage
+        storage.step = storage.num_steps  # the Python side of the steps ran once, at the capture
+        return True
+
+    def _capture(self, key: tuple) -> None:
         """Record ``collect`` (a capture runs nothing on the device); on failure keep the rollout eager."""
         import warp as wp
 
@@ -135,6 +154,8 @@ class CapturedRollout:
         graph = torch.cuda.CUDAGraph()
         before = host_footprint(runner)
         try:
+            for generator in runner.hooks.graph_generators():
+                graph.register_generator_state(generator)
             with (
                 torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"),
                 wp.ScopedCapture(device=wp_device, stream=wp_device.stream, external=True) as cap,
@@ -147,10 +168,11 @@ class CapturedRollout:
         if changed:
             self._give_up(f"the rollout changed host-side state a replay would not: {', '.join(changed)}")
             return
-        self.graph, self._warp_graph = graph, cap.graph
+        self.graph, self._warp_graph, self.key = graph, cap.graph, key
 
     def _give_up(self, why: str) -> None:
-        """No graph: the capture ran nothing on the device, so the storage is empty and the rollout runs eagerly."""
+        """No graph from here on: the storage is emptied and the rollout runs eagerly (a failed capture ran nothing
+        on the device; a refused replay, at most part of one rollout)."""
         self.failed = why
         self.runner.storage.clear()
         _note(f"CUDA graph capture of the rollout failed ({why}); the rollout runs eagerly")

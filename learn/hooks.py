@@ -39,6 +39,21 @@ class RunnerHooks(GradStepHooks):
     def after_env_step(self, env: VecEnv, dones: torch.Tensor) -> None:
         """After each env.step (resets already applied to nominal); may restore some envs from stored states."""
 
+    def steps_graph_safe(self) -> bool:
+        """Whether ``after_env_step`` (and the state capture ``needs_states`` asks for) is device work only, writing
+        fixed buffers, so that a CUDA graph may record the rollout (``learn.captured_rollout``). True only where
+        there is no per-step work; a plug-in with device-only steps says so itself."""
+        return type(self).after_env_step is RunnerHooks.after_env_step and not self.needs_states
+
+    def graph_key(self) -> tuple:
+        """What the per-step work depends on beyond fixed buffers; a recorded rollout is recorded again when it
+        changes (the ISB: whether it restarts envs, and the tensor it draws from)."""
+        return ()
+
+    def graph_generators(self) -> list[torch.Generator]:
+        """CUDA generators the per-step work draws from (a graph must know them to advance them per replay)."""
+        return []
+
     def after_rollout(self, storage: RolloutStorage, episode_starts: torch.Tensor) -> None:
         """After returns/advantages are computed. ``episode_starts`` (T, N) bool marks steps that began an
         episode (the first step of the rollout counts as a start only where it truly began one)."""

@@ -9,6 +9,7 @@ from types import SimpleNamespace
 
 import pytest
 
+from buffer.isb import BufferConfig, InitialStateBuffer
 from learn.captured_rollout import (
     PER_ROLLOUT,
     CapturedRollout,
@@ -31,9 +32,15 @@ def drone_env():
     return DroneRacingEnv(DroneEnvConfig(), 6, "circle", "cpu", seed=0)
 
 
-def drone_runner(env, tmp_path, **cfg) -> OnPolicyRunner:
+def drone_runner(env, tmp_path, hooks=None, ppo=PPO_SMALL, **cfg) -> OnPolicyRunner:
     run_cfg = RunnerConfig(iterations=3, eval_every=0, save_every=100, progress=False, **cfg)
-    return OnPolicyRunner(env, PPO_SMALL, run_cfg, tmp_path, seed=0)
+    return OnPolicyRunner(env, ppo, run_cfg, tmp_path, seed=0, hooks=hooks)
+
+
+def small_isb(env, buffer: str = "random") -> InitialStateBuffer:
+    cfg = BufferConfig(buffer=buffer, isb_size=4, num_clusters=2, visited_capacity=500, min_steps_since_start=0,
+                       only_nominal_starts=False, isb_prob=1.0, isb_log_every=0)  # fmt: skip
+    return InitialStateBuffer(cfg, env, gamma=PPO_SMALL.gamma, lam=PPO_SMALL.lam)
 
 
 def assert_rollout_is_static(runner: OnPolicyRunner) -> None:
@@ -51,8 +58,8 @@ def assert_rollout_is_static(runner: OnPolicyRunner) -> None:
     last = host_footprint(runner)
     runner.close_logs()
     assert within == []
-    moved = [k for k in footprint_changes(first, last) if first[k][0] not in ("value", "host")]
-    assert moved == []
+    moved = [k for k in footprint_changes(first, last) if first.get(k, ("new",))[0] not in ("value", "host")]
+    assert [k for k in moved if not k.startswith("hooks.")] == []  # the hooks' inputs: their graph_key
     assert "runner.iteration" in footprint_changes(first, last)  # the iterations did run
 
 
@@ -60,6 +67,28 @@ def test_drone_rollout_changes_nothing_on_the_host(drone_env, tmp_path):
     runner = drone_runner(drone_env, tmp_path)
     assert_rollout_is_static(runner)
     assert runner.storage.step == 0 and runner.iteration == 2  # the run did move on
+
+
+def test_isb_rollout_changes_nothing_on_the_host_and_keys_its_isb(drone_env, tmp_path):
+    """With the ISB's restarts in the rollout: still nothing on the host; the graph key moves once, when the first
+    selection gives the ISB its size, and not at the next selection (same tensor, written in place)."""
+    isb = small_isb(drone_env)
+    ppo = PPOConfig(**{**vars(PPO_SMALL), "num_steps_per_env": 60})  # long enough for episodes to end
+    runner = drone_runner(drone_env, tmp_path, hooks=isb, ppo=ppo)
+    keys = [isb.graph_key()]
+    runner.open_logs()
+    for _ in range(3):
+        before = host_footprint(runner)
+        runner.collect()
+        assert footprint_changes(before, host_footprint(runner)) == []
+        runner.finish_iteration(runner.end_rollout(), 0.0)
+        keys.append(isb.graph_key())
+    runner.close_logs()
+    assert keys[0][0] is False and keys[1][0] is True and keys[1] == keys[2] == keys[3]
+    assert (
+        isb.isb.shape[0] == 4 and int(isb._roll.from_isb) == 0 and isb._last_rollout[1] > 0
+    )  # it restarted envs
+    assert isb.graph_generators() == [isb.device_generator]
 
 
 def test_footprint_sees_a_rebound_buffer_and_a_python_counter(drone_env, tmp_path):
@@ -95,6 +124,15 @@ def test_graph_only_where_nothing_between_steps_needs_the_host(drone_env, tmp_pa
 
     for hooks in (StateHooks(), StepHooks()):
         assert "between env steps" in rollout_graph_blocker(SimpleNamespace(**{**cuda, "hooks": hooks}))
+    isb = InitialStateBuffer(BufferConfig(buffer="random"), drone_env, gamma=0.99, lam=0.95)
+    assert rollout_graph_blocker(SimpleNamespace(**{**cuda, "hooks": isb})) is None
+
+    class CheckingBuffer(InitialStateBuffer):
+        def after_env_step(self, env, dones):
+            super().after_env_step(env, dones)
+
+    checking = CheckingBuffer(BufferConfig(buffer="random"), drone_env, gamma=0.99, lam=0.95)
+    assert "between env steps" in rollout_graph_blocker(SimpleNamespace(**{**cuda, "hooks": checking}))
     with pytest.raises(ValueError, match="needs CUDA"):
         CapturedRollout(drone_runner(drone_env, tmp_path))
 
@@ -107,3 +145,59 @@ def test_rollout_graph_flag_on_the_cpu_trains_eagerly_and_says_so(drone_env, tmp
     assert runner.captured_rollout is None
     assert "the rollout graph needs CUDA" in capsys.readouterr().out
     assert runner.learn()["iteration"] == 3
+
+
+class ReplayingCapture:
+    """Stands in for the CUDA capture on the CPU: the 'graph' runs the runner's collect when replayed, and counts
+    the captures; ``refuse`` makes the next replay fail as a driver would."""
+
+    def __init__(self, monkeypatch):
+        self.captures, self.refuse = [], False
+        stand_in = self
+
+        class Graph:
+            def replay(self):
+                if stand_in.refuse:
+                    raise RuntimeError("graph launch refused")
+                self.runner.collect()
+
+        def capture(captured, key):
+            graph = Graph()
+            graph.runner = captured.runner
+            captured.graph, captured.key = graph, key
+            self.captures.append(captured.rollouts)
+
+        monkeypatch.setattr(CapturedRollout, "_capture", capture)
+        monkeypatch.setattr("learn.captured_rollout.rollout_graph_blocker", lambda runner: None)
+
+
+def test_capture_after_the_eager_rollout_again_for_a_new_isb_size_and_eager_after_a_refused_replay(
+    drone_env, tmp_path, monkeypatch
+):
+    """The schedule of captures (an accumulating ISB: 4 states after the first rollout, 8 after the second, then
+    8 in place) and the way out when the driver refuses a replay."""
+    from dataclasses import replace
+
+    stand_in = ReplayingCapture(monkeypatch)
+    isb = small_isb(drone_env)
+    isb.cfg = replace(isb.cfg, isb_mode="accumulate", isb_capacity=8)
+    runner = drone_runner(drone_env, tmp_path, hooks=isb, rollout_graph=True)
+    captured = runner.captured_rollout
+
+    def train_to(iteration: int) -> None:
+        runner.cfg.iterations = iteration
+        runner.learn()
+
+    train_to(2)  # rollout 0 eager, rollout 1 recorded with the ISB of 4
+    assert stand_in.captures == [1] and captured.recaptures == 0 and runner.storage.step == 0
+    train_to(3)  # the ISB grew to 8: recorded again
+    assert stand_in.captures == [1, 2] and captured.recaptures == 1 and isb.isb.shape[0] == 8
+    train_to(4)  # 8 again, written in place: the same graph
+    assert stand_in.captures == [1, 2] and captured.recaptures == 1
+    stand_in.refuse = True
+    train_to(5)
+    assert "graph launch refused" in captured.failed and captured.graph is None
+    assert runner.iteration == 5 and stand_in.captures == [
+        1,
+        2,
+    ]  # the refused rollout ran eagerly, no new capture
