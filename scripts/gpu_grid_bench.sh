@@ -2,15 +2,15 @@
 # Issue 15's measurement on one GPU (bundle installed, ../shared/gpu/README.md): many runs at once, as K processes
 # (design a, with and without CUDA MPS when the machine has it) and as one pack (design b, apps.train_pack), for
 #   quadruped: K = 1 4 8 of 1024 envs (processes), K = 4 8 20 (pack); drone: K = 40 of 100 envs (pack and processes);
-# and one run's throughput (part "single": apps.bench_quadruped at 1024 and 4096 envs, the update eager and as a
-# CUDA graph; part "base": the same at 1024 envs from an older checkout in BENCH_BASE_DIR, for a side-by-side).
+# and one run's throughput (part "single": apps.bench_quadruped at 1024 and 4096 envs, the update and the rollout
+# eager and as CUDA graphs; part "base": the same at 1024 envs from an older checkout in BENCH_BASE_DIR, for a side-by-side).
 # Every grid measurement trains --iterations ITER (first WARMUP left out) and measures the physics floor in the
 # same process first. Each JSON goes to $OUT; the table lines to stdout. Stops starting new measurements after
 # SECONDS. A part measured by an earlier call on the same warm machine is skipped (its JSON is kept in
 # /tmp/gpu/bench_done), so every call can be the same command: it goes on where the last one stopped.
 #   [BENCH_ITER=15] [BENCH_WARMUP=5] [BENCH_PARTS="single base qproc qmps qpack dpack dproc"] [BENCH_QPACK="4 8 20"]
-#   [BENCH_QMPS="4 8"] [BENCH_TRAIN_ARGS="--ppo.cuda-graph" (train flags for every run)] [BENCH_TAG=_graph (JSON name
-#   suffix)] [BENCH_BASE_DIR=DIR (part "base")] scripts/gpu_grid_bench.sh SECONDS
+#   [BENCH_QMPS="4 8"] [BENCH_TRAIN_ARGS="--ppo.cuda-graph --rollout-graph" (train flags for every run)]
+#   [BENCH_TAG=_graph (JSON name suffix)] [BENCH_BASE_DIR=DIR (part "base")] scripts/gpu_grid_bench.sh SECONDS
 # Device calls: as in scripts/gpu_ladder.sh's header, with this script in place of the ladder.
 set -u
 budget=${1:-500}
