@@ -32,7 +32,6 @@ import gzip
 import shutil
 import tempfile
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -42,6 +41,7 @@ import warp as wp
 from apps.bench_drone import timed
 from apps.train_quadruped import quadruped_ppo
 from learn.config import cli
+from learn.graph_capture import count_host_syncs
 from learn.io import write_json
 from learn.ppo import PPOConfig
 from learn.runner import OnPolicyRunner, RunnerConfig
@@ -137,19 +137,6 @@ def eager_optimizer(ppo) -> None:
     ppo.load_optimizer(copy.deepcopy(ppo.optimizer.state_dict()), ppo.learning_rate)
 
 
-def host_syncs(fn) -> int:
-    """How many host syncs torch reports while ``fn`` runs (``torch.cuda.set_sync_debug_mode('warn')``; Warp's own
-    are not seen)."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        torch.cuda.set_sync_debug_mode("warn")
-        try:
-            fn()
-        finally:
-            torch.cuda.set_sync_debug_mode("default")
-    return sum("synchroniz" in str(w.message) for w in caught)
-
-
 def compare_updates(runner: OnPolicyRunner, device: str, repeats: int = 3) -> dict[str, float]:
     """One rollout, then the PPO update from the same state (policy, Adam, learning rate, minibatch draws)
     eagerly and as a CUDA graph (``PPOConfig.cuda_graph``): each one's best time of ``repeats`` [ms], after a
@@ -193,7 +180,7 @@ def compare_updates(runner: OnPolicyRunner, device: str, repeats: int = 3) -> di
         res[f"update_{name}_ms"] = 1e3 * min(times[1:])
         if device.startswith("cuda"):
             start(graph)
-            res[f"update_{name}_syncs"] = host_syncs(update)
+            res[f"update_{name}_syncs"] = count_host_syncs(update)
         res[f"update_{name}_learning_rate"] = ppo.learning_rate
         after[name] = [p.detach().clone() for p in ppo.policy.parameters()]
     pairs = list(zip(after["eager"], after["graph"], strict=True))
@@ -228,7 +215,7 @@ def compare_rollouts(runner: OnPolicyRunner, device: str, samples: int, repeats:
     """The rollout's device work (``OnPolicyRunner.collect``) eagerly and replayed as one CUDA graph
     (``--rollout-graph``, ``learn.captured_rollout``), each from the same env state, episode sums and CUDA RNG state:
     ``collect_eager`` / ``collect_graph`` [env-steps/s, best of ``repeats``; the graph's first run, its capture,
-    not timed], the largest difference of the first step's observations, actions, values and log-probs (before any
+    not timed], torch's host syncs in the eager one (``collect_eager_syncs``: 0, or the capture fails), the largest difference of the first step's observations, actions, values and log-probs (before any
     physics: the same numbers in both), and both rollouts' mean reward (later steps differ: the solver's warm
     start is not part of the saved state). The graph stays with the runner (``runner.captured_rollout``)."""
     from learn.captured_rollout import EAGER_ROLLOUTS, CapturedRollout
@@ -258,9 +245,11 @@ def compare_rollouts(runner: OnPolicyRunner, device: str, samples: int, repeats:
         return samples / min(times[1:]), first, float(st.rewards.mean())
 
     res: dict[str, float] = {}
+    start()
+    res["collect_eager_syncs"] = count_host_syncs(runner.collect)  # a capture fails at the first
     res["collect_eager"], eager_first, res["collect_eager_mean_reward"] = run(runner.collect)
     captured = CapturedRollout(runner)
-    captured.rollouts = EAGER_ROLLOUTS  # the runner's earlier rollouts were the warm-up
+    captured.eager_since_key = EAGER_ROLLOUTS  # the runner's earlier rollouts were the warm-up
     rate, graph_first, mean_reward = run(captured.run)
     st.clear()
     if captured.failed is not None:

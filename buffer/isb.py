@@ -206,6 +206,9 @@ class InitialStateBuffer(RunnerHooks):
                              f"{runner.ppo_cfg.gamma}/{runner.ppo_cfg.lam}")  # fmt: skip
 
     # --- during the rollout ----------------------------------------------------------------------------------
+    def before_rollout(self) -> None:
+        self._roll.t = 0
+
     def after_env_step(self, env: VecEnv, dones: torch.Tensor) -> None:
         r = self._roll
         r.reserve(r.t + 1)

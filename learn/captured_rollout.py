@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from learn import distributed
+from learn.graph_capture import UnrecoverableCapture, count_host_syncs, restored_on_failure
 from sim.protocol import GraphSafeStep
 
 if TYPE_CHECKING:
@@ -78,6 +79,11 @@ def footprint_changes(before: dict[str, tuple], after: dict[str, tuple]) -> list
     return sorted(k for k in names if before.get(k) != after.get(k))
 
 
+def _torch_version() -> tuple[int, int]:
+    major, minor = torch.__version__.split(".")[:2]
+    return int(major), int(minor)
+
+
 def rollout_graph_blocker(runner: OnPolicyRunner) -> str | None:
     """Why the runner's rollout cannot be one CUDA graph, or None when it can."""
     if torch.device(runner.device).type != "cuda":
@@ -86,6 +92,9 @@ def rollout_graph_blocker(runner: OnPolicyRunner) -> str | None:
         return "no rollout graph under torchrun"
     if not (isinstance(runner.env, GraphSafeStep) and runner.env.graph_safe_step):
         return f"{type(runner.env).__name__} does not declare a graph-safe step"
+    wp_device = runner.env.warp_device
+    if _torch_version() >= (2, 12) and wp_device.is_cuda and wp_device.stream.is_blocking:
+        return f"torch {torch.__version__} does not capture on Warp's blocking stream"
     if not runner.hooks.steps_graph_safe():
         return f"the buffer hooks ({type(runner.hooks).__name__}) do host work between env steps"
     return None
@@ -101,7 +110,8 @@ def captured_rollout_for(runner: OnPolicyRunner) -> CapturedRollout | None:
 
 
 class CapturedRollout:
-    """Runs ``runner.collect`` eagerly ``EAGER_ROLLOUTS`` times, then records it and replays the graph."""
+    """Runs ``runner.collect`` eagerly ``EAGER_ROLLOUTS`` times, then records it and replays the graph; after the
+    hooks' ``graph_key`` moves, one eager rollout again (the new per-step work runs once before it is recorded)."""
 
     def __init__(self, runner: OnPolicyRunner):
         reason = rollout_graph_blocker(runner)
@@ -112,26 +122,40 @@ class CapturedRollout:
         self.failed: str | None = None
         """Why the graph was given up (capture or replay error), after which the rollout stays eager."""
         self.rollouts = 0
-        self.key: tuple = ()
-        """The hooks' ``graph_key`` the graph was recorded with."""
+        self.eager_since_key = 0
+        """Eager rollouts since the hooks' key last moved (or since the start)."""
+        self.key: tuple = runner.hooks.graph_key()
+        """The hooks' ``graph_key`` the graph was (or will be) recorded with."""
         self.recaptures = 0
-        self._warp_graph = None  # Warp's record of the capture (keeps what its kernels allocated in it alive)
+        self._warp_graph = None  # Warp's record of the capture (keeps the kernel modules it launched loaded)
 
     def run(self) -> None:
-        """One rollout's device work into the runner's storage and episode sums; recorded again when the hooks'
-        ``graph_key`` moved since the capture (the ISB's first selection)."""
+        """One rollout's device work into the runner's storage and episode sums."""
         runner = self.runner
         key = runner.hooks.graph_key()
-        if self.graph is not None and key != self.key:
-            self.graph, self._warp_graph = None, None
-            self.recaptures += 1
-        if self.graph is None and self.failed is None and self.rollouts >= EAGER_ROLLOUTS:
+        if key != self.key:
+            if self.graph is not None:
+                self.recaptures += 1
+            self.graph, self._warp_graph, self.key, self.eager_since_key = None, None, key, 0
+        if self.graph is None and self.failed is None and self.eager_since_key >= EAGER_ROLLOUTS:
             self._capture(key)
         if self.graph is not None and not self._replay():
             self.graph = None
         if self.graph is None:
-            runner.collect()
+            self._eager()
         self.rollouts += 1
+
+    def _eager(self) -> None:
+        """``collect`` eagerly; the one before a capture also counts torch's host syncs (a capture would fail on
+        the first, leaving torch's generators mid-capture), and any there are keep the rollout eager."""
+        runner = self.runner
+        if self.failed is not None or self.eager_since_key + 1 < EAGER_ROLLOUTS:
+            runner.collect()
+        else:
+            syncs = count_host_syncs(runner.collect)
+            if syncs:
+                self._give_up(f"the eager rollout synchronised with the host {syncs} times")
+        self.eager_since_key += 1
 
     def _replay(self) -> bool:
         """Launch the graph; a launch the driver refuses (the first one tells) ends the graph for the run."""
@@ -145,27 +169,37 @@ class CapturedRollout:
         return True
 
     def _capture(self, key: tuple) -> None:
-        """Record ``collect`` (a capture runs nothing on the device); on failure keep the rollout eager."""
+        """Record ``collect`` (a capture runs nothing on the device). On failure the host-side state, torch's
+        stream and generators are put back as they were before it (``learn.graph_capture``) and the rollout stays
+        eager."""
         import warp as wp
 
-        runner = self.runner
-        wp_device = runner.env.warp_device
-        stream = torch.cuda.current_stream(runner.device)  # the env's stream (sim.env_base's stream policy)
-        graph = torch.cuda.CUDAGraph()
+        runner, env = self.runner, self.runner.env
+        wp_device = env.warp_device
+        stream = wp.stream_to_torch(wp_device.stream)  # the env's stream, which torch uses (sim.env_base)
+        saved_host = _host_state(runner)
         before = host_footprint(runner)
+        graph = torch.cuda.CUDAGraph()
         try:
-            for generator in runner.hooks.graph_generators():
-                graph.register_generator_state(generator)
-            with (
-                torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"),
-                wp.ScopedCapture(device=wp_device, stream=wp_device.stream, external=True) as cap,
-            ):
-                runner.collect()
-        except Exception as e:  # any capture error means: stay eager
+            with restored_on_failure(runner.device, runner.hooks.graph_generators()):
+                for generator in runner.hooks.graph_generators():  # torch registers the default one itself
+                    graph.register_generator_state(generator)
+                with (
+                    env.graph_recording(),
+                    torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"),
+                    wp.ScopedCapture(device=wp_device, stream=wp_device.stream, external=True) as cap,
+                ):
+                    runner.collect()
+        except UnrecoverableCapture:
+            raise
+        except Exception as e:  # any other capture error means: stay eager (torch itself is back in order)
+            _put_back(saved_host)
             self._give_up(f"{type(e).__name__}: {e}")
             return
+        wp.synchronize_device(wp_device)
         changed = footprint_changes(before, host_footprint(runner))
         if changed:
+            _put_back(saved_host)
             self._give_up(f"the rollout changed host-side state a replay would not: {', '.join(changed)}")
             return
         self.graph, self._warp_graph, self.key = graph, cap.graph, key
@@ -175,4 +209,24 @@ class CapturedRollout:
         on the device; a refused replay, at most part of one rollout)."""
         self.failed = why
         self.runner.storage.clear()
-        _note(f"CUDA graph capture of the rollout failed ({why}); the rollout runs eagerly")
+        _note(f"no CUDA graph of the rollout ({why}); the rollout runs eagerly")
+
+
+def _host_state(runner: OnPolicyRunner) -> list[tuple[object, dict]]:
+    """A shallow copy of the attributes of everything ``host_footprint`` looks at (and the hooks' rollout record),
+    to undo what the Python side of a capture that is not kept changed (counters, swapped buffers)."""
+    objects = [
+        runner,
+        runner._roll,
+        runner.storage,
+        runner.env,
+        runner.hooks,
+        getattr(runner.hooks, "_roll", None),
+    ]
+    return [(obj, dict(vars(obj))) for obj in objects if obj is not None]
+
+
+def _put_back(saved: list[tuple[object, dict]]) -> None:
+    for obj, attributes in saved:
+        vars(obj).clear()
+        vars(obj).update(attributes)

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
+from learn.graph_capture import restored_on_failure
 from learn.ppo import LOSS_NAMES
 
 if TYPE_CHECKING:
@@ -157,6 +158,6 @@ class CapturedUpdate:
                         t.copy_(v)
             self.ppo.optimizer.zero_grad(set_to_none=True)
             graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(graph):
+            with restored_on_failure(self.device), torch.cuda.graph(graph):
                 self._step()
         self.graph = graph  # only a capture that completed is replayed

@@ -36,6 +36,9 @@ class RunnerHooks(GradStepHooks):
     def bind(self, runner: OnPolicyRunner) -> None:
         """Called once by the runner after it built the policy (hooks may keep a reference to it)."""
 
+    def before_rollout(self) -> None:
+        """At the start of every rollout, before its first step (host-side resets of per-rollout counters)."""
+
     def after_env_step(self, env: VecEnv, dones: torch.Tensor) -> None:
         """After each env.step (resets already applied to nominal); may restore some envs from stored states."""
 

@@ -153,6 +153,7 @@ class OnPolicyRunner:
         r.sums.zero_()
         r.rewarded.zero_()
         r.t, r.pending = 0, ()
+        self.hooks.before_rollout()
 
     @torch.no_grad()
     def act(self) -> torch.Tensor:

@@ -92,7 +92,8 @@ class RolloutStorage:
         adv, returns = gae(self.rewards, self.values, self.dones, last_values, gamma, lam)
         self.returns.copy_(returns)
         a = adv.double()
-        n, s, ss = all_sum(torch.stack([a.new_tensor(float(a.numel())), a.sum(), (a * a).sum()])).unbind()
+        # the count as a fill, not a host-to-device copy: the copy would sync, and a rollout graph records this
+        n, s, ss = all_sum(torch.stack([a.new_full((), float(a.numel())), a.sum(), (a * a).sum()])).unbind()
         mean = s / n
         std = ((ss - n * mean * mean) / (n - 1)).clamp_min(0.0).sqrt()  # over all ranks' rollouts
         self.advantages.copy_((a - mean) / (std + 1e-8))

@@ -10,6 +10,7 @@ launches and the solvers' internal launches are ordered on one stream and a CUDA
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -106,6 +107,11 @@ class WarpVecEnv:
 
     def get_observations(self) -> torch.Tensor:
         return self.obs
+
+    def graph_recording(self) -> contextlib.AbstractContextManager:
+        """Entered while a caller records steps into its own CUDA graph (``learn.captured_rollout``); a task whose
+        solvers record differently then overrides it (the quadruped)."""
+        return contextlib.nullcontext()
 
     def capture_range(self, start: int, stop: int) -> torch.Tensor:
         """``capture`` of the envs start..stop-1 (a block of a batched env, ``sim.env_slice``), without the

@@ -171,16 +171,14 @@ class ReplayingCapture:
         monkeypatch.setattr("learn.captured_rollout.rollout_graph_blocker", lambda runner: None)
 
 
-def test_capture_after_the_eager_rollout_again_for_a_new_isb_size_and_eager_after_a_refused_replay(
+def test_capture_after_an_eager_rollout_again_when_the_key_moves_and_eager_after_a_refused_replay(
     drone_env, tmp_path, monkeypatch
 ):
-    """The schedule of captures (an accumulating ISB: 4 states after the first rollout, 8 after the second, then
-    8 in place) and the way out when the driver refuses a replay."""
-    from dataclasses import replace
-
+    """The schedule of captures: the ISB's first selection (after rollout 0) moves the hooks' key, so rollout 1
+    runs eagerly too and rollout 2 is recorded; later selections write the ISB in place and the graph replays;
+    a moved key drops the graph, one eager rollout, then a new capture; a refused replay ends the graph."""
     stand_in = ReplayingCapture(monkeypatch)
     isb = small_isb(drone_env)
-    isb.cfg = replace(isb.cfg, isb_mode="accumulate", isb_capacity=8)
     runner = drone_runner(drone_env, tmp_path, hooks=isb, rollout_graph=True)
     captured = runner.captured_rollout
 
@@ -188,16 +186,29 @@ def test_capture_after_the_eager_rollout_again_for_a_new_isb_size_and_eager_afte
         runner.cfg.iterations = iteration
         runner.learn()
 
-    train_to(2)  # rollout 0 eager, rollout 1 recorded with the ISB of 4
-    assert stand_in.captures == [1] and captured.recaptures == 0 and runner.storage.step == 0
-    train_to(3)  # the ISB grew to 8: recorded again
-    assert stand_in.captures == [1, 2] and captured.recaptures == 1 and isb.isb.shape[0] == 8
-    train_to(4)  # 8 again, written in place: the same graph
-    assert stand_in.captures == [1, 2] and captured.recaptures == 1
+    train_to(3)
+    assert stand_in.captures == [2] and captured.recaptures == 0 and runner.storage.step == 0
+    train_to(5)  # rollouts 3 and 4 replayed
+    assert stand_in.captures == [2] and captured.key == isb.graph_key()
+    captured.key = ("an ISB of another size",)
+    train_to(7)  # rollout 5 eager, rollout 6 recorded again
+    assert stand_in.captures == [2, 6] and captured.recaptures == 1
     stand_in.refuse = True
-    train_to(5)
+    train_to(8)
     assert "graph launch refused" in captured.failed and captured.graph is None
-    assert runner.iteration == 5 and stand_in.captures == [
-        1,
-        2,
-    ]  # the refused rollout ran eagerly, no new capture
+    assert runner.iteration == 8 and stand_in.captures == [2, 6]  # the refused rollout ran eagerly
+
+
+def test_a_capture_that_is_not_kept_leaves_the_host_as_before(drone_env, tmp_path):
+    """What a failed capture undoes: the Python side of a rollout (counters, the pending step, the ISB's row
+    counter) back to before it -- a capture ran nothing on the device, so the host must not move on either."""
+    from learn.captured_rollout import _host_state, _put_back
+
+    isb = small_isb(drone_env)
+    runner = drone_runner(drone_env, tmp_path, hooks=isb)
+    before, saved = host_footprint(runner), _host_state(runner)
+    runner.collect()
+    assert runner.storage.step == PPO_SMALL.num_steps_per_env and isb._roll.t == PPO_SMALL.num_steps_per_env
+    _put_back(saved)
+    assert runner.storage.step == 0 and isb._roll.t == 0 and runner._roll.pending == ()
+    assert host_footprint(runner) == before

@@ -9,6 +9,7 @@ Implements ``sim.protocol.VecEnv``.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field, fields
 
 import numpy as np
@@ -524,6 +525,19 @@ class QuadrupedEnv(WarpVecEnv):
             self._simulate()
         else:
             wp.capture_launch(self._graph)
+
+    @contextlib.contextmanager
+    def graph_recording(self):
+        """MuJoCo Warp's solver loop unrolled to its ``solver_iterations`` while a caller records steps into its
+        own graph: the loop's conditional node ends and restarts the stream capture, and torch's allocator
+        recognises its graph's allocations by the capture's id (converged worlds skip the extra iterations)."""
+        opt = self.solver.mjw_model.opt
+        conditional = opt.graph_conditional
+        opt.graph_conditional = False
+        try:
+            yield
+        finally:
+            opt.graph_conditional = conditional
 
     def _refresh(self, mask: wp.array, world_mask: wp.array, observe: wp.array) -> None:
         """After joint states of masked envs were written: clear their MuJoCo warm start and applied forces (the
