@@ -94,9 +94,13 @@ class ActorCritic(nn.Module):
         return Normal(mu, self.log_std.exp().expand_as(mu), validate_args=False)
 
     def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, Normal]:
-        """Sample actions; returns (actions, log-prob summed over action dims, distribution)."""
+        """Sample actions; returns (actions, log-prob summed over action dims, distribution).
+
+        mu + sigma * eps with eps ~ N(0, 1): the numbers ``Normal.sample`` draws (torch.normal is the same
+        product and sum), without torch.normal's check that sigma >= 0, which reads the device at every step and
+        so cannot be recorded into a CUDA graph (sigma = exp(log_std) is positive anyway)."""
         dist = self.distribution(obs)
-        actions = dist.sample()
+        actions = dist.mean + dist.stddev * torch.randn_like(dist.mean)
         return actions, dist.log_prob(actions).sum(-1), dist
 
     def act_inference(self, obs: torch.Tensor) -> torch.Tensor:
