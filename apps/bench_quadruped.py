@@ -132,18 +132,13 @@ UPDATE_MODES = (("eager", False), ("graph", True))
 """(name, PPOConfig.cuda_graph) of the two updates compare_updates runs."""
 
 
-def eager_optimizer(ppo) -> None:
-    """Adam back in its eager form (float lr, host step counts); a captured update is dropped."""
-    ppo.load_optimizer(copy.deepcopy(ppo.optimizer.state_dict()), ppo.learning_rate)
-
-
 def compare_updates(runner: OnPolicyRunner, device: str, repeats: int = 3) -> dict[str, float]:
     """One rollout, then the PPO update from the same state (policy, Adam, learning rate, minibatch draws)
     eagerly and as a CUDA graph (``PPOConfig.cuda_graph``): each one's best time of ``repeats`` [ms], after a
     warm-up (the capture), and the largest parameter difference between the two results."""
     ppo = runner.ppo
     runner.rollout()
-    eager_optimizer(ppo)  # the eager arm steps the eager Adam, whatever the runs before used
+    ppo.eager_optimizer()  # the eager arm steps the eager Adam, whatever the runs before used
     policy0 = copy.deepcopy(ppo.policy.state_dict())
     adam0 = {
         id(p): {k: v.detach().clone() for k, v in ppo.optimizer.state[p].items()}
@@ -166,6 +161,8 @@ def compare_updates(runner: OnPolicyRunner, device: str, repeats: int = 3) -> di
 
     def update() -> None:
         ppo.update(runner.storage, runner.hooks)
+        if ppo.cfg.cuda_graph and ppo.graph_failed is not None:  # PPO fell back to eager: report it
+            raise RuntimeError(ppo.graph_failed)
 
     res, after = {}, {}
     for name, graph in UPDATE_MODES:
@@ -280,11 +277,11 @@ def time_other_setting(
     own = ppo.cfg.cuda_graph
     ppo.cfg.cuda_graph = not own
     if own:
-        eager_optimizer(ppo)
+        ppo.eager_optimizer()
     rate = iteration_rate(runner, device, iterations, samples)
     ppo.cfg.cuda_graph = own
     if not own:
-        eager_optimizer(ppo)
+        ppo.eager_optimizer()
     return {"iteration_eager" if own else "iteration_graph": rate}
 
 
@@ -331,7 +328,7 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
             res["iteration_rollout_graph"] = iteration_rate(runner, device, cfg.iterations, samples)
             runner.ppo.cfg.cuda_graph, runner.captured_rollout = own, None
             if not own:
-                eager_optimizer(runner.ppo)
+                runner.ppo.eager_optimizer()
         if cfg.profile is not None:
             res.update(profile_iteration(runner, device, cfg.profile, n))
         runner.close_logs()

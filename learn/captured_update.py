@@ -22,13 +22,18 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from learn.graph_capture import restored_on_failure
+from learn.graph_capture import UnrecoverableCapture, restored_on_failure
 from learn.ppo import LOSS_NAMES
 
 if TYPE_CHECKING:
     from learn.hooks import GradStepHooks
     from learn.ppo import PPO, PPOConfig
     from learn.storage import RolloutStorage
+
+
+class CaptureFailed(RuntimeError):
+    """The update's capture failed before any step was taken (the warm-up is undone, torch is back in order)."""
+
 
 WARMUP_STEPS = 3
 """Eager steps on a side stream before capturing (torch's CUDA-graph recipe)."""
@@ -158,6 +163,11 @@ class CapturedUpdate:
                         t.copy_(v)
             self.ppo.optimizer.zero_grad(set_to_none=True)
             graph = torch.cuda.CUDAGraph()
-            with restored_on_failure(self.device), torch.cuda.graph(graph):
-                self._step()
+            try:
+                with restored_on_failure(self.device), torch.cuda.graph(graph):
+                    self._step()
+            except UnrecoverableCapture:
+                raise
+            except Exception as e:
+                raise CaptureFailed(f"{type(e).__name__}: {e}") from e
         self.graph = graph  # only a capture that completed is replayed

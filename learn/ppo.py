@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from typing import Literal
 
@@ -49,9 +50,10 @@ class PPOConfig:
     """Initial action standard deviation."""
     normalize_obs: bool = True
     """Running mean/std observation normalisation."""
-    cuda_graph: bool = False
+    cuda_graph: bool = True
     """On CUDA, replay the update's minibatch step as one CUDA graph without host syncs (the update is
-    launch-bound); not under torchrun (the gradients are averaged across ranks between backward and step)."""
+    launch-bound: 4.6x faster at 1024 quadruped envs on an H200, docs/BENCHMARKS.md); not under torchrun (the
+    gradients are averaged across ranks between backward and step); a failed capture falls back to eager."""
 
     def validate(self) -> None:
         """One-line errors for settings PPO cannot run with."""
@@ -114,6 +116,8 @@ class PPO:
         self.optimizer = torch.optim.Adam(policy.parameters(), lr=cfg.learning_rate)
         self.generator = generator
         self.captured = None  # learn.captured_update.CapturedUpdate, built at the first graphed update
+        self.graph_failed: str | None = None
+        """Why the update's capture failed (it then stays eager)."""
 
     def update(self, storage: RolloutStorage, hooks: GradStepHooks | None = None) -> dict[str, float]:
         """Minibatch epochs of the clipped surrogate + clipped value loss - entropy bonus; returns mean losses.
@@ -123,11 +127,17 @@ class PPO:
         ``cfg.cuda_graph`` (one process) the steps replay as one CUDA graph without host syncs instead
         (``learn.captured_update``)."""
         if self._use_graph():
-            if self.captured is None:
-                from learn.captured_update import CapturedUpdate
+            from learn.captured_update import CapturedUpdate, CaptureFailed
 
-                self.captured = CapturedUpdate(self, capture=True)
-            return self.captured.update(storage, hooks)
+            try:
+                if self.captured is None:
+                    self.captured = CapturedUpdate(self, capture=True)
+                return self.captured.update(storage, hooks)
+            except CaptureFailed as e:  # nothing was stepped: this update and the later ones run eagerly
+                self.graph_failed = str(e)
+                self.eager_optimizer()
+                print(f"note: CUDA graph capture of the PPO update failed ({e}); the update runs eagerly",
+                      flush=True)  # fmt: skip
         cfg = self.cfg
         sums = None  # (4,) float64 on the device, in the order of LOSS_NAMES
         n = 0
@@ -192,7 +202,12 @@ class PPO:
 
     def _use_graph(self) -> bool:
         on_cuda = next(self.policy.parameters()).device.type == "cuda"
-        return self.cfg.cuda_graph and on_cuda and not distributed_active()
+        return self.cfg.cuda_graph and on_cuda and not distributed_active() and self.graph_failed is None
+
+    def eager_optimizer(self) -> None:
+        """Adam back in its eager form (float lr, host step counts), its state kept; a captured update is
+        dropped."""
+        self.load_optimizer(copy.deepcopy(self.optimizer.state_dict()), self.learning_rate)
 
     def load_optimizer(self, state: dict, learning_rate: float) -> None:
         """Adam's state from a checkpoint, in the eager form (float lr, host step counts) whichever form saved

@@ -2,6 +2,7 @@
 step; the GPU benchmark compares the two there)."""
 
 import copy
+import dataclasses
 
 import pytest
 import torch
@@ -133,3 +134,30 @@ def test_capture_needs_cuda():
     ppo = PPO(build_policy(3, 2, cfg), cfg, torch.Generator())
     with pytest.raises(ValueError, match="CUDA graph needs the policy on CUDA"):
         CapturedUpdate(ppo, capture=True)
+
+
+def test_a_failed_capture_falls_back_to_the_eager_update(monkeypatch, capsys):
+    """The graph is the default on CUDA: when its capture fails (before any step), this update and every later one
+    run eagerly -- the same numbers as an eager PPO -- with Adam back in its eager form and a note."""
+    import learn.captured_update as cu
+
+    class FailingCapture:
+        def __init__(self, ppo, capture):
+            for group in ppo.optimizer.param_groups:  # what a real capture leaves before it fails
+                group["lr"], group["capturable"] = torch.tensor(group["lr"]), True
+
+        def update(self, storage, hooks=None):
+            raise cu.CaptureFailed("RuntimeError: capture refused")
+
+    cfg = PPOConfig(num_epochs=2, num_minibatches=2, actor_hidden=[8], critic_hidden=[8], cuda_graph=True)
+    eager, graphed = twin_ppos(cfg)
+    eager.cfg = dataclasses.replace(cfg, cuda_graph=False)
+    monkeypatch.setattr(cu, "CapturedUpdate", FailingCapture)
+    monkeypatch.setattr(PPO, "_use_graph", lambda self: self.cfg.cuda_graph and self.graph_failed is None)
+    for _ in range(2):
+        assert graphed.update(filled_storage()) == pytest.approx(eager.update(filled_storage()))
+    assert graphed.graph_failed == "RuntimeError: capture refused"
+    assert all(isinstance(g["lr"], float) and not g["capturable"] for g in graphed.optimizer.param_groups)
+    assert capsys.readouterr().out.count("update runs eagerly") == 1
+    for p, q in zip(eager.policy.parameters(), graphed.policy.parameters(), strict=True):
+        torch.testing.assert_close(p, q)

@@ -139,8 +139,11 @@ def test_gpu_grid_bench_script_goes_on_where_the_last_call_stopped(tmp_path):
         '#!/bin/bash\necho "ran $*"\nfor a in "$@"; do [ "$prev" = --out ] && echo "{}" > "$a"; prev=$a; done\nsleep 2\n'
     )
     (shim / "python").chmod(0o755)
+    (shim / "nvidia-cuda-mps-control").write_text("#!/bin/bash\nexit 0\n")  # the machine has MPS
+    (shim / "nvidia-cuda-mps-control").chmod(0o755)
     env = {**os.environ, "OUT": str(tmp_path / "out"), "BENCH_DONE_DIR": str(tmp_path / "done"),
-           "BENCH_PARTS": "single dpack", "BENCH_TRAIN_ARGS": "--ppo.cuda-graph", "BENCH_TAG": "_graph",
+           "BENCH_PARTS": "single dpack dmps", "BENCH_TRAIN_ARGS": "--ppo.cuda-graph --rollout-graph",
+           "BENCH_TAG": "_graph",
            "WARP_CACHE_PATH": str(tmp_path / "cache"), "PATH": f"{shim}:{os.environ['PATH']}"}  # fmt: skip
 
     def call(seconds: str) -> str:
@@ -152,8 +155,14 @@ def test_gpu_grid_bench_script_goes_on_where_the_last_call_stopped(tmp_path):
     assert "ran -m apps.bench_quadruped --out" in first and "dpack: skipped (budget spent)" in first, first
     second = call("100")
     assert "single: measured by an earlier call (bench_quadruped.json)" in second, second
-    assert "--task drone --runs 40 --pack -- --track split_s --ppo.cuda-graph" in second, second
+    assert "--task drone --runs 40 --pack -- --track split_s --ppo.cuda-graph --rollout-graph" in second, (
+        second
+    )
+    assert "--task drone --runs 40 --mps -- --track split_s --ppo.cuda-graph --rollout-graph" in second, (
+        second
+    )
     assert sorted(p.name for p in (tmp_path / "done").iterdir()) == [
         "bench_quadruped.json",
+        "grid_dmps_graph.json",
         "grid_dpack_graph.json",
     ]
