@@ -10,8 +10,9 @@ and the ratios env_step/physics and iteration/physics. Table on stdout, JSON to 
 
 ``--profile DIR`` then runs one more training iteration per size under ``torch.profiler`` with its phases labelled
 (``rollout/act``: policy and capture, ``env/step``, ``rollout/observe``: storage and episode sums,
-``rollout/end``: returns and advantages, ``update``: the PPO epochs) and writes ``DIR/profile_<envs>.txt`` (the
-phases' host and device time, then the top ops) and ``DIR/trace_<envs>.json.gz`` (a Chrome / Perfetto trace):
+``rollout/returns``: returns and advantages, ``rollout/end``: the buffer hooks and episode statistics,
+``update``: the PPO epochs) and writes ``DIR/profile_<envs>.txt`` (the phases' host and device time, then the top
+ops) and ``DIR/trace_<envs>.json.gz`` (a Chrome / Perfetto trace):
 where an iteration's time goes beyond the physics (the grid issue's targets).
 
 On CUDA it also runs the PPO update eagerly and as a CUDA graph (``--ppo.cuda-graph``) from the same state:
@@ -39,6 +40,7 @@ import torch
 import warp as wp
 
 from apps.bench_drone import timed
+from apps.bench_rollout import compare_rollouts, iteration_rate
 from apps.train_quadruped import quadruped_ppo
 from learn.config import cli
 from learn.graph_capture import count_host_syncs
@@ -65,15 +67,15 @@ class BenchConfig:
     """Write a profile of one training iteration per size into this folder (see the module docstring)."""
 
 
-PHASES = ("rollout/act", "env/step", "rollout/observe", "rollout/end", "update")
+PHASES = ("rollout/act", "env/step", "rollout/observe", "rollout/returns", "rollout/end", "update")
 
 
 @contextlib.contextmanager
 def labelled_phases(runner: OnPolicyRunner):
     """The runner's rollout and update steps inside ``torch.profiler.record_function`` ranges named ``PHASES``
     (instance attributes shadow the methods; removed on exit)."""
-    owners = [(runner, "act"), (runner.env, "step"), (runner, "observe"), (runner, "end_rollout"),
-              (runner.ppo, "update")]  # fmt: skip
+    owners = [(runner, "act"), (runner.env, "step"), (runner, "observe"), (runner, "compute_returns"),
+              (runner, "end_rollout"), (runner.ppo, "update")]  # fmt: skip
 
     def label(fn, name):
         def wrapped(*args, **kwargs):
@@ -206,66 +208,6 @@ def compare_updates(runner: OnPolicyRunner, device: str, repeats: int = 3) -> di
     start(graph0)
     runner.storage.clear()
     return res
-
-
-def compare_rollouts(runner: OnPolicyRunner, device: str, samples: int, repeats: int = 3) -> dict[str, float]:
-    """The rollout's device work (``OnPolicyRunner.collect``) eagerly and replayed as one CUDA graph
-    (``--rollout-graph``, ``learn.captured_rollout``), each from the same env state, episode sums and CUDA RNG state:
-    ``collect_eager`` / ``collect_graph`` [env-steps/s, best of ``repeats``; the graph's first run, its capture,
-    not timed], torch's host syncs in the eager one (``collect_eager_syncs``: 0, or the capture fails), the largest difference of the first step's observations, actions, values and log-probs (before any
-    physics: the same numbers in both), and both rollouts' mean reward (later steps differ: the solver's warm
-    start is not part of the saved state). The graph stays with the runner (``runner.captured_rollout``)."""
-    from learn.captured_rollout import EAGER_ROLLOUTS, CapturedRollout
-
-    env, st = runner.env, runner.storage
-    episodes = [runner._ep_return, runner._ep_length, runner._ep_started, runner._ep_terms]
-    env0, episodes0 = env.state_dict(), [t.clone() for t in episodes]
-    rng0 = torch.cuda.get_rng_state(device)
-
-    def start() -> None:
-        env.load_state_dict(env0)
-        for t, v in zip(episodes, episodes0, strict=True):
-            t.copy_(v)
-        torch.cuda.set_rng_state(rng0, device)
-        st.clear()
-        wp.synchronize_device(device)
-
-    def run(fn) -> tuple[float, list[torch.Tensor], float]:
-        times = []
-        for _ in range(repeats + 1):
-            start()
-            t0 = time.perf_counter()
-            fn()
-            wp.synchronize_device(device)
-            times.append(time.perf_counter() - t0)
-        first = [t[0].clone() for t in (st.observations, st.actions, st.values, st.log_probs)]
-        return samples / min(times[1:]), first, float(st.rewards.mean())
-
-    res: dict[str, float] = {}
-    start()
-    res["collect_eager_syncs"] = count_host_syncs(runner.collect)  # a capture fails at the first
-    res["collect_eager"], eager_first, res["collect_eager_mean_reward"] = run(runner.collect)
-    captured = CapturedRollout(runner)
-    captured.eager_since_key = EAGER_ROLLOUTS  # the runner's earlier rollouts were the warm-up
-    rate, graph_first, mean_reward = run(captured.run)
-    st.clear()
-    if captured.failed is not None:
-        return {**res, "rollout_graph_error": captured.failed[:500]}
-    res["collect_graph"], res["collect_graph_mean_reward"] = rate, mean_reward
-    res["collect_graph_first_step_diff"] = max(
-        float((a - b).abs().max()) for a, b in zip(eager_first, graph_first, strict=True)
-    )
-    runner.captured_rollout = captured
-    return res
-
-
-def iteration_rate(runner: OnPolicyRunner, device: str, iterations: int, samples: int) -> float:
-    """Env-steps/s of ``iterations`` more training iterations of ``runner`` (``samples`` env-steps each)."""
-    t0 = time.perf_counter()
-    runner.cfg.iterations = runner.iteration + iterations
-    runner.learn()
-    wp.synchronize_device(device)
-    return samples * iterations / (time.perf_counter() - t0)
 
 
 def time_other_setting(

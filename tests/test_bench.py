@@ -110,3 +110,19 @@ def test_bench_grid_pack_holds_the_runs_in_one_process(tmp_path):
     assert res["pack"] and row["runs"] == 2 and len(row["per_run"]) == 2
     assert all(p["steps_per_iteration"] == 160 for p in row["per_run"])
     assert row["overlapped"] and row["aggregate_env_steps_per_s"] > 0
+
+
+def test_bench_rollout_writes_json_and_says_why_no_graph_on_the_cpu(tmp_path):
+    """The drone's rollout comparison at 8 envs on the CPU: the eager figures, no torch host syncs (the CPU has
+    none to count), and the reason there is no graph."""
+    from apps.bench_rollout import main
+
+    out = tmp_path / "rollout.json"
+    main(["--device", "cpu", "--task", "drone", "--num-envs", "8", "--iterations", "1", "--out", str(out)])
+    row = json.loads(out.read_text())["results"][0]
+    assert row["task"] == "drone" and row["num_envs"] == 8 and row["steps_per_rollout"] == 250
+    assert (
+        row["iteration"] > 0 and row["collect_eager"] > row["iteration"]
+    )  # a collect is part of an iteration
+    assert row["collect_eager_syncs"] == 0 and "needs CUDA" in row["rollout_graph_error"]
+    assert "collect_graph" not in row and "iteration_rollout_graph" not in row

@@ -1,0 +1,168 @@
+"""The rollout eagerly and as one CUDA graph, for either task:
+``python -m apps.bench_rollout --task drone|quadruped [--num-envs N] [--device cuda:0] [--out FILE]``.
+
+In one process on one device, one run's rollout device work (``OnPolicyRunner.collect``: policy, env steps,
+storage, returns) from the same state eagerly and replayed (``--rollout-graph``, ``learn.captured_rollout``):
+``collect_eager`` / ``collect_graph`` [env-steps/s], torch's host syncs in the eager one, the first step's
+difference (same numbers expected: before any physics), both mean rewards; then training iterations with the
+rollout graph and the update graph (``iteration_rollout_graph``) against plain ones (``iteration``). On the CPU
+only the eager figures (a graph needs CUDA). Table on stdout, JSON to ``--out``. The drone's 100-env rollout is
+nothing but launches: the graph's case for the drone grid; ``apps.bench_quadruped`` runs the same comparison.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import torch
+import warp as wp
+
+from learn.captured_rollout import EAGER_ROLLOUTS, CapturedRollout, rollout_graph_blocker
+from learn.config import cli
+from learn.graph_capture import count_host_syncs
+from learn.io import write_json
+from learn.runner import OnPolicyRunner, RunnerConfig
+from sim.protocol import resolve_device
+
+
+@dataclass(kw_only=True)
+class BenchRolloutConfig:
+    task: Literal["drone", "quadruped"] = "drone"
+    num_envs: int = 100
+    """Envs of the one run (the paper's drone runs have 100, its quadruped runs 1024)."""
+    track: str = "split_s"
+    """The drone's track."""
+    device: str = "auto"
+    iterations: int = 3
+    """Training iterations timed per setting (after one warm-up iteration)."""
+    out: Path | None = None
+
+
+def _rng_state(device: str) -> torch.Tensor:
+    return torch.cuda.get_rng_state(device) if device.startswith("cuda") else torch.get_rng_state()
+
+
+def _set_rng_state(state: torch.Tensor, device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.set_rng_state(state, device)
+    else:
+        torch.set_rng_state(state)
+
+
+def compare_rollouts(runner: OnPolicyRunner, device: str, samples: int, repeats: int = 3) -> dict[str, float]:
+    """The rollout's device work (``OnPolicyRunner.collect``) eagerly and replayed as one CUDA graph, each from the
+    same env state, episode sums and RNG state: ``collect_eager`` / ``collect_graph`` [env-steps/s, best of
+    ``repeats``; the graph's first run, its capture, not timed], torch's host syncs in the eager one
+    (``collect_eager_syncs``: 0, or the capture fails), the largest difference of the first step's observations,
+    actions, values and log-probs (before any physics: the same numbers in both), and both rollouts' mean reward
+    (later steps may differ: the quadruped solver's warm start is not part of the saved state). Where no graph can
+    be taken, ``rollout_graph_error`` says why. The graph stays with the runner (``runner.captured_rollout``)."""
+    env, st = runner.env, runner.storage
+    episodes = [runner._ep_return, runner._ep_length, runner._ep_started, runner._ep_terms]
+    env0, episodes0 = env.state_dict(), [t.clone() for t in episodes]
+    rng0 = _rng_state(device)
+
+    def start() -> None:
+        env.load_state_dict(env0)
+        for t, v in zip(episodes, episodes0, strict=True):
+            t.copy_(v)
+        _set_rng_state(rng0, device)
+        st.clear()
+        wp.synchronize_device(device)
+
+    def run(fn) -> tuple[float, list[torch.Tensor], float]:
+        times = []
+        for _ in range(repeats + 1):
+            start()
+            t0 = time.perf_counter()
+            fn()
+            wp.synchronize_device(device)
+            times.append(time.perf_counter() - t0)
+        first = [t[0].clone() for t in (st.observations, st.actions, st.values, st.log_probs)]
+        return samples / min(times[1:]), first, float(st.rewards.mean())
+
+    res: dict[str, float] = {}
+    start()
+    res["collect_eager_syncs"] = count_host_syncs(runner.collect)  # a capture fails at the first
+    res["collect_eager"], eager_first, res["collect_eager_mean_reward"] = run(runner.collect)
+    blocker = rollout_graph_blocker(runner)
+    if blocker is not None:
+        st.clear()
+        return {**res, "rollout_graph_error": blocker}
+    captured = CapturedRollout(runner)
+    captured.eager_since_key = EAGER_ROLLOUTS  # the runner's earlier rollouts were the warm-up
+    rate, graph_first, mean_reward = run(captured.run)
+    st.clear()
+    if captured.failed is not None:
+        return {**res, "rollout_graph_error": captured.failed[:500]}
+    res["collect_graph"], res["collect_graph_mean_reward"] = rate, mean_reward
+    res["collect_graph_first_step_diff"] = max(
+        float((a - b).abs().max()) for a, b in zip(eager_first, graph_first, strict=True)
+    )
+    runner.captured_rollout = captured
+    return res
+
+
+def iteration_rate(runner: OnPolicyRunner, device: str, iterations: int, samples: int) -> float:
+    """Env-steps/s of ``iterations`` more training iterations of ``runner`` (``samples`` env-steps each)."""
+    t0 = time.perf_counter()
+    runner.cfg.iterations = runner.iteration + iterations
+    runner.learn()
+    wp.synchronize_device(device)
+    return samples * iterations / (time.perf_counter() - t0)
+
+
+def task_run(cfg: BenchRolloutConfig, device: str):
+    """(env, PPOConfig) of one run of the task, as its train app sets them up."""
+    if cfg.task == "drone":
+        from apps.train_drone import drone_ppo
+        from sim.drone.env import DroneEnvConfig, DroneRacingEnv
+
+        return DroneRacingEnv(DroneEnvConfig(), cfg.num_envs, cfg.track, device), drone_ppo()
+    from apps.train_quadruped import quadruped_ppo
+    from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
+
+    return QuadrupedEnv(QuadrupedEnvConfig(), cfg.num_envs, device), quadruped_ppo()
+
+
+def bench(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
+    env, ppo = task_run(cfg, device)
+    samples = ppo.num_steps_per_env * cfg.num_envs
+    res: dict[str, float] = {
+        "task": cfg.task,
+        "num_envs": cfg.num_envs,
+        "steps_per_rollout": ppo.num_steps_per_env,
+    }
+    with tempfile.TemporaryDirectory() as out:
+        runner = OnPolicyRunner(env, ppo, RunnerConfig(iterations=10**6, eval_every=0, save_every=10**6,
+                                                       progress=False), Path(out))  # fmt: skip
+        runner.cfg.iterations = 1
+        runner.learn()  # warm-up: compiles, sets up cuBLAS, captures the update graph on CUDA
+        wp.synchronize_device(device)
+        res["iteration"] = iteration_rate(runner, device, cfg.iterations, samples)
+        res.update(compare_rollouts(runner, device, samples))
+        if runner.captured_rollout is not None:
+            res["iteration_rollout_graph"] = iteration_rate(runner, device, cfg.iterations, samples)
+        runner.close_logs()
+    return res
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = cli(BenchRolloutConfig, argv)
+    device = resolve_device(cfg.device)
+    name = torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"
+    res = bench(cfg, device)
+    print(f"device {device} ({name}); {cfg.task}, {cfg.num_envs} envs; env-steps/s")
+    for k, v in res.items():
+        print(f"  {k:34} {v:,.6g}" if isinstance(v, float) else f"  {k:34} {v}")
+    if cfg.out is not None:
+        cfg.out.parent.mkdir(parents=True, exist_ok=True)
+        write_json(cfg.out, {"device": device, "name": name, "results": [res]})
+
+
+if __name__ == "__main__":
+    main()
