@@ -90,7 +90,11 @@ class ActorCritic(nn.Module):
     def distribution(self, obs: torch.Tensor) -> Normal:
         """N(actor(obs), exp(log_std)) without torch's argument checks (as rsl_rl): each check reads the device,
         three host syncs per rollout step on a GPU. Non-finite losses are stopped in ``PPO.update``."""
-        mu = self.actor(self.normalize(obs))
+        return self._distribution(self.normalize(obs))
+
+    def _distribution(self, x: torch.Tensor) -> Normal:
+        """``distribution`` of an already normalised observation."""
+        mu = self.actor(x)
         return Normal(mu, self.log_std.exp().expand_as(mu), validate_args=False)
 
     def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, Normal]:
@@ -99,7 +103,15 @@ class ActorCritic(nn.Module):
         mu + sigma * eps with eps ~ N(0, 1): the numbers ``Normal.sample`` draws (torch.normal is the same
         product and sum), without torch.normal's check that sigma >= 0, which reads the device at every step and
         so cannot be recorded into a CUDA graph (sigma = exp(log_std) is positive anyway)."""
-        dist = self.distribution(obs)
+        return self._sample(self.distribution(obs))
+
+    def act_and_value(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, Normal, torch.Tensor]:
+        """``act`` and ``evaluate`` of the same observations, normalised once (the rollout's step)."""
+        x = self.normalize(obs)
+        return *self._sample(self._distribution(x)), self.critic(x).squeeze(-1)
+
+    @staticmethod
+    def _sample(dist: Normal) -> tuple[torch.Tensor, torch.Tensor, Normal]:
         actions = dist.mean + dist.stddev * torch.randn_like(dist.mean)
         return actions, dist.log_prob(actions).sum(-1), dist
 

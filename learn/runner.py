@@ -164,8 +164,8 @@ class OnPolicyRunner:
         )  # reset next step
         r.starts[r.t] = self._ep_started
         states = self.env.capture() if self.hooks.needs_states else None
-        actions, log_prob, dist = self.policy.act(obs)
-        r.pending = (obs, actions, log_prob, dist, self.policy.evaluate(obs), states)
+        actions, log_prob, dist, values = self.policy.act_and_value(obs)
+        r.pending = (obs, actions, log_prob, dist, values, states)
         return actions
 
     @torch.no_grad()

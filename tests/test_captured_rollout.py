@@ -225,3 +225,7 @@ def test_actions_are_normal_samples_without_a_device_read(drone_env, tmp_path):
     torch.manual_seed(11)
     assert torch.equal(actions, dist.sample())
     torch.testing.assert_close(log_prob, dist.log_prob(actions).sum(-1))
+    torch.manual_seed(11)  # the rollout's step: the same, with the value, the observation normalised once
+    *both, values = runner.policy.act_and_value(obs)
+    assert torch.equal(both[0], actions) and torch.equal(both[1], log_prob)
+    assert torch.equal(values, runner.policy.evaluate(obs))
