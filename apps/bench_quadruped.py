@@ -67,6 +67,16 @@ class BenchConfig:
     """Write a profile of one training iteration per size into this folder (see the module docstring)."""
 
 
+GRAPH_FIGURES = (
+    "update_",
+    "iteration_graph",
+    "iteration_eager",
+    "iteration_rollout",
+    "collect_",
+    "rollout_graph",
+)
+"""Prefixes of the figures the CUDA graph comparisons add (printed under the table)."""
+
 PHASES = ("rollout/act", "env/step", "rollout/observe", "rollout/returns", "rollout/end", "update")
 
 
@@ -294,8 +304,7 @@ def main(argv: list[str] | None = None) -> None:
             + " ".join(f"{r[k]:>22,.3f}" if "over" in k else f"{r[k]:>22,.0f}" for k in keys)
         )
     for r in rows:
-        extra = {k: v for k, v in r.items()
-                 if k.startswith(("update_", "iteration_graph", "iteration_e", "iteration_r", "collect_", "rollout_g"))}  # fmt: skip
+        extra = {k: v for k, v in r.items() if k.startswith(GRAPH_FIGURES)}
         if extra:
             print(f"{r['num_envs']:>6} " + ", ".join(f"{k} {v:,.6g}" if isinstance(v, float) else f"{k} {v}"
                                                    for k, v in extra.items()))  # fmt: skip

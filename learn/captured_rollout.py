@@ -50,9 +50,9 @@ PER_ROLLOUT = {"rollout.t", "rollout.pending", "storage.step"}
 
 def host_footprint(runner: OnPolicyRunner) -> dict[str, tuple]:
     """What a recorded rollout relies on staying put on the host, by name: every attribute of the runner, its
-    rollout sums, storage and env, and the policy's tensors -- tensors and Warp arrays by identity and address,
-    plain values by value, anything else (NumPy arrays: "host") by identity. A replay runs no Python, so a rollout that changes any of
-    these (beyond ``PER_ROLLOUT``) cannot be replayed."""
+    rollout sums, storage, env and hooks, and the policy's tensors -- tensors and Warp arrays by identity and
+    address, plain values by value, anything else (NumPy arrays as "host") by identity. A replay runs no Python,
+    so a rollout that changes any of these (beyond ``PER_ROLLOUT``) cannot be replayed."""
     import warp as wp
 
     def mark(v) -> tuple:
