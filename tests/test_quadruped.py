@@ -398,3 +398,16 @@ def test_quadruped_rollout_changes_nothing_on_the_host(env, tmp_path):
 
     cfg = RunnerConfig(iterations=3, eval_every=0, save_every=100, progress=False)
     assert_rollout_is_static(OnPolicyRunner(env, PPO_SMALL, cfg, tmp_path, seed=0))
+
+
+def test_graph_recording_unrolls_the_solver_loop_and_puts_it_back(env):
+    """While a caller records steps into its own CUDA graph, MuJoCo Warp's solver loop runs its iterations
+    unrolled (a conditional node would restart the capture); outside, the conditional loop comes back."""
+    opt = env.solver.mjw_model.opt
+    assert opt.graph_conditional
+    with env.graph_recording():
+        assert not opt.graph_conditional
+    assert opt.graph_conditional
+    with pytest.raises(RuntimeError), env.graph_recording():
+        raise RuntimeError("a failed capture")
+    assert opt.graph_conditional
