@@ -44,8 +44,9 @@ def _note(text: str) -> None:
         print(f"note: {text}", flush=True)
 
 
-PER_ROLLOUT = {"rollout.t", "rollout.pending", "storage.step"}
-"""Host-side values a rollout may change: its step counters (set again after every replay) and the pending step."""
+PER_ROLLOUT = {"rollout.t", "rollout.pending", "storage.step", "hooks_rollout.t"}
+"""Host-side values a rollout may change: its step counters (set again after every replay, or at the start of
+every rollout: the ISB's row counter) and the pending step."""
 
 
 def host_footprint(runner: OnPolicyRunner) -> dict[str, tuple]:
@@ -66,11 +67,18 @@ def host_footprint(runner: OnPolicyRunner) -> dict[str, tuple]:
             return ("value", v)
         return ("object", id(v))
 
-    parts = {"runner": runner, "rollout": runner._roll, "storage": runner.storage, "env": runner.env,
-             "hooks": runner.hooks}  # fmt: skip
-    out = {f"{part}.{k}": mark(v) for part, obj in parts.items() for k, v in vars(obj).items()}
+    out = {
+        f"{part}.{k}": mark(v) for part, obj in _host_objects(runner).items() for k, v in vars(obj).items()
+    }
     out.update({f"policy.{k}": mark(t) for k, t in runner.policy.state_dict(keep_vars=True).items()})
     return out
+
+
+def _host_objects(runner: OnPolicyRunner) -> dict[str, object]:
+    """The objects whose attributes a rollout's Python side reads and writes, by the names the footprint uses."""
+    objects = {"runner": runner, "rollout": runner._roll, "storage": runner.storage, "env": runner.env,
+               "hooks": runner.hooks, "hooks_rollout": getattr(runner.hooks, "_roll", None)}  # fmt: skip
+    return {name: obj for name, obj in objects.items() if obj is not None}
 
 
 def footprint_changes(before: dict[str, tuple], after: dict[str, tuple]) -> list[str]:
@@ -138,7 +146,7 @@ class CapturedRollout:
                 self.recaptures += 1
             self.graph, self._warp_graph, self.key, self.eager_since_key = None, None, key, 0
         if self.graph is None and self.failed is None and self.eager_since_key >= EAGER_ROLLOUTS:
-            self._capture(key)
+            self._capture()
         if self.graph is not None and not self._replay():
             self.graph = None
         if self.graph is None:
@@ -168,7 +176,7 @@ class CapturedRollout:
         storage.step = storage.num_steps  # the Python side of the steps ran once, at the capture
         return True
 
-    def _capture(self, key: tuple) -> None:
+    def _capture(self) -> None:
         """Record ``collect`` (a capture runs nothing on the device). On failure the host-side state, torch's
         stream and generators are put back as they were before it (``learn.graph_capture``) and the rollout stays
         eager."""
@@ -202,7 +210,7 @@ class CapturedRollout:
             _put_back(saved_host)
             self._give_up(f"the rollout changed host-side state a replay would not: {', '.join(changed)}")
             return
-        self.graph, self._warp_graph, self.key = graph, cap.graph, key
+        self.graph, self._warp_graph = graph, cap.graph
 
     def _give_up(self, why: str) -> None:
         """No graph from here on: the storage is emptied and the rollout runs eagerly (a failed capture ran nothing
@@ -213,17 +221,9 @@ class CapturedRollout:
 
 
 def _host_state(runner: OnPolicyRunner) -> list[tuple[object, dict]]:
-    """A shallow copy of the attributes of everything ``host_footprint`` looks at (and the hooks' rollout record),
-    to undo what the Python side of a capture that is not kept changed (counters, swapped buffers)."""
-    objects = [
-        runner,
-        runner._roll,
-        runner.storage,
-        runner.env,
-        runner.hooks,
-        getattr(runner.hooks, "_roll", None),
-    ]
-    return [(obj, dict(vars(obj))) for obj in objects if obj is not None]
+    """A shallow copy of the attributes of the objects ``host_footprint`` looks at, to undo what the Python side
+    of a capture that is not kept changed (counters, swapped buffers)."""
+    return [(obj, dict(vars(obj))) for obj in _host_objects(runner).values()]
 
 
 def _put_back(saved: list[tuple[object, dict]]) -> None:

@@ -162,10 +162,10 @@ class ReplayingCapture:
                     raise RuntimeError("graph launch refused")
                 self.runner.collect()
 
-        def capture(captured, key):
+        def capture(captured):
             graph = Graph()
             graph.runner = captured.runner
-            captured.graph, captured.key = graph, key
+            captured.graph = graph
             self.captures.append(captured.rollouts)
 
         monkeypatch.setattr(CapturedRollout, "_capture", capture)

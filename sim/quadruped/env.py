@@ -501,12 +501,7 @@ class QuadrupedEnv(WarpVecEnv):
             self._simulate()
             return
         if self._wp_device.is_capturing:  # in a caller's graph (learn.captured_rollout): record the substeps
-            s0, s1 = self.state_0, self.state_1
-            try:
-                self._simulate()
-            except BaseException:  # a failed capture ran nothing: the buffers stay where they were
-                self.state_0, self.state_1 = s0, s1
-                raise
+            self._simulate()  # (a failed capture puts the swapped state buffers back itself)
             return
         if self._graph is None:
             self._simulate()  # compile every kernel outside the capture
