@@ -56,7 +56,7 @@ def _set_rng_state(state: torch.Tensor, device: str) -> None:
 def compare_rollouts(runner: OnPolicyRunner, device: str, samples: int, repeats: int = 3) -> dict[str, float]:
     """The rollout's device work (``OnPolicyRunner.collect``) eagerly and replayed as one CUDA graph, each from the
     same env state, episode sums and RNG state: ``collect_eager`` / ``collect_graph`` [env-steps/s, best of
-    ``repeats``; the graph's first run, its capture, not timed], torch's host syncs in the eager one
+    ``repeats``; the graph's first run, its capture, not timed], torch's host syncs in an eager one after the first
     (``collect_eager_syncs``: 0, or the capture fails), the largest difference of the first step's observations,
     actions, values and log-probs (before any physics: the same numbers in both), and both rollouts' mean reward
     (later steps may differ: the quadruped solver's warm start is not part of the saved state). Where no graph can
@@ -87,8 +87,9 @@ def compare_rollouts(runner: OnPolicyRunner, device: str, samples: int, repeats:
 
     res: dict[str, float] = {}
     start()
-    res["collect_eager_syncs"] = count_host_syncs(runner.collect)  # a capture fails at the first
     res["collect_eager"], eager_first, res["collect_eager_mean_reward"] = run(runner.collect)
+    # after the warm-up (the first rollout may sync once); a capture fails at the first sync
+    res["collect_eager_syncs"] = count_host_syncs(runner.collect)
     blocker = rollout_graph_blocker(runner)
     if blocker is not None:
         st.clear()

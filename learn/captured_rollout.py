@@ -31,8 +31,13 @@ from sim.protocol import GraphSafeStep
 if TYPE_CHECKING:
     from learn.runner import OnPolicyRunner
 
+WARMUP_ROLLOUTS = 1
+"""The run's first rollouts: eager and not checked for host syncs (kernel compilation, cuBLAS set-up, lazily
+made tensors: on an H200 the first drone rollout synchronised once, the later ones not at all)."""
+
 EAGER_ROLLOUTS = 1
-"""Rollouts run eagerly before the capture (kernel compilation, cuBLAS set-up, first allocations)."""
+"""Eager rollouts, checked for host syncs, before each capture (after the warm-up, and after the hooks' key
+moves)."""
 
 _noted: set[str] = set()
 
@@ -118,8 +123,9 @@ def captured_rollout_for(runner: OnPolicyRunner) -> CapturedRollout | None:
 
 
 class CapturedRollout:
-    """Runs ``runner.collect`` eagerly ``EAGER_ROLLOUTS`` times, then records it and replays the graph; after the
-    hooks' ``graph_key`` moves, one eager rollout again (the new per-step work runs once before it is recorded)."""
+    """Runs ``runner.collect`` eagerly ``WARMUP_ROLLOUTS`` + ``EAGER_ROLLOUTS`` times, then records it and replays
+    the graph; after the hooks' ``graph_key`` moves, one eager rollout again (the new per-step work runs once
+    before it is recorded)."""
 
     def __init__(self, runner: OnPolicyRunner):
         reason = rollout_graph_blocker(runner)
@@ -155,15 +161,18 @@ class CapturedRollout:
 
     def _eager(self) -> None:
         """``collect`` eagerly; the one before a capture also counts torch's host syncs (a capture would fail on
-        the first, leaving torch's generators mid-capture), and any there are keep the rollout eager."""
+        the first, leaving torch's generators mid-capture), and any there are keep the rollout eager. The run's
+        warm-up rollouts are neither counted nor checked."""
         runner = self.runner
-        if self.failed is not None or self.eager_since_key + 1 < EAGER_ROLLOUTS:
+        warming_up = self.rollouts < WARMUP_ROLLOUTS
+        if self.failed is not None or warming_up or self.eager_since_key + 1 < EAGER_ROLLOUTS:
             runner.collect()
         else:
             syncs = count_host_syncs(runner.collect)
             if syncs:
                 self._give_up(f"the eager rollout synchronised with the host {syncs} times")
-        self.eager_since_key += 1
+        if not warming_up:
+            self.eager_since_key += 1
 
     def _replay(self) -> bool:
         """Launch the graph; a launch the driver refuses (the first one tells) ends the graph for the run."""

@@ -200,6 +200,32 @@ def test_capture_after_an_eager_rollout_again_when_the_key_moves_and_eager_after
     assert runner.iteration == 8 and stand_in.captures == [2, 6]  # the refused rollout ran eagerly
 
 
+@pytest.mark.parametrize("later_syncs", [0, 1])
+def test_the_first_rollout_warms_up_unchecked_then_a_checked_one_decides(
+    drone_env, tmp_path, monkeypatch, later_syncs
+):
+    """Without an ISB the hooks' key never moves: rollout 0 warms up (a one-time host sync there, as the first
+    drone rollout on an H200 had, must not cost the run its graph), rollout 1 is counted and rollout 2 recorded;
+    a host sync in the counted rollout keeps every later rollout eager."""
+    stand_in = ReplayingCapture(monkeypatch)
+    counted = []
+
+    def count_host_syncs(fn):
+        counted.append(runner.captured_rollout.rollouts)
+        fn()
+        return later_syncs
+
+    monkeypatch.setattr("learn.captured_rollout.count_host_syncs", count_host_syncs)
+    runner = drone_runner(drone_env, tmp_path, rollout_graph=True)
+    runner.cfg.iterations = 4
+    runner.learn()
+    assert counted == [1] and runner.iteration == 4
+    if later_syncs:
+        assert stand_in.captures == [] and "synchronised with the host 1 times" in runner.captured_rollout.failed
+    else:
+        assert stand_in.captures == [2] and runner.captured_rollout.failed is None
+
+
 def test_a_capture_that_is_not_kept_leaves_the_host_as_before(drone_env, tmp_path):
     """What a failed capture undoes: the Python side of a rollout (counters, the pending step, the ISB's row
     counter) back to before it -- a capture ran nothing on the device, so the host must not move on either."""
