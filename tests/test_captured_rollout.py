@@ -221,7 +221,8 @@ def test_the_first_rollout_warms_up_unchecked_then_a_checked_one_decides(
     runner.learn()
     assert counted == [1] and runner.iteration == 4
     if later_syncs:
-        assert stand_in.captures == [] and "synchronised with the host 1 times" in runner.captured_rollout.failed
+        assert stand_in.captures == []
+        assert "synchronised with the host 1 times" in runner.captured_rollout.failed
     else:
         assert stand_in.captures == [2] and runner.captured_rollout.failed is None
 
