@@ -175,7 +175,7 @@ def plot_curves(
         ax.fill_between(common, mean - std, mean + std, alpha=0.2)
     ax.set_xlabel("iteration")
     ax.set_ylabel(label)
-    ax.set_title(f"{task}: {kind} {label}")
+    ax.set_title(f"{task}: {label}" if label.startswith(kind) else f"{task}: {kind} {label}")
     ax.grid(alpha=0.3)
     if ax.lines:
         ax.legend()
@@ -186,6 +186,9 @@ def plot_curves(
 
 
 def _cell(mean: float, std: float | None) -> str:
+    """``mean ± std``; a dash where no seed has the figure (a lap time when no evaluation completed a lap)."""
+    if not np.isfinite(mean):
+        return "–"
     return f"{mean:.3f}" if std is None else f"{mean:.3f} ± {std:.3f}"
 
 

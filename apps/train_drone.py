@@ -97,7 +97,9 @@ DRONE = Task(
     name="drone", app="apps.train_drone", config=DroneTrainConfig, env=DroneRacingEnv, prepare=prepare, make_envs=make_envs,
     make_play_env=make_play_env, owns=lambda data: "track" in data,
     progress_keys={"success": "eval/success_rate", "lap_s": "eval/lap_time", "isb": "buffer/isb_start_fraction"},
-    report_metrics=(("eval/success_rate", "success rate"), ("eval/lap_time", "lap time [s]")),
+    report_metrics=(("eval/success_rate", "success rate"), ("eval/lap_time", "lap time [s]"),
+                    ("eval/return", "validation return")),
+    training_curves=(("train/episode_length", "training episode length [steps]"),),
     paper_results={"none": {"eval/success_rate": (0.2, None)}, "cl": {"eval/success_rate": (0.9, None)}},
     paper_note="paper: Split-S, 10 seeds; its success rate is the share of seeds whose policy completes a lap "
                "(Sec. V), ours the share of evaluation envs (the mean over seeds of it).",

@@ -32,7 +32,8 @@ def grid(tmp_path):
                  {"eval/return": o, "eval/return_easy": e, "eval/return_hard": h})  # fmt: skip
     fake_run(tmp_path, "q_none_0", "quadruped", "none", 0,
              {"eval/return": 5.0, "eval/return_easy": 6.0, "eval/return_hard": 4.0})  # fmt: skip
-    fake_run(tmp_path, "d_cl_acc", "drone", "cl", 0, {"eval/success_rate": 0.5, "eval/lap_time": 10.0},
+    fake_run(tmp_path, "d_cl_acc", "drone", "cl", 0, {"eval/success_rate": 0.5, "eval/lap_time": 10.0,
+                                                    "eval/return": 20.0},
              isb_mode="accumulate", cl_authors_argpartition=True)  # fmt: skip
     return tmp_path
 
@@ -58,6 +59,14 @@ def test_report_writes_table_and_curves(grid, tmp_path):
     assert not (out / "quadruped_train_terrain_level.png").exists()  # no run logged a terrain level
     assert "![quadruped](quadruped_train_episode_length.png)" in md
     assert json.loads((out / "summary.json").read_text())["quadruped"]["none"]["eval/return"]["mean"] == 5.0
+
+
+def test_a_figure_no_seed_has_is_a_dash(tmp_path):
+    """A drone method none of whose evaluations completed a lap has no lap time: a dash, not 'nan ± nan'."""
+    fake_run(tmp_path / "runs", "d_none_0", "drone", "none", 0, {"eval/success_rate": 0.0})
+    out = tmp_path / "report"
+    main([str(tmp_path / "runs"), "--out", str(out)])
+    assert "| none | 0.000 ± 0.000 | – | – | 1 | 100 |" in (out / "summary.md").read_text()
 
 
 def test_no_runs_is_a_one_line_error(tmp_path):
@@ -88,7 +97,9 @@ def test_paper_figures_beside_ours_and_the_order_check(grid, tmp_path):
     assert "| paper Overall | paper Easy | paper Hard |" in md
     assert "| cl | 10.000 ± 1.000 | 11.000 ± 1.000 | 9.000 ± 1.000 | 2 | 100 | 10.900 ± 0.150 |" in md
     assert "The paper's order (cl > none): undecided, needs at least two seeds per method." in md
-    assert "| cl+accumulate+argpartition | 0.500 ± 0.000 | 10.000 ± 0.000 | 1 | 100 | – |" in md  # drone
+    assert (
+        "| cl+accumulate+argpartition | 0.500 ± 0.000 | 10.000 ± 0.000 | 20.000 ± 0.000 | 1 | 100 | – |" in md
+    )  # drone
     s = summarise(find_runs([grid]))
     s["quadruped"]["none"]["eval/return"]["n"] = 2
     assert ordering(s["quadruped"], "eval/return")["holds"] is True
