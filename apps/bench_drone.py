@@ -63,7 +63,7 @@ def bench_one(device: str, n: int, cfg: BenchConfig) -> dict[str, float]:
     res["physics"] = n * timed(phys.step, device, cfg.min_time_s)
 
     env = DroneRacingEnv(DroneEnvConfig(), n, "split_s", device, seed=0)
-    env.actions.copy_(torch.tensor(params.hover_action()))
+    env.actions.copy_(env.hover_policy_action())
     res["env_step"] = n * timed(env.step_kernel, device, cfg.min_time_s)
     if env.is_cuda:
         wp.synchronize_device(device)
@@ -74,7 +74,7 @@ def bench_one(device: str, n: int, cfg: BenchConfig) -> dict[str, float]:
                 env.step_kernel()
         res["env_step_graph"] = n * timed(lambda: wp.capture_launch(cap.graph), device, cfg.min_time_s,
                                           per_call=cfg.graph_steps)  # fmt: skip
-    actions = torch.tensor(params.hover_action(), device=env.device).repeat(n, 1)
+    actions = env.hover_policy_action().repeat(n, 1)
     res["env_step_torch"] = n * timed(lambda: env.step(actions), device, cfg.min_time_s)
 
     ppo = drone_ppo()

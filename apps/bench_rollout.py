@@ -88,7 +88,7 @@ def compare_rollouts(runner: OnPolicyRunner, device: str, samples: int, repeats:
     res: dict[str, float] = {}
     start()
     res["collect_eager"], eager_first, res["collect_eager_mean_reward"] = run(runner.collect)
-    # after the warm-up (the first rollout may sync once); a capture fails at the first sync
+    start()  # after the warm-up (the first rollout may sync once); a capture fails at the first sync
     res["collect_eager_syncs"] = count_host_syncs(runner.collect)
     blocker = rollout_graph_blocker(runner)
     if blocker is not None:

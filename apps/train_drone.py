@@ -8,6 +8,7 @@ Every field of ``DroneTrainConfig`` (and its nested sections) is a flag; ``--hel
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
@@ -22,16 +23,26 @@ from sim.drone.tracks import Track, get_track, track_from_json
 
 
 def drone_ppo() -> PPOConfig:
-    """PPO settings of agile_flight's racing policy (100 envs x 250 steps; gamma .99, lam .95, clip .2)."""
+    """PPO as agile_flight trains its racing policy (``envtest/python/run_vision_ppo.py`` with the defaults of
+    flightmare's rpg_baselines PPO): 100 envs x 250 steps, 10 epochs over the whole batch at a fixed learning rate
+    of 3e-4, value loss x 0.5 and not clipped, gradient norm 0.5, ReLU networks 256-256 (policy) and 512-512
+    (value), log-std -0.5; gamma .99, lam .95, clip .2, no entropy bonus. The first drone grid (docs/RESULTS.md)
+    ran rsl_rl's optimiser instead: adaptive schedule, 5 epochs x 4 minibatches, value x 1 clipped, norm 1, ELU
+    128-128 / 256-256."""
     return PPOConfig(
         num_steps_per_env=250,
-        num_epochs=5,
-        num_minibatches=4,
+        num_epochs=10,
+        num_minibatches=1,
         learning_rate=3e-4,
+        schedule="fixed",
+        value_loss_coef=0.5,
+        use_clipped_value_loss=False,
+        max_grad_norm=0.5,
         entropy_coef=0.0,
-        actor_hidden=(128, 128),
-        critic_hidden=(256, 256),
-        init_std=0.6,
+        actor_hidden=(256, 256),
+        critic_hidden=(512, 512),
+        activation="relu",
+        init_std=math.exp(-0.5),
     )
 
 

@@ -4,6 +4,8 @@ import json
 
 import pytest
 
+from apps.train_drone import drone_ppo
+
 
 def test_bench_quadruped_writes_json(tmp_path):
     from apps.bench_quadruped import main
@@ -154,9 +156,9 @@ def test_bench_buffer_times_each_strategy_and_profiles_the_cl_buffer(tmp_path):
         cl["rollout_graph_failed"] is None and cl["update_graph_failed"] is None
     )  # none asked for / on the CPU
     text = (prof / "profile_cl.txt").read_text()
-    # drone PPO: 5 epochs x 4 minibatches = 20 gradient steps, each followed by one projection step
+    # one projection step after each of the drone PPO's gradient steps (agile_flight's: 10 epochs x 1 batch)
     grad_steps = next(line for line in text.splitlines() if "hooks/after_grad_step" in line)
-    assert int(grad_steps.split()[-1]) == 20
+    assert int(grad_steps.split()[-1]) == drone_ppo().num_epochs * drone_ppo().num_minibatches == 10
     assert (
         cl["profile/hooks/after_grad_step_ms"] > 0
         and cl["profile/update_ms"] > cl["profile/hooks/after_grad_step_ms"]

@@ -55,7 +55,7 @@ def env():
 
 
 def hover(env):
-    return torch.tensor(env.cfg.quad.hover_action()).repeat(env.num_envs, 1)
+    return env.hover_policy_action().repeat(env.num_envs, 1)
 
 
 def test_nominal_reset_and_observation(env):
@@ -192,3 +192,22 @@ def test_outputs_share_warp_memory(env):
     assert env.obs.data_ptr() == env._obs.ptr
     assert env.rewards.data_ptr() == env._reward.ptr
     assert env.states.data_ptr() == env._rows.ptr
+
+
+def test_tanh_actions_are_the_clipped_env_fed_tanh_of_them():
+    """With ``actions="tanh"`` (the default, agile_flight's) a step with actions x is the clip env's step with
+    tanh(x): same states and rewards; actions beyond [-1, 1] move the drone differently from their clipped
+    value; hover stays hover."""
+    env = DroneRacingEnv(DroneEnvConfig(), num_envs=6, track="circle", device="cpu", seed=3)
+    clip = DroneRacingEnv(DroneEnvConfig(actions="clip"), num_envs=6, track="circle", device="cpu", seed=3)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        x = torch.randn(6, 4, generator=g) * 2.0
+        _, r_tanh, _, _ = env.step(x)
+        _, r_clip, _, _ = clip.step(torch.tanh(x))
+        torch.testing.assert_close(env.states, clip.states)
+        torch.testing.assert_close(r_tanh, r_clip)
+    torch.testing.assert_close(torch.tanh(env.hover_policy_action()), clip.hover_policy_action())
+    assert (x.abs() > 1.0).any()  # actions the clip would saturate
+    with pytest.raises(ValueError, match=r"env\.actions"):
+        DroneEnvConfig(actions="sigmoid").validate()

@@ -9,6 +9,7 @@ from apps.train_drone import DroneTrainConfig, drone_ppo, run_drone
 from apps.view_clusters import find_recording
 from apps.view_clusters import main as view_main
 from buffer.isb import BufferConfig
+from learn.io import read_metrics
 from viz.recording import Recording
 
 
@@ -56,7 +57,8 @@ def test_scene_trajectories_scalars_and_blueprint(recorded):
     strips = column(store, "/buffer/trajectories", "LineStrips3D:strips")
     assert strips and all(1 <= len(s) <= 8 for s in strips.values())
     returns = column(store, "/metrics/train_return", "Scalars:scalars")
-    assert sorted(returns) == [1, 2, 3, 4]
+    logged = [r["iteration"] for r in read_metrics(out / "metrics.jsonl") if "train/episode_return" in r]
+    assert sorted(returns) == logged and len(logged) >= 3  # every iteration in which an episode ended
     success = column(store, "/metrics/success_rate", "Scalars:scalars")
     assert sorted(success) == [2, 4] and all(0.0 <= v[0] <= 1.0 for v in success.values())
     assert RrdReader(str(out / "train.rrd")).blueprints()

@@ -42,9 +42,10 @@ def test_config_round_trip_and_cli_overrides(tmp_path):
 
 
 def test_resume_continues_bit_for_bit(tmp_path):
-    straight = tiny(tmp_path / "straight", 4)
+    straight, half = tiny(tmp_path / "straight", 4), tiny(tmp_path / "halves", 2)
+    for cfg in (straight, half):
+        cfg.ppo.schedule = "adaptive"  # a learning rate that moves, for the resume to restore
     run_drone(straight)
-    half = tiny(tmp_path / "halves", 2)
     run_drone(half)
     lr_at_2 = load_checkpoint(tmp_path / "halves" / "checkpoint.pt")["learning_rate"]
     resumed = parse_cli(DroneTrainConfig, ["--resume", str(tmp_path / "halves"), "--iterations", "4"])

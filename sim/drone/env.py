@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 import torch
@@ -40,10 +41,14 @@ class DroneEnvConfig:
     """Half-width of the uniform start-yaw noise [rad]."""
     start_vel_noise: float = 0.1
     """Half-width of the uniform start-velocity noise per axis [m/s]."""
+    actions: Literal["tanh", "clip"] = "tanh"
+    """How the policy's actions map into [-1, 1]^4: through tanh, as agile_flight's PPO sends them to Flightmare
+    (``use_tanh_act``), or clipped."""
     quad: QuadrotorParams = field(default_factory=QuadrotorParams)
 
     def validate(self) -> None:
         positive(self, "episode_length_s", prefix="env.")
+        require("env.actions", self.actions, self.actions in ("tanh", "clip"), "'tanh' or 'clip'")
         require("env.laps", self.laps, isinstance(self.laps, int) and self.laps >= 1, "an integer >= 1")
         non_negative(self, "w_progress", "w_gate", "w_rate", "w_action_rate", "crash_penalty", "start_pos_noise",
                      "start_yaw_noise", "start_vel_noise", prefix="env.")  # fmt: skip
@@ -92,6 +97,7 @@ class DroneRacingEnv(WarpVecEnv):
         t.start_vel_noise = cfg.start_vel_noise
         t.hover_motor = cfg.quad.hover_motor_speed()
         t.hover_action = wp.vec4(*cfg.quad.hover_action().tolist())
+        t.tanh_actions = int(cfg.actions == "tanh")
         return t
 
     def _seed_rng(self, seed: int | tuple[int, ...]) -> np.ndarray:
@@ -146,6 +152,12 @@ class DroneRacingEnv(WarpVecEnv):
         if new_episode:
             self._launch_envs(K.drone_begin_episode_kernel, [m, self._rows])
         self._launch_envs(K.drone_observe_kernel, [self._track, m, self._rows, self._obs])
+
+    def hover_policy_action(self) -> torch.Tensor:
+        """(4,) the action a policy sends for hover thrust and zero body rates: the quadrotor's hover action, through
+        atanh when the env passes actions through tanh."""
+        hover = torch.tensor(self.cfg.quad.hover_action(), dtype=torch.float32, device=self.device)
+        return torch.atanh(hover) if self.cfg.actions == "tanh" else hover
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """Everything that determines the env's future: state rows and per-env RNG states (for exact resume)."""

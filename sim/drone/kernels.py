@@ -37,6 +37,8 @@ class RaceTask:
     start_vel_noise: float
     hover_motor: float
     hover_action: wp.vec4
+    tanh_actions: int
+    """1: the policy's actions pass through tanh (agile_flight's ``use_tanh_act``); 0: clipped to [-1, 1]."""
 
 
 @wp.struct
@@ -211,7 +213,10 @@ def drone_step_kernel(
     s = load_state(rows, tid)
     a = actions[tid]
     for k in range(4):
-        a[k] = wp.clamp(a[k], -1.0, 1.0)
+        if task.tanh_actions != 0:
+            a[k] = wp.tanh(a[k])
+        else:
+            a[k] = wp.clamp(a[k], -1.0, 1.0)
     p0 = s.body.p
     body, motors = quad_policy_step(model, s.body, s.motors, a)
     s.body = body
