@@ -25,13 +25,15 @@ def to_dict(cfg: Any) -> dict[str, Any]:
 
 
 def from_dict(cls: type[T], data: dict[str, Any]) -> T:
-    """Rebuild a (nested) config dataclass from ``to_dict`` output; unknown keys are a one-line error."""
+    """Rebuild a (nested) config dataclass from ``to_dict`` output; unknown keys are a one-line error. A field
+    the saved config lacks takes the class's ``SAVED_BEFORE`` value where it has one (what the code did before
+    the field existed, so an older run plays and resumes as it trained), else its default."""
     hints = typing.get_type_hints(cls, include_extras=True)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names
     if unknown:
         raise ValueError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")
-    kwargs = {}
+    kwargs = {k: v for k, v in getattr(cls, "SAVED_BEFORE", {}).items() if k not in data}
     for name, value in data.items():
         kwargs[name] = _coerce(hints[name], value)
     return cls(**kwargs)

@@ -13,7 +13,7 @@ import torch
 
 from apps.train_drone import DroneTrainConfig, drone_ppo, run_drone
 from buffer.isb import BufferConfig
-from learn.config import load_config, parse_cli
+from learn.config import load_config, parse_cli, to_dict
 from learn.io import load_checkpoint, read_metrics
 from learn.runner import OnPolicyRunner, RunnerConfig
 from sim.drone import kernels as K
@@ -188,3 +188,14 @@ def test_warp_is_quiet_unless_verbose(tmp_path, capsys):
         assert wp.config.log_level == wp.LOG_INFO and "compiling" not in capsys.readouterr().out
     finally:
         wp.config.log_level, wp.config.kernel_cache_dir = level, cache
+
+
+def test_a_config_saved_before_tanh_actions_loads_with_clipped_actions():
+    """The first Split-S grid (docs/data/grid_drone_h200) was saved before ``env.actions`` existed: it loads with
+    the clipped actions it trained with, and with the PPO it saved, not today's defaults; a new config keeps
+    tanh."""
+    old = load_config(DroneTrainConfig, ROOT / "docs/data/grid_drone_h200/none_s0/config.json")
+    assert old.env.actions == "clip"
+    assert old.ppo.schedule == "adaptive" and old.ppo.actor_hidden == (128, 128)
+    assert DroneTrainConfig().env.actions == "tanh" and DroneTrainConfig().ppo.schedule == "fixed"
+    assert "SAVED_BEFORE" not in to_dict(DroneTrainConfig())["env"]  # a class value, not a saved field

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 import torch
@@ -45,6 +45,9 @@ class DroneEnvConfig:
     """How the policy's actions map into [-1, 1]^4: through tanh, as agile_flight's PPO sends them to Flightmare
     (``use_tanh_act``), or clipped."""
     quad: QuadrotorParams = field(default_factory=QuadrotorParams)
+
+    SAVED_BEFORE: ClassVar[dict[str, str]] = {"actions": "clip"}
+    """Values of fields that configs saved before them lack (``learn.config.from_dict``): actions were clipped."""
 
     def validate(self) -> None:
         positive(self, "episode_length_s", prefix="env.")
