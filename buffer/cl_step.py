@@ -1,7 +1,7 @@
 """The CL-Buffer's projection step after every PPO step on static buffers, replayed from one CUDA graph.
 
-Eagerly (``InitialStateBuffer.after_grad_step``) each of the 20 PPO steps of an iteration is followed by ~200
-small launches: the value improvement of every segment under the critic, the mining, the projection's loss,
+Eagerly (``InitialStateBuffer.after_grad_step``) each PPO step of an iteration is followed by ~200 small
+launches: the value improvement of every segment under the critic, the mining, the projection's loss,
 backward and Adam. Here the iteration's segments are drawn padded to the longest a rollout allows
 (``padded_length``), so every tensor keeps its shape from one iteration to the next; the step reads the segments,
 the critic and the projection from fixed tensors, writes D(s) for the next step into a fixed tensor, and is
@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from buffer.contrastive import Segments, contrastive_loss, mine, value_improvement
+from buffer.contrastive import Segments, value_improvement
 from learn.graph_capture import adam_state_tensors, record_step
 
 if TYPE_CHECKING:
@@ -60,15 +60,11 @@ class CLStep:
         self.steps = 0
 
     def _step(self) -> None:
-        isb, c = self.isb, self.isb.cfg
-        with torch.no_grad():
-            d_after = value_improvement(isb.policy.evaluate, self.seg, isb.gamma, isb.lam)
-            g = d_after - self.d_before
-            self.d_before.copy_(d_after)
-            pos, neg = mine(g, self.k)
-            x = isb.policy.normalize(self.seg.first_obs)
+        isb = self.isb
         isb.proj_optimizer.zero_grad()
-        loss = contrastive_loss(isb.projection(x), pos, neg, c.cl_tau, c.cl_anchors)
+        loss, d_after = isb.projection_loss(self.seg, self.d_before, self.k)
+        with torch.no_grad():
+            self.d_before.copy_(d_after)
         loss.backward()
         isb.proj_optimizer.step()
         with torch.no_grad():

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from buffer.cl_step import CLStep, padded_length
-from buffer.contrastive import Projection, contrastive_loss, draw_segments, mine, value_improvement
+from buffer.contrastive import Projection, Segments, contrastive_loss, draw_segments, mine, value_improvement
 from buffer.kmeans import KMeansGraphs
 from buffer.strategies import SelectionContext, Strategy, select
 from buffer.visited import RolloutVisits, VisitedStates, VisitFilter
@@ -377,24 +377,30 @@ class InitialStateBuffer(RunnerHooks):
         if self._segments is not None and self._cl_step is not None and self._graph_cl_step():
             self._cl_time += time.perf_counter() - t0
             return
-        c = self.cfg
         self.proj_optimizer.zero_grad()
         if self._segments is not None:
-            d_after = value_improvement(self.policy.evaluate, self._segments, self.gamma, self.lam)
-            g = d_after - self._d_before
-            self._d_before = d_after
-            k = min(c.cl_num_pos, g.numel() // 2)
+            k = min(self.cfg.cl_num_pos, self._segments.lengths.numel() // 2)
             if k >= 2:
-                pos, neg = mine(g, k, c.cl_authors_argpartition, self.generator)
-                with torch.no_grad():
-                    x = self.policy.normalize(self._segments.first_obs)
-                loss = contrastive_loss(self.projection(x), pos, neg, c.cl_tau, c.cl_anchors)
+                loss, self._d_before = self.projection_loss(self._segments, self._d_before, k)
                 loss.backward()
                 self._cl_loss.append(loss.detach())  # read once per iteration, not per step (no host sync)
         distributed.average_gradients(self.projection.parameters())
         if any(p.grad is not None for p in self.projection.parameters()):
             self.proj_optimizer.step()
         self._cl_time += time.perf_counter() - t0
+
+    def projection_loss(
+        self, segments: Segments, d_before: torch.Tensor, k: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The contrastive loss of the projection on ``segments`` after a PPO step, and D(s) after it: positives
+        and negatives are the ``k`` segments whose value improvement D(s) rose most / least since ``d_before``
+        (the eager step and ``buffer.cl_step.CLStep`` both take it)."""
+        c = self.cfg
+        d_after = value_improvement(self.policy.evaluate, segments, self.gamma, self.lam)
+        pos, neg = mine(d_after - d_before, k, c.cl_authors_argpartition, self.generator)
+        with torch.no_grad():
+            x = self.policy.normalize(segments.first_obs)
+        return contrastive_loss(self.projection(x), pos, neg, c.cl_tau, c.cl_anchors), d_after
 
     def _graph_cl_step(self) -> bool:
         """The step through ``CLStep``; False (after a note) when its capture failed: the eager step then takes
