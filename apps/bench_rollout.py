@@ -108,6 +108,39 @@ def compare_rollouts(runner: OnPolicyRunner, device: str, samples: int, repeats:
     return res
 
 
+VIEW_OPS = frozenset({"aten::select", "aten::slice", "aten::view", "aten::unsqueeze", "aten::squeeze", "aten::expand",
+                      "aten::expand_as", "aten::broadcast_tensors", "aten::unbind", "aten::t", "aten::numpy_T",
+                      "aten::transpose", "aten::as_strided", "aten::alias", "aten::detach", "aten::reshape",
+                      "aten::empty", "aten::empty_like", "aten::lift_fresh", "aten::to", "aten::_to_copy"})  # fmt: skip
+"""torch ops that launch nothing (views, allocations, dtype no-ops), left out of the CPU's count."""
+
+
+def launches_per_step(runner: OnPolicyRunner, device: str) -> float:
+    """Device work one eager rollout (``collect``) launches per env step: on CUDA every kernel, copy and fill the
+    profiler's CUPTI trace holds (Warp's kernels too); on the CPU the top-level torch ops that would launch one on
+    a GPU (Warp's launches not counted). A small rollout's device time is this count times a few microseconds,
+    graph or not (docs/BENCHMARKS.md)."""
+    from torch.autograd import DeviceType
+    from torch.profiler import ProfilerActivity, profile
+
+    cuda = device.startswith("cuda")
+    with profile(activities=[ProfilerActivity.CUDA if cuda else ProfilerActivity.CPU]) as prof:
+        runner.collect()
+        wp.synchronize_device(device)
+    runner.storage.clear()
+    if cuda:
+        n = sum(1 for e in prof.events() if e.device_type == DeviceType.CUDA)
+    else:
+        top = [e for e in prof.events() if e.name.startswith("aten::") and not _inside_aten(e)]
+        n = sum(1 for e in top if e.name not in VIEW_OPS)
+    return n / runner.storage.num_steps
+
+
+def _inside_aten(event) -> bool:
+    parent = event.cpu_parent
+    return parent is not None and parent.name.startswith("aten::")
+
+
 def iteration_rate(runner: OnPolicyRunner, device: str, iterations: int, samples: int) -> float:
     """Env-steps/s of ``iterations`` more training iterations of ``runner`` (``samples`` env-steps each)."""
     t0 = time.perf_counter()
@@ -144,6 +177,7 @@ def bench(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
         runner.cfg.iterations = 1
         runner.learn()  # warm-up: compiles, sets up cuBLAS, captures the update graph on CUDA
         wp.synchronize_device(device)
+        res["launches_per_step"] = launches_per_step(runner, device)
         res["iteration"] = iteration_rate(runner, device, cfg.iterations, samples)
         res.update(compare_rollouts(runner, device, samples))
         if runner.captured_rollout is not None:

@@ -122,8 +122,13 @@ class OnPolicyRunner:
             # over the episodes that end in this rollout, on the device (no host sync per step): episodes, return,
             # length, successes, non-finite resets, then one per reward term
             sums=torch.zeros(5 + len(self._term_names), device=self.device),
-            rewarded=torch.zeros((), device=self.device),  # steps with reward > 0: what PPO can learn from
+            rewarded=torch.zeros(n, device=self.device),  # steps with reward > 0, per env
         )
+        # constant columns of _finished_columns: the episode count's ones, and the outcomes of an env that
+        # reports none (success NaN: no success rate is logged; no non-finite resets)
+        self._ones = torch.ones(n, device=self.device)
+        self._no_success = torch.full((n,), float("nan"), device=self.device)
+        self._no_nonfinite = torch.zeros(n, device=self.device)
         self.last_eval: dict[str, float] = {}
         self.hooks.bind(self)
         self.captured_rollout = captured_rollout_for(self) if runner_cfg.rollout_graph else None
@@ -175,7 +180,7 @@ class OnPolicyRunner:
         obs_t, actions, log_prob, dist, values, states = r.pending
         time_outs = extras["time_outs"]
         rewards = torch.nan_to_num(rewards, nan=0.0, posinf=0.0, neginf=0.0)
-        r.rewarded += (rewards > 0).sum()
+        r.rewarded.add_(rewards > 0)
         self._ep_return += rewards
         if self._term_names:
             self._ep_terms += torch.nan_to_num(env.reward_terms, nan=0.0, posinf=0.0, neginf=0.0)
@@ -185,10 +190,11 @@ class OnPolicyRunner:
             obs_t, actions, boot, dones, time_outs, values, log_prob, dist.mean, dist.stddev, states
         )
         self._ep_length += 1
-        r.sums += self._finished_sums(dones, extras)
+        r.sums.addmv_(self._finished_columns(extras).T, dones.to(r.sums.dtype))
         self._ep_return.masked_fill_(dones, 0.0)
         self._ep_length.masked_fill_(dones, 0.0)
-        self._ep_terms.masked_fill_(dones[:, None], 0.0)
+        if self._term_names:
+            self._ep_terms.masked_fill_(dones[:, None], 0.0)
         self._ep_started.copy_(dones)
         self.hooks.after_env_step(env, dones)
         r.t += 1
@@ -206,26 +212,26 @@ class OnPolicyRunner:
         r, env, storage = self._roll, self.env, self.storage
         self.hooks.after_rollout(storage, r.starts)
         stats = self._episode_stats(r.sums)
-        stats["train/rewarded_step_share"] = float(r.rewarded) / (storage.num_steps * env.num_envs)
+        stats["train/rewarded_step_share"] = float(r.rewarded.sum()) / (storage.num_steps * env.num_envs)
         if isinstance(env, LogMetrics):  # the task's figures (the quadruped: terrain level, overflows)
             stats.update(env.log_metrics())
         return stats
 
-    def _finished_sums(self, dones: torch.Tensor, extras: dict) -> torch.Tensor:
-        """(episodes, return, length, successes, non-finite resets, per-term rates) summed over the envs whose
-        episode ended; a term's rate is its episode sum per second of the episode."""
-        d = dones.to(self._ep_return.dtype)
-        out = [d.sum(), (self._ep_return * d).sum(), (self._ep_length * d).sum()]
+    def _finished_columns(self, extras: dict) -> torch.Tensor:
+        """Per env (N, 5 + terms): 1, episode return, length, success, non-finite reset, then each reward term's
+        rate (its episode sum per second of the episode). ``observe`` sums the rows of the envs whose episode
+        ended with one matrix-vector product (one kernel, where a sum per figure was two)."""
         ep = extras.get("episode", {})
         if "outcome" in ep and isinstance(self.env, EpisodeMetrics):
             m = self.env.episode_metrics(ep["outcome"], ep["steps"])
-            out += [(m["success"] * d).sum(), (m.get("nonfinite", torch.zeros_like(d)) * d).sum()]
+            outcome = [m["success"], m.get("nonfinite", self._no_nonfinite)]
         else:
-            out += [torch.full_like(d[0], float("nan")), torch.zeros_like(d[0])]
-        if self._term_names:
-            seconds = (self._ep_length * self.env.policy_dt).clamp_min(1e-9)
-            out += list(((self._ep_terms / seconds[:, None]) * d[:, None]).sum(0))
-        return torch.stack(out)
+            outcome = [self._no_success, self._no_nonfinite]
+        columns = torch.stack([self._ones, self._ep_return, self._ep_length, *outcome], dim=-1)
+        if not self._term_names:
+            return columns
+        seconds = (self._ep_length * self.env.policy_dt).clamp_min(1e-9)
+        return torch.cat([columns, self._ep_terms / seconds[:, None]], dim=-1)
 
     def _episode_stats(self, sums: torch.Tensor) -> dict[str, float]:
         n, ret, length, success, nonfinite, *terms = sums.tolist()

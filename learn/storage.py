@@ -16,27 +16,35 @@ def gae(
     last_values: torch.Tensor,
     gamma: float,
     lam: float,
+    out: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Advantages A_t = sum_l (gamma lam)^l delta_{t+l}, delta_t = r_t + gamma V(s_{t+1}) (1 - d_t) - V(s_t).
 
     rewards, values, dones: (T, N); last_values: (N,) = V of the observation after the last step.
     Time-outs are handled before this call by folding gamma * V(s_t) into r_t (rsl_rl's bootstrap), so here a
-    done always cuts the return. Returns (advantages, returns = advantages + values), both (T, N)."""
+    done always cuts the return. Returns (advantages, returns = advantages + values), both (T, N); the advantages
+    are written into ``out`` when given. The deltas of all steps come first, in one pass; the recursion
+    A_t = delta_t + gamma lam (1 - d_t) A_{t+1} is then one fused multiply-add per step, written in place: on a GPU
+    a rollout's device work is its kernel count (250 drone steps), and this is 1 kernel a step instead of 6."""
     T = rewards.shape[0]
-    advantages = torch.zeros_like(rewards)
-    next_adv = torch.zeros_like(last_values)
-    next_values = last_values
     not_done = 1.0 - dones.to(rewards.dtype)
-    for t in reversed(range(T)):
-        delta = rewards[t] + gamma * next_values * not_done[t] - values[t]
-        next_adv = delta + gamma * lam * not_done[t] * next_adv
-        advantages[t] = next_adv
-        next_values = values[t]
+    next_values = torch.cat([values[1:], last_values[None]])
+    delta = rewards + gamma * next_values * not_done - values
+    decay = (gamma * lam) * not_done
+    advantages = torch.empty_like(rewards) if out is None else out
+    advantages[T - 1].copy_(delta[T - 1])
+    for t in range(T - 2, -1, -1):
+        torch.addcmul(delta[t], decay[t], advantages[t + 1], out=advantages[t])
     return advantages, advantages + values
 
 
 class RolloutStorage:
-    """Holds one rollout of ``num_steps`` transitions for ``num_envs`` envs; optional captured states."""
+    """Holds one rollout of ``num_steps`` transitions for ``num_envs`` envs; optional captured states.
+
+    The fields are views of three packed tensors: what a step adds (observations, actions, rewards, values,
+    log-probs, mu, sigma, states: float, [T, N, F]), the step's flags (dones, time-outs: bool, [T, N, 2]), and the
+    returns' results (advantages, returns: [T, N, 2]). A step is then written by two kernels and a minibatch
+    gathered by two, instead of one per field: on a GPU the drone's small rollout costs what its kernels count."""
 
     def __init__(
         self,
@@ -48,39 +56,34 @@ class RolloutStorage:
         state_dim: int = 0,
     ):
         self.num_steps, self.num_envs = num_steps, num_envs
-
-        def z(*shape: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-            return torch.zeros(num_steps, num_envs, *shape, dtype=dtype, device=device)
-
-        self.observations = z(num_obs)
-        self.actions = z(num_actions)
-        self.rewards = z()
-        self.dones = z(dtype=torch.bool)
-        self.time_outs = z(dtype=torch.bool)
-        self.values = z()
-        self.log_probs = z()
-        self.mu = z(num_actions)
-        self.sigma = z(num_actions)
-        self.advantages = z()
-        self.returns = z()
-        self.states = z(state_dim) if state_dim > 0 else None
+        widths = {"observations": num_obs, "actions": num_actions, "rewards": 0, "values": 0, "log_probs": 0,
+                  "mu": num_actions, "sigma": num_actions}  # fmt: skip
+        if state_dim > 0:
+            widths["states"] = state_dim
+        self._steps = torch.zeros(num_steps, num_envs, sum(max(w, 1) for w in widths.values()), device=device)
+        self._flags = torch.zeros(num_steps, num_envs, 2, dtype=torch.bool, device=device)
+        self._targets = torch.zeros(num_steps, num_envs, 2, device=device)
+        self._columns: dict[str, slice | int] = {}
+        """Each field's columns in ``_steps``: a slice for a vector field, an index for a scalar one."""
+        at = 0
+        for name, width in widths.items():
+            self._columns[name] = slice(at, at + width) if width else at
+            setattr(self, name, self._steps[..., self._columns[name]])
+            at += max(width, 1)
+        self.dones, self.time_outs = self._flags.unbind(-1)
+        self.advantages, self.returns = self._targets.unbind(-1)
+        self.states = getattr(self, "states", None)
         self.step = 0
 
     def add(self, obs, actions, rewards, dones, time_outs, values, log_probs, mu, sigma, states=None) -> None:
         if self.step >= self.num_steps:
             raise RuntimeError("rollout storage overflow: call clear() after each update")
+        if (states is None) != (self.states is None):
+            raise ValueError("the storage holds states exactly when it was made with a state_dim")
         t = self.step
-        self.observations[t].copy_(obs)
-        self.actions[t].copy_(actions)
-        self.rewards[t].copy_(rewards)
-        self.dones[t].copy_(dones)
-        self.time_outs[t].copy_(time_outs)
-        self.values[t].copy_(values)
-        self.log_probs[t].copy_(log_probs)
-        self.mu[t].copy_(mu)
-        self.sigma[t].copy_(sigma)
-        if self.states is not None and states is not None:
-            self.states[t].copy_(states)
+        parts = [obs, actions, rewards[:, None], values[:, None], log_probs[:, None], mu, sigma]
+        torch.cat(parts if states is None else [*parts, states], dim=-1, out=self._steps[t])
+        torch.stack([dones, time_outs], dim=-1, out=self._flags[t])
         self.step += 1
 
     def clear(self) -> None:
@@ -89,7 +92,9 @@ class RolloutStorage:
     def compute_returns(self, last_values: torch.Tensor, gamma: float, lam: float) -> None:
         """GAE over the rollout; advantages are then normalised over the whole rollout (rsl_rl). Written into the
         storage's own tensors (fixed addresses: ``learn.captured_rollout`` records this into a CUDA graph)."""
-        adv, returns = gae(self.rewards, self.values, self.dones, last_values, gamma, lam)
+        adv, returns = gae(
+            self.rewards, self.values, self.dones, last_values, gamma, lam, out=self.advantages
+        )
         self.returns.copy_(returns)
         a = adv.double()
         # the count as a fill, not a host-to-device copy: the copy would sync, and a rollout graph records this
@@ -101,24 +106,27 @@ class RolloutStorage:
     def minibatches(
         self, num_minibatches: int, num_epochs: int, generator: torch.Generator
     ) -> Iterator[dict]:
-        """Shuffled minibatches over all T*N samples, ``num_epochs`` passes."""
+        """Shuffled minibatches over all T*N samples, ``num_epochs`` passes; a minibatch's fields are views of two
+        gathers (the steps' packed fields and the returns' results)."""
         total = self.num_steps * self.num_envs
         size = total // num_minibatches
-        flat = {
-            "obs": self.observations.flatten(0, 1),
-            "actions": self.actions.flatten(0, 1),
-            "values": self.values.flatten(0, 1),
-            "returns": self.returns.flatten(0, 1),
-            "log_probs": self.log_probs.flatten(0, 1),
-            "advantages": self.advantages.flatten(0, 1),
-            "mu": self.mu.flatten(0, 1),
-            "sigma": self.sigma.flatten(0, 1),
-        }
+        steps, targets = self._steps.flatten(0, 1), self._targets.flatten(0, 1)
         # every epoch's permutation up front, one host-to-device copy: a copy from pageable host memory waits for
         # the device, so one per epoch would stall the update five times (same draws, same order)
         perms = torch.stack([torch.randperm(total, generator=generator) for _ in range(num_epochs)])
-        perms = perms.to(self.observations.device)
+        perms = perms.to(self._steps.device)
+        cols = self._columns
         for perm in perms:
             for i in range(num_minibatches):
                 idx = perm[i * size : (i + 1) * size]
-                yield {k: v[idx] for k, v in flat.items()}
+                rows, done = steps[idx], targets[idx]
+                yield {
+                    "obs": rows[:, cols["observations"]],
+                    "actions": rows[:, cols["actions"]],
+                    "values": rows[:, cols["values"]],
+                    "returns": done[:, 1],
+                    "log_probs": rows[:, cols["log_probs"]],
+                    "advantages": done[:, 0],
+                    "mu": rows[:, cols["mu"]],
+                    "sigma": rows[:, cols["sigma"]],
+                }
