@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Sequence
 
 import torch
@@ -12,6 +13,7 @@ from torch.distributions import Normal
 from learn.distributed import all_sum
 
 ACTIVATIONS = {"elu": nn.ELU, "relu": nn.ReLU, "tanh": nn.Tanh}
+LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, activation: str = "elu") -> nn.Sequential:
@@ -110,10 +112,15 @@ class ActorCritic(nn.Module):
         x = self.normalize(obs)
         return *self._sample(self._distribution(x)), self.critic(x).squeeze(-1)
 
-    @staticmethod
-    def _sample(dist: Normal) -> tuple[torch.Tensor, torch.Tensor, Normal]:
-        actions = dist.mean + dist.stddev * torch.randn_like(dist.mean)
-        return actions, dist.log_prob(actions).sum(-1), dist
+    def _sample(self, dist: Normal) -> tuple[torch.Tensor, torch.Tensor, Normal]:
+        """Actions mu + sigma * eps and their log-probability, summed over action dims in closed form:
+        with (a - mu) / sigma = eps, log N(a; mu, sigma) = -|eps|^2 / 2 - sum(log sigma) - A log sqrt(2 pi). That
+        is 4 kernels where ``Normal.log_prob`` takes 10 (the rollout's device time is its launch count); it agrees
+        with ``dist.log_prob(actions).sum(-1)`` to float rounding."""
+        eps = torch.randn_like(dist.mean)
+        actions = dist.mean + dist.stddev * eps
+        log_norm = torch.rsub(self.log_std.sum(), -LOG_SQRT_2PI * self.log_std.numel())
+        return actions, torch.add(log_norm, torch.linalg.vecdot(eps, eps), alpha=-0.5), dist
 
     def act_inference(self, obs: torch.Tensor) -> torch.Tensor:
         """Deterministic (mean) action."""
