@@ -6,14 +6,15 @@
 # and one run's throughput (part "drollout": apps.bench_rollout, one drone run's rollout eager and as a CUDA graph;
 # part "dbuffer": apps.bench_buffer at the drone grid's batch, 100 envs x 250 steps, every strategy, profiled;
 # part "single": apps.bench_quadruped at 1024 and 4096 envs, the update and the rollout eager and as CUDA graphs;
-# part "base": the same at 1024 envs from an older checkout in BENCH_BASE_DIR, for a side-by-side).
+# part "base": the same at 1024 envs from an older checkout in BENCH_BASE_DIR, for a side-by-side; part "dbase":
+# that checkout's drone rollout, beside "drollout").
 # Every grid measurement trains --iterations ITER (first WARMUP left out) and measures the physics floor in the
 # same process first. Each JSON goes to $OUT; the table lines to stdout. Stops starting new measurements after
 # SECONDS. A part measured by an earlier call on the same warm machine is skipped (its JSON is kept in
 # /tmp/gpu/bench_done), so every call can be the same command: it goes on where the last one stopped.
-#   [BENCH_ITER=15] [BENCH_WARMUP=5] [BENCH_PARTS="drollout dbuffer single base qproc qmps qpack dpack dproc dmps dmpsb"]
+#   [BENCH_ITER=15] [BENCH_WARMUP=5] [BENCH_PARTS="drollout dbuffer single base dbase qproc qmps qpack dpack dproc dmps dmpsb"]
 #   [BENCH_SIZES="1024 4096" (part single)] [BENCH_QPACK="4 8 20"] [BENCH_QMPS="4 8"] [BENCH_TRAIN_ARGS="--ppo.cuda-graph --rollout-graph" (train flags for every run)]
-#   [BENCH_TAG=_graph (JSON name suffix)] [BENCH_BASE_DIR=DIR (part "base")] scripts/gpu_grid_bench.sh SECONDS
+#   [BENCH_TAG=_graph (JSON name suffix)] [BENCH_BASE_DIR=DIR (parts "base", "dbase")] scripts/gpu_grid_bench.sh SECONDS
 # Device calls: as in scripts/gpu_ladder.sh's header, with this script in place of the ladder.
 set -u
 budget=${1:-500}
@@ -26,7 +27,7 @@ done_dir=${BENCH_DONE_DIR:-/tmp/gpu/bench_done}
 mkdir -p "$done_dir"
 
 wanted() {  # name, json: 0 when the part is to run now (listed, budget left, not measured before)
-  case " ${BENCH_PARTS:-drollout dbuffer single base qproc qmps qpack dpack dproc dmps dmpsb} " in *" $1 "*) ;; *) return 1 ;; esac
+  case " ${BENCH_PARTS:-drollout dbuffer single base dbase qproc qmps qpack dpack dproc dmps dmpsb} " in *" $1 "*) ;; *) return 1 ;; esac
   if [ -f "$done_dir/$2" ]; then echo "$1: measured by an earlier call ($2)"; return 1; fi
   if [ $((SECONDS - start)) -ge "$budget" ]; then echo "$1: skipped (budget spent)"; return 1; fi
 }
@@ -67,7 +68,8 @@ if [ -d /tmp/gpu/prof_buffer ]; then tar czf "$out/profiles_buffer.tgz" --exclud
 single single bench_quadruped.json bench_quadruped --sizes ${BENCH_SIZES:-1024 4096}
 if [ -n "${BENCH_BASE_DIR:-}" ]; then  # the older checkout's own apps, sim and learn come first on the path
   (cd "$BENCH_BASE_DIR" && export PYTHONPATH="$PWD:${PYTHONPATH:-}" &&
-    single base bench_quadruped_base.json bench_quadruped --sizes 1024)
+    single base bench_quadruped_base.json bench_quadruped --sizes 1024;
+    single dbase bench_rollout_drone_base.json bench_rollout --task drone)
 fi
 
 part qproc --task quadruped --runs 1 4 8
