@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from learn.graph_capture import adam_state_tensors, record_step
+from learn.graph_capture import StepGuard, adam_state_tensors, record_step
 from learn.ppo import LOSS_NAMES
 
 if TYPE_CHECKING:
@@ -55,7 +55,7 @@ class CapturedUpdate:
             group["lr"] = self.lr
         self.state = adam_state_tensors(opt, self.device, capture)
         self.guarded = self.params + self.state
-        self.saved = [torch.empty_like(t) for t in self.guarded]
+        self.guard = StepGuard(self.guarded)
         self.bad = torch.zeros((), dtype=torch.bool, device=self.device)
         self.sums = torch.zeros(len(LOSS_NAMES), dtype=torch.float64, device=self.device)
         self.batch: dict[str, torch.Tensor] | None = None
@@ -112,11 +112,10 @@ class CapturedUpdate:
         loss.backward()
         ppo.clip_gradients()
         with torch.no_grad():
-            torch._foreach_copy_(self.saved, self.guarded)
+            self.guard.save()
         ppo.optimizer.step()
         with torch.no_grad():
-            for t, before in zip(self.guarded, self.saved, strict=True):
-                t.copy_(torch.where(ok, t, before))
+            self.guard.keep_if(ok)
         self.sums += torch.where(ok, stats, torch.zeros_like(stats))
 
     def _capture(self) -> None:

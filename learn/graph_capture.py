@@ -97,6 +97,31 @@ def record_step(step, tracked: list[torch.Tensor], device: torch.device, optimiz
     return graph
 
 
+class StepGuard:
+    """Saves ``tensors`` before a step and keeps the step only where a device flag says so, in a few kernels: per
+    (device, dtype) group one concatenation saves them, and one concatenation, one ``where`` and one foreach copy
+    put them back (a ``where`` and a copy per tensor took ~100 kernels per minibatch for the drone's 52 parameter
+    and Adam tensors). ``where`` selects bit for bit and passes no NaN of the rejected step on."""
+
+    def __init__(self, tensors: list[torch.Tensor]):
+        groups: dict[tuple, list[torch.Tensor]] = {}
+        for t in tensors:
+            groups.setdefault((t.device, t.dtype), []).append(t)
+        self.groups = [(ts, torch.empty(sum(t.numel() for t in ts), dtype=ts[0].dtype, device=ts[0].device))
+                       for ts in groups.values()]  # fmt: skip
+
+    def save(self) -> None:
+        for ts, saved in self.groups:
+            torch.cat([t.reshape(-1) for t in ts], out=saved)
+
+    def keep_if(self, ok: torch.Tensor) -> None:
+        """Every tensor as it is now where ``ok`` (a 0-dim bool tensor), else as ``save`` found it."""
+        for ts, saved in self.groups:
+            chosen = torch.where(ok.to(saved.device), torch.cat([t.reshape(-1) for t in ts]), saved)
+            parts = chosen.split([t.numel() for t in ts])
+            torch._foreach_copy_(ts, [part.view_as(t) for part, t in zip(parts, ts, strict=True)])
+
+
 def adam_state_tensors(opt: torch.optim.Adam, device: torch.device, capture: bool) -> list[torch.Tensor]:
     """Adam's per-parameter tensors (step, exp_avg, exp_avg_sq of every parameter, in order), created now where
     its first step would create them (zero moments, step 0), so that a graph and a guard see all of them; with

@@ -162,3 +162,26 @@ def test_a_failed_capture_falls_back_to_the_eager_update(monkeypatch, capsys):
     assert capsys.readouterr().out.count("update runs eagerly") == 1
     for p, q in zip(eager.policy.parameters(), graphed.policy.parameters(), strict=True):
         torch.testing.assert_close(p, q)
+
+
+def test_step_guard_keeps_a_good_step_and_undoes_a_bad_one_bit_for_bit():
+    """Two dtypes (two groups), a 0-dim tensor among them: a rejected step that wrote NaN and inf comes back as
+    saved, exactly; an accepted one stays."""
+    from learn.graph_capture import StepGuard
+
+    g = torch.Generator().manual_seed(0)
+    tensors = [torch.randn(3, 4, generator=g), torch.tensor(7.0), torch.randn(5, generator=g).double()]
+    before = [t.clone() for t in tensors]
+    guard = StepGuard(tensors)
+    assert len(guard.groups) == 2
+    guard.save()
+    for t in tensors:
+        t.fill_(float("nan"))
+    tensors[0][0, 0] = float("inf")
+    guard.keep_if(torch.tensor(False))
+    assert all(torch.equal(t, b) for t, b in zip(tensors, before, strict=True))
+    guard.save()
+    for t in tensors:
+        t.add_(1.0)
+    guard.keep_if(torch.tensor(True))
+    assert all(torch.equal(t, b + 1.0) for t, b in zip(tensors, before, strict=True))
