@@ -112,7 +112,8 @@ VIEW_OPS = frozenset({"aten::select", "aten::slice", "aten::view", "aten::unsque
                       "aten::expand_as", "aten::broadcast_tensors", "aten::unbind", "aten::t", "aten::numpy_T",
                       "aten::transpose", "aten::as_strided", "aten::alias", "aten::detach", "aten::reshape",
                       "aten::empty", "aten::empty_like", "aten::lift_fresh", "aten::to", "aten::_to_copy"})  # fmt: skip
-"""torch ops that launch nothing (views, allocations, dtype no-ops), left out of the CPU's count."""
+"""torch ops that launch nothing themselves (views, allocations, ``to`` without a change), left out of the CPU's
+count unless they copy (``_launches``: ``to`` a new dtype, ``reshape`` of a strided tensor)."""
 
 
 def launches_per_step(runner: OnPolicyRunner, device: str) -> float:
@@ -131,14 +132,25 @@ def launches_per_step(runner: OnPolicyRunner, device: str) -> float:
     if cuda:
         n = sum(1 for e in prof.events() if e.device_type == DeviceType.CUDA)
     else:
-        top = [e for e in prof.events() if e.name.startswith("aten::") and not _inside_aten(e)]
-        n = sum(1 for e in top if e.name not in VIEW_OPS)
+        n = sum(
+            1 for e in prof.events() if e.name.startswith("aten::") and not _inside_aten(e) and _launches(e)
+        )
     return n / runner.storage.num_steps
 
 
 def _inside_aten(event) -> bool:
     parent = event.cpu_parent
     return parent is not None and parent.name.startswith("aten::")
+
+
+def _launches(event) -> bool:
+    """Whether a top-level torch op would launch device work: any op outside ``VIEW_OPS``, or one of them that
+    copies data somewhere below it."""
+    return event.name not in VIEW_OPS or _copies(event)
+
+
+def _copies(event) -> bool:
+    return any(child.name == "aten::copy_" or _copies(child) for child in event.cpu_children)
 
 
 def iteration_rate(runner: OnPolicyRunner, device: str, iterations: int, samples: int) -> float:

@@ -128,8 +128,8 @@ def test_bench_rollout_writes_json_and_says_why_no_graph_on_the_cpu(tmp_path):
     )  # a collect is part of an iteration
     assert row["collect_eager_syncs"] == 0 and "needs CUDA" in row["rollout_graph_error"]
     assert "collect_graph" not in row and "iteration_rollout_graph" not in row
-    # what a GPU would launch per step: ~44 torch ops (policy 24, bookkeeping and storage 19, GAE ~1); a copy
-    # per storage field, a sum per episode figure, six ops per GAE step and Normal.log_prob made it ~76
+    # what a GPU would launch per step: ~46 torch ops (policy 24, bookkeeping and storage ~20, GAE ~1); a copy
+    # per storage field, a sum per episode figure, six ops per GAE step and Normal.log_prob made it ~78
     assert 30 < row["launches_per_step"] < 50
 
 
