@@ -107,18 +107,21 @@ class StepGuard:
         groups: dict[tuple, list[torch.Tensor]] = {}
         for t in tensors:
             groups.setdefault((t.device, t.dtype), []).append(t)
-        self.groups = [(ts, torch.empty(sum(t.numel() for t in ts), dtype=ts[0].dtype, device=ts[0].device))
-                       for ts in groups.values()]  # fmt: skip
+        self.groups = []
+        """(tensors, their sizes, the flat buffer ``save`` writes) per group."""
+        for ts in groups.values():
+            sizes = [t.numel() for t in ts]
+            self.groups.append((ts, sizes, torch.empty(sum(sizes), dtype=ts[0].dtype, device=ts[0].device)))
 
     def save(self) -> None:
-        for ts, saved in self.groups:
+        for ts, _, saved in self.groups:
             torch.cat([t.reshape(-1) for t in ts], out=saved)
 
     def keep_if(self, ok: torch.Tensor) -> None:
         """Every tensor as it is now where ``ok`` (a 0-dim bool tensor), else as ``save`` found it."""
-        for ts, saved in self.groups:
+        for ts, sizes, saved in self.groups:
             chosen = torch.where(ok.to(saved.device), torch.cat([t.reshape(-1) for t in ts]), saved)
-            parts = chosen.split([t.numel() for t in ts])
+            parts = chosen.split(sizes)
             torch._foreach_copy_(ts, [part.view_as(t) for part, t in zip(parts, ts, strict=True)])
 
 

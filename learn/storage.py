@@ -65,6 +65,7 @@ class RolloutStorage:
         self._targets = torch.zeros(num_steps, num_envs, 2, device=device)
         self._columns: dict[str, slice | int] = {}
         """Each field's columns in ``_steps``: a slice for a vector field, an index for a scalar one."""
+        self.states: torch.Tensor | None = None
         at = 0
         for name, width in widths.items():
             self._columns[name] = slice(at, at + width) if width else at
@@ -72,7 +73,6 @@ class RolloutStorage:
             at += max(width, 1)
         self.dones, self.time_outs = self._flags.unbind(-1)
         self.advantages, self.returns = self._targets.unbind(-1)
-        self.states = getattr(self, "states", None)
         self.step = 0
 
     def add(self, obs, actions, rewards, dones, time_outs, values, log_probs, mu, sigma, states=None) -> None:
