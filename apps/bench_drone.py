@@ -23,6 +23,7 @@ from apps.train_drone import drone_ppo
 from learn.config import cli
 from learn.io import write_json
 from learn.modules import ActorCritic
+from learn.stacked import StackedPolicy
 from sim.drone.env import DroneEnvConfig, DroneRacingEnv
 from sim.drone.quadrotor import QuadrotorBatch, QuadrotorParams
 
@@ -81,11 +82,11 @@ def bench_one(device: str, n: int, cfg: BenchConfig) -> dict[str, float]:
     policy = ActorCritic(
         env.num_obs, env.num_actions, ppo.actor_hidden, ppo.critic_hidden, ppo.activation
     ).to(env.device)
-    obs = env.obs
+    obs, stacked, noise = env.obs, StackedPolicy([policy]), [torch.Generator(device=env.device)]
 
     @torch.no_grad()
     def forward():
-        policy.act(obs)
+        stacked.act_and_value(obs, noise)
 
     res["policy_forward"] = n * timed(forward, device, cfg.min_time_s)
     return res

@@ -62,15 +62,17 @@ def compare_rollouts(runner: OnPolicyRunner, device: str, samples: int, repeats:
     (later steps may differ: the quadruped solver's warm start is not part of the saved state). Where no graph can
     be taken, ``rollout_graph_error`` says why. The graph stays with the runner (``runner.captured_rollout``)."""
     env, st = runner.env, runner.storage
-    episodes = [runner._ep_return, runner._ep_length, runner._ep_started, runner._ep_terms]
+    r = runner._roll
+    episodes = [r.ep_return, r.ep_length, r.ep_started, r.ep_terms]
     env0, episodes0 = env.state_dict(), [t.clone() for t in episodes]
-    rng0 = _rng_state(device)
+    rng0, actions0 = _rng_state(device), runner.action_generator.get_state()
 
     def start() -> None:
         env.load_state_dict(env0)
         for t, v in zip(episodes, episodes0, strict=True):
             t.copy_(v)
         _set_rng_state(rng0, device)
+        runner.action_generator.set_state(actions0)
         st.clear()
         wp.synchronize_device(device)
 

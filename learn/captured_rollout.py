@@ -8,7 +8,7 @@ it compiles the env's kernels and sets up cuBLAS), on the env's stream, which to
 of ``sim.env_base``); Warp is told of the capture so that its solvers record into it too. A replay reads and writes
 fixed addresses, so everything the rollout touches lives in buffers allocated once and written in place: the
 env's outputs and state, the storage, the runner's episode sums, the policy's parameters and normaliser. The
-action noise comes from torch's CUDA generator, which a graph advances at every replay.
+action noise comes from the run's own CUDA generator, which the graph is told of and advances at every replay.
 
 Only where nothing in the rollout needs the host between steps: one process (no torchrun), an env that declares
 ``graph_safe_step`` (``sim.protocol.GraphSafeStep``), and buffer hooks whose per-step work is device-only
@@ -198,8 +198,8 @@ class CapturedRollout:
         before = host_footprint(runner)
         graph = torch.cuda.CUDAGraph()
         try:
-            with restored_on_failure(runner.device, runner.hooks.graph_generators()):
-                for generator in runner.hooks.graph_generators():  # torch registers the default one itself
+            with restored_on_failure(runner.device, runner.graph_generators()):
+                for generator in runner.graph_generators():  # torch registers the default one itself
                     graph.register_generator_state(generator)
                 with (
                     env.graph_recording(),

@@ -99,29 +99,6 @@ class ActorCritic(nn.Module):
         mu = self.actor(x)
         return Normal(mu, self.log_std.exp().expand_as(mu), validate_args=False)
 
-    def act(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, Normal]:
-        """Sample actions; returns (actions, log-prob summed over action dims, distribution).
-
-        mu + sigma * eps with eps ~ N(0, 1): the numbers ``Normal.sample`` draws (torch.normal is the same
-        product and sum), without torch.normal's check that sigma >= 0, which reads the device at every step and
-        so cannot be recorded into a CUDA graph (sigma = exp(log_std) is positive anyway)."""
-        return self._sample(self.distribution(obs))
-
-    def act_and_value(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, Normal, torch.Tensor]:
-        """``act`` and ``evaluate`` of the same observations, normalised once (the rollout's step)."""
-        x = self.normalize(obs)
-        return *self._sample(self._distribution(x)), self.critic(x).squeeze(-1)
-
-    def _sample(self, dist: Normal) -> tuple[torch.Tensor, torch.Tensor, Normal]:
-        """Actions mu + sigma * eps and their log-probability, summed over action dims in closed form:
-        with (a - mu) / sigma = eps, log N(a; mu, sigma) = -|eps|^2 / 2 - sum(log sigma) - A log sqrt(2 pi). That
-        is 4 kernels where ``Normal.log_prob`` takes 10 (the rollout's device time is its launch count); it agrees
-        with ``dist.log_prob(actions).sum(-1)`` to float rounding."""
-        eps = torch.randn_like(dist.mean)
-        actions = dist.mean + dist.stddev * eps
-        log_norm = torch.rsub(self.log_std.sum(), -LOG_SQRT_2PI * self.log_std.numel())
-        return actions, torch.add(log_norm, torch.linalg.vecdot(eps, eps), alpha=-0.5), dist
-
     def act_inference(self, obs: torch.Tensor) -> torch.Tensor:
         """Deterministic (mean) action."""
         return self.actor(self.normalize(obs))

@@ -2,12 +2,18 @@
 
 Each run keeps everything a run alone has -- its policy, optimiser, normaliser, buffer hooks, generators, metrics,
 run directory, checkpoints and resume -- and sees its own block of the batched env (``sim.env_slice.EnvSlice``).
-Per rollout step the pack asks every run for its actions, steps the batched env once with all of them, and hands
-every run its block of the result; then every run updates on its own. The global torch RNG (action sampling,
-anything else a run draws from it) is swapped per run, so a run in a pack produces the same numbers as the run
-alone with the same seed, as long as its block of the batched env behaves like the env alone (the task seeds every
-block like an env of its own: ``DroneRacingEnv(seed=(s0, s1, ...))``, ``QuadrupedEnv(seed=(s0, s1, ...))``;
-for the quadruped the per-world physics of a bigger Newton model is the same, tested on the CPU).
+The rollout is stacked: per step one evaluation of every run's policy at once (``learn.stacked``: stacked weights,
+one batched product per layer, each run's action noise from its own generator), one env step with all the
+actions, one pass of the step's bookkeeping over all runs' envs (``learn.rollout``), then each run's buffer hooks
+on its block. So a step of R runs launches about what a step of one run launches, plus one noise draw and the
+hooks' work per run, instead of R times everything: on a GPU a step of small envs costs what it launches. The
+returns are computed once for the pack's storage, each run's block is copied into its own storage, and every run
+updates on its own. A run in a pack gives the numbers it gives alone with the same seed (on the CPU bit for bit,
+tested), as long as its block of the batched env behaves like the env alone (the task seeds every block like an
+env of its own: ``DroneRacingEnv(seed=(s0, s1, ...))``, ``QuadrupedEnv(seed=(s0, s1, ...))``; for the quadruped the
+per-world physics of a bigger Newton model is the same, tested on the CPU). Around the rollout (its hooks' set-up
+and summaries, the update, evaluation, checkpoints) the global torch RNG is swapped per run, for anything a run
+draws from it.
 """
 
 from __future__ import annotations
@@ -19,7 +25,10 @@ import time
 import torch
 from tqdm import tqdm
 
+from learn import rollout
 from learn.runner import OnPolicyRunner
+from learn.stacked import StackedPolicy
+from learn.storage import RolloutStorage
 from sim.env_slice import EnvSlice
 
 
@@ -63,11 +72,23 @@ class RunPack:
         if bounds[0][0] != 0 or bounds[-1][1] != env.num_envs or gaps:
             raise ValueError("the runs' env blocks must tile the pack's env in order")
         shared = {"iteration": [r.iteration for r in runners], "rollout length": [r.storage.num_steps for r in runners],
-                  "iteration target": [r.cfg.iterations for r in runners]}  # fmt: skip
+                  "iteration target": [r.cfg.iterations for r in runners], "env count": [s.num_envs for s in slices],
+                  "discount and lambda": [(r.ppo_cfg.gamma, r.ppo_cfg.lam) for r in runners]}  # fmt: skip
         for what, values in shared.items():
             if len(set(values)) != 1:
                 raise ValueError(f"the runs of a pack must share their {what}, got {sorted(set(values))}")
         self.env, self.runners, self.rngs, self.progress = env, runners, rngs, progress
+        first, steps = runners[0], runners[0].storage.num_steps
+        self.policy = StackedPolicy([r.policy for r in runners])
+        self.generators = [r.action_generator for r in runners]
+        self.needs_states = any(r.hooks.needs_states for r in runners)
+        self.tally = rollout.EpisodeTally(
+            len(runners), slices[0].num_envs, steps, first._roll.term_names, env.device
+        )
+        for runner, part in zip(runners, self.tally.adopt([r._roll for r in runners]), strict=True):
+            runner._roll = part  # each run reads and checkpoints its episodes through views of the pack's
+        self.storage = RolloutStorage(steps, env.num_envs, env.num_obs, env.num_actions, env.device,
+                                      env.state_dim if self.needs_states else 0)  # fmt: skip
 
     def _each(self, fn, *per_run: list) -> list:
         """fn(runner, *its entries of per_run) for every run under its own RNG state; the results in run order."""
@@ -79,12 +100,23 @@ class RunPack:
 
     @torch.no_grad()
     def rollout(self) -> list[dict[str, float]]:
-        self._each(lambda r: r.begin_rollout())
-        for _ in range(self.runners[0].storage.num_steps):
-            actions = torch.cat(self._each(lambda r: r.act()))
-            result = self.env.step(actions)
-            self._each(lambda r, result=result: r.observe(*r.env.split_step(result)))
-        self._each(lambda r: r.compute_returns())
+        """Every run's rollout into its storage (stacked, see the module); each run's episode statistics."""
+        env, tally, storage, first = self.env, self.tally, self.storage, self.runners[0]
+        gamma, lam = first.ppo_cfg.gamma, first.ppo_cfg.lam
+        self.policy.refresh()  # the runs' parameters and normalisers after their last update
+        tally.begin()
+        self._each(lambda r: r.hooks.before_rollout())
+        for _ in range(storage.num_steps):
+            actions = rollout.act(tally, env, self.policy, self.generators, self.needs_states)
+            _, rewards, dones, extras = env.step(actions)
+            rollout.observe(tally, storage, env, gamma, rewards, dones, extras)
+            for runner in self.runners:
+                runner.hooks.after_env_step(runner.env, dones[runner.env.sl])
+            tally.t += 1
+        rollout.compute_returns(storage, env, self.policy, gamma, lam)
+        for runner in self.runners:
+            runner.storage.take(storage, runner.env.sl)
+        storage.clear()
         return self._each(lambda r: r.end_rollout())
 
     def learn(self) -> list[dict[str, float]]:

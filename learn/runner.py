@@ -15,30 +15,19 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from learn import distributed
+from learn import distributed, rollout
 from learn.captured_rollout import captured_rollout_for
 from learn.evaluate import evaluate_first_episodes
 from learn.hooks import RunnerHooks
 from learn.io import load_checkpoint, save_checkpoint
 from learn.loggers import LoggerName, RunLoggers, check_logger
 from learn.ppo import PPO, PPOConfig, build_policy
+from learn.stacked import StackedPolicy
 from learn.storage import RolloutStorage
-from sim.protocol import EpisodeMetrics, LogMetrics, RewardTerms, Stateful, VecEnv
+from sim.protocol import LogMetrics, Stateful, VecEnv
 
-
-@dataclass
-class _RolloutSums:
-    """What a rollout accumulates between ``begin_rollout`` and ``end_rollout``; allocated once and zeroed in
-    place by every ``begin_rollout`` (fixed addresses, for ``learn.captured_rollout``)."""
-
-    starts: torch.Tensor
-    sums: torch.Tensor
-    rewarded: torch.Tensor
-    t: int = 0
-    pending: tuple = ()
-    """(obs, actions, log_prob, dist, values, states) of the step ``act`` began."""
-
-
+ACTION_SEED_OFFSET = 1_000_003
+"""The action generator's seed is the run's seed plus this (apart from the other generators' streams)."""
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
 
@@ -97,9 +86,13 @@ class OnPolicyRunner:
         torch.manual_seed(seed)
         self.generator = torch.Generator().manual_seed(seed)
         self.device = env.device
+        self.action_generator = torch.Generator(device=self.device).manual_seed(seed + ACTION_SEED_OFFSET)
+        """The rollout's action noise (a run's own, so that it draws the same alone and in a pack)."""
         self.policy = build_policy(env.num_obs, env.num_actions, ppo_cfg).to(self.device)
         self.dist = distributed.info()
         distributed.broadcast_module(self.policy)  # every rank starts from rank 0's parameters
+        self.rollout_policy = StackedPolicy([self.policy])
+        """The policy as the rollout evaluates it (``learn.stacked``: views of its parameters)."""
         self.ppo = PPO(self.policy, ppo_cfg, self.generator)
         state_dim = env.state_dim if self.hooks.needs_states else 0
         self.storage = RolloutStorage(
@@ -108,27 +101,12 @@ class OnPolicyRunner:
         self.iteration = 0
         self.metrics_log: RunLoggers | None = None  # opened by learn(), after a resume picked the iteration
         self._resumed = False
-        n = env.num_envs
-        self._ep_return = torch.zeros(n, device=self.device)
-        self._ep_length = torch.zeros(n, device=self.device)
-        self._ep_started = torch.ones(n, dtype=torch.bool, device=self.device)
         # envs that expose their reward terms (the quadruped) get legged_gym's per-term episode log
-        self._term_names: tuple[str, ...] = (
-            tuple(env.reward_term_names) if isinstance(env, RewardTerms) else ()
+        self._roll = rollout.EpisodeTally(
+            1, env.num_envs, self.storage.num_steps, rollout.reward_term_names(env), self.device
         )
-        self._ep_terms = torch.zeros(n, len(self._term_names), device=self.device)
-        self._roll = _RolloutSums(
-            starts=torch.zeros(self.storage.num_steps, n, dtype=torch.bool, device=self.device),
-            # over the episodes that end in this rollout, on the device (no host sync per step): episodes, return,
-            # length, successes, non-finite resets, then one per reward term
-            sums=torch.zeros(5 + len(self._term_names), device=self.device),
-            rewarded=torch.zeros(n, device=self.device),  # steps with reward > 0, per env
-        )
-        # constant columns of _finished_columns: the episode count's ones, and the outcomes of an env that
-        # reports none (success NaN: no success rate is logged; no non-finite resets)
-        self._ones = torch.ones(n, device=self.device)
-        self._no_success = torch.full((n,), float("nan"), device=self.device)
-        self._no_nonfinite = torch.zeros(n, device=self.device)
+        """The episodes' running figures and the rollout's sums (allocated once, zeroed in place by every
+        ``begin_rollout``: fixed addresses, for ``learn.captured_rollout``; a pack makes them views of its own)."""
         self.last_eval: dict[str, float] = {}
         self.hooks.bind(self)
         self.captured_rollout = captured_rollout_for(self) if runner_cfg.rollout_graph else None
@@ -153,100 +131,42 @@ class OnPolicyRunner:
         self.compute_returns()
 
     def begin_rollout(self) -> None:
-        r = self._roll
-        r.starts.zero_()
-        r.sums.zero_()
-        r.rewarded.zero_()
-        r.t, r.pending = 0, ()
+        self._roll.begin()
         self.hooks.before_rollout()
 
     @torch.no_grad()
     def act(self) -> torch.Tensor:
         """The policy's actions for the env's current observations (the rollout step's first half)."""
-        r = self._roll
-        obs = torch.nan_to_num(
-            self.env.get_observations(), nan=0.0, posinf=0.0, neginf=0.0
-        )  # reset next step
-        r.starts[r.t] = self._ep_started
-        states = self.env.capture() if self.hooks.needs_states else None
-        actions, log_prob, dist, values = self.policy.act_and_value(obs)
-        r.pending = (obs, actions, log_prob, dist, values, states)
-        return actions
+        return rollout.act(self._roll, self.env, self.rollout_policy, [self.action_generator],
+                           self.hooks.needs_states)  # fmt: skip
 
     @torch.no_grad()
     def observe(self, obs: torch.Tensor, rewards: torch.Tensor, dones: torch.Tensor, extras: dict) -> None:
         """The env step's result for the actions of ``act``: storage, episode bookkeeping, buffer hooks."""
-        r, env, gamma = self._roll, self.env, self.ppo_cfg.gamma
-        obs_t, actions, log_prob, dist, values, states = r.pending
-        time_outs = extras["time_outs"]
-        rewards = torch.nan_to_num(rewards, nan=0.0, posinf=0.0, neginf=0.0)
-        r.rewarded.add_(rewards > 0)
-        self._ep_return += rewards
-        if self._term_names:
-            self._ep_terms += torch.nan_to_num(env.reward_terms, nan=0.0, posinf=0.0, neginf=0.0)
-        # rsl_rl's bootstrap of time-outs: r += gamma * V(s_t) where the episode was cut by the time limit.
-        boot = rewards + gamma * values * time_outs
-        self.storage.add(
-            obs_t, actions, boot, dones, time_outs, values, log_prob, dist.mean, dist.stddev, states
-        )
-        self._ep_length += 1
-        r.sums.addmv_(self._finished_columns(extras).T, dones.to(r.sums.dtype))
-        self._ep_return.masked_fill_(dones, 0.0)
-        self._ep_length.masked_fill_(dones, 0.0)
-        if self._term_names:
-            self._ep_terms.masked_fill_(dones[:, None], 0.0)
-        self._ep_started.copy_(dones)
-        self.hooks.after_env_step(env, dones)
-        r.t += 1
+        rollout.observe(self._roll, self.storage, self.env, self.ppo_cfg.gamma, rewards, dones, extras)
+        self.hooks.after_env_step(self.env, dones)
+        self._roll.t += 1
 
     @torch.no_grad()
     def compute_returns(self) -> None:
         """Returns and advantages of the rollout in the storage, bootstrapped from V of the last observation."""
-        obs = self.env.get_observations()
-        last_values = self.policy.evaluate(torch.nan_to_num(obs, nan=0.0, posinf=0.0, neginf=0.0))
-        self.storage.compute_returns(last_values, self.ppo_cfg.gamma, self.ppo_cfg.lam)
+        rollout.compute_returns(
+            self.storage, self.env, self.rollout_policy, self.ppo_cfg.gamma, self.ppo_cfg.lam
+        )
+
+    def graph_generators(self) -> list[torch.Generator]:
+        """The generators a rollout draws from besides torch's default one (a rollout graph advances them)."""
+        return [self.action_generator, *self.hooks.graph_generators()]
 
     @torch.no_grad()
     def end_rollout(self) -> dict[str, float]:
         """After the returns (``compute_returns``): the buffer's hooks and the rollout's episode statistics."""
         r, env, storage = self._roll, self.env, self.storage
         self.hooks.after_rollout(storage, r.starts)
-        stats = self._episode_stats(r.sums)
+        stats = r.episode_stats()
         stats["train/rewarded_step_share"] = float(r.rewarded.sum()) / (storage.num_steps * env.num_envs)
         if isinstance(env, LogMetrics):  # the task's figures (the quadruped: terrain level, overflows)
             stats.update(env.log_metrics())
-        return stats
-
-    def _finished_columns(self, extras: dict) -> torch.Tensor:
-        """Per env (N, 5 + terms): 1, episode return, length, success, non-finite reset, then each reward term's
-        rate (its episode sum per second of the episode). ``observe`` sums the rows of the envs whose episode
-        ended with one matrix-vector product (one kernel, where a sum per figure was two)."""
-        ep = extras.get("episode", {})
-        if "outcome" in ep and isinstance(self.env, EpisodeMetrics):
-            m = self.env.episode_metrics(ep["outcome"], ep["steps"])
-            outcome = [m["success"], m.get("nonfinite", self._no_nonfinite)]
-        else:
-            outcome = [self._no_success, self._no_nonfinite]
-        columns = torch.stack([self._ones, self._ep_return, self._ep_length, *outcome], dim=-1)
-        if not self._term_names:
-            return columns
-        seconds = (self._ep_length * self.env.policy_dt).clamp_min(1e-9)
-        return torch.cat([columns, self._ep_terms / seconds[:, None]], dim=-1)
-
-    def _episode_stats(self, sums: torch.Tensor) -> dict[str, float]:
-        n, ret, length, success, nonfinite, *terms = sums.tolist()
-        if n == 0:
-            return {}
-        stats = {
-            "train/episode_return": ret / n,
-            "train/episode_length": length / n,
-            "train/episodes": n,
-            "train/nonfinite_resets": nonfinite,
-        }
-        if success == success:  # NaN: the env reports no outcomes
-            stats["train/success_rate"] = success / n
-        for name, total in zip(self._term_names, terms, strict=True):
-            stats[f"rew/{name}"] = total / n  # mean over finished episodes, per second of episode
         return stats
 
     # --- loop ---------------------------------------------------------------------------------------------------
@@ -324,12 +244,13 @@ class OnPolicyRunner:
             "torch_rng": torch.get_rng_state(),
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
             "generator": self.generator.get_state(),
+            "action_generator": self.action_generator.get_state(),
             "env": self.env.state_dict() if isinstance(self.env, Stateful) else {},
-            "episodes": {
-                "return": self._ep_return,
-                "length": self._ep_length,
-                "started": self._ep_started,
-                "terms": self._ep_terms,
+            "episodes": {  # clones: in a pack these are views of every run's figures
+                "return": self._roll.ep_return.clone(),
+                "length": self._roll.ep_length.clone(),
+                "started": self._roll.ep_started.clone(),
+                "terms": self._roll.ep_terms.clone(),
             },
         }
         self.sync_logs()
@@ -346,14 +267,17 @@ class OnPolicyRunner:
         if ck["cuda_rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all([s.cpu() for s in ck["cuda_rng"]])
         self.generator.set_state(ck["generator"].cpu())
+        if "action_generator" in ck:  # checkpoints before it drew from torch's default generator
+            self.action_generator.set_state(ck["action_generator"].cpu())
         # the checkpoint holds rank 0's envs; other ranks keep their own
         if ck["env"] and self.dist.is_main and isinstance(self.env, Stateful):
             self.env.load_state_dict(ck["env"])
-        self._ep_return.copy_(ck["episodes"]["return"])
-        self._ep_length.copy_(ck["episodes"]["length"])
-        self._ep_started.copy_(ck["episodes"]["started"])
+        r = self._roll
+        r.ep_return.copy_(ck["episodes"]["return"])
+        r.ep_length.copy_(ck["episodes"]["length"])
+        r.ep_started.copy_(ck["episodes"]["started"])
         if "terms" in ck["episodes"]:  # checkpoints before the per-term log have none
-            self._ep_terms.copy_(ck["episodes"]["terms"])
+            r.ep_terms.copy_(ck["episodes"]["terms"])
 
     def resume(self) -> Path:
         """Load the newest readable checkpoint of the run directory (falling back to the previous one with a

@@ -76,32 +76,56 @@ class RolloutStorage:
         self.step = 0
 
     def add(self, obs, actions, rewards, dones, time_outs, values, log_probs, mu, sigma, states=None) -> None:
+        """One step of every env. Per-env scalars are shaped like the envs (N,) and vectors (N, width); a pack of
+        runs may give them as (R, N / R) and (R, N / R, width) instead (``learn.stacked``)."""
         if self.step >= self.num_steps:
             raise RuntimeError("rollout storage overflow: call clear() after each update")
         if (states is None) != (self.states is None):
             raise ValueError("the storage holds states exactly when it was made with a state_dim")
-        t = self.step
-        parts = [obs, actions, rewards[:, None], values[:, None], log_probs[:, None], mu, sigma]
-        torch.cat(parts if states is None else [*parts, states], dim=-1, out=self._steps[t])
-        torch.stack([dones, time_outs], dim=-1, out=self._flags[t])
+        t, lead = self.step, dones.shape
+        parts = [obs, actions, rewards[..., None], values[..., None], log_probs[..., None], mu, sigma]
+        if states is not None:
+            parts.append(states)
+        torch.cat([p.view(*lead, -1) for p in parts], dim=-1, out=self._steps[t].view(*lead, -1))
+        torch.stack([dones, time_outs], dim=-1, out=self._flags[t].view(*lead, 2))
         self.step += 1
 
     def clear(self) -> None:
         self.step = 0
 
-    def compute_returns(self, last_values: torch.Tensor, gamma: float, lam: float) -> None:
-        """GAE over the rollout; advantages are then normalised over the whole rollout (rsl_rl). Written into the
-        storage's own tensors (fixed addresses: ``learn.captured_rollout`` records this into a CUDA graph)."""
+    def compute_returns(self, last_values: torch.Tensor, gamma: float, lam: float, groups: int = 1) -> None:
+        """GAE over the rollout; advantages are then normalised over the whole rollout (rsl_rl), or, for a pack of
+        ``groups`` runs whose envs lie in blocks of N / groups, over each run's block. Written into the storage's own
+        tensors (fixed addresses: ``learn.captured_rollout`` records this into a CUDA graph)."""
         adv, returns = gae(
-            self.rewards, self.values, self.dones, last_values, gamma, lam, out=self.advantages
+            self.rewards, self.values, self.dones, last_values.reshape(-1), gamma, lam, out=self.advantages
         )
         self.returns.copy_(returns)
-        a = adv.double()
+        # each run's advantages as one contiguous row, summed along it: the same sums for a run alone or in a pack
+        a = adv.double().view(self.num_steps, groups, -1).transpose(0, 1).reshape(groups, -1)
         # the count as a fill, not a host-to-device copy: the copy would sync, and a rollout graph records this
-        n, s, ss = all_sum(torch.stack([a.new_full((), float(a.numel())), a.sum(), (a * a).sum()])).unbind()
+        count = a.new_full((groups,), float(a.shape[1]))
+        n, s, ss = all_sum(torch.stack([count, a.sum(-1), (a * a).sum(-1)])).unbind()
         mean = s / n
         std = ((ss - n * mean * mean) / (n - 1)).clamp_min(0.0).sqrt()  # over all ranks' rollouts
-        self.advantages.copy_((a - mean) / (std + 1e-8))
+        normalized = (a - mean[:, None]) / (std[:, None] + 1e-8)
+        self.advantages.view(self.num_steps, groups, -1).copy_(
+            normalized.view(groups, self.num_steps, -1).transpose(0, 1)
+        )
+
+    def take(self, source: RolloutStorage, envs: slice) -> None:
+        """This storage's envs as ``source``'s block ``envs`` of a whole rollout (a pack's storage, whose columns
+        begin with this one's: the same fields, and states only where both hold them)."""
+        width = self._steps.shape[-1]
+        if (
+            any(source._columns.get(k) != v for k, v in self._columns.items())
+            or source.num_steps != self.num_steps
+        ):
+            raise ValueError("take: the source storage holds other fields or another rollout length")
+        self._steps.copy_(source._steps[:, envs, :width])
+        self._flags.copy_(source._flags[:, envs])
+        self._targets.copy_(source._targets[:, envs])
+        self.step = source.step
 
     def minibatches(
         self, num_minibatches: int, num_epochs: int, generator: torch.Generator

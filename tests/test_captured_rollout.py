@@ -8,7 +8,6 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import pytest
-import torch
 
 from buffer.isb import BufferConfig, InitialStateBuffer
 from learn.captured_rollout import (
@@ -240,19 +239,3 @@ def test_a_capture_that_is_not_kept_leaves_the_host_as_before(drone_env, tmp_pat
     _put_back(saved)
     assert runner.storage.step == 0 and isb._roll.t == 0 and runner._roll.pending == ()
     assert host_footprint(runner) == before
-
-
-def test_actions_are_normal_samples_without_a_device_read(drone_env, tmp_path):
-    """The policy samples mu + sigma * eps: the same numbers as Normal.sample from the same generator state
-    (torch.normal, which reads the device to check sigma >= 0 and so cannot be recorded)."""
-    runner = drone_runner(drone_env, tmp_path)
-    obs = torch.randn(5, drone_env.num_obs)
-    torch.manual_seed(11)
-    actions, log_prob, dist = runner.policy.act(obs)
-    torch.manual_seed(11)
-    assert torch.equal(actions, dist.sample())
-    torch.testing.assert_close(log_prob, dist.log_prob(actions).sum(-1))
-    torch.manual_seed(11)  # the rollout's step: the same, with the value, the observation normalised once
-    *both, values = runner.policy.act_and_value(obs)
-    assert torch.equal(both[0], actions) and torch.equal(both[1], log_prob)
-    assert torch.equal(values, runner.policy.evaluate(obs))
