@@ -5,13 +5,15 @@ In one process on one device, one run's rollout device work (``OnPolicyRunner.co
 storage, returns) from the same state eagerly and replayed (``--rollout-graph``, ``learn.captured_rollout``):
 ``collect_eager`` / ``collect_graph`` [env-steps/s], torch's host syncs in the eager one, the first step's
 difference (same numbers expected: before any physics), both mean rewards; then training iterations with the
-rollout graph and the update graph (``iteration_rollout_graph``) against plain ones (``iteration``). On the CPU
-only the eager figures (a graph needs CUDA). Table on stdout, JSON to ``--out``. The drone's 100-env rollout is
+rollout graph and the update graph (``iteration_rollout_graph``) against plain ones (``iteration``); with
+``--pack-runs R``, a pack of R runs' stacked rollout (``learn.pack``) beside them. On the CPU only the eager
+figures (a graph needs CUDA). Table on stdout, JSON to ``--out``. The drone's 100-env rollout is
 nothing but launches: the graph's case for the drone grid; ``apps.bench_quadruped`` runs the same comparison.
 """
 
 from __future__ import annotations
 
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
@@ -39,6 +41,10 @@ class BenchRolloutConfig:
     device: str = "auto"
     iterations: int = 3
     """Training iterations timed per setting (after one warm-up iteration)."""
+    pack_runs: int = 0
+    """Also a pack of this many Vanilla runs of ``num_envs`` envs each (``learn.pack``, one stacked rollout):
+    ``pack_launches_per_step`` (per env step of all its runs; R runs alone launch R x ``launches_per_step``) and
+    ``pack_rollout`` [env-steps/s of all runs, the rollout with its end]. 0: no pack."""
     out: Path | None = None
 
 
@@ -119,25 +125,29 @@ count unless they copy (``_launches``: ``to`` a new dtype, ``reshape`` of a stri
 
 
 def launches_per_step(runner: OnPolicyRunner, device: str) -> float:
-    """Device work one eager rollout (``collect``) launches per env step: on CUDA every kernel, copy and fill the
-    profiler's CUPTI trace holds (Warp's kernels too); on the CPU the top-level torch ops that would launch one on
-    a GPU (Warp's launches not counted). A small rollout's device time is this count times a few microseconds,
-    graph or not (docs/BENCHMARKS.md)."""
+    """Device work one eager rollout (``collect``) launches per env step (``count_launches``). A small rollout's
+    device time is this count times a few microseconds, graph or not (docs/BENCHMARKS.md)."""
+    n = count_launches(runner.collect, device)
+    runner.storage.clear()
+    return n / runner.storage.num_steps
+
+
+def count_launches(fn, device: str) -> int:
+    """Device work ``fn()`` launches: on CUDA every kernel, copy and fill the profiler's CUPTI trace holds (Warp's
+    kernels too); on the CPU the top-level torch ops that would launch one on a GPU (Warp's launches not
+    counted)."""
     from torch.autograd import DeviceType
     from torch.profiler import ProfilerActivity, profile
 
     cuda = device.startswith("cuda")
     with profile(activities=[ProfilerActivity.CUDA if cuda else ProfilerActivity.CPU]) as prof:
-        runner.collect()
+        fn()
         wp.synchronize_device(device)
-    runner.storage.clear()
     if cuda:
-        n = sum(1 for e in prof.events() if e.device_type == DeviceType.CUDA)
-    else:
-        n = sum(
-            1 for e in prof.events() if e.name.startswith("aten::") and not _inside_aten(e) and _launches(e)
-        )
-    return n / runner.storage.num_steps
+        return sum(1 for e in prof.events() if e.device_type == DeviceType.CUDA)
+    return sum(
+        1 for e in prof.events() if e.name.startswith("aten::") and not _inside_aten(e) and _launches(e)
+    )
 
 
 def _inside_aten(event) -> bool:
@@ -177,6 +187,41 @@ def task_run(cfg: BenchRolloutConfig, device: str):
     return QuadrupedEnv(QuadrupedEnvConfig(), cfg.num_envs, device), quadruped_ppo()
 
 
+def bench_pack(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
+    """``pack_launches_per_step`` and ``pack_rollout`` of ``cfg.pack_runs`` Vanilla runs (seeds 0..R-1) in one
+    pack, set up as ``apps.train_pack`` sets up a grid's pack, after one warm-up iteration."""
+    from apps.tasks import get_task
+    from apps.train_pack import PackConfig, build_pack, run_config
+
+    task = get_task(cfg.task)
+    with tempfile.TemporaryDirectory() as out:
+        names = [f"none_s{i}" for i in range(cfg.pack_runs)]
+        pack_cfg = PackConfig(
+            task=cfg.task, runs=names, out=Path(out), iterations=1, device=device, progress=False
+        )
+        flags = ["--num-envs", str(cfg.num_envs), "--eval-every", "0"]
+        flags += ["--track", cfg.track] if cfg.task == "drone" else []
+        cfgs = [run_config(task, pack_cfg, name, flags) for name in names]
+        for c in cfgs:
+            task.prepare(c, device)
+        pack = build_pack(task, cfgs, device, progress=False)
+        pack.learn()  # warm-up: compiles, sets up cuBLAS
+        steps = pack.storage.num_steps
+        res = {
+            "pack_runs": cfg.pack_runs,
+            "pack_launches_per_step": count_launches(pack.rollout, device) / steps,
+        }
+        times = []
+        for _ in range(cfg.iterations):
+            t0 = time.perf_counter()
+            pack.rollout()
+            wp.synchronize_device(device)
+            times.append(time.perf_counter() - t0)
+        res["pack_rollout"] = steps * pack.env.num_envs / min(times)
+        pack.close()
+    return res
+
+
 def bench(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
     env, ppo = task_run(cfg, device)
     samples = ppo.num_steps_per_env * cfg.num_envs
@@ -197,11 +242,23 @@ def bench(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
         if runner.captured_rollout is not None:
             res["iteration_rollout_graph"] = iteration_rate(runner, device, cfg.iterations, samples)
         runner.close_logs()
+    if cfg.pack_runs > 0:
+        res.update(bench_pack(cfg, device))
     return res
+
+
+def validate(cfg: BenchRolloutConfig) -> None:
+    if cfg.num_envs <= 0 or cfg.iterations <= 0 or cfg.pack_runs < 0:
+        raise ValueError(f"need num_envs, iterations >= 1 and pack_runs >= 0, got {cfg.num_envs}, "
+                         f"{cfg.iterations}, {cfg.pack_runs}")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> None:
     cfg = cli(BenchRolloutConfig, argv)
+    try:
+        validate(cfg)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
     device = resolve_device(cfg.device)
     name = torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"
     res = bench(cfg, device)

@@ -120,7 +120,8 @@ def test_bench_rollout_writes_json_and_says_why_no_graph_on_the_cpu(tmp_path):
     from apps.bench_rollout import main
 
     out = tmp_path / "rollout.json"
-    main(["--device", "cpu", "--task", "drone", "--num-envs", "8", "--iterations", "1", "--out", str(out)])
+    main(["--device", "cpu", "--task", "drone", "--num-envs", "8", "--iterations", "1", "--pack-runs", "3",
+          "--out", str(out)])  # fmt: skip
     row = json.loads(out.read_text())["results"][0]
     assert row["task"] == "drone" and row["num_envs"] == 8 and row["steps_per_rollout"] == 250
     assert (
@@ -131,6 +132,11 @@ def test_bench_rollout_writes_json_and_says_why_no_graph_on_the_cpu(tmp_path):
     # what a GPU would launch per step: ~46 torch ops (policy 24, bookkeeping and storage ~20, GAE ~1); a copy
     # per storage field, a sum per episode figure, six ops per GAE step and Normal.log_prob made it ~78
     assert 30 < row["launches_per_step"] < 50
+    # three runs in a pack: one stacked policy and bookkeeping, one noise draw per run (3 runs alone: ~138)
+    assert row["pack_runs"] == 3 and row["pack_rollout"] > 0
+    assert row["launches_per_step"] < row["pack_launches_per_step"] < row["launches_per_step"] + 10
+    with pytest.raises(SystemExit, match="pack_runs >= 0"):
+        main(["--device", "cpu", "--pack-runs", "-1"])
 
 
 def test_bench_buffer_times_each_strategy_and_profiles_the_cl_buffer(tmp_path):
