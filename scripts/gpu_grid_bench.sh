@@ -3,7 +3,8 @@
 # (design a, with and without CUDA MPS when the machine has it) and as one pack (design b, apps.train_pack), for
 #   quadruped: K = 1 4 8 of 1024 envs (processes), K = 4 8 20 (pack); drone: K = 40 of 100 envs (pack, processes
 #   and, where the machine has MPS, processes under MPS, also with --blocking-sync: part dmpsb);
-# and one run's throughput (part "drollout": apps.bench_rollout, one drone run's rollout eager and as a CUDA graph;
+# and one run's throughput (part "drollout": apps.bench_rollout, one drone run's rollout eager and as a CUDA graph,
+# and the stacked rollout of a pack of BENCH_PACK_RUNS=15 drone runs;
 # part "dbuffer": apps.bench_buffer at the drone grid's batch, 100 envs x 250 steps, every strategy, profiled;
 # part "single": apps.bench_quadruped at 1024 and 4096 envs, the update and the rollout eager and as CUDA graphs;
 # part "base": the same at 1024 envs from an older checkout in BENCH_BASE_DIR, for a side-by-side; part "dbase":
@@ -61,7 +62,7 @@ part() {  # name, then apps.bench_grid arguments
   finish "$json"
 }
 
-single drollout bench_rollout_drone.json bench_rollout --task drone
+single drollout bench_rollout_drone.json bench_rollout --task drone --pack-runs "${BENCH_PACK_RUNS:-15}"
 single dbuffer bench_buffer_drone.json bench_buffer --num-envs 100 --num-steps-per-env 250 --iterations 8 \
   --warmup 3 --strategies none random obs cl --rollout-graph --profile /tmp/gpu/prof_buffer
 if [ -d /tmp/gpu/prof_buffer ]; then tar czf "$out/profiles_buffer.tgz" --exclude='*.gz' -C /tmp/gpu/prof_buffer .; fi
