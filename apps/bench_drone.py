@@ -82,7 +82,7 @@ def bench_one(device: str, n: int, cfg: BenchConfig) -> dict[str, float]:
     policy = ActorCritic(
         env.num_obs, env.num_actions, ppo.actor_hidden, ppo.critic_hidden, ppo.activation
     ).to(env.device)
-    obs, stacked, noise = env.obs, StackedPolicy([policy]), [torch.Generator(device=env.device)]
+    obs, stacked, noise = env.obs, StackedPolicy([policy], n), [torch.Generator(device=env.device)]
 
     @torch.no_grad()
     def forward():

@@ -10,6 +10,9 @@ fixed addresses, so everything the rollout touches lives in buffers allocated on
 env's outputs and state, the storage, the runner's episode sums, the policy's parameters and normaliser. The
 action noise comes from the run's own CUDA generator, which the graph is told of and advances at every replay.
 
+The same holds for a pack of runs (``learn.pack``), whose stacked rollout of all its runs is one graph: what is
+recorded is a ``RolloutOwner``'s ``collect`` -- a runner's, or a pack's.
+
 Only where nothing in the rollout needs the host between steps: one process (no torchrun), an env that declares
 ``graph_safe_step`` (``sim.protocol.GraphSafeStep``), and buffer hooks whose per-step work is device-only
 (``RunnerHooks.steps_graph_safe``: none, or the ISB's restarts, which draw from a generator the graph advances and
@@ -19,7 +22,8 @@ the rollout runs eagerly and a note says why.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import re
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import torch
@@ -29,7 +33,34 @@ from learn.graph_capture import UnrecoverableCapture, count_host_syncs, restored
 from sim.protocol import GraphSafeStep
 
 if TYPE_CHECKING:
-    from learn.runner import OnPolicyRunner
+    from learn.hooks import RunnerHooks
+    from learn.storage import RolloutStorage
+
+
+class RolloutOwner(Protocol):
+    """What owns a rollout a graph may record: a run (``learn.runner.OnPolicyRunner``) or a pack of runs
+    (``learn.pack.RunPack``)."""
+
+    device: str
+    env: object
+    hooks: RunnerHooks
+    """The buffer hooks of the rollout (a pack's: ``learn.hooks.HookGroup`` of its runs')."""
+
+    def collect(self) -> None:
+        """The rollout's device work, what a graph records."""
+
+    def graph_generators(self) -> list[torch.Generator]:
+        """The generators the rollout draws from besides torch's default one."""
+
+    def graph_storages(self) -> list[RolloutStorage]:
+        """The storages a rollout fills (a replay sets their step counters, which only the host keeps)."""
+
+    def graph_host_objects(self) -> dict[str, object]:
+        """The objects whose attributes the rollout's Python side reads and writes, by name (``host_footprint``)."""
+
+    def graph_tensors(self) -> dict[str, torch.Tensor]:
+        """The parameters and statistics of the policies the rollout evaluates, by name."""
+
 
 WARMUP_ROLLOUTS = 1
 """The run's first rollouts: eager and not checked for host syncs (kernel compilation, cuBLAS set-up, lazily
@@ -51,14 +82,20 @@ def _note(text: str) -> None:
 
 PER_ROLLOUT = {"rollout.t", "rollout.pending", "storage.step", "hooks_rollout.t"}
 """Host-side values a rollout may change: its step counters (set again after every replay, or at the start of
-every rollout: the ISB's row counter) and the pending step."""
+every rollout: the ISB's row counter) and the pending step; in a pack, the same of every run (``run<k>.`` before
+the name)."""
 
 
-def host_footprint(runner: OnPolicyRunner) -> dict[str, tuple]:
-    """What a recorded rollout relies on staying put on the host, by name: every attribute of the runner, its
-    rollout sums, storage, env and hooks, and the policy's tensors -- tensors and Warp arrays by identity and
-    address, plain values by value, anything else (NumPy arrays as "host") by identity. A replay runs no Python,
-    so a rollout that changes any of these (beyond ``PER_ROLLOUT``) cannot be replayed."""
+def _per_rollout(name: str) -> bool:
+    return re.sub(r"^run\d+\.", "", name) in PER_ROLLOUT
+
+
+def host_footprint(owner: RolloutOwner) -> dict[str, tuple]:
+    """What a recorded rollout relies on staying put on the host, by name: every attribute of the owner's host
+    objects (a runner, its rollout sums, storage, env and hooks; a pack's and every run's) and the policies'
+    tensors -- tensors and Warp arrays by identity and address, plain values by value, anything else (NumPy
+    arrays as "host") by identity. A replay runs no Python, so a rollout that changes any of these (beyond
+    ``PER_ROLLOUT``) cannot be replayed."""
     import warp as wp
 
     def mark(v) -> tuple:
@@ -73,23 +110,18 @@ def host_footprint(runner: OnPolicyRunner) -> dict[str, tuple]:
         return ("object", id(v))
 
     out = {
-        f"{part}.{k}": mark(v) for part, obj in _host_objects(runner).items() for k, v in vars(obj).items()
+        f"{part}.{k}": mark(v)
+        for part, obj in owner.graph_host_objects().items()
+        for k, v in vars(obj).items()
     }
-    out.update({f"policy.{k}": mark(t) for k, t in runner.policy.state_dict(keep_vars=True).items()})
+    out.update({k: mark(t) for k, t in owner.graph_tensors().items()})
     return out
-
-
-def _host_objects(runner: OnPolicyRunner) -> dict[str, object]:
-    """The objects whose attributes a rollout's Python side reads and writes, by the names the footprint uses."""
-    objects = {"runner": runner, "rollout": runner._roll, "storage": runner.storage, "env": runner.env,
-               "hooks": runner.hooks, "hooks_rollout": getattr(runner.hooks, "_roll", None)}  # fmt: skip
-    return {name: obj for name, obj in objects.items() if obj is not None}
 
 
 def footprint_changes(before: dict[str, tuple], after: dict[str, tuple]) -> list[str]:
     """Names whose footprint differs (or appeared / went), ``PER_ROLLOUT`` aside."""
-    names = (before.keys() | after.keys()) - PER_ROLLOUT
-    return sorted(k for k in names if before.get(k) != after.get(k))
+    names = before.keys() | after.keys()
+    return sorted(k for k in names if not _per_rollout(k) and before.get(k) != after.get(k))
 
 
 def _torch_version() -> tuple[int, int]:
@@ -97,56 +129,55 @@ def _torch_version() -> tuple[int, int]:
     return int(major), int(minor)
 
 
-def rollout_graph_blocker(runner: OnPolicyRunner) -> str | None:
-    """Why the runner's rollout cannot be one CUDA graph, or None when it can."""
-    if torch.device(runner.device).type != "cuda":
-        return f"the rollout graph needs CUDA; the run is on {runner.device}"
+def rollout_graph_blocker(owner: RolloutOwner) -> str | None:
+    """Why the owner's rollout cannot be one CUDA graph, or None when it can."""
+    if torch.device(owner.device).type != "cuda":
+        return f"the rollout graph needs CUDA; the run is on {owner.device}"
     if distributed.active():
         return "no rollout graph under torchrun"
-    if not (isinstance(runner.env, GraphSafeStep) and runner.env.graph_safe_step):
-        return f"{type(runner.env).__name__} does not declare a graph-safe step"
-    wp_device = runner.env.warp_device
+    if not (isinstance(owner.env, GraphSafeStep) and owner.env.graph_safe_step):
+        return f"{type(owner.env).__name__} does not declare a graph-safe step"
+    wp_device = owner.env.warp_device
     if _torch_version() >= (2, 12) and wp_device.is_cuda and wp_device.stream.is_blocking:
         return f"torch {torch.__version__} does not capture on Warp's blocking stream"
-    if not runner.hooks.steps_graph_safe():
-        return f"the buffer hooks ({type(runner.hooks).__name__}) do host work between env steps"
+    if not owner.hooks.steps_graph_safe():
+        return f"the buffer hooks ({type(owner.hooks).__name__}) do host work between env steps"
     return None
 
 
-def captured_rollout_for(runner: OnPolicyRunner) -> CapturedRollout | None:
-    """A ``CapturedRollout`` of the runner where its rollout can be one graph; else None, with a note."""
-    reason = rollout_graph_blocker(runner)
+def captured_rollout_for(owner: RolloutOwner) -> CapturedRollout | None:
+    """A ``CapturedRollout`` of the owner where its rollout can be one graph; else None, with a note."""
+    reason = rollout_graph_blocker(owner)
     if reason is not None:
         _note(f"{reason}: the rollout runs eagerly")
         return None
-    return CapturedRollout(runner)
+    return CapturedRollout(owner)
 
 
 class CapturedRollout:
-    """Runs ``runner.collect`` eagerly ``WARMUP_ROLLOUTS`` + ``EAGER_ROLLOUTS`` times, then records it and replays
+    """Runs ``owner.collect`` eagerly ``WARMUP_ROLLOUTS`` + ``EAGER_ROLLOUTS`` times, then records it and replays
     the graph; after the hooks' ``graph_key`` moves, one eager rollout again (the new per-step work runs once
     before it is recorded)."""
 
-    def __init__(self, runner: OnPolicyRunner):
-        reason = rollout_graph_blocker(runner)
+    def __init__(self, owner: RolloutOwner):
+        reason = rollout_graph_blocker(owner)
         if reason is not None:
             raise ValueError(reason)
-        self.runner = runner
+        self.owner = owner
         self.graph: torch.cuda.CUDAGraph | None = None
         self.failed: str | None = None
         """Why the graph was given up (capture or replay error), after which the rollout stays eager."""
         self.rollouts = 0
         self.eager_since_key = 0
         """Eager rollouts since the hooks' key last moved (or since the start)."""
-        self.key: tuple = runner.hooks.graph_key()
+        self.key: tuple = owner.hooks.graph_key()
         """The hooks' ``graph_key`` the graph was (or will be) recorded with."""
         self.recaptures = 0
         self._warp_graph = None  # Warp's record of the capture (keeps the kernel modules it launched loaded)
 
     def run(self) -> None:
-        """One rollout's device work into the runner's storage and episode sums."""
-        runner = self.runner
-        key = runner.hooks.graph_key()
+        """One rollout's device work into the owner's storages and episode sums."""
+        key = self.owner.hooks.graph_key()
         if key != self.key:
             if self.graph is not None:
                 self.recaptures += 1
@@ -163,12 +194,12 @@ class CapturedRollout:
         """``collect`` eagerly; the one before a capture also counts torch's host syncs (a capture would fail on
         the first, leaving torch's generators mid-capture), and any there are keep the rollout eager. The run's
         warm-up rollouts are neither counted nor checked."""
-        runner = self.runner
+        owner = self.owner
         warming_up = self.rollouts < WARMUP_ROLLOUTS
         if self.failed is not None or warming_up or self.eager_since_key + 1 < EAGER_ROLLOUTS:
-            runner.collect()
+            owner.collect()
         else:
-            syncs = count_host_syncs(runner.collect)
+            syncs = count_host_syncs(owner.collect)
             if syncs:
                 self._give_up(f"the eager rollout synchronised with the host {syncs} times")
         if not warming_up:
@@ -181,8 +212,8 @@ class CapturedRollout:
         except RuntimeError as e:
             self._give_up(f"replay: {type(e).__name__}: {e}")
             return False
-        storage = self.runner.storage
-        storage.step = storage.num_steps  # the Python side of the steps ran once, at the capture
+        for storage in self.owner.graph_storages():
+            storage.step = storage.num_steps  # the Python side of the steps ran once, at the capture
         return True
 
     def _capture(self) -> None:
@@ -191,22 +222,22 @@ class CapturedRollout:
         eager."""
         import warp as wp
 
-        runner, env = self.runner, self.runner.env
+        owner, env = self.owner, self.owner.env
         wp_device = env.warp_device
         stream = wp.stream_to_torch(wp_device.stream)  # the env's stream, which torch uses (sim.env_base)
-        saved_host = _host_state(runner)
-        before = host_footprint(runner)
+        saved_host = _host_state(owner)
+        before = host_footprint(owner)
         graph = torch.cuda.CUDAGraph()
         try:
-            with restored_on_failure(runner.device, runner.graph_generators()):
-                for generator in runner.graph_generators():  # torch registers the default one itself
+            with restored_on_failure(owner.device, owner.graph_generators()):
+                for generator in owner.graph_generators():  # torch registers the default one itself
                     graph.register_generator_state(generator)
                 with (
                     env.graph_recording(),
                     torch.cuda.graph(graph, stream=stream, capture_error_mode="thread_local"),
                     wp.ScopedCapture(device=wp_device, stream=wp_device.stream, external=True) as cap,
                 ):
-                    runner.collect()
+                    owner.collect()
         except UnrecoverableCapture:
             raise
         except Exception as e:  # any other capture error means: stay eager (torch itself is back in order)
@@ -214,7 +245,7 @@ class CapturedRollout:
             self._give_up(f"{type(e).__name__}: {e}")
             return
         wp.synchronize_device(wp_device)
-        changed = footprint_changes(before, host_footprint(runner))
+        changed = footprint_changes(before, host_footprint(owner))
         if changed:
             _put_back(saved_host)
             self._give_up(f"the rollout changed host-side state a replay would not: {', '.join(changed)}")
@@ -225,14 +256,15 @@ class CapturedRollout:
         """No graph from here on: the storage is emptied and the rollout runs eagerly (a failed capture ran nothing
         on the device; a refused replay, at most part of one rollout)."""
         self.failed = why
-        self.runner.storage.clear()
+        for storage in self.owner.graph_storages():
+            storage.clear()
         _note(f"no CUDA graph of the rollout ({why}); the rollout runs eagerly")
 
 
-def _host_state(runner: OnPolicyRunner) -> list[tuple[object, dict]]:
+def _host_state(owner: RolloutOwner) -> list[tuple[object, dict]]:
     """A shallow copy of the attributes of the objects ``host_footprint`` looks at, to undo what the Python side
     of a capture that is not kept changed (counters, swapped buffers)."""
-    return [(obj, dict(vars(obj))) for obj in _host_objects(runner).values()]
+    return [(obj, dict(vars(obj))) for obj in owner.graph_host_objects().values()]
 
 
 def _put_back(saved: list[tuple[object, dict]]) -> None:

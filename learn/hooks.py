@@ -72,3 +72,21 @@ class RunnerHooks(GradStepHooks):
         return {}
 
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+class HookGroup:
+    """The hooks of a pack's runs (``learn.pack``) as one, for what a rollout graph asks of them
+    (``learn.captured_rollout``): graph-safe steps where every run's are, the runs' keys and generators."""
+
+    def __init__(self, hooks: list[RunnerHooks]):
+        self.members = list(hooks)
+        self.needs_states = any(h.needs_states for h in self.members)
+
+    def steps_graph_safe(self) -> bool:
+        return all(h.steps_graph_safe() for h in self.members)
+
+    def graph_key(self) -> tuple:
+        return tuple(h.graph_key() for h in self.members)
+
+    def graph_generators(self) -> list[torch.Generator]:
+        return [g for h in self.members for g in h.graph_generators()]

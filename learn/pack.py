@@ -26,6 +26,8 @@ import torch
 from tqdm import tqdm
 
 from learn import rollout
+from learn.captured_rollout import captured_rollout_for
+from learn.hooks import HookGroup
 from learn.runner import OnPolicyRunner
 from learn.stacked import StackedPolicy
 from learn.storage import RolloutStorage
@@ -79,7 +81,7 @@ class RunPack:
                 raise ValueError(f"the runs of a pack must share their {what}, got {sorted(set(values))}")
         self.env, self.runners, self.rngs, self.progress = env, runners, rngs, progress
         first, steps = runners[0], runners[0].storage.num_steps
-        self.policy = StackedPolicy([r.policy for r in runners])
+        self.policy = StackedPolicy([r.policy for r in runners], slices[0].num_envs)
         self.generators = [r.action_generator for r in runners]
         self.needs_states = any(r.hooks.needs_states for r in runners)
         self.tally = rollout.EpisodeTally(
@@ -89,6 +91,10 @@ class RunPack:
             runner._roll = part  # each run reads and checkpoints its episodes through views of the pack's
         self.storage = RolloutStorage(steps, env.num_envs, env.num_obs, env.num_actions, env.device,
                                       env.state_dim if self.needs_states else 0)  # fmt: skip
+        self.device, self.hooks = env.device, HookGroup([r.hooks for r in runners])
+        for runner in runners:
+            runner.captured_rollout = None  # the pack's rollout is the one that runs (and may be a graph)
+        self.captured = captured_rollout_for(self) if first.cfg.rollout_graph else None
 
     def _each(self, fn, *per_run: list) -> list:
         """fn(runner, *its entries of per_run) for every run under its own RNG state; the results in run order."""
@@ -100,12 +106,23 @@ class RunPack:
 
     @torch.no_grad()
     def rollout(self) -> list[dict[str, float]]:
-        """Every run's rollout into its storage (stacked, see the module); each run's episode statistics."""
+        """Every run's rollout into its storage (stacked, see the module; replayed as one CUDA graph with
+        ``--rollout-graph`` where it can be); each run's episode statistics."""
+        if self.captured is not None:
+            self.captured.run()
+        else:
+            self.collect()
+        return self._each(lambda r: r.end_rollout())
+
+    @torch.no_grad()
+    def collect(self) -> None:
+        """The rollout's device work for every run, what a rollout graph records."""
         env, tally, storage, first = self.env, self.tally, self.storage, self.runners[0]
         gamma, lam = first.ppo_cfg.gamma, first.ppo_cfg.lam
         self.policy.refresh()  # the runs' parameters and normalisers after their last update
         tally.begin()
-        self._each(lambda r: r.hooks.before_rollout())
+        for runner in self.runners:
+            runner.hooks.before_rollout()
         for _ in range(storage.num_steps):
             actions = rollout.act(tally, env, self.policy, self.generators, self.needs_states)
             _, rewards, dones, extras = env.step(actions)
@@ -117,7 +134,26 @@ class RunPack:
         for runner in self.runners:
             runner.storage.take(storage, runner.env.sl)
         storage.clear()
-        return self._each(lambda r: r.end_rollout())
+
+    # --- what a rollout graph records and relies on (learn.captured_rollout.RolloutOwner) ----------------------
+    def graph_generators(self) -> list[torch.Generator]:
+        return [*self.generators, *self.hooks.graph_generators()]
+
+    def graph_storages(self) -> list:
+        return [r.storage for r in self.runners]
+
+    def graph_host_objects(self) -> dict[str, object]:
+        objects = {"pack": self, "rollout": self.tally, "storage": self.storage, "env": self.env,
+                   "policy_stack": self.policy}  # fmt: skip
+        for k, runner in enumerate(self.runners):
+            objects.update({f"run{k}.{name}": obj for name, obj in runner.graph_host_objects().items()})
+        return objects
+
+    def graph_tensors(self) -> dict[str, torch.Tensor]:
+        tensors = {f"stack.{i}": t for i, t in enumerate(self.policy.own_tensors())}
+        for k, runner in enumerate(self.runners):
+            tensors.update({f"run{k}.{name}": t for name, t in runner.graph_tensors().items()})
+        return tensors
 
     def learn(self) -> list[dict[str, float]]:
         """Train every run to its iteration target; each run's last record."""

@@ -91,7 +91,7 @@ class OnPolicyRunner:
         self.policy = build_policy(env.num_obs, env.num_actions, ppo_cfg).to(self.device)
         self.dist = distributed.info()
         distributed.broadcast_module(self.policy)  # every rank starts from rank 0's parameters
-        self.rollout_policy = StackedPolicy([self.policy])
+        self.rollout_policy = StackedPolicy([self.policy], env.num_envs)
         """The policy as the rollout evaluates it (``learn.stacked``: views of its parameters)."""
         self.ppo = PPO(self.policy, ppo_cfg, self.generator)
         state_dim = env.state_dim if self.hooks.needs_states else 0
@@ -154,9 +154,21 @@ class OnPolicyRunner:
             self.storage, self.env, self.rollout_policy, self.ppo_cfg.gamma, self.ppo_cfg.lam
         )
 
+    # --- what a rollout graph records and relies on (learn.captured_rollout.RolloutOwner) ----------------------
     def graph_generators(self) -> list[torch.Generator]:
         """The generators a rollout draws from besides torch's default one (a rollout graph advances them)."""
         return [self.action_generator, *self.hooks.graph_generators()]
+
+    def graph_storages(self) -> list[RolloutStorage]:
+        return [self.storage]
+
+    def graph_host_objects(self) -> dict[str, object]:
+        objects = {"runner": self, "rollout": self._roll, "storage": self.storage, "env": self.env,
+                   "hooks": self.hooks, "hooks_rollout": getattr(self.hooks, "_roll", None)}  # fmt: skip
+        return {name: obj for name, obj in objects.items() if obj is not None}
+
+    def graph_tensors(self) -> dict[str, torch.Tensor]:
+        return {f"policy.{k}": t for k, t in self.policy.state_dict(keep_vars=True).items()}
 
     @torch.no_grad()
     def end_rollout(self) -> dict[str, float]:

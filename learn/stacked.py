@@ -21,12 +21,12 @@ from learn.modules import LOG_SQRT_2PI, ActorCritic, EmpiricalNormalization
 
 
 class StackedPolicy:
-    """R ``ActorCritic`` s of one architecture, evaluated together on [R, n, ...] batches.
+    """R ``ActorCritic`` s of one architecture, evaluated together on the observations of ``n`` envs per run.
 
     ``refresh`` copies the runs' current parameters in (after their updates; nothing to do for R = 1, whose
     stacked tensors are views of the parameters)."""
 
-    def __init__(self, policies: Sequence[ActorCritic]):
+    def __init__(self, policies: Sequence[ActorCritic], n: int):
         if not policies:
             raise ValueError("a stacked policy needs at least one policy")
         shapes = [[(k, tuple(v.shape)) for k, v in p.state_dict().items()] for p in policies]
@@ -47,7 +47,8 @@ class StackedPolicy:
         if self.normalized:
             self.mean = self._stack([p.obs_normalizer.mean for p in policies])
             self.var = self._stack([p.obs_normalizer.var for p in policies])
-        self._noise: torch.Tensor | None = None
+        # the action noise [R, n, A], allocated once: fixed addresses for a rollout graph
+        self._noise = torch.empty(self.num_runs, n, self.num_actions, device=first.log_std.device)
         self.refresh()
 
     def _stack(self, tensors: list[torch.Tensor]) -> torch.Tensor:
@@ -67,6 +68,10 @@ class StackedPolicy:
             else:
                 layers.append(parts[0])
         return layers
+
+    def own_tensors(self) -> list[torch.Tensor]:
+        """The stacked tensors ``refresh`` fills (none for R = 1: those are views of the parameters)."""
+        return [out for out, _ in self._sources]
 
     @torch.no_grad()
     def refresh(self) -> None:
@@ -106,13 +111,12 @@ class StackedPolicy:
         log N(a; mu, sigma) = -|eps|^2 / 2 - sum(log sigma) - A log sqrt(2 pi) (4 kernels where
         ``Normal.log_prob`` takes 10; the same numbers to float rounding). No device reads: torch.normal's check
         that sigma >= 0 would read the device every step, which a CUDA graph cannot record."""
+        runs, n, actions = self._noise.shape
+        if len(generators) != runs or obs.shape[0] != runs * n:
+            raise ValueError(f"need one generator per run ({runs}) and {runs} x {n} observations, got "
+                             f"{len(generators)} and {obs.shape[0]}")  # fmt: skip
         x = self._normalize(obs)
         mu = self._mlp(self.actor, x)
-        runs, n, actions = mu.shape
-        if len(generators) != runs:
-            raise ValueError(f"need one generator per run ({runs}), got {len(generators)}")
-        if self._noise is None or self._noise.shape != mu.shape:
-            self._noise = torch.empty_like(mu)  # allocated once: fixed addresses for a rollout graph
         for noise, generator in zip(self._noise, generators, strict=True):
             torch.randn((n, actions), generator=generator, out=noise)
         eps = self._noise

@@ -33,7 +33,8 @@ class EnvSlice:
             raise AttributeError(name)
         if name == "reward_terms":
             return self.base.reward_terms[self.sl]
-        if name in ("reward_term_names", "episode_metrics", "positions", "scene", "log_metrics"):
+        if name in ("reward_term_names", "episode_metrics", "positions", "scene", "log_metrics", "graph_safe_step",
+                    "warp_device", "graph_recording"):  # fmt: skip
             return getattr(self.base, name)
         raise AttributeError(f"{type(self).__name__} has no attribute {name!r}")
 

@@ -163,7 +163,7 @@ class ReplayingCapture:
 
         def capture(captured):
             graph = Graph()
-            graph.runner = captured.runner
+            graph.runner = captured.owner
             captured.graph = graph
             self.captures.append(captured.rollouts)
 

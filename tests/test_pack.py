@@ -127,3 +127,63 @@ def test_packed_quadruped_runs_equal_the_runs_alone(tmp_path):
                "--device", "cpu", "--no-progress", "--", *QUAD_FLAGS])  # fmt: skip
     for name in runs:
         _same_run(tmp_path / "alone" / name, tmp_path / "packed" / name)
+
+
+def _drone_pack(out, runs, *flags):
+    """A pack of drone runs as apps.train_pack builds it, on the CPU."""
+    from apps.tasks import get_task
+    from apps.train_pack import PackConfig, build_pack, run_config
+
+    task = get_task("drone")
+    cfg = PackConfig(task="drone", runs=runs, out=out, iterations=6, device="cpu", progress=False)
+    cfgs = [run_config(task, cfg, name, [*FLAGS, *flags]) for name in runs]
+    for c in cfgs:
+        task.prepare(c, "cpu")
+    return build_pack(task, cfgs, "cpu", progress=False)
+
+
+def test_a_packs_stacked_rollout_changes_nothing_on_the_host(tmp_path):
+    """What a rollout graph of the pack needs (learn.captured_rollout): its collect -- every run's policy,
+    noise, bookkeeping and ISB restarts -- changes no host-side state of the pack or of any run, while the ISB
+    runs do restart envs from their buffers. The one exception is the first rollout with restarts, which
+    allocates the env blocks' restore inputs; it runs eagerly anyway (the ISB's key moved before it)."""
+    from learn.captured_rollout import footprint_changes, host_footprint
+
+    pack = _drone_pack(tmp_path, RUNS, "--ppo.num-steps-per-env", "60")
+    assert pack.captured is None  # no --rollout-graph
+    changes = []
+    for _ in range(4):
+        before = host_footprint(pack)
+        pack.collect()
+        changes.append(footprint_changes(before, host_footprint(pack)))
+        for runner, stats in zip(pack.runners, pack._each(lambda r: r.end_rollout()), strict=True):
+            runner.finish_iteration(stats, 0.0)
+    first_restores = [f"run{k}.env.{name}" for k in (1, 2) for name in ("_full", "_full_mask")]
+    assert changes == [[], first_restores, [], []]
+    restarted = [r.hooks._last_rollout[1] for r in pack.runners[1:]]
+    assert all(n > 0 for n in restarted), restarted
+    assert {"run0.storage.step", "run2.hooks_rollout.t", "rollout.t"} <= set(host_footprint(pack))
+    pack.close()
+
+
+def test_a_pack_with_the_rollout_graph_flag_records_its_whole_rollout_once(tmp_path, monkeypatch, capsys):
+    """--rollout-graph in a pack: on the CPU a note and the eager rollout; with the capture stood in for, the
+    pack's rollout (not the runs' own) is recorded at rollout 2, after the ISB's first selection moved the key,
+    and the replays fill every run's storage as the eager rollouts do."""
+    import learn.captured_rollout as cr
+    from tests.test_captured_rollout import ReplayingCapture
+
+    cr._noted.clear()
+    pack = _drone_pack(tmp_path / "cpu", ["none_s0"], "--rollout-graph")
+    assert pack.captured is None and "needs CUDA" in capsys.readouterr().out
+    pack.close()
+    stand_in = ReplayingCapture(monkeypatch)
+    graphed = _drone_pack(tmp_path / "graph", RUNS, "--rollout-graph")
+    assert graphed.captured is not None and all(r.captured_rollout is None for r in graphed.runners)
+    eager = _drone_pack(tmp_path / "eager", RUNS)
+    for pack in (graphed, eager):
+        pack.learn()
+        pack.close()
+    assert stand_in.captures == [2] and graphed.captured.failed is None
+    for name in RUNS:
+        _same_run(tmp_path / "eager" / name, tmp_path / "graph" / name)
