@@ -43,8 +43,8 @@ class BenchRolloutConfig:
     """Training iterations timed per setting (after one warm-up iteration)."""
     pack_runs: int = 0
     """Also a pack of this many Vanilla runs of ``num_envs`` envs each (``learn.pack``, one stacked rollout):
-    ``pack_launches_per_step`` (per env step of all its runs; R runs alone launch R x ``launches_per_step``) and
-    ``pack_rollout`` [env-steps/s of all runs, the rollout with its end]. 0: no pack."""
+    ``pack_launches_per_step`` (per env step of all its runs; R runs alone launch R x ``launches_per_step``),
+    ``pack_collect_eager`` and on CUDA ``pack_collect_graph`` [env-steps/s of all runs]. 0: no pack."""
     out: Path | None = None
 
 
@@ -188,8 +188,10 @@ def task_run(cfg: BenchRolloutConfig, device: str):
 
 
 def bench_pack(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
-    """``pack_launches_per_step`` and ``pack_rollout`` of ``cfg.pack_runs`` Vanilla runs (seeds 0..R-1) in one
-    pack, set up as ``apps.train_pack`` sets up a grid's pack, after one warm-up iteration."""
+    """A pack of ``cfg.pack_runs`` Vanilla runs (seeds 0..R-1), set up as ``apps.train_pack`` sets up a grid's
+    pack, after one warm-up iteration: ``pack_launches_per_step`` (its eager rollout), ``pack_collect_eager``
+    and, on CUDA, ``pack_collect_graph`` [env-steps/s of all runs: the rollout's device work, best of
+    ``cfg.iterations``], or ``pack_rollout_graph_error``."""
     from apps.tasks import get_task
     from apps.train_pack import PackConfig, build_pack, run_config
 
@@ -199,25 +201,38 @@ def bench_pack(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
         pack_cfg = PackConfig(
             task=cfg.task, runs=names, out=Path(out), iterations=1, device=device, progress=False
         )
-        flags = ["--num-envs", str(cfg.num_envs), "--eval-every", "0"]
+        flags = ["--num-envs", str(cfg.num_envs), "--eval-every", "0", "--rollout-graph"]
         flags += ["--track", cfg.track] if cfg.task == "drone" else []
         cfgs = [run_config(task, pack_cfg, name, flags) for name in names]
         for c in cfgs:
             task.prepare(c, device)
         pack = build_pack(task, cfgs, device, progress=False)
-        pack.learn()  # warm-up: compiles, sets up cuBLAS
-        steps = pack.storage.num_steps
+        pack.learn()  # warm-up: compiles, sets up cuBLAS; the graph's warm-up rollout
+        samples = pack.storage.num_steps * pack.env.num_envs
+
+        def rate(fn) -> float:
+            times = []
+            for _ in range(cfg.iterations + 1):  # the first: a capture, or a graph's first launch
+                t0 = time.perf_counter()
+                fn()
+                wp.synchronize_device(device)
+                times.append(time.perf_counter() - t0)
+                for runner in pack.runners:
+                    runner.storage.clear()
+            return samples / min(times[1:])
+
+        launches = count_launches(pack.collect, device) / pack.storage.num_steps
         res = {
             "pack_runs": cfg.pack_runs,
-            "pack_launches_per_step": count_launches(pack.rollout, device) / steps,
+            "pack_launches_per_step": launches,
+            "pack_collect_eager": rate(pack.collect),
         }
-        times = []
-        for _ in range(cfg.iterations):
-            t0 = time.perf_counter()
-            pack.rollout()
-            wp.synchronize_device(device)
-            times.append(time.perf_counter() - t0)
-        res["pack_rollout"] = steps * pack.env.num_envs / min(times)
+        if pack.captured is not None:
+            pack.captured.eager_since_key = EAGER_ROLLOUTS  # the eager rollouts above were its warm-up
+            res["pack_collect_graph"] = rate(pack.captured.run)
+            if pack.captured.failed is not None:
+                res.pop("pack_collect_graph")
+                res["pack_rollout_graph_error"] = pack.captured.failed[:500]
         pack.close()
     return res
 

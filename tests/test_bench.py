@@ -133,7 +133,7 @@ def test_bench_rollout_writes_json_and_says_why_no_graph_on_the_cpu(tmp_path):
     # per storage field, a sum per episode figure, six ops per GAE step and Normal.log_prob made it ~78
     assert 30 < row["launches_per_step"] < 50
     # three runs in a pack: one stacked policy and bookkeeping, one noise draw per run (3 runs alone: ~138)
-    assert row["pack_runs"] == 3 and row["pack_rollout"] > 0
+    assert row["pack_runs"] == 3 and row["pack_collect_eager"] > 0 and "pack_collect_graph" not in row
     assert row["launches_per_step"] < row["pack_launches_per_step"] < row["launches_per_step"] + 10
     with pytest.raises(SystemExit, match="pack_runs >= 0"):
         main(["--device", "cpu", "--pack-runs", "-1"])
