@@ -2,8 +2,8 @@
 
 ``EnvSlice(env, start, stop)`` is the ``sim.protocol.VecEnv`` of envs start..stop-1 of ``env`` (views of its
 outputs, capture / restore confined to the block) and forwards the optional capabilities ``env`` has. It cannot
-step alone: the pack (``learn.pack``) steps the whole env once with every block's actions and hands each run its
-block of the result (``split_step``).
+step alone: the pack (``learn.pack``) steps the whole env once with every block's actions and does the step's
+bookkeeping for all blocks at once; a run's buffer hooks then see their block.
 """
 
 from __future__ import annotations
@@ -47,13 +47,6 @@ class EnvSlice:
 
     def step(self, actions: torch.Tensor):
         raise RuntimeError("an env block cannot step alone; the pack steps the batched env (learn.pack)")
-
-    def split_step(self, result: tuple) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
-        """This block's part of the batched env's step result (obs, rewards, dones, extras)."""
-        obs, rewards, dones, extras = result
-        episode = {k: v[self.sl] for k, v in extras.get("episode", {}).items()}
-        return obs[self.sl], rewards[self.sl], dones[self.sl], {"time_outs": extras["time_outs"][self.sl],
-                                                                 "episode": episode}  # fmt: skip
 
     def capture(self, env_ids: torch.Tensor | None = None) -> torch.Tensor:
         if env_ids is None:
