@@ -22,7 +22,7 @@ from apps.tasks import get_task
 from learn.config import cli, parse_cli, to_dict
 from learn.pack import RunPack, TorchRng
 from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT
-from sim.env_slice import EnvSlice
+from sim.env_slice import EnvSlice, SharedRestore
 
 PER_RUN = ("seed", "out", "resume", "isb", "progress")
 """Config fields in which the runs of a pack may differ."""
@@ -80,10 +80,10 @@ def build_pack(task: Task, cfgs: list, device: str, progress: bool = True) -> Ru
     aside."""
     check_compatible(cfgs)
     env, eval_envs = task.make_envs(cfgs, device, tuple(c.seed for c in cfgs), cfgs[0].eval_every > 0)
-    n = cfgs[0].num_envs
+    n, shared = cfgs[0].num_envs, SharedRestore(env)  # one restore per env step for all runs' ISB restarts
     runners, rngs = [], []
     for k, (cfg, eval_env) in enumerate(zip(cfgs, eval_envs, strict=True)):
-        runners.append(start_runner(cfg, task, EnvSlice(env, k * n, (k + 1) * n), eval_env, cfg.seed))
+        runners.append(start_runner(cfg, task, EnvSlice(env, k * n, (k + 1) * n, shared), eval_env, cfg.seed))
         rngs.append(TorchRng(device))
     return RunPack(env, runners, rngs, progress=progress)
 

@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from learn import rollout
 from learn.captured_rollout import captured_rollout_for
-from learn.hooks import HookGroup
+from learn.hooks import HookGroup, RunnerHooks
 from learn.runner import OnPolicyRunner
 from learn.stacked import StackedPolicy
 from learn.storage import RolloutStorage
@@ -92,6 +92,14 @@ class RunPack:
         self.storage = RolloutStorage(steps, env.num_envs, env.num_obs, env.num_actions, env.device,
                                       env.state_dim if self.needs_states else 0)  # fmt: skip
         self.device, self.hooks = env.device, HookGroup([r.hooks for r in runners])
+        shared = {id(s.shared): s.shared for s in slices}
+        if len(shared) != 1:
+            raise ValueError("the env blocks of a pack must share one restore (or none)")
+        self.shared_restore = next(iter(shared.values()))
+        """Where the runs' hooks write their restores, applied once per step (``sim.env_slice.SharedRestore``);
+        flushed only where some run's hooks work between steps (the buffers that restart envs)."""
+        if not any(type(r.hooks).after_env_step is not RunnerHooks.after_env_step for r in runners):
+            self.shared_restore = None
         for runner in runners:
             runner.captured_rollout = None  # the pack's rollout is the one that runs (and may be a graph)
         self.captured = captured_rollout_for(self) if first.cfg.rollout_graph else None
@@ -129,6 +137,8 @@ class RunPack:
             rollout.observe(tally, storage, env, gamma, rewards, dones, extras)
             for runner in self.runners:
                 runner.hooks.after_env_step(runner.env, dones[runner.env.sl])
+            if self.shared_restore is not None:
+                self.shared_restore.flush()
             tally.t += 1
         rollout.compute_returns(storage, env, self.policy, gamma, lam)
         for runner in self.runners:

@@ -11,13 +11,35 @@ from __future__ import annotations
 import torch
 
 
-class EnvSlice:
-    """Envs start..stop-1 of a batched ``WarpVecEnv``; tensors are views of the batched env's buffers."""
+class SharedRestore:
+    """The restores of every block of a batched env within one env step, applied as one restore of the batched env
+    (``flush``, by the pack after every run's hooks ran): each block's restore only writes its states and mask
+    here. Without it every block's restore is a restore of the whole batched env (masked to the block), R of them
+    per step for R runs -- for the quadruped each one is a masked FK and solver reset over every world."""
 
-    def __init__(self, env, start: int, stop: int):
+    def __init__(self, env):
+        self.env = env
+        self.states = torch.zeros(env.num_envs, env.state_dim, dtype=torch.float32, device=env.device)
+        """[num_envs, state_dim]: the states to restore, in the rows ``mask`` marks."""
+        self.mask = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
+
+    def flush(self) -> None:
+        """Restore the marked envs (as new episodes), then clear the marks."""
+        self.env.restore(self.states, self.mask, new_episode=True)
+        self.mask.zero_()
+
+
+class EnvSlice:
+    """Envs start..stop-1 of a batched ``WarpVecEnv``; tensors are views of the batched env's buffers. With
+    ``shared`` (a pack's ``SharedRestore`` of the batched env) a restore is written there and applied at the
+    pack's next flush; else it restores the batched env at once."""
+
+    def __init__(self, env, start: int, stop: int, shared: SharedRestore | None = None):
         if not 0 <= start < stop <= env.num_envs:
             raise ValueError(f"env block {start}..{stop} does not lie in the env's {env.num_envs} envs")
-        self.base, self.start, self.stop = env, start, stop
+        if shared is not None and shared.env is not env:
+            raise ValueError("an env block's shared restore must belong to its batched env")
+        self.base, self.start, self.stop, self.shared = env, start, stop, shared
         self.sl = slice(start, stop)
         self.num_envs = stop - start
         self.num_obs, self.num_actions, self.state_dim = env.num_obs, env.num_actions, env.state_dim
@@ -29,7 +51,7 @@ class EnvSlice:
     def __getattr__(self, name: str):
         """The batched env's optional capabilities (``sim.protocol``): per-env tensors sliced, methods forwarded;
         an attribute the batched env lacks is missing here too."""
-        if name in ("base", "sl", "_full", "_full_mask"):  # not set yet: no recursion
+        if name in ("base", "sl", "shared", "_full", "_full_mask"):  # not set yet: no recursion
             raise AttributeError(name)
         if name == "reward_terms":
             return self.base.reward_terms[self.sl]
@@ -62,6 +84,12 @@ class EnvSlice:
             )
         if mask.dtype != torch.bool:
             raise ValueError(f"restore: mask must be a bool tensor (one entry per env), got {mask.dtype}")
+        if self.shared is not None:
+            if not new_episode:
+                raise ValueError("restore: a pack's env blocks restore new episodes only")
+            self.shared.states[self.sl] = states.to(device=self.device, dtype=torch.float32)
+            self.shared.mask[self.sl] = mask.to(self.device)
+            return
         if self._full is None:  # batched-env-sized inputs, allocated once: the other blocks' mask stays false
             self._full = torch.zeros(
                 self.base.num_envs, self.state_dim, dtype=torch.float32, device=self.device

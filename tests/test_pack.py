@@ -145,8 +145,7 @@ def _drone_pack(out, runs, *flags):
 def test_a_packs_stacked_rollout_changes_nothing_on_the_host(tmp_path):
     """What a rollout graph of the pack needs (learn.captured_rollout): its collect -- every run's policy,
     noise, bookkeeping and ISB restarts -- changes no host-side state of the pack or of any run, while the ISB
-    runs do restart envs from their buffers. The one exception is the first rollout with restarts, which
-    allocates the env blocks' restore inputs; it runs eagerly anyway (the ISB's key moved before it)."""
+    runs do restart envs from their buffers (written into the pack's shared restore, applied once a step)."""
     from learn.captured_rollout import footprint_changes, host_footprint
 
     pack = _drone_pack(tmp_path, RUNS, "--ppo.num-steps-per-env", "60")
@@ -158,8 +157,8 @@ def test_a_packs_stacked_rollout_changes_nothing_on_the_host(tmp_path):
         changes.append(footprint_changes(before, host_footprint(pack)))
         for runner, stats in zip(pack.runners, pack._each(lambda r: r.end_rollout()), strict=True):
             runner.finish_iteration(stats, 0.0)
-    first_restores = [f"run{k}.env.{name}" for k in (1, 2) for name in ("_full", "_full_mask")]
-    assert changes == [[], first_restores, [], []]
+    assert changes == [[], [], [], []]
+    assert pack.shared_restore is not None and pack.runners[1].env.shared is pack.shared_restore
     restarted = [r.hooks._last_rollout[1] for r in pack.runners[1:]]
     assert all(n > 0 for n in restarted), restarted
     assert {"run0.storage.step", "run2.hooks_rollout.t", "rollout.t"} <= set(host_footprint(pack))
@@ -187,3 +186,30 @@ def test_a_pack_with_the_rollout_graph_flag_records_its_whole_rollout_once(tmp_p
     assert stand_in.captures == [2] and graphed.captured.failed is None
     for name in RUNS:
         _same_run(tmp_path / "eager" / name, tmp_path / "graph" / name)
+
+
+def test_blocks_restores_wait_for_the_shared_flush_and_then_equal_restores_at_once():
+    """Two env blocks' restores through a SharedRestore change nothing until the flush, which leaves the batched env
+    as the two blocks' own immediate restores do; a block of a pack refuses a restore that is not a new episode."""
+    from sim.drone.env import DroneEnvConfig, DroneRacingEnv
+    from sim.env_slice import EnvSlice, SharedRestore
+
+    envs = [DroneRacingEnv(DroneEnvConfig(), 8, "circle", "cpu", seed=(0, 1)) for _ in range(2)]
+    for env in envs:
+        env.step(torch.zeros(8, env.num_actions))
+    states = envs[0].capture().flip(0) + 0.01  # other envs' states, moved a little
+    mask = torch.tensor([True, False, True, False])
+    shared = SharedRestore(envs[0])
+    blocks = {0: (EnvSlice(envs[0], 0, 4, shared), EnvSlice(envs[1], 0, 4)),
+              1: (EnvSlice(envs[0], 4, 8, shared), EnvSlice(envs[1], 4, 8))}  # fmt: skip
+    before = envs[0].capture()
+    for k, (deferred, at_once) in blocks.items():
+        rows = slice(4 * k, 4 * k + 4)
+        deferred.restore(states[rows], mask, new_episode=True)
+        at_once.restore(states[rows], mask, new_episode=True)
+    assert torch.equal(envs[0].capture(), before)
+    shared.flush()
+    assert torch.equal(envs[0].capture(), envs[1].capture()) and not torch.equal(envs[0].capture(), before)
+    assert torch.equal(envs[0].obs, envs[1].obs) and not shared.mask.any()
+    with pytest.raises(ValueError, match="new episodes only"):
+        blocks[0][0].restore(states[:4], mask)
