@@ -123,14 +123,13 @@ class _Rollout:
     and written in place (a CUDA graph of the rollout records them: ``learn.captured_rollout``).
 
     ``from_nominal`` (steps, N) bool: the step's episode began at the nominal start; ``unclipped`` (steps, N): the
-    sum of the env's reward terms before any clipping (tasks that expose them, else None); ``episodes`` /
-    ``from_isb``: episodes ended / restarted from the ISB (device scalars: no host sync per step)."""
+    sum of the env's reward terms before any clipping (tasks that expose them, else None). How many episodes
+    ended and how many of them restarted from the ISB is read off these after the rollout (``restart_counts``),
+    not counted per step."""
 
     def __init__(self, steps: int, num_envs: int, device: str, terms: bool):
         self.from_nominal = torch.zeros(steps, num_envs, dtype=torch.bool, device=device)
         self.unclipped = torch.zeros(steps, num_envs, device=device) if terms else None
-        self.episodes = torch.zeros((), dtype=torch.long, device=device)
-        self.from_isb = torch.zeros((), dtype=torch.long, device=device)
         self.t = 0
         """The next step's row (host-side; a replayed rollout writes the rows its capture counted)."""
 
@@ -148,8 +147,16 @@ class _Rollout:
 
     def clear(self) -> None:
         self.t = 0
-        self.episodes.zero_()
-        self.from_isb.zero_()
+
+
+def restart_counts(
+    dones: torch.Tensor, from_nominal: torch.Tensor, from_isb_now: torch.Tensor
+) -> torch.Tensor:
+    """[episodes ended, of which restarted from the ISB] in a rollout, from its dones (T, N), the rows of
+    ``from_nominal`` (T, N) and which envs' episodes run from the ISB after its last step (N,): an env that ended
+    at step t restarted from the ISB exactly where the episode of step t + 1 does not begin at the nominal start."""
+    restarted = dones[:-1] & ~from_nominal[1:]
+    return torch.stack([dones.sum(), restarted.sum() + (dones[-1] & from_isb_now).sum()])
 
 
 class InitialStateBuffer(RunnerHooks):
@@ -237,9 +244,7 @@ class InitialStateBuffer(RunnerHooks):
         use = dones & (u < self.cfg.isb_prob)
         pick = torch.randint(self.isb.shape[0], (n,), generator=self.device_generator, device=self.device)
         env.restore(self.isb[pick], use, new_episode=True)
-        self.episode_from_isb.copy_(torch.where(dones, use, self.episode_from_isb))
-        r.episodes += dones.sum()
-        r.from_isb += use.sum()
+        torch.where(dones, use, self.episode_from_isb, out=self.episode_from_isb)
 
     def steps_graph_safe(self) -> bool:
         """The per-step work above is device-only; a subclass that adds its own is not known to be."""
@@ -278,7 +283,8 @@ class InitialStateBuffer(RunnerHooks):
             self._select()
         t2 = time.perf_counter()
         self._timing = {"buffer/insert_s": t1 - t0, "buffer/select_s": t2 - t1}
-        self._last_rollout = tuple(torch.stack([r.episodes, r.from_isb]).tolist())
+        counts = restart_counts(storage.dones, r.from_nominal[:steps], self.episode_from_isb)
+        self._last_rollout = tuple(counts.tolist())
         r.clear()
         self.iteration += 1
         if (

@@ -43,6 +43,23 @@ def test_episode_progress_hand_computed():
     assert acc.squeeze(1).tolist() == [10.0, 11.0, 0.0, 3.0]
 
 
+def test_restart_counts_hand_computed():
+    """Episodes ended in a rollout and how many restarted from the ISB, read off the next step's start flags
+    (and, for the last step, which episodes run from the ISB now)."""
+    from buffer.isb import restart_counts
+
+    dones = torch.tensor([[1, 0], [0, 1], [1, 1]], dtype=torch.bool)
+    from_nominal = torch.tensor([[1, 1], [0, 1], [1, 0]], dtype=torch.bool)
+    # step 0: env 0 ended, step 1 began off-nominal -> 1; step 1: env 1 -> 1; last step: env 0 runs from the ISB
+    assert restart_counts(dones, from_nominal, torch.tensor([True, False])).tolist() == [4, 3]
+    assert restart_counts(
+        dones, torch.ones(3, 2, dtype=torch.bool), torch.zeros(2, dtype=torch.bool)
+    ).tolist() == [
+        4,
+        0,
+    ]
+
+
 def test_fifo_wraps_around_and_keeps_newest():
     v = VisitedStates(10, 3, 3, 2, "cpu", VisitFilter())
     v.insert(rollout(4, 2, offset=0.0))  # 8 entries

@@ -85,9 +85,7 @@ def test_isb_rollout_changes_nothing_on_the_host_and_keys_its_isb(drone_env, tmp
         keys.append(isb.graph_key())
     runner.close_logs()
     assert keys[0][0] is False and keys[1][0] is True and keys[1] == keys[2] == keys[3]
-    assert (
-        isb.isb.shape[0] == 4 and int(isb._roll.from_isb) == 0 and isb._last_rollout[1] > 0
-    )  # it restarted envs
+    assert isb.isb.shape[0] == 4 and isb._last_rollout[1] > 0  # it restarted envs
     assert isb.graph_generators() == [isb.device_generator]
 
 
