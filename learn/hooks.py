@@ -40,7 +40,9 @@ class RunnerHooks(GradStepHooks):
         """At the start of every rollout, before its first step (host-side resets of per-rollout counters)."""
 
     def after_env_step(self, env: VecEnv, dones: torch.Tensor) -> None:
-        """After each env.step (resets already applied to nominal); may restore some envs from stored states."""
+        """After each env.step (resets already applied to nominal); may restore some envs from stored states.
+        Draw from generators of your own, not torch's global RNG: in a pack (``learn.pack``) this runs for every
+        run's block in one rollout, outside the runs' RNG states."""
 
     def steps_graph_safe(self) -> bool:
         """Whether ``after_env_step`` (and the state capture ``needs_states`` asks for) is device work only, writing

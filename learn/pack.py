@@ -11,9 +11,10 @@ returns are computed once for the pack's storage, each run's block is copied int
 updates on its own. A run in a pack gives the numbers it gives alone with the same seed (on the CPU bit for bit,
 tested), as long as its block of the batched env behaves like the env alone (the task seeds every block like an
 env of its own: ``DroneRacingEnv(seed=(s0, s1, ...))``, ``QuadrupedEnv(seed=(s0, s1, ...))``; for the quadruped the
-per-world physics of a bigger Newton model is the same, tested on the CPU). Around the rollout (its hooks' set-up
-and summaries, the update, evaluation, checkpoints) the global torch RNG is swapped per run, for anything a run
-draws from it.
+per-world physics of a bigger Newton model is the same, tested on the CPU). After the rollout (its summaries, the
+update, evaluation, checkpoints) the global torch RNG is swapped per run, for anything a run draws from it; the
+rollout itself draws only from the runs' own generators (action noise, the buffers' restarts: hooks that work
+between steps must draw from generators of their own, as ``learn.hooks`` says).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from tqdm import tqdm
 
 from learn import rollout
 from learn.captured_rollout import captured_rollout_for
-from learn.hooks import HookGroup, RunnerHooks
+from learn.hooks import HookGroup
 from learn.runner import OnPolicyRunner
 from learn.stacked import StackedPolicy
 from learn.storage import RolloutStorage
@@ -83,7 +84,8 @@ class RunPack:
         first, steps = runners[0], runners[0].storage.num_steps
         self.policy = StackedPolicy([r.policy for r in runners], slices[0].num_envs)
         self.generators = [r.action_generator for r in runners]
-        self.needs_states = any(r.hooks.needs_states for r in runners)
+        self.device, self.hooks = env.device, HookGroup([r.hooks for r in runners])
+        self.needs_states = self.hooks.needs_states
         self.tally = rollout.EpisodeTally(
             len(runners), slices[0].num_envs, steps, first._roll.term_names, env.device
         )
@@ -91,15 +93,12 @@ class RunPack:
             runner._roll = part  # each run reads and checkpoints its episodes through views of the pack's
         self.storage = RolloutStorage(steps, env.num_envs, env.num_obs, env.num_actions, env.device,
                                       env.state_dim if self.needs_states else 0)  # fmt: skip
-        self.device, self.hooks = env.device, HookGroup([r.hooks for r in runners])
         shared = {id(s.shared): s.shared for s in slices}
         if len(shared) != 1:
             raise ValueError("the env blocks of a pack must share one restore (or none)")
         self.shared_restore = next(iter(shared.values()))
-        """Where the runs' hooks write their restores, applied once per step (``sim.env_slice.SharedRestore``);
-        flushed only where some run's hooks work between steps (the buffers that restart envs)."""
-        if not any(type(r.hooks).after_env_step is not RunnerHooks.after_env_step for r in runners):
-            self.shared_restore = None
+        """Where the runs' hooks write their restores (``sim.env_slice.SharedRestore``), applied after every
+        hook call of the pack's rollout that may have written one; None: each restore applies at once."""
         for runner in runners:
             runner.captured_rollout = None  # the pack's rollout is the one that runs (and may be a graph)
         self.captured = captured_rollout_for(self) if first.cfg.rollout_graph else None
@@ -120,7 +119,13 @@ class RunPack:
             self.captured.run()
         else:
             self.collect()
-        return self._each(lambda r: r.end_rollout())
+        stats = self._each(lambda r: r.end_rollout())
+        self._flush_restores()  # a buffer's summary may restore envs too (none does today)
+        return stats
+
+    def _flush_restores(self) -> None:
+        if self.shared_restore is not None:
+            self.shared_restore.flush()
 
     @torch.no_grad()
     def collect(self) -> None:
@@ -131,14 +136,14 @@ class RunPack:
         tally.begin()
         for runner in self.runners:
             runner.hooks.before_rollout()
+        self._flush_restores()
         for _ in range(storage.num_steps):
             actions = rollout.act(tally, env, self.policy, self.generators, self.needs_states)
             _, rewards, dones, extras = env.step(actions)
             rollout.observe(tally, storage, env, gamma, rewards, dones, extras)
             for runner in self.runners:
                 runner.hooks.after_env_step(runner.env, dones[runner.env.sl])
-            if self.shared_restore is not None:
-                self.shared_restore.flush()
+            self._flush_restores()
             tally.t += 1
         rollout.compute_returns(storage, env, self.policy, gamma, lam)
         for runner in self.runners:

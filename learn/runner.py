@@ -115,7 +115,8 @@ class OnPolicyRunner:
     @torch.no_grad()
     def rollout(self) -> dict[str, float]:
         """``num_steps_per_env`` env steps into the storage, then returns/advantages; the iteration's episode
-        statistics. The steps are ``act`` / ``observe`` pairs (a pack of runs interleaves them, ``learn.pack``)."""
+        statistics. The steps are ``act`` / ``observe`` pairs (``learn.rollout``, which a pack of runs runs for all its
+        runs at once: ``learn.pack``)."""
         if self.captured_rollout is not None:
             self.captured_rollout.run()
         else:

@@ -122,6 +122,10 @@ class RolloutStorage:
             or source.num_steps != self.num_steps
         ):
             raise ValueError("take: the source storage holds other fields or another rollout length")
+        if len(range(source.num_envs)[envs]) != self.num_envs:
+            raise ValueError(
+                f"take: block {envs} of {source.num_envs} envs is not this storage's {self.num_envs}"
+            )
         self._steps.copy_(source._steps[:, envs, :width])
         self._flags.copy_(source._flags[:, envs])
         self._targets.copy_(source._targets[:, envs])

@@ -14,19 +14,24 @@ import torch
 class SharedRestore:
     """The restores of every block of a batched env within one env step, applied as one restore of the batched env
     (``flush``, by the pack after every run's hooks ran): each block's restore only writes its states and mask
-    here. Without it every block's restore is a restore of the whole batched env (masked to the block), R of them
-    per step for R runs -- for the quadruped each one is a masked FK and solver reset over every world."""
+    here (a later restore of an env before the flush wins). Without it every block's restore is a restore of the
+    whole batched env (masked to the block), R of them per step for R runs -- for the quadruped each one is a
+    masked FK and solver reset over every world."""
 
     def __init__(self, env):
         self.env = env
         self.states = torch.zeros(env.num_envs, env.state_dim, dtype=torch.float32, device=env.device)
         """[num_envs, state_dim]: the states to restore, in the rows ``mask`` marks."""
         self.mask = torch.zeros(env.num_envs, dtype=torch.bool, device=env.device)
+        self.pending = False
+        """Whether a block wrote a restore since the last flush (host-side: set and cleared within one step)."""
 
     def flush(self) -> None:
-        """Restore the marked envs (as new episodes), then clear the marks."""
-        self.env.restore(self.states, self.mask, new_episode=True)
-        self.mask.zero_()
+        """Restore the marked envs (as new episodes), then clear the marks; nothing where no block restored."""
+        if self.pending:
+            self.env.restore(self.states, self.mask, new_episode=True)
+            self.mask.zero_()
+            self.pending = False
 
 
 class EnvSlice:
@@ -87,8 +92,11 @@ class EnvSlice:
         if self.shared is not None:
             if not new_episode:
                 raise ValueError("restore: a pack's env blocks restore new episodes only")
-            self.shared.states[self.sl] = states.to(device=self.device, dtype=torch.float32)
-            self.shared.mask[self.sl] = mask.to(self.device)
+            block, marked = self.shared.states[self.sl], self.shared.mask[self.sl]
+            states = states.to(device=self.device, dtype=torch.float32)
+            torch.where(mask[:, None].to(self.device), states, block, out=block)
+            marked |= mask.to(self.device)
+            self.shared.pending = True
             return
         if self._full is None:  # batched-env-sized inputs, allocated once: the other blocks' mask stays false
             self._full = torch.zeros(

@@ -210,6 +210,14 @@ def test_blocks_restores_wait_for_the_shared_flush_and_then_equal_restores_at_on
     assert torch.equal(envs[0].capture(), before)
     shared.flush()
     assert torch.equal(envs[0].capture(), envs[1].capture()) and not torch.equal(envs[0].capture(), before)
-    assert torch.equal(envs[0].obs, envs[1].obs) and not shared.mask.any()
+    assert torch.equal(envs[0].obs, envs[1].obs) and not shared.mask.any() and not shared.pending
     with pytest.raises(ValueError, match="new episodes only"):
         blocks[0][0].restore(states[:4], mask)
+    # two restores of one block before a flush: both apply, the later one where they overlap
+    first, second = torch.tensor([True, True, False, False]), torch.tensor([False, True, True, False])
+    blocks[0][0].restore(states[4:], first, new_episode=True)
+    blocks[0][0].restore(states[:4], second, new_episode=True)
+    blocks[0][1].restore(states[4:], first, new_episode=True)
+    blocks[0][1].restore(states[:4], second, new_episode=True)
+    shared.flush()
+    assert torch.equal(envs[0].capture(), envs[1].capture())

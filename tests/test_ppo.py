@@ -126,3 +126,20 @@ def test_minibatch_permutations_are_drawn_per_epoch_in_order():
         expected += [flat[perm[:16]], flat[perm[16:]]]
     for a, b in zip(seen, expected, strict=True):
         torch.testing.assert_close(a, b)
+
+
+def test_storage_take_copies_a_block_and_refuses_a_block_of_another_size():
+    """A pack's storage hands each run its block of envs (learn.pack); a block that does not match the run's
+    env count is a one-line error, not a broadcast copy."""
+    from learn.storage import RolloutStorage
+
+    pack = RolloutStorage(3, 6, 2, 1, "cpu", state_dim=2)
+    pack._steps.copy_(torch.arange(pack._steps.numel(), dtype=torch.float32).view_as(pack._steps))
+    pack._flags[:, 4] = True
+    pack.step = 3
+    run = RolloutStorage(3, 2, 2, 1, "cpu")  # no states: the pack's last columns are left out
+    run.take(pack, slice(4, 6))
+    width = run._steps.shape[-1]
+    assert torch.equal(run._steps, pack._steps[:, 4:6, :width]) and run.dones[:, 0].all() and run.step == 3
+    with pytest.raises(ValueError, match="is not this storage's 2"):
+        run.take(pack, slice(4, 5))
