@@ -33,7 +33,6 @@ class StackedPolicy:
         kinds = [[type(m) for m in (*p.actor, *p.critic, p.obs_normalizer)] for p in policies]
         if any(s != shapes[0] for s in shapes) or any(k != kinds[0] for k in kinds):
             raise ValueError("the policies of a stack must share their architecture")
-        self.policies = list(policies)
         self.num_runs = len(policies)
         first = policies[0]
         self.normalized = isinstance(first.obs_normalizer, EmpiricalNormalization)
@@ -87,11 +86,11 @@ class StackedPolicy:
         for layer in layers:
             if not isinstance(layer, tuple):
                 x = layer(x)
-            elif layer[0].shape[1] == 1:
-                weight, bias = layer
+                continue
+            weight, bias = layer
+            if weight.shape[1] == 1:
                 x = torch.baddbmm(bias[:, :, None], weight, x.transpose(1, 2)).transpose(1, 2)
             else:
-                weight, bias = layer
                 x = torch.baddbmm(bias[:, None, :], x, weight.transpose(1, 2))
         return x
 

@@ -26,10 +26,18 @@ class SharedRestore:
         self.pending = False
         """Whether a block wrote a restore since the last flush (host-side: set and cleared within one step)."""
 
-    def flush(self) -> None:
-        """Restore the marked envs (as new episodes), then clear the marks; nothing where no block restored."""
+    def write(self, rows: slice, states: torch.Tensor, mask: torch.Tensor) -> None:
+        """Mark the envs ``rows`` where ``mask`` (of the block) holds for a restore to ``states`` (of the block)."""
+        block, marked = self.states[rows], self.mask[rows]
+        states = states.to(device=block.device, dtype=torch.float32)
+        torch.where(mask[:, None].to(block.device), states, block, out=block)
+        marked |= mask.to(block.device)
+        self.pending = True
+
+    def flush(self, new_episode: bool = True) -> None:
+        """Restore the marked envs, then clear the marks; nothing where no block restored."""
         if self.pending:
-            self.env.restore(self.states, self.mask, new_episode=True)
+            self.env.restore(self.states, self.mask, new_episode=new_episode)
             self.mask.zero_()
             self.pending = False
 
@@ -37,7 +45,7 @@ class SharedRestore:
 class EnvSlice:
     """Envs start..stop-1 of a batched ``WarpVecEnv``; tensors are views of the batched env's buffers. With
     ``shared`` (a pack's ``SharedRestore`` of the batched env) a restore is written there and applied at the
-    pack's next flush; else it restores the batched env at once."""
+    pack's next flush; else it goes through a ``SharedRestore`` of the block's own, flushed at once."""
 
     def __init__(self, env, start: int, stop: int, shared: SharedRestore | None = None):
         if not 0 <= start < stop <= env.num_envs:
@@ -50,13 +58,12 @@ class EnvSlice:
         self.num_obs, self.num_actions, self.state_dim = env.num_obs, env.num_actions, env.state_dim
         self.max_episode_length, self.device = env.max_episode_length, env.device
         self.policy_dt = env.policy_dt
-        self._full: torch.Tensor | None = None
-        self._full_mask: torch.Tensor | None = None
+        self._own_restore: SharedRestore | None = None  # made at the first restore without ``shared``
 
     def __getattr__(self, name: str):
         """The batched env's optional capabilities (``sim.protocol``): per-env tensors sliced, methods forwarded;
         an attribute the batched env lacks is missing here too."""
-        if name in ("base", "sl", "shared", "_full", "_full_mask"):  # not set yet: no recursion
+        if name in ("base", "sl", "shared", "_own_restore"):  # not set yet: no recursion
             raise AttributeError(name)
         if name == "reward_terms":
             return self.base.reward_terms[self.sl]
@@ -92,20 +99,14 @@ class EnvSlice:
         if self.shared is not None:
             if not new_episode:
                 raise ValueError("restore: a pack's env blocks restore new episodes only")
-            block, marked = self.shared.states[self.sl], self.shared.mask[self.sl]
-            states = states.to(device=self.device, dtype=torch.float32)
-            torch.where(mask[:, None].to(self.device), states, block, out=block)
-            marked |= mask.to(self.device)
-            self.shared.pending = True
+            self.shared.write(self.sl, states, mask)
             return
-        if self._full is None:  # batched-env-sized inputs, allocated once: the other blocks' mask stays false
-            self._full = torch.zeros(
-                self.base.num_envs, self.state_dim, dtype=torch.float32, device=self.device
-            )
-            self._full_mask = torch.zeros(self.base.num_envs, dtype=torch.bool, device=self.device)
-        self._full[self.sl] = states.to(device=self.device, dtype=torch.float32)
-        self._full_mask[self.sl] = mask.to(self.device)
-        self.base.restore(self._full, self._full_mask, new_episode=new_episode)
+        if (
+            self._own_restore is None
+        ):  # batched-env-sized inputs, allocated once; the other blocks stay unmarked
+            self._own_restore = SharedRestore(self.base)
+        self._own_restore.write(self.sl, states, mask)
+        self._own_restore.flush(new_episode)
 
     # --- exact resume of the block ------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, torch.Tensor]:
