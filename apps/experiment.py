@@ -126,7 +126,9 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
 
 def pack_jobs(cfg: ExperimentConfig, names: list[str], extra: list[str]) -> list[tuple[str, list[str], Path]]:
     """The unfinished runs as ``apps.train_pack`` processes of up to ``cfg.pack`` runs each, runs resuming from
-    the same checkpoint iteration together; a pack's log is OUT/packs/<first run>.log."""
+    the same checkpoint iteration together; a pack's log is OUT/packs/<first run>.log. The runs (methods outer,
+    seeds inner) are dealt to the packs in turn, so 3 methods x 5 seeds in packs of 3 make 5 packs of one run per
+    method: an ISB run's buffer work then waits for 2 cheaper runs, not for 2 more ISB runs."""
     from learn.runner import load_latest_checkpoint
 
     def start_iteration(name: str) -> int:
@@ -140,8 +142,9 @@ def pack_jobs(cfg: ExperimentConfig, names: list[str], extra: list[str]) -> list
         by_start.setdefault(start_iteration(name), []).append(name)
     jobs = []
     for group in by_start.values():
-        for i in range(0, len(group), cfg.pack):
-            members = group[i : i + cfg.pack]
+        n_packs = -(-len(group) // cfg.pack)  # dealt in turn: each pack a mix of methods
+        for k in range(n_packs):
+            members = group[k::n_packs]
             cmd = [sys.executable, "-m", "apps.train_pack", "--task", cfg.task, "--iterations", str(cfg.iterations),
                    "--out", str(cfg.out), "--no-progress", "--runs", *members, "--", *extra]  # fmt: skip
             jobs.append(("+".join(members), cmd, cfg.out / "packs" / f"{members[0]}.log"))

@@ -209,3 +209,23 @@ def test_a_torchrun_rank_sets_its_own_gpu(monkeypatch):
     monkeypatch.setenv("WORLD_SIZE", "4")
     monkeypatch.setenv("LOCAL_RANK", "3")
     assert rank_device("cuda:0") == "cuda:3" and rank_device("cpu") == "cpu"
+
+
+def _planned_packs(out: str) -> list[str]:
+    """The --runs lists of a dry run's apps.train_pack commands."""
+    return [line.split("--runs ")[1].split(" --")[0] for line in out.splitlines() if "--runs" in line]
+
+
+def test_packs_deal_the_runs_in_turn_so_each_pack_mixes_methods(tmp_path, capsys):
+    """3 methods x 2 seeds in packs of 3: two packs of one run per method (not a pack of Vanilla runs and one of
+    ISB runs); 7 runs in packs of 3: three packs of 3, 2 and 2."""
+    main(["--task", "drone", "--methods", "none", "random", "cl", "--seeds", "0", "1", "--pack", "3", "--dry-run",
+          "--out", str(tmp_path), *TINY])  # fmt: skip
+    assert _planned_packs(capsys.readouterr().out) == ["none_s0 random_s0 cl_s0", "none_s1 random_s1 cl_s1"]
+    main(["--task", "drone", "--methods", "none", "--seeds", *map(str, range(7)), "--pack", "3", "--dry-run",
+          "--out", str(tmp_path), *TINY])  # fmt: skip
+    assert _planned_packs(capsys.readouterr().out) == [
+        "none_s0 none_s3 none_s6",
+        "none_s1 none_s4",
+        "none_s2 none_s5",
+    ]
