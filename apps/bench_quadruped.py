@@ -219,7 +219,7 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
         if cfg.profile is not None:
             res.update(profile_iteration(runner, device, cfg.profile, str(n)))
         runner.close_logs()
-    res["overflowed_world_substeps"] = int(env.overflow_count.item())
+    res["overflowed_world_substeps"] = int(env.overflow_count.sum().item())
     res["env_step_over_physics"] = res["physics"] / res["env_step"]
     res["iteration_over_physics"] = res["physics"] / res["iteration"]
     return res

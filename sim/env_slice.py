@@ -8,6 +8,8 @@ bookkeeping for all blocks at once; a run's buffer hooks then see their block.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 
@@ -67,8 +69,10 @@ class EnvSlice:
             raise AttributeError(name)
         if name == "reward_terms":
             return self.base.reward_terms[self.sl]
-        if name in ("reward_term_names", "episode_metrics", "positions", "scene", "log_metrics", "graph_safe_step",
-                    "warp_device", "graph_recording"):  # fmt: skip
+        if name == "log_metrics":  # the block's own figures
+            return functools.partial(self.base.log_metrics, self.sl)
+        if name in ("reward_term_names", "episode_metrics", "positions", "scene", "graph_safe_step", "warp_device",
+                    "graph_recording"):  # fmt: skip
             return getattr(self.base, name)
         raise AttributeError(f"{type(self).__name__} has no attribute {name!r}")
 

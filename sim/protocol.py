@@ -130,9 +130,10 @@ class EvalGroups(Protocol):
 
 @runtime_checkable
 class LogMetrics(Protocol):
-    """Task figures logged once per training iteration (without it: none)."""
+    """Task figures logged once per training iteration (without it: none), of all envs or of the block ``envs``
+    (a pack's run: each block's counters reported apart)."""
 
-    def log_metrics(self) -> dict[str, float]: ...
+    def log_metrics(self, envs: slice = slice(None)) -> dict[str, float]: ...
 
 
 @runtime_checkable

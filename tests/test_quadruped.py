@@ -9,6 +9,7 @@ import pytest
 import torch
 import warp as wp
 
+from sim.env_slice import EnvSlice
 from sim.quadruped import kernels as K
 from sim.quadruped.env import DEFAULT_JOINT_ANGLES, QuadrupedEnv, QuadrupedEnvConfig
 from sim.quadruped.heightscan import scan_offsets
@@ -109,9 +110,14 @@ def test_diverged_state_is_reset_like_a_non_finite_one(env):
     nf = K.OUTCOME_NONFINITE
     np.testing.assert_array_equal(env.outcome.numpy(), [nf, nf, K.OUTCOME_NONE, nf])
     assert env.rewards[[0, 1, 3]].abs().sum() == 0.0
-    logged = env.log_metrics()  # by cause: the NaN, the base, the knee
-    assert [logged[f"env/diverged_{c}"] for c in K.DIVERGED_CAUSES] == [1.0, 1.0, 1.0]
-    assert env.log_metrics()["env/diverged_joint_speed"] == 0.0
+    first, second = EnvSlice(env, 0, 2), EnvSlice(env, 2, 4)  # two runs of a pack: each logs its own envs
+    by_cause = [
+        [log[f"env/diverged_{c}"] for c in K.DIVERGED_CAUSES]
+        for log in (first.log_metrics(), second.log_metrics())
+    ]
+    assert by_cause == [[0.0, 1.0, 1.0], [1.0, 0.0, 0.0]]  # envs 0, 1: the knee, the base; env 3: the NaN
+    assert second.log_metrics()["env/diverged_nonfinite"] == 0.0  # reported once
+    assert [env.log_metrics()[f"env/diverged_{c}"] for c in K.DIVERGED_CAUSES] == [0.0, 0.0, 0.0]
     env.reset()
 
 

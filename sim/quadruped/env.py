@@ -384,18 +384,18 @@ class QuadrupedEnv(WarpVecEnv):
         self._contact_f = wp.zeros((n, K.NUM_CONTACT_SLOTS), dtype=wp.float32)
         self._terms = wp.zeros((n, K.NUM_TERMS), dtype=wp.float32)
         self._world_mask = wp.zeros(n + 1, dtype=wp.bool)
-        self._overflow = wp.zeros(1, dtype=wp.int32)
+        self._overflow = wp.zeros(n, dtype=wp.int32)  # per world: overflowed substeps since construction
         self._common_step = wp.zeros(1, dtype=wp.int32)  # steps since construction (legged_gym's push clock)
-        self._diverged = wp.zeros(len(K.DIVERGED_CAUSES), dtype=wp.int32)
+        self._diverged = wp.zeros((n, len(K.DIVERGED_CAUSES)), dtype=wp.int32)
         self._step_outputs = self._make_step_outputs()
         self.reward_terms, self.contact_forces = wp.to_torch(self._terms), wp.to_torch(self._contact_f)
         self.task_rows = wp.to_torch(self._rows)
         self.torques, self.actuator_state = wp.to_torch(self._torques), wp.to_torch(self._actuator_state)
         self.terrain_level = wp.to_torch(self.curriculum.level)
-        self._logged_overflows = 0
         self.diverged_count = wp.to_torch(self._diverged)
-        self._logged_diverged = np.zeros(len(K.DIVERGED_CAUSES), dtype=np.int64)
         self.overflow_count = wp.to_torch(self._overflow)
+        self._logged_counts = np.zeros((n, 1 + len(K.DIVERGED_CAUSES)), dtype=np.int64)
+        """[env, (overflows, diverged by cause)]: the counters as ``log_metrics`` last reported them."""
 
     def _make_step_outputs(self) -> K.StepOutputs:
         """The post-step kernel's output arrays in one struct (the same arrays the torch views show)."""
@@ -642,24 +642,25 @@ class QuadrupedEnv(WarpVecEnv):
         return int(self._common_step.numpy()[0])
 
     # --- task metrics and geometry -------------------------------------------------------------------------------
-    def log_metrics(self) -> dict[str, float]:
-        """Per-iteration figures for the run's log: ``env/contact_overflows`` (world-substeps whose contacts or
-        constraint rows overflowed their capacity since the last call), ``env/diverged_<cause>`` (envs reset as
-        diverged since the last call, by the first check they failed: ``nonfinite`` values, ``base_speed``,
-        ``joint_speed``) and, with the curriculum,
-        ``env/terrain_level`` (mean level of all envs)."""
-        parts = [self.overflow_count.long(), self.diverged_count.long()]  # (1,), (causes,)
+    def log_metrics(self, envs: slice = slice(None)) -> dict[str, float]:
+        """Per-iteration figures of the envs ``envs`` (all, or a pack's run's block: ``sim.env_slice``) for the
+        run's log: ``env/contact_overflows`` (world-substeps whose contacts or constraint rows overflowed their
+        capacity since these envs' last report), ``env/diverged_<cause>`` (envs reset as diverged since then, by
+        the first check they failed: ``nonfinite`` values, ``base_speed``, ``joint_speed``) and, with the
+        curriculum, ``env/terrain_level`` (mean level of these envs). One device->host copy."""
+        counts = torch.cat([self.overflow_count[envs, None], self.diverged_count[envs]], dim=1).long()
+        parts = [counts.flatten()]
         if self.curriculum.enabled:
-            parts.append(self.terrain_level.long().sum().reshape(1))
-        host = torch.cat(parts).cpu().numpy()  # one device->host copy per iteration
-        total, diverged = int(host[0]), host[1 : 1 + len(K.DIVERGED_CAUSES)]
-        out = {"env/contact_overflows": float(total - self._logged_overflows)}
-        self._logged_overflows = total
-        for name, n in zip(K.DIVERGED_CAUSES, diverged - self._logged_diverged, strict=True):
+            parts.append(self.terrain_level[envs].long().sum().reshape(1))
+        host = torch.cat(parts).cpu().numpy()
+        counts = host[: counts.numel()].reshape(counts.shape)
+        new = (counts - self._logged_counts[envs]).sum(axis=0)
+        self._logged_counts[envs] = counts
+        out = {"env/contact_overflows": float(new[0])}
+        for name, n in zip(K.DIVERGED_CAUSES, new[1:], strict=True):
             out[f"env/diverged_{name}"] = float(n)
-        self._logged_diverged = diverged
         if self.curriculum.enabled:
-            out["env/terrain_level"] = float(host[-1]) / self.terrain_level.numel()
+            out["env/terrain_level"] = float(host[-1]) / len(range(self.num_envs)[envs])
         return out
 
     def episode_metrics(self, outcome: torch.Tensor, steps: torch.Tensor) -> dict[str, torch.Tensor]:

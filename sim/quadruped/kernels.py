@@ -400,10 +400,11 @@ def contact_table_kernel(
 
 @wp.kernel
 def count_overflow_kernel(overflow: wp.array(dtype=wp.int32), bits: int, counter: wp.array(dtype=wp.int32)):
-    """counter[0] += number of worlds with any of ``bits`` (capacity overflows) set in the last substep."""
+    """counter[w] += 1 where world w has any of ``bits`` (capacity overflows) set in the last substep: per
+    world, so that each block of a batched env (a run of a pack) counts its own."""
     w = wp.tid()
     if (overflow[w] & bits) != 0:
-        wp.atomic_add(counter, 0, 1)
+        counter[w] += 1
 
 
 @wp.struct
@@ -419,8 +420,8 @@ class StepOutputs:
     outcome: wp.array(dtype=wp.int32)
     episode_steps: wp.array(dtype=wp.int32)
     reset_world_mask: wp.array(dtype=wp.bool)
-    diverged: wp.array(dtype=wp.int32)
-    """Diverged envs counted by cause (``DIVERGED_CAUSES``) since the env was built."""
+    diverged: wp.array2d(dtype=wp.int32)
+    """[env, cause]: the env's episodes that diverged, by cause (``DIVERGED_CAUSES``), since the env was built."""
 
 
 @wp.func
@@ -512,7 +513,7 @@ def post_step_kernel(
     r = reward_terms(task, v_b, w_b, cmd, joint_qd, torques, actions, rows, contact_f, i, out.terms)
     cause = divergence_cause(task, p, v_b, w_b, r, joint_qd, i)
     if cause >= 0:
-        wp.atomic_add(out.diverged, cause, 1)
+        out.diverged[i, cause] += 1
     code = episode_outcome(task, cause, contact_f, i, steps)
     write_outputs(out, i, r, code, steps)
     if code != OUTCOME_NONE:
