@@ -23,9 +23,10 @@ from typing import Literal
 import torch
 import warp as wp
 
+from apps.experiment import method_flags
 from learn.captured_rollout import EAGER_ROLLOUTS, CapturedRollout, rollout_graph_blocker
 from learn.config import cli
-from learn.graph_capture import count_host_syncs
+from learn.graph_capture import host_sync_sites
 from learn.io import write_json
 from learn.runner import OnPolicyRunner, RunnerConfig
 from sim.protocol import resolve_device
@@ -45,6 +46,9 @@ class BenchRolloutConfig:
     """Also a pack of this many Vanilla runs of ``num_envs`` envs each (``learn.pack``, one stacked rollout):
     ``pack_launches_per_step`` (per env step of all its runs; R runs alone launch R x ``launches_per_step``),
     ``pack_collect_eager`` and on CUDA ``pack_collect_graph`` [env-steps/s of all runs]. 0: no pack."""
+    pack_methods: tuple[str, ...] = ("none",)
+    """The pack's runs' methods, dealt in turn (``none random cl``: a pack of the drone grid's ``apps.experiment
+    --pack 3``); run k is ``<method>_s<k>``."""
     out: Path | None = None
 
 
@@ -97,7 +101,8 @@ def compare_rollouts(runner: OnPolicyRunner, device: str, samples: int, repeats:
     start()
     res["collect_eager"], eager_first, res["collect_eager_mean_reward"] = run(runner.collect)
     start()  # after the warm-up (the first rollout may sync once); a capture fails at the first sync
-    res["collect_eager_syncs"] = count_host_syncs(runner.collect)
+    sites = host_sync_sites(runner.collect)
+    res["collect_eager_syncs"], res["collect_eager_sync_sites"] = len(sites), sites[:5]
     blocker = rollout_graph_blocker(runner)
     if blocker is not None:
         st.clear()
@@ -188,7 +193,7 @@ def task_run(cfg: BenchRolloutConfig, device: str):
 
 
 def bench_pack(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
-    """A pack of ``cfg.pack_runs`` Vanilla runs (seeds 0..R-1), set up as ``apps.train_pack`` sets up a grid's
+    """A pack of ``cfg.pack_runs`` runs of ``cfg.pack_methods`` (seeds 0..R-1), set up as ``apps.train_pack`` sets up a grid's
     pack, after one warm-up iteration: ``pack_launches_per_step`` (its eager rollout), ``pack_collect_eager``
     and, on CUDA, ``pack_collect_graph`` [env-steps/s of all runs: the rollout's device work, best of
     ``cfg.iterations``], or ``pack_rollout_graph_error``."""
@@ -197,7 +202,7 @@ def bench_pack(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
 
     task = get_task(cfg.task)
     with tempfile.TemporaryDirectory() as out:
-        names = [f"none_s{i}" for i in range(cfg.pack_runs)]
+        names = [f"{cfg.pack_methods[i % len(cfg.pack_methods)]}_s{i}" for i in range(cfg.pack_runs)]
         pack_cfg = PackConfig(
             task=cfg.task, runs=names, out=Path(out), iterations=1, device=device, progress=False
         )
@@ -224,9 +229,14 @@ def bench_pack(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
         launches = count_launches(pack.collect, device) / pack.storage.num_steps
         res = {
             "pack_runs": cfg.pack_runs,
+            "pack_methods": " ".join(cfg.pack_methods),
             "pack_launches_per_step": launches,
             "pack_collect_eager": rate(pack.collect),
         }
+        sites = host_sync_sites(pack.collect)
+        res["pack_collect_eager_syncs"], res["pack_collect_eager_sync_sites"] = len(sites), sites[:5]
+        for runner in pack.runners:
+            runner.storage.clear()
         if pack.captured is not None:
             pack.captured.eager_since_key = EAGER_ROLLOUTS  # the eager rollouts above were its warm-up
             res["pack_collect_graph"] = rate(pack.captured.run)
@@ -266,6 +276,10 @@ def validate(cfg: BenchRolloutConfig) -> None:
     if cfg.num_envs <= 0 or cfg.iterations <= 0 or cfg.pack_runs < 0:
         raise ValueError(f"need num_envs, iterations >= 1 and pack_runs >= 0, got {cfg.num_envs}, "
                          f"{cfg.iterations}, {cfg.pack_runs}")  # fmt: skip
+    if not cfg.pack_methods:
+        raise ValueError("need at least one pack method")
+    for method in cfg.pack_methods:
+        method_flags(method)  # an unknown method is a one-line error here, not after the first compile
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from learn import distributed
-from learn.graph_capture import UnrecoverableCapture, count_host_syncs, restored_on_failure
+from learn.graph_capture import UnrecoverableCapture, host_sync_sites, restored_on_failure
 from sim.protocol import GraphSafeStep
 
 if TYPE_CHECKING:
@@ -173,6 +173,8 @@ class CapturedRollout:
         self.key: tuple = owner.hooks.graph_key()
         """The hooks' ``graph_key`` the graph was (or will be) recorded with."""
         self.recaptures = 0
+        self.synced_before = False
+        """Whether a checked rollout synchronised with the host already (the next such one ends the graph)."""
         self._warp_graph = None  # Warp's record of the capture (keeps the kernel modules it launched loaded)
 
     def run(self) -> None:
@@ -192,16 +194,25 @@ class CapturedRollout:
 
     def _eager(self) -> None:
         """``collect`` eagerly; the one before a capture also counts torch's host syncs (a capture would fail on
-        the first, leaving torch's generators mid-capture), and any there are keep the rollout eager. The run's
-        warm-up rollouts are neither counted nor checked."""
+        the first, leaving torch's generators mid-capture). Syncs in two checked rollouts keep the rollout eager;
+        after the first, the next is checked again (a one-time sync, such as a path's lazy set-up the first time
+        the ISB restarts envs, costs one eager rollout, not the graph). The run's warm-up rollouts are neither
+        counted nor checked."""
         owner = self.owner
         warming_up = self.rollouts < WARMUP_ROLLOUTS
         if self.failed is not None or warming_up or self.eager_since_key + 1 < EAGER_ROLLOUTS:
             owner.collect()
         else:
-            syncs = count_host_syncs(owner.collect)
-            if syncs:
-                self._give_up(f"the eager rollout synchronised with the host {syncs} times")
+            sites = host_sync_sites(owner.collect)
+            if sites:
+                why = f"the eager rollout synchronised with the host {len(sites)} times, first at {sites[0]}"
+                if (
+                    not self.synced_before
+                ):  # maybe a first use (a lazy set-up): the next rollout is checked too
+                    self.synced_before = True
+                    _note(f"{why}; the next rollout is checked again")
+                    return
+                self._give_up(why)
         if not warming_up:
             self.eager_since_key += 1
 

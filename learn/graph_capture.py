@@ -10,7 +10,9 @@ draw from them fails. ``restored_on_failure`` undoes both.
 from __future__ import annotations
 
 import contextlib
+import traceback
 import warnings
+from pathlib import Path
 
 import torch
 
@@ -18,17 +20,48 @@ import torch
 def count_host_syncs(fn) -> int:
     """Host syncs torch reports while ``fn`` runs (its sync debug mode; Warp's own are not seen); 0 without
     CUDA."""
+    return len(host_sync_sites(fn))
+
+
+_PROJECT = Path(__file__).resolve().parents[1]
+
+
+def _project_frames(stack: list[traceback.FrameSummary], depth: int = 3) -> str:
+    """The innermost ``depth`` frames of this project's code in ``stack`` (not this module, not installed
+    packages), innermost first, as ``path:line (function)``; the innermost frame of all where none is ours."""
+
+    def ours(frame: traceback.FrameSummary) -> Path | None:
+        path = Path(frame.filename).resolve()
+        inside = path.is_relative_to(_PROJECT) and "site-packages" not in path.parts
+        return path.relative_to(_PROJECT) if inside and path != Path(__file__).resolve() else None
+
+    frames = [(ours(f), f) for f in stack]
+    mine = [(rel, f) for rel, f in frames if rel is not None][-depth:][::-1]
+    return " <- ".join(f"{rel or f.filename}:{f.lineno} ({f.name})" for rel, f in mine or frames[-1:])
+
+
+def host_sync_sites(fn) -> list[str]:
+    """Where torch reported a host sync while ``fn`` ran (its sync debug mode; Warp's own are not seen): per sync,
+    the Python frames of this project that made the op (``_project_frames``), so that a refused rollout graph
+    says which line to fix; [] without CUDA."""
     if not torch.cuda.is_available():
         fn()
-        return 0
-    with warnings.catch_warnings(record=True) as caught:
+        return []
+    sites: list[str] = []
+
+    def record(message, category, filename, lineno, file=None, line=None) -> None:
+        if "synchroniz" in str(message):
+            sites.append(_project_frames(traceback.extract_stack()[:-1]))
+
+    with warnings.catch_warnings():  # puts warnings.showwarning back on exit
         warnings.simplefilter("always")
+        warnings.showwarning = record
         torch.cuda.set_sync_debug_mode("warn")
         try:
             fn()
         finally:
             torch.cuda.set_sync_debug_mode("default")
-    return sum("synchroniz" in str(w.message) for w in caught)
+    return sites
 
 
 class UnrecoverableCapture(RuntimeError):

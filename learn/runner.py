@@ -109,7 +109,10 @@ class OnPolicyRunner:
         ``begin_rollout``: fixed addresses, for ``learn.captured_rollout``; a pack makes them views of its own)."""
         self.last_eval: dict[str, float] = {}
         self.hooks.bind(self)
-        self.captured_rollout = captured_rollout_for(self) if runner_cfg.rollout_graph else None
+        graph = runner_cfg.rollout_graph and not getattr(env, "rolls_out_in_pack", False)
+        self.captured_rollout = (
+            captured_rollout_for(self) if graph else None
+        )  # a pack's run: the pack's rollout
 
     # --- rollout ------------------------------------------------------------------------------------------------
     @torch.no_grad()

@@ -49,6 +49,10 @@ class EnvSlice:
     ``shared`` (a pack's ``SharedRestore`` of the batched env) a restore is written there and applied at the
     pack's next flush; else it goes through a ``SharedRestore`` of the block's own, flushed at once."""
 
+    rolls_out_in_pack = True
+    """A block steps only with its batched env: its run's rollout is its pack's (``learn.pack``), one CUDA graph
+    there with ``--rollout-graph``, so the run itself records none."""
+
     def __init__(self, env, start: int, stop: int, shared: SharedRestore | None = None):
         if not 0 <= start < stop <= env.num_envs:
             raise ValueError(f"env block {start}..{stop} does not lie in the env's {env.num_envs} envs")

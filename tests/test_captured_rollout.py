@@ -197,31 +197,37 @@ def test_capture_after_an_eager_rollout_again_when_the_key_moves_and_eager_after
     assert runner.iteration == 8 and stand_in.captures == [2, 6]  # the refused rollout ran eagerly
 
 
-@pytest.mark.parametrize("later_syncs", [0, 1])
+@pytest.mark.parametrize("syncs_per_check", [[], [1], [1, 1]])
 def test_the_first_rollout_warms_up_unchecked_then_a_checked_one_decides(
-    drone_env, tmp_path, monkeypatch, later_syncs
+    drone_env, tmp_path, monkeypatch, syncs_per_check
 ):
     """Without an ISB the hooks' key never moves: rollout 0 warms up (a one-time host sync there, as the first
     drone rollout on an H200 had, must not cost the run its graph), rollout 1 is counted and rollout 2 recorded;
-    a host sync in the counted rollout keeps every later rollout eager."""
+    a host sync in the counted rollout has the next one counted too (a one-time sync costs one eager rollout),
+    and syncs in both keep every later rollout eager."""
     stand_in = ReplayingCapture(monkeypatch)
     counted = []
 
-    def count_host_syncs(fn):
-        counted.append(runner.captured_rollout.rollouts)
+    def host_sync_sites(fn):
         fn()
-        return later_syncs
+        counted.append(runner.captured_rollout.rollouts)
+        n = syncs_per_check[len(counted) - 1] if len(counted) <= len(syncs_per_check) else 0
+        return ["learn/somewhere.py:1 (f)"] * n
 
-    monkeypatch.setattr("learn.captured_rollout.count_host_syncs", count_host_syncs)
+    monkeypatch.setattr("learn.captured_rollout.host_sync_sites", host_sync_sites)
     runner = drone_runner(drone_env, tmp_path, rollout_graph=True)
-    runner.cfg.iterations = 4
+    runner.cfg.iterations = 5
     runner.learn()
-    assert counted == [1] and runner.iteration == 4
-    if later_syncs:
-        assert stand_in.captures == []
-        assert "synchronised with the host 1 times" in runner.captured_rollout.failed
+    assert runner.iteration == 5
+    if syncs_per_check == [1, 1]:
+        assert counted == [1, 2] and stand_in.captures == []
+        assert (
+            "synchronised with the host 1 times, first at learn/somewhere.py:1"
+            in runner.captured_rollout.failed
+        )
     else:
-        assert stand_in.captures == [2] and runner.captured_rollout.failed is None
+        assert counted == [1, 2][: 1 + len(syncs_per_check)]
+        assert stand_in.captures == [2 + len(syncs_per_check)] and runner.captured_rollout.failed is None
 
 
 def test_a_capture_that_is_not_kept_leaves_the_host_as_before(drone_env, tmp_path):
@@ -237,3 +243,31 @@ def test_a_capture_that_is_not_kept_leaves_the_host_as_before(drone_env, tmp_pat
     _put_back(saved)
     assert runner.storage.step == 0 and isb._roll.t == 0 and runner._roll.pending == ()
     assert host_footprint(runner) == before
+
+
+def test_host_sync_sites_name_the_projects_lines_that_synced(monkeypatch):
+    """What a refused rollout graph reports: per sync torch warned of, the innermost lines of our code that made
+    the op (innermost first), not torch's; other warnings are not syncs. Torch's warning is stood in for (CPU)."""
+    import warnings
+
+    import torch
+
+    from learn import graph_capture
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "set_sync_debug_mode", lambda mode: None)
+
+    def synced_op():
+        warnings.warn("called a synchronizing CUDA operation", stacklevel=1)
+
+    def rollout():
+        synced_op()
+        warnings.warn("something else", stacklevel=1)
+        synced_op()
+
+    sites = graph_capture.host_sync_sites(rollout)
+    assert len(sites) == 2 and graph_capture.count_host_syncs(rollout) == 2
+    here = "tests/test_captured_rollout.py"
+    assert sites[0].startswith(f"{here}:") and "(synced_op) <- " in sites[0] and "(rollout) <- " in sites[0]
+    assert "graph_capture" not in sites[0] and "site-packages" not in sites[0]
+    assert warnings.showwarning is not None and graph_capture.host_sync_sites(lambda: None) == []
