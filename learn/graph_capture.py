@@ -25,6 +25,9 @@ def count_host_syncs(fn) -> int:
 
 _PROJECT = Path(__file__).resolve().parents[1]
 
+SYNC_WARNING = "called a synchronizing CUDA operation"
+"""The text of torch's sync debug warning (c10's ``warn_or_error_on_sync``); other warnings are not syncs."""
+
 
 def _project_frames(stack: list[traceback.FrameSummary], depth: int = 3) -> str:
     """The innermost ``depth`` frames of this project's code in ``stack`` (not this module, not installed
@@ -50,7 +53,7 @@ def host_sync_sites(fn) -> list[str]:
     sites: list[str] = []
 
     def record(message, category, filename, lineno, file=None, line=None) -> None:
-        if "synchroniz" in str(message):
+        if SYNC_WARNING in str(message):
             sites.append(_project_frames(traceback.extract_stack()[:-1]))
 
     with warnings.catch_warnings():  # puts warnings.showwarning back on exit
