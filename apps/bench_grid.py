@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from apps.common import quiet_warp
+from apps.experiment import method_flags
 from apps.mps import check_mps_available, mps_daemon
 from apps.tasks import get_task
 from learn.config import cli
@@ -49,6 +50,11 @@ class BenchGridConfig:
     """Run the processes under a CUDA MPS daemon (started and stopped by the benchmark)."""
     pack: bool = False
     """Design (b): the K runs in one process on one batched env (apps.train_pack) instead of K processes."""
+    pack_size: int | None = None
+    """With ``--pack``: at most this many runs per pack process (the K runs dealt to the packs in turn, as
+    ``apps.experiment --pack`` deals a grid; with ``--mps`` the packs' processes overlap); default all K in one."""
+    methods: list[str] = field(default_factory=lambda: ["none"])
+    """The runs' methods (``apps.experiment`` names), dealt in turn: run i is ``<methods[i % len]>_s<i>``."""
     floor: bool = True
     """Measure the task's bare physics at runs x num_envs envs first."""
     out: Path | None = None
@@ -84,8 +90,19 @@ def validate(cfg: BenchGridConfig) -> None:
         raise ValueError(f"num_envs must be positive, got {cfg.num_envs}")
     if not 1 <= cfg.warmup < cfg.iterations:
         raise ValueError(f"need 1 <= warmup < iterations, got {cfg.warmup}, {cfg.iterations}")
+    if cfg.pack_size is not None and (cfg.pack_size < 1 or not cfg.pack):
+        raise ValueError(f"--pack-size needs --pack and a positive size, got {cfg.pack_size}")
+    if not cfg.methods:
+        raise ValueError("need at least one method")
+    for method in cfg.methods:
+        method_flags(method)
     if cfg.mps:
         check_mps_available()
+
+
+def run_names(cfg: BenchGridConfig, k: int) -> list[str]:
+    """The k runs' names, ``<method>_s<seed>``: the methods dealt in turn, seeds 0..k-1."""
+    return [f"{cfg.methods[i % len(cfg.methods)]}_s{i}" for i in range(k)]
 
 
 def _run_flags(cfg: BenchGridConfig, num_envs: int) -> list[str]:
@@ -93,11 +110,13 @@ def _run_flags(cfg: BenchGridConfig, num_envs: int) -> list[str]:
     return ["--num-envs", str(num_envs), "--eval-every", "0", "--save-every", str(cfg.iterations)]
 
 
-def run_command(cfg: BenchGridConfig, device: str, num_envs: int, seed: int, out: Path, extra: list[str]):
-    """One training process of the benchmark (``_run_flags``, no progress bar)."""
+def run_command(cfg: BenchGridConfig, device: str, num_envs: int, name: str, out: Path, extra: list[str]):
+    """The training process of run ``name`` (``<method>_s<seed>``; ``_run_flags``, no progress bar)."""
     task = get_task(cfg.task)
+    method, _, seed = name.rpartition("_s")
     return [sys.executable, "-m", task.app, "--device", device, "--iterations", str(cfg.iterations),
-            "--no-progress", "--seed", str(seed), "--out", str(out), *_run_flags(cfg, num_envs), *extra]  # fmt: skip
+            "--no-progress", "--seed", seed, "--out", str(out), *method_flags(method), *_run_flags(cfg, num_envs),
+            *extra]  # fmt: skip
 
 
 def pack_command(
@@ -118,20 +137,22 @@ def _start(cmd: list[str], log: Path, env: dict) -> subprocess.Popen:
 def measure_group(
     cfg: BenchGridConfig, k: int, device: str, num_envs: int, extra: list[str], env: dict
 ) -> dict:
-    """Run k runs side by side to the end (k processes, or one pack of k Vanilla runs with seeds 0..k-1); their
-    throughput figures."""
+    """Run k runs (``run_names``) side by side to the end: k processes, or packs of up to ``cfg.pack_size`` runs
+    (all k in one by default); their throughput figures."""
+    names, runs = run_names(cfg, k), []
     with tempfile.TemporaryDirectory() as tmp:
         if cfg.pack:
-            names, log = [f"none_s{i}" for i in range(k)], Path(tmp) / "pack.log"
-            proc = _start(pack_command(cfg, device, num_envs, names, Path(tmp), extra), log, env)
-            runs = [_Run(name, proc, Path(tmp) / name / "metrics.jsonl", log) for name in names]
+            n_packs = -(-k // (cfg.pack_size or k))
+            for j in range(n_packs):
+                members, log = names[j::n_packs], Path(tmp) / f"pack{j}.log"
+                proc = _start(pack_command(cfg, device, num_envs, members, Path(tmp), extra), log, env)
+                runs += [_Run(name, proc, Path(tmp) / name / "metrics.jsonl", log) for name in members]
         else:
-            runs = []
-            for i in range(k):
-                out = Path(tmp) / f"run{i}"
+            for name in names:
+                out = Path(tmp) / name
                 out.mkdir()
-                proc = _start(run_command(cfg, device, num_envs, i, out, extra), out / "train.log", env)
-                runs.append(_Run(f"run{i}", proc, out / "metrics.jsonl", out / "train.log"))
+                proc = _start(run_command(cfg, device, num_envs, name, out, extra), out / "train.log", env)
+                runs.append(_Run(name, proc, out / "metrics.jsonl", out / "train.log"))
         try:
             while any(r.proc.poll() is None for r in runs):
                 now = time.perf_counter()
@@ -148,7 +169,9 @@ def measure_group(
             if r.proc.returncode != 0:
                 tail = r.log.read_text().strip().splitlines()[-3:]
                 raise ValueError(f"{r.name} failed (exit {r.proc.returncode}): {' | '.join(tail)}")
-        return group_figures(cfg, runs)
+        row = group_figures(cfg, runs)
+        row["packs"] = len({id(r.proc) for r in runs}) if cfg.pack else 0
+        return row
 
 
 def _spans(run: _Run, warmup: int) -> list[tuple[float, float]]:
@@ -231,14 +254,16 @@ def main(argv: list[str] | None = None) -> None:
                 rows.append(row)
                 floor = f" physics {row['physics_env_steps_per_s']:,.0f}" if cfg.floor else ""
                 per_it = statistics.median(p["iteration_s"] for p in row["per_run"])
-                print(f"{cfg.task} {k:>3} x {num_envs} envs: aggregate {row['aggregate_env_steps_per_s']:,.0f} "
+                packs = f" in {row['packs']} packs" if cfg.pack else ""
+                print(f"{cfg.task} {k:>3} x {num_envs} envs{packs}: aggregate {row['aggregate_env_steps_per_s']:,.0f} "
                       f"env-steps/s, iteration {per_it:.3f} s{floor}", flush=True)  # fmt: skip
     except ValueError as e:
         sys.exit(f"error: {e}")
     if cfg.out is not None:
         cfg.out.parent.mkdir(parents=True, exist_ok=True)
         write_json(cfg.out, {"task": cfg.task, "device": device, "num_envs": num_envs, "mps": cfg.mps, "pack": cfg.pack,
-                             "iterations": cfg.iterations, "warmup": cfg.warmup, "results": rows})  # fmt: skip
+                             "pack_size": cfg.pack_size, "methods": cfg.methods, "iterations": cfg.iterations,
+                             "warmup": cfg.warmup, "results": rows})  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -2,9 +2,12 @@
 # Issue 15's measurement on one GPU (bundle installed, ../shared/gpu/README.md): many runs at once, as K processes
 # (design a, with and without CUDA MPS when the machine has it) and as one pack (design b, apps.train_pack), for
 #   quadruped: K = 1 4 8 of 1024 envs (processes), K = 4 8 20 (pack); drone: K = 40 of 100 envs (pack, processes
-#   and, where the machine has MPS, processes under MPS, also with --blocking-sync: part dmpsb);
+#   and, where the machine has MPS, processes under MPS, also with --blocking-sync: part dmpsb); the drone grid's
+#   layouts (Vanilla / Random / CL x 5 seeds, --rollout-graph): 5 packs of 3 and 3 of 5 under MPS, one pack of 15
+#   (parts dmix3 dmix5 dmix15);
 # and one run's throughput (part "drollout": apps.bench_rollout, one drone run's rollout eager and as a CUDA graph,
-# and the stacked rollout of a pack of BENCH_PACK_RUNS=15 drone runs;
+# and the stacked rollout of a pack of BENCH_PACK_RUNS=15 drone runs of BENCH_PACK_METHODS="none random cl",
+# with the lines of any host sync that keeps its graph from recording;
 # part "dbuffer": apps.bench_buffer at the drone grid's batch, 100 envs x 250 steps, every strategy, profiled;
 # part "single": apps.bench_quadruped at 1024 and 4096 envs, the update and the rollout eager and as CUDA graphs;
 # part "base": the same at 1024 envs from an older checkout in BENCH_BASE_DIR, for a side-by-side; part "dbase":
@@ -13,7 +16,7 @@
 # same process first. Each JSON goes to $OUT; the table lines to stdout. Stops starting new measurements after
 # SECONDS. A part measured by an earlier call on the same warm machine is skipped (its JSON is kept in
 # /tmp/gpu/bench_done), so every call can be the same command: it goes on where the last one stopped.
-#   [BENCH_ITER=15] [BENCH_WARMUP=5] [BENCH_PARTS="drollout dbuffer single base dbase qproc qmps qpack dpack dproc dmps dmpsb"]
+#   [BENCH_ITER=15] [BENCH_WARMUP=5] [BENCH_PARTS="drollout dbuffer single base dbase qproc qmps qpack dpack dmix3 dmix5 dmix15 dproc dmps dmpsb"]
 #   [BENCH_SIZES="1024 4096" (part single)] [BENCH_QPACK="4 8 20"] [BENCH_QMPS="4 8"] [BENCH_TRAIN_ARGS="--ppo.cuda-graph --rollout-graph" (train flags for every run)]
 #   [BENCH_TAG=_graph (JSON name suffix)] [BENCH_BASE_DIR=DIR (parts "base", "dbase")] scripts/gpu_grid_bench.sh SECONDS
 # Device calls: as in scripts/gpu_ladder.sh's header, with this script in place of the ladder.
@@ -28,7 +31,7 @@ done_dir=${BENCH_DONE_DIR:-/tmp/gpu/bench_done}
 mkdir -p "$done_dir"
 
 wanted() {  # name, json: 0 when the part is to run now (listed, budget left, not measured before)
-  case " ${BENCH_PARTS:-drollout dbuffer single base dbase qproc qmps qpack dpack dproc dmps dmpsb} " in *" $1 "*) ;; *) return 1 ;; esac
+  case " ${BENCH_PARTS:-drollout dbuffer single base dbase qproc qmps qpack dpack dmix3 dmix5 dmix15 dproc dmps dmpsb} " in *" $1 "*) ;; *) return 1 ;; esac
   if [ -f "$done_dir/$2" ]; then echo "$1: measured by an earlier call ($2)"; return 1; fi
   if [ $((SECONDS - start)) -ge "$budget" ]; then echo "$1: skipped (budget spent)"; return 1; fi
 }
@@ -62,7 +65,8 @@ part() {  # name, then apps.bench_grid arguments
   finish "$json"
 }
 
-single drollout bench_rollout_drone.json bench_rollout --task drone --pack-runs "${BENCH_PACK_RUNS:-15}"
+single drollout bench_rollout_drone.json bench_rollout --task drone --pack-runs "${BENCH_PACK_RUNS:-15}" \
+  --pack-methods ${BENCH_PACK_METHODS:-none random cl}
 single dbuffer bench_buffer_drone.json bench_buffer --num-envs 100 --num-steps-per-env 250 --iterations 8 \
   --warmup 3 --strategies none random obs cl --rollout-graph --profile /tmp/gpu/prof_buffer
 if [ -d /tmp/gpu/prof_buffer ]; then tar czf "$out/profiles_buffer.tgz" --exclude='*.gz' -C /tmp/gpu/prof_buffer .; fi
@@ -81,6 +85,14 @@ else
 fi
 part qpack --task quadruped --runs ${BENCH_QPACK:-4 8 20} --pack
 part dpack --task drone --runs 40 --pack -- --track split_s
+# the drone grid's layouts: Vanilla / Random / CL x 5 seeds as 5 packs of 3, 3 of 5 (under MPS) and one of 15
+mix=(--task drone --runs 15 --methods none random cl --pack)
+graph=(-- --track split_s --rollout-graph)
+if command -v nvidia-cuda-mps-control > /dev/null; then
+  part dmix3 "${mix[@]}" --pack-size 3 --mps "${graph[@]}"
+  part dmix5 "${mix[@]}" --pack-size 5 --mps "${graph[@]}"
+fi
+part dmix15 "${mix[@]}" "${graph[@]}"
 part dproc --task drone --runs 40 -- --track split_s
 if command -v nvidia-cuda-mps-control > /dev/null; then  # the drone's 100-env kernels only overlap under MPS
   part dmps --task drone --runs 40 --mps -- --track split_s

@@ -109,9 +109,31 @@ def test_bench_grid_pack_holds_the_runs_in_one_process(tmp_path):
           "--ppo.num-steps-per-env", "20"])  # fmt: skip
     res = json.loads(out.read_text())
     (row,) = res["results"]
-    assert res["pack"] and row["runs"] == 2 and len(row["per_run"]) == 2
+    assert res["pack"] and row["runs"] == 2 and len(row["per_run"]) == 2 and row["packs"] == 1
     assert all(p["steps_per_iteration"] == 160 for p in row["per_run"])
     assert row["overlapped"] and row["aggregate_env_steps_per_s"] > 0
+
+
+def test_bench_grid_packs_of_a_size_deal_the_methods(tmp_path, capsys):
+    """--pack --pack-size 2 --methods none random over 3 runs: two pack processes (none_s0 + none_s2, random_s1),
+    every run's iterations counted; a size without --pack, or an unknown method, is a one-line error."""
+    from apps.bench_grid import BenchGridConfig, main, run_names
+
+    assert run_names(BenchGridConfig(methods=["none", "random", "cl"]), 4) == ["none_s0", "random_s1", "cl_s2",
+                                                                            "none_s3"]  # fmt: skip
+    out = tmp_path / "packs.json"
+    main(["--task", "drone", "--runs", "3", "--pack", "--pack-size", "2", "--methods", "none", "random",
+          "--num-envs", "8", "--iterations", "3", "--warmup", "1", "--device", "cpu", "--no-floor", "--out",
+          str(out), "--", "--track", "circle", "--ppo.num-steps-per-env", "10", "--isb-size", "4",
+          "--num-clusters", "2"])  # fmt: skip
+    res = json.loads(out.read_text())
+    (row,) = res["results"]
+    assert row["packs"] == 2 and row["runs"] == 3 and res["methods"] == ["none", "random"]
+    assert all(p["steps_per_iteration"] == 80 for p in row["per_run"])
+    assert "3 x 8 envs in 2 packs" in capsys.readouterr().out
+    for bad in (["--pack-size", "2"], ["--pack", "--methods", "bogus"]):
+        with pytest.raises(SystemExit, match="error: "):
+            main(["--task", "drone", "--runs", "2", *bad, "--device", "cpu", "--no-floor"])
 
 
 def test_bench_rollout_writes_json_and_says_why_no_graph_on_the_cpu(tmp_path):
