@@ -18,6 +18,7 @@ import torch
 from buffer.cl_step import CLStep, padded_length
 from buffer.contrastive import Projection, Segments, contrastive_loss, draw_segments, mine, value_improvement
 from buffer.kmeans import KMeansGraphs
+from buffer.restarts import Restarts
 from buffer.strategies import SelectionContext, Strategy, select
 from buffer.visited import RolloutVisits, VisitedStates, VisitFilter
 from learn import distributed
@@ -207,6 +208,9 @@ class InitialStateBuffer(RunnerHooks):
         self.policy = None
         self.iteration = 0
         self._roll = _Rollout(0, env.num_envs, self.device, isinstance(env, RewardTerms))
+        self._restarts = Restarts([(0, self)], 1, env.num_envs)
+        """The per-step restarts (``buffer.restarts``): this run's alone, or in a pack those of all its ISB runs,
+        which the pack steps (kept current by every member's ``_set_isb``)."""
         self._timing: dict[str, float] = {}
         self._last_rollout = (0, 0)  # (episodes ended, of which restarted from the ISB) in the latest rollout
         self._cl_time = 0.0
@@ -219,6 +223,7 @@ class InitialStateBuffer(RunnerHooks):
     def bind(self, runner) -> None:
         self.policy = runner.policy
         self._roll.reserve(runner.storage.num_steps)
+        self._restarts = Restarts([(0, self)], 1, self.env.num_envs)  # on the rows just reserved
         if self.projection is not None:
             distributed.broadcast_module(self.projection)  # one projection net, kept in sync like the policy
         if (self.gamma, self.lam) != (runner.ppo_cfg.gamma, runner.ppo_cfg.lam):
@@ -228,23 +233,24 @@ class InitialStateBuffer(RunnerHooks):
     # --- during the rollout ----------------------------------------------------------------------------------
     def before_rollout(self) -> None:
         self._roll.t = 0
+        self._restarts.begin()
 
     def after_env_step(self, env: VecEnv, dones: torch.Tensor) -> None:
-        r = self._roll
-        r.reserve(r.t + 1)
-        r.from_nominal[r.t] = ~self.episode_from_isb
-        if r.unclipped is not None:  # the step's terms, computed before the env reset any ended episode
-            r.unclipped[r.t] = torch.nan_to_num(env.reward_terms.sum(dim=1), nan=0.0, posinf=0.0, neginf=0.0)
-        r.t += 1
-        if self.cfg.buffer == "none" or self.isb.shape[0] == 0:
-            self.episode_from_isb &= ~dones
-            return
-        n = env.num_envs
-        u = torch.rand(n, generator=self.device_generator, device=self.device)
-        use = dones & (u < self.cfg.isb_prob)
-        pick = torch.randint(self.isb.shape[0], (n,), generator=self.device_generator, device=self.device)
-        env.restore(self.isb[pick], use, new_episode=True)
-        torch.where(dones, use, self.episode_from_isb, out=self.episode_from_isb)
+        """The step's rows, then restarts of ended episodes from the ISB with probability p (``Restarts.step``)."""
+        if self._restarts.runs != 1:
+            raise RuntimeError("this run restarts through its pack (learn.pack), not on its own")
+        self._restarts.step(env, dones)
+
+    @classmethod
+    def packed_steps(cls, members, runs: int, n: int, writer) -> Restarts | None:
+        """The members' restarts as one ``Restarts`` over the pack's env, which every member then keeps current (its
+        own is dropped); None for a subclass with per-step work of its own."""
+        if cls.after_env_step is not InitialStateBuffer.after_env_step:
+            return None
+        packed = Restarts(members, runs, n, writer)
+        for _, isb in members:
+            isb._restarts = packed
+        return packed
 
     def steps_graph_safe(self) -> bool:
         """The per-step work above is device-only; a subclass that adds its own is not known to be."""
@@ -332,13 +338,14 @@ class InitialStateBuffer(RunnerHooks):
 
     def _set_isb(self, states: torch.Tensor, labels: torch.Tensor) -> None:
         """The ISB's new states and labels, into the same tensors while the size stays (a recorded rollout reads
-        them there; a new size is a new ``graph_key``)."""
+        them there; a new size is a new ``graph_key``), and into the restarts' copy."""
         states, labels = states.to(self.device), labels.to(self.device)
         if states.shape == self.isb.shape:
             self.isb.copy_(states)
             self.isb_labels.copy_(labels)
         else:
             self.isb, self.isb_labels = states.clone(), labels.clone()
+        self._restarts.sync()
 
     def _critic_values(self, obs: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():

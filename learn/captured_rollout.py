@@ -80,14 +80,14 @@ def _note(text: str) -> None:
         print(f"note: {text}", flush=True)
 
 
-PER_ROLLOUT = {"rollout.t", "rollout.pending", "storage.step", "hooks_rollout.t"}
+PER_ROLLOUT = {"rollout.t", "rollout.pending", "storage.step", "hooks_rollout.t", "hooks_restarts.t"}
 """Host-side values a rollout may change: its step counters (set again after every replay, or at the start of
 every rollout: the ISB's row counter) and the pending step; in a pack, the same of every run (``run<k>.`` before
-the name)."""
+the name) and of the pack's packed steps (``pack<i>.``)."""
 
 
 def _per_rollout(name: str) -> bool:
-    return re.sub(r"^run\d+\.", "", name) in PER_ROLLOUT
+    return re.sub(r"^(run|pack)\d+\.", "", name) in PER_ROLLOUT
 
 
 def host_footprint(owner: RolloutOwner) -> dict[str, tuple]:

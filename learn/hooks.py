@@ -7,7 +7,7 @@ overrides what it needs.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import torch
 
@@ -24,6 +24,17 @@ class GradStepHooks:
     def before_grad_step(self, ppo: PPO) -> None: ...
 
     def after_grad_step(self, ppo: PPO) -> None: ...
+
+
+class PackedSteps(Protocol):
+    """The between-step work of several runs' hooks of one class done at once in a pack
+    (``RunnerHooks.packed_steps``): ``begin`` before a rollout's first step, ``step`` after every env step of
+    the pack's env (its dones for all blocks). The members keep it current with what it holds of theirs (the
+    ISB: its states, after every selection and resume)."""
+
+    def begin(self) -> None: ...
+
+    def step(self, env: VecEnv, dones: torch.Tensor) -> None: ...
 
 
 class RunnerHooks(GradStepHooks):
@@ -43,6 +54,15 @@ class RunnerHooks(GradStepHooks):
         """After each env.step (resets already applied to nominal); may restore some envs from stored states.
         Draw from generators of your own, not torch's global RNG: in a pack (``learn.pack``) this runs for every
         run's block in one rollout, outside the runs' RNG states."""
+
+    @classmethod
+    def packed_steps(
+        cls, members: list[tuple[int, RunnerHooks]], runs: int, n: int, writer
+    ) -> PackedSteps | None:
+        """The ``after_env_step`` of ``members`` ((block, hooks of this class) of a pack of ``runs`` runs of ``n``
+        envs each) done at once, restores written into ``writer`` (the pack's shared restore); None (the
+        default): every run's hooks step on their own block. The ISB packs its restarts (``buffer.restarts``)."""
+        return None
 
     def steps_graph_safe(self) -> bool:
         """Whether ``after_env_step`` (and the state capture ``needs_states`` asks for) is device work only, writing

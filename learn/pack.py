@@ -99,9 +99,24 @@ class RunPack:
         self.shared_restore = next(iter(shared.values()))
         """Where the runs' hooks write their restores (``sim.env_slice.SharedRestore``), applied after every
         hook call of the pack's rollout that may have written one; None: each restore applies at once."""
+        self.packed, self.unpacked = self._pack_steps(slices[0].num_envs)
         for runner in runners:
             runner.captured_rollout = None  # the pack's rollout is the one that runs (and may be a graph)
         self.captured = captured_rollout_for(self) if first.cfg.rollout_graph else None
+
+    def _pack_steps(self, n: int) -> tuple[list, list[OnPolicyRunner]]:
+        """The runs' between-step work: per hook class, what it does for all its runs at once
+        (``RunnerHooks.packed_steps``: the ISB's restarts), and the runs whose hooks step on their own."""
+        by_class: dict[type, list[tuple[int, object]]] = {}
+        for k, runner in enumerate(self.runners):
+            by_class.setdefault(type(runner.hooks), []).append((k, runner.hooks))
+        packed, blocks = [], set()
+        for cls, members in by_class.items():
+            steps = cls.packed_steps(members, len(self.runners), n, self.shared_restore)
+            if steps is not None:
+                packed.append(steps)
+                blocks |= {k for k, _ in members}
+        return packed, [r for k, r in enumerate(self.runners) if k not in blocks]
 
     def _each(self, fn, *per_run: list) -> list:
         """fn(runner, *its entries of per_run) for every run under its own RNG state; the results in run order."""
@@ -136,13 +151,17 @@ class RunPack:
         tally.begin()
         for runner in self.runners:
             runner.hooks.before_rollout()
+        for steps in self.packed:
+            steps.begin()
         self._flush_restores()
         for _ in range(storage.num_steps):
             actions = rollout.act(tally, env, self.policy, self.generators, self.needs_states)
             _, rewards, dones, extras = env.step(actions)
             rollout.observe(tally, storage, env, gamma, rewards, dones, extras)
-            for runner in self.runners:
+            for runner in self.unpacked:
                 runner.hooks.after_env_step(runner.env, dones[runner.env.sl])
+            for steps in self.packed:
+                steps.step(env, dones)
             self._flush_restores()
             tally.t += 1
         rollout.compute_returns(storage, env, self.policy, gamma, lam)
@@ -162,6 +181,7 @@ class RunPack:
                    "policy_stack": self.policy}  # fmt: skip
         for k, runner in enumerate(self.runners):
             objects.update({f"run{k}.{name}": obj for name, obj in runner.graph_host_objects().items()})
+        objects.update({f"pack{i}.hooks_restarts": steps for i, steps in enumerate(self.packed)})
         return objects
 
     def graph_tensors(self) -> dict[str, torch.Tensor]:

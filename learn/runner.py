@@ -168,7 +168,8 @@ class OnPolicyRunner:
 
     def graph_host_objects(self) -> dict[str, object]:
         objects = {"runner": self, "rollout": self._roll, "storage": self.storage, "env": self.env,
-                   "hooks": self.hooks, "hooks_rollout": getattr(self.hooks, "_roll", None)}  # fmt: skip
+                   "hooks": self.hooks, "hooks_rollout": getattr(self.hooks, "_roll", None),
+                   "hooks_restarts": getattr(self.hooks, "_restarts", None)}  # fmt: skip
         return {name: obj for name, obj in objects.items() if obj is not None}
 
     def graph_tensors(self) -> dict[str, torch.Tensor]:

@@ -1,0 +1,155 @@
+"""The ISB's work between env steps, for one run or for the runs of a pack at once (``learn.pack``).
+
+After every env step, for the R runs whose envs lie in blocks of n of one env, laid out [R * n]: record which
+episodes began at the nominal start (and the step's unclipped reward, where the env has reward terms), then
+restart each ended episode of a run with an ISB from a random state of that ISB with probability p (the paper's
+restart rule). A run alone is R = 1 (``InitialStateBuffer.after_env_step``); in a pack the runs' ISBs restart
+together: per step two draws per run with a non-empty ISB (each from the run's own generator, so that a run
+draws in a pack exactly what it draws alone) and ~9 ops for all runs, instead of ~11 ops per ISB run.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Protocol
+
+import torch
+
+
+class RestoreWriter(Protocol):
+    """Where a pack's restarts go (``sim.env_slice.SharedRestore``, applied once per step for all runs)."""
+
+    def write(self, rows: slice, states: torch.Tensor, mask: torch.Tensor) -> None: ...
+
+
+class Restarts:
+    """The per-step restart work of ``members`` ((block index, ``InitialStateBuffer``) pairs) over ``runs``
+    blocks of ``n`` envs. The members' ``episode_from_isb`` and rollout rows (``_roll.from_nominal``,
+    ``_roll.unclipped``) become views of this object's [R * n] tensors; a block without a member (a Vanilla run
+    of a pack) only takes up room. ``writer`` None: restores go to the env ``step`` gets (a run alone);
+    else into the writer (a pack's shared restore)."""
+
+    def __init__(self, members: Sequence[tuple[int, object]], runs: int, n: int,
+                 writer: RestoreWriter | None = None):  # fmt: skip
+        if (
+            not members
+            or len({k for k, _ in members}) != len(members)
+            or not all(0 <= k < runs for k, _ in members)
+        ):
+            raise ValueError("restarts need distinct members, each in one of the blocks")
+        self.members, self.runs, self.n, self.writer = list(members), runs, n, writer
+        first = self.members[0][1]
+        self.device = first.episode_from_isb.device
+        steps = first._roll.from_nominal.shape[0]
+        if any(isb._roll.from_nominal.shape[0] != steps for _, isb in self.members):
+            raise ValueError("the members' rollouts must have one length")
+        with_terms = {isb._roll.unclipped is not None for _, isb in self.members}
+        if len(with_terms) != 1:
+            raise ValueError("the members' envs must all have reward terms, or none")
+        self.episode_from_isb = self._adopt([isb.episode_from_isb for _, isb in self.members])
+        """[R, n] bool: the env's current episode began from the ISB."""
+        self.from_nominal = self._adopt([isb._roll.from_nominal for _, isb in self.members])
+        """[R, T, n] bool: the step's episode began at the nominal start (run k's rows: ``[k]``, contiguous)."""
+        self.unclipped = (
+            self._adopt([isb._roll.unclipped for _, isb in self.members]) if True in with_terms else None
+        )
+        """[R, T, n]: the sum of the env's reward terms before any clipping (tasks that have them)."""
+        if runs > 1:  # the members read and checkpoint theirs through views of these
+            for k, isb in self.members:
+                isb.episode_from_isb = self.episode_from_isb[k]
+                isb._roll.from_nominal = self.from_nominal[k]
+                if self.unclipped is not None:
+                    isb._roll.unclipped = self.unclipped[k]
+        self.prob = torch.zeros(runs, n, device=self.device)
+        """[R, n]: each env's run's restart probability p."""
+        for k, isb in self.members:
+            self.prob[k] = isb.cfg.isb_prob
+        self.draws = torch.zeros(runs, n, device=self.device)
+        self.picks = torch.zeros(runs, n, dtype=torch.long, device=self.device)
+        self.active = torch.zeros(runs, n, dtype=torch.bool, device=self.device)
+        """[R, n]: the env's run restarts from an ISB (a member whose ISB holds states)."""
+        self.offsets = torch.zeros(runs, n, dtype=torch.long, device=self.device)
+        """[R, n]: where the env's run's ISB begins in ``states``."""
+        self.states = torch.zeros(0, first.isb.shape[1], device=self.device)
+        """The active members' ISBs one after another (copied in by ``sync``)."""
+        self.sizes: list[int] = []
+        """Per member, the ISB size it restarts from (0: none)."""
+        self.t = 0
+        """The next step's row (host-side, like ``_roll.t``, which it keeps in step)."""
+        self.sync()
+
+    def _adopt(self, tensors: list[torch.Tensor]) -> torch.Tensor:
+        """The members' tensors stacked by block, [R, ...] (zeros where a block has no member); for a run alone a
+        view of its own tensor, not a copy."""
+        if self.runs == 1:
+            return tensors[0][None]
+        out = torch.zeros(self.runs, *tensors[0].shape, dtype=tensors[0].dtype, device=tensors[0].device)
+        for (k, _), t in zip(self.members, tensors, strict=True):
+            out[k] = t
+        return out
+
+    def sync(self) -> None:
+        """Take in the members' current ISBs (after their selections, a resume): sizes, offsets, the states. A
+        new total size allocates anew (the hooks' graph key moved with it: a rollout graph records again)."""
+        self.sizes = [isb.isb.shape[0] if isb.cfg.buffer != "none" else 0 for _, isb in self.members]
+        self._every_block = len(self.members) == self.runs and all(self.sizes)  # no envs to mask out
+        total = sum(self.sizes)
+        if total != self.states.shape[0]:
+            self.states = torch.zeros(total, self.states.shape[1], device=self.device)
+        start = 0
+        for (k, isb), size in zip(self.members, self.sizes, strict=True):
+            self.active[k] = size > 0
+            self.offsets[k] = start
+            if size:
+                self.states[start : start + size] = isb.isb
+            start += size
+
+    def begin(self) -> None:
+        """Before a rollout's first step."""
+        self.t = 0
+        for _, isb in self.members:
+            isb._roll.t = 0
+
+    def step(self, env, dones: torch.Tensor) -> None:
+        """After env step t: the rows of step t, then the restarts of the envs that ended (``dones`` [R * n], the
+        env's: all blocks')."""
+        t, runs = self.t, self.runs
+        if t >= self.from_nominal.shape[1]:
+            self._grow(t + 1)
+        dones = dones.view(runs, -1)
+        torch.logical_not(self.episode_from_isb, out=self.from_nominal[:, t])
+        if self.unclipped is not None:  # the step's terms, computed before the env reset any ended episode
+            terms = torch.nan_to_num(env.reward_terms.sum(dim=1), nan=0.0, posinf=0.0, neginf=0.0)
+            self.unclipped[:, t] = terms.view(runs, -1)
+        self.t = t + 1
+        for _, isb in self.members:
+            isb._roll.t = self.t
+        if not any(self.sizes):
+            self.episode_from_isb &= ~dones
+            return
+        for (k, isb), size in zip(self.members, self.sizes, strict=True):
+            if size:
+                gen, dev = isb.device_generator, self.device
+                torch.rand(self.n, generator=gen, device=dev, out=self.draws[k])
+                torch.randint(size, (self.n,), generator=gen, device=dev, out=self.picks[k])
+        use = dones & (self.draws < self.prob)
+        if not self._every_block:
+            use &= self.active
+        picks = self.picks if len(self.members) == 1 else self.picks + self.offsets  # one ISB: no offsets
+        states = self.states[picks.view(-1)]
+        if self.writer is None:
+            env.restore(states, use.view(-1), new_episode=True)
+        else:
+            self.writer.write(slice(None), states, use.view(-1))
+        torch.where(dones, use, self.episode_from_isb, out=self.episode_from_isb)
+
+    def _grow(self, steps: int) -> None:
+        """Room for ``steps`` rows: only for a run alone driven by hand past its runner's rollout length."""
+        if self.runs != 1:
+            raise ValueError(
+                f"a pack's restarts hold {self.from_nominal.shape[1]} steps, the rollout's length"
+            )
+        (_, isb) = self.members[0]
+        isb._roll.reserve(steps)
+        self.from_nominal = isb._roll.from_nominal[None]
+        self.unclipped = None if isb._roll.unclipped is None else isb._roll.unclipped[None]
