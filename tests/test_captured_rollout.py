@@ -75,7 +75,7 @@ def test_isb_rollout_changes_nothing_on_the_host_and_keys_its_isb(drone_env, tmp
     isb = small_isb(drone_env)
     ppo = PPOConfig(**{**vars(PPO_SMALL), "num_steps_per_env": 60})  # long enough for episodes to end
     runner = drone_runner(drone_env, tmp_path, hooks=isb, ppo=ppo)
-    keys = [isb.graph_key()]
+    keys, restart_states = [isb.graph_key()], []
     runner.open_logs()
     for _ in range(3):
         before = host_footprint(runner)
@@ -83,8 +83,10 @@ def test_isb_rollout_changes_nothing_on_the_host_and_keys_its_isb(drone_env, tmp
         assert footprint_changes(before, host_footprint(runner)) == []
         runner.finish_iteration(runner.end_rollout(), 0.0)
         keys.append(isb.graph_key())
+        restart_states.append(isb._restarts.states.data_ptr())  # what a replay gathers restarts from
     runner.close_logs()
     assert keys[0][0] is False and keys[1][0] is True and keys[1] == keys[2] == keys[3]
+    assert restart_states[0] == restart_states[1] == restart_states[2]  # in place while the key stays
     assert isb.isb.shape[0] == 4 and isb._last_rollout[1] > 0  # it restarted envs
     assert isb.graph_generators() == [isb.device_generator]
 
