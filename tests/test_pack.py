@@ -221,3 +221,35 @@ def test_blocks_restores_wait_for_the_shared_flush_and_then_equal_restores_at_on
     blocks[0][1].restore(states[:4], second, new_episode=True)
     shared.flush()
     assert torch.equal(envs[0].capture(), envs[1].capture())
+
+
+def test_a_quadruped_packs_rollout_changes_nothing_on_the_host(tmp_path):
+    """The quadruped pack's rollout, what a graph of it records (learn.captured_rollout): with the ISB run's
+    restarts (written into the shared restore, one masked FK and solver reset of the batched model per step
+    that restored; 10-step episodes, so that some end) it changes no host-side state of the pack or its runs
+    over 3 iterations."""
+    from apps.tasks import get_task
+    from apps.train_pack import PackConfig, build_pack, run_config
+    from learn.captured_rollout import footprint_changes, host_footprint
+
+    task = get_task("quadruped")
+    names = ["none_s0", "random_s1"]
+    cfg = PackConfig(task="quadruped", runs=names, out=tmp_path, iterations=3, device="cpu", progress=False)
+    flags = [*QUAD_FLAGS, "--ppo.num-steps-per-env", "24", "--env.episode-length-s", "0.2"]  # fmt: skip
+    cfgs = [run_config(task, cfg, name, flags) for name in names]
+    for c in cfgs:
+        task.prepare(c, "cpu")
+    pack = build_pack(task, cfgs, "cpu", progress=False)
+    assert len(pack.packed) == 1 and pack.unpacked == [
+        pack.runners[0]
+    ]  # the ISB run restarts through the pack
+    changes = []
+    for _ in range(3):
+        before = host_footprint(pack)
+        pack.collect()
+        changes.append(footprint_changes(before, host_footprint(pack)))
+        for runner, stats in zip(pack.runners, pack._each(lambda r: r.end_rollout()), strict=True):
+            runner.finish_iteration(stats, 0.0)
+    assert changes == [[], [], []]
+    assert pack.runners[1].hooks._last_rollout[1] > 0  # it restarted envs from its ISB
+    pack.close()
