@@ -73,6 +73,9 @@ class Task:
     """method -> metric -> (mean, std or None) as the paper reports them, shown beside ours by ``apps.report``."""
     paper_note: str = ""
     """What the paper's figures are and how they differ from ours (printed under the report's table)."""
+    seed_share: tuple[str, str] | None = None
+    """(metric, column label): the report also counts the seeds whose final value is >= 0.5 (the drone: seeds
+    whose policy completes the lap from at least half of the evaluation starts, the paper's success rate)."""
 
 
 def quiet_warp(verbose: bool) -> None:

@@ -111,6 +111,11 @@ def summarise(runs: list[Run]) -> dict:
                 "n": int(vals.size),
                 "iteration": int(min(it[-1] for it, _ in finals)) if finals else 0,
             }
+        if TASKS[task].seed_share is not None:
+            key = TASKS[task].seed_share[0]
+            finals = np.array([r.curves[key][1][-1] for r in group if key in r.curves])
+            finals = finals[np.isfinite(finals)]
+            out[task][method]["seed_share"] = {"k": int((finals >= 0.5).sum()), "n": int(finals.size)}
     return out
 
 
@@ -202,9 +207,10 @@ def markdown(summary: dict, images: dict[str, list[str]], orders: dict) -> str:
     whether the paper's order of the methods holds (``orders``: ``paper_orders(summary)``)."""
     lines = []
     for task, methods in summary.items():
-        cols, paper = TASKS[task].report_metrics, TASKS[task].paper_results
+        cols, paper, share = TASKS[task].report_metrics, TASKS[task].paper_results, TASKS[task].seed_share
         paper_cols = [(k, lbl) for k, lbl in cols if any(k in v for v in paper.values())]
-        header = [lbl for _, lbl in cols] + ["seeds", "iteration"] + [f"paper {lbl}" for _, lbl in paper_cols]
+        header = [lbl for _, lbl in cols] + ([share[1]] if share else []) + ["seeds", "iteration"]
+        header += [f"paper {lbl}" for _, lbl in paper_cols]
         lines += [
             f"## {task}",
             "",
@@ -213,6 +219,8 @@ def markdown(summary: dict, images: dict[str, list[str]], orders: dict) -> str:
         ]
         for method, stats in methods.items():
             cells = [_cell(stats[k]["mean"], stats[k]["std"]) for k, _ in cols]
+            if share:
+                cells.append(f"{stats['seed_share']['k']} / {stats['seed_share']['n']}")
             first = stats[cols[0][0]]
             cells += [str(first["n"]), str(first["iteration"])]
             cells += [_cell(*paper[method][k]) if k in paper.get(method, {}) else "–" for k, _ in paper_cols]

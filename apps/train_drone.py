@@ -113,7 +113,9 @@ DRONE = Task(
     training_curves=(("train/episode_length", "training episode length [steps]"),),
     paper_results={"none": {"eval/success_rate": (0.2, None)}, "cl": {"eval/success_rate": (0.9, None)}},
     paper_note="paper: Split-S, 10 seeds; its success rate is the share of seeds whose policy completes a lap "
-               "(Sec. V), ours the share of evaluation envs (the mean over seeds of it).",
+               "(Sec. V), ours the share of evaluation envs (the mean over seeds of it); 'seeds completing the lap' "
+               "counts ours the paper's way (a seed counts at success >= 0.5).",
+    seed_share=("eval/success_rate", "seeds completing the lap"),
 )  # fmt: skip
 
 
