@@ -142,22 +142,30 @@ def _drone_pack(out, runs, *flags):
     return build_pack(task, cfgs, "cpu", progress=False)
 
 
-def test_a_packs_stacked_rollout_changes_nothing_on_the_host(tmp_path):
-    """What a rollout graph of the pack needs (learn.captured_rollout): its collect -- every run's policy,
-    noise, bookkeeping and ISB restarts -- changes no host-side state of the pack or of any run, while the ISB
-    runs do restart envs from their buffers (written into the pack's shared restore, applied once a step)."""
+def _rollout_footprint_changes(pack, iterations: int) -> list[list[str]]:
+    """Per iteration, what the pack's collect changed on the host (``learn.captured_rollout``); the rest of the
+    iteration's rollout work (end_rollout: the buffers' selections) runs between them."""
     from learn.captured_rollout import footprint_changes, host_footprint
 
-    pack = _drone_pack(tmp_path, RUNS, "--ppo.num-steps-per-env", "60")
-    assert pack.captured is None  # no --rollout-graph
     changes = []
-    for _ in range(4):
+    for _ in range(iterations):
         before = host_footprint(pack)
         pack.collect()
         changes.append(footprint_changes(before, host_footprint(pack)))
         for runner, stats in zip(pack.runners, pack._each(lambda r: r.end_rollout()), strict=True):
             runner.finish_iteration(stats, 0.0)
-    assert changes == [[], [], [], []]
+    return changes
+
+
+def test_a_packs_stacked_rollout_changes_nothing_on_the_host(tmp_path):
+    """What a rollout graph of the pack needs (learn.captured_rollout): its collect -- every run's policy,
+    noise, bookkeeping and ISB restarts -- changes no host-side state of the pack or of any run, while the ISB
+    runs do restart envs from their buffers (written into the pack's shared restore, applied once a step)."""
+    from learn.captured_rollout import host_footprint
+
+    pack = _drone_pack(tmp_path, RUNS, "--ppo.num-steps-per-env", "60")
+    assert pack.captured is None  # no --rollout-graph
+    assert _rollout_footprint_changes(pack, 4) == [[], [], [], []]
     assert pack.shared_restore is not None and pack.runners[1].env.shared is pack.shared_restore
     restarted = [r.hooks._last_rollout[1] for r in pack.runners[1:]]
     assert all(n > 0 for n in restarted), restarted
@@ -230,7 +238,6 @@ def test_a_quadruped_packs_rollout_changes_nothing_on_the_host(tmp_path):
     over 3 iterations."""
     from apps.tasks import get_task
     from apps.train_pack import PackConfig, build_pack, run_config
-    from learn.captured_rollout import footprint_changes, host_footprint
 
     task = get_task("quadruped")
     names = ["none_s0", "random_s1"]
@@ -243,13 +250,6 @@ def test_a_quadruped_packs_rollout_changes_nothing_on_the_host(tmp_path):
     assert len(pack.packed) == 1 and pack.unpacked == [
         pack.runners[0]
     ]  # the ISB run restarts through the pack
-    changes = []
-    for _ in range(3):
-        before = host_footprint(pack)
-        pack.collect()
-        changes.append(footprint_changes(before, host_footprint(pack)))
-        for runner, stats in zip(pack.runners, pack._each(lambda r: r.end_rollout()), strict=True):
-            runner.finish_iteration(stats, 0.0)
-    assert changes == [[], [], []]
+    assert _rollout_footprint_changes(pack, 3) == [[], [], []]
     assert pack.runners[1].hooks._last_rollout[1] > 0  # it restarted envs from its ISB
     pack.close()
