@@ -37,6 +37,10 @@ class RunSettings(RunnerConfig):
     blocking_sync: bool = False
     """On CUDA, wait for the GPU sleeping instead of spinning a CPU core (``apps.mps.set_blocking_sync``): for
     many runs sharing one machine, more processes than cores."""
+    tf32: bool = False
+    """On CUDA, float32 matrix products on the tensor cores in TF32 (inputs rounded to 10 mantissa bits, fp32
+    sums; ``apply_tf32``): the policy and the update's GEMMs several times faster on an H100. Off, as in rsl_rl
+    (full fp32); no effect on the CPU."""
 
 
 @dataclass(frozen=True)
@@ -139,6 +143,16 @@ def start_runner(cfg: Any, task: Task, env, eval_env, env_seed: int, is_main: bo
     return runner
 
 
+def apply_tf32(device: str, on: bool) -> None:
+    """``RunSettings.tf32`` for this process: torch's CUDA matmul and cuDNN TF32 switches (global, so a pack's
+    runs share it); nothing on the CPU, whose matrix products stay fp32 either way."""
+    if on and device.startswith("cuda"):
+        import torch
+
+        torch.backends.cuda.matmul.allow_tf32 = True
+        torch.backends.cudnn.allow_tf32 = True
+
+
 def train(cfg: Any, task: Task) -> dict[str, float]:
     """Train ``cfg`` (``task``'s train config) after ``resolve_run``; then every rank builds its envs. Under
     ``torchrun --nproc-per-node K`` each process trains its own envs (learn/distributed.py); only rank 0
@@ -146,6 +160,7 @@ def train(cfg: Any, task: Task) -> dict[str, float]:
     device = resolve_run(cfg, task)
     if cfg.blocking_sync:  # before anything makes the GPU's context active; under torchrun, the rank's GPU
         apply_blocking_sync(distributed.rank_device(device))
+    apply_tf32(device, cfg.tf32)
     quiet_warp(cfg.verbose)
     rank_info, device = distributed.init_from_env(device)
     env_seed = cfg.seed + 1000 * rank_info.rank  # ranks explore different episodes

@@ -15,7 +15,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from apps.common import Task, quiet_warp, resolve_run, start_runner
+from apps.common import Task, apply_tf32, quiet_warp, resolve_run, start_runner
 from apps.experiment import method_flags
 from apps.mps import apply_blocking_sync
 from apps.tasks import get_task
@@ -98,6 +98,7 @@ def run_pack(cfg: PackConfig, extra: list[str]) -> list[dict[str, float]]:
         device = resolve_run(c, task)
     if cfgs[0].blocking_sync:
         apply_blocking_sync(device)
+    apply_tf32(device, cfgs[0].tf32)  # the runs agree on it (check_compatible)
     quiet_warp(cfgs[0].verbose)
     pack = build_pack(task, cfgs, device, progress=cfg.progress)
     try:

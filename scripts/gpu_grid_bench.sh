@@ -4,7 +4,7 @@
 #   quadruped: K = 1 4 8 of 1024 envs (processes), K = 4 8 20 (pack); drone: K = 40 of 100 envs (pack, processes
 #   and, where the machine has MPS, processes under MPS, also with --blocking-sync: part dmpsb); the drone grid's
 #   layouts (Vanilla / Random / CL x 5 seeds, --rollout-graph): 5 packs of 3 and 3 of 5 under MPS, one pack of 15
-#   (parts dmix3 dmix5 dmix15);
+#   (parts dmix3 dmix5 dmix15; dmix3t: 5 packs of 3 with --tf32);
 # and one run's throughput (part "drollout": apps.bench_rollout, one drone run's rollout eager and as a CUDA graph,
 # and the stacked rollout of a pack of BENCH_PACK_RUNS=15 drone runs of BENCH_PACK_METHODS="none random cl",
 # with the lines of any host sync that keeps its graph from recording;
@@ -16,7 +16,7 @@
 # same process first. Each JSON goes to $OUT; the table lines to stdout. Stops starting new measurements after
 # SECONDS. A part measured by an earlier call on the same warm machine is skipped (its JSON is kept in
 # /tmp/gpu/bench_done), so every call can be the same command: it goes on where the last one stopped.
-#   [BENCH_ITER=15] [BENCH_WARMUP=5] [BENCH_PARTS="drollout dbuffer single base dbase qproc qmps qpack dpack dmix3 dmix5 dmix15 dproc dmps dmpsb"]
+#   [BENCH_ITER=15] [BENCH_WARMUP=5] [BENCH_PARTS="drollout dbuffer single base dbase qproc qmps qpack dpack dmix3 dmix3t dmix5 dmix15 dproc dmps dmpsb"]
 #   [BENCH_SIZES="1024 4096" (part single)] [BENCH_QPACK="4 8 20"] [BENCH_QMPS="4 8"] [BENCH_TRAIN_ARGS="--ppo.cuda-graph --rollout-graph" (train flags for every run)]
 #   [BENCH_TAG=_graph (JSON name suffix)] [BENCH_BASE_DIR=DIR (parts "base", "dbase")] scripts/gpu_grid_bench.sh SECONDS
 # Device calls: as in scripts/gpu_ladder.sh's header, with this script in place of the ladder.
@@ -31,7 +31,7 @@ done_dir=${BENCH_DONE_DIR:-/tmp/gpu/bench_done}
 mkdir -p "$done_dir"
 
 wanted() {  # name, json: 0 when the part is to run now (listed, budget left, not measured before)
-  case " ${BENCH_PARTS:-drollout dbuffer single base dbase qproc qmps qpack dpack dmix3 dmix5 dmix15 dproc dmps dmpsb} " in *" $1 "*) ;; *) return 1 ;; esac
+  case " ${BENCH_PARTS:-drollout dbuffer single base dbase qproc qmps qpack dpack dmix3 dmix3t dmix5 dmix15 dproc dmps dmpsb} " in *" $1 "*) ;; *) return 1 ;; esac
   if [ -f "$done_dir/$2" ]; then echo "$1: measured by an earlier call ($2)"; return 1; fi
   if [ $((SECONDS - start)) -ge "$budget" ]; then echo "$1: skipped (budget spent)"; return 1; fi
 }
@@ -90,6 +90,7 @@ mix=(--task drone --runs 15 --methods none random cl --pack)
 graph=(-- --track split_s --rollout-graph)
 if command -v nvidia-cuda-mps-control > /dev/null; then
   part dmix3 "${mix[@]}" --pack-size 3 --mps "${graph[@]}"
+  part dmix3t "${mix[@]}" --pack-size 3 --mps "${graph[@]}" --tf32  # the same in TF32
   part dmix5 "${mix[@]}" --pack-size 5 --mps "${graph[@]}"
 fi
 part dmix15 "${mix[@]}" "${graph[@]}"

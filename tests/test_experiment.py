@@ -200,6 +200,28 @@ def test_blocking_sync_sets_the_primary_context_flag_of_the_runs_gpu():
     apply_blocking_sync("cpu")  # no driver is loaded for the CPU (this machine has none)
 
 
+def test_tf32_switches_torchs_cuda_matmuls_only_for_a_cuda_run():
+    """--tf32: torch's CUDA matmul and cuDNN TF32 switches on for a CUDA run (the switches need no GPU to be set),
+    untouched for a CPU run or without the flag; the train CLI takes the flag and saves it with the run."""
+    import torch
+
+    from apps.common import apply_tf32
+    from apps.train_drone import DroneTrainConfig
+    from learn.config import parse_cli
+
+    saved = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32  # process-wide switches
+    try:
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
+        apply_tf32("cpu", True)
+        apply_tf32("cuda:0", False)
+        assert not torch.backends.cuda.matmul.allow_tf32 and not torch.backends.cudnn.allow_tf32
+        apply_tf32("cuda:1", True)
+        assert torch.backends.cuda.matmul.allow_tf32 and torch.backends.cudnn.allow_tf32
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = saved
+    assert parse_cli(DroneTrainConfig, ["--tf32"]).tf32 and not DroneTrainConfig().tf32
+
+
 def test_a_torchrun_rank_sets_its_own_gpu(monkeypatch):
     """--blocking-sync under torchrun: the flag goes to the rank's GPU (cuda:LOCAL_RANK), known before the
     process group exists; a single process keeps its device, and the CPU stays the CPU."""
