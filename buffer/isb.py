@@ -345,7 +345,7 @@ class InitialStateBuffer(RunnerHooks):
             self.isb_labels.copy_(labels)
         else:
             self.isb, self.isb_labels = states.clone(), labels.clone()
-        self._restarts.sync()
+        self._restarts.sync(self)
 
     def _critic_values(self, obs: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():

@@ -72,7 +72,7 @@ class Restarts:
         """[R, n]: where the env's run's ISB begins in ``states``."""
         self.states = torch.zeros(0, first.isb.shape[1], device=self.device)
         """The active members' ISBs one after another (copied in by ``sync``)."""
-        self.sizes: list[int] = []
+        self.sizes: list[int] | None = None
         """Per member, the ISB size it restarts from (0: none)."""
         self.t = 0
         """The next step's row (host-side, like ``_roll.t``, which it keeps in step)."""
@@ -88,21 +88,27 @@ class Restarts:
             out[k] = t
         return out
 
-    def sync(self) -> None:
-        """Take in the members' current ISBs (after their selections, a resume): sizes, offsets, the states. A
-        new total size allocates anew (the hooks' graph key moved with it: a rollout graph records again)."""
-        self.sizes = [isb.isb.shape[0] if isb.cfg.buffer != "none" else 0 for _, isb in self.members]
-        self._every_block = len(self.members) == self.runs and all(self.sizes)  # no envs to mask out
-        total = sum(self.sizes)
-        if total != self.states.shape[0]:
-            self.states = torch.zeros(total, self.states.shape[1], device=self.device)
-        start = 0
-        for (k, isb), size in zip(self.members, self.sizes, strict=True):
+    def sync(self, changed: object | None = None) -> None:
+        """Take in the members' current ISBs (after a selection, a resume): sizes, offsets, the states. With the
+        sizes as before, only ``changed``'s states are copied when it is given (a member's own selection);
+        otherwise every member's. A new total size allocates anew (the hooks' graph key moved with it: a rollout
+        graph records again)."""
+        sizes = [isb.isb.shape[0] if isb.cfg.buffer != "none" else 0 for _, isb in self.members]
+        starts = [sum(sizes[:i]) for i in range(len(sizes))]
+        if sizes == self.sizes and changed is not None:
+            i = next(i for i, (_, isb) in enumerate(self.members) if isb is changed)
+            if sizes[i]:
+                self.states[starts[i] : starts[i] + sizes[i]] = changed.isb
+            return
+        self.sizes = sizes
+        self._every_block = len(self.members) == self.runs and all(sizes)  # no envs to mask out
+        if sum(sizes) != self.states.shape[0]:
+            self.states = torch.zeros(sum(sizes), self.states.shape[1], device=self.device)
+        for (k, isb), size, start in zip(self.members, sizes, starts, strict=True):
             self.active[k] = size > 0
             self.offsets[k] = start
             if size:
                 self.states[start : start + size] = isb.isb
-            start += size
 
     def begin(self) -> None:
         """Before a rollout's first step."""

@@ -69,9 +69,13 @@ def test_a_packs_restarts_by_hand():
     assert b.episode_from_isb.tolist() == [False, False, True]  # ended, restarted at the nominal start
     assert a._roll.from_nominal[0].tolist() == [True] * 3 and b._roll.from_nominal[0].tolist() == [False] * 3
     assert a._roll.t == b._roll.t == restarts.t == 1
-    b.isb = torch.tensor([[30.0]])  # a new selection of b: the restarts take it in when told
-    restarts.sync()
-    assert restarts.states.flatten().tolist() == [10.0, 11.0, 30.0] and restarts.sizes == [2, 1]
+    a.isb = torch.tensor([[12.0], [13.0]])  # a's next selection, same size: only its rows are copied
+    restarts.sync(a)
+    assert restarts.states.flatten().tolist() == [12.0, 13.0, 20.0, 21.0, 22.0]
+    b.isb = torch.tensor([[30.0]])  # a new size: every member's rows, offsets anew
+    restarts.sync(b)
+    assert restarts.states.flatten().tolist() == [12.0, 13.0, 30.0] and restarts.sizes == [2, 1]
+    assert restarts.offsets[2].tolist() == [2] * 3
 
 
 @pytest.mark.parametrize("prob", [0.5, 1.0])
