@@ -292,6 +292,7 @@ class InitialStateBuffer(RunnerHooks):
         counts = restart_counts(storage.dones, r.from_nominal[:steps], self.episode_from_isb)
         self._last_rollout = tuple(counts.tolist())
         r.clear()
+        self._restarts.begin()  # rows from 0 again, also where hooks are driven by hand
         self.iteration += 1
         if (
             self.cfg.isb_log_every > 0
@@ -466,7 +467,7 @@ class InitialStateBuffer(RunnerHooks):
             "visited": self.visited.state_dict(),
             "isb": self.isb,
             "isb_labels": self.isb_labels,
-            "episode_from_isb": self.episode_from_isb,
+            "episode_from_isb": self.episode_from_isb.clone(),  # in a pack a view of all runs' flags
             "generator": self.generator.get_state(),
             "device_generator": self.device_generator.get_state(),
             "iteration": torch.tensor(self.iteration),

@@ -106,9 +106,11 @@ class Restarts:
             self.states = torch.zeros(sum(sizes), self.states.shape[1], device=self.device)
         for (k, isb), size, start in zip(self.members, sizes, starts, strict=True):
             self.active[k] = size > 0
-            self.offsets[k] = start
+            self.offsets[k] = start if size else 0
             if size:
                 self.states[start : start + size] = isb.isb
+            else:  # not drawn while empty: its masked-out rows gather row 0, never past the end
+                self.picks[k].zero_()
 
     def begin(self) -> None:
         """Before a rollout's first step."""

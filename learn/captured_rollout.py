@@ -184,6 +184,7 @@ class CapturedRollout:
             if self.graph is not None:
                 self.recaptures += 1
             self.graph, self._warp_graph, self.key, self.eager_since_key = None, None, key, 0
+            self.synced_before = False  # new per-step work: a one-time sync of its own is forgiven once too
         if self.graph is None and self.failed is None and self.eager_since_key >= EAGER_ROLLOUTS:
             self._capture()
         if self.graph is not None and not self._replay():

@@ -273,3 +273,37 @@ def test_host_sync_sites_name_the_projects_lines_that_synced(monkeypatch):
     assert sites[0].startswith(f"{here}:") and "(synced_op) <- " in sites[0] and "(rollout) <- " in sites[0]
     assert "graph_capture" not in sites[0] and "site-packages" not in sites[0]
     assert warnings.showwarning is not None and graph_capture.host_sync_sites(lambda: None) == []
+
+
+class KeyedHooks(RunnerHooks):
+    """Device-free per-step work whose graph key moves after the rollout ``move_after`` (0-based)."""
+
+    def __init__(self, move_after: int):
+        self.move_after, self.rollouts = move_after, 0
+
+    def steps_graph_safe(self) -> bool:
+        return True
+
+    def graph_key(self) -> tuple:
+        return (self.rollouts > self.move_after,)
+
+    def after_rollout(self, storage, episode_starts) -> None:
+        self.rollouts += 1
+
+
+def test_a_moved_key_forgives_one_sync_again(drone_env, tmp_path, monkeypatch):
+    """A one-time sync is forgiven once per graph key: a sync in the first checked rollout (1), a capture at 3;
+    the key moves after rollout 3, the next checked rollout (4) syncs once more and is forgiven too (new
+    per-step work may have a lazy set-up of its own), and the graph records again at 6."""
+    stand_in = ReplayingCapture(monkeypatch)
+    syncs = {1: 1, 4: 1}
+
+    def host_sync_sites(fn):
+        fn()
+        return ["learn/somewhere.py:1 (f)"] * syncs.get(runner.captured_rollout.rollouts, 0)
+
+    monkeypatch.setattr("learn.captured_rollout.host_sync_sites", host_sync_sites)
+    runner = drone_runner(drone_env, tmp_path, hooks=KeyedHooks(move_after=3), rollout_graph=True)
+    runner.cfg.iterations = 7
+    runner.learn()
+    assert stand_in.captures == [3, 6] and runner.captured_rollout.failed is None

@@ -111,6 +111,22 @@ def test_a_packs_restarts_equal_each_runs_own(prob):
         pack.step(None, dones)  # a pack's rows are the rollout's, no more
 
 
+def test_an_empty_isb_after_a_full_one_restarts_nothing_and_gathers_in_range():
+    """A member whose ISB is empty (never filled, or emptied by its last selection) behind one with states: its
+    envs are never restored and its rows gather within the states (no index past the end)."""
+    a, c = member([1.0, 2.0], 1.0, seed=3), member([5.0, 6.0, 7.0], 1.0, seed=4)
+    rec = Recorder()
+    restarts = Restarts([(0, a), (1, c)], runs=2, n=N, writer=rec)
+    restarts.step(None, torch.ones(2 * N, dtype=torch.bool))  # c draws picks up to 2 into its rows
+    c.isb = torch.zeros(0, 1)  # c's next selection found nothing
+    restarts.sync(c)
+    assert restarts.sizes == [2, 0] and restarts.states.shape[0] == 2
+    restarts.begin()
+    restarts.step(None, torch.ones(2 * N, dtype=torch.bool))
+    _, states, mask = rec.writes[-1]
+    assert mask.tolist() == [True] * N + [False] * N and set(states[:N, 0].tolist()) <= {1.0, 2.0}
+
+
 def test_bad_restarts_are_refused():
     a = member([1.0], 1.0, seed=0)
     with pytest.raises(ValueError, match="distinct members"):
