@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from apps.common import quiet_warp
-from apps.experiment import method_flags
+from apps.experiment import check_methods, deal, dealt_runs, method_flags
 from apps.mps import check_mps_available, mps_daemon
 from apps.tasks import get_task
 from learn.config import cli
@@ -92,17 +92,9 @@ def validate(cfg: BenchGridConfig) -> None:
         raise ValueError(f"need 1 <= warmup < iterations, got {cfg.warmup}, {cfg.iterations}")
     if cfg.pack_size is not None and (cfg.pack_size < 1 or not cfg.pack):
         raise ValueError(f"--pack-size needs --pack and a positive size, got {cfg.pack_size}")
-    if not cfg.methods:
-        raise ValueError("need at least one method")
-    for method in cfg.methods:
-        method_flags(method)
+    check_methods(cfg.methods)
     if cfg.mps:
         check_mps_available()
-
-
-def run_names(cfg: BenchGridConfig, k: int) -> list[str]:
-    """The k runs' names, ``<method>_s<seed>``: the methods dealt in turn, seeds 0..k-1."""
-    return [f"{cfg.methods[i % len(cfg.methods)]}_s{i}" for i in range(k)]
 
 
 def _run_flags(cfg: BenchGridConfig, num_envs: int) -> list[str]:
@@ -137,14 +129,13 @@ def _start(cmd: list[str], log: Path, env: dict) -> subprocess.Popen:
 def measure_group(
     cfg: BenchGridConfig, k: int, device: str, num_envs: int, extra: list[str], env: dict
 ) -> dict:
-    """Run k runs (``run_names``) side by side to the end: k processes, or packs of up to ``cfg.pack_size`` runs
-    (all k in one by default); their throughput figures."""
-    names, runs = run_names(cfg, k), []
+    """Run k runs (``apps.experiment.dealt_runs`` of the methods) side by side to the end: k processes, or packs of
+    up to ``cfg.pack_size`` runs (all k in one by default; ``apps.experiment.deal``); their throughput figures."""
+    names, runs = dealt_runs(cfg.methods, k), []
     with tempfile.TemporaryDirectory() as tmp:
         if cfg.pack:
-            n_packs = -(-k // (cfg.pack_size or k))
-            for j in range(n_packs):
-                members, log = names[j::n_packs], Path(tmp) / f"pack{j}.log"
+            for j, members in enumerate(deal(names, cfg.pack_size or k)):
+                log = Path(tmp) / f"pack{j}.log"
                 proc = _start(pack_command(cfg, device, num_envs, members, Path(tmp), extra), log, env)
                 runs += [_Run(name, proc, Path(tmp) / name / "metrics.jsonl", log) for name in members]
         else:

@@ -23,7 +23,7 @@ from typing import Literal
 import torch
 import warp as wp
 
-from apps.experiment import method_flags
+from apps.experiment import check_methods, dealt_runs
 from learn.captured_rollout import EAGER_ROLLOUTS, CapturedRollout, rollout_graph_blocker
 from learn.config import cli
 from learn.graph_capture import host_sync_sites
@@ -43,8 +43,8 @@ class BenchRolloutConfig:
     iterations: int = 3
     """Training iterations timed per setting (after one warm-up iteration)."""
     pack_runs: int = 0
-    """Also a pack of this many Vanilla runs of ``num_envs`` envs each (``learn.pack``, one stacked rollout):
-    ``pack_launches_per_step`` (per env step of all its runs; R runs alone launch R x ``launches_per_step``),
+    """Also a pack of this many runs of ``pack_methods`` with ``num_envs`` envs each (``learn.pack``, one stacked
+    rollout): ``pack_launches_per_step`` (per env step of all its runs; R runs alone launch R x ``launches_per_step``),
     ``pack_collect_eager`` and on CUDA ``pack_collect_graph`` [env-steps/s of all runs]. 0: no pack."""
     pack_methods: tuple[str, ...] = ("none",)
     """The pack's runs' methods, dealt in turn (``none random cl``: a pack of the drone grid's ``apps.experiment
@@ -193,8 +193,8 @@ def task_run(cfg: BenchRolloutConfig, device: str):
 
 
 def bench_pack(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
-    """A pack of ``cfg.pack_runs`` runs of ``cfg.pack_methods`` (seeds 0..R-1), set up as ``apps.train_pack`` sets up a grid's
-    pack, after one warm-up iteration: ``pack_launches_per_step`` (its eager rollout), ``pack_collect_eager``
+    """A pack of ``cfg.pack_runs`` runs of ``cfg.pack_methods`` (seeds 0..R-1), set up as ``apps.train_pack``
+    sets up a grid's pack, after one warm-up iteration: ``pack_launches_per_step`` (its eager rollout), ``pack_collect_eager``
     and, on CUDA, ``pack_collect_graph`` [env-steps/s of all runs: the rollout's device work, best of
     ``cfg.iterations``], or ``pack_rollout_graph_error``."""
     from apps.tasks import get_task
@@ -202,7 +202,7 @@ def bench_pack(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
 
     task = get_task(cfg.task)
     with tempfile.TemporaryDirectory() as out:
-        names = [f"{cfg.pack_methods[i % len(cfg.pack_methods)]}_s{i}" for i in range(cfg.pack_runs)]
+        names = dealt_runs(list(cfg.pack_methods), cfg.pack_runs)
         pack_cfg = PackConfig(
             task=cfg.task, runs=names, out=Path(out), iterations=1, device=device, progress=False
         )
@@ -215,15 +215,18 @@ def bench_pack(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
         pack.learn()  # warm-up: compiles, sets up cuBLAS; the graph's warm-up rollout
         samples = pack.storage.num_steps * pack.env.num_envs
 
+        def cleared(result):  # the runs' storages emptied after a rollout that filled them
+            for runner in pack.runners:
+                runner.storage.clear()
+            return result
+
         def rate(fn) -> float:
             times = []
             for _ in range(cfg.iterations + 1):  # the first: a capture, or a graph's first launch
                 t0 = time.perf_counter()
                 fn()
                 wp.synchronize_device(device)
-                times.append(time.perf_counter() - t0)
-                for runner in pack.runners:
-                    runner.storage.clear()
+                times.append(cleared(time.perf_counter() - t0))
             return samples / min(times[1:])
 
         launches = count_launches(pack.collect, device) / pack.storage.num_steps
@@ -233,10 +236,8 @@ def bench_pack(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
             "pack_launches_per_step": launches,
             "pack_collect_eager": rate(pack.collect),
         }
-        sites = host_sync_sites(pack.collect)
+        sites = cleared(host_sync_sites(pack.collect))
         res["pack_collect_eager_syncs"], res["pack_collect_eager_sync_sites"] = len(sites), sites[:5]
-        for runner in pack.runners:
-            runner.storage.clear()
         if pack.captured is not None:
             pack.captured.eager_since_key = EAGER_ROLLOUTS  # the eager rollouts above were its warm-up
             res["pack_collect_graph"] = rate(pack.captured.run)
@@ -276,10 +277,7 @@ def validate(cfg: BenchRolloutConfig) -> None:
     if cfg.num_envs <= 0 or cfg.iterations <= 0 or cfg.pack_runs < 0:
         raise ValueError(f"need num_envs, iterations >= 1 and pack_runs >= 0, got {cfg.num_envs}, "
                          f"{cfg.iterations}, {cfg.pack_runs}")  # fmt: skip
-    if not cfg.pack_methods:
-        raise ValueError("need at least one pack method")
-    for method in cfg.pack_methods:
-        method_flags(method)  # an unknown method is a one-line error here, not after the first compile
+    check_methods(cfg.pack_methods)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -67,6 +67,26 @@ def method_flags(method: str) -> list[str]:
     return flags
 
 
+def check_methods(methods) -> None:
+    """One-line ValueError for no methods or an unknown one (``method_flags``), before anything compiles."""
+    if not methods:
+        raise ValueError("need at least one method")
+    for method in methods:
+        method_flags(method)
+
+
+def dealt_runs(methods: list[str], k: int) -> list[str]:
+    """k run names ``<method>_s<seed>``, seeds 0..k-1, the methods dealt in turn (the benchmarks' mixed grids)."""
+    return [f"{methods[i % len(methods)]}_s{i}" for i in range(k)]
+
+
+def deal(names: list[str], size: int) -> list[list[str]]:
+    """``names`` in as few packs of at most ``size`` as hold them, dealt in turn: grid order (methods outer,
+    seeds inner) gives every pack a mix of methods, so the packs take alike."""
+    n_packs = -(-len(names) // size)
+    return [names[k::n_packs] for k in range(n_packs)]
+
+
 def iterations_done(run_dir: Path) -> int:
     """Last iteration a run logged (0 when it has not started)."""
     records = read_metrics(run_dir / "metrics.jsonl") if (run_dir / "metrics.jsonl").exists() else []
@@ -92,8 +112,7 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
         raise ValueError("need parallel >= 1, pack >= 1, iterations >= 1 and at least one method and seed")
     if min(cfg.seeds) < 0 or len(set(cfg.seeds)) != len(cfg.seeds):
         raise ValueError(f"seeds must be distinct and >= 0, got {cfg.seeds}")
-    for m in cfg.methods:
-        method_flags(m)
+    check_methods(cfg.methods)
     if cfg.mps:
         check_mps_available()
     jobs = []
@@ -142,9 +161,7 @@ def pack_jobs(cfg: ExperimentConfig, names: list[str], extra: list[str]) -> list
         by_start.setdefault(start_iteration(name), []).append(name)
     jobs = []
     for group in by_start.values():
-        n_packs = -(-len(group) // cfg.pack)  # dealt in turn: each pack a mix of methods
-        for k in range(n_packs):
-            members = group[k::n_packs]
+        for members in deal(group, cfg.pack):
             cmd = [sys.executable, "-m", "apps.train_pack", "--task", cfg.task, "--iterations", str(cfg.iterations),
                    "--out", str(cfg.out), "--no-progress", "--runs", *members, "--", *extra]  # fmt: skip
             jobs.append(("+".join(members), cmd, cfg.out / "packs" / f"{members[0]}.log"))

@@ -207,9 +207,7 @@ class CapturedRollout:
             sites = host_sync_sites(owner.collect)
             if sites:
                 why = f"the eager rollout synchronised with the host {len(sites)} times, first at {sites[0]}"
-                if (
-                    not self.synced_before
-                ):  # maybe a first use (a lazy set-up): the next rollout is checked too
+                if not self.synced_before:  # maybe a first use (a lazy set-up): check the next one too
                     self.synced_before = True
                     _note(f"{why}; the next rollout is checked again")
                     return

@@ -23,7 +23,8 @@ def count_host_syncs(fn) -> int:
     return len(host_sync_sites(fn))
 
 
-_PROJECT = Path(__file__).resolve().parents[1]
+_HERE = Path(__file__).resolve()
+_PROJECT = _HERE.parents[1]
 
 SYNC_WARNING = "called a synchronizing CUDA operation"
 """The text of torch's sync debug warning (c10's ``warn_or_error_on_sync``); other warnings are not syncs."""
@@ -36,7 +37,7 @@ def _project_frames(stack: list[traceback.FrameSummary], depth: int = 3) -> str:
     def ours(frame: traceback.FrameSummary) -> Path | None:
         path = Path(frame.filename).resolve()
         inside = path.is_relative_to(_PROJECT) and "site-packages" not in path.parts
-        return path.relative_to(_PROJECT) if inside and path != Path(__file__).resolve() else None
+        return path.relative_to(_PROJECT) if inside and path != _HERE else None
 
     frames = [(ours(f), f) for f in stack]
     mine = [(rel, f) for rel, f in frames if rel is not None][-depth:][::-1]

@@ -109,10 +109,9 @@ class OnPolicyRunner:
         ``begin_rollout``: fixed addresses, for ``learn.captured_rollout``; a pack makes them views of its own)."""
         self.last_eval: dict[str, float] = {}
         self.hooks.bind(self)
+        # a run of a pack (an env block) rolls out in its pack's rollout, which the pack may record instead
         graph = runner_cfg.rollout_graph and not getattr(env, "rolls_out_in_pack", False)
-        self.captured_rollout = (
-            captured_rollout_for(self) if graph else None
-        )  # a pack's run: the pack's rollout
+        self.captured_rollout = captured_rollout_for(self) if graph else None
 
     # --- rollout ------------------------------------------------------------------------------------------------
     @torch.no_grad()

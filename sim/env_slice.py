@@ -109,9 +109,7 @@ class EnvSlice:
                 raise ValueError("restore: a pack's env blocks restore new episodes only")
             self.shared.write(self.sl, states, mask)
             return
-        if (
-            self._own_restore is None
-        ):  # batched-env-sized inputs, allocated once; the other blocks stay unmarked
+        if self._own_restore is None:  # batched-env-sized, allocated once; the other blocks stay unmarked
             self._own_restore = SharedRestore(self.base)
         self._own_restore.write(self.sl, states, mask)
         self._own_restore.flush(new_episode)

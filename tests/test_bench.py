@@ -117,10 +117,10 @@ def test_bench_grid_pack_holds_the_runs_in_one_process(tmp_path):
 def test_bench_grid_packs_of_a_size_deal_the_methods(tmp_path, capsys):
     """--pack --pack-size 2 --methods none random over 3 runs: two pack processes (none_s0 + none_s2, random_s1),
     every run's iterations counted; a size without --pack, or an unknown method, is a one-line error."""
-    from apps.bench_grid import BenchGridConfig, main, run_names
+    from apps.bench_grid import main
+    from apps.experiment import dealt_runs
 
-    assert run_names(BenchGridConfig(methods=["none", "random", "cl"]), 4) == ["none_s0", "random_s1", "cl_s2",
-                                                                            "none_s3"]  # fmt: skip
+    assert dealt_runs(["none", "random", "cl"], 4) == ["none_s0", "random_s1", "cl_s2", "none_s3"]
     out = tmp_path / "packs.json"
     main(["--task", "drone", "--runs", "3", "--pack", "--pack-size", "2", "--methods", "none", "random",
           "--num-envs", "8", "--iterations", "3", "--warmup", "1", "--device", "cpu", "--no-floor", "--out",

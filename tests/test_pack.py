@@ -129,17 +129,22 @@ def test_packed_quadruped_runs_equal_the_runs_alone(tmp_path):
         _same_run(tmp_path / "alone" / name, tmp_path / "packed" / name)
 
 
-def _drone_pack(out, runs, *flags):
-    """A pack of drone runs as apps.train_pack builds it, on the CPU."""
+def _pack(task_name, out, runs, flags, iterations=6):
+    """A pack of the task's runs as apps.train_pack builds it, on the CPU."""
     from apps.tasks import get_task
     from apps.train_pack import PackConfig, build_pack, run_config
 
-    task = get_task("drone")
-    cfg = PackConfig(task="drone", runs=runs, out=out, iterations=6, device="cpu", progress=False)
-    cfgs = [run_config(task, cfg, name, [*FLAGS, *flags]) for name in runs]
+    task = get_task(task_name)
+    cfg = PackConfig(task=task_name, runs=runs, out=out, iterations=iterations, device="cpu", progress=False)
+    cfgs = [run_config(task, cfg, name, flags) for name in runs]
     for c in cfgs:
         task.prepare(c, "cpu")
     return build_pack(task, cfgs, "cpu", progress=False)
+
+
+def _drone_pack(out, runs, *flags):
+    """A pack of drone runs (``FLAGS``) as apps.train_pack builds it, on the CPU."""
+    return _pack("drone", out, runs, [*FLAGS, *flags])
 
 
 def _rollout_footprint_changes(pack, iterations: int) -> list[list[str]]:
@@ -236,17 +241,8 @@ def test_a_quadruped_packs_rollout_changes_nothing_on_the_host(tmp_path):
     restarts (written into the shared restore, one masked FK and solver reset of the batched model per step
     that restored; 10-step episodes, so that some end) it changes no host-side state of the pack or its runs
     over 3 iterations."""
-    from apps.tasks import get_task
-    from apps.train_pack import PackConfig, build_pack, run_config
-
-    task = get_task("quadruped")
-    names = ["none_s0", "random_s1"]
-    cfg = PackConfig(task="quadruped", runs=names, out=tmp_path, iterations=3, device="cpu", progress=False)
     flags = [*QUAD_FLAGS, "--ppo.num-steps-per-env", "24", "--env.episode-length-s", "0.2"]  # fmt: skip
-    cfgs = [run_config(task, cfg, name, flags) for name in names]
-    for c in cfgs:
-        task.prepare(c, "cpu")
-    pack = build_pack(task, cfgs, "cpu", progress=False)
+    pack = _pack("quadruped", tmp_path, ["none_s0", "random_s1"], flags, iterations=3)
     assert len(pack.packed) == 1 and pack.unpacked == [
         pack.runners[0]
     ]  # the ISB run restarts through the pack

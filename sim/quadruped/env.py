@@ -660,7 +660,7 @@ class QuadrupedEnv(WarpVecEnv):
         for name, n in zip(K.DIVERGED_CAUSES, new[1:], strict=True):
             out[f"env/diverged_{name}"] = float(n)
         if self.curriculum.enabled:
-            out["env/terrain_level"] = float(host[-1]) / len(range(self.num_envs)[envs])
+            out["env/terrain_level"] = float(host[-1]) / counts.shape[0]  # per env of the block
         return out
 
     def episode_metrics(self, outcome: torch.Tensor, steps: torch.Tensor) -> dict[str, torch.Tensor]:
