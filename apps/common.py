@@ -15,6 +15,7 @@ from buffer.isb import InitialStateBuffer, validate_buffer
 from learn import distributed
 from learn.config import parse_cli, save_config, to_dict
 from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT, OnPolicyRunner, RunnerConfig
+from learn.stop import STOPPED_EXIT_CODE
 from sim.protocol import resolve_device
 
 
@@ -182,6 +183,8 @@ def train(cfg: Any, task: Task) -> dict[str, float]:
     summary = {k: v for k, v in {**final, **runner.last_eval}.items() if k.startswith(("eval/", "train/"))}
     if rank_info.is_main:
         print("final:", " ".join(f"{k}={v:.4g}" for k, v in summary.items() if v is not None), flush=True)
+    if runner.stopped:  # SIGTERM: checkpointed, resumable; the exit code says it did not finish
+        sys.exit(STOPPED_EXIT_CODE)
     return final
 
 

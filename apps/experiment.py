@@ -25,6 +25,7 @@ from buffer.strategies import STRATEGIES as BUFFERS
 from learn.config import cli
 from learn.io import read_metrics
 from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT
+from learn.stop import STOPPED_EXIT_CODE
 
 TAGS = {
     "argpartition": ["--cl-authors-argpartition"],
@@ -182,7 +183,9 @@ def _drain(cfg: ExperimentConfig, jobs: list, running: list, failed: list[str], 
             name, proc, t0 = item
             if proc.poll() is not None:
                 running.remove(item)
-                status = "done" if proc.returncode == 0 else f"FAILED (exit {proc.returncode}, see its log)"
+                status = {0: "done", STOPPED_EXIT_CODE: "stopped by SIGTERM, checkpointed (resumable)"}.get(
+                    proc.returncode, f"FAILED (exit {proc.returncode}, see its log)"
+                )
                 print(f"{name}: {status} in {time.time() - t0:.0f} s", flush=True)
                 if proc.returncode != 0:
                     failed.append(name)

@@ -22,6 +22,7 @@ from apps.tasks import get_task
 from learn.config import cli, parse_cli, to_dict
 from learn.pack import RunPack, TorchRng
 from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT
+from learn.stop import STOPPED_EXIT_CODE
 from sim.env_slice import EnvSlice, SharedRestore
 
 PER_RUN = ("seed", "out", "resume", "isb", "progress")
@@ -102,9 +103,12 @@ def run_pack(cfg: PackConfig, extra: list[str]) -> list[dict[str, float]]:
     quiet_warp(cfgs[0].verbose)
     pack = build_pack(task, cfgs, device, progress=cfg.progress)
     try:
-        return pack.learn()
+        records = pack.learn()
     finally:
         pack.close()
+    if pack.stopped:  # SIGTERM: every run checkpointed, resumable; the exit code says they did not finish
+        sys.exit(STOPPED_EXIT_CODE)
+    return records
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import time
+from collections.abc import Callable
 
 import torch
 from tqdm import tqdm
@@ -31,6 +32,7 @@ from learn.captured_rollout import captured_rollout_for
 from learn.hooks import HookGroup
 from learn.runner import OnPolicyRunner
 from learn.stacked import StackedPolicy
+from learn.stop import stop_on_sigterm
 from learn.storage import RolloutStorage
 from sim.env_slice import EnvSlice
 
@@ -190,21 +192,32 @@ class RunPack:
             tensors.update({f"run{k}.{name}": t for name, t in runner.graph_tensors().items()})
         return tensors
 
-    def learn(self) -> list[dict[str, float]]:
-        """Train every run to its iteration target; each run's last record."""
+    def learn(self, on_iteration: Callable[[list[dict]], None] | None = None) -> list[dict[str, float]]:
+        """Train every run to its iteration target (or to a clean stop on SIGTERM: ``learn.stop``, every run
+        checkpointed); each run's last record. ``on_iteration`` sees the runs' records after every iteration."""
         self._each(lambda r: r.open_logs())
         total, first = self.runners[0].cfg.iterations, self.runners[0]
         bar = tqdm(total=total, initial=first.iteration, disable=not self.progress, dynamic_ncols=True)
         records: list[dict[str, float]] = [{} for _ in self.runners]
-        while first.iteration < total:
-            t0 = time.perf_counter()
-            stats = self.rollout()
-            rollout_s = time.perf_counter() - t0
-            records = self._each(lambda r, st, s=rollout_s: r.finish_iteration(st, s), stats)
-            bar.update(1)
+        with stop_on_sigterm() as stop:
+            while first.iteration < total and not stop.requested:
+                t0 = time.perf_counter()
+                stats = self.rollout()
+                rollout_s = time.perf_counter() - t0
+                records = self._each(lambda r, st, s=rollout_s: r.finish_iteration(st, s), stats)
+                bar.update(1)
+                if on_iteration is not None:
+                    on_iteration(records)
         bar.close()
+        if stop.requested and first.iteration < total:
+            self._each(lambda r: r.stop_cleanly())
         self._each(lambda r: r.sync_logs())
         return records
+
+    @property
+    def stopped(self) -> bool:
+        """Stopped by SIGTERM before the last iteration."""
+        return self.runners[0].stopped
 
     def close(self) -> None:
         self._each(lambda r: r.close_logs())

@@ -23,6 +23,7 @@ from learn.io import load_checkpoint, save_checkpoint
 from learn.loggers import LoggerName, RunLoggers, check_logger
 from learn.ppo import PPO, PPOConfig, build_policy
 from learn.stacked import StackedPolicy
+from learn.stop import stop_on_sigterm
 from learn.storage import RolloutStorage
 from sim.protocol import LogMetrics, Stateful, VecEnv
 
@@ -99,6 +100,8 @@ class OnPolicyRunner:
             ppo_cfg.num_steps_per_env, env.num_envs, env.num_obs, env.num_actions, self.device, state_dim
         )
         self.iteration = 0
+        self.saved_iteration = -1  # the iteration of the last checkpoint written
+        self.stopped = False  # stopped by SIGTERM before the last iteration (``learn.stop``)
         self.metrics_log: RunLoggers | None = None  # opened by learn(), after a resume picked the iteration
         self._resumed = False
         # envs that expose their reward terms (the quadruped) get legged_gym's per-term episode log
@@ -194,17 +197,29 @@ class OnPolicyRunner:
             total=total, initial=self.iteration, disable=not (self.cfg.progress and main), dynamic_ncols=True
         )
         record: dict[str, float] = {}
-        while self.iteration < total:
-            t0 = time.perf_counter()
-            stats = self.rollout()
-            record = self.finish_iteration(stats, time.perf_counter() - t0)
-            bar.set_postfix(self._postfix(record), refresh=False)
-            bar.update(1)
-            if on_iteration is not None:
-                on_iteration(record)
+        with stop_on_sigterm(self.dist.world_size == 1) as stop:  # under torchrun the ranks would disagree
+            while self.iteration < total and not stop.requested:
+                t0 = time.perf_counter()
+                stats = self.rollout()
+                record = self.finish_iteration(stats, time.perf_counter() - t0)
+                bar.set_postfix(self._postfix(record), refresh=False)
+                bar.update(1)
+                if on_iteration is not None:
+                    on_iteration(record)
         bar.close()
+        if stop.requested and self.iteration < total:
+            self.stop_cleanly()
         self.sync_logs()
         return record
+
+    def stop_cleanly(self) -> None:
+        """After SIGTERM (``learn.stop``): the checkpoint of the iteration just finished, unless it has one."""
+        self.stopped = True
+        if self.dist.is_main and self.saved_iteration != self.iteration:
+            self.save()
+        if self.dist.is_main:
+            print(f"{self.out_dir}: stopped by SIGTERM after iteration {self.iteration}, checkpoint written",
+                  flush=True)  # fmt: skip
 
     def finish_iteration(self, stats: dict[str, float], rollout_s: float) -> dict[str, float]:
         """After a rollout: the PPO update, the iteration's record (logged on rank 0), evaluation and checkpoint
@@ -271,11 +286,12 @@ class OnPolicyRunner:
         }
         self.sync_logs()
         save_checkpoint(path, payload, keep_previous=self.out_dir / PREVIOUS_CHECKPOINT)
+        self.saved_iteration = self.iteration
         return path
 
     def load(self, ck: dict) -> None:
         """Restore everything ``save`` wrote, so that training continues exactly (CPU, fixed seed)."""
-        self.iteration = int(ck["iteration"])
+        self.iteration = self.saved_iteration = int(ck["iteration"])
         self.policy.load_state_dict(ck["policy"])
         self.ppo.load_optimizer(ck["optimizer"], ck["learning_rate"])
         self.hooks.load_state_dict(ck["hooks"])

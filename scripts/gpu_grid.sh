@@ -25,7 +25,7 @@ mps=--mps
 command -v nvidia-cuda-mps-control > /dev/null || { mps=; echo "MPS: no nvidia-cuda-mps-control, runs take turns"; }
 echo "grid: $task, methods [$methods], seeds [$seeds], ${GRID_PARALLEL:-$n_runs} at a time, ${budget}s, into $grid"
 # shellcheck disable=SC2086  # word lists
-timeout -k 20 "$budget" python -m apps.experiment --task "$task" --methods $methods --seeds $seeds --iterations "${GRID_ITERATIONS:-2000}" \
+timeout -k 40 "$budget" python -m apps.experiment --task "$task" --methods $methods --seeds $seeds --iterations "${GRID_ITERATIONS:-2000}" \
   --parallel "${GRID_PARALLEL:-$n_runs}" --pack "${GRID_PACK:-1}" $mps --out "$grid" -- --device "${GRID_DEVICE:-cuda:0}" --no-progress \
   ${GRID_ARGS---eval-every 250 --save-every 10}
 rc=$?

@@ -73,6 +73,9 @@ def main() -> None:
     parser.add_argument("out", type=Path, help="the packed cache (.txz, xz-compressed tar)")
     parser.add_argument("--arch", type=int, default=90, help="CUDA compute capability (90: H100 and H200)")
     parser.add_argument("--num-envs", type=int, default=1024, help="training envs of the GPU runs")
+    parser.add_argument("--settings", nargs="+", choices=sorted(SETTINGS), default=list(SETTINGS),
+                        help="which of the ladder's settings to run (a pack of R runs of N envs: 'paper' at "
+                             "--num-envs R*N, the same Warp modules as the pack's batched env)")  # fmt: skip
     args = parser.parse_args()
     cache = Path(tempfile.mkdtemp(prefix="warp_aot_"))
     os.environ["WARP_CACHE_PATH"] = str(cache)  # before Warp initialises
@@ -83,7 +86,8 @@ def main() -> None:
 
     wp.init()
     launched = record_launches(wp)
-    for name, flags in SETTINGS.items():
+    for name in args.settings:
+        flags = SETTINGS[name]
         with tempfile.TemporaryDirectory() as run_dir:
             # the GPU run's env counts: MuJoCo Warp specialises some kernels on per-world array sizes
             argv = ["--device", "cpu", "--num-envs", str(args.num_envs), "--iterations", "1", "--eval-every", "1",

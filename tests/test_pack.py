@@ -82,6 +82,29 @@ def test_a_packed_grid_resumes_each_run_from_its_checkpoint(alone_and_packed, tm
         _same_run(tmp_path / "alone" / name, tmp_path / "packed" / name)
 
 
+def test_sigterm_stops_a_pack_with_every_run_checkpointed_and_the_resume_equals_the_runs_alone(
+    alone_and_packed, tmp_path
+):
+    """SIGTERM after the pack's first iteration (checkpoints are due every 2): every run checkpoints iteration 1
+    and the pack stops; resumed to 3, each run equals its run alone (nothing repeated, nothing lost)."""
+    import os
+    import signal
+
+    pack = _pack("drone", tmp_path, RUNS, FLAGS, iterations=3)
+    try:
+        pack.learn(on_iteration=lambda records: os.kill(os.getpid(), signal.SIGTERM))
+    finally:
+        pack.close()
+    assert pack.stopped
+    for name in RUNS:
+        assert load_checkpoint(tmp_path / name / "checkpoint.pt")["iteration"] == 1
+        assert [r["iteration"] for r in read_metrics(tmp_path / name / "metrics.jsonl")] == [1]
+    pack_main(["--task", "drone", "--runs", *RUNS, "--out", str(tmp_path), "--iterations", "3", "--device", "cpu",
+               "--no-progress"])  # fmt: skip
+    for name in RUNS:
+        _same_run(alone_and_packed / "alone" / name, tmp_path / name)
+
+
 def test_bad_packs_are_one_line_errors(tmp_path, capsys):
     with pytest.raises(SystemExit, match="is not METHOD_sSEED"):
         pack_main(["--runs", "cl", "--out", str(tmp_path), "--device", "cpu"])

@@ -1,4 +1,5 @@
-"""The user's workflow: config reload, exact resume, corrupt checkpoints, non-finite states, SIGKILL + resume."""
+"""The user's workflow: config reload, exact resume, corrupt checkpoints, non-finite states, SIGKILL + resume,
+SIGTERM's clean stop."""
 
 import json
 import os
@@ -120,6 +121,45 @@ def test_sigkill_then_resume_loses_at_most_one_interval(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     lines = (out / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(line)["iteration"] for line in lines] == list(range(1, 13))
+
+
+def test_sigterm_stops_after_the_iteration_with_a_checkpoint_and_the_resume_repeats_nothing(tmp_path):
+    """SIGTERM (a grid's time limit, a preemption) mid-run: the run ends the iteration in progress, checkpoints it
+    although no periodic checkpoint is due, and exits 143; the resume then continues from the last logged
+    iteration, repeating none."""
+    out = tmp_path / "stopped"
+    args = [sys.executable, "-m", "apps.train_drone", "--device", "cpu", "--track", "circle", "--num-envs", "16",
+            "--ppo.num-steps-per-env", "30", "--iterations", "12", "--save-every", "100", "--eval-every", "0",
+            "--no-progress", "--out", str(out)]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and len(read_metrics(out / "metrics.jsonl")) < 3:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    log = proc.communicate(timeout=120)[0]
+    assert proc.returncode == 143, log[-2000:]
+    done = read_metrics(out / "metrics.jsonl")
+    assert 3 <= len(done) < 12
+    assert load_checkpoint(out / "checkpoint.pt")["iteration"] == len(done)  # no periodic one was due
+    assert f"stopped by SIGTERM after iteration {len(done)}" in log
+    res = subprocess.run([sys.executable, "-m", "apps.train_drone", "--resume", str(out)], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert [r["iteration"] for r in read_metrics(out / "metrics.jsonl")] == list(range(1, 13))
+
+
+def test_the_stop_handler_absorbs_repeated_sigterms_and_is_removed_after_the_loop():
+    from learn.stop import stop_on_sigterm
+
+    before = signal.getsignal(signal.SIGTERM)
+    with stop_on_sigterm() as stop:
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert stop.requested
+        os.kill(os.getpid(), signal.SIGTERM)  # a second one (timeout's, then the grid's) stops no less cleanly
+    assert signal.getsignal(signal.SIGTERM) == before
+    with stop_on_sigterm(enabled=False) as off:
+        assert signal.getsignal(signal.SIGTERM) == before and not off.requested
 
 
 def test_resume_without_checkpoint_is_a_clear_error(tmp_path):
