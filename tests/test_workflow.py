@@ -132,7 +132,9 @@ def test_sigterm_stops_after_the_iteration_with_a_checkpoint_and_the_resume_repe
             "--ppo.num-steps-per-env", "30", "--iterations", "12", "--save-every", "100", "--eval-every", "0",
             "--no-progress", "--out", str(out)]  # fmt: skip
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(
+        args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
     deadline = time.time() + 240
     while time.time() < deadline and len(read_metrics(out / "metrics.jsonl")) < 3:
         time.sleep(0.05)
@@ -156,7 +158,9 @@ def test_the_stop_handler_absorbs_repeated_sigterms_and_is_removed_after_the_loo
     with stop_on_sigterm() as stop:
         os.kill(os.getpid(), signal.SIGTERM)
         assert stop.requested
-        os.kill(os.getpid(), signal.SIGTERM)  # a second one (timeout's, then the grid's) stops no less cleanly
+        os.kill(
+            os.getpid(), signal.SIGTERM
+        )  # a second one (timeout's, then the grid's) stops no less cleanly
     assert signal.getsignal(signal.SIGTERM) == before
     with stop_on_sigterm(enabled=False) as off:
         assert signal.getsignal(signal.SIGTERM) == before and not off.requested
