@@ -35,11 +35,15 @@ python - "$grid" <<'PY'
 import sys
 from pathlib import Path
 from learn.io import read_metrics
+from statistics import median
 for run in sorted(p.parent for p in Path(sys.argv[1]).glob("*/config.json")):
     recs = read_metrics(run / "metrics.jsonl")
     ev = [r for r in recs if "eval/return" in r]
     last = f" eval@{ev[-1]['iteration']} {ev[-1]['eval/return']:.2f}" if ev else ""
-    print(f"{run.name}: iteration {recs[-1]['iteration'] if recs else 0}{last}")
+    tail = recs[-50:]  # the last 50 iterations' median times (in a pack the rollout is the whole pack's)
+    times = "".join(f" {k[5:]} {median(r[k] for r in tail):.3f}" for k in ("time/rollout_s", "time/update_s")
+                    if tail and all(k in r for r in tail))
+    print(f"{run.name}: iteration {recs[-1]['iteration'] if recs else 0}{last}{times}")
 PY
 bring_back() {  # tarball $1 of the files under the grid folder matching the patterns $2...; none: no tarball
   local name=$1; shift
