@@ -5,14 +5,48 @@
 #   typing_extensions may be older than typeguard's >= 4.14);
 # - .gpu/b/anymal.urdf: example-robot-data's ANYmal C without <visual> (sim/quadruped/anymal.py, via $WARP_ISB_ANYMAL_URDF).
 # make-bundle.sh reuses an unchanged bundle and deletes .gpu/ when it rebuilds, so the URDF is written after it.
-#   scripts/gpu_bundle.sh        (then scripts/gpu_ladder.sh on the device; its header has the calls)
+# A device call carries 64 MiB including the working tree: once docs/data grew, the tree (~13 MB) and one of
+# make-bundle's halves (~57 MB) no longer fit together, so the bundle is cut again into parts that fit beside the
+# tree: .gpu/a/part00, .gpu/b/part01, ... (one call each: cp .gpu/?/part* /tmp/gpu/), the last folder also
+# holding install.sh (source it in the last part's call: it joins /tmp/gpu/part* in order) and anymal.urdf.
+#   scripts/gpu_bundle.sh        (then scripts/gpu_grid.sh on the device; its header has the calls)
 set -euo pipefail
 cd "$(git rev-parse --show-toplevel)"
+if [ -f .gpu/cut ]; then rm -rf .gpu; fi  # make-bundle.sh would take the re-cut parts for its halves
 ../shared/gpu/make-bundle.sh tyro==1.0.17 docstring_parser==0.18.0 typeguard==4.7.0 typing_extensions==4.16.0
-${PYTHON:-.venv/bin/python} - <<'PY'
-import shutil, tempfile
+# re-cut the bundle into parts that fit a call beside the tree (8 MiB spare for the call's other files)
+tree=$(git ls-files -z | xargs -0 du -cb | tail -1 | cut -f1)
+part=$(( 64 * 1048576 - tree - 8 * 1048576 ))
+rm -rf .gpu/parts && mkdir .gpu/parts
+cat .gpu/a/part00 .gpu/b/part01 | split -b "$part" -d - .gpu/parts/part
+rm -rf .gpu/a .gpu/b .gpu/c .gpu/d .gpu/e
+letters=(a b c d e)
+n=0
+for f in .gpu/parts/part*; do
+  mkdir -p ".gpu/${letters[$n]}" && mv "$f" ".gpu/${letters[$n]}/"
+  n=$((n + 1))
+done
+rmdir .gpu/parts
+touch .gpu/cut
+cat .gpu/?/part* | xz -t || { echo "the re-cut bundle does not join"; exit 1; }
+last=.gpu/${letters[$((n - 1))]}
+cat > "$last/install.sh" <<'SH'
+# source on the GPU machine in the repo root, in the call that carries the bundle's last part: joins the parts
+# (the earlier calls copied theirs to /tmp/gpu) and puts the packages on PYTHONPATH; a warm machine keeps them.
+if [ ! -d /tmp/gpu/gpusite/warp ]; then
+  mkdir -p /tmp/gpu && cp .gpu/?/part* /tmp/gpu/ &&
+    cat /tmp/gpu/part* | xz -d | tar -x -C /tmp/gpu && rm -f /tmp/gpu/part*
+fi
+export PYTHONPATH=/tmp/gpu/gpusite${PYTHONPATH:+:$PYTHONPATH}
+SH
+${PYTHON:-.venv/bin/python} - "$last/anymal.urdf" <<'PY'
+import shutil, sys, tempfile
 from sim.quadruped.anymal import anymal_urdf_path, urdf_without_visuals
-shutil.copy(urdf_without_visuals(anymal_urdf_path(), tempfile.mkdtemp()), ".gpu/b/anymal.urdf")
+shutil.copy(urdf_without_visuals(anymal_urdf_path(), tempfile.mkdtemp()), sys.argv[1])
 PY
-grep -c "<visual" .gpu/b/anymal.urdf >/dev/null && { echo "anymal.urdf still has <visual>"; exit 1; }
-ls -l .gpu/a .gpu/b
+grep -c "<visual" "$last/anymal.urdf" >/dev/null && { echo "anymal.urdf still has <visual>"; exit 1; }
+echo "tree $tree bytes; $n parts of <= $part bytes; device calls, one per part, then the job:"
+for ((i = 0; i < n - 1; i++)); do
+  echo "  carry [\".gpu/${letters[$i]}\"]: mkdir -p /tmp/gpu && cp .gpu/${letters[$i]}/part* /tmp/gpu/"
+done
+echo "  carry [\"$last\"]: source $last/install.sh && ..."

@@ -3,7 +3,7 @@
 #   out            where results go ($OUT of the device call, /tmp/out elsewhere)
 #   WARP_CACHE_PATH  Warp's kernel cache in /tmp/gpu/warp-cache (it outlives a call while the machine stays warm)
 #   PYTHONPATH     the bundle's /tmp/gpu/gpusite, also when a later call forgot it
-#   WARP_ISB_ANYMAL_URDF  the carried URDF without <visual> (.gpu/b travels with call 2 only)
+#   WARP_ISB_ANYMAL_URDF  the carried URDF without <visual> (it travels with the bundle's last part only)
 # GPU_CACHE_DIR=DIR (or LADDER_CACHE_DIR) restores DIR/warp_cache.txz.part* first: an earlier machine's cache
 # (gpu_cache_out below) or one built on a CPU (scripts/warp_aot_cache.py); it skips minutes of first compile.
 out=${OUT:-/tmp/out}
@@ -15,7 +15,7 @@ if [ -d /tmp/gpu/gpusite ]; then
   case ":${PYTHONPATH:-}:" in *:/tmp/gpu/gpusite:*) ;; *) export PYTHONPATH=/tmp/gpu/gpusite${PYTHONPATH:+:$PYTHONPATH} ;; esac
 fi
 if [ -z "${WARP_ISB_ANYMAL_URDF:-}" ]; then
-  if [ -f .gpu/b/anymal.urdf ]; then mkdir -p /tmp/gpu && cp .gpu/b/anymal.urdf /tmp/gpu/anymal.urdf; fi
+  for f in .gpu/?/anymal.urdf; do [ -f "$f" ] && mkdir -p /tmp/gpu && cp "$f" /tmp/gpu/anymal.urdf; done
   if [ -f /tmp/gpu/anymal.urdf ]; then export WARP_ISB_ANYMAL_URDF=/tmp/gpu/anymal.urdf; fi
 fi
 cache_in=${GPU_CACHE_DIR:-${LADDER_CACHE_DIR:-}}
