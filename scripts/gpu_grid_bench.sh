@@ -17,7 +17,7 @@
 # SECONDS. A part measured by an earlier call on the same warm machine is skipped (its JSON is kept in
 # /tmp/gpu/bench_done), so every call can be the same command: it goes on where the last one stopped.
 #   [BENCH_ITER=15] [BENCH_WARMUP=5] [BENCH_PARTS="drollout dbuffer single base dbase qproc qmps qpack dpack dmix3 dmix3t dmix5 dmix15 dproc dmps dmpsb"]
-#   [BENCH_SIZES="1024 4096" (part single)] [BENCH_QPACK="4 8 20"] [BENCH_QMPS="4 8"] [BENCH_TRAIN_ARGS="--ppo.cuda-graph --rollout-graph" (train flags for every run)]
+#   [BENCH_SIZES="1024 4096" (part single)] [BENCH_QPACK="4 8 20"] [BENCH_QPACK_METHODS="none random obs cl" (dealt to the pack; default Vanilla)] [BENCH_QMPS="4 8"] [BENCH_TRAIN_ARGS="--ppo.cuda-graph --rollout-graph" (train flags for every run)]
 #   [BENCH_TAG=_graph (JSON name suffix)] [BENCH_BASE_DIR=DIR (parts "base", "dbase")] scripts/gpu_grid_bench.sh SECONDS
 # Device calls: as in scripts/gpu_ladder.sh's header, with this script in place of the ladder.
 set -u
@@ -83,7 +83,8 @@ if command -v nvidia-cuda-mps-control > /dev/null; then
 else
   echo "qmps: no nvidia-cuda-mps-control on this machine"
 fi
-part qpack --task quadruped --runs ${BENCH_QPACK:-4 8 20} --pack
+# shellcheck disable=SC2086  # word lists
+part qpack --task quadruped --runs ${BENCH_QPACK:-4 8 20} --pack ${BENCH_QPACK_METHODS:+--methods $BENCH_QPACK_METHODS}
 part dpack --task drone --runs 40 --pack -- --track split_s
 # the drone grid's layouts: Vanilla / Random / CL x 5 seeds as 5 packs of 3, 3 of 5 (under MPS) and one of 15
 mix=(--task drone --runs 15 --methods none random cl --pack)
