@@ -1,16 +1,18 @@
 #!/usr/bin/env bash
 # The paper's grid (issue 15) on the GPU machine, a part of it per lease: apps.experiment trains GRID_METHODS x
-# GRID_SEEDS of GRID_TASK side by side under one CUDA MPS daemon, for at most SECONDS; the runs checkpoint every
-# 10 iterations, so calling it again on the same warm machine resumes them (a finished run is skipped). A run
-# has to finish within one lease: 20 quadruped checkpoints (8 MB each) cannot travel to the next machine, so
-# give a lease as many runs as it can finish (two 1024-env quadruped runs take ~13 minutes of training together on
-# an H100) and start the next lease with the next seeds.
+# GRID_SEEDS of GRID_TASK side by side (under one CUDA MPS daemon where the machine has one) for at most SECONDS;
+# at the limit every run finishes its iteration and checkpoints (SIGTERM, learn.stop), so calling it again on
+# the same warm machine resumes them with nothing lost (a finished run is skipped).
 #   [GRID_TASK=quadruped] [GRID_METHODS="none random obs cl"] [GRID_SEEDS="0"] [GRID_PARALLEL=#runs]
-#   [GRID_PACK=1 (runs per process, apps.train_pack)] [GRID_ITERATIONS=2000] [GRID_ARGS="--eval-every 250 --save-every 10" (empty: no flags)] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
-#   [GPU_CACHE_DIR=DIR] scripts/gpu_grid.sh SECONDS
-# Device calls: 1. carry [".gpu/a", ".gpu/cache"]: mkdir -p /tmp/gpu && cp .gpu/a/part00 /tmp/gpu/ && cp -r .gpu/cache /tmp/gpu/
-# 2. at once, carry [".gpu/b"]: source .gpu/b/install-on-device.sh && GPU_CACHE_DIR=/tmp/gpu/cache GRID_SEEDS=0 \
-#    GRID_METHODS="random cl" scripts/gpu_grid.sh 450     3+. the same on the warm machine, without the install.
+#   [GRID_PACK=1 (runs per process, apps.train_pack)] [GRID_ITERATIONS=2000] [GRID_ARGS="--eval-every 250 --save-every 100" (empty: no flags)] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
+#   [GPU_CACHE_DIR=DIR] [GRID_FERRY_IN=DIR] [GRID_FERRY_OUT=1] scripts/gpu_grid.sh SECONDS
+# To the next machine (scripts/grid_ferry.py): GRID_FERRY_OUT=1 sends the unfinished runs' checkpoints back as
+# ferry_*.txz parts in the files $OUT has left (a quadruped pack of 4 is ~13 parts: the rest follow with
+# `python scripts/grid_ferry.py out GRID $OUT` in short calls); GRID_FERRY_IN=DIR unpacks parts carried there.
+# Device calls: scripts/gpu_bundle.sh prints the bundle's calls (the cache, .gpu/cache from
+# scripts/warp_aot_cache.py, travels with the first); the last one sources the install, then e.g.
+#    GPU_CACHE_DIR=/tmp/gpu/cache GRID_SEEDS=0 GRID_PACK=4 scripts/gpu_grid.sh 520     then the same on the warm
+# machine, without the install.
 # Back in $OUT: grid_runs.tgz (config.json and metrics.jsonl of every run; unpack it under docs/data/ and run
 # python -m apps.report on that folder), grid_logs.tgz (the runs' train.log), the experiment's stdout below.
 set -u
@@ -24,10 +26,11 @@ n_runs=$(( $(wc -w <<< "$methods") * $(wc -w <<< "$seeds") ))
 mps=--mps
 command -v nvidia-cuda-mps-control > /dev/null || { mps=; echo "MPS: no nvidia-cuda-mps-control, runs take turns"; }
 echo "grid: $task, methods [$methods], seeds [$seeds], ${GRID_PARALLEL:-$n_runs} at a time, ${budget}s, into $grid"
+if [ -n "${GRID_FERRY_IN:-}" ]; then python scripts/grid_ferry.py in "$grid" "$GRID_FERRY_IN" || exit 1; fi
 # shellcheck disable=SC2086  # word lists
 timeout -k 40 "$budget" python -m apps.experiment --task "$task" --methods $methods --seeds $seeds --iterations "${GRID_ITERATIONS:-2000}" \
   --parallel "${GRID_PARALLEL:-$n_runs}" --pack "${GRID_PACK:-1}" $mps --out "$grid" -- --device "${GRID_DEVICE:-cuda:0}" --no-progress \
-  ${GRID_ARGS---eval-every 250 --save-every 10}
+  ${GRID_ARGS---eval-every 250 --save-every 100}
 rc=$?
 case $rc in 0) echo "grid: every run finished" ;; 124|137|143) echo "grid: stopped at the time limit" ;;
   *) echo "grid: rc $rc" ;; esac
@@ -55,4 +58,9 @@ bring_back() {  # tarball $1 of the files under the grid folder matching the pat
 bring_back grid_runs.tgz "*/config.json" "*/metrics.jsonl"
 bring_back grid_logs.tgz "*/train.log" packs
 if [ "${GRID_CACHE_OUT:-0}" = 1 ]; then gpu_cache_out; fi
+if [ "${GRID_FERRY_OUT:-0}" = 1 ]; then
+  free=$((8 - $(find "$out" -maxdepth 1 -type f | wc -l)))
+  if [ "$free" -gt 0 ]; then python scripts/grid_ferry.py out "$grid" "$out" --max-files "$free"
+  else echo "ferry: no file left in this call; send the parts with python scripts/grid_ferry.py out $grid \$OUT"; fi
+fi
 echo "gpu_grid done after $SECONDS s"
