@@ -187,7 +187,7 @@ def _drain(cfg: ExperimentConfig, jobs: list, running: list, failed: list[str], 
                     proc.returncode, f"FAILED (exit {proc.returncode}, see its log)"
                 )
                 print(f"{name}: {status} in {time.time() - t0:.0f} s", flush=True)
-                if proc.returncode != 0:
+                if proc.returncode not in (0, STOPPED_EXIT_CODE):  # a stopped run resumes next time
                     failed.append(name)
 
 

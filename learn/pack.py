@@ -208,9 +208,11 @@ class RunPack:
                 bar.update(1)
                 if on_iteration is not None:
                     on_iteration(records)
+            if (
+                stop.requested and first.iteration < total
+            ):  # still inside: a second SIGTERM cannot cut the saves
+                self._each(lambda r: r.stop_cleanly())
         bar.close()
-        if stop.requested and first.iteration < total:
-            self._each(lambda r: r.stop_cleanly())
         self._each(lambda r: r.sync_logs())
         return records
 

@@ -206,9 +206,11 @@ class OnPolicyRunner:
                 bar.update(1)
                 if on_iteration is not None:
                     on_iteration(record)
+            if (
+                stop.requested and self.iteration < total
+            ):  # still inside: a second SIGTERM cannot cut the save
+                self.stop_cleanly()
         bar.close()
-        if stop.requested and self.iteration < total:
-            self.stop_cleanly()
         self.sync_logs()
         return record
 

@@ -33,6 +33,9 @@ def stop_on_sigterm(enabled: bool = True) -> Iterator[StopRequest]:
         yield stop
         return
     previous = signal.getsignal(signal.SIGTERM)
+    if previous is None:  # a handler installed outside Python: cannot be put back, so leave it alone
+        yield stop
+        return
 
     def request(signum, frame) -> None:
         stop.requested = True

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Builds what the GPU machine needs carried (../shared/gpu/README.md), in the ignored folder .gpu/:
-# - the package bundle (.gpu/a/part00, .gpu/b/part01, .gpu/b/install-on-device.sh): Warp, Newton, MuJoCo (Warp)
-#   plus the train apps' pure-Python dependencies the machine lacks (tyro and what it needs; the machine's own
-#   typing_extensions may be older than typeguard's >= 4.14);
-# - .gpu/b/anymal.urdf: example-robot-data's ANYmal C without <visual> (sim/quadruped/anymal.py, via $WARP_ISB_ANYMAL_URDF).
+# - the package bundle: Warp, Newton, MuJoCo (Warp) plus the train apps' pure-Python dependencies the machine
+#   lacks (tyro and what it needs; the machine's own typing_extensions may be older than typeguard's >= 4.14);
+# - anymal.urdf beside the bundle's last part: example-robot-data's ANYmal C without <visual>
+#   (sim/quadruped/anymal.py, via $WARP_ISB_ANYMAL_URDF).
 # make-bundle.sh reuses an unchanged bundle and deletes .gpu/ when it rebuilds, so the URDF is written after it.
 # A device call carries 64 MiB including the working tree: once docs/data grew, the tree (~13 MB) and one of
 # make-bundle's halves (~57 MB) no longer fit together, so the bundle is cut again into parts that fit beside the
@@ -12,14 +12,20 @@
 #   scripts/gpu_bundle.sh        (then scripts/gpu_grid.sh on the device; its header has the calls)
 set -euo pipefail
 cd "$(git rev-parse --show-toplevel)"
-if [ -f .gpu/cut ]; then rm -rf .gpu; fi  # make-bundle.sh would take the re-cut parts for its halves
+if [ -d .gpu/orig ]; then  # make-bundle.sh's own halves, kept from the last cut: it then finds them up to date
+  rm -rf .gpu/a .gpu/b .gpu/c .gpu/d .gpu/e && mkdir -p .gpu/a .gpu/b
+  cp .gpu/orig/part00 .gpu/a/ && cp .gpu/orig/part01 .gpu/b/
+fi
 ../shared/gpu/make-bundle.sh tyro==1.0.17 docstring_parser==0.18.0 typeguard==4.7.0 typing_extensions==4.16.0
 # re-cut the bundle into parts that fit a call beside the tree (8 MiB spare for the call's other files)
 tree=$(git ls-files -z | xargs -0 du -cb | tail -1 | cut -f1)
 part=$(( 64 * 1048576 - tree - 8 * 1048576 ))
-rm -rf .gpu/parts && mkdir .gpu/parts
-cat .gpu/a/part00 .gpu/b/part01 | split -b "$part" -d - .gpu/parts/part
-rm -rf .gpu/a .gpu/b .gpu/c .gpu/d .gpu/e
+[ "$part" -gt 1048576 ] || { echo "the tree ($tree bytes) leaves no room for the bundle in a call"; exit 1; }
+rm -rf .gpu/parts .gpu/orig && mkdir .gpu/parts .gpu/orig
+cp .gpu/a/part00 .gpu/b/part01 .gpu/orig/
+cat .gpu/orig/part00 .gpu/orig/part01 | split -b "$part" -d - .gpu/parts/part
+[ "$(find .gpu/parts -type f | wc -l)" -le 5 ] || { echo "more than 5 parts: shrink the tree"; exit 1; }
+rm -rf .gpu/a .gpu/b .gpu/c .gpu/d .gpu/e .gpu/stamp.cut
 letters=(a b c d e)
 n=0
 for f in .gpu/parts/part*; do
@@ -27,7 +33,6 @@ for f in .gpu/parts/part*; do
   n=$((n + 1))
 done
 rmdir .gpu/parts
-touch .gpu/cut
 cat .gpu/?/part* | xz -t || { echo "the re-cut bundle does not join"; exit 1; }
 last=.gpu/${letters[$((n - 1))]}
 cat > "$last/install.sh" <<'SH'

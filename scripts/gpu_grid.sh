@@ -7,8 +7,9 @@
 #   [GRID_PACK=1 (runs per process, apps.train_pack)] [GRID_ITERATIONS=2000] [GRID_ARGS="--eval-every 250 --save-every 100" (empty: no flags)] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
 #   [GPU_CACHE_DIR=DIR] [GRID_FERRY_IN=DIR] [GRID_FERRY_OUT=1] scripts/gpu_grid.sh SECONDS
 # To the next machine (scripts/grid_ferry.py): GRID_FERRY_OUT=1 sends the unfinished runs' checkpoints back as
-# ferry_*.txz parts in the files $OUT has left (a quadruped pack of 4 is ~13 parts: the rest follow with
-# `python scripts/grid_ferry.py out GRID $OUT` in short calls); GRID_FERRY_IN=DIR unpacks parts carried there.
+# ferry_*.tar parts of 15 MiB, as many as this call can still bring back (a quadruped pack of 4 is ~14 parts: the
+# rest follow with `python scripts/grid_ferry.py out GRID $OUT` in short calls, 4 each); GRID_FERRY_IN=DIR
+# unpacks parts carried there (scripts/grid_ferry.py sort, then one call per folder).
 # Device calls: scripts/gpu_bundle.sh prints the bundle's calls (the cache, .gpu/cache from
 # scripts/warp_aot_cache.py, travels with the first); the last one sources the install, then e.g.
 #    GPU_CACHE_DIR=/tmp/gpu/cache GRID_SEEDS=0 GRID_PACK=4 scripts/gpu_grid.sh 520     then the same on the warm
@@ -58,9 +59,7 @@ bring_back() {  # tarball $1 of the files under the grid folder matching the pat
 bring_back grid_runs.tgz "*/config.json" "*/metrics.jsonl"
 bring_back grid_logs.tgz "*/train.log" packs
 if [ "${GRID_CACHE_OUT:-0}" = 1 ]; then gpu_cache_out; fi
-if [ "${GRID_FERRY_OUT:-0}" = 1 ]; then
-  free=$((8 - $(find "$out" -maxdepth 1 -type f | wc -l)))
-  if [ "$free" -gt 0 ]; then python scripts/grid_ferry.py out "$grid" "$out" --max-files "$free"
-  else echo "ferry: no file left in this call; send the parts with python scripts/grid_ferry.py out $grid \$OUT"; fi
+if [ "${GRID_FERRY_OUT:-0}" = 1 ]; then  # as many parts as fit beside $out's files; the rest in later calls
+  python scripts/grid_ferry.py out "$grid" "$out"
 fi
 echo "gpu_grid done after $SECONDS s"

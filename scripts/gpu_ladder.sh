@@ -9,10 +9,11 @@
 # the same machine and every run continues from its checkpoint (a finished rung is skipped).
 #   [LADDER_RUNGS="a b c s"] [LADDER_ARGS="..."] [QUAD_DEVICE=cuda:0] scripts/gpu_ladder.sh SECONDS
 # Device calls (after scripts/gpu_bundle.sh and scripts/warp_aot_cache.py here, see below):
-# 1. carry [".gpu/a", ".gpu/cache"]: mkdir -p /tmp/gpu && cp .gpu/a/part00 /tmp/gpu/ && cp -r .gpu/cache /tmp/gpu/
-# 2. at once, carry [".gpu/b"]: source .gpu/b/install-on-device.sh &&
+# 1. carry [".gpu/a", ".gpu/cache"]: mkdir -p /tmp/gpu && cp .gpu/a/part* /tmp/gpu/ && cp -r .gpu/cache /tmp/gpu/
+# 2. at once, the bundle's middle parts as gpu_bundle.sh prints them (carry [".gpu/b"]: cp .gpu/b/part* /tmp/gpu/)
+# 3. at once, carry [".gpu/c"] (its last part): source .gpu/c/install.sh &&
 #    LADDER_CACHE_DIR=/tmp/gpu/cache LADDER_CACHE_OUT=1 LADDER_MPS=1 scripts/gpu_ladder.sh 450
-# 3+. same warm machine, carry [] (or [".gpu/seed"]): LADDER_MPS=1 scripts/gpu_ladder.sh 480
+# 4+. same warm machine, carry [] (or [".gpu/seed"]): LADDER_MPS=1 scripts/gpu_ladder.sh 480
 # (scripts/gpu_env.sh, sourced below, puts the bundle on PYTHONPATH and copies the carried URDF to /tmp/gpu.)
 # LADDER_ARGS: extra train_quadruped flags for every rung; QUAD_DEVICE: e.g. cpu for a local smoke test.
 # Runs stop after SECONDS; the whole script ends within SECONDS + 100 s (the stand-still run is most of the 100).
@@ -24,7 +25,7 @@
 # LADDER_SEED_DIR=DIR starts a rung that has no run directory from DIR/<rung>_checkpoint.pt,
 # DIR/<rung>_metrics.jsonl and DIR/<rung>_config.json (from ladder_configs.json): what an earlier session brought
 # back. Keep them in .gpu/seed/ here (ignored) and carry [".gpu/seed"] in call 3 with LADDER_SEED_DIR=.gpu/seed
-# (with .gpu/b the working tree would pass the 64 MiB a call may carry); call 2 installs and compiles meanwhile.
+# (with a bundle part the working tree would pass the 64 MiB a call may carry).
 # LADDER_CACHE_OUT=1 brings Warp's kernel cache back as warp_cache.txz.partNN (two of the 8 files); a later machine
 # restores it with LADDER_CACHE_DIR=DIR and skips most of the first compile. scripts/warp_aot_cache.py builds such
 # a cache on the CPU (~1.5 MB, into .gpu/cache/warp_cache.txz.part00: small enough to travel with .gpu/a).

@@ -1,18 +1,20 @@
 """Carry a grid's unfinished runs from one GPU machine to the next, so that a run (a quadruped pack's ISB
 checkpoints are ~70 MB each) need not finish within one session. A device call brings back at most 8 files of
-16 MiB and carries 64 MiB in all, the working tree included, so the runs travel as numbered parts:
+16 MiB (64 MiB together) and carries 64 MiB in all, the working tree included, so the runs travel as numbered
+parts of an uncompressed tar (float32 checkpoints hardly compress, and Python's xz packs ~5 MB/s):
 
 1. on the device, at the end of a call (``scripts/gpu_grid.sh`` with ``GRID_FERRY_OUT=1`` does it):
-   ``python scripts/grid_ferry.py out GRID $OUT --max-files K`` packs every unfinished run of GRID (its
-   config.json, metrics.jsonl, train.log and checkpoint.pt; not checkpoint.prev.pt) into one xz tar, cut into
-   parts ``ferry_<digest>_<i>of<n>.txz``, and copies to $OUT the first K parts not yet sent. Repeat in a short
-   call for the rest (``... out GRID $OUT``: the parts are kept in /tmp/gpu/ferry while the grid is unchanged).
+   ``python scripts/grid_ferry.py out GRID $OUT`` packs every unfinished run of GRID (its config.json,
+   metrics.jsonl, train.log and checkpoint.pt; not checkpoint.prev.pt) into one tar, cut into parts
+   ``ferry_<digest>_<i>of<n>.tar``, and copies to $OUT as many parts not yet sent as the call can still bring
+   back beside what $OUT holds (8 files, 64 MiB). Repeat in short calls for the rest (the parts are kept in
+   /tmp/gpu/ferry while the grid is unchanged; ``--resend 3 4`` sends parts again).
 2. here: ``python scripts/grid_ferry.py sort FILES_AT... --into .gpu/ferry`` puts the parts into carry folders
    .gpu/ferry/f0, f1, ... of ``--per-folder`` parts each (one device call each), and says which calls to make.
 3. on the next machine, one call per folder: ``mkdir -p /tmp/gpu/ferry_in && cp .gpu/ferry/fK/* /tmp/gpu/ferry_in/``;
    then ``python scripts/grid_ferry.py in GRID /tmp/gpu/ferry_in`` (``GRID_FERRY_IN=DIR`` in gpu_grid.sh) checks that
    every part is there and that they join to the packed digest, and unpacks the runs into GRID; a run folder
-   there whose checkpoint is at a later iteration is kept.
+   there that logged a later iteration (a warm machine's own) is kept.
 """
 
 from __future__ import annotations
@@ -28,15 +30,27 @@ import tarfile
 from pathlib import Path
 
 RUN_FILES = ("config.json", "metrics.jsonl", "train.log", "checkpoint.pt")
-PART = re.compile(r"ferry_([0-9a-f]{16})_(\d+)of(\d+)\.txz$")
+PART = re.compile(r"ferry_([0-9a-f]{16})_(\d+)of(\d+)\.tar$")
 SENT = "sent.json"
+CALL_FILES, CALL_BYTES = 8, 64 * 2**20
+"""What one device call brings back from $OUT."""
+
+
+def logged_iteration(text: str) -> int:
+    """The last iteration a metrics.jsonl text logged (0 if none); a torn line (a killed write) is skipped."""
+    last = 0
+    for line in text.splitlines():
+        try:
+            last = max(last, int(json.loads(line)["iteration"]))
+        except (ValueError, KeyError, TypeError):
+            continue
+    return last
 
 
 def last_iteration(run: Path) -> int:
     """The last iteration run/metrics.jsonl logged (0 if none)."""
     path = run / "metrics.jsonl"
-    lines = path.read_text().splitlines() if path.exists() else []
-    return max((int(json.loads(line)["iteration"]) for line in lines if line.strip()), default=0)
+    return logged_iteration(path.read_text()) if path.exists() else 0
 
 
 def unfinished_runs(grid: Path) -> list[Path]:
@@ -51,9 +65,9 @@ def unfinished_runs(grid: Path) -> list[Path]:
 
 
 def pack_runs(runs: list[Path], grid: Path, part_bytes: int, into: Path) -> list[Path]:
-    """The runs' files as one xz tar (paths relative to ``grid``), cut into parts in ``into``; returns them."""
+    """The runs' files as one tar (paths relative to ``grid``), cut into parts in ``into``; returns them."""
     buf = io.BytesIO()
-    with tarfile.open(fileobj=buf, mode="w:xz", preset=1) as tar:
+    with tarfile.open(fileobj=buf, mode="w") as tar:
         for run in runs:
             for name in RUN_FILES:
                 if (run / name).exists():
@@ -64,15 +78,30 @@ def pack_runs(runs: list[Path], grid: Path, part_bytes: int, into: Path) -> list
     into.mkdir(parents=True, exist_ok=True)
     parts = []
     for i in range(n):
-        part = into / f"ferry_{digest}_{i + 1:02d}of{n:02d}.txz"
+        part = into / f"ferry_{digest}_{i + 1:02d}of{n:02d}.tar"
         part.write_bytes(data[i * part_bytes : (i + 1) * part_bytes])
         parts.append(part)
     return parts
 
 
-def ferry_out(grid: Path, dest: Path, max_files: int, part_bytes: int, work: Path) -> list[Path]:
-    """Copy to ``dest`` the next ``max_files`` parts of the grid's unfinished runs not yet sent. The parts are
-    built once per state of the runs (their checkpoints' sizes and times) and kept in ``work``."""
+def room_in(dest: Path, part_bytes: int, max_files: int = CALL_FILES, max_bytes: int = CALL_BYTES) -> int:
+    """How many parts of ``part_bytes`` a call can still bring back beside the files ``dest`` holds."""
+    held = [f for f in dest.rglob("*") if f.is_file()] if dest.exists() else []
+    return max(0, min(max_files - len(held), (max_bytes - sum(f.stat().st_size for f in held)) // part_bytes))
+
+
+def ferry_out(
+    grid: Path,
+    dest: Path,
+    part_bytes: int,
+    work: Path,
+    max_files: int = CALL_FILES,
+    max_bytes: int = CALL_BYTES,
+    resend: tuple[int, ...] = (),
+) -> list[Path]:
+    """Copy to ``dest`` the next parts of the grid's unfinished runs not yet sent (parts ``resend`` again), as
+    many as fit beside what ``dest`` holds (``room_in``). The parts are built once per state of the runs (their
+    checkpoints' times, their last logged iterations) and kept in ``work``."""
     runs = unfinished_runs(grid)
     if not runs:
         print("ferry: no unfinished run to carry")
@@ -86,11 +115,14 @@ def ferry_out(grid: Path, dest: Path, max_files: int, part_bytes: int, work: Pat
         shutil.rmtree(work, ignore_errors=True)
         parts = pack_runs(runs, grid, part_bytes, work)
         sent = {"state": state, "parts": [p.name for p in parts], "sent": []}
-    todo = [name for name in sent["parts"] if name not in sent["sent"]][:max_files]
+    again = [name for name in sent["parts"] if int(PART.search(name).group(2)) in resend]
+    todo = (again + [name for name in sent["parts"] if name not in sent["sent"] and name not in again])[
+        : room_in(dest, part_bytes, max_files, max_bytes)
+    ]
     dest.mkdir(parents=True, exist_ok=True)
     for name in todo:
         shutil.copy(work / name, dest / name)
-    sent["sent"] += todo
+    sent["sent"] += [name for name in todo if name not in sent["sent"]]
     record.write_text(json.dumps(sent))
     left = len(sent["parts"]) - len(sent["sent"])
     print(
@@ -103,7 +135,7 @@ def find_parts(dirs: list[Path]) -> dict[str, dict[int, Path]]:
     """digest -> {part number: path} over the files in ``dirs``."""
     found: dict[str, dict[int, Path]] = {}
     for d in dirs:
-        for path in sorted(Path(d).rglob("ferry_*.txz")):
+        for path in sorted(Path(d).glob("ferry_*.tar")):
             m = PART.search(path.name)
             if m:
                 found.setdefault(m.group(1), {})[int(m.group(2))] = path
@@ -133,16 +165,13 @@ def ferry_in(grid: Path, dirs: list[Path]) -> list[str]:
     if hashlib.sha256(data).hexdigest()[:16] != digest:
         raise ValueError(f"ferry {digest}: the parts do not join to what was packed")
     unpacked = []
-    with tarfile.open(fileobj=io.BytesIO(data), mode="r:xz") as tar:
+    with tarfile.open(fileobj=io.BytesIO(data), mode="r") as tar:
         members = tar.getmembers()
         for run in sorted({Path(m.name).parts[0] for m in members}):
             local = grid / run
             carried = [m for m in members if Path(m.name).parts[0] == run]
             metrics = next((m for m in carried if Path(m.name).name == "metrics.jsonl"), None)
-            theirs = 0
-            if metrics is not None:
-                lines = tar.extractfile(metrics).read().decode().splitlines()
-                theirs = max((int(json.loads(x)["iteration"]) for x in lines if x.strip()), default=0)
+            theirs = logged_iteration(tar.extractfile(metrics).read().decode()) if metrics is not None else 0
             if (local / "checkpoint.pt").exists() and last_iteration(local) >= theirs:
                 print(f"ferry: {run} kept (here at iteration {last_iteration(local)}, carried {theirs})")
                 continue
@@ -172,11 +201,11 @@ def main(argv: list[str] | None = None) -> None:
     out = sub.add_parser("out", help="on the device: the next parts of the unfinished runs into DEST")
     out.add_argument("grid", type=Path)
     out.add_argument("dest", type=Path)
-    out.add_argument("--max-files", type=int, default=8)
     out.add_argument(
         "--part-mib", type=float, default=15.0, help="part size [MiB] (a call brings back 16 MiB files)"
     )
     out.add_argument("--work", type=Path, default=Path("/tmp/gpu/ferry"))
+    out.add_argument("--resend", type=int, nargs="*", default=[], help="part numbers to send again")
     srt = sub.add_parser("sort", help="here: the brought-back parts into carry folders")
     srt.add_argument("sources", type=Path, nargs="+")
     srt.add_argument("--into", type=Path, default=Path(".gpu/ferry"))
@@ -189,9 +218,9 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     try:
         if args.cmd == "out":
-            if args.max_files < 1 or args.part_mib <= 0:
-                raise ValueError("need --max-files >= 1 and --part-mib > 0")
-            ferry_out(args.grid, args.dest, args.max_files, int(args.part_mib * 2**20), args.work)
+            if not 0 < args.part_mib <= 16:
+                raise ValueError("need 0 < --part-mib <= 16 (a call brings back files of up to 16 MiB)")
+            ferry_out(args.grid, args.dest, int(args.part_mib * 2**20), args.work, resend=tuple(args.resend))
         elif args.cmd == "sort":
             for folder in sort_parts(args.sources, args.into, args.per_folder):
                 print(f'carry ["{folder}"]: mkdir -p /tmp/gpu/ferry_in && cp {folder}/* /tmp/gpu/ferry_in/')

@@ -42,10 +42,14 @@ def test_unfinished_runs_travel_in_parts_and_arrive_unchanged(ferry, tmp_path):
     b = _run(grid, "cl_s0", 700, 2000, 150_000)
     _run(grid, "obs_s0", 0, 2000)  # never checkpointed: starts afresh anyway
     assert [r.name for r in ferry.unfinished_runs(grid)] == ["cl_s0", "random_s0"]
-    first = ferry.ferry_out(grid, dest / "call1", 2, 100_000, work)
-    rest = ferry.ferry_out(grid, dest / "call2", 8, 100_000, work)  # the same state: the same parts, the rest
-    assert len(first) == 2 and len(rest) == 2  # ~300 kB in 100 kB parts
-    assert ferry.ferry_out(grid, dest / "call3", 8, 100_000, work) == []  # everything sent
+    (dest / "call1").mkdir(parents=True)
+    (dest / "call1" / "grid_runs.tgz").write_bytes(b"x" * 50_000)  # what the call brings back already
+    first = ferry.ferry_out(grid, dest / "call1", 100_000, work, max_files=8, max_bytes=260_000)
+    rest = ferry.ferry_out(grid, dest / "call2", 100_000, work, max_files=8, max_bytes=260_000)  # the rest
+    assert len(first) == 2 and len(rest) == 2  # ~300 kB in 100 kB parts; 2 fit beside the 50 kB file
+    assert ferry.ferry_out(grid, dest / "call3", 100_000, work) == []  # everything sent
+    (again,) = ferry.ferry_out(grid, dest / "call4", 100_000, work, resend=(2,))  # a part lost on the way
+    assert again.read_bytes() == first[1].read_bytes()
     folders = ferry.sort_parts([dest / "call1", dest / "call2"], tmp_path / "carry", 3)
     assert [len(list(f.iterdir())) for f in folders] == [3, 1]
     new = tmp_path / "next"
@@ -61,12 +65,12 @@ def test_a_missing_part_is_named_and_a_newer_local_run_is_kept(ferry, tmp_path, 
     grid, work = tmp_path / "grid", tmp_path / "work"
     _run(grid, "cl_s0", 300, 2000, 150_000)
     _run(grid, "random_s0", 300, 2000, 1000)
-    parts = ferry.ferry_out(grid, tmp_path / "out", 8, 60_000, work)
-    assert len(parts) == 3
+    parts = ferry.ferry_out(grid, tmp_path / "out", 60_000, work)
+    assert len(parts) >= 3  # ~160 kB of tar
     parts[1].unlink()
-    with pytest.raises(ValueError, match=r"parts \[2\] of 3 missing"):
+    with pytest.raises(ValueError, match=rf"parts \[2\] of {len(parts)} missing"):
         ferry.ferry_in(tmp_path / "next", [tmp_path / "out"])
-    parts = ferry.ferry_out(grid, tmp_path / "again", 8, 60_000, tmp_path / "work2")
+    parts = ferry.ferry_out(grid, tmp_path / "again", 60_000, tmp_path / "work2")
     here = tmp_path / "warm"
     _run(here, "cl_s0", 400, 2000, 10)  # this machine went on further
     assert ferry.ferry_in(here, [tmp_path / "again"]) == ["random_s0"]
@@ -77,11 +81,12 @@ def test_a_missing_part_is_named_and_a_newer_local_run_is_kept(ferry, tmp_path, 
 def test_a_changed_run_is_packed_again(ferry, tmp_path):
     grid, work = tmp_path / "grid", tmp_path / "work"
     run = _run(grid, "cl_s0", 300, 2000, 5000)
-    (before,) = ferry.ferry_out(grid, tmp_path / "o1", 8, 100_000, work)
+    (before,) = ferry.ferry_out(grid, tmp_path / "o1", 100_000, work)
     with open(run / "metrics.jsonl", "a") as f:
-        f.write(json.dumps({"iteration": 301}) + "\n")
+        f.write(json.dumps({"iteration": 301}) + "\n" + '{"iteration": 30')  # then a torn line (SIGKILL)
     (run / "checkpoint.pt").write_bytes(os.urandom(5000))
-    (after,) = ferry.ferry_out(grid, tmp_path / "o2", 8, 100_000, work)
+    assert ferry.last_iteration(run) == 301
+    (after,) = ferry.ferry_out(grid, tmp_path / "o2", 100_000, work)
     assert before.name != after.name  # a new packing (digest), sent from its first part
     with pytest.raises(ValueError, match="different packings"):
         ferry.complete_set([tmp_path / "o1", tmp_path / "o2"])
