@@ -251,8 +251,10 @@ class OnPolicyRunner:
         last = self.iteration == total
         due = self.cfg.eval_every > 0 and (self.iteration % self.cfg.eval_every == 0 or last)
         if main and self.eval_env is not None and due:
+            t2 = time.perf_counter()
             self.last_eval = evaluate_first_episodes(self.eval_env, self.policy)
             record.update(self.last_eval)
+            record["time/eval_s"] = time.perf_counter() - t2
         if main:
             self.metrics_log.write(_finite(record))
         if main and (self.iteration % self.cfg.save_every == 0 or last):
