@@ -60,10 +60,10 @@ class Task:
     prepare: Callable[[Any, str], None]
     """(cfg, device): fill the device-dependent defaults (env counts), then reject bad settings with a one-line
     ValueError -- before anything compiles."""
-    make_envs: Callable[[list, str, tuple[int, ...], bool], tuple[Any, list]]
-    """(cfgs, device, seeds, evaluate) -> (training envs, [evaluation envs of each run, or None unless
-    evaluate]): the training envs of the runs ``cfgs`` as one env, run k's block of num_envs envs seeded with
-    seeds[k] like an env of its own (one run alone, or a pack: ``apps.train_pack``)."""
+    make_envs: Callable[[list, str, tuple[int, ...], bool], tuple[Any, Any]]
+    """(cfgs, device, seeds, evaluate) -> (training envs, evaluation envs or None unless evaluate): the training
+    envs of the runs ``cfgs`` as one env, run k's block of num_envs envs seeded with seeds[k] like an env of its
+    own, and their evaluation envs likewise, one block per run (one run alone, or a pack: ``apps.train_pack``)."""
     make_play_env: Callable[[Any, int, str, int], Any]
     """(cfg, num_envs, device, seed) -> the envs ``apps.play`` runs one episode each on."""
     owns: Callable[[dict], bool]
@@ -165,7 +165,7 @@ def train(cfg: Any, task: Task) -> dict[str, float]:
     quiet_warp(cfg.verbose)
     rank_info, device = distributed.init_from_env(device)
     env_seed = cfg.seed + 1000 * rank_info.rank  # ranks explore different episodes
-    env, (eval_env,) = task.make_envs([cfg], device, (env_seed,), rank_info.is_main and cfg.eval_every > 0)
+    env, eval_env = task.make_envs([cfg], device, (env_seed,), rank_info.is_main and cfg.eval_every > 0)
     runner = start_runner(cfg, task, env, eval_env, env_seed, rank_info.is_main)
     hooks = runner.hooks if cfg.isb.buffer != "none" else None
     recorder = None

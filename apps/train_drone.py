@@ -88,15 +88,14 @@ def prepare(cfg: DroneTrainConfig, device: str) -> None:
 
 
 def make_envs(cfgs: list[DroneTrainConfig], device: str, seeds: tuple[int, ...], evaluate: bool):
-    """The runs' training envs as one env (block k seeded with seeds[k]) and, with ``evaluate``, each run's
-    evaluation envs (seeded with its seed + 10000)."""
+    """The runs' training envs as one env (block k seeded with seeds[k]) and, with ``evaluate``, their evaluation
+    envs as another (block k seeded with run k's seed + 10000; else None)."""
     track = drone_track(cfgs[0])
     env = DroneRacingEnv(cfgs[0].env, cfgs[0].num_envs * len(cfgs), track, device, seed=tuple(seeds))
-    evals = [
-        DroneRacingEnv(c.env, c.num_eval_envs, track, device, seed=c.seed + 10_000) if evaluate else None
-        for c in cfgs
-    ]
-    return env, evals
+    if not evaluate:
+        return env, None
+    eval_seeds = tuple(c.seed + 10_000 for c in cfgs)
+    return env, DroneRacingEnv(cfgs[0].env, cfgs[0].num_eval_envs * len(cfgs), track, device, seed=eval_seeds)
 
 
 def make_play_env(cfg: DroneTrainConfig, num_envs: int, device: str, seed: int) -> DroneRacingEnv:

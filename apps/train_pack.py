@@ -76,17 +76,17 @@ def check_compatible(cfgs: list) -> None:
 
 
 def build_pack(task: Task, cfgs: list, device: str, progress: bool = True) -> RunPack:
-    """One env for the runs' training envs and each run's evaluation envs (``task.make_envs``); each run's
+    """One env for the runs' training envs and one for their evaluation envs (``task.make_envs``); each run's
     runner on its block, built as a run alone builds it (``apps.common.start_runner``), then its RNG state set
-    aside."""
+    aside; the pack evaluates every run at once on its block of the evaluation env."""
     check_compatible(cfgs)
-    env, eval_envs = task.make_envs(cfgs, device, tuple(c.seed for c in cfgs), cfgs[0].eval_every > 0)
+    env, eval_env = task.make_envs(cfgs, device, tuple(c.seed for c in cfgs), cfgs[0].eval_every > 0)
     n, shared = cfgs[0].num_envs, SharedRestore(env)  # one restore per env step for all runs' ISB restarts
     runners, rngs = [], []
-    for k, (cfg, eval_env) in enumerate(zip(cfgs, eval_envs, strict=True)):
-        runners.append(start_runner(cfg, task, EnvSlice(env, k * n, (k + 1) * n, shared), eval_env, cfg.seed))
+    for k, cfg in enumerate(cfgs):
+        runners.append(start_runner(cfg, task, EnvSlice(env, k * n, (k + 1) * n, shared), None, cfg.seed))
         rngs.append(TorchRng(device))
-    return RunPack(env, runners, rngs, progress=progress)
+    return RunPack(env, runners, rngs, progress=progress, eval_env=eval_env)
 
 
 def run_pack(cfg: PackConfig, extra: list[str]) -> list[dict[str, float]]:

@@ -98,21 +98,16 @@ def validation_config(cfg: QuadrupedTrainConfig) -> QuadrupedEnvConfig:
 
 
 def make_envs(cfgs: list[QuadrupedTrainConfig], device: str, seeds: tuple[int, ...], evaluate: bool):
-    """The runs' training robots as one env (block k drawn with seeds[k]) and, with ``evaluate``, each run's
-    validation robots (seeded with its seed + 10000), all on one terrain."""
+    """The runs' training robots as one env (block k drawn with seeds[k]) and, with ``evaluate``, their
+    validation robots as another (block k drawn with run k's seed + 10000; else None), all on one terrain."""
     terrain = generate_terrain(cfgs[0].env.terrain)
     n = cfgs[0].num_envs * len(cfgs)
     env = QuadrupedEnv(cfgs[0].env, n, device, seed=tuple(seeds), terrain=terrain)
-    tiles = terrain.cfg.num_rows * len(terrain.cfg.types)
-    evals = [
-        QuadrupedEnv(
-            validation_config(c), c.eval_envs_per_tile * tiles, device, seed=c.seed + 10_000, terrain=terrain
-        )
-        if evaluate
-        else None
-        for c in cfgs
-    ]
-    return env, evals
+    if not evaluate:
+        return env, None
+    per_run = cfgs[0].eval_envs_per_tile * terrain.cfg.num_rows * len(terrain.cfg.types)
+    eval_seeds = tuple(c.seed + 10_000 for c in cfgs)
+    return env, QuadrupedEnv(validation_config(cfgs[0]), per_run * len(cfgs), device, seed=eval_seeds, terrain=terrain)
 
 
 def make_play_env(cfg: QuadrupedTrainConfig, num_envs: int, device: str, seed: int) -> QuadrupedEnv:

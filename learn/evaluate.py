@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from learn.modules import ActorCritic
-from sim.protocol import EvalGroups, VecEnv
+from sim.protocol import EvalGroups, Stateful, VecEnv
 
 CHECK_EVERY = 8
 """Steps between two reads of "has every env ended?" (a host sync each); the steps past the last end change
@@ -13,14 +12,30 @@ nothing, their rewards and ends are masked."""
 
 
 @torch.no_grad()
-def evaluate_first_episodes(
-    env: VecEnv, policy: ActorCritic, check_every: int = CHECK_EVERY
-) -> dict[str, float]:
-    """Reset ``env`` to its nominal start and roll the deterministic policy for one episode per env.
+def evaluate_first_episodes(env: VecEnv, policy, check_every: int = CHECK_EVERY) -> dict[str, float]:
+    """Reset ``env`` to its nominal start and roll the deterministic policy (``policy.act_inference``) for one
+    episode per env.
 
     Returns the mean episode return and length, plus the means of the task's ``env.episode_metrics`` (e.g.
     success rate; lap time is averaged over successful episodes only, NaN when there are none). A task with
     ``env.eval_groups()`` (name -> env mask) also gets ``eval/return_<name>``: the mean return over those envs."""
+    return evaluate_blocks(env, policy, 1, check_every=check_every)[0]
+
+
+@torch.no_grad()
+def evaluate_blocks(
+    env: VecEnv, policy, blocks: int, start: dict | None = None, check_every: int = CHECK_EVERY
+) -> list[dict[str, float]]:
+    """``evaluate_first_episodes`` for ``blocks`` equal blocks of envs at once, one summary per block: the runs
+    of a pack (``learn.pack``) evaluate on one batched env with their stacked policy, block k being run k's
+    validation envs. With ``start`` (a ``Stateful`` env's ``state_dict()``, taken once) the env is first put
+    back to that state -- its random streams and clocks included -- so every evaluation sees the same validation
+    episodes, whatever the env did before: a run's evaluations then do not depend on earlier ones (nor on a
+    resume, nor on the steps a batched evaluation runs past the end of a block's episodes)."""
+    if env.num_envs % blocks:
+        raise ValueError(f"{env.num_envs} evaluation envs do not split into {blocks} blocks")
+    if start is not None and isinstance(env, Stateful):
+        env.load_state_dict(start)
     obs = env.reset()
     n = env.num_envs
     finished = torch.zeros(n, dtype=torch.bool, device=env.device)
@@ -40,17 +55,23 @@ def evaluate_first_episodes(
         if step % check_every == 0 and bool(finished.all()):
             break
     metrics = env.episode_metrics(outcome, steps)
-    success = metrics["success"]
-    out = {
-        "eval/return": returns.mean().item(),
-        "eval/episode_length": lengths.mean().item(),
-        "eval/success_rate": success.float().mean().item(),
-    }
-    for name, group in (env.eval_groups() if isinstance(env, EvalGroups) else {}).items():
-        if bool(group.any()):
-            out[f"eval/return_{name}"] = returns[group].mean().item()
-    lap = metrics.get("lap_time")
-    if lap is not None:
-        out["eval/lap_time"] = lap[success].mean().item() if bool(success.any()) else float("nan")
+    groups = env.eval_groups() if isinstance(env, EvalGroups) else {}
+    size = n // blocks
+    summaries = []
+    for k in range(blocks):
+        sl = slice(k * size, (k + 1) * size)
+        success = metrics["success"][sl]
+        out = {
+            "eval/return": returns[sl].mean().item(),
+            "eval/episode_length": lengths[sl].mean().item(),
+            "eval/success_rate": success.float().mean().item(),
+        }
+        for name, group in groups.items():
+            if bool(group[sl].any()):
+                out[f"eval/return_{name}"] = returns[sl][group[sl]].mean().item()
+        lap = metrics.get("lap_time")
+        if lap is not None:
+            out["eval/lap_time"] = lap[sl][success].mean().item() if bool(success.any()) else float("nan")
+        summaries.append(out)
     env.reset()
-    return out
+    return summaries

@@ -29,12 +29,14 @@ from tqdm import tqdm
 
 from learn import rollout
 from learn.captured_rollout import captured_rollout_for
+from learn.evaluate import evaluate_blocks
 from learn.hooks import HookGroup
 from learn.runner import OnPolicyRunner
 from learn.stacked import StackedPolicy
 from learn.stop import stop_on_sigterm
 from learn.storage import RolloutStorage
 from sim.env_slice import EnvSlice
+from sim.protocol import Stateful
 
 
 class TorchRng:
@@ -66,9 +68,13 @@ class TorchRng:
 class RunPack:
     """Train ``runners`` (each on an ``EnvSlice`` of ``env``, built right before its ``TorchRng``) in lockstep."""
 
-    def __init__(self, env, runners: list[OnPolicyRunner], rngs: list[TorchRng], progress: bool = True):
+    def __init__(
+        self, env, runners: list[OnPolicyRunner], rngs: list[TorchRng], progress: bool = True, eval_env=None
+    ):
         if not runners or len(runners) != len(rngs):
             raise ValueError("a pack needs one RNG state per run and at least one run")
+        if eval_env is not None and (eval_env.num_envs % len(runners) or any(r.eval_env for r in runners)):
+            raise ValueError("a pack's evaluation env holds one equal block per run, and its runs none of their own")
         slices = [r.env for r in runners]
         if not all(isinstance(s, EnvSlice) and s.base is env for s in slices):
             raise ValueError("every run of a pack must train on an EnvSlice of the pack's env")
@@ -105,6 +111,9 @@ class RunPack:
         for runner in runners:
             runner.captured_rollout = None  # the pack's rollout is the one that runs (and may be a graph)
         self.captured = captured_rollout_for(self) if first.cfg.rollout_graph else None
+        self.eval_env = eval_env
+        """Every run's evaluation envs as one env, block k run k's (evaluated at once: ``evaluate``)."""
+        self.eval_start = eval_env.state_dict() if isinstance(eval_env, Stateful) else None
 
     def _pack_steps(self, n: int) -> tuple[list, list[OnPolicyRunner]]:
         """The runs' between-step work: per hook class, what it does for all its runs at once
@@ -204,7 +213,9 @@ class RunPack:
                 t0 = time.perf_counter()
                 stats = self.rollout()
                 rollout_s = time.perf_counter() - t0
-                records = self._each(lambda r, st, s=rollout_s: r.finish_iteration(st, s), stats)
+                records = self._each(lambda r, st, s=rollout_s: r.update_iteration(st, s), stats)
+                evaluations = self.evaluate() if first.evaluation_due() else [None] * len(self.runners)
+                records = self._each(lambda r, rec, ev: r.end_iteration(rec, ev), records, evaluations)
                 bar.update(1)
                 if on_iteration is not None:
                     on_iteration(records)
@@ -215,6 +226,18 @@ class RunPack:
         bar.close()
         self._each(lambda r: r.sync_logs())
         return records
+
+    def evaluate(self) -> list[dict | None]:
+        """Every run's evaluation from its block of the pack's evaluation env, with the stacked policy: one
+        batched rollout instead of one per run, giving each run the numbers it gets alone (each evaluation
+        starts from the env as built, ``learn.evaluate.evaluate_blocks``). None per run without an env."""
+        if self.eval_env is None:
+            return [None] * len(self.runners)
+        t0 = time.perf_counter()
+        self.policy.refresh()  # the runs' parameters and normalisers after this iteration's updates
+        results = evaluate_blocks(self.eval_env, self.policy, len(self.runners), self.eval_start)
+        seconds = time.perf_counter() - t0
+        return [{**r, "time/eval_s": seconds} for r in results]
 
     @property
     def stopped(self) -> bool:

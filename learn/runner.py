@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from learn import distributed, rollout
 from learn.captured_rollout import captured_rollout_for
-from learn.evaluate import evaluate_first_episodes
+from learn.evaluate import evaluate_blocks
 from learn.hooks import RunnerHooks
 from learn.io import load_checkpoint, save_checkpoint
 from learn.loggers import LoggerName, RunLoggers, check_logger
@@ -79,6 +79,8 @@ class OnPolicyRunner:
     ):
         runner_cfg.validate_schedule()
         self.env, self.eval_env = env, eval_env
+        self.eval_start = eval_env.state_dict() if isinstance(eval_env, Stateful) else None
+        """The evaluation envs as built: every evaluation starts from here (``learn.evaluate.evaluate_blocks``)."""
         self.cfg, self.ppo_cfg = runner_cfg, ppo_cfg
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -226,7 +228,10 @@ class OnPolicyRunner:
     def finish_iteration(self, stats: dict[str, float], rollout_s: float) -> dict[str, float]:
         """After a rollout: the PPO update, the iteration's record (logged on rank 0), evaluation and checkpoint
         when due. Returns the record."""
-        main, total = self.dist.is_main, self.cfg.iterations
+        return self.end_iteration(self.update_iteration(stats, rollout_s))
+
+    def update_iteration(self, stats: dict[str, float], rollout_s: float) -> dict[str, float]:
+        """The PPO update after a rollout and the iteration's record so far (``end_iteration`` completes it)."""
         t1 = time.perf_counter()
         self.hooks.before_update(self.ppo, self.storage)
         losses = self.ppo.update(self.storage, self.hooks)
@@ -238,7 +243,7 @@ class OnPolicyRunner:
         update_s = time.perf_counter() - t1
         self.iteration += 1
         steps = self.storage.num_steps * self.env.num_envs * self.dist.world_size  # all ranks' samples
-        record = {
+        return {
             "iteration": self.iteration,
             "env_steps": self.iteration * steps,
             **stats,
@@ -248,13 +253,24 @@ class OnPolicyRunner:
             "time/steps_per_s": steps / max(rollout_s + update_s, 1e-9),
             **self.hooks.metrics(),
         }
-        last = self.iteration == total
-        due = self.cfg.eval_every > 0 and (self.iteration % self.cfg.eval_every == 0 or last)
-        if main and self.eval_env is not None and due:
-            t2 = time.perf_counter()
-            self.last_eval = evaluate_first_episodes(self.eval_env, self.policy)
-            record.update(self.last_eval)
-            record["time/eval_s"] = time.perf_counter() - t2
+
+    def evaluation_due(self) -> bool:
+        """Evaluate after the iteration just counted (every ``eval_every``, and after the last)."""
+        last = self.iteration == self.cfg.iterations
+        return self.cfg.eval_every > 0 and (self.iteration % self.cfg.eval_every == 0 or last)
+
+    def end_iteration(self, record: dict[str, float], evaluation: dict | None = None) -> dict[str, float]:
+        """Evaluation when due -- on the run's own evaluation envs, or ``evaluation`` when its pack evaluated
+        it (``learn.pack``) -- then the record logged and the checkpoint when due (rank 0)."""
+        main, last = self.dist.is_main, self.iteration == self.cfg.iterations
+        if main and self.evaluation_due():
+            if evaluation is None and self.eval_env is not None:
+                t2 = time.perf_counter()
+                (evaluation,) = evaluate_blocks(self.eval_env, self.rollout_policy, 1, self.eval_start)
+                evaluation = {**evaluation, "time/eval_s": time.perf_counter() - t2}
+            if evaluation is not None:
+                self.last_eval = {k: v for k, v in evaluation.items() if not k.startswith("time/")}
+                record.update(evaluation)
         if main:
             self.metrics_log.write(_finite(record))
         if main and (self.iteration % self.cfg.save_every == 0 or last):

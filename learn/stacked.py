@@ -5,7 +5,7 @@ rollout step of R runs launches the policy's ~24 kernels once instead of R times
 envs costs what its launches count, and a pack of runs (``learn.pack``) would otherwise pay R times the launches of
 one. A run alone is the case R = 1, with views of its own parameters (nothing copied), so a run gives the same
 numbers alone and in a pack (on the CPU, bit for bit: a batch's slice of ``baddbmm`` does not depend on how many
-batches there are). Only the rollout goes through here; the update trains each run's own ``ActorCritic``.
+batches there are). The rollout and evaluation go through here; the update trains each run's own ``ActorCritic``.
 
 Shapes: observations [R * n, O] in run order (run r owns rows r * n .. (r + 1) * n - 1), actions [R * n, A].
 """
@@ -125,6 +125,12 @@ class StackedPolicy:
         log_prob = torch.add(log_norm[:, None], torch.linalg.vecdot(eps, eps), alpha=-0.5)
         values = self._mlp(self.critic, x).squeeze(-1)
         return action.view(runs * n, actions), log_prob, mu, sigma, values
+
+    @torch.no_grad()
+    def act_inference(self, obs: torch.Tensor) -> torch.Tensor:
+        """Every run's deterministic (mean) action, [R * m, A] for observations [R * m, O] of any m envs per run
+        (evaluation: ``learn.evaluate``)."""
+        return self._mlp(self.actor, self._normalize(obs)).reshape(obs.shape[0], -1)
 
     @torch.no_grad()
     def evaluate(self, obs: torch.Tensor) -> torch.Tensor:
