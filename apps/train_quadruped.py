@@ -107,7 +107,9 @@ def make_envs(cfgs: list[QuadrupedTrainConfig], device: str, seeds: tuple[int, .
         return env, None
     per_run = cfgs[0].eval_envs_per_tile * terrain.cfg.num_rows * len(terrain.cfg.types)
     eval_seeds = tuple(c.seed + 10_000 for c in cfgs)
-    return env, QuadrupedEnv(validation_config(cfgs[0]), per_run * len(cfgs), device, seed=eval_seeds, terrain=terrain)
+    return env, QuadrupedEnv(
+        validation_config(cfgs[0]), per_run * len(cfgs), device, seed=eval_seeds, terrain=terrain
+    )
 
 
 def make_play_env(cfg: QuadrupedTrainConfig, num_envs: int, device: str, seed: int) -> QuadrupedEnv:

@@ -22,7 +22,7 @@ def _same(a: list[dict], b: list[dict]) -> bool:
     """Equal summaries, NaN (no successful lap) equal to NaN."""
     same = lambda x, y: x == y or (math.isnan(x) and math.isnan(y))  # noqa: E731
     return len(a) == len(b) and all(
-        x.keys() == y.keys() and all(same(x[k], y[k]) for k in x) for x, y in zip(a, b)
+        x.keys() == y.keys() and all(same(x[k], y[k]) for k in x) for x, y in zip(a, b, strict=True)
     )
 
 

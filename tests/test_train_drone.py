@@ -24,7 +24,9 @@ def test_training_on_circle_track_raises_return(tmp_path):
     last = sum(r["train/episode_return"] for r in records[-3:]) / 3
     assert last > first + 5.0, (first, last)
     assert "eval/success_rate" in records[-1]
-    assert records[-1]["time/eval_s"] > 0 and all("time/eval_s" not in r for r in records[:-1])  # timed when run
+    assert records[-1]["time/eval_s"] > 0 and all(
+        "time/eval_s" not in r for r in records[:-1]
+    )  # timed when run
     assert (tmp_path / "checkpoint.pt").exists()
     saved = json.loads((tmp_path / "config.json").read_text())
     assert saved["track"] == "circle" and saved["ppo"]["num_steps_per_env"] == 100
