@@ -1,22 +1,17 @@
 """scripts/grid_ferry.py: a grid's unfinished runs leave one machine in numbered parts, a few per call, and arrive
 on the next one byte for byte; finished runs stay behind, a missing part is named, a newer local run is kept."""
 
-import importlib.util
 import json
 import os
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import load_script
 
 
 @pytest.fixture(scope="module")
 def ferry():
-    spec = importlib.util.spec_from_file_location("grid_ferry", ROOT / "scripts" / "grid_ferry.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("grid_ferry")
 
 
 def _run(grid: Path, name: str, done: int, target: int, checkpoint_bytes: int = 0) -> Path:

@@ -1,13 +1,11 @@
 """scripts/warp_aot_cache.py: the launches it records and the cubins it writes where Warp's loader on an sm_90
 device looks for them (NVRTC runs here without a GPU)."""
 
-import importlib.util
 from pathlib import Path
 
 import pytest
 import warp as wp
-
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import load_script
 
 
 @wp.kernel
@@ -17,10 +15,7 @@ def scale_by_two(a: wp.array(dtype=float)):
 
 @pytest.fixture(scope="module")
 def aot():
-    spec = importlib.util.spec_from_file_location("warp_aot_cache", ROOT / "scripts" / "warp_aot_cache.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("warp_aot_cache")
 
 
 def test_launches_are_recorded_with_their_cuda_block_size(aot, monkeypatch):
