@@ -73,9 +73,11 @@ def main() -> None:
     parser.add_argument("out", type=Path, help="the packed cache (.txz, xz-compressed tar)")
     parser.add_argument("--arch", type=int, default=90, help="CUDA compute capability (90: H100 and H200)")
     parser.add_argument("--num-envs", type=int, default=1024, help="training envs of the GPU runs")
+    parser.add_argument("--eval-envs-per-tile", type=int, default=4,
+                        help="validation robots per tile (a pack of R runs: 4 R, its batched evaluation env)")  # fmt: skip
     parser.add_argument("--settings", nargs="+", choices=sorted(SETTINGS), default=list(SETTINGS),
                         help="which of the ladder's settings to run (a pack of R runs of N envs: 'paper' at "
-                             "--num-envs R*N, the same Warp modules as the pack's batched env)")  # fmt: skip
+                             "--num-envs R*N --eval-envs-per-tile 4R, the pack's batched envs)")  # fmt: skip
     args = parser.parse_args()
     cache = Path(tempfile.mkdtemp(prefix="warp_aot_"))
     os.environ["WARP_CACHE_PATH"] = str(cache)  # before Warp initialises
@@ -91,7 +93,7 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as run_dir:
             # the GPU run's env counts: MuJoCo Warp specialises some kernels on per-world array sizes
             argv = ["--device", "cpu", "--num-envs", str(args.num_envs), "--iterations", "1", "--eval-every", "1",
-                    "--eval-envs-per-tile", "4", "--eval-episode-s", "0.1", "--no-progress",
+                    "--eval-envs-per-tile", str(args.eval_envs_per_tile), "--eval-episode-s", "0.1", "--no-progress",
                     "--out", run_dir, *flags]  # fmt: skip
             start = time.perf_counter()
             train_main(argv)
