@@ -6,7 +6,8 @@ its config is what ``apps.experiment`` would start it with (the method's flags, 
 after ``--``), or, when the folder holds a checkpoint, the run resumed. The runs must differ only in method, seed
 and folder, and be at the same iteration; they train in lockstep (``learn.pack``), each with its own run
 directory, metrics, checkpoints and resume, and each gives the numbers it gives alone with the same seed (a run's
-``time/rollout_s`` is the whole pack's rollout, so its ``time/steps_per_s`` is its share of the pack's).
+``time/rollout_s`` is the whole pack's rollout, so its ``time/steps_per_s`` is its share of the pack's;
+``time/eval_s`` is the pack's one batched evaluation of all its runs).
 """
 
 from __future__ import annotations

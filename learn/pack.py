@@ -73,7 +73,9 @@ class RunPack:
     ):
         if not runners or len(runners) != len(rngs):
             raise ValueError("a pack needs one RNG state per run and at least one run")
-        if eval_env is not None and (eval_env.num_envs % len(runners) or any(r.eval_env for r in runners)):
+        if eval_env is not None and (
+            eval_env.num_envs % len(runners) or any(r.eval_env is not None for r in runners)
+        ):
             raise ValueError(
                 "a pack's evaluation env holds one equal block per run, and its runs none of their own"
             )
