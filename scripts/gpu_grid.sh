@@ -5,7 +5,7 @@
 # the same warm machine resumes them with nothing lost (a finished run is skipped).
 #   [GRID_TASK=quadruped] [GRID_METHODS="none random obs cl"] [GRID_SEEDS="0"] [GRID_PARALLEL=#runs]
 #   [GRID_PACK=1 (runs per process, apps.train_pack)] [GRID_ITERATIONS=2000] [GRID_ARGS="--eval-every 250 --save-every 100" (empty: no flags)] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
-#   [GPU_CACHE_DIR=DIR] [GRID_FERRY_IN=DIR] [GRID_FERRY_OUT=1] scripts/gpu_grid.sh SECONDS
+#   [GPU_CACHE_DIR=DIR] [GRID_FERRY_IN=DIR] [GRID_FERRY_OUT=1] [GRID_FERRY_WORK=/tmp/gpu/ferry] scripts/gpu_grid.sh SECONDS
 # To the next machine (scripts/grid_ferry.py): GRID_FERRY_OUT=1 sends the unfinished runs' checkpoints back as
 # ferry_*.tar parts of 15 MiB, as many as this call can still bring back (a quadruped pack of 4 is ~14 parts: the
 # rest follow with `python scripts/grid_ferry.py out GRID $OUT` in short calls, 4 each); GRID_FERRY_IN=DIR
@@ -60,6 +60,6 @@ bring_back grid_runs.tgz "*/config.json" "*/metrics.jsonl"
 bring_back grid_logs.tgz "*/train.log" packs
 if [ "${GRID_CACHE_OUT:-0}" = 1 ]; then gpu_cache_out; fi
 if [ "${GRID_FERRY_OUT:-0}" = 1 ]; then  # as many parts as fit beside $out's files; the rest in later calls
-  python scripts/grid_ferry.py out "$grid" "$out"
+  python scripts/grid_ferry.py out "$grid" "$out" --work "${GRID_FERRY_WORK:-/tmp/gpu/ferry}"
 fi
 echo "gpu_grid done after $SECONDS s"

@@ -1,0 +1,41 @@
+"""scripts/gpu_grid.sh end to end on the CPU (a tiny drone grid): the time limit stops the runs with their
+checkpoints, their files come back with the unfinished runs as ferry parts, and a grid on the "next machine"
+unpacks the parts and resumes every run where it stopped."""
+
+import os
+import subprocess
+from pathlib import Path
+
+from learn.io import load_checkpoint, read_metrics
+
+ROOT = Path(__file__).resolve().parents[1]
+FLAGS = "--track circle --num-envs 16 --ppo.num-steps-per-env 30 --eval-every 0"
+
+
+def _grid(tmp_path: Path, out: str, grid: str, seconds: int, **extra: str) -> str:
+    env = {**os.environ, "OUT": str(tmp_path / out), "GRID_TASK": "drone", "GRID_DEVICE": "cpu",
+           "GRID_METHODS": "none cl", "GRID_PACK": "2", "GRID_ITERATIONS": "500", "GRID_OUT": str(tmp_path / grid),
+           "GRID_ARGS": FLAGS, "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(Path.home() / ".cache/warp")),
+           **extra}  # fmt: skip
+    res = subprocess.run(["bash", "scripts/gpu_grid.sh", str(seconds)], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=240)  # fmt: skip
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    return res.stdout
+
+
+def test_the_time_limit_stops_the_grid_and_the_ferry_carries_it_to_the_next_machine(tmp_path):
+    log = _grid(tmp_path, "out1", "grid1", 30, GRID_FERRY_OUT="1", GRID_FERRY_WORK=str(tmp_path / "ferry"))
+    assert "grid: stopped at the time limit" in log
+    stopped = {}
+    for name in ("none_s0", "cl_s0"):
+        done = read_metrics(tmp_path / "grid1" / name / "metrics.jsonl")
+        assert 0 < len(done) < 500
+        assert load_checkpoint(tmp_path / "grid1" / name / "checkpoint.pt")["iteration"] == len(done)
+        stopped[name] = len(done)
+    back = sorted(p.name for p in (tmp_path / "out1").iterdir())
+    assert "grid_runs.tgz" in back and any(p.startswith("ferry_") for p in back), back
+    log = _grid(tmp_path, "out2", "grid2", 15, GRID_FERRY_IN=str(tmp_path / "out1"))
+    for name, iteration in stopped.items():
+        assert f"ferry: {name} unpacked at iteration {iteration}" in log
+        iterations = [r["iteration"] for r in read_metrics(tmp_path / "grid2" / name / "metrics.jsonl")]
+        assert iterations == list(range(1, len(iterations) + 1)) and len(iterations) > iteration
