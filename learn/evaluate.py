@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import torch
 
 from sim.protocol import EvalGroups, Stateful, VecEnv
@@ -34,7 +36,7 @@ def evaluate_blocks(
     resume, nor on the steps a batched evaluation runs past the end of a block's episodes)."""
     if env.num_envs % blocks:
         raise ValueError(f"{env.num_envs} evaluation envs do not split into {blocks} blocks")
-    if start is not None and isinstance(env, Stateful):
+    if start is not None:
         env.load_state_dict(start)
     obs = env.reset()
     n = env.num_envs
@@ -56,6 +58,7 @@ def evaluate_blocks(
             break
     metrics = env.episode_metrics(outcome, steps)
     groups = env.eval_groups() if isinstance(env, EvalGroups) else {}
+    lap = metrics.get("lap_time")
     size = n // blocks
     summaries = []
     for k in range(blocks):
@@ -69,9 +72,26 @@ def evaluate_blocks(
         for name, group in groups.items():
             if bool(group[sl].any()):
                 out[f"eval/return_{name}"] = returns[sl][group[sl]].mean().item()
-        lap = metrics.get("lap_time")
         if lap is not None:
             out["eval/lap_time"] = lap[sl][success].mean().item() if bool(success.any()) else float("nan")
         summaries.append(out)
     env.reset()
     return summaries
+
+
+class Validation:
+    """A run's (or a pack's runs') evaluation envs, ``blocks`` equal blocks of them, and the state they were built
+    in: every call evaluates ``policy`` from that state (``evaluate_blocks``), one summary per block, each with
+    the call's duration as ``time/eval_s``."""
+
+    def __init__(self, env: VecEnv, blocks: int = 1):
+        if env.num_envs % blocks:
+            raise ValueError(f"{env.num_envs} evaluation envs do not split into {blocks} blocks")
+        self.env, self.blocks = env, blocks
+        self.start = env.state_dict() if isinstance(env, Stateful) else None
+
+    def __call__(self, policy) -> list[dict[str, float]]:
+        t0 = time.perf_counter()
+        summaries = evaluate_blocks(self.env, policy, self.blocks, self.start)
+        seconds = time.perf_counter() - t0
+        return [{**summary, "time/eval_s": seconds} for summary in summaries]

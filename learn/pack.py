@@ -29,14 +29,13 @@ from tqdm import tqdm
 
 from learn import rollout
 from learn.captured_rollout import captured_rollout_for
-from learn.evaluate import evaluate_blocks
+from learn.evaluate import Validation
 from learn.hooks import HookGroup
 from learn.runner import OnPolicyRunner
 from learn.stacked import StackedPolicy
 from learn.stop import stop_on_sigterm
 from learn.storage import RolloutStorage
 from sim.env_slice import EnvSlice
-from sim.protocol import Stateful
 
 
 class TorchRng:
@@ -73,11 +72,9 @@ class RunPack:
     ):
         if not runners or len(runners) != len(rngs):
             raise ValueError("a pack needs one RNG state per run and at least one run")
-        if eval_env is not None and (
-            eval_env.num_envs % len(runners) or any(r.eval_env is not None for r in runners)
-        ):
+        if eval_env is not None and any(r.eval_env is not None for r in runners):
             raise ValueError(
-                "a pack's evaluation env holds one equal block per run, and its runs none of their own"
+                "a pack with an evaluation env evaluates its runs; they must have none of their own"
             )
         slices = [r.env for r in runners]
         if not all(isinstance(s, EnvSlice) and s.base is env for s in slices):
@@ -115,9 +112,8 @@ class RunPack:
         for runner in runners:
             runner.captured_rollout = None  # the pack's rollout is the one that runs (and may be a graph)
         self.captured = captured_rollout_for(self) if first.cfg.rollout_graph else None
-        self.eval_env = eval_env
+        self.validation = Validation(eval_env, len(runners)) if eval_env is not None else None
         """Every run's evaluation envs as one env, block k run k's (evaluated at once: ``evaluate``)."""
-        self.eval_start = eval_env.state_dict() if isinstance(eval_env, Stateful) else None
 
     def _pack_steps(self, n: int) -> tuple[list, list[OnPolicyRunner]]:
         """The runs' between-step work: per hook class, what it does for all its runs at once
@@ -223,9 +219,8 @@ class RunPack:
                 bar.update(1)
                 if on_iteration is not None:
                     on_iteration(records)
-            if (
-                stop.requested and first.iteration < total
-            ):  # still inside: a second SIGTERM cannot cut the saves
+            # still inside the handler's block: a second SIGTERM cannot cut the saves
+            if stop.requested and first.iteration < total:
                 self._each(lambda r: r.stop_cleanly())
         bar.close()
         self._each(lambda r: r.sync_logs())
@@ -234,14 +229,11 @@ class RunPack:
     def evaluate(self) -> list[dict | None]:
         """Every run's evaluation from its block of the pack's evaluation env, with the stacked policy: one
         batched rollout instead of one per run, giving each run the numbers it gets alone (each evaluation
-        starts from the env as built, ``learn.evaluate.evaluate_blocks``). None per run without an env."""
-        if self.eval_env is None:
+        starts from the env as built, ``learn.evaluate.Validation``). None per run without an env."""
+        if self.validation is None:
             return [None] * len(self.runners)
-        t0 = time.perf_counter()
         self.policy.refresh()  # the runs' parameters and normalisers after this iteration's updates
-        results = evaluate_blocks(self.eval_env, self.policy, len(self.runners), self.eval_start)
-        seconds = time.perf_counter() - t0
-        return [{**r, "time/eval_s": seconds} for r in results]
+        return self.validation(self.policy)
 
     @property
     def stopped(self) -> bool:

@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from learn import distributed, rollout
 from learn.captured_rollout import captured_rollout_for
-from learn.evaluate import evaluate_blocks
+from learn.evaluate import Validation
 from learn.hooks import RunnerHooks
 from learn.io import load_checkpoint, save_checkpoint
 from learn.loggers import LoggerName, RunLoggers, check_logger
@@ -79,8 +79,8 @@ class OnPolicyRunner:
     ):
         runner_cfg.validate_schedule()
         self.env, self.eval_env = env, eval_env
-        self.eval_start = eval_env.state_dict() if isinstance(eval_env, Stateful) else None
-        """The evaluation envs as built: every evaluation starts from here (``learn.evaluate.evaluate_blocks``)."""
+        self.validation = Validation(eval_env) if eval_env is not None else None
+        """Evaluations, each from the evaluation envs as built (``learn.evaluate``)."""
         self.cfg, self.ppo_cfg = runner_cfg, ppo_cfg
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -208,9 +208,8 @@ class OnPolicyRunner:
                 bar.update(1)
                 if on_iteration is not None:
                     on_iteration(record)
-            if (
-                stop.requested and self.iteration < total
-            ):  # still inside: a second SIGTERM cannot cut the save
+            # still inside the handler's block: a second SIGTERM cannot cut the save
+            if stop.requested and self.iteration < total:
                 self.stop_cleanly()
         bar.close()
         self.sync_logs()
@@ -264,10 +263,8 @@ class OnPolicyRunner:
         it (``learn.pack``) -- then the record logged and the checkpoint when due (rank 0)."""
         main, last = self.dist.is_main, self.iteration == self.cfg.iterations
         if main and self.evaluation_due():
-            if evaluation is None and self.eval_env is not None:
-                t2 = time.perf_counter()
-                (evaluation,) = evaluate_blocks(self.eval_env, self.rollout_policy, 1, self.eval_start)
-                evaluation = {**evaluation, "time/eval_s": time.perf_counter() - t2}
+            if evaluation is None and self.validation is not None:
+                (evaluation,) = self.validation(self.rollout_policy)
             if evaluation is not None:
                 self.last_eval = {k: v for k, v in evaluation.items() if not k.startswith("time/")}
                 record.update(evaluation)

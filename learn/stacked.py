@@ -6,7 +6,8 @@ envs costs what its launches count, and a pack of runs (``learn.pack``) would ot
 one. A run alone is the case R = 1, with views of its own parameters (nothing copied), so a run gives the same
 numbers alone and in a pack (on the CPU, bit for bit: a batch's slice of ``baddbmm`` does not depend on how many
 batches there are -- for the counts of envs per run the tests and the defaults use; a review found MKL rounding
-some small counts, e.g. 3, 5-7 and 9-11 rows per run, differently for R > 1 than for R = 1). The rollout and evaluation go through here; the update trains each run's own ``ActorCritic``.
+some small counts, e.g. 3, 5-7 and 9-11 rows per run, differently for R > 1 than for R = 1). The rollout and
+evaluation go through here; the update trains each run's own ``ActorCritic``.
 
 Shapes: observations [R * n, O] in run order (run r owns rows r * n .. (r + 1) * n - 1), actions [R * n, A].
 """
