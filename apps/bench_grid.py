@@ -53,6 +53,9 @@ class BenchGridConfig:
     pack_size: int | None = None
     """With ``--pack``: at most this many runs per pack process (the K runs dealt to the packs in turn, as
     ``apps.experiment --pack`` deals a grid; with ``--mps`` the packs' processes overlap); default all K in one."""
+    interleave_updates: bool = True
+    """With ``--pack``: the packs interleave their runs' updates (``apps.train_pack``); ``--no-interleave-updates``
+    runs them one after another, to measure what interleaving buys."""
     methods: list[str] = field(default_factory=lambda: ["none"])
     """The runs' methods (``apps.experiment`` names), dealt in turn: run i is ``<methods[i % len]>_s<i>``."""
     floor: bool = True
@@ -92,6 +95,8 @@ def validate(cfg: BenchGridConfig) -> None:
         raise ValueError(f"need 1 <= warmup < iterations, got {cfg.warmup}, {cfg.iterations}")
     if cfg.pack_size is not None and (cfg.pack_size < 1 or not cfg.pack):
         raise ValueError(f"--pack-size needs --pack and a positive size, got {cfg.pack_size}")
+    if not cfg.interleave_updates and not cfg.pack:
+        raise ValueError("--no-interleave-updates needs --pack (only a pack interleaves its runs' updates)")
     check_methods(cfg.methods)
     if cfg.mps:
         check_mps_available()
@@ -116,7 +121,8 @@ def pack_command(
 ):
     """One ``apps.train_pack`` process holding the runs ``names``, settings as in ``run_command``."""
     return [sys.executable, "-m", "apps.train_pack", "--task", cfg.task, "--device", device, "--iterations",
-            str(cfg.iterations), "--out", str(out), "--no-progress", "--runs", *names, "--",
+            str(cfg.iterations), "--out", str(out), "--no-progress",
+            *([] if cfg.interleave_updates else ["--no-interleave-updates"]), "--runs", *names, "--",
             *_run_flags(cfg, num_envs), *extra]  # fmt: skip
 
 
@@ -253,7 +259,7 @@ def main(argv: list[str] | None = None) -> None:
     if cfg.out is not None:
         cfg.out.parent.mkdir(parents=True, exist_ok=True)
         write_json(cfg.out, {"task": cfg.task, "device": device, "num_envs": num_envs, "mps": cfg.mps, "pack": cfg.pack,
-                             "pack_size": cfg.pack_size, "methods": cfg.methods, "iterations": cfg.iterations,
+                             "pack_size": cfg.pack_size, "interleave_updates": cfg.interleave_updates, "methods": cfg.methods, "iterations": cfg.iterations,
                              "warmup": cfg.warmup, "results": rows})  # fmt: skip
 
 

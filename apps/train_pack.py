@@ -41,6 +41,9 @@ class PackConfig:
     iterations: int = 2000
     device: str = "auto"
     progress: bool = True
+    interleave_updates: bool = True
+    """Take one optimiser step of each run in turn, on CUDA each run's on a stream of its own (``learn.pack``);
+    ``--no-interleave-updates``: one run's whole update after another's (the same numbers; to compare)."""
 
 
 def split_name(name: str) -> tuple[str, int]:
@@ -76,7 +79,9 @@ def check_compatible(cfgs: list) -> None:
         raise ValueError("a pack does not write Rerun recordings; train the run alone for --rerun")
 
 
-def build_pack(task: Task, cfgs: list, device: str, progress: bool = True) -> RunPack:
+def build_pack(
+    task: Task, cfgs: list, device: str, progress: bool = True, interleave: bool = True
+) -> RunPack:
     """One env for the runs' training envs and one for their evaluation envs (``task.make_envs``); each run's
     runner on its block, built as a run alone builds it (``apps.common.start_runner``), then its RNG state set
     aside; the pack evaluates every run at once on its block of the evaluation env."""
@@ -87,7 +92,7 @@ def build_pack(task: Task, cfgs: list, device: str, progress: bool = True) -> Ru
     for k, cfg in enumerate(cfgs):
         runners.append(start_runner(cfg, task, EnvSlice(env, k * n, (k + 1) * n, shared), None, cfg.seed))
         rngs.append(TorchRng(device))
-    return RunPack(env, runners, rngs, progress=progress, eval_env=eval_env)
+    return RunPack(env, runners, rngs, progress=progress, eval_env=eval_env, interleave=interleave)
 
 
 def run_pack(cfg: PackConfig, extra: list[str]) -> list[dict[str, float]]:
@@ -102,7 +107,7 @@ def run_pack(cfg: PackConfig, extra: list[str]) -> list[dict[str, float]]:
         apply_blocking_sync(device)
     apply_tf32(device, cfgs[0].tf32)  # the runs agree on it (check_compatible)
     quiet_warp(cfgs[0].verbose)
-    pack = build_pack(task, cfgs, device, progress=cfg.progress)
+    pack = build_pack(task, cfgs, device, progress=cfg.progress, interleave=cfg.interleave_updates)
     try:
         records = pack.learn()
     finally:

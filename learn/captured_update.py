@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from learn.graph_capture import StepGuard, adam_state_tensors, record_step
-from learn.ppo import LOSS_NAMES
+from learn.ppo import LOSS_NAMES, UpdateSteps, run_steps
 
 if TYPE_CHECKING:
     from learn.hooks import GradStepHooks
@@ -66,6 +66,10 @@ class CapturedUpdate:
 
         ``hooks`` run eagerly around every step, as in the eager update (the CL-Buffer trains its projection
         there): they see the parameters before and after the step; ``ppo.learning_rate`` moves only at the end."""
+        return run_steps(self.update_steps(storage, hooks))
+
+    def update_steps(self, storage: RolloutStorage, hooks: GradStepHooks | None = None) -> UpdateSteps:
+        """``update``, yielding after every step (``PPO.update_steps``)."""
         ppo, cfg = self.ppo, self.ppo.cfg
         self.bad.zero_()
         self.sums.zero_()
@@ -84,6 +88,7 @@ class CapturedUpdate:
             if hooks is not None:
                 hooks.after_grad_step(ppo)
             n += 1
+            yield
         bad, lr, *totals = torch.cat([self.bad.double()[None], self.lr.double()[None], self.sums]).tolist()
         ppo.learning_rate = lr  # after a bad minibatch: adapted up to the last good one, as the eager update
         if bad:

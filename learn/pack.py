@@ -31,6 +31,7 @@ from learn import rollout
 from learn.captured_rollout import captured_rollout_for
 from learn.evaluate import Validation
 from learn.hooks import HookGroup
+from learn.ppo import run_steps
 from learn.runner import OnPolicyRunner
 from learn.stacked import StackedPolicy
 from learn.stop import stop_on_sigterm
@@ -64,11 +65,45 @@ class TorchRng:
                 torch.cuda.set_rng_state(outer_cuda, self.cuda_device)
 
 
+class RunStreams:
+    """On CUDA, one stream per run for the runs' updates, so that one run's minibatch step (a graph replay, a CL
+    step) runs on the GPU while the host launches the next run's; on the CPU, none (the work runs in turn).
+
+    The interleaved phase is fenced on both sides: ``begin`` makes every run's stream wait for the work queued
+    so far (the rollout that filled the storages), ``join`` makes the current stream wait for every run's. So
+    whatever a run's update allocates or frees on its stream is ordered against the shared rollout's use of
+    it, and a run's update touches only what is its own (policy, optimiser, storage, buffer)."""
+
+    def __init__(self, device: str, runs: int):
+        cuda = str(device).startswith("cuda")
+        self.streams = [torch.cuda.Stream(torch.device(device)) for _ in range(runs)] if cuda else None
+
+    def begin(self) -> None:
+        if self.streams is not None:
+            for stream in self.streams:
+                stream.wait_stream(torch.cuda.current_stream(stream.device))
+
+    def use(self, k: int):
+        """A context that queues run k's work on its stream."""
+        return torch.cuda.stream(self.streams[k]) if self.streams is not None else contextlib.nullcontext()
+
+    def join(self) -> None:
+        if self.streams is not None:
+            for stream in self.streams:
+                torch.cuda.current_stream(stream.device).wait_stream(stream)
+
+
 class RunPack:
     """Train ``runners`` (each on an ``EnvSlice`` of ``env``, built right before its ``TorchRng``) in lockstep."""
 
     def __init__(
-        self, env, runners: list[OnPolicyRunner], rngs: list[TorchRng], progress: bool = True, eval_env=None
+        self,
+        env,
+        runners: list[OnPolicyRunner],
+        rngs: list[TorchRng],
+        progress: bool = True,
+        eval_env=None,
+        interleave: bool = True,
     ):
         if not runners or len(runners) != len(rngs):
             raise ValueError("a pack needs one RNG state per run and at least one run")
@@ -114,6 +149,9 @@ class RunPack:
         self.captured = captured_rollout_for(self) if first.cfg.rollout_graph else None
         self.validation = Validation(eval_env, len(runners)) if eval_env is not None else None
         """Every run's evaluation envs as one env, block k run k's (evaluated at once: ``evaluate``)."""
+        self.interleave = interleave
+        """Interleave the runs' updates (``update``); else each run's whole update after the one before."""
+        self.streams = RunStreams(env.device, len(runners)) if interleave else None
 
     def _pack_steps(self, n: int) -> tuple[list, list[OnPolicyRunner]]:
         """The runs' between-step work: per hook class, what it does for all its runs at once
@@ -213,7 +251,7 @@ class RunPack:
                 t0 = time.perf_counter()
                 stats = self.rollout()
                 rollout_s = time.perf_counter() - t0
-                records = self._each(lambda r, st, s=rollout_s: r.update_iteration(st, s), stats)
+                records = self.update(stats, rollout_s)
                 evaluations = self.evaluate() if first.evaluation_due() else [None] * len(self.runners)
                 records = self._each(lambda r, rec, ev: r.end_iteration(rec, ev), records, evaluations)
                 bar.update(1)
@@ -224,6 +262,28 @@ class RunPack:
                 self._each(lambda r: r.stop_cleanly())
         bar.close()
         self._each(lambda r: r.sync_logs())
+        return records
+
+    def update(self, stats: list[dict[str, float]], rollout_s: float) -> list[dict[str, float]]:
+        """Every run's update (``OnPolicyRunner.update_steps``), their optimiser steps interleaved: one step of
+        each run in turn, each under its own RNG state and (on CUDA) on its own stream (``RunStreams``). A run's
+        steps are the ones it takes alone, in the same order; only other runs' steps come in between. Each
+        run's ``time/update_s`` is thus the time until its update ended in the interleaved phase."""
+        steps = [r.update_steps(st, rollout_s) for r, st in zip(self.runners, stats, strict=True)]
+        if self.streams is None:
+            return self._each(lambda r, steps_k: run_steps(steps_k), steps)
+        records: list[dict[str, float] | None] = [None] * len(steps)
+        self.streams.begin()
+        while any(record is None for record in records):
+            for k, (rng, steps_k) in enumerate(zip(self.rngs, steps, strict=True)):
+                if records[k] is not None:
+                    continue
+                with rng.active(), self.streams.use(k):
+                    try:
+                        next(steps_k)
+                    except StopIteration as done:
+                        records[k] = done.value
+        self.streams.join()
         return records
 
     def evaluate(self) -> list[dict | None]:

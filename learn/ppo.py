@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import copy
+from collections.abc import Generator
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, TypeVar
 
 import torch
 from torch import nn
@@ -76,6 +77,19 @@ class PPOConfig:
 LOSS_NAMES = ("value_loss", "surrogate_loss", "entropy", "kl")
 """The update's statistics, averaged over its minibatches."""
 
+T = TypeVar("T")
+UpdateSteps = Generator[None, None, dict[str, float]]
+"""An update that yields after every optimiser step and returns its mean losses (``PPO.update_steps``)."""
+
+
+def run_steps(steps: Generator[None, None, T]) -> T:
+    """Run a generator of steps (``PPO.update_steps``, ``OnPolicyRunner.update_steps``) to its end; its result."""
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return done.value
+
 
 def adapt_learning_rate(lr: float, kl: float, cfg: PPOConfig) -> float:
     """rsl_rl's adaptive rule: shrink lr by 1.5 when KL > 2 desired, grow by 1.5 when KL < desired / 2."""
@@ -127,6 +141,11 @@ class PPO:
         together); the loss statistics are summed on the device and read once at the end. On CUDA with
         ``cfg.cuda_graph`` (one process) the steps replay as one CUDA graph without host syncs instead
         (``learn.captured_update``)."""
+        return run_steps(self.update_steps(storage, hooks))
+
+    def update_steps(self, storage: RolloutStorage, hooks: GradStepHooks | None = None) -> UpdateSteps:
+        """``update`` as a generator that yields after every optimiser step and returns the mean losses: a pack
+        (``learn.pack``) interleaves its runs' updates with it, one minibatch of each run in turn."""
         if self._use_graph():
             from learn.captured_update import CapturedUpdate
             from learn.graph_capture import CaptureFailed
@@ -134,8 +153,10 @@ class PPO:
             try:
                 if self.captured is None:
                     self.captured = CapturedUpdate(self, capture=True)
-                return self.captured.update(storage, hooks)
-            except CaptureFailed as e:  # nothing was stepped: this update and the later ones run eagerly
+                return (yield from self.captured.update_steps(storage, hooks))
+            except (
+                CaptureFailed
+            ) as e:  # raised before the first step: this update and the later ones run eagerly
                 self.graph_failed = str(e)
                 self.eager_optimizer()
                 print(f"note: CUDA graph capture of the PPO update failed ({e}); the update runs eagerly",
@@ -163,6 +184,7 @@ class PPO:
                 hooks.after_grad_step(self)
             sums = stats if sums is None else sums + stats
             n += 1
+            yield
         totals = sums.tolist() if sums is not None else [0.0] * len(LOSS_NAMES)
         return self.loss_means(totals, n)
 

@@ -16,7 +16,7 @@
 # same process first. Each JSON goes to $OUT; the table lines to stdout. Stops starting new measurements after
 # SECONDS. A part measured by an earlier call on the same warm machine is skipped (its JSON is kept in
 # /tmp/gpu/bench_done), so every call can be the same command: it goes on where the last one stopped.
-#   [BENCH_ITER=15] [BENCH_WARMUP=5] [BENCH_PARTS="drollout dbuffer single base dbase qproc qmps qpack dpack dmix3 dmix3t dmix5 dmix15 dproc dmps dmpsb"]
+#   [BENCH_ITER=15] [BENCH_WARMUP=5] [BENCH_PARTS="drollout dbuffer single base dbase qproc qmps qpack qpacks dpack dmix3 dmix3t dmix5 dmix15 dmix15s dproc dmps dmpsb"]
 #   [BENCH_SIZES="1024 4096" (part single)] [BENCH_QPACK="4 8 20"] [BENCH_QPACK_METHODS="none random obs cl" (dealt to the pack; default Vanilla)] [BENCH_QMPS="4 8"] [BENCH_TRAIN_ARGS="--ppo.cuda-graph --rollout-graph" (train flags for every run)]
 #   [BENCH_TAG=_graph (JSON name suffix)] [BENCH_BASE_DIR=DIR (parts "base", "dbase")] scripts/gpu_grid_bench.sh SECONDS
 # Device calls: as in scripts/gpu_ladder.sh's header, with this script in place of the ladder.
@@ -31,7 +31,7 @@ done_dir=${BENCH_DONE_DIR:-/tmp/gpu/bench_done}
 mkdir -p "$done_dir"
 
 wanted() {  # name, json: 0 when the part is to run now (listed, budget left, not measured before)
-  case " ${BENCH_PARTS:-drollout dbuffer single base dbase qproc qmps qpack dpack dmix3 dmix3t dmix5 dmix15 dproc dmps dmpsb} " in *" $1 "*) ;; *) return 1 ;; esac
+  case " ${BENCH_PARTS:-drollout dbuffer single base dbase qproc qmps qpack qpacks dpack dmix3 dmix3t dmix5 dmix15 dmix15s dproc dmps dmpsb} " in *" $1 "*) ;; *) return 1 ;; esac
   if [ -f "$done_dir/$2" ]; then echo "$1: measured by an earlier call ($2)"; return 1; fi
   if [ $((SECONDS - start)) -ge "$budget" ]; then echo "$1: skipped (budget spent)"; return 1; fi
 }
@@ -85,6 +85,9 @@ else
 fi
 # shellcheck disable=SC2086  # word lists
 part qpack --task quadruped --runs ${BENCH_QPACK:-4 8 20} --pack ${BENCH_QPACK_METHODS:+--methods $BENCH_QPACK_METHODS}
+# the same packs with their runs' updates one after another (qpack, dmix15 interleave them: learn.pack)
+# shellcheck disable=SC2086  # word lists
+part qpacks --task quadruped --runs ${BENCH_QPACK:-4 8 20} --pack --no-interleave-updates ${BENCH_QPACK_METHODS:+--methods $BENCH_QPACK_METHODS}
 part dpack --task drone --runs 40 --pack -- --track split_s
 # the drone grid's layouts: Vanilla / Random / CL x 5 seeds as 5 packs of 3, 3 of 5 (under MPS) and one of 15
 mix=(--task drone --runs 15 --methods none random cl --pack)
@@ -95,6 +98,7 @@ if command -v nvidia-cuda-mps-control > /dev/null; then
   part dmix5 "${mix[@]}" --pack-size 5 --mps "${graph[@]}"
 fi
 part dmix15 "${mix[@]}" "${graph[@]}"
+part dmix15s "${mix[@]}" --no-interleave-updates "${graph[@]}"
 part dproc --task drone --runs 40 -- --track split_s
 if command -v nvidia-cuda-mps-control > /dev/null; then  # the drone's 100-env kernels only overlap under MPS
   part dmps --task drone --runs 40 --mps -- --track split_s

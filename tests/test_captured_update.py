@@ -147,8 +147,9 @@ def test_a_failed_capture_falls_back_to_the_eager_update(monkeypatch, capsys):
             for group in ppo.optimizer.param_groups:  # what a real capture leaves before it fails
                 group["lr"], group["capturable"] = torch.tensor(group["lr"]), True
 
-        def update(self, storage, hooks=None):
+        def update_steps(self, storage, hooks=None):  # fails at its first step, as a real capture would
             raise CaptureFailed("RuntimeError: capture refused")
+            yield
 
     cfg = PPOConfig(num_epochs=2, num_minibatches=2, actor_hidden=[8], critic_hidden=[8], cuda_graph=True)
     eager, graphed = twin_ppos(cfg)

@@ -152,7 +152,7 @@ def test_packed_quadruped_runs_equal_the_runs_alone(tmp_path):
         _same_run(tmp_path / "alone" / name, tmp_path / "packed" / name)
 
 
-def _pack(task_name, out, runs, flags, iterations=6):
+def _pack(task_name, out, runs, flags, iterations=6, interleave=True):
     """A pack of the task's runs as apps.train_pack builds it, on the CPU."""
     from apps.tasks import get_task
     from apps.train_pack import PackConfig, build_pack, run_config
@@ -162,7 +162,7 @@ def _pack(task_name, out, runs, flags, iterations=6):
     cfgs = [run_config(task, cfg, name, flags) for name in runs]
     for c in cfgs:
         task.prepare(c, "cpu")
-    return build_pack(task, cfgs, "cpu", progress=False)
+    return build_pack(task, cfgs, "cpu", progress=False, interleave=interleave)
 
 
 def _drone_pack(out, runs, *flags):
@@ -222,6 +222,37 @@ def test_a_pack_with_the_rollout_graph_flag_records_its_whole_rollout_once(tmp_p
     assert stand_in.captures == [2] and graphed.captured.failed is None
     for name in RUNS:
         _same_run(tmp_path / "eager" / name, tmp_path / "graph" / name)
+
+
+@pytest.mark.parametrize("interleave", [True, False])
+def test_a_packs_updates_take_one_optimiser_step_of_each_run_in_turn(tmp_path, monkeypatch, interleave):
+    """RunPack.update interleaves the runs' updates (so that on a GPU one run's step runs while the host launches
+    the next run's): the PPO steps go run 0, 1, 2, 0, 1, 2, ... -- each run's own minibatches in its own order,
+    every run's full count -- and the CL run's projection steps follow its own PPO steps. With
+    ``--no-interleave-updates`` each run's whole update comes after the one before."""
+    from learn.ppo import PPO
+
+    pack = _pack("drone", tmp_path, RUNS, FLAGS, iterations=1, interleave=interleave)
+    owner = {id(r.ppo): k for k, r in enumerate(pack.runners)}
+    order = []
+    losses = PPO.minibatch_losses
+    monkeypatch.setattr(
+        PPO, "minibatch_losses", lambda self, b: (order.append(owner[id(self)]), losses(self, b))[1]
+    )
+    cl = pack.runners[2].hooks
+    cl_step = type(cl).after_grad_step
+    monkeypatch.setattr(
+        type(cl),
+        "after_grad_step",
+        lambda self, ppo: (self is cl and order.append("cl"), cl_step(self, ppo))[1],
+    )
+    pack.learn()
+    pack.close()
+    cfg = pack.runners[0].ppo_cfg
+    steps = cfg.num_epochs * cfg.num_minibatches
+    want = [0, 1, 2, "cl"] * steps if interleave else [0] * steps + [1] * steps + [2, "cl"] * steps
+    assert steps > 1 and order == want
+    assert pack.runners[0].iteration == 1
 
 
 def test_blocks_restores_wait_for_the_shared_flush_and_then_equal_restores_at_once():
