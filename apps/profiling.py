@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import gzip
+import inspect
 import shutil
 from pathlib import Path
 
@@ -32,17 +33,26 @@ def _owners(runner: OnPolicyRunner) -> list[tuple[object, str]]:
     """(object, method) of every labelled phase, in the order of ``PHASES + HOOK_PHASES``."""
     hooks = runner.hooks
     return [(runner, "act"), (runner.env, "step"), (runner, "observe"), (runner, "compute_returns"),
-            (runner, "end_rollout"), (runner.ppo, "update"),
+            (runner, "end_rollout"), (runner.ppo, "update_steps"),
             (hooks, "after_rollout"), (hooks, "before_update"), (hooks, "after_grad_step")]  # fmt: skip
 
 
 @contextlib.contextmanager
 def labelled_phases(runner: OnPolicyRunner):
     """The phases' methods wrapped in ``torch.profiler.record_function`` ranges (instance attributes shadow the
-    methods; removed on exit)."""
+    methods; removed on exit). A generator's range spans it from its first step to its end (the update's steps,
+    ``PPO.update_steps``, which a run alone takes in one go)."""
     owners = _owners(runner)
 
     def label(fn, name):
+        if inspect.isgeneratorfunction(fn):
+
+            def steps(*args, **kwargs):
+                with torch.profiler.record_function(name):
+                    return (yield from fn(*args, **kwargs))
+
+            return steps
+
         def wrapped(*args, **kwargs):
             with torch.profiler.record_function(name):
                 return fn(*args, **kwargs)
