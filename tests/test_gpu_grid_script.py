@@ -4,6 +4,7 @@ unpacks the parts and resumes every run where it stopped."""
 
 import os
 import subprocess
+import sys
 from pathlib import Path
 
 from learn.io import load_checkpoint, read_metrics
@@ -15,12 +16,13 @@ FLAGS = "--track circle --num-envs 16 --ppo.num-steps-per-env 30 --eval-every 0"
 def _grid(tmp_path: Path, out: str, grid: str, seconds: int, **extra: str) -> str:
     env = {**os.environ, "OUT": str(tmp_path / out), "GRID_TASK": "drone", "GRID_DEVICE": "cpu",
            "GRID_METHODS": "none cl", "GRID_PACK": "2", "GRID_ITERATIONS": "500", "GRID_OUT": str(tmp_path / grid),
-           "GRID_ARGS": FLAGS, "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(Path.home() / ".cache/warp")),
+           "GRID_ARGS": FLAGS, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+           "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(Path.home() / ".cache/warp")),
            **extra}  # fmt: skip
     res = subprocess.run(["bash", "scripts/gpu_grid.sh", str(seconds)], cwd=ROOT, env=env, capture_output=True,
                          text=True, timeout=240)  # fmt: skip
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
-    return res.stdout
+    return res.stdout + res.stderr  # the script's log and the experiment's errors, if any
 
 
 def test_the_time_limit_stops_the_grid_and_the_ferry_carries_it_to_the_next_machine(tmp_path):
