@@ -100,37 +100,47 @@ class CaptureFailed(RuntimeError):
 
 
 WARMUP_STEPS = 3
-"""Eager steps on a side stream before capturing (torch's CUDA-graph recipe)."""
+"""Eager steps on the capture stream before capturing (torch's CUDA-graph recipe)."""
 
 
 def record_step(step, tracked: list[torch.Tensor], device: torch.device, optimizer: torch.optim.Optimizer):
     """``step`` (no arguments; it runs a backward pass and ``optimizer.step()`` on static tensors) as a CUDA
-    graph. First ``WARMUP_STEPS`` eager steps on a side stream (cuBLAS handles, autograd's buffers, Adam's
-    state), after which every tensor in ``tracked`` -- what a step changes: parameters, optimiser state, the
-    step's outputs -- is put back, so the warm-up leaves no trace; then the gradients are dropped (the graph
-    allocates its own) and one step is recorded. ``CaptureFailed`` when the capture fails."""
+    graph. First ``WARMUP_STEPS`` eager steps (cuBLAS handles, autograd's buffers, Adam's state), after which
+    every tensor in ``tracked`` -- what a step changes: parameters, optimiser state, the step's outputs -- is put
+    back, so the warm-up leaves no trace; then the gradients are dropped (the graph allocates its own) and one
+    step is recorded. ``CaptureFailed`` when the capture fails.
+
+    Warm-up and capture run on the current stream, where the graph will replay: a graph keeps the cuBLAS
+    workspace of the stream it was captured on, so graphs captured on one stream (torch's default capture
+    stream) must never replay at the same time. A pack's runs replay theirs concurrently, each on its own stream
+    (``learn.pack.RunStreams``): each run's graphs then own its stream's workspace."""
     keep = [t.detach().clone() for t in tracked]
     with torch.cuda.device(device):
-        side = torch.cuda.Stream()
-        side.wait_stream(torch.cuda.current_stream())
+        current = torch.cuda.current_stream()
+        stream = (
+            current if current != torch.cuda.default_stream() else torch.cuda.Stream()
+        )  # legacy: no capture
+        stream.wait_stream(current)
         try:
-            with torch.cuda.stream(side):
-                for _ in range(WARMUP_STEPS):
+            with torch.cuda.stream(stream):
+                try:
+                    for _ in range(WARMUP_STEPS):
+                        step()
+                finally:
+                    with torch.no_grad():
+                        for t, v in zip(tracked, keep, strict=True):
+                            t.copy_(v)
+                optimizer.zero_grad(set_to_none=True)
+            graph = torch.cuda.CUDAGraph()
+            try:
+                with restored_on_failure(device), torch.cuda.graph(graph, stream=stream):
                     step()
+            except UnrecoverableCapture:
+                raise
+            except Exception as e:
+                raise CaptureFailed(f"{type(e).__name__}: {e}") from e
         finally:
-            torch.cuda.current_stream().wait_stream(side)
-            with torch.no_grad():
-                for t, v in zip(tracked, keep, strict=True):
-                    t.copy_(v)
-        optimizer.zero_grad(set_to_none=True)
-        graph = torch.cuda.CUDAGraph()
-        try:
-            with restored_on_failure(device), torch.cuda.graph(graph):
-                step()
-        except UnrecoverableCapture:
-            raise
-        except Exception as e:
-            raise CaptureFailed(f"{type(e).__name__}: {e}") from e
+            current.wait_stream(stream)
     return graph
 
 

@@ -274,16 +274,20 @@ class RunPack:
             return self._each(lambda r, steps_k: run_steps(steps_k), steps)
         records: list[dict[str, float] | None] = [None] * len(steps)
         self.streams.begin()
-        while any(record is None for record in records):
-            for k, (rng, steps_k) in enumerate(zip(self.rngs, steps, strict=True)):
-                if records[k] is not None:
-                    continue
-                with rng.active(), self.streams.use(k):
-                    try:
-                        next(steps_k)
-                    except StopIteration as done:
-                        records[k] = done.value
-        self.streams.join()
+        try:
+            while any(record is None for record in records):
+                for k, (rng, steps_k) in enumerate(zip(self.rngs, steps, strict=True)):
+                    if records[k] is not None:
+                        continue
+                    with rng.active(), self.streams.use(k):
+                        try:
+                            next(steps_k)
+                        except StopIteration as done:
+                            records[k] = done.value
+        finally:  # a run's error (a non-finite loss) ends the others' updates where they are, then goes on
+            for steps_k in steps:
+                steps_k.close()
+            self.streams.join()
         return records
 
     def evaluate(self) -> list[dict | None]:

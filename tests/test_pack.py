@@ -255,6 +255,29 @@ def test_a_packs_updates_take_one_optimiser_step_of_each_run_in_turn(tmp_path, m
     assert pack.runners[0].iteration == 1
 
 
+def test_a_non_finite_loss_in_one_run_ends_the_packs_interleaved_update_with_the_error(tmp_path, monkeypatch):
+    """A run whose loss turns non-finite mid-update stops the pack with the eager update's FloatingPointError (the
+    other runs' updates are closed where they were; nothing is checkpointed for the bad iteration)."""
+    from learn.ppo import PPO
+
+    pack = _pack("drone", tmp_path, RUNS, FLAGS, iterations=1)
+    bad, calls = pack.runners[1].ppo, []
+    losses = PPO.minibatch_losses
+
+    def poisoned(self, batch):
+        loss, stats = losses(self, batch)
+        calls.append(self is bad)
+        return (loss * float("nan"), stats) if self is bad and sum(calls) == 2 else (loss, stats)
+
+    monkeypatch.setattr(PPO, "minibatch_losses", poisoned)
+    with pytest.raises(FloatingPointError, match="non-finite PPO loss"):
+        pack.learn()
+    pack.close()
+    assert calls == [False, True, False, False, True]  # run 1's second step raised; no step after it
+    assert all(r.iteration == 0 for r in pack.runners)
+    assert not (tmp_path / "random_s1" / "checkpoint.pt").exists()
+
+
 def test_blocks_restores_wait_for_the_shared_flush_and_then_equal_restores_at_once():
     """Two env blocks' restores through a SharedRestore change nothing until the flush, which leaves the batched env
     as the two blocks' own immediate restores do; a block of a pack refuses a restore that is not a new episode."""
