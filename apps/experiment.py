@@ -47,6 +47,9 @@ class ExperimentConfig:
     pack: int = 1
     """Runs per process, sharing one batched env (apps.train_pack: the same numbers as alone, one simulator for
     all); runs at different iterations go to different packs. 1: one process per run."""
+    interleave_updates: bool = True
+    """With ``--pack``: the packs interleave their runs' updates (``apps.train_pack``); ``--no-interleave-updates``
+    runs them one after another (the same numbers)."""
     mps: bool = False
     """Run the processes under a CUDA MPS daemon (started and stopped here): on one GPU they then run at the same
     time instead of taking turns (apps.mps)."""
@@ -111,6 +114,10 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
     get_task(cfg.task)
     if cfg.parallel < 1 or cfg.pack < 1 or cfg.iterations < 1 or not cfg.seeds or not cfg.methods:
         raise ValueError("need parallel >= 1, pack >= 1, iterations >= 1 and at least one method and seed")
+    if not cfg.interleave_updates and cfg.pack == 1:
+        raise ValueError(
+            "--no-interleave-updates needs --pack K > 1 (only a pack interleaves its runs' updates)"
+        )
     if min(cfg.seeds) < 0 or len(set(cfg.seeds)) != len(cfg.seeds):
         raise ValueError(f"seeds must be distinct and >= 0, got {cfg.seeds}")
     check_methods(cfg.methods)
@@ -164,7 +171,8 @@ def pack_jobs(cfg: ExperimentConfig, names: list[str], extra: list[str]) -> list
     for group in by_start.values():
         for members in deal(group, cfg.pack):
             cmd = [sys.executable, "-m", "apps.train_pack", "--task", cfg.task, "--iterations", str(cfg.iterations),
-                   "--out", str(cfg.out), "--no-progress", "--runs", *members, "--", *extra]  # fmt: skip
+                   "--out", str(cfg.out), "--no-progress", *([] if cfg.interleave_updates else ["--no-interleave-updates"]),
+                   "--runs", *members, "--", *extra]  # fmt: skip
             jobs.append(("+".join(members), cmd, cfg.out / "packs" / f"{members[0]}.log"))
     return jobs
 

@@ -107,6 +107,8 @@ def run_pack(cfg: PackConfig, extra: list[str]) -> list[dict[str, float]]:
         apply_blocking_sync(device)
     apply_tf32(device, cfgs[0].tf32)  # the runs agree on it (check_compatible)
     quiet_warp(cfgs[0].verbose)
+    order = "interleaved" if cfg.interleave_updates else "one after another"
+    print(f"pack of {len(cfgs)} runs on {device} ({', '.join(cfg.runs)}), updates {order}", flush=True)
     pack = build_pack(task, cfgs, device, progress=cfg.progress, interleave=cfg.interleave_updates)
     try:
         records = pack.learn()

@@ -36,7 +36,12 @@ def test_the_time_limit_stops_the_grid_and_the_ferry_carries_it_to_the_next_mach
         stopped[name] = len(done)
     back = sorted(p.name for p in (tmp_path / "out1").iterdir())
     assert "grid_runs.tgz" in back and any(p.startswith("ferry_") for p in back), back
-    log = _grid(tmp_path, "out2", "grid2", 15, GRID_FERRY_IN=str(tmp_path / "out1"))
+    log = _grid(tmp_path, "out2", "grid2", 15, GRID_FERRY_IN=str(tmp_path / "out1"),
+                GRID_EXPERIMENT_ARGS="--no-interleave-updates")  # fmt: skip
+    packs = [p.read_text() for p in (tmp_path / "grid1" / "packs").glob("*.log")]
+    assert len(packs) == 1 and "(none_s0, cl_s0), updates interleaved" in packs[0]
+    resumed = (tmp_path / "grid2" / "packs" / "none_s0.log").read_text()
+    assert "(none_s0, cl_s0), updates one after another" in resumed  # GRID_EXPERIMENT_ARGS reached the pack
     for name, iteration in stopped.items():
         assert f"ferry: {name} unpacked at iteration {iteration}" in log
         iterations = [r["iteration"] for r in read_metrics(tmp_path / "grid2" / name / "metrics.jsonl")]

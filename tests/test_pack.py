@@ -110,6 +110,13 @@ def test_bad_packs_are_one_line_errors(tmp_path, capsys):
         pack_main(["--runs", "cl", "--out", str(tmp_path), "--device", "cpu"])
     with pytest.raises(SystemExit, match="distinct"):
         pack_main(["--runs", "none_s0", "none_s0", "--out", str(tmp_path), "--device", "cpu"])
+    from apps.bench_grid import main as bench_grid
+    from apps.experiment import main as experiment
+
+    with pytest.raises(SystemExit, match="--no-interleave-updates needs --pack K > 1"):
+        experiment(["--methods", "none", "--seeds", "0", "--no-interleave-updates", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--no-interleave-updates needs --pack"):
+        bench_grid(["--task", "drone", "--runs", "2", "--no-interleave-updates", "--device", "cpu"])
 
 
 def test_experiment_packs_the_grid_into_processes(alone_and_packed, tmp_path, capsys):
@@ -122,6 +129,9 @@ def test_experiment_packs_the_grid_into_processes(alone_and_packed, tmp_path, ca
     experiment([*args[: args.index("--")], "--dry-run", *args[args.index("--") :]])
     plan = capsys.readouterr().out
     assert plan.count("apps.train_pack") == 1 and "--runs none_s0 random_s0" in plan
+    assert "--no-interleave-updates" not in plan
+    experiment([*args[: args.index("--")], "--dry-run", "--no-interleave-updates", *args[args.index("--") :]])
+    assert "--no-progress --no-interleave-updates --runs none_s0 random_s0" in capsys.readouterr().out
     experiment(args)
     _same_run(alone_and_packed / "alone" / "none_s0", tmp_path / "none_s0")
     assert read_metrics(tmp_path / "random_s0" / "metrics.jsonl")[-1]["iteration"] == 3
