@@ -117,9 +117,8 @@ def record_step(step, tracked: list[torch.Tensor], device: torch.device, optimiz
     keep = [t.detach().clone() for t in tracked]
     with torch.cuda.device(device):
         current = torch.cuda.current_stream()
-        stream = (
-            current if current != torch.cuda.default_stream() else torch.cuda.Stream()
-        )  # legacy: no capture
+        # the legacy default stream cannot capture: then a side stream of its own
+        stream = current if current != torch.cuda.default_stream() else torch.cuda.Stream()
         stream.wait_stream(current)
         try:
             with torch.cuda.stream(stream):

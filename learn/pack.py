@@ -149,9 +149,8 @@ class RunPack:
         self.captured = captured_rollout_for(self) if first.cfg.rollout_graph else None
         self.validation = Validation(eval_env, len(runners)) if eval_env is not None else None
         """Every run's evaluation envs as one env, block k run k's (evaluated at once: ``evaluate``)."""
-        self.interleave = interleave
-        """Interleave the runs' updates (``update``); else each run's whole update after the one before."""
         self.streams = RunStreams(env.device, len(runners)) if interleave else None
+        """Where the runs' updates interleave (``update``); None: each run's whole update after the one before."""
 
     def _pack_steps(self, n: int) -> tuple[list, list[OnPolicyRunner]]:
         """The runs' between-step work: per hook class, what it does for all its runs at once

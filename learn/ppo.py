@@ -154,9 +154,8 @@ class PPO:
                 if self.captured is None:
                     self.captured = CapturedUpdate(self, capture=True)
                 return (yield from self.captured.update_steps(storage, hooks))
-            except (
-                CaptureFailed
-            ) as e:  # raised before the first step: this update and the later ones run eagerly
+            # raised before the first step: this update and the later ones run eagerly
+            except CaptureFailed as e:
                 self.graph_failed = str(e)
                 self.eager_optimizer()
                 print(f"note: CUDA graph capture of the PPO update failed ({e}); the update runs eagerly",

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Generator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,7 +21,7 @@ from learn.evaluate import Validation
 from learn.hooks import RunnerHooks
 from learn.io import load_checkpoint, save_checkpoint
 from learn.loggers import LoggerName, RunLoggers, check_logger
-from learn.ppo import PPO, PPOConfig, build_policy, run_steps
+from learn.ppo import PPO, PPOConfig, UpdateSteps, build_policy, run_steps
 from learn.stacked import StackedPolicy
 from learn.stop import stop_on_sigterm
 from learn.storage import RolloutStorage
@@ -233,9 +233,7 @@ class OnPolicyRunner:
         """The PPO update after a rollout and the iteration's record so far (``end_iteration`` completes it)."""
         return run_steps(self.update_steps(stats, rollout_s))
 
-    def update_steps(
-        self, stats: dict[str, float], rollout_s: float
-    ) -> Generator[None, None, dict[str, float]]:
+    def update_steps(self, stats: dict[str, float], rollout_s: float) -> UpdateSteps:
         """``update_iteration``, yielding after every optimiser step (``PPO.update_steps``): a pack interleaves
         its runs' updates with it."""
         t1 = time.perf_counter()
