@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Issue 15's GPU check of a pack's interleaved updates (learn.pack): one drone pack of Vanilla, Random and CL
 # runs trained twice, interleaved and one after another (--no-interleave-updates), must log the same numbers
-# (scripts/same_runs.py); on CUDA the runs' update graphs then replay at once, each on its own stream.
+# (apps.same_runs); on CUDA the runs' update graphs then replay at once, each on its own stream.
 #   [PACK_CHECK_DEVICE=cuda:0] [PACK_CHECK_ITERATIONS=6] [PACK_CHECK_ARGS="--track split_s --eval-every 0"]
 #   [PACK_CHECK_WORK=/tmp/gpu/pack_check] scripts/gpu_pack_check.sh
 # Exit 0 when they agree; 1 when not: then train packs with --no-interleave-updates
@@ -18,7 +18,7 @@ for order in interleaved serial; do
     --iterations "${PACK_CHECK_ITERATIONS:-6}" --device "${PACK_CHECK_DEVICE:-cuda:0}" --no-progress "${flag[@]}" \
     -- ${PACK_CHECK_ARGS:---track split_s --eval-every 0} 2>&1 | grep -v "^Module\|^Warning\|^To disable" | tail -4
 done
-python scripts/same_runs.py "$work/interleaved" "$work/serial"
+python -m apps.same_runs "$work/interleaved" "$work/serial"
 rc=$?
 echo "pack check: $([ $rc -eq 0 ] && echo "interleaved == one after another" || echo "DIFFERENT (rc $rc)")"
 exit $rc

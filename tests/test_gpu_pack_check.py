@@ -1,4 +1,4 @@
-"""scripts/same_runs.py and scripts/gpu_pack_check.sh: a pack's interleaved updates against one after another."""
+"""apps.same_runs and scripts/gpu_pack_check.sh: a pack's interleaved updates against one after another."""
 
 import json
 import os
@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from tests.conftest import load_script
+from apps import same_runs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -19,7 +19,6 @@ def _grid(root: Path, runs: dict[str, list[dict]]) -> Path:
 
 
 def test_same_runs_leaves_out_wall_clock_figures_and_names_what_differs(tmp_path):
-    same_runs = load_script("same_runs")
     line = {"iteration": 1, "loss/kl": 0.01, "time/update_s": 0.5, "buffer/select_s": 0.1}
     a = _grid(tmp_path / "a", {"none_s0": [line, {**line, "iteration": 2}], "cl_s2": [line]})
     b = _grid(tmp_path / "b", {"none_s0": [{**line, "time/update_s": 9.0}, {**line, "iteration": 2}],

@@ -1,30 +1,23 @@
-"""Whether two grids' runs logged the same numbers: ``python scripts/same_runs.py GRID_A GRID_B``.
+"""Whether two grids' runs logged the same numbers: ``python -m apps.same_runs GRID_A GRID_B``.
 
 Every run folder of GRID_A (one with a metrics.jsonl) is compared with GRID_B's of the same name, line by line,
 leaving out what differs between equal runs: wall-clock figures (``time/*`` and any key ending in ``_s``).
 Prints one line per run and exits 1 when a run differs or is missing (``scripts/gpu_pack_check.sh``: a pack's
-interleaved updates against one after another). Standalone (the device runs it from the repository root).
+interleaved updates against one after another).
 """
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
+from learn.io import read_metrics
+
 
 def numbers(path: Path) -> list[dict]:
-    """The metrics lines of ``path`` without their wall-clock figures (a torn last line is skipped)."""
-    records = []
-    for line in path.read_text().splitlines():
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        records.append(
-            {k: v for k, v in record.items() if not k.startswith("time/") and not k.endswith("_s")}
-        )
-    return records
+    """The metrics records of ``path`` (``learn.io.read_metrics``) without their wall-clock figures."""
+    return [{k: v for k, v in record.items() if not k.startswith("time/") and not k.endswith("_s")}
+            for record in read_metrics(path)]  # fmt: skip
 
 
 def compare(a: Path, b: Path) -> dict[str, str]:
