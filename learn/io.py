@@ -88,11 +88,17 @@ def metrics_file(path: Path) -> Path | None:
 
 def read_metrics(path: Path) -> list[dict[str, Any]]:
     """All complete records of a metrics file or of its ``.gz`` copy (a torn last line is ignored)."""
-    out = []
     found = metrics_file(path)
     if found is None:
-        return out
-    text = gzip.decompress(found.read_bytes()).decode() if found.suffix == ".gz" else found.read_text()
+        return []
+    return parse_metrics(
+        gzip.decompress(found.read_bytes()).decode() if found.suffix == ".gz" else found.read_text()
+    )
+
+
+def parse_metrics(text: str) -> list[dict[str, Any]]:
+    """The complete records of a metrics text, one JSON object per line; a torn line (a killed write) is skipped."""
+    out = []
     for line in text.splitlines():
         try:
             out.append(json.loads(line))

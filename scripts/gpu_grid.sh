@@ -7,10 +7,10 @@
 #   [GRID_PACK=1 (runs per process, apps.train_pack)] [GRID_ITERATIONS=2000] [GRID_ARGS="--eval-every 250 --save-every 100" (empty: no flags)] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
 #   [GRID_EXPERIMENT_ARGS="--no-interleave-updates" (more apps.experiment flags)]
 #   [GPU_CACHE_DIR=DIR] [GRID_FERRY_IN=DIR] [GRID_FERRY_OUT=1] [GRID_FERRY_WORK=/tmp/gpu/ferry] scripts/gpu_grid.sh SECONDS
-# To the next machine (scripts/grid_ferry.py): GRID_FERRY_OUT=1 sends the unfinished runs' checkpoints back as
+# To the next machine (apps/ferry.py): GRID_FERRY_OUT=1 sends the unfinished runs' checkpoints back as
 # ferry_*.tar parts of 15 MiB, as many as this call can still bring back (a quadruped pack of 4 is ~14 parts: the
-# rest follow with `python scripts/grid_ferry.py out GRID $OUT` in short calls, 4 each); GRID_FERRY_IN=DIR
-# unpacks parts carried there (scripts/grid_ferry.py sort, then one call per folder).
+# rest follow with `python -m apps.ferry out GRID $OUT` in short calls, 4 each); GRID_FERRY_IN=DIR
+# unpacks parts carried there (apps/ferry.py sort, then one call per folder).
 # Device calls: scripts/gpu_bundle.sh prints the bundle's calls (the cache, .gpu/cache from
 # scripts/warp_aot_cache.py, travels with the first); the last one sources the install, then e.g.
 #    GPU_CACHE_DIR=/tmp/gpu/cache GRID_SEEDS=0 GRID_PACK=4 scripts/gpu_grid.sh 520     then the same on the warm
@@ -28,7 +28,7 @@ n_runs=$(( $(wc -w <<< "$methods") * $(wc -w <<< "$seeds") ))
 mps=--mps
 command -v nvidia-cuda-mps-control > /dev/null || { mps=; echo "MPS: no nvidia-cuda-mps-control, runs take turns"; }
 echo "grid: $task, methods [$methods], seeds [$seeds], ${GRID_PARALLEL:-$n_runs} at a time, ${budget}s, into $grid"
-if [ -n "${GRID_FERRY_IN:-}" ]; then python scripts/grid_ferry.py in "$grid" "$GRID_FERRY_IN" || exit 1; fi
+if [ -n "${GRID_FERRY_IN:-}" ]; then python -m apps.ferry in "$grid" "$GRID_FERRY_IN" || exit 1; fi
 # shellcheck disable=SC2086  # word lists
 timeout -k 40 "$budget" python -m apps.experiment --task "$task" --methods $methods --seeds $seeds --iterations "${GRID_ITERATIONS:-2000}" \
   --parallel "${GRID_PARALLEL:-$n_runs}" --pack "${GRID_PACK:-1}" $mps ${GRID_EXPERIMENT_ARGS:-} --out "$grid" -- --device "${GRID_DEVICE:-cuda:0}" --no-progress \
@@ -61,6 +61,6 @@ bring_back grid_runs.tgz "*/config.json" "*/metrics.jsonl"
 bring_back grid_logs.tgz "*/train.log" packs
 if [ "${GRID_CACHE_OUT:-0}" = 1 ]; then gpu_cache_out; fi
 if [ "${GRID_FERRY_OUT:-0}" = 1 ]; then  # as many parts as fit beside $out's files; the rest in later calls
-  python scripts/grid_ferry.py out "$grid" "$out" --work "${GRID_FERRY_WORK:-/tmp/gpu/ferry}"
+  python -m apps.ferry out "$grid" "$out" --work "${GRID_FERRY_WORK:-/tmp/gpu/ferry}"
 fi
 echo "gpu_grid done after $SECONDS s"

@@ -4,15 +4,15 @@ checkpoints are ~70 MB each) need not finish within one session. A device call b
 parts of an uncompressed tar (float32 checkpoints hardly compress, and Python's xz packs ~5 MB/s):
 
 1. on the device, at the end of a call (``scripts/gpu_grid.sh`` with ``GRID_FERRY_OUT=1`` does it):
-   ``python scripts/grid_ferry.py out GRID $OUT`` packs every unfinished run of GRID (its config.json,
+   ``python -m apps.ferry out GRID $OUT`` packs every unfinished run of GRID (its config.json,
    metrics.jsonl, train.log and checkpoint.pt; not checkpoint.prev.pt) into one tar, cut into parts
    ``ferry_<digest>_<i>of<n>.tar``, and copies to $OUT as many parts not yet sent as the call can still bring
    back beside what $OUT holds (8 files, 64 MiB). Repeat in short calls for the rest (the parts are kept in
    /tmp/gpu/ferry while the grid is unchanged; ``--resend 3 4`` sends parts again).
-2. here: ``python scripts/grid_ferry.py sort FILES_AT... --into .gpu/ferry`` puts the parts into carry folders
+2. here: ``python -m apps.ferry sort FILES_AT... --into .gpu/ferry`` puts the parts into carry folders
    .gpu/ferry/f0, f1, ... of ``--per-folder`` parts each (one device call each), and says which calls to make.
 3. on the next machine, one call per folder: ``mkdir -p /tmp/gpu/ferry_in && cp .gpu/ferry/fK/* /tmp/gpu/ferry_in/``;
-   then ``python scripts/grid_ferry.py in GRID /tmp/gpu/ferry_in`` (``GRID_FERRY_IN=DIR`` in gpu_grid.sh) checks that
+   then ``python -m apps.ferry in GRID /tmp/gpu/ferry_in`` (``GRID_FERRY_IN=DIR`` in gpu_grid.sh) checks that
    every part is there and that they join to the packed digest, and unpacks the runs into GRID; a run folder
    there that logged a later iteration (a warm machine's own) is kept.
 """
@@ -29,6 +29,8 @@ import sys
 import tarfile
 from pathlib import Path
 
+from learn.io import parse_metrics
+
 RUN_FILES = ("config.json", "metrics.jsonl", "train.log", "checkpoint.pt")
 PART = re.compile(r"ferry_([0-9a-f]{16})_(\d+)of(\d+)\.tar$")
 SENT = "sent.json"
@@ -37,14 +39,8 @@ CALL_FILES, CALL_BYTES = 8, 64 * 2**20
 
 
 def logged_iteration(text: str) -> int:
-    """The last iteration a metrics.jsonl text logged (0 if none); a torn line (a killed write) is skipped."""
-    last = 0
-    for line in text.splitlines():
-        try:
-            last = max(last, int(json.loads(line)["iteration"]))
-        except (ValueError, KeyError, TypeError):
-            continue
-    return last
+    """The last iteration a metrics.jsonl text logged (0 if none; ``learn.io.parse_metrics`` skips a torn line)."""
+    return max((int(r["iteration"]) for r in parse_metrics(text) if "iteration" in r), default=0)
 
 
 def last_iteration(run: Path) -> int:

@@ -1,4 +1,4 @@
-"""scripts/grid_ferry.py: a grid's unfinished runs leave one machine in numbered parts, a few per call, and arrive
+"""apps/ferry.py: a grid's unfinished runs leave one machine in numbered parts, a few per call, and arrive
 on the next one byte for byte; finished runs stay behind, a missing part is named, a newer local run is kept."""
 
 import json
@@ -6,12 +6,13 @@ import os
 from pathlib import Path
 
 import pytest
-from conftest import load_script
+
+from apps import ferry as ferry_module
 
 
 @pytest.fixture(scope="module")
 def ferry():
-    return load_script("grid_ferry")
+    return ferry_module
 
 
 def _run(grid: Path, name: str, done: int, target: int, checkpoint_bytes: int = 0) -> Path:
