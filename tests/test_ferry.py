@@ -7,12 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from apps import ferry as ferry_module
-
-
-@pytest.fixture(scope="module")
-def ferry():
-    return ferry_module
+from apps import ferry
 
 
 def _run(grid: Path, name: str, done: int, target: int, checkpoint_bytes: int = 0) -> Path:
@@ -31,7 +26,7 @@ def _run(grid: Path, name: str, done: int, target: int, checkpoint_bytes: int = 
     return run
 
 
-def test_unfinished_runs_travel_in_parts_and_arrive_unchanged(ferry, tmp_path):
+def test_unfinished_runs_travel_in_parts_and_arrive_unchanged(tmp_path):
     grid, work, dest = tmp_path / "grid", tmp_path / "work", tmp_path / "out"
     _run(grid, "none_s0", 2000, 2000, 1000)  # finished: its metrics come back with the grid's tarball
     a = _run(grid, "random_s0", 700, 2000, 150_000)
@@ -57,7 +52,7 @@ def test_unfinished_runs_travel_in_parts_and_arrive_unchanged(ferry, tmp_path):
     assert not (new / "none_s0").exists()
 
 
-def test_a_missing_part_is_named_and_a_newer_local_run_is_kept(ferry, tmp_path, capsys):
+def test_a_missing_part_is_named_and_a_newer_local_run_is_kept(tmp_path, capsys):
     grid, work = tmp_path / "grid", tmp_path / "work"
     _run(grid, "cl_s0", 300, 2000, 150_000)
     _run(grid, "random_s0", 300, 2000, 1000)
@@ -74,7 +69,7 @@ def test_a_missing_part_is_named_and_a_newer_local_run_is_kept(ferry, tmp_path, 
     assert (here / "cl_s0" / "checkpoint.pt").stat().st_size == 10
 
 
-def test_a_changed_run_is_packed_again(ferry, tmp_path):
+def test_a_changed_run_is_packed_again(tmp_path):
     grid, work = tmp_path / "grid", tmp_path / "work"
     run = _run(grid, "cl_s0", 300, 2000, 5000)
     (before,) = ferry.ferry_out(grid, tmp_path / "o1", 100_000, work)
