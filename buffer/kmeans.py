@@ -115,6 +115,20 @@ def _lloyd(
     return KMeansResult(centers=centers, labels=labels, inertia=inertia, iterations=it)
 
 
+def cluster_sums(labels: torch.Tensor, values: torch.Tensor, k: int) -> torch.Tensor:
+    """(k, D) sums of the rows of ``values`` (M, D) per label in [0, k), the same bits on every call.
+
+    CUDA's ``index_add_`` adds with atomics in whatever order its threads arrive, so two runs (or a graph's replay
+    and the eager steps) could end with other centres and pick other ISB states; CUDA's
+    ``index_put_(accumulate=True)`` sorts the labels and adds each cluster's rows in order. On the CPU
+    ``index_add_`` already adds in row order, where ``index_put_`` may not. (No ``bincount``: it sizes its
+    output from the data, a host sync on CUDA.)"""
+    out = values.new_zeros(k, values.shape[1])
+    if values.is_cuda:
+        return out.index_put_((labels,), values, accumulate=True)
+    return out.index_add_(0, labels, values)
+
+
 def lloyd_step(
     x: torch.Tensor, x_sq: torch.Tensor, centers: torch.Tensor, spherical: bool
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -122,9 +136,8 @@ def lloyd_step(
     k = centers.shape[0]
     d2 = _sq_dists(x, centers, x_sq)
     labels = d2.argmin(1)
-    sums = torch.zeros_like(centers).index_add_(0, labels, x)
-    # index_add_ instead of bincount: bincount sizes its output from the data (a host sync on CUDA)
-    counts = torch.zeros(k, dtype=x.dtype, device=x.device).index_add_(0, labels, torch.ones_like(x_sq))
+    sums = cluster_sums(labels, x, k)
+    counts = cluster_sums(labels, torch.ones_like(x_sq)[:, None], k).squeeze(1)
     new = sums / counts.clamp_min(1.0)[:, None]
     # empty clusters take the points farthest from their centres (vectorised: no host sync)
     empty = counts == 0

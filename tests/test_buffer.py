@@ -15,7 +15,7 @@ from buffer.contrastive import (
     mine,
     value_improvement,
 )
-from buffer.kmeans import CHECK_EVERY, KMeansGraphs, kmeans, nearest_to_centers
+from buffer.kmeans import CHECK_EVERY, KMeansGraphs, cluster_sums, kmeans, nearest_to_centers
 from buffer.visited import RolloutVisits, VisitedStates, VisitFilter, episode_progress
 
 
@@ -186,6 +186,32 @@ def test_kmeans_graphs_record_on_the_second_call_and_check_the_first_replay(monk
     else:
         assert results == [True, True, True] and graphs.failed is None
         assert problem.graphs is not None and problem.checked
+
+
+def test_cluster_sums_add_each_clusters_rows():
+    """Per-label sums of rows (what a Lloyd step averages): on the CPU in row order, bit for bit a loop's; labels
+    with no rows sum to zero."""
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(2000, 7, generator=g)
+    labels = torch.randint(5, (2000,), generator=g)  # labels 5 and 6 of k = 7 stay empty
+    got = cluster_sums(labels, x, 7)
+    want = torch.zeros(7, 7)
+    for row, label in zip(x, labels.tolist(), strict=True):
+        want[label] += row
+    assert torch.equal(got, want) and not got[5:].any()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA's atomics are what the sorted sums avoid")
+def test_cluster_sums_on_cuda_give_the_same_bits_every_call():
+    """index_add_'s atomics on CUDA add 200k rows into 64 clusters in a different order from call to call (so the
+    centres, and the ISB states nearest them, could differ between a run alone and in a pack); cluster_sums
+    must not."""
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(200_000, 32, generator=g).cuda()
+    labels = torch.randint(64, (200_000,), generator=g).cuda()
+    first = cluster_sums(labels, x, 64)
+    assert all(torch.equal(cluster_sums(labels, x, 64), first) for _ in range(20))
+    assert torch.allclose(first.cpu(), cluster_sums(labels.cpu(), x.cpu(), 64), rtol=1e-4, atol=1e-3)
 
 
 def test_kmeans_reseeds_empty_clusters():
