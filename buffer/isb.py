@@ -213,6 +213,7 @@ class InitialStateBuffer(RunnerHooks):
         which the pack steps (kept current by every member's ``_set_isb``)."""
         self._timing: dict[str, float] = {}
         self._last_rollout = (0, 0)  # (episodes ended, of which restarted from the ISB) in the latest rollout
+        self._filter_stats = [0.0, 0.0]  # the latest rollout's mean filter reward and share of states V kept
         self._cl_time = 0.0
         self._cl_loss: list[float] = []
         self._segments = None
@@ -290,7 +291,10 @@ class InitialStateBuffer(RunnerHooks):
         t2 = time.perf_counter()
         self._timing = {"buffer/insert_s": t1 - t0, "buffer/select_s": t2 - t1}
         counts = restart_counts(storage.dones, r.from_nominal[:steps], self.episode_from_isb)
-        self._last_rollout = tuple(counts.tolist())
+        # the filter's inputs as logged figures: a reward filter that sees clipped rewards keeps every state
+        filtered = torch.stack([visits.rewards.mean(), self.visited.last_keep.float().mean()])
+        stats = torch.cat([counts.to(filtered.dtype), filtered]).tolist()  # one host read for all four
+        self._last_rollout, self._filter_stats = (int(stats[0]), int(stats[1])), stats[2:]
         r.clear()
         self._restarts.begin()  # rows from 0 again, also where hooks are driven by hand
         self.iteration += 1
@@ -437,6 +441,8 @@ class InitialStateBuffer(RunnerHooks):
             "buffer/isb_start_fraction": from_isb / episodes if episodes else 0.0,
             "buffer/visited": float(self.visited.size),
             "buffer/isb_size": float(self.isb.shape[0]),
+            "buffer/filter_reward": self._filter_stats[0],
+            "buffer/filter_kept": self._filter_stats[1],
             **self._timing,
         }
         if self.projection is not None:

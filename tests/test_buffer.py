@@ -347,7 +347,8 @@ class _TermsEnv:
 
 def test_reward_filter_sums_the_unclipped_terms():
     """Only-positive rewards clip every step at 0, so their sum never goes negative; the filter must see the terms:
-    env 0 earns +0.1 per step (kept), env 1 nets -0.05 per step (dropped from its second step on)."""
+    env 0 earns +0.1 per step (kept), env 1 nets -0.05 per step (dropped from its second step on). The run logs
+    the mean reward the filter summed and the share of states it kept."""
     from types import SimpleNamespace
 
     from buffer.isb import BufferConfig, InitialStateBuffer
@@ -372,6 +373,8 @@ def test_reward_filter_sums_the_unclipped_terms():
     assert v.env_id[: v.size].tolist().count(0) == T
     np.testing.assert_allclose(v.accumulated_reward[: v.size][v.env_id[: v.size] == 0].numpy(), [0, 0.1, 0.2, 0.3, 0.4],
                                atol=1e-6)  # fmt: skip
+    m = isb.metrics()  # what the filter saw (the terms' mean, not the clipped 0.05) and the share it kept
+    assert m["buffer/filter_reward"] == pytest.approx(0.025) and m["buffer/filter_kept"] == pytest.approx(0.6)
 
 
 def test_terminal_buffer_draws_from_a_window_before_failures():
