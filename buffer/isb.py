@@ -27,7 +27,7 @@ from learn.hooks import RunnerHooks
 from learn.io import atomic_write_bytes
 from learn.ppo import PPO
 from learn.storage import RolloutStorage
-from sim.protocol import RewardTerms, StatePositions, VecEnv
+from sim.protocol import RewardTerms, StatePositions, VecEnv, supports
 
 
 @dataclass(kw_only=True)
@@ -207,7 +207,7 @@ class InitialStateBuffer(RunnerHooks):
         )
         self.policy = None
         self.iteration = 0
-        self._roll = _Rollout(0, env.num_envs, self.device, isinstance(env, RewardTerms))
+        self._roll = _Rollout(0, env.num_envs, self.device, supports(env, RewardTerms))
         self._restarts = Restarts([(0, self)], 1, env.num_envs)
         """The per-step restarts (``buffer.restarts``): this run's alone, or in a pack those of all its ISB runs,
         which the pack steps (kept current by every member's ``_set_isb``)."""
@@ -461,7 +461,7 @@ class InitialStateBuffer(RunnerHooks):
         folder = self.run_dir / "isb"
         folder.mkdir(parents=True, exist_ok=True)
         path = folder / f"iter_{self.iteration:06d}.npz"
-        positions = self.env.positions(self.isb) if isinstance(self.env, StatePositions) else self.isb[:, :3]
+        positions = self.env.positions(self.isb) if supports(self.env, StatePositions) else self.isb[:, :3]
         data = io.BytesIO()
         np.savez(data, states=self.isb.cpu().numpy(), positions=positions.cpu().numpy(),
                  labels=self.isb_labels.cpu().numpy(), iteration=self.iteration)  # fmt: skip

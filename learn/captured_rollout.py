@@ -30,7 +30,7 @@ import torch
 
 from learn import distributed
 from learn.graph_capture import UnrecoverableCapture, host_sync_sites, restored_on_failure
-from sim.protocol import GraphSafeStep
+from sim.protocol import GraphSafeStep, supports
 
 if TYPE_CHECKING:
     from learn.hooks import RunnerHooks
@@ -135,7 +135,7 @@ def rollout_graph_blocker(owner: RolloutOwner) -> str | None:
         return f"the rollout graph needs CUDA; the run is on {owner.device}"
     if distributed.active():
         return "no rollout graph under torchrun"
-    if not (isinstance(owner.env, GraphSafeStep) and owner.env.graph_safe_step):
+    if not (supports(owner.env, GraphSafeStep) and owner.env.graph_safe_step):
         return f"{type(owner.env).__name__} does not declare a graph-safe step"
     wp_device = owner.env.warp_device
     if _torch_version() >= (2, 12) and wp_device.is_cuda and wp_device.stream.is_blocking:

@@ -6,7 +6,7 @@ import time
 
 import torch
 
-from sim.protocol import EvalGroups, Stateful, VecEnv
+from sim.protocol import EvalGroups, Stateful, VecEnv, supports
 
 CHECK_EVERY = 8
 """Steps between two reads of "has every env ended?" (a host sync each); the steps past the last end change
@@ -57,7 +57,7 @@ def evaluate_blocks(
         if step % check_every == 0 and bool(finished.all()):
             break
     metrics = env.episode_metrics(outcome, steps)
-    groups = env.eval_groups() if isinstance(env, EvalGroups) else {}
+    groups = env.eval_groups() if supports(env, EvalGroups) else {}
     lap = metrics.get("lap_time")
     size = n // blocks
     summaries = []
@@ -88,7 +88,7 @@ class Validation:
         if env.num_envs % blocks:
             raise ValueError(f"{env.num_envs} evaluation envs do not split into {blocks} blocks")
         self.env, self.blocks = env, blocks
-        self.start = env.state_dict() if isinstance(env, Stateful) else None
+        self.start = env.state_dict() if supports(env, Stateful) else None
 
     def __call__(self, policy) -> list[dict[str, float]]:
         t0 = time.perf_counter()

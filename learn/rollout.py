@@ -15,7 +15,7 @@ import torch
 
 from learn.stacked import StackedPolicy
 from learn.storage import RolloutStorage
-from sim.protocol import EpisodeMetrics, RewardTerms
+from sim.protocol import EpisodeMetrics, RewardTerms, supports
 
 
 def _finite(x: torch.Tensor) -> torch.Tensor:
@@ -78,7 +78,7 @@ class EpisodeTally:
         """Per env (R * n, 5 + K): 1, episode return, length, success, non-finite reset, then each reward term's
         rate (its episode sum per second of the episode)."""
         ep = extras.get("episode", {})
-        if "outcome" in ep and isinstance(env, EpisodeMetrics):
+        if "outcome" in ep and supports(env, EpisodeMetrics):
             m = env.episode_metrics(ep["outcome"], ep["steps"])
             outcome = [m["success"], m.get("nonfinite", self.no_nonfinite)]
         else:
@@ -157,4 +157,4 @@ def compute_returns(storage: RolloutStorage, env, policy: StackedPolicy, gamma: 
 
 def reward_term_names(env) -> tuple[str, ...]:
     """The env's reward terms (the quadruped's, for legged_gym's per-term episode log), or none."""
-    return tuple(env.reward_term_names) if isinstance(env, RewardTerms) else ()
+    return tuple(env.reward_term_names) if supports(env, RewardTerms) else ()

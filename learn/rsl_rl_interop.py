@@ -16,7 +16,7 @@ from rsl_rl.env import VecEnv as RslVecEnv
 from tensordict import TensorDict
 
 from learn.ppo import PPOConfig
-from sim.protocol import EpisodeMetrics, VecEnv
+from sim.protocol import EpisodeMetrics, VecEnv, supports
 
 
 class RslRlVecEnv(RslVecEnv):
@@ -42,7 +42,7 @@ class RslRlVecEnv(RslVecEnv):
         self.episode_length_buf += 1
         self.episode_length_buf[dones] = 0
         log = {}
-        if "episode" in extras and bool(dones.any()) and isinstance(self.env, EpisodeMetrics):
+        if "episode" in extras and bool(dones.any()) and supports(self.env, EpisodeMetrics):
             ep = extras["episode"]
             m = self.env.episode_metrics(ep["outcome"][dones], ep["steps"][dones])
             log["/episode/success_rate"] = m["success"].float().mean()

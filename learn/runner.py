@@ -25,7 +25,7 @@ from learn.ppo import PPO, PPOConfig, UpdateSteps, build_policy, run_steps
 from learn.stacked import StackedPolicy
 from learn.stop import stop_on_sigterm
 from learn.storage import RolloutStorage
-from sim.protocol import LogMetrics, Stateful, VecEnv
+from sim.protocol import LogMetrics, Stateful, VecEnv, supports
 
 ACTION_SEED_OFFSET = 1_000_003
 """The action generator's seed is the run's seed plus this (apart from the other generators' streams)."""
@@ -186,7 +186,7 @@ class OnPolicyRunner:
         self.hooks.after_rollout(storage, r.starts)
         stats = r.episode_stats()
         stats["train/rewarded_step_share"] = float(r.rewarded.sum()) / (storage.num_steps * env.num_envs)
-        if isinstance(env, LogMetrics):  # the task's figures (the quadruped: terrain level, overflows)
+        if supports(env, LogMetrics):  # the task's figures (the quadruped: terrain level, overflows)
             stats.update(env.log_metrics())
         return stats
 
@@ -298,7 +298,7 @@ class OnPolicyRunner:
             "cuda_rng": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
             "generator": self.generator.get_state(),
             "action_generator": self.action_generator.get_state(),
-            "env": self.env.state_dict() if isinstance(self.env, Stateful) else {},
+            "env": self.env.state_dict() if supports(self.env, Stateful) else {},
             "episodes": {  # clones: in a pack these are views of every run's figures
                 "return": self._roll.ep_return.clone(),
                 "length": self._roll.ep_length.clone(),
@@ -324,7 +324,7 @@ class OnPolicyRunner:
         if "action_generator" in ck:  # checkpoints before it drew from torch's default generator
             self.action_generator.set_state(ck["action_generator"].cpu())
         # the checkpoint holds rank 0's envs; other ranks keep their own
-        if ck["env"] and self.dist.is_main and isinstance(self.env, Stateful):
+        if ck["env"] and self.dist.is_main and supports(self.env, Stateful):
             self.env.load_state_dict(ck["env"])
         r = self._roll
         r.ep_return.copy_(ck["episodes"]["return"])

@@ -14,6 +14,20 @@ from typing import Protocol, runtime_checkable
 import torch
 
 
+def supports(obj: object, capability: type) -> bool:
+    """Whether ``obj`` has every member of ``capability`` (one of the optional protocols below), looked up as
+    attribute access looks them up -- ``__getattr__`` included, so an env block (``sim.env_slice.EnvSlice``) has
+    what its batched env has.
+
+    Not ``isinstance``: since Python 3.12 a runtime-checkable protocol looks attributes up statically and misses
+    ``__getattr__``, so on 3.12 every run of a pack lost what its block forwards -- the per-term reward log, the
+    env's figures and, worst, the reward terms of the ISB's filter, which then summed the clipped reward and let
+    every state into V. These protocols are therefore not runtime-checkable: ``isinstance`` on one raises."""
+    own = vars(capability)
+    members = {*own.get("__annotations__", {}), *(n for n, v in own.items() if callable(v) and n[0] != "_")}
+    return bool(members) and all(hasattr(obj, name) for name in members)
+
+
 def resolve_device(device: str) -> str:
     """'auto' -> 'cuda:0' when a CUDA device is present, else 'cpu'; 'cuda' -> 'cuda:0'; 'cpu' and 'cuda:N' of an
     existing device pass; anything else is a one-line error."""
@@ -81,7 +95,6 @@ class VecEnv(Protocol):
 # capability with ``isinstance(env, <capability>)`` and fall back to the behaviour each docstring names.
 
 
-@runtime_checkable
 class EpisodeMetrics(Protocol):
     """Per-episode outcomes of the task (without it: no success rate is logged)."""
 
@@ -91,7 +104,6 @@ class EpisodeMetrics(Protocol):
         ...
 
 
-@runtime_checkable
 class RewardTerms(Protocol):
     """The reward split into named terms (without it: no per-term episode log, and the ISB's reward filter uses
     the env's returned reward)."""
@@ -101,7 +113,6 @@ class RewardTerms(Protocol):
     """(num_envs, len(reward_term_names)) the scaled terms of the last step, before any clipping."""
 
 
-@runtime_checkable
 class StatePositions(Protocol):
     """Where captured states lie in the world (without it: the first three state entries are taken)."""
 
@@ -110,7 +121,6 @@ class StatePositions(Protocol):
         ...
 
 
-@runtime_checkable
 class Scene(Protocol):
     """Static geometry for recordings (without it: a recording shows no scene)."""
 
@@ -119,7 +129,6 @@ class Scene(Protocol):
         ...
 
 
-@runtime_checkable
 class EvalGroups(Protocol):
     """Subsets of the evaluation envs reported separately (without it: only the overall return)."""
 
@@ -128,7 +137,6 @@ class EvalGroups(Protocol):
         ...
 
 
-@runtime_checkable
 class LogMetrics(Protocol):
     """Task figures logged once per training iteration (without it: none), of all envs or of the block ``envs``
     (a pack's run: each block's counters reported apart)."""
@@ -136,7 +144,6 @@ class LogMetrics(Protocol):
     def log_metrics(self, envs: slice = slice(None)) -> dict[str, float]: ...
 
 
-@runtime_checkable
 class Stateful(Protocol):
     """Everything that determines the env's future, for exact resume (without it: a resumed run restarts the
     envs from ``reset``)."""
@@ -146,7 +153,6 @@ class Stateful(Protocol):
     def load_state_dict(self, d: dict[str, torch.Tensor]) -> None: ...
 
 
-@runtime_checkable
 class GraphSafeStep(Protocol):
     """``step`` does no host work -- no reads of the device, no Python-side state that later steps depend on, every
     output written into the same buffers -- so a CUDA graph may record many steps and replay them

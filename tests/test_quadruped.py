@@ -121,6 +121,43 @@ def test_diverged_state_is_reset_like_a_non_finite_one(env):
     env.reset()
 
 
+def test_an_env_block_has_its_batched_envs_capabilities_on_any_python(env):
+    """A pack's run sees its env through an EnvSlice, which forwards the batched env's optional capabilities by
+    __getattr__. Python 3.12's isinstance on a runtime protocol looks attributes up statically and misses them
+    (the H100 pack then logged no rew/ terms and its ISB filter summed clipped rewards); sim.protocol.supports
+    finds them as attribute access does, and an isinstance check on a capability raises instead of answering."""
+    import inspect
+    from types import SimpleNamespace
+
+    from buffer.isb import BufferConfig, InitialStateBuffer
+    from learn.rollout import reward_term_names
+    from sim import protocol as P
+
+    block = EnvSlice(env, 1, 3)
+    for cap in (
+        P.RewardTerms,
+        P.LogMetrics,
+        P.EpisodeMetrics,
+        P.StatePositions,
+        P.Scene,
+        P.GraphSafeStep,
+        P.Stateful,
+    ):
+        assert P.supports(block, cap), cap.__name__
+    with pytest.raises(AttributeError):
+        inspect.getattr_static(block, "reward_terms")  # what a 3.12 isinstance would have gone by
+    with pytest.raises(TypeError):
+        isinstance(block, P.RewardTerms)
+    assert reward_term_names(block) == K.REWARD_TERMS
+    isb = InitialStateBuffer(BufferConfig(buffer="random"), block, gamma=0.99, lam=0.95)
+    assert isb._roll.unclipped is not None and isb._roll.unclipped.shape[1] == 2  # the filter sums the terms
+    bare = SimpleNamespace(num_envs=4, num_obs=3, num_actions=2, state_dim=5, max_episode_length=10, device="cpu",
+                           policy_dt=0.02)  # fmt: skip
+    assert (
+        not P.supports(EnvSlice(bare, 0, 2), P.RewardTerms) and reward_term_names(EnvSlice(bare, 0, 2)) == ()
+    )
+
+
 def yawed_state(env, e: int, yaw: float, lin_vel_world) -> torch.Tensor:
     """Env e's captured state moved to its tile centre, rotated by yaw, with a base velocity; a command set."""
     s = env.capture()

@@ -22,7 +22,7 @@ import torch
 
 from buffer.isb import InitialStateBuffer
 from learn.storage import RolloutStorage
-from sim.protocol import Scene
+from sim.protocol import Scene, supports
 from viz.recording import Recording
 
 SCALARS = {
@@ -73,7 +73,7 @@ class TrainingRecorder:
         self.every, self.max_points, self.num_trajectories = every, max_points, num_trajectories
         self.generator = torch.Generator().manual_seed(seed)
         self.rec = Recording(path, "warp-isb-train", blueprint=default_blueprint())
-        if isinstance(env, Scene):
+        if supports(env, Scene):
             self.rec.scene(env.scene())
         if isb is not None:
             import rerun as rr
