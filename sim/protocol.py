@@ -9,6 +9,7 @@ without knowing anything about the task.
 
 from __future__ import annotations
 
+import functools
 from typing import Protocol, runtime_checkable
 
 import torch
@@ -23,9 +24,17 @@ def supports(obj: object, capability: type) -> bool:
     ``__getattr__``, so on 3.12 every run of a pack lost what its block forwards -- the per-term reward log, the
     env's figures and, worst, the reward terms of the ISB's filter, which then summed the clipped reward and let
     every state into V. These protocols are therefore not runtime-checkable: ``isinstance`` on one raises."""
-    own = vars(capability)
-    members = {*own.get("__annotations__", {}), *(n for n, v in own.items() if callable(v) and n[0] != "_")}
+    members = _members(capability)
     return bool(members) and all(hasattr(obj, name) for name in members)
+
+
+@functools.cache
+def _members(capability: type) -> frozenset[str]:
+    """The attributes and public methods a capability declares (once per capability: the rollout asks per step)."""
+    own = vars(capability)
+    return frozenset(
+        {*own.get("__annotations__", {}), *(n for n, v in own.items() if callable(v) and n[0] != "_")}
+    )
 
 
 def resolve_device(device: str) -> str:
@@ -92,7 +101,7 @@ class VecEnv(Protocol):
 
 # --- optional capabilities -------------------------------------------------------------------------------------
 # What a task may offer beyond ``VecEnv``; the runner, the evaluation, the ISB and the recordings ask for a
-# capability with ``isinstance(env, <capability>)`` and fall back to the behaviour each docstring names.
+# capability with ``supports(env, <capability>)`` and fall back to the behaviour each docstring names.
 
 
 class EpisodeMetrics(Protocol):
