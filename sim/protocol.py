@@ -95,7 +95,8 @@ class VecEnv(Protocol):
         those envs' observations. Envs with mask false are left bit-identical.
 
         ``new_episode``: the restored state begins a new episode (episode timer and per-episode progress are
-        reset; the physical state is restored exactly) -- how the initial-state buffer restarts envs."""
+        reset, a task may draw the episode's goal anew -- the quadruped's velocity command; the physical state is
+        restored exactly) -- how the initial-state buffer restarts envs."""
         ...
 
 

@@ -218,6 +218,38 @@ def test_restore_round_trip_and_untouched_envs(env):
     assert torch.equal(new, stored[mask])
 
 
+def test_a_restarted_episode_gets_a_new_command_unless_told_to_keep_it(env):
+    """An ISB restart (restore with new_episode) draws the velocity command anew, as a reset does; the robot's own
+    state is the stored one. With restore_keeps_command the stored command stays."""
+    env.reset()
+    for _ in range(3):
+        env.step(torch.zeros(env.num_envs, 12))
+    stored = env.capture()
+    for _ in range(2):
+        env.step(torch.zeros(env.num_envs, 12))
+    before = env.capture()
+    cmd = [K.S_TASK + K.T_CMD + k for k in range(3)] + [K.S_TASK + K.T_HEADING]
+    robot = [c for c in range(env.state_dim) if c not in cmd and c != K.S_TASK + K.T_STEPS]
+    mask = torch.tensor([True, False, True, True])
+    env.restore(stored, mask, new_episode=True)
+    after = env.capture()
+    assert torch.equal(after[~mask], before[~mask])
+    assert torch.equal(after[mask][:, robot], stored[mask][:, robot])
+    new = after[mask][:, cmd]
+    assert bool((new != stored[mask][:, cmd]).all(dim=1).all())  # every masked env drew a new command
+    assert float(new[:, :2].abs().max()) <= env.cfg.command_vx and float(new[:, 3].abs().max()) <= math.pi
+    speed = new[:, :2].norm(dim=1)
+    assert bool(((speed == 0) | (speed > env.cfg.min_command_norm)).all())
+    np.testing.assert_allclose(env.obs[mask, 9:11].numpy(), new[:, :2].numpy() * env.cfg.obs_scales.lin_vel, atol=1e-6)
+    assert env.log_metrics()["env/command_speed"] == pytest.approx(float(after[:, cmd[:2]].norm(dim=1).mean()))
+    env.cfg.restore_keeps_command = True
+    try:
+        env.restore(stored, mask, new_episode=True)
+    finally:
+        env.cfg.restore_keeps_command = False
+    assert torch.equal(env.capture()[mask][:, cmd], stored[mask][:, cmd])
+
+
 def test_restored_state_replays_identically(env):
     """Same stored state + same actions -> the same next state: no warm start or contact leaks across a restore."""
     env.reset()

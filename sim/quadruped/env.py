@@ -183,6 +183,11 @@ class QuadrupedEnvConfig:
     0..curriculum_max_init_level and moves up or down a level at each reset, see ``K.Curriculum``)."""
     curriculum_max_init_level: int = 5
     """Highest start level of the curriculum (legged_gym's max_init_terrain_level)."""
+    restore_keeps_command: bool = False
+    """An episode restarted from a stored state (the ISB's restarts) keeps that state's velocity command until
+    its first resample (resampling_time_s). Off: it gets a new command, as every legged_gym reset does. V's reward
+    filter favours slow commands (a policy earns more on them early), so kept commands would skew the restarted
+    episodes, and the states they add to V, towards slow commands (docs/RESULTS.md)."""
     random_initial_episode_length: bool = True
     """Start the first episodes at random points of their time limit (legged_gym's init_at_random_ep_len), so
     that time-outs and command resamples do not come all at once."""
@@ -610,6 +615,8 @@ class QuadrupedEnv(WarpVecEnv):
         s = self.state_0
         self._launch(K.scatter_state_kernel, (self.num_envs, self.state_dim),
                      [src, m, int(new_episode), s.joint_q, s.joint_qd, self._rows])  # fmt: skip
+        if new_episode and not self.cfg.restore_keeps_command:
+            self._launch(K.restart_command_kernel, self.num_envs, [self.task, m, self._rows, self._rng])
         self._launch(K.world_mask_kernel, self.num_envs, [m, self._world_mask])
         self._refresh(m, self._world_mask, m)
 
@@ -647,18 +654,22 @@ class QuadrupedEnv(WarpVecEnv):
         run's log: ``env/contact_overflows`` (world-substeps whose contacts or constraint rows overflowed their
         capacity since these envs' last report), ``env/diverged_<cause>`` (envs reset as diverged since then, by
         the first check they failed: ``nonfinite`` values, ``base_speed``, ``joint_speed``) and, with the
-        curriculum, ``env/terrain_level`` (mean level of these envs). One device->host copy."""
-        counts = torch.cat([self.overflow_count[envs, None], self.diverged_count[envs]], dim=1).long()
-        parts = [counts.flatten()]
+        curriculum, ``env/terrain_level`` (mean level of these envs); ``env/command_speed``: the mean planar speed
+        [m/s] of these envs' current velocity commands (what the ISB's restarts shift when they keep stored
+        commands, ``restore_keeps_command``). One device->host copy."""
+        counts = torch.cat([self.overflow_count[envs, None], self.diverged_count[envs]], dim=1).double()
+        speed = self.task_rows[envs, K.T_CMD : K.T_CMD + 2].double().norm(dim=1).mean().reshape(1)
+        parts = [counts.flatten(), speed]
         if self.curriculum.enabled:
-            parts.append(self.terrain_level[envs].long().sum().reshape(1))
+            parts.append(self.terrain_level[envs].double().sum().reshape(1))
         host = torch.cat(parts).cpu().numpy()
-        counts = host[: counts.numel()].reshape(counts.shape)
+        counts = host[: counts.numel()].reshape(counts.shape).astype(np.int64)
         new = (counts - self._logged_counts[envs]).sum(axis=0)
         self._logged_counts[envs] = counts
         out = {"env/contact_overflows": float(new[0])}
         for name, n in zip(K.DIVERGED_CAUSES, new[1:], strict=True):
             out[f"env/diverged_{name}"] = float(n)
+        out["env/command_speed"] = float(host[counts.size])
         if self.curriculum.enabled:
             out["env/terrain_level"] = float(host[-1]) / counts.shape[0]  # per env of the block
         return out

@@ -663,6 +663,20 @@ def scatter_state_kernel(
 
 
 @wp.kernel
+def restart_command_kernel(
+    task: LocoTask,
+    mask: wp.array(dtype=wp.bool),
+    rows: wp.array2d(dtype=wp.float32),
+    rng_state: wp.array(dtype=wp.uint32),
+):
+    """A new command for envs where mask is true: an episode restarted from a stored state gets one, as a reset
+    does (``resample_command``)."""
+    i = wp.tid()
+    if mask[i]:
+        rng_state[i] = resample_command(task, rows, i, rng_state[i])
+
+
+@wp.kernel
 def world_mask_kernel(mask: wp.array(dtype=wp.bool), world_mask: wp.array(dtype=wp.bool)):
     """world_mask[:N] = mask; world_mask[N] (Newton's global world) stays false."""
     i = wp.tid()
