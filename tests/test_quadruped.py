@@ -299,6 +299,22 @@ def test_bad_spawn_is_rejected_before_work():
         main(["--device", "cpu", "--env.spawn", "nowhere"])
 
 
+def probe_trained_policy(run_dir, capsys):
+    """apps.probe_quadruped with a run's policy: the learning signal plus the filter's figures, which split the
+    considered states' mean command speed into kept and dropped ones; a directory without a run is refused."""
+    from apps.probe_quadruped import main as probe_main
+
+    probe_main(["--policy", str(run_dir), "--num-envs", "4", "--steps", "20", "--env.terrain.num-rows", "2",
+                "--env.terrain.types", *TYPES])  # fmt: skip
+    got = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert got["env_steps"] == 80 and 0.0 <= got["filter_kept_share"] <= 1.0
+    share, parts = got["filter_kept_share"], (got["command_speed_kept"], got["command_speed_dropped"])
+    expected = sum(w * v for w, v in zip((share, 1 - share), parts) if w > 0)
+    assert got["command_speed"] == pytest.approx(expected, rel=1e-5)
+    with pytest.raises(SystemExit, match="policy must be a run directory"):
+        probe_main(["--policy", str(run_dir / "missing")])
+
+
 @pytest.mark.parametrize("buffer", ["none", "cl"])
 def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
     """A few iterations of 4 robots; the CL run also writes a Rerun recording, read back with Rerun's reader."""
@@ -330,6 +346,7 @@ def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
 
         play_main([str(out), "--episodes", "4"])
         assert "return_hard=" in capsys.readouterr().out
+        probe_trained_policy(out, capsys)
         play_main([str(out), "--episodes", "4", "--stand-still"])  # same task, zero actions
         still = dict(kv.split("=") for kv in capsys.readouterr().out.split())
         env = QuadrupedEnv(

@@ -8,7 +8,7 @@ import pytest
 import torch
 import warp as wp
 
-from apps.probe_quadruped import ProbeConfig, learning_signal
+from apps.probe_quadruped import ProbeConfig, filter_figures, learning_signal
 from sim.quadruped import kernels as K
 from sim.quadruped.env import DEFAULT_JOINT_ANGLES, QuadrupedEnv, QuadrupedEnvConfig
 from sim.quadruped.terrain import TerrainConfig
@@ -224,6 +224,16 @@ def test_learning_signal_of_a_random_policy():
     assert pd["falls"] > 4 and pd["rewarded_share"] < 0.03, (
         pd
     )  # the PD drive is the weak signal the issue saw
+
+
+def test_filter_figures_split_the_command_speeds_by_the_papers_filter():
+    """States >= 15 steps into their episode are considered; those with accumulated reward >= 0 are kept."""
+    speed = torch.tensor([0.1, 0.5, 1.0, 1.5, 0.3])
+    steps = torch.tensor([20.0, 15.0, 20.0, 30.0, 3.0])
+    acc = torch.tensor([0.1, 0.0, -0.1, -0.2, 5.0])
+    got = filter_figures(speed, steps, acc)
+    assert got == pytest.approx({"filter_kept_share": 0.5, "command_speed": 0.775, "command_speed_kept": 0.3,
+                                 "command_speed_dropped": 1.25})  # fmt: skip
 
 
 def test_flat_ground_is_solid():
