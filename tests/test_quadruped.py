@@ -240,8 +240,12 @@ def test_a_restarted_episode_gets_a_new_command_unless_told_to_keep_it(env):
     assert float(new[:, :2].abs().max()) <= env.cfg.command_vx and float(new[:, 3].abs().max()) <= math.pi
     speed = new[:, :2].norm(dim=1)
     assert bool(((speed == 0) | (speed > env.cfg.min_command_norm)).all())
-    np.testing.assert_allclose(env.obs[mask, 9:11].numpy(), new[:, :2].numpy() * env.cfg.obs_scales.lin_vel, atol=1e-6)
-    assert env.log_metrics()["env/command_speed"] == pytest.approx(float(after[:, cmd[:2]].norm(dim=1).mean()))
+    np.testing.assert_allclose(
+        env.obs[mask, 9:11].numpy(), new[:, :2].numpy() * env.cfg.obs_scales.lin_vel, atol=1e-6
+    )
+    assert env.log_metrics()["env/command_speed"] == pytest.approx(
+        float(after[:, cmd[:2]].norm(dim=1).mean())
+    )
     env.cfg.restore_keeps_command = True
     try:
         env.restore(stored, mask, new_episode=True)
@@ -309,7 +313,7 @@ def probe_trained_policy(run_dir, capsys):
     got = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert got["env_steps"] == 80 and 0.0 <= got["filter_kept_share"] <= 1.0
     share, parts = got["filter_kept_share"], (got["command_speed_kept"], got["command_speed_dropped"])
-    expected = sum(w * v for w, v in zip((share, 1 - share), parts) if w > 0)
+    expected = sum(w * v for w, v in zip((share, 1 - share), parts, strict=True) if w > 0)
     assert got["command_speed"] == pytest.approx(expected, rel=1e-5)
     with pytest.raises(SystemExit, match="policy must be a run directory"):
         probe_main(["--policy", str(run_dir / "missing")])
