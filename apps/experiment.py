@@ -1,6 +1,6 @@
 """Experiment grid: ``python -m apps.experiment --task quadruped --methods none random obs cl --seeds 0 1 2``.
 
-Runs {task} x {methods} x {seeds} as separate training processes (``apps.train_<task>``), ``--parallel`` at a time
+Runs {task} x {methods} x {seeds} (or the runs ``--runs cl_s0 none_s1 ...`` names) as separate training processes (``apps.train_<task>``), ``--parallel`` at a time
 (several share one GPU, or the CPU cores); with ``--pack K`` up to K runs share one process and one batched env
 (``apps.train_pack``). Each run lives in ``OUT/<method>_s<seed>``; a finished run (its
 metrics reached ``--iterations``) is never redone, an interrupted one resumes from its checkpoint, so the same
@@ -41,6 +41,9 @@ class ExperimentConfig:
     """A task of the registry (apps.tasks): drone | quadruped."""
     methods: list[str] = field(default_factory=lambda: list(BUFFERS))
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
+    runs: list[str] = field(default_factory=list)
+    """Run names ``<method>_s<seed>`` to train instead of every method x seed (e.g. ``--runs random_s0 obs_s0 cl_s0
+    none_s1``: a pack of runs the grid still lacks); empty: the product of ``--methods`` and ``--seeds``."""
     iterations: int = 2000
     parallel: int = 1
     """Processes at the same time."""
@@ -77,6 +80,24 @@ def check_methods(methods) -> None:
         raise ValueError("need at least one method")
     for method in methods:
         method_flags(method)
+
+
+def parse_run(name: str) -> tuple[str, int]:
+    """(method, seed) of a run name ``<method>_s<seed>``; a one-line ValueError otherwise."""
+    method, sep, seed = name.rpartition("_s")
+    if not sep or not method or not seed.isdigit():
+        raise ValueError(f"a run is named <method>_s<seed> (e.g. cl_s0), got {name!r}")
+    return method, int(seed)
+
+
+def grid_runs(cfg: ExperimentConfig) -> list[tuple[str, int]]:
+    """The (method, seed) pairs of the grid: ``cfg.runs`` when given, else methods (outer) x seeds (inner)."""
+    if cfg.runs:
+        pairs = [parse_run(name) for name in cfg.runs]
+        if len(set(pairs)) != len(pairs):
+            raise ValueError(f"runs must be distinct, got {cfg.runs}")
+        return pairs
+    return [(method, seed) for method in cfg.methods for seed in cfg.seeds]
 
 
 def dealt_runs(methods: list[str], k: int) -> list[str]:
@@ -120,18 +141,18 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
         )
     if min(cfg.seeds) < 0 or len(set(cfg.seeds)) != len(cfg.seeds):
         raise ValueError(f"seeds must be distinct and >= 0, got {cfg.seeds}")
-    check_methods(cfg.methods)
+    pairs = grid_runs(cfg)
+    check_methods([method for method, _ in pairs])
     if cfg.mps:
         check_mps_available()
     jobs = []
     print(f"plan ({cfg.parallel} at a time; each run reports when it ends):")
-    for method in cfg.methods:
-        for seed in cfg.seeds:
-            cmd = run_command(cfg, method, seed, extra)
-            name = f"{method}_s{seed}"
-            print(f"{name}: {'finished' if cmd is None else ('resume' if '--resume' in cmd else 'start')}")
-            if cmd is not None:
-                jobs.append((name, cmd, cfg.out / name / "train.log"))
+    for method, seed in pairs:
+        cmd = run_command(cfg, method, seed, extra)
+        name = f"{method}_s{seed}"
+        print(f"{name}: {'finished' if cmd is None else ('resume' if '--resume' in cmd else 'start')}")
+        if cmd is not None:
+            jobs.append((name, cmd, cfg.out / name / "train.log"))
     if cfg.pack > 1:
         jobs = pack_jobs(cfg, [name for name, _, _ in jobs], extra)
     if cfg.dry_run:

@@ -3,7 +3,8 @@
 # GRID_SEEDS of GRID_TASK side by side (under one CUDA MPS daemon where the machine has one) for at most SECONDS;
 # at the limit every run finishes its iteration and checkpoints (SIGTERM, learn.stop), so calling it again on
 # the same warm machine resumes them with nothing lost (a finished run is skipped).
-#   [GRID_TASK=quadruped] [GRID_METHODS="none random obs cl"] [GRID_SEEDS="0"] [GRID_PARALLEL=#runs]
+#   [GRID_TASK=quadruped] [GRID_METHODS="none random obs cl"] [GRID_SEEDS="0"] [GRID_RUNS="random_s0 none_s1" (these
+#   runs instead of methods x seeds)] [GRID_PARALLEL=#runs]
 #   [GRID_PACK=1 (runs per process, apps.train_pack)] [GRID_ITERATIONS=2000] [GRID_ARGS="--eval-every 250 --save-every 100" (empty: no flags)] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
 #   [GRID_EXPERIMENT_ARGS="--no-interleave-updates" (more apps.experiment flags)]
 #   [GPU_CACHE_DIR=DIR] [GRID_FERRY_IN=DIR] [GRID_FERRY_OUT=1] [GRID_FERRY_WORK=/tmp/gpu/ferry] scripts/gpu_grid.sh SECONDS
@@ -24,13 +25,17 @@ task=${GRID_TASK:-quadruped}
 methods=${GRID_METHODS:-none random obs cl}
 seeds=${GRID_SEEDS:-0}
 grid=${GRID_OUT:-runs/grid_$task}
-n_runs=$(( $(wc -w <<< "$methods") * $(wc -w <<< "$seeds") ))
+if [ -n "${GRID_RUNS:-}" ]; then
+  selection="--runs $GRID_RUNS"; n_runs=$(wc -w <<< "$GRID_RUNS"); methods="named runs"; seeds=$GRID_RUNS
+else
+  selection="--methods $methods --seeds $seeds"; n_runs=$(( $(wc -w <<< "$methods") * $(wc -w <<< "$seeds") ))
+fi
 mps=--mps
 command -v nvidia-cuda-mps-control > /dev/null || { mps=; echo "MPS: no nvidia-cuda-mps-control, runs take turns"; }
 echo "grid: $task, methods [$methods], seeds [$seeds], ${GRID_PARALLEL:-$n_runs} at a time, ${budget}s, into $grid"
 if [ -n "${GRID_FERRY_IN:-}" ]; then python -m apps.ferry in "$grid" "$GRID_FERRY_IN" || exit 1; fi
 # shellcheck disable=SC2086  # word lists
-timeout -k 40 "$budget" python -m apps.experiment --task "$task" --methods $methods --seeds $seeds --iterations "${GRID_ITERATIONS:-2000}" \
+timeout -k 40 "$budget" python -m apps.experiment --task "$task" $selection --iterations "${GRID_ITERATIONS:-2000}" \
   --parallel "${GRID_PARALLEL:-$n_runs}" --pack "${GRID_PACK:-1}" $mps ${GRID_EXPERIMENT_ARGS:-} --out "$grid" -- --device "${GRID_DEVICE:-cuda:0}" --no-progress \
   ${GRID_ARGS---eval-every 250 --save-every 100}
 rc=$?

@@ -101,17 +101,18 @@ def test_mps_without_the_driver_tools_is_a_one_line_error(tmp_path, monkeypatch)
         main(["--task", "drone", "--methods", "none", "--seeds", "0", "--mps", "--out", str(tmp_path / "g")])
 
 
-def test_gpu_grid_script_brings_back_every_runs_metrics(tmp_path):
-    """scripts/gpu_grid.sh (the device's grid call) on the CPU: the runs train, and grid_runs.tgz holds each run's
-    config.json and metrics.jsonl, what apps.report reads."""
+@pytest.mark.parametrize("selection", [{"GRID_METHODS": "none random", "GRID_SEEDS": "1"},
+                                       {"GRID_RUNS": "random_s1 none_s1"}])  # fmt: skip
+def test_gpu_grid_script_brings_back_every_runs_metrics(tmp_path, selection):
+    """scripts/gpu_grid.sh (the device's grid call) on the CPU, its runs as methods x seeds or named: the runs
+    train, and grid_runs.tgz holds each run's config.json and metrics.jsonl, what apps.report reads."""
     import subprocess
     import sys
     import tarfile
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    env = {**os.environ, "OUT": str(tmp_path / "out"), "GRID_TASK": "drone", "GRID_METHODS": "none random",
-           "GRID_SEEDS": "1", "GRID_DEVICE": "cpu", "GRID_ITERATIONS": "2", "GRID_OUT": str(tmp_path / "g" / "grid"),
+    env = {**os.environ, **selection, "OUT": str(tmp_path / "out"), "GRID_TASK": "drone", "GRID_DEVICE": "cpu", "GRID_ITERATIONS": "2", "GRID_OUT": str(tmp_path / "g" / "grid"),
            "GRID_ARGS": " ".join(TINY[3:]), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}  # fmt: skip
     done = subprocess.run(["bash", str(root / "scripts" / "gpu_grid.sh"), "120"], cwd=root, env=env,
                           capture_output=True, text=True, timeout=300)  # fmt: skip
@@ -251,3 +252,17 @@ def test_packs_deal_the_runs_in_turn_so_each_pack_mixes_methods(tmp_path, capsys
         "none_s1 none_s4",
         "none_s2 none_s5",
     ]
+
+
+def test_named_runs_replace_the_method_seed_product(tmp_path, capsys):
+    """--runs trains exactly the runs it names (one pack here, in the order given); a bad or repeated name is a
+    one-line error before anything runs."""
+    main(["--task", "drone", "--runs", "random_s0", "cl+allanchors_s0", "none_s1", "--pack", "3", "--dry-run",
+          "--out", str(tmp_path), *TINY])  # fmt: skip
+    out = capsys.readouterr().out
+    assert _planned_packs(out) == ["random_s0 cl+allanchors_s0 none_s1"]
+    assert "none_s0" not in out
+    for runs, message in ((["cl0"], "named <method>_s<seed>"), (["cl_sx"], "named <method>_s<seed>"),
+                          (["cl_s0", "cl_s0"], "must be distinct"), (["nope_s0"], "unknown method")):  # fmt: skip
+        with pytest.raises(SystemExit, match=message):
+            main(["--task", "drone", "--runs", *runs, "--out", str(tmp_path), "--dry-run"])
