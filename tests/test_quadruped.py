@@ -94,6 +94,26 @@ def test_termination_on_base_contact_and_time_out(env):
     env.reset()
 
 
+def test_a_robot_off_the_terrain_ends_its_episode_as_a_failure(env):
+    """A base beyond the height field's edge (x < 0 here) ends the episode: done, not a time-out, counted in
+    env/off_field once; a robot over the field's last row is still on it."""
+    env.reset()
+    env.log_metrics()  # the counters' deltas start here
+    states = env.capture()
+    edge = (env.scanner.field.nx - 1) * env.scanner.field.spacing
+    states[0, K.S_Q] = -0.3  # beyond the first row
+    states[1, K.S_Q] = edge - 0.3  # over the last row
+    states[1, K.S_Q + 2] += float(env.terrain.heights.max())  # above whatever is there
+    env.restore(states, torch.tensor([True, True, False, False]))
+    env.contact_forces.zero_()
+    env._post_step()
+    assert env.dones.tolist() == [True, False, False, False]
+    assert env.outcome[0] == K.OUTCOME_OFF_FIELD and not bool(env.time_outs[0])
+    assert env.log_metrics()["env/off_field"] == 1.0
+    assert env.log_metrics()["env/off_field"] == 0.0  # reported once
+    env.reset()
+
+
 def test_diverged_state_is_reset_like_a_non_finite_one(env):
     """A robot the solver blew up (joint or base far beyond physical speeds) ends with the non-finite outcome and
     a zero reward instead of flailing in the batch until its time-out."""

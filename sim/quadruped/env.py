@@ -392,15 +392,17 @@ class QuadrupedEnv(WarpVecEnv):
         self._overflow = wp.zeros(n, dtype=wp.int32)  # per world: overflowed substeps since construction
         self._common_step = wp.zeros(1, dtype=wp.int32)  # steps since construction (legged_gym's push clock)
         self._diverged = wp.zeros((n, len(K.DIVERGED_CAUSES)), dtype=wp.int32)
+        self._off_field = wp.zeros(n, dtype=wp.int32)
         self._step_outputs = self._make_step_outputs()
         self.reward_terms, self.contact_forces = wp.to_torch(self._terms), wp.to_torch(self._contact_f)
         self.task_rows = wp.to_torch(self._rows)
         self.torques, self.actuator_state = wp.to_torch(self._torques), wp.to_torch(self._actuator_state)
         self.terrain_level = wp.to_torch(self.curriculum.level)
         self.diverged_count = wp.to_torch(self._diverged)
+        self.off_field_count = wp.to_torch(self._off_field)
         self.overflow_count = wp.to_torch(self._overflow)
-        self._logged_counts = np.zeros((n, 1 + len(K.DIVERGED_CAUSES)), dtype=np.int64)
-        """[env, (overflows, diverged by cause)]: the counters as ``log_metrics`` last reported them."""
+        self._logged_counts = np.zeros((n, 2 + len(K.DIVERGED_CAUSES)), dtype=np.int64)
+        """[env, (overflows, off-field ends, diverged by cause)]: the counters as ``log_metrics`` last reported."""
 
     def _make_step_outputs(self) -> K.StepOutputs:
         """The post-step kernel's output arrays in one struct (the same arrays the torch views show)."""
@@ -411,7 +413,7 @@ class QuadrupedEnv(WarpVecEnv):
             self._episode_steps,
             self._world_mask,
         )
-        out.diverged = self._diverged
+        out.diverged, out.off_field = self._diverged, self._off_field
         return out
 
     def _make_task(self) -> K.LocoTask:
@@ -652,12 +654,16 @@ class QuadrupedEnv(WarpVecEnv):
     def log_metrics(self, envs: slice = slice(None)) -> dict[str, float]:
         """Per-iteration figures of the envs ``envs`` (all, or a pack's run's block: ``sim.env_slice``) for the
         run's log: ``env/contact_overflows`` (world-substeps whose contacts or constraint rows overflowed their
-        capacity since these envs' last report), ``env/diverged_<cause>`` (envs reset as diverged since then, by
+        capacity since these envs' last report), ``env/off_field`` (episodes ended since then because the base
+        walked off the terrain, ``K.OUTCOME_OFF_FIELD``), ``env/diverged_<cause>`` (envs reset as diverged since then, by
         the first check they failed: ``nonfinite`` values, ``base_speed``, ``joint_speed``) and, with the
         curriculum, ``env/terrain_level`` (mean level of these envs); ``env/command_speed``: the mean planar speed
         [m/s] of these envs' current velocity commands (what the ISB's restarts shift when they keep stored
         commands, ``restore_keeps_command``). One device->host copy."""
-        counts = torch.cat([self.overflow_count[envs, None], self.diverged_count[envs]], dim=1).double()
+        counts = torch.cat(
+            [self.overflow_count[envs, None], self.off_field_count[envs, None], self.diverged_count[envs]],
+            dim=1,
+        ).double()
         speed = self.task_rows[envs, K.T_CMD : K.T_CMD + 2].double().norm(dim=1).mean().reshape(1)
         parts = [counts.flatten(), speed]
         if self.curriculum.enabled:
@@ -666,8 +672,8 @@ class QuadrupedEnv(WarpVecEnv):
         counts = host[: counts.numel()].reshape(counts.shape).astype(np.int64)
         new = (counts - self._logged_counts[envs]).sum(axis=0)
         self._logged_counts[envs] = counts
-        out = {"env/contact_overflows": float(new[0])}
-        for name, n in zip(K.DIVERGED_CAUSES, new[1:], strict=True):
+        out = {"env/contact_overflows": float(new[0]), "env/off_field": float(new[1])}
+        for name, n in zip(K.DIVERGED_CAUSES, new[2:], strict=True):
             out[f"env/diverged_{name}"] = float(n)
         out["env/command_speed"] = float(host[counts.size])
         if self.curriculum.enabled:

@@ -38,6 +38,14 @@ def sample_height(hf: HeightField, x: float, y: float) -> float:
 
 
 @wp.func
+def on_field(hf: HeightField, x: float, y: float) -> bool:
+    """Whether world (x, y) lies over the height field (beyond it there is no ground)."""
+    far = hf.spacing * float(hf.nx - 1)
+    wide = hf.spacing * float(hf.ny - 1)
+    return x >= 0.0 and x <= far and y >= 0.0 and y <= wide
+
+
+@wp.func
 def heading_rotate(q: wp.quat, v: wp.vec2) -> wp.vec2:
     """Rotate a horizontal offset by the yaw of attitude q (x, y, z, w)."""
     f = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))

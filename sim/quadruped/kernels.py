@@ -13,7 +13,7 @@ from __future__ import annotations
 import warp as wp
 
 from sim.quadruped.actuator_net import ActuatorNet, actuator_net_torque
-from sim.quadruped.heightscan import HeightField, sample_height, scan_height
+from sim.quadruped.heightscan import HeightField, on_field, sample_height, scan_height
 
 NUM_JOINTS = 12
 COORDS, DOFS = 19, 18  # joint_q / joint_qd entries per world
@@ -36,7 +36,13 @@ REWARD_TERMS = (
 )  # fmt: skip
 NUM_TERMS = len(REWARD_TERMS)
 vec_terms = wp.types.vector(length=NUM_TERMS, dtype=wp.float32)
-OUTCOME_NONE, OUTCOME_FALL, OUTCOME_TIMEOUT, OUTCOME_NONFINITE = 0, 1, 2, 4  # NONFINITE: or diverged
+OUTCOME_NONE, OUTCOME_FALL, OUTCOME_TIMEOUT, OUTCOME_OFF_FIELD, OUTCOME_NONFINITE = (
+    0,
+    1,
+    2,
+    3,
+    4,
+)  # NONFINITE: or diverged
 ACTUATOR_PD, ACTUATOR_DC_MOTOR, ACTUATOR_NET = 0, 1, 2
 # legged_gym's fixed numbers (code, not config): no air-time reward for planar commands up to 0.1 m/s; the height
 # scan reads base height - 0.5 m - terrain height, clipped to +-1 m
@@ -422,6 +428,8 @@ class StepOutputs:
     reset_world_mask: wp.array(dtype=wp.bool)
     diverged: wp.array2d(dtype=wp.int32)
     """[env, cause]: the env's episodes that diverged, by cause (``DIVERGED_CAUSES``), since the env was built."""
+    off_field: wp.array(dtype=wp.int32)
+    """[env]: the env's episodes that ended with the base beyond the height field, since the env was built."""
 
 
 @wp.func
@@ -457,15 +465,19 @@ def divergence_cause(task: LocoTask, p: wp.vec3, v_b: wp.vec3, w_b: wp.vec3, rew
 
 @wp.func
 def episode_outcome(task: LocoTask, cause: int, contact_f: wp.array2d(dtype=wp.float32), i: int,
-                    steps: int) -> int:  # fmt: skip
+                    steps: int, over_ground: bool) -> int:  # fmt: skip
     """How env i's episode stands after this step: OUTCOME_NONFINITE when the state is non-finite or diverged
     (``cause`` >= 0: speeds no solver step should produce), else OUTCOME_FALL on a base contact, else
+    OUTCOME_OFF_FIELD when the base is no longer ``over_ground`` (it walked off the terrain's border: a failure,
+    since the robot would fall without end; ISB restarts chain episodes, so robots can get that far), else
     OUTCOME_TIMEOUT at the time limit, else OUTCOME_NONE (running)."""
     if cause >= 0:
         return OUTCOME_NONFINITE
     for k in range(C_BASE, C_THIGH):
         if contact_f[i, k] > task.base_contact_force:
             return OUTCOME_FALL
+    if not over_ground:
+        return OUTCOME_OFF_FIELD
     if steps >= task.max_steps:
         return OUTCOME_TIMEOUT
     return OUTCOME_NONE
@@ -514,7 +526,9 @@ def post_step_kernel(
     cause = divergence_cause(task, p, v_b, w_b, r, joint_qd, i)
     if cause >= 0:
         out.diverged[i, cause] += 1
-    code = episode_outcome(task, cause, contact_f, i, steps)
+    code = episode_outcome(task, cause, contact_f, i, steps, on_field(hf, p[0], p[1]))
+    if code == OUTCOME_OFF_FIELD:
+        out.off_field[i] += 1
     write_outputs(out, i, r, code, steps)
     if code != OUTCOME_NONE:
         if cur.enabled != 0:
