@@ -36,13 +36,8 @@ REWARD_TERMS = (
 )  # fmt: skip
 NUM_TERMS = len(REWARD_TERMS)
 vec_terms = wp.types.vector(length=NUM_TERMS, dtype=wp.float32)
-OUTCOME_NONE, OUTCOME_FALL, OUTCOME_TIMEOUT, OUTCOME_OFF_FIELD, OUTCOME_NONFINITE = (
-    0,
-    1,
-    2,
-    3,
-    4,
-)  # NONFINITE: or diverged
+OUTCOME_NONE, OUTCOME_FALL, OUTCOME_TIMEOUT, OUTCOME_OFF_FIELD = 0, 1, 2, 3
+OUTCOME_NONFINITE = 4  # or diverged
 ACTUATOR_PD, ACTUATOR_DC_MOTOR, ACTUATOR_NET = 0, 1, 2
 # legged_gym's fixed numbers (code, not config): no air-time reward for planar commands up to 0.1 m/s; the height
 # scan reads base height - 0.5 m - terrain height, clipped to +-1 m
