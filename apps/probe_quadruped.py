@@ -37,7 +37,8 @@ class ProbeConfig:
     init_std: float = 1.0
     """Standard deviation of the random actions (rsl_rl's initial policy std)."""
     policy: Path | None = None
-    """A quadruped run directory: act with its newest checkpoint's policy (sampled) instead of random actions."""
+    """A quadruped run directory: act with its newest checkpoint's policy (sampled) instead of random actions, in
+    the probe's env (its ``--env.*`` flags, e.g. ``--env.spawn middle`` for the training robots), not the run's."""
     seed: int = 0
     device: str = "cpu"
     env: QuadrupedEnvConfig = field(default_factory=lambda: QuadrupedEnvConfig(spawn="tiles"))

@@ -112,7 +112,8 @@ def test_gpu_grid_script_brings_back_every_runs_metrics(tmp_path, selection):
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    env = {**os.environ, **selection, "OUT": str(tmp_path / "out"), "GRID_TASK": "drone", "GRID_DEVICE": "cpu", "GRID_ITERATIONS": "2", "GRID_OUT": str(tmp_path / "g" / "grid"),
+    outside = {k: v for k, v in os.environ.items() if not k.startswith("GRID_")}  # the caller's grid settings
+    env = {**outside, **selection, "OUT": str(tmp_path / "out"), "GRID_TASK": "drone", "GRID_DEVICE": "cpu", "GRID_ITERATIONS": "2", "GRID_OUT": str(tmp_path / "g" / "grid"),
            "GRID_ARGS": " ".join(TINY[3:]), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}  # fmt: skip
     done = subprocess.run(["bash", str(root / "scripts" / "gpu_grid.sh"), "120"], cwd=root, env=env,
                           capture_output=True, text=True, timeout=300)  # fmt: skip

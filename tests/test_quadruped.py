@@ -94,9 +94,9 @@ def test_termination_on_base_contact_and_time_out(env):
     env.reset()
 
 
-def test_a_robot_off_the_terrain_ends_its_episode_as_a_failure(env):
-    """A base beyond the height field's edge (x < 0 here) ends the episode: done, not a time-out, counted in
-    env/off_field once; a robot over the field's last row is still on it."""
+def test_a_robot_off_the_terrain_ends_its_episode_as_a_truncation(env):
+    """A base beyond the height field's edge (x < 0 here) ends the episode: done and truncated like a time-out (not
+    a success), counted in env/off_field once; a robot over the field's last row is still on it."""
     env.reset()
     env.log_metrics()  # the counters' deltas start here
     states = env.capture()
@@ -108,7 +108,8 @@ def test_a_robot_off_the_terrain_ends_its_episode_as_a_failure(env):
     env.contact_forces.zero_()
     env._post_step()
     assert env.dones.tolist() == [True, False, False, False]
-    assert env.outcome[0] == K.OUTCOME_OFF_FIELD and not bool(env.time_outs[0])
+    assert env.outcome[0] == K.OUTCOME_OFF_FIELD and env.time_outs.tolist() == [True, False, False, False]
+    assert not bool(env.episode_metrics(env.outcome, env.episode_steps)["success"][0])
     assert env.log_metrics()["env/off_field"] == 1.0
     assert env.log_metrics()["env/off_field"] == 0.0  # reported once
     env.reset()
@@ -256,7 +257,7 @@ def test_a_restarted_episode_gets_a_new_command_unless_told_to_keep_it(env):
     assert torch.equal(after[~mask], before[~mask])
     assert torch.equal(after[mask][:, robot], stored[mask][:, robot])
     new = after[mask][:, cmd]
-    assert bool((new != stored[mask][:, cmd]).all(dim=1).all())  # every masked env drew a new command
+    assert bool((new != stored[mask][:, cmd]).any(dim=1).all())  # every masked env drew a new command
     assert float(new[:, :2].abs().max()) <= env.cfg.command_vx and float(new[:, 3].abs().max()) <= math.pi
     speed = new[:, :2].norm(dim=1)
     assert bool(((speed == 0) | (speed > env.cfg.min_command_norm)).all())

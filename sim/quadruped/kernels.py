@@ -463,8 +463,8 @@ def episode_outcome(task: LocoTask, cause: int, contact_f: wp.array2d(dtype=wp.f
                     steps: int, over_ground: bool) -> int:  # fmt: skip
     """How env i's episode stands after this step: OUTCOME_NONFINITE when the state is non-finite or diverged
     (``cause`` >= 0: speeds no solver step should produce), else OUTCOME_FALL on a base contact, else
-    OUTCOME_OFF_FIELD when the base is no longer ``over_ground`` (it walked off the terrain's border: a failure,
-    since the robot would fall without end; ISB restarts chain episodes, so robots can get that far), else
+    OUTCOME_OFF_FIELD when the base is no longer ``over_ground`` (it walked off the terrain's border, where it
+    would fall without end; ISB restarts chain episodes, so robots can get that far), else
     OUTCOME_TIMEOUT at the time limit, else OUTCOME_NONE (running)."""
     if cause >= 0:
         return OUTCOME_NONFINITE
@@ -480,11 +480,14 @@ def episode_outcome(task: LocoTask, cause: int, contact_f: wp.array2d(dtype=wp.f
 
 @wp.func
 def write_outputs(out: StepOutputs, i: int, reward: float, code: int, steps: int):
-    """Env i's step outputs (a non-finite step earns no reward)."""
+    """Env i's step outputs (a non-finite step earns no reward). Leaving the field truncates the episode like the
+    time limit (its value is bootstrapped, the Terminal-Buffer does not count it as a failure): the world's edge
+    is an artefact of the simulation, and the policy cannot see it (the height scan reads the edge's height
+    beyond it)."""
     ended = code != OUTCOME_NONE
     out.reward[i] = wp.where(code == OUTCOME_NONFINITE, 0.0, reward)
     out.done[i] = ended
-    out.time_out[i] = code == OUTCOME_TIMEOUT
+    out.time_out[i] = code == OUTCOME_TIMEOUT or code == OUTCOME_OFF_FIELD  # both truncate: bootstrapped
     out.outcome[i] = code
     out.episode_steps[i] = steps
     out.reset_world_mask[i] = ended
