@@ -21,6 +21,7 @@ from pathlib import Path
 
 import torch
 
+from buffer.visited import episode_progress
 from learn.config import parse_cli
 from sim.protocol import resolve_device
 from sim.quadruped import kernels as K
@@ -63,16 +64,17 @@ def load_actor(run_dir: Path, device: str):
 
 
 def filter_figures(speed: torch.Tensor, steps: torch.Tensor, acc: torch.Tensor) -> dict[str, float]:
-    """What the paper's quadruped filter (``apps.train_quadruped.quadruped_buffer``) makes of the states of a run,
-    from each state's planar command speed [m/s], steps since its episode start and unclipped reward accumulated
-    before it (flat tensors of one length): ``filter_kept_share`` of the states old enough to be considered, and
-    the mean command speed of those states (``command_speed``), of the kept ones and of the dropped ones (NaN
-    where there are none)."""
+    """What the paper's quadruped filter (``apps.train_quadruped.quadruped_buffer``, applied as V applies it:
+    ``buffer.visited.VisitFilter.passes``) makes of the states of a run, from each state's planar command speed
+    [m/s], steps since its episode start and unclipped reward accumulated before it (tensors of one shape):
+    ``filter_kept_share`` of the states old enough to be considered, and the mean command speed of those states
+    (``command_speed``), of the kept ones and of the dropped ones (NaN where there are none)."""
     from apps.train_quadruped import quadruped_buffer
+    from buffer.isb import visit_filter
 
-    f = quadruped_buffer()
+    f = visit_filter(quadruped_buffer())
     old = steps >= f.min_steps_since_start
-    kept = old & (acc >= f.min_accumulated_reward)
+    kept = f.passes(steps, acc, torch.ones_like(old))
     dropped = old & ~kept
 
     def mean(mask: torch.Tensor) -> float:
@@ -102,13 +104,18 @@ def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[s
     rewarded = torch.zeros_like(falls)
     knee_contact = torch.zeros_like(falls)
     collision = K.REWARD_TERMS.index("collision")
-    steps = torch.zeros(env.num_envs, device=env.device)  # since each episode's start (the probe's, at first)
-    acc = torch.zeros(env.num_envs, device=env.device)  # unclipped reward accumulated before this step
-    record = []  # per step: command speed, steps, accumulated reward of every env's state
+    starts = torch.ones(
+        env.num_envs, dtype=torch.bool, device=env.device
+    )  # the probe's start, then after dones
+    speeds, unclipped, episode_starts = (
+        [],
+        [],
+        [],
+    )  # per step, of every env's state: command speed, reward, start
     with torch.no_grad():
         for _ in range(cfg.steps):
-            speed = env.task_rows[:, K.T_CMD : K.T_CMD + 2].norm(dim=1)
-            record.append(torch.stack([speed, steps.clone(), acc.clone()]))
+            speeds.append(env.task_rows[:, K.T_CMD : K.T_CMD + 2].norm(dim=1))
+            episode_starts.append(starts)
             if policy is None:
                 noise = torch.randn(env.num_envs, env.num_actions, generator=gen, device=env.device)
                 actions = cfg.init_std * noise
@@ -119,17 +126,18 @@ def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[s
             nonfinite += (dones & (env.outcome == K.OUTCOME_NONFINITE)).sum()
             rewarded += (rewards > 0).sum()
             knee_contact += (env.reward_terms[:, collision] != 0).sum()
-            acc = torch.where(dones, 0.0, acc + env.reward_terms.sum(dim=1))
-            steps = torch.where(dones, 0.0, steps + 1)
+            unclipped.append(env.reward_terms.sum(dim=1))
+            starts = dones.clone()
     n = cfg.steps * env.num_envs
-    speed, steps, acc = torch.stack(record, dim=1).flatten(1)
+    none = torch.zeros(env.num_envs, device=env.device)
+    steps, acc = episode_progress(torch.stack(unclipped), torch.stack(episode_starts), none.long(), none)
     return {
         "env_steps": n,
         "falls": int(falls),
         "nonfinite": int(nonfinite),
         "rewarded_share": int(rewarded) / n,
         "knee_contact_share": int(knee_contact) / n,
-        **filter_figures(speed, steps, acc),
+        **filter_figures(torch.stack(speeds), steps, acc),
     }
 
 

@@ -160,6 +160,15 @@ def restart_counts(
     return torch.stack([dones.sum(), restarted.sum() + (dones[-1] & from_isb_now).sum()])
 
 
+def visit_filter(cfg: BufferConfig) -> VisitFilter:
+    """The filter of V that the settings ``cfg`` describe."""
+    return VisitFilter(
+        min_steps_since_start=cfg.min_steps_since_start,
+        min_accumulated_reward=cfg.min_accumulated_reward,
+        only_nominal_starts=cfg.only_nominal_starts,
+    )
+
+
 class InitialStateBuffer(RunnerHooks):
     """The ISB as runner hooks: fills V during rollouts, selects N states after each and restarts envs from them.
 
@@ -178,13 +187,8 @@ class InitialStateBuffer(RunnerHooks):
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.generator = torch.Generator().manual_seed(seed + 7919)
         self.device_generator = torch.Generator(device=self.device).manual_seed(seed + 104729)
-        filt = VisitFilter(
-            min_steps_since_start=cfg.min_steps_since_start,
-            min_accumulated_reward=cfg.min_accumulated_reward,
-            only_nominal_starts=cfg.only_nominal_starts,
-        )
         self.visited = VisitedStates(
-            cfg.visited_capacity, env.state_dim, env.num_obs, env.num_envs, self.device, filt
+            cfg.visited_capacity, env.state_dim, env.num_obs, env.num_envs, self.device, visit_filter(cfg)
         )
         self.isb = torch.zeros(0, env.state_dim, device=self.device)
         self.isb_labels = torch.zeros(0, dtype=torch.long, device=self.device)

@@ -21,6 +21,16 @@ class VisitFilter:
     min_accumulated_reward: float | None = None
     only_nominal_starts: bool = False
 
+    def passes(self, steps: torch.Tensor, acc: torch.Tensor, from_nominal: torch.Tensor) -> torch.Tensor:
+        """Which states pass, from their steps since episode start, reward accumulated before them and whether
+        their episode began at the nominal start (tensors of one shape; ``episode_progress`` gives the first two)."""
+        keep = steps >= self.min_steps_since_start
+        if self.min_accumulated_reward is not None:
+            keep &= acc >= self.min_accumulated_reward
+        if self.only_nominal_starts:
+            keep &= from_nominal
+        return keep
+
 
 @dataclass
 class RolloutVisits:
@@ -109,11 +119,7 @@ class VisitedStates:
         """Add the rollout's states that pass the filter; resolve episode ends of earlier entries. Returns count."""
         T, N = r.rewards.shape
         steps, acc = episode_progress(r.rewards, r.starts, self._steps_carry, self._reward_carry)
-        keep = steps >= self.filter.min_steps_since_start
-        if self.filter.min_accumulated_reward is not None:
-            keep &= acc >= self.filter.min_accumulated_reward
-        if self.filter.only_nominal_starts:
-            keep &= r.from_nominal
+        keep = self.filter.passes(steps, acc, r.from_nominal)
         # a non-finite state (the env resets it at the next step) never enters V, so no restart or clustering sees it
         keep &= torch.isfinite(r.states).all(-1) & torch.isfinite(r.obs).all(-1)
         self.last_keep = keep
