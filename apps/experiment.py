@@ -3,8 +3,9 @@
 Runs {task} x {methods} x {seeds} (or the runs ``--runs cl_s0 none_s1 ...`` names) as separate training
 processes (``apps.train_<task>``), ``--parallel`` at a time (several share one GPU, or the CPU cores); with
 ``--pack K`` up to K runs share one process and one batched env (``apps.train_pack``). Each run lives in
-``OUT/<method>_s<seed>``; a finished run (its metrics reached ``--iterations``) is never redone, an interrupted one resumes from its checkpoint, so the same
-command can be repeated until the grid is complete. Flags after ``--`` go to every run (e.g. ``-- --track circle``).
+``OUT/<method>_s<seed>``; a finished run (its metrics reached ``--iterations``) is never redone, an interrupted
+one resumes from its checkpoint, so the same command can be repeated until the grid is complete. Flags after
+``--`` go to every run (e.g. ``-- --track circle``).
 Methods are buffer names (the paper's variants), optionally with ablation tags: ``cl+argpartition`` (the authors'
 mining slip), ``cl+allanchors`` (our SupCon-style loss, every positive an anchor), ``<buffer>+accumulate`` (ISB
 accumulate mode). ``python -m apps.report OUT`` turns the grid into tables and curves.
