@@ -657,9 +657,9 @@ class QuadrupedEnv(WarpVecEnv):
         capacity since these envs' last report), ``env/off_field`` (episodes ended since then because the base
         walked off the terrain, ``K.OUTCOME_OFF_FIELD``: truncated like a time-out), ``env/diverged_<cause>``
         (envs reset as diverged since then, by the first check they failed: ``nonfinite`` values, ``base_speed``,
-        ``joint_speed``) and, with the curriculum, ``env/terrain_level`` (mean level of these envs); ``env/command_speed``: the mean planar speed
-        [m/s] of these envs' current velocity commands (what the ISB's restarts shift when they keep stored
-        commands, ``restore_keeps_command``). One device->host copy."""
+        ``joint_speed``), ``env/command_speed`` (the mean planar speed [m/s] of these envs' current velocity
+        commands: what the ISB's restarts shift when they keep stored commands, ``restore_keeps_command``) and,
+        with the curriculum, ``env/terrain_level`` (mean level of these envs). One device->host copy."""
         counts = torch.cat(
             [self.overflow_count[envs, None], self.off_field_count[envs, None], self.diverged_count[envs]],
             dim=1,
