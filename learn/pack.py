@@ -177,12 +177,11 @@ class RunPack:
     @torch.no_grad()
     def rollout(self) -> list[dict[str, float]]:
         """Every run's rollout into its storage (stacked, see the module; replayed as one CUDA graph with
-        ``--rollout-graph`` where it can be); each run's episode statistics."""
-        if self.captured is not None:
-            self.captured.run()
-        else:
-            self.collect()
-        stats = self._each(lambda r: r.end_rollout())
+        ``--rollout-graph`` where it can be); each run's episode statistics, with ``time/collect_s`` (the stacked
+        steps' device work, the same for every run) apart from each run's end-of-rollout work."""
+        work = self.captured.run if self.captured is not None else self.collect
+        collect_s = rollout.timed(work, self.env.device)
+        stats = self._each(lambda r: {**r.end_rollout(), "time/collect_s": collect_s})
         self._flush_restores()  # a buffer's summary may restore envs too (none does today)
         return stats
 

@@ -9,13 +9,27 @@ op here is one launch for all R runs.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 
 import torch
 
 from learn.stacked import StackedPolicy
 from learn.storage import RolloutStorage
 from sim.protocol import EpisodeMetrics, RewardTerms, supports
+
+
+def timed(device_work: Callable[[], None], device: torch.device | str) -> float:
+    """Seconds that ``device_work`` (a rollout's collect or its graph's replay) takes until the device has done it.
+
+    On a GPU the host queues the rollout's kernels ahead of the device; without the wait, the rest would land in
+    whatever reads the device first afterwards (a buffer's insert), and its time would read as the buffer's. The
+    wait costs nothing: the end of a rollout reads the device straight after it anyway."""
+    t0 = time.perf_counter()
+    device_work()
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter() - t0
 
 
 def _finite(x: torch.Tensor) -> torch.Tensor:

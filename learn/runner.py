@@ -122,13 +122,12 @@ class OnPolicyRunner:
     @torch.no_grad()
     def rollout(self) -> dict[str, float]:
         """``num_steps_per_env`` env steps into the storage, then returns/advantages; the iteration's episode
-        statistics. The steps are ``act`` / ``observe`` pairs (``learn.rollout``, which a pack of runs runs for all its
-        runs at once: ``learn.pack``)."""
-        if self.captured_rollout is not None:
-            self.captured_rollout.run()
-        else:
-            self.collect()
-        return self.end_rollout()
+        statistics and ``time/collect_s`` (the steps' device work, the buffer's end-of-rollout work not included).
+        The steps are ``act`` / ``observe`` pairs (``learn.rollout``, which a pack of runs runs for all its runs at
+        once: ``learn.pack``)."""
+        work = self.captured_rollout.run if self.captured_rollout is not None else self.collect
+        collect_s = rollout.timed(work, self.device)
+        return {**self.end_rollout(), "time/collect_s": collect_s}
 
     @torch.no_grad()
     def collect(self) -> None:

@@ -58,6 +58,21 @@ def test_a_packed_run_equals_the_run_alone(alone_and_packed, name):
     _same_run(alone_and_packed / "alone" / name, alone_and_packed / "packed" / name)
 
 
+def test_the_rollouts_device_work_is_timed_apart_from_the_buffers_end_of_rollout_work(alone_and_packed):
+    """``time/collect_s`` is the steps' work; the buffer's insert and selection (``buffer/insert_s``,
+    ``buffer/select_s``) come after it within ``time/rollout_s``. A pack's stacked steps are one collect, the same
+    figure for all its runs."""
+    for where in ("alone", "packed"):
+        for name in RUNS:
+            for r in read_metrics(alone_and_packed / where / name / "metrics.jsonl"):
+                assert 0.0 < r["time/collect_s"] <= r["time/rollout_s"]
+                after = r.get("buffer/insert_s", 0.0) + r.get("buffer/select_s", 0.0)
+                assert r["time/collect_s"] + after <= r["time/rollout_s"], (where, name)
+    packed = [read_metrics(alone_and_packed / "packed" / name / "metrics.jsonl") for name in RUNS]
+    for records in zip(*packed, strict=True):
+        assert len({r["time/collect_s"] for r in records}) == 1
+
+
 def test_a_packed_grid_resumes_each_run_from_its_checkpoint(alone_and_packed, tmp_path):
     """The pack continues runs from their checkpoints (iteration 2, the last one's record 3 dropped) to 4, and
     each equals its run alone continued to 4."""
