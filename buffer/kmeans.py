@@ -129,6 +129,12 @@ def cluster_sums(labels: torch.Tensor, values: torch.Tensor, k: int) -> torch.Te
     return out.index_add_(0, labels, values)
 
 
+def cluster_counts(labels: torch.Tensor, k: int) -> torch.Tensor:
+    """(k,) members of every label in [0, k): a compare and a sum, exact and without the sort that
+    ``cluster_sums`` needs on CUDA (nor ``bincount``'s host sync)."""
+    return (labels[:, None] == torch.arange(k, device=labels.device)).sum(0)
+
+
 def lloyd_step(
     x: torch.Tensor, x_sq: torch.Tensor, centers: torch.Tensor, spherical: bool
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -137,7 +143,7 @@ def lloyd_step(
     d2 = _sq_dists(x, centers, x_sq)
     labels = d2.argmin(1)
     sums = cluster_sums(labels, x, k)
-    counts = cluster_sums(labels, torch.ones_like(x_sq)[:, None], k).squeeze(1)
+    counts = cluster_counts(labels, k).to(x.dtype)
     new = sums / counts.clamp_min(1.0)[:, None]
     # empty clusters take the points farthest from their centres (vectorised: no host sync)
     empty = counts == 0

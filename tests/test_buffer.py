@@ -15,7 +15,7 @@ from buffer.contrastive import (
     mine,
     value_improvement,
 )
-from buffer.kmeans import CHECK_EVERY, KMeansGraphs, cluster_sums, kmeans, nearest_to_centers
+from buffer.kmeans import CHECK_EVERY, KMeansGraphs, cluster_counts, cluster_sums, kmeans, nearest_to_centers
 from buffer.visited import RolloutVisits, VisitedStates, VisitFilter, episode_progress
 
 
@@ -199,6 +199,12 @@ def test_cluster_sums_add_each_clusters_rows():
     for row, label in zip(x, labels.tolist(), strict=True):
         want[label] += row
     assert torch.equal(got, want) and not got[5:].any()
+
+
+def test_cluster_counts_count_each_labels_members():
+    """What a Lloyd step divides the sums by: members per label, zero for a label nobody has."""
+    labels = torch.tensor([2, 0, 2, 2, 4, 0])
+    assert cluster_counts(labels, 6).tolist() == [2, 0, 3, 0, 1, 0]
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA's atomics are what the sorted sums avoid")
