@@ -180,6 +180,7 @@ def train(cfg: Any, task: Task) -> dict[str, float]:
         runner.close_logs()
         if recorder is not None:
             recorder.close()
+    distributed.shutdown()
     summary = {k: v for k, v in {**final, **runner.last_eval}.items() if k.startswith(("eval/", "train/"))}
     if rank_info.is_main:
         print("final:", " ".join(f"{k}={v:.4g}" for k, v in summary.items() if v is not None), flush=True)

@@ -60,6 +60,17 @@ def init_from_env(device: str) -> tuple[DistInfo, str]:
     return info(), device
 
 
+def shutdown() -> None:
+    """Leave the process group of ``init_from_env`` after a run that ended normally; nothing without one.
+
+    Left to the interpreter's exit, gloo's worker threads can abort the process ("terminate called without an
+    active exception", now and then, as one of the CI's torchrun runs did). Not after an error: another rank may
+    still wait in a collective, and leaving would hang it."""
+    if dist.is_available() and dist.is_initialized():
+        dist.barrier()  # rank 0 evaluates and checkpoints last: every rank leaves after it, not while it works
+        dist.destroy_process_group()
+
+
 def broadcast_module(module: nn.Module) -> None:
     """Copy rank 0's parameters and buffers into every rank."""
     if not active():

@@ -70,6 +70,10 @@ def _first_update_worker(rank: int, world: int, port: int, out: str):
     _join(rank, world, port)
     e = 4
     res = one_update(slice(rank * e, (rank + 1) * e), e)
+    from learn.distributed import shutdown
+
+    shutdown()  # and the process leaves the group before it exits (gloo's threads could abort it at exit)
+    res["left_group"] = not torch.distributed.is_initialized()
     torch.save(res, Path(out) / f"rank{rank}.pt")
 
 
@@ -84,6 +88,7 @@ def test_two_processes_match_one_process_with_twice_the_envs(tmp_path):
         assert torch.equal(r0["params"][k], r1["params"][k]), k  # identical across ranks
         torch.testing.assert_close(r0["params"][k], single["params"][k], atol=2e-6, rtol=1e-5)
     assert r0["lr"] == single["lr"]
+    assert r0["left_group"] and r1["left_group"]
     torch.manual_seed(0)
     from learn.ppo import PPOConfig, build_policy
 
@@ -127,6 +132,9 @@ def _train_parameters_worker(rank: int, world: int, port: int, out: str):
     runner.learn()
     torch.save({"policy": runner.policy.state_dict(), "projection": hooks.projection.state_dict(),
                 "states": env.capture()}, Path(out) / f"params{rank}.pt")  # fmt: skip
+    from learn.distributed import shutdown
+
+    shutdown()
 
 
 def test_torchrun_launches_the_train_app(tmp_path):
