@@ -191,7 +191,8 @@ def plot_curves(
 
 
 def _cell(mean: float, std: float | None) -> str:
-    """``mean ± std``; a dash where no seed has the figure (a lap time when no evaluation completed a lap)."""
+    """``mean ± std`` (the mean alone without a std); a dash where no seed has the figure (a lap time when no
+    evaluation completed a lap)."""
     if not np.isfinite(mean):
         return "–"
     return f"{mean:.3f}" if std is None else f"{mean:.3f} ± {std:.3f}"
@@ -218,7 +219,8 @@ def markdown(summary: dict, images: dict[str, list[str]], orders: dict) -> str:
             "|---" * (len(header) + 1) + "|",
         ]
         for method, stats in methods.items():
-            cells = [_cell(stats[k]["mean"], stats[k]["std"]) for k, _ in cols]
+            # one seed has no spread: its figure alone, not "± 0.000"
+            cells = [_cell(stats[k]["mean"], stats[k]["std"] if stats[k]["n"] > 1 else None) for k, _ in cols]
             if share:
                 cells.append(f"{stats['seed_share']['k']} / {stats['seed_share']['n']}")
             first = stats[cols[0][0]]

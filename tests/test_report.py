@@ -66,7 +66,7 @@ def test_a_figure_no_seed_has_is_a_dash(tmp_path):
     fake_run(tmp_path / "runs", "d_none_0", "drone", "none", 0, {"eval/success_rate": 0.0})
     out = tmp_path / "report"
     main([str(tmp_path / "runs"), "--out", str(out)])
-    assert "| none | 0.000 ± 0.000 | – | – | 0 / 1 | 1 | 100 |" in (out / "summary.md").read_text()
+    assert "| none | 0.000 | – | – | 0 / 1 | 1 | 100 |" in (out / "summary.md").read_text()
 
 
 def test_no_runs_is_a_one_line_error(tmp_path):
@@ -96,9 +96,10 @@ def test_paper_figures_beside_ours_and_the_order_check(grid, tmp_path):
     md = (out / "summary.md").read_text()
     assert "| paper Overall | paper Easy | paper Hard |" in md
     assert "| cl | 10.000 ± 1.000 | 11.000 ± 1.000 | 9.000 ± 1.000 | 2 | 100 | 10.900 ± 0.150 |" in md
+    assert "| none | 5.000 | " in md  # one seed: its figure, no "± 0.000" that would read as no spread
     assert "The paper's order (cl > none): undecided, needs at least two seeds per method." in md
     assert (  # drone: success >= 0.5 counts the seed as completing the lap, the paper's success rate
-        "| cl+accumulate+argpartition | 0.500 ± 0.000 | 10.000 ± 0.000 | 20.000 ± 0.000 | 1 / 1 | 1 | 100 | – |"
+        "| cl+accumulate+argpartition | 0.500 | 10.000 | 20.000 | 1 / 1 | 1 | 100 | – |"
         in md
     )
     assert "| seeds completing the lap | seeds | iteration | paper success rate |" in md
