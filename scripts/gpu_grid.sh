@@ -51,7 +51,8 @@ for run in sorted(p.parent for p in Path(sys.argv[1]).glob("*/config.json")):
     ev = [r for r in recs if "eval/return" in r]
     last = f" eval@{ev[-1]['iteration']} {ev[-1]['eval/return']:.2f}" if ev else ""
     tail = recs[-50:]  # the last 50 iterations' median times (in a pack the rollout is the whole pack's)
-    times = "".join(f" {k[5:]} {median(r[k] for r in tail):.3f}" for k in ("time/rollout_s", "time/update_s")
+    keys = ("time/rollout_s", "time/collect_s", "time/update_s", "buffer/select_s")
+    times = "".join(f" {k.split('/')[1]} {median(r[k] for r in tail):.3f}" for k in keys
                     if tail and all(k in r for r in tail))
     print(f"{run.name}: iteration {recs[-1]['iteration'] if recs else 0}{last}{times}")
 PY
