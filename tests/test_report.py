@@ -99,8 +99,7 @@ def test_paper_figures_beside_ours_and_the_order_check(grid, tmp_path):
     assert "| none | 5.000 | " in md  # one seed: its figure, no "± 0.000" that would read as no spread
     assert "The paper's order (cl > none): undecided, needs at least two seeds per method." in md
     assert (  # drone: success >= 0.5 counts the seed as completing the lap, the paper's success rate
-        "| cl+accumulate+argpartition | 0.500 | 10.000 | 20.000 | 1 / 1 | 1 | 100 | – |"
-        in md
+        "| cl+accumulate+argpartition | 0.500 | 10.000 | 20.000 | 1 / 1 | 1 | 100 | – |" in md
     )
     assert "| seeds completing the lap | seeds | iteration | paper success rate |" in md
     s = summarise(find_runs([grid]))
