@@ -216,6 +216,7 @@ class InitialStateBuffer(RunnerHooks):
         """The per-step restarts (``buffer.restarts``): this run's alone, or in a pack those of all its ISB runs,
         which the pack steps (kept current by every member's ``_set_isb``)."""
         self._timing: dict[str, float] = {}
+        self._kmeans_iterations: int | None = None  # Lloyd iterations of the latest selection's clustering
         self._last_rollout = (0, 0)  # (episodes ended, of which restarted from the ISB) in the latest rollout
         self._filter_stats = [0.0, 0.0]  # the latest rollout's mean filter reward and share of states V kept
         self._cl_time = 0.0
@@ -336,7 +337,7 @@ class InitialStateBuffer(RunnerHooks):
             kmeans_graphs=self.kmeans_graphs,
         )
         idx, labels = select(self.cfg.buffer, ctx, self.cfg.isb_size)
-        self.centers = ctx.centers
+        self.centers, self._kmeans_iterations = ctx.centers, ctx.kmeans_iterations
         self.selected_obs = v.obs[idx]
         chosen = v.states[idx]
         if self.cfg.isb_mode == "replace":
@@ -449,6 +450,8 @@ class InitialStateBuffer(RunnerHooks):
             "buffer/filter_kept": self._filter_stats[1],
             **self._timing,
         }
+        if self._kmeans_iterations is not None:
+            out["buffer/kmeans_iterations"] = float(self._kmeans_iterations)
         if self.projection is not None:
             out["buffer/cl_train_s"] = self._cl_time
             if self._cl_loss:

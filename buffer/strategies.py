@@ -37,6 +37,9 @@ class SelectionContext:
     """The k-means' CUDA graphs (None: eager)."""
     centers: torch.Tensor | None = None
     """Set by the clustering strategies: the (K, E) unit-norm centres in the space they clustered."""
+    kmeans_iterations: int | None = None
+    """Set by the clustering strategies: the Lloyd iterations their k-means ran (``kmeans_iters`` when it did not
+    converge first), which bounds what a selection costs."""
 
 
 def _cluster_select(x: torch.Tensor, n: int, ctx: SelectionContext) -> tuple[torch.Tensor, torch.Tensor]:
@@ -49,7 +52,7 @@ def _cluster_select(x: torch.Tensor, n: int, ctx: SelectionContext) -> tuple[tor
     res = kmeans(
         fit_on, k, ctx.generator, ctx.kmeans_iters, ctx.kmeans_tol, spherical=True, graphs=ctx.kmeans_graphs
     )
-    ctx.centers = res.centers
+    ctx.centers, ctx.kmeans_iterations = res.centers, res.iterations
     per = max(1, n // k)
     idx = nearest_to_centers(x, res.centers, per, spherical=True)
     labels = torch.arange(k, device=x.device).repeat_interleave(min(per, x.shape[0]))

@@ -411,6 +411,29 @@ def test_terminal_buffer_draws_from_a_window_before_failures():
     assert set(v.env_id[idx].tolist()) <= set(range(6))
 
 
+def test_a_clustering_selection_reports_the_lloyd_iterations_its_kmeans_ran():
+    """``buffer/kmeans_iterations`` comes from here: the Obs-Buffer's k-means on the same points and draws stops
+    where this one did -- early on well-separated clusters, at ``kmeans_iters`` when the budget ends first."""
+    from buffer.strategies import SelectionContext, select
+
+    g = torch.Generator().manual_seed(5)
+    blobs = torch.randn(4, 6, generator=g) * 5
+    obs = (blobs.repeat_interleave(50, 0) + 0.1 * torch.randn(200, 6, generator=g))[
+        torch.randperm(200, generator=g)
+    ]
+    for iters in (100, 3):
+        ctx = SelectionContext(obs=obs, terminal_candidates=lambda: None, values=lambda: None, embed=None,
+                               num_clusters=4, kmeans_iters=iters, kmeans_tol=1e-4, kmeans_max_points=1000,
+                               generator=torch.Generator().manual_seed(1))  # fmt: skip
+        select("obs", ctx, 16)
+        alone = kmeans(obs, 4, torch.Generator().manual_seed(1), iters, 1e-4, spherical=True)
+        assert ctx.kmeans_iterations == alone.iterations
+    assert (
+        alone.iterations == 3
+        and 3 < kmeans(obs, 4, torch.Generator().manual_seed(1), 100, 1e-4, True).iterations < 100
+    )
+
+
 def test_non_finite_states_never_enter_v_and_kmeans_rejects_them():
     states = rollout(4, 2)
     states.states[1, 0, 2] = float("nan")

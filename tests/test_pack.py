@@ -73,6 +73,19 @@ def test_the_rollouts_device_work_is_timed_apart_from_the_buffers_end_of_rollout
         assert len({r["time/collect_s"] for r in records}) == 1
 
 
+def test_a_clustering_runs_records_log_the_lloyd_iterations_of_its_selection(alone_and_packed):
+    """The CL run clusters once V holds N states, and says how many Lloyd iterations its k-means took (at most
+    the default budget of 100); the runs that do not cluster have no such figure."""
+    records = read_metrics(alone_and_packed / "alone" / "cl_s2" / "metrics.jsonl")
+    selecting = [r for r in records if r["buffer/visited"] >= 16]
+    assert selecting and all(1 <= r["buffer/kmeans_iterations"] <= 100 for r in selecting)
+    for name in ("none_s0", "random_s1"):
+        assert not any(
+            "buffer/kmeans_iterations" in r
+            for r in read_metrics(alone_and_packed / "alone" / name / "metrics.jsonl")
+        )
+
+
 def test_a_packed_grid_resumes_each_run_from_its_checkpoint(alone_and_packed, tmp_path):
     """The pack continues runs from their checkpoints (iteration 2, the last one's record 3 dropped) to 4, and
     each equals its run alone continued to 4."""
