@@ -29,7 +29,9 @@ def test_the_time_limit_stops_the_grid_and_the_ferry_carries_it_to_the_next_mach
     log = _grid(tmp_path, "out1", "grid1", 30, GRID_FERRY_OUT="1", GRID_FERRY_WORK=str(tmp_path / "ferry"))
     assert "grid: stopped at the time limit" in log
     summary = next(line for line in log.splitlines() if line.startswith("cl_s0: iteration"))
-    assert all(f" {k} " in summary for k in ("rollout_s", "collect_s", "update_s", "select_s")), summary
+    assert all(
+        f" {k} " in summary for k in ("rollout_s", "collect_s", "update_s", "select_s", "kmeans_iterations")
+    ), summary
     stopped = {}
     for name in ("none_s0", "cl_s0"):
         done = read_metrics(tmp_path / "grid1" / name / "metrics.jsonl")
