@@ -67,7 +67,9 @@ def shutdown() -> None:
     active exception", now and then, as one of the CI's torchrun runs did). Not after an error: another rank may
     still wait in a collective, and leaving would hang it."""
     if dist.is_available() and dist.is_initialized():
-        dist.barrier()  # rank 0 evaluates and checkpoints last: every rank leaves after it, not while it works
+        # rank 0 evaluates and checkpoints last: every rank leaves after it, not while it works
+        nccl = dist.get_backend() == "nccl"
+        dist.barrier(device_ids=[torch.cuda.current_device()] if nccl else None)
         dist.destroy_process_group()
 
 

@@ -50,10 +50,10 @@ for run in sorted(p.parent for p in Path(sys.argv[1]).glob("*/config.json")):
     recs = read_metrics(run / "metrics.jsonl")
     ev = [r for r in recs if "eval/return" in r]
     last = f" eval@{ev[-1]['iteration']} {ev[-1]['eval/return']:.2f}" if ev else ""
-    tail = recs[-50:]  # the last 50 iterations' median times (in a pack the rollout is the whole pack's)
+    tail = recs[-50:]  # the last 50 iterations' medians (in a pack the rollout is the whole pack's)
     keys = ("time/rollout_s", "time/collect_s", "time/update_s", "buffer/select_s", "buffer/kmeans_iterations")
     logged = {k: [r[k] for r in tail if k in r] for k in keys}  # (a run logs kmeans_iterations once it selects)
-    times = "".join(f" {k.split('/')[1]} {median(v):.3f}" for k, v in logged.items() if v)
+    times = "".join(f" {k.split('/')[1]} {median(v):.3g}" for k, v in logged.items() if v)
     print(f"{run.name}: iteration {recs[-1]['iteration'] if recs else 0}{last}{times}")
 PY
 bring_back() {  # tarball $1 of the files under the grid folder matching the patterns $2...; none: no tarball
