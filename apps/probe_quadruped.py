@@ -104,17 +104,13 @@ def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[s
     rewarded = torch.zeros_like(falls)
     knee_contact = torch.zeros_like(falls)
     collision = K.REWARD_TERMS.index("collision")
-    starts = torch.ones(
-        env.num_envs, dtype=torch.bool, device=env.device
-    )  # the probe's start, then after dones
-    speeds, unclipped, episode_starts = (
-        [],
-        [],
-        [],
-    )  # per step, of every env's state: command speed, reward, start
+    # the envs whose episode begins at this step: all at the probe's start, then those ended by the last step
+    starts = torch.ones(env.num_envs, dtype=torch.bool, device=env.device)
+    # per step, of every env's state: its command speed, the unclipped reward it earns, whether its episode began
+    speeds, unclipped, episode_starts = [], [], []
     with torch.no_grad():
         for _ in range(cfg.steps):
-            speeds.append(env.task_rows[:, K.T_CMD : K.T_CMD + 2].norm(dim=1))
+            speeds.append(env.planar_command().norm(dim=1))
             episode_starts.append(starts)
             if policy is None:
                 noise = torch.randn(env.num_envs, env.num_actions, generator=gen, device=env.device)

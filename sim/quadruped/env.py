@@ -651,6 +651,11 @@ class QuadrupedEnv(WarpVecEnv):
         return int(self._common_step.numpy()[0])
 
     # --- task metrics and geometry -------------------------------------------------------------------------------
+    def planar_command(self, envs: slice = slice(None)) -> torch.Tensor:
+        """(n, 2) view of the envs' commanded planar base velocity [m/s] (x forward, y left, in the base
+        frame, as legged_gym commands it): what ``env/command_speed`` and the probe measure."""
+        return self.task_rows[envs, K.T_CMD : K.T_CMD + 2]
+
     def log_metrics(self, envs: slice = slice(None)) -> dict[str, float]:
         """Per-iteration figures of the envs ``envs`` (all, or a pack's run's block: ``sim.env_slice``) for the
         run's log: ``env/contact_overflows`` (world-substeps whose contacts or constraint rows overflowed their
@@ -664,7 +669,7 @@ class QuadrupedEnv(WarpVecEnv):
             [self.overflow_count[envs, None], self.off_field_count[envs, None], self.diverged_count[envs]],
             dim=1,
         ).double()
-        speed = self.task_rows[envs, K.T_CMD : K.T_CMD + 2].double().norm(dim=1).mean().reshape(1)
+        speed = self.planar_command(envs).double().norm(dim=1).mean().reshape(1)
         parts = [counts.flatten(), speed]
         if self.curriculum.enabled:
             parts.append(self.terrain_level[envs].double().sum().reshape(1))
