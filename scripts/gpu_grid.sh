@@ -16,6 +16,13 @@
 # scripts/warp_aot_cache.py, travels with the first); the last one sources the install, then e.g.
 #    GPU_CACHE_DIR=/tmp/gpu/cache GRID_SEEDS=0 GRID_PACK=4 scripts/gpu_grid.sh 520     then the same on the warm
 # machine, without the install.
+# GRID_DETACH=TOTAL: the grid runs on between calls, in a process session of its own (setsid: the device tool
+# ends a call's processes when it returns, except those), for at most TOTAL seconds from its start; each call
+# waits for it up to SECONDS, prints what it logged since the last call and brings back what it wrote so far. The
+# same command again attaches to it (state in GRID_OUT.detached/). So a lease starts the grid once, instead of
+# once per call (~40 s each for a quadruped pack), and a run never stops between calls. A grid that ended is not
+# started again by a later call with GRID_DETACH (remove GRID_OUT.detached/ for a new one); one that vanished
+# without its exit status (the machine ended it) is started again and resumes from its checkpoints.
 # Back in $OUT: grid_runs.tgz (config.json and metrics.jsonl of every run; unpack it under docs/data/ and run
 # python -m apps.report on that folder), grid_logs.tgz (the runs' train.log), the experiment's stdout below.
 set -u
@@ -35,12 +42,34 @@ command -v nvidia-cuda-mps-control > /dev/null || { mps=; echo "MPS: no nvidia-c
 echo "grid: $task, methods [$methods], seeds [$seeds], ${GRID_PARALLEL:-$n_runs} at a time, ${budget}s, into $grid"
 if [ -n "${GRID_FERRY_IN:-}" ]; then python -m apps.ferry in "$grid" "$GRID_FERRY_IN" || exit 1; fi
 # shellcheck disable=SC2086  # word lists
-timeout -k 40 "$budget" python -m apps.experiment --task "$task" $selection --iterations "${GRID_ITERATIONS:-2000}" \
-  --parallel "${GRID_PARALLEL:-$n_runs}" --pack "${GRID_PACK:-1}" $mps ${GRID_EXPERIMENT_ARGS:-} --out "$grid" -- --device "${GRID_DEVICE:-cuda:0}" --no-progress \
-  ${GRID_ARGS---eval-every 250 --save-every 100}
-rc=$?
+experiment=(python -m apps.experiment --task "$task" $selection --iterations "${GRID_ITERATIONS:-2000}"
+  --parallel "${GRID_PARALLEL:-$n_runs}" --pack "${GRID_PACK:-1}" $mps ${GRID_EXPERIMENT_ARGS:-} --out "$grid" --
+  --device "${GRID_DEVICE:-cuda:0}" --no-progress ${GRID_ARGS---eval-every 250 --save-every 100})
+state=$grid.detached
+alive() { [ ! -f "$state/rc" ] && [ -s "$state/pid" ] && kill -0 "$(cat "$state/pid")" 2> /dev/null; }
+if [ -z "${GRID_DETACH:-}" ]; then
+  timeout -k 40 "$budget" "${experiment[@]}"
+  rc=$?
+elif alive || [ -f "$state/rc" ]; then
+  echo "grid: detached grid of $(cat "$state/started") found, waiting up to ${budget}s"
+else
+  if [ -f "$state/pid" ]; then echo "grid: the detached grid vanished without an exit status; starting it again"; fi
+  mkdir -p "$state" && rm -f "$state/rc" "$state/pid" && echo 0 > "$state/printed" && date -u +%T > "$state/started"
+  # the session's leader writes its pid, and the grid's exit status where a later call finds them
+  setsid bash -c 'echo $$ > "$1/pid"; "${@:2}"; echo $? > "$1/rc"' _ "$state" timeout -k 40 "$GRID_DETACH" \
+    "${experiment[@]}" > "$state/log" 2>&1 < /dev/null &
+  for _ in $(seq 100); do [ -s "$state/pid" ] && break; sleep 0.1; done
+  echo "grid: detached (pid $(cat "$state/pid" 2> /dev/null)), at most ${GRID_DETACH}s; waiting up to ${budget}s"
+fi
+if [ -n "${GRID_DETACH:-}" ]; then
+  while alive && [ "$SECONDS" -lt "$budget" ]; do sleep 2; done
+  printed=$(cat "$state/printed")  # the log's lines since the last call
+  tail -n +"$((printed + 1))" "$state/log"
+  wc -l < "$state/log" > "$state/printed"
+  if alive; then rc=running; else rc=$(cat "$state/rc" 2> /dev/null || echo lost); fi
+fi
 case $rc in 0) echo "grid: every run finished" ;; 124|137|143) echo "grid: stopped at the time limit" ;;
-  *) echo "grid: rc $rc" ;; esac
+  running) echo "grid: still running (detached), $SECONDS s into this call" ;; *) echo "grid: rc $rc" ;; esac
 python - "$grid" <<'PY'
 import sys
 from pathlib import Path
@@ -66,7 +95,9 @@ bring_back() {  # tarball $1 of the files under the grid folder matching the pat
 bring_back grid_runs.tgz "*/config.json" "*/metrics.jsonl"
 bring_back grid_logs.tgz "*/train.log" packs
 if [ "${GRID_CACHE_OUT:-0}" = 1 ]; then gpu_cache_out; fi
-if [ "${GRID_FERRY_OUT:-0}" = 1 ]; then  # as many parts as fit beside $out's files; the rest in later calls
+if [ "${GRID_FERRY_OUT:-0}" = 1 ] && [ "$rc" = running ]; then
+  echo "ferry: not while the detached grid writes its checkpoints; in a call after it ended"
+elif [ "${GRID_FERRY_OUT:-0}" = 1 ]; then  # as many parts as fit beside $out's files; the rest in later calls
   python -m apps.ferry out "$grid" "$out" --work "${GRID_FERRY_WORK:-/tmp/gpu/ferry}"
 fi
 echo "gpu_grid done after $SECONDS s"

@@ -1,10 +1,11 @@
 """scripts/gpu_grid.sh end to end on the CPU (a tiny drone grid): the time limit stops the runs with their
 checkpoints, their files come back with the unfinished runs as ferry parts, and a grid on the "next machine"
-unpacks the parts and resumes every run where it stopped."""
+unpacks the parts and resumes every run where it stopped; a detached grid (GRID_DETACH) trains on between calls."""
 
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from learn.io import load_checkpoint, read_metrics
@@ -50,3 +51,33 @@ def test_the_time_limit_stops_the_grid_and_the_ferry_carries_it_to_the_next_mach
         assert f"ferry: {name} unpacked at iteration {iteration}" in log
         iterations = [r["iteration"] for r in read_metrics(tmp_path / "grid2" / name / "metrics.jsonl")]
         assert iterations == list(range(1, len(iterations) + 1)) and len(iterations) > iteration
+
+
+def test_a_detached_grid_runs_on_between_calls_and_a_vanished_one_resumes(tmp_path):
+    """GRID_DETACH: the first call starts the grid in a session of its own and returns while it trains; the
+    device tool's end of a call (here: the session killed) loses no more than the runs' checkpoint interval: the
+    next call starts it again from the checkpoints, and the one after finds it ended and starts nothing."""
+    detach = {"GRID_DETACH": "200", "GRID_ITERATIONS": "60", "GRID_METHODS": "none",
+              "GRID_ARGS": f"{FLAGS} --save-every 5"}  # fmt: skip
+    log = _grid(tmp_path, "out1", "grid", 1, **detach)
+    assert "grid: detached (pid " in log and "grid: still running (detached)" in log, log
+    state = tmp_path / "grid.detached"
+    leader = int((state / "pid").read_text())
+    run = tmp_path / "grid" / "none_s0"
+    deadline = time.monotonic() + 120
+    while not (run / "checkpoint.pt").exists() and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert (run / "checkpoint.pt").exists()
+    subprocess.run(["pkill", "-KILL", "-s", str(leader)], check=False)  # the whole session, timeout's group too
+    while subprocess.run(["pgrep", "-s", str(leader)], capture_output=True).returncode == 0:
+        time.sleep(0.1)
+    log = _grid(tmp_path, "out2", "grid", 150, **detach)
+    assert "the detached grid vanished without an exit status; starting it again" in log, log
+    assert "grid: every run finished" in log and "none_s0: iteration 60" in log, log
+    iterations = [r["iteration"] for r in read_metrics(run / "metrics.jsonl")]
+    assert iterations == list(range(1, 61))  # resumed from a checkpoint: the records past it were purged
+    before = ((state / "log").read_text(), (run / "metrics.jsonl").read_text())
+    log = _grid(tmp_path, "out3", "grid", 30, **detach)
+    assert "detached grid of" in log and "found" in log and "grid: every run finished" in log, log
+    assert ((state / "log").read_text(), (run / "metrics.jsonl").read_text()) == before  # nothing ran again
+    assert (tmp_path / "out3" / "grid_runs.tgz").exists()
