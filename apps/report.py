@@ -7,7 +7,8 @@ method (the ``--buffer`` of the run, with ablation tags), and writes to ``--out`
 - ``<task>_<metric>.png``: validation curves over iterations, one line per method with a ±std band, and the
   task's training curves (the quadruped's terrain level and episode length) where the runs log them;
 - ``summary.json``: the same numbers, machine-readable; ``paper_order.json``: per task, whether the paper's order
-  of the methods holds (see ``ordering``).
+  of the methods holds (see ``ordering``); ``progress.json``: the headline figure over training, mean ± std over
+  seeds at up to 8 evaluated iterations (``progress``; also a table in ``summary.md``).
 """
 
 from __future__ import annotations
@@ -119,6 +120,47 @@ def summarise(runs: list[Run]) -> dict:
     return out
 
 
+PROGRESS_COLUMNS = 8
+"""At most this many evaluated iterations in ``progress``'s table (evenly spread, the last one always)."""
+
+
+def progress(runs: list[Run]) -> dict:
+    """task -> {"metric", "iterations", "methods": method -> [{mean, std, n}, ...]}: the headline metric (the
+    task's first report metric) over training, mean ± std over the seeds at the iterations every run of the task
+    evaluated, at most ``PROGRESS_COLUMNS`` of them -- how fast each method learns, beside ``summarise``'s end."""
+    out = {}
+    for task in sorted({r.task for r in runs}):
+        key = TASKS[task].report_metrics[0][0]
+        curves = [(r.method, dict(zip(*(a.tolist() for a in r.curves[key]), strict=True)))
+                  for r in runs if r.task == task and key in r.curves]  # fmt: skip
+        common = sorted(set.intersection(*(set(c) for _, c in curves)))
+        if not common:
+            continue
+        picks = np.unique(np.linspace(0, len(common) - 1, min(PROGRESS_COLUMNS, len(common))).round().astype(int))
+        iterations = [int(common[i]) for i in picks]
+        methods: dict = {}
+        for method in sorted({m for m, _ in curves}, key=_order):
+            vals = np.array([[c[it] for it in iterations] for m, c in curves if m == method])
+            methods[method] = [{"mean": float(np.nanmean(col)), "std": float(np.nanstd(col)),
+                                "n": int(np.isfinite(col).sum())} for col in vals.T]  # fmt: skip
+        out[task] = {"metric": key, "iterations": iterations, "methods": methods}
+    return out
+
+
+def progress_markdown(table: dict, label: str) -> list[str]:
+    """``progress``'s table of one task, with each method's last mean against Vanilla's ("none") where it ran."""
+    its, methods = table["iterations"], table["methods"]
+    base = methods.get("none", [None])[-1]
+    lines = [f"Validation {label} over training (mean ± std over seeds):", "",
+             "| method | " + " | ".join(str(i) for i in its) + " | / none at " + str(its[-1]) + " |",
+             "|---" * (len(its) + 2) + "|"]  # fmt: skip
+    for method, cells in methods.items():
+        ratio = f"{cells[-1]['mean'] / base['mean']:.3f}" if base and base["mean"] else "–"
+        row = [_cell(c["mean"], c["std"] if c["n"] > 1 else None) for c in cells]
+        lines.append(f"| {method} | " + " | ".join(row) + f" | {ratio} |")
+    return lines
+
+
 def ordering(methods: dict, key: str) -> dict:
     """Whether the paper's order (``PAPER_CLAIM``) holds for ``key`` among the methods present: each method's
     mean - std above the mean + std of the one before it (non-overlapping +-1 std). Decided (``holds`` true or
@@ -203,10 +245,12 @@ def paper_orders(summary: dict) -> dict:
     return {task: ordering(methods, TASKS[task].report_metrics[0][0]) for task, methods in summary.items()}
 
 
-def markdown(summary: dict, images: dict[str, list[str]], orders: dict) -> str:
-    """Per task: our final figures (mean ± std over seeds), the paper's beside them where it gives them, and
-    whether the paper's order of the methods holds (``orders``: ``paper_orders(summary)``)."""
+def markdown(summary: dict, images: dict[str, list[str]], orders: dict, over_training: dict | None = None) -> str:
+    """Per task: our final figures (mean ± std over seeds), the paper's beside them where it gives them, whether
+    the paper's order of the methods holds (``orders``: ``paper_orders(summary)``) and, from ``over_training``
+    (``progress(runs)``), the headline figure over training."""
     lines = []
+    over_training = over_training or {}
     for task, methods in summary.items():
         cols, paper, share = TASKS[task].report_metrics, TASKS[task].paper_results, TASKS[task].seed_share
         paper_cols = [(k, lbl) for k, lbl in cols if any(k in v for v in paper.values())]
@@ -228,6 +272,8 @@ def markdown(summary: dict, images: dict[str, list[str]], orders: dict) -> str:
             cells += [_cell(*paper[method][k]) if k in paper.get(method, {}) else "–" for k, _ in paper_cols]
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
         lines += ["", ordering_line(orders[task])]
+        if task in over_training:
+            lines += [""] + progress_markdown(over_training[task], cols[0][1])
         if TASKS[task].paper_note:
             lines += ["", TASKS[task].paper_note]
         lines += [""] + [f"![{task}]({name})" for name in images.get(task, [])] + [""]
@@ -254,8 +300,10 @@ def main(argv: list[str] | None = None) -> None:
                 plot_curves(runs, task, key, label, cfg.out / name, kind="training")
                 images[task].append(name)
     orders = paper_orders(summary)
-    text = markdown(summary, images, orders)
+    over_training = progress(runs)
+    text = markdown(summary, images, orders, over_training)
     write_json(cfg.out / "summary.json", summary)
+    write_json(cfg.out / "progress.json", over_training)
     write_json(cfg.out / "paper_order.json", orders)
     write_text(cfg.out / "summary.md", text)
     print(text)

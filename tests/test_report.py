@@ -1,6 +1,7 @@
 """apps.report over synthetic run directories: grouping by method, mean/std over seeds, curves written."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -116,3 +117,30 @@ def test_paper_figures_beside_ours_and_the_order_check(grid, tmp_path):
         == "the methods' last evaluations are at different iterations"
     )
     assert json.loads((out / "paper_order.json").read_text())["quadruped"]["methods"] == ["none", "cl"]
+
+
+def test_the_headline_figure_over_training_per_method(grid, tmp_path):
+    """summary.md and progress.json: each method's mean ± std at the iterations every run evaluated, and its last
+    mean against Vanilla's."""
+    out = tmp_path / "report"
+    main([str(grid), "--out", str(out)])
+    md = (out / "summary.md").read_text()
+    assert "| method | 50 | 100 | / none at 100 |" in md
+    assert "| cl | 5.000 ± 0.500 | 10.000 ± 1.000 | 2.000 |" in md  # seeds 4.5 / 5.5 at 50, 9 / 11 at 100
+    assert "| none | 2.500 | 5.000 | 1.000 |" in md  # one seed: no spread
+    table = json.loads((out / "progress.json").read_text())["quadruped"]
+    assert table["metric"] == "eval/return" and table["iterations"] == [50, 100]
+    assert table["methods"]["cl"][1] == {"mean": 10.0, "std": 1.0, "n": 2}
+
+
+def test_over_training_keeps_at_most_eight_evaluations_and_the_last():
+    import numpy as np
+
+    from apps.report import PROGRESS_COLUMNS, Run, progress
+
+    its = np.arange(100, 2100, 100.0)  # 20 evaluations
+    runs = [Run(Path(f"r{s}"), "quadruped", "none", s, {"eval/return": (its, its / 100 + s)}) for s in (0, 1)]
+    table = progress(runs)["quadruped"]
+    assert len(table["iterations"]) == PROGRESS_COLUMNS == 8
+    assert table["iterations"][0] == 100 and table["iterations"][-1] == 2000
+    assert [c["mean"] for c in table["methods"]["none"]] == [i / 100 + 0.5 for i in table["iterations"]]
