@@ -8,7 +8,7 @@ one resumes from its checkpoint, so the same command can be repeated until the g
 ``--`` go to every run (e.g. ``-- --track circle``).
 Methods are buffer names (the paper's variants), optionally with ablation tags: ``cl+argpartition`` (the authors'
 mining slip), ``cl+allanchors`` (our SupCon-style loss, every positive an anchor), ``<buffer>+accumulate`` (ISB
-accumulate mode). ``python -m apps.report OUT`` turns the grid into tables and curves.
+accumulate mode), ``obs+randomseeding`` / ``cl+randomseeding`` (k-means seeded at random, as the authors' code). ``python -m apps.report OUT`` turns the grid into tables and curves.
 """
 
 from __future__ import annotations
@@ -32,8 +32,11 @@ TAGS = {
     "argpartition": ["--cl-authors-argpartition"],
     "allanchors": ["--cl-anchors", "all"],
     "accumulate": ["--isb-mode", "accumulate"],
+    "randomseeding": ["--kmeans-seeding", "random"],
 }
 CL_ONLY_TAGS = ("argpartition", "allanchors")
+CLUSTERING_TAGS = ("randomseeding",)
+"""Tags of the clustering strategies (obs, cl) only."""
 
 
 @dataclass(kw_only=True)
@@ -69,7 +72,13 @@ def method_flags(method: str) -> list[str]:
         raise ValueError(f"unknown method {method!r}: buffer must be one of {', '.join(BUFFERS)}")
     flags = ["--buffer", buffer]
     for tag in tags:
-        if tag not in TAGS or buffer == "none" or (tag in CL_ONLY_TAGS and buffer != "cl"):
+        clustering = buffer in ("obs", "cl")
+        if (
+            tag not in TAGS
+            or buffer == "none"
+            or (tag in CL_ONLY_TAGS and buffer != "cl")
+            or (tag in CLUSTERING_TAGS and not clustering)
+        ):
             raise ValueError(f"unknown or inapplicable tag {tag!r} in method {method!r}")
         flags += TAGS[tag]
     return flags

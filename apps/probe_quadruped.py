@@ -10,6 +10,12 @@ a GPU minute is spent on them.
 probe then also says which states the ISB's reward filter (the paper's: >= 15 steps into the episode, accumulated
 unclipped reward >= 0) lets into V and how fast their velocity commands are against the dropped ones': a filter
 that prefers slow commands is why an ISB restart draws a new command (``--env.restore-keeps-command``).
+
+``--select random obs`` then runs those ISB strategies on that V (every state the filter kept, no FIFO limit) as
+the buffer would after a rollout, ``--select-draws`` times, and says where their picks stand: their median
+distance from the middle of the tiles (where the training robots spawn) against V's, and the share of distinct
+states among them (the Obs-Buffer takes the N/K nearest states of every centre, so a state may serve several).
+``obs+randomseeding`` is the Obs-Buffer with its k-means seeded at random, as the authors' code seeds it.
 """
 
 from __future__ import annotations
@@ -27,6 +33,10 @@ from sim.protocol import resolve_device
 from sim.quadruped import kernels as K
 from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
 
+SELECTABLE = ("random", "obs", "obs+randomseeding")
+"""What ``--select`` runs: the strategies that need no trained projection or critic (method names as
+``apps.experiment`` takes them)."""
+
 
 @dataclass(kw_only=True)
 class ProbeConfig:
@@ -42,11 +52,19 @@ class ProbeConfig:
     the probe's env (its ``--env.*`` flags, e.g. ``--env.spawn middle`` for the training robots), not the run's."""
     seed: int = 0
     device: str = "cpu"
+    select: list[str] = field(default_factory=list)
+    """ISB strategies (``SELECTABLE``) to run on the states the paper's filter keeps (see the module docstring)."""
+    select_draws: int = 4
+    """Selections per strategy, each from its own generator seed."""
     env: QuadrupedEnvConfig = field(default_factory=lambda: QuadrupedEnvConfig(spawn="tiles"))
 
     def validate(self) -> None:
         if self.num_envs <= 0 or self.steps <= 0 or self.init_std < 0:
             raise ValueError("need num_envs > 0, steps > 0 and init_std >= 0")
+        unknown = [s for s in self.select if s not in SELECTABLE]
+        if unknown or self.select_draws < 1:
+            raise ValueError(f"select takes {', '.join(SELECTABLE)} and select_draws >= 1, got {self.select}, "
+                             f"{self.select_draws}")  # fmt: skip
         resolve_device(self.device)
         self.env.validate()
         if self.policy is not None and not (self.policy / "config.json").is_file():
@@ -63,18 +81,28 @@ def load_actor(run_dir: Path, device: str):
     return policy
 
 
+def paper_filter():
+    """V's filter of the paper's quadruped buffer (``apps.train_quadruped.quadruped_buffer``)."""
+    from apps.train_quadruped import quadruped_buffer
+    from buffer.isb import visit_filter
+
+    return visit_filter(quadruped_buffer())
+
+
+def kept_by_filter(steps: torch.Tensor, acc: torch.Tensor) -> torch.Tensor:
+    """Which states V would keep (``buffer.visited.VisitFilter.passes``) from their steps since the episode's start
+    and the unclipped reward accumulated before them."""
+    return paper_filter().passes(steps, acc, torch.ones_like(steps, dtype=torch.bool))
+
+
 def filter_figures(speed: torch.Tensor, steps: torch.Tensor, acc: torch.Tensor) -> dict[str, float]:
     """What the paper's quadruped filter (``apps.train_quadruped.quadruped_buffer``, applied as V applies it:
     ``buffer.visited.VisitFilter.passes``) makes of the states of a run, from each state's planar command speed
     [m/s], steps since its episode start and unclipped reward accumulated before it (tensors of one shape):
     ``filter_kept_share`` of the states old enough to be considered, and the mean command speed of those states
     (``command_speed``), of the kept ones and of the dropped ones (NaN where there are none)."""
-    from apps.train_quadruped import quadruped_buffer
-    from buffer.isb import visit_filter
-
-    f = visit_filter(quadruped_buffer())
-    old = steps >= f.min_steps_since_start
-    kept = f.passes(steps, acc, torch.ones_like(old))
+    old = steps >= paper_filter().min_steps_since_start
+    kept = kept_by_filter(steps, acc)
     dropped = old & ~kept
 
     def mean(mask: torch.Tensor) -> float:
@@ -86,6 +114,38 @@ def filter_figures(speed: torch.Tensor, steps: torch.Tensor, acc: torch.Tensor) 
         "command_speed_kept": mean(kept),
         "command_speed_dropped": mean(dropped),
     }
+
+
+def selection_figures(
+    obs: torch.Tensor, planar: torch.Tensor, middle: torch.Tensor, cfg: ProbeConfig, isb_size: int = 256
+) -> dict[str, float]:
+    """Where the ``cfg.select`` strategies' picks from V stand: V's observations ``obs`` (M, O) and base positions
+    ``planar`` (M, 2) [m]; ``middle`` (2,) the middle of the tiles. ``v_distance_m``: V's median distance from the
+    middle; per method ``select_<method>_distance_m`` (the median over ``cfg.select_draws`` selections of N =
+    ``isb_size`` states) and ``select_<s>_unique_share`` (distinct states among the picks)."""
+    from apps.train_quadruped import quadruped_buffer
+    from buffer.strategies import SelectionContext, select
+
+    distance = (planar - middle).norm(dim=1)
+    b = quadruped_buffer()
+    m = obs.shape[0]
+    out = {"v_states": m, "v_distance_m": float(distance.median()) if m else float("nan")}
+    for method in cfg.select:
+        strategy, _, tag = method.partition("+")
+        if m < isb_size:  # the ISB selects once V holds N states
+            out[f"select_{method}_distance_m"] = out[f"select_{method}_unique_share"] = float("nan")
+            continue
+        picks = []
+        for draw in range(cfg.select_draws):
+            ctx = SelectionContext(obs=obs, terminal_candidates=None, values=None, embed=None,
+                                   num_clusters=b.num_clusters, kmeans_iters=b.kmeans_iters, kmeans_tol=b.kmeans_tol,
+                                   kmeans_max_points=b.kmeans_max_points, kmeans_seeding="random" if tag else "kmeans++",
+                                   generator=torch.Generator().manual_seed(cfg.seed + draw))  # fmt: skip
+            picks.append(select(strategy, ctx, isb_size)[0])
+        idx = torch.cat(picks)
+        out[f"select_{method}_distance_m"] = float(distance[idx].median())
+        out[f"select_{method}_unique_share"] = sum(p.unique().numel() for p in picks) / idx.numel()
+    return out
 
 
 def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[str, float]:
@@ -108,10 +168,14 @@ def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[s
     starts = torch.ones(env.num_envs, dtype=torch.bool, device=env.device)
     # per step, of every env's state: its command speed, the unclipped reward it earns, whether its episode began
     speeds, unclipped, episode_starts = [], [], []
+    observed, planar = [], []  # for --select: what V would hold of every state
     with torch.no_grad():
         for _ in range(cfg.steps):
             speeds.append(env.planar_command().norm(dim=1))
             episode_starts.append(starts)
+            if cfg.select:
+                observed.append(obs.clone())
+                planar.append(env.positions(env.capture())[:, :2])
             if policy is None:
                 noise = torch.randn(env.num_envs, env.num_actions, generator=gen, device=env.device)
                 actions = cfg.init_std * noise
@@ -127,7 +191,7 @@ def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[s
     n = cfg.steps * env.num_envs
     none = torch.zeros(env.num_envs, device=env.device)
     steps, acc = episode_progress(torch.stack(unclipped), torch.stack(episode_starts), none.long(), none)
-    return {
+    out = {
         "env_steps": n,
         "falls": int(falls),
         "nonfinite": int(nonfinite),
@@ -135,6 +199,11 @@ def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[s
         "knee_contact_share": int(knee_contact) / n,
         **filter_figures(torch.stack(speeds), steps, acc),
     }
+    if cfg.select:
+        kept = kept_by_filter(steps, acc)
+        middle = torch.as_tensor(env.terrain.tiles_middle(), device=env.device)
+        out.update(selection_figures(torch.stack(observed)[kept], torch.stack(planar)[kept], middle, cfg))
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:

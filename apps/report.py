@@ -60,6 +60,8 @@ def method_name(cfg: dict) -> str:
         name += "+argpartition"
     if name.startswith("cl") and isb.get("cl_anchors", "single") == "all":
         name += "+allanchors"
+    if name.startswith(("obs", "cl")) and isb.get("kmeans_seeding", "kmeans++") == "random":
+        name += "+randomseeding"
     return name
 
 
@@ -136,7 +138,9 @@ def progress(runs: list[Run]) -> dict:
         common = sorted(set.intersection(*(set(c) for _, c in curves)))
         if not common:
             continue
-        picks = np.unique(np.linspace(0, len(common) - 1, min(PROGRESS_COLUMNS, len(common))).round().astype(int))
+        picks = np.unique(
+            np.linspace(0, len(common) - 1, min(PROGRESS_COLUMNS, len(common))).round().astype(int)
+        )
         iterations = [int(common[i]) for i in picks]
         methods: dict = {}
         for method in sorted({m for m, _ in curves}, key=_order):
@@ -245,7 +249,9 @@ def paper_orders(summary: dict) -> dict:
     return {task: ordering(methods, TASKS[task].report_metrics[0][0]) for task, methods in summary.items()}
 
 
-def markdown(summary: dict, images: dict[str, list[str]], orders: dict, over_training: dict | None = None) -> str:
+def markdown(
+    summary: dict, images: dict[str, list[str]], orders: dict, over_training: dict | None = None
+) -> str:
     """Per task: our final figures (mean ± std over seeds), the paper's beside them where it gives them, whether
     the paper's order of the methods holds (``orders``: ``paper_orders(summary)``) and, from ``over_training``
     (``progress(runs)``), the headline figure over training."""
@@ -273,7 +279,7 @@ def markdown(summary: dict, images: dict[str, list[str]], orders: dict, over_tra
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
         lines += ["", ordering_line(orders[task])]
         if task in over_training:
-            lines += [""] + progress_markdown(over_training[task], cols[0][1])
+            lines += ["", *progress_markdown(over_training[task], cols[0][1])]
         if TASKS[task].paper_note:
             lines += ["", TASKS[task].paper_note]
         lines += [""] + [f"![{task}]({name})" for name in images.get(task, [])] + [""]

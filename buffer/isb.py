@@ -17,7 +17,7 @@ import torch
 
 from buffer.cl_step import CLStep, padded_length
 from buffer.contrastive import Projection, Segments, contrastive_loss, draw_segments, mine, value_improvement
-from buffer.kmeans import KMeansGraphs
+from buffer.kmeans import SEEDINGS, KMeansGraphs
 from buffer.restarts import Restarts
 from buffer.strategies import SelectionContext, Strategy, select
 from buffer.visited import RolloutVisits, VisitedStates, VisitFilter
@@ -55,6 +55,9 @@ class BufferConfig:
     kmeans_max_points: int = 16384
     """k-means runs on a uniform subsample of V of at most this many states (the N/K nearest states are then
     taken from all of V); bounds the clustering cost on large buffers and on the CPU."""
+    kmeans_seeding: Literal["kmeans++", "random"] = "kmeans++"
+    """How the k-means picks its first centres: k-means++ (ours) or K distinct states of the sample drawn
+    uniformly (the authors' code); ``buffer.kmeans.SEEDINGS``."""
     kmeans_graph: bool = True
     """On CUDA, replay the k-means' seeding and Lloyd iterations from CUDA graphs once V is full (the clustering
     is launch-bound at these sizes; ``buffer.kmeans.KMeansGraphs``). No effect on the CPU."""
@@ -109,6 +112,8 @@ def validate_buffer(cfg: BufferConfig) -> None:
         raise ValueError(
             f"need 0 < num_clusters (K) <= isb_size (N), got K={cfg.num_clusters}, N={cfg.isb_size}"
         )
+    if cfg.kmeans_seeding not in SEEDINGS:
+        raise ValueError(f"kmeans_seeding must be one of {', '.join(SEEDINGS)}, got {cfg.kmeans_seeding!r}")
     if cfg.isb_mode == "accumulate" and cfg.isb_capacity < cfg.isb_size:
         raise ValueError("isb_capacity must be >= isb_size in accumulate mode")
     lo, hi = cfg.terminal_window
@@ -333,6 +338,7 @@ class InitialStateBuffer(RunnerHooks):
             kmeans_iters=self.cfg.kmeans_iters,
             kmeans_tol=self.cfg.kmeans_tol,
             kmeans_max_points=self.cfg.kmeans_max_points,
+            kmeans_seeding=self.cfg.kmeans_seeding,
             generator=self.generator,
             kmeans_graphs=self.kmeans_graphs,
         )

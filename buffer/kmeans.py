@@ -1,4 +1,4 @@
-"""k-means on the training device in torch: k-means++ seeding, Lloyd iterations, empty clusters re-seeded.
+"""k-means on the training device in torch: k-means++ (or random) seeding, Lloyd iterations, empty clusters re-seeded.
 
 ``spherical=True`` clusters directions: points are L2-normalised, assignment maximises cosine similarity and each
 centre is the normalised mean of its members (the Obs- and CL-Buffer's clustering). Otherwise Euclidean k-means.
@@ -36,11 +36,24 @@ def _sq_dists(x: torch.Tensor, c: torch.Tensor, x_sq: torch.Tensor) -> torch.Ten
 CHECK_EVERY = 5
 """Lloyd iterations between two convergence tests (each test reads the device once)."""
 
+SEEDINGS = ("kmeans++", "random")
+"""k-means++ (scikit-learn's greedy variant, ours by default) or k distinct points drawn uniformly (the authors'
+``fast_pytorch_kmeans`` with its random init)."""
 
-def seeding_draws(k: int, generator: torch.Generator, device: torch.device | str) -> torch.Tensor:
-    """(k, 2 + log k) uniforms of the k-means++ seeding, drawn up front from a CPU generator so that the seeding
-    itself runs on the device without host syncs."""
+
+def seeding_draws(
+    k: int, generator: torch.Generator, device: torch.device | str, m: int = 0, seeding: str = "kmeans++"
+) -> torch.Tensor:
+    """What the seeding draws from a CPU generator, up front, so that the seeding itself runs on the device without
+    host syncs: k-means++ (k, 2 + log k) uniforms; random the (k,) indices of k distinct points of the ``m``."""
+    if seeding == "random":
+        return torch.randperm(m, generator=generator)[:k].to(device)
     return torch.rand(k, 2 + int(math.log(k)), generator=generator).to(device)
+
+
+def _seed_centers(x: torch.Tensor, x_sq: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """The initial centres from ``seeding_draws``' draws: indices (random seeding) or uniforms (k-means++)."""
+    return x.index_select(0, u) if u.dtype == torch.int64 else _plusplus(x, x_sq, u)
 
 
 def kmeans_plusplus(x: torch.Tensor, k: int, generator: torch.Generator) -> torch.Tensor:
@@ -74,8 +87,10 @@ def kmeans(
     spherical: bool = False,
     n_init: int = 1,
     graphs: KMeansGraphs | None = None,
+    seeding: str = "kmeans++",
 ) -> KMeansResult:
-    """Cluster the rows of ``x`` (M, D) into ``k`` groups; the best (lowest inertia) of ``n_init`` seedings.
+    """Cluster the rows of ``x`` (M, D) into ``k`` groups; the best (lowest inertia) of ``n_init`` seedings
+    (``SEEDINGS``).
 
     Stops when the centres move less than ``tol`` (relative to the data's mean variance, like scikit-learn) or
     after ``max_iter`` Lloyd iterations. An empty cluster is re-seeded at the point farthest from its centre.
@@ -83,12 +98,14 @@ def kmeans(
     captures)."""
     if not 1 <= k <= x.shape[0]:
         raise ValueError(f"k-means: need 1 <= k <= number of points, got k={k}, points={x.shape[0]}")
+    if seeding not in SEEDINGS:
+        raise ValueError(f"k-means: seeding must be one of {', '.join(SEEDINGS)}, got {seeding!r}")
     x = x.float()
     if not bool(torch.isfinite(x).all()):  # one host sync per clustering, not per Lloyd iteration
         raise ValueError("k-means: the points contain NaN or infinite values")
     if spherical:
         x = torch.nn.functional.normalize(x, dim=1)
-    runs = [_lloyd(x, k, generator, max_iter, tol, spherical, graphs) for _ in range(n_init)]
+    runs = [_lloyd(x, k, generator, max_iter, tol, spherical, graphs, seeding) for _ in range(n_init)]
     return min(runs, key=lambda r: r.inertia)
 
 
@@ -100,14 +117,15 @@ def _lloyd(
     tol: float,
     spherical: bool,
     graphs: KMeansGraphs | None = None,
+    seeding: str = "kmeans++",
 ) -> KMeansResult:
     x_sq = (x * x).sum(1)
     tol_abs = tol * x.var(0).mean().item() if x.shape[0] > 1 else 0.0
-    u = seeding_draws(k, generator, x.device)
+    u = seeding_draws(k, generator, x.device, x.shape[0], seeding)
     if graphs is not None:
         centers, it = graphs.fit(x, u, max_iter, tol_abs, spherical)
     else:  # the same steps on buffers of this call's own
-        problem = _Problem(x.shape[0], x.shape[1], tuple(u.shape), spherical, x.device)
+        problem = _Problem(x.shape[0], x.shape[1], u, spherical, x.device)
         centers, it = _fit(problem, x, u, max_iter, tol_abs, spherical)
     d2 = _sq_dists(x, centers, x_sq)
     labels = d2.argmin(1)
@@ -156,16 +174,17 @@ def lloyd_step(
 
 
 class _Problem:
-    """Static buffers and the two steps of one problem shape: the seeding (points and uniforms in, centres out)
-    and ``CHECK_EVERY`` Lloyd iterations (centres in place, the last iteration's shift out). ``record`` captures
-    each step as a CUDA graph; until then (and on the CPU) ``seed`` / ``iterate`` run them eagerly."""
+    """Static buffers and the two steps of one problem shape: the seeding (points and ``seeding_draws``' draws
+    ``u`` in, centres out) and ``CHECK_EVERY`` Lloyd iterations (centres in place, the last iteration's shift
+    out). ``record`` captures each step as a CUDA graph; until then (and on the CPU) ``seed`` / ``iterate`` run
+    them eagerly."""
 
-    def __init__(self, m: int, d: int, u_shape: tuple[int, int], spherical: bool, device: torch.device):
+    def __init__(self, m: int, d: int, u: torch.Tensor, spherical: bool, device: torch.device):
         f32 = {"dtype": torch.float32, "device": device}  # kmeans clusters float32 points
         self.x = torch.empty(m, d, **f32)
-        self.u = torch.empty(u_shape, **f32)
+        self.u = torch.empty(u.shape, dtype=u.dtype, device=device)
         self.x_sq = torch.empty(m, **f32)
-        self.centers = torch.empty(u_shape[0], d, **f32)
+        self.centers = torch.empty(u.shape[0], d, **f32)
         self.shift = torch.empty((), **f32)
         self.spherical = spherical
         self.graphs: tuple[torch.cuda.CUDAGraph, torch.cuda.CUDAGraph] | None = None
@@ -174,7 +193,7 @@ class _Problem:
 
     def _seed(self) -> None:
         self.x_sq.copy_((self.x * self.x).sum(1))
-        self.centers.copy_(_plusplus(self.x, self.x_sq, self.u))
+        self.centers.copy_(_seed_centers(self.x, self.x_sq, self.u))
 
     def _iterate(self) -> None:
         centers = self.centers
@@ -217,10 +236,10 @@ class KMeansGraphs:
         self._seen = 0
 
     def _problem_for(self, x: torch.Tensor, u: torch.Tensor, spherical: bool) -> _Problem:
-        key = (*x.shape, *u.shape, spherical, x.device)
+        key = (*x.shape, *u.shape, u.dtype, spherical, x.device)
         if key != self._key:
             self._key, self._seen = key, 0
-            self._problem = _Problem(x.shape[0], x.shape[1], tuple(u.shape), spherical, x.device)
+            self._problem = _Problem(x.shape[0], x.shape[1], u, spherical, x.device)
         self._seen += 1
         problem = self._problem
         if self.capture and self.failed is None and problem.graphs is None and self._seen >= 2:

@@ -33,6 +33,8 @@ class SelectionContext:
     kmeans_tol: float
     kmeans_max_points: int
     generator: torch.Generator
+    kmeans_seeding: str = "kmeans++"
+    """``buffer.kmeans.SEEDINGS``: how the clustering strategies' k-means seeds."""
     kmeans_graphs: KMeansGraphs | None = None
     """The k-means' CUDA graphs (None: eager)."""
     centers: torch.Tensor | None = None
@@ -50,7 +52,14 @@ def _cluster_select(x: torch.Tensor, n: int, ctx: SelectionContext) -> tuple[tor
         sub = torch.randperm(x.shape[0], generator=ctx.generator)[: ctx.kmeans_max_points].to(x.device)
         fit_on = x[sub]
     res = kmeans(
-        fit_on, k, ctx.generator, ctx.kmeans_iters, ctx.kmeans_tol, spherical=True, graphs=ctx.kmeans_graphs
+        fit_on,
+        k,
+        ctx.generator,
+        ctx.kmeans_iters,
+        ctx.kmeans_tol,
+        spherical=True,
+        graphs=ctx.kmeans_graphs,
+        seeding=ctx.kmeans_seeding,
     )
     ctx.centers, ctx.kmeans_iterations = res.centers, res.iterations
     per = max(1, n // k)

@@ -113,6 +113,28 @@ def test_kmeans_matches_scikit_learn_inertia():
     assert ours.labels.shape == (3000,) and int(ours.labels.max()) < 8
 
 
+def test_random_seeding_starts_from_distinct_points_drawn_uniformly():
+    """``seeding="random"`` (the authors' init): the first centres are the points of k distinct indices of the
+    generator's permutation -- with no Lloyd iteration the result is those points -- and the graph steps give the
+    eager numbers for it too; k-means++ and random seeding start elsewhere from the same generator state."""
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(300, 4, generator=g)
+    chosen = torch.randperm(300, generator=torch.Generator().manual_seed(7))[:5]
+    res = kmeans(x, 5, torch.Generator().manual_seed(7), max_iter=0, seeding="random")
+    assert torch.equal(res.centers, x[chosen]) and chosen.unique().numel() == 5
+    plusplus = kmeans(x, 5, torch.Generator().manual_seed(7), max_iter=0)
+    assert not torch.equal(plusplus.centers, res.centers)
+    graphs = KMeansGraphs(capture=False)
+    for _ in range(2):  # the random problem next to a k-means++ one of the same points: two problem shapes
+        want = kmeans(x, 5, torch.Generator().manual_seed(1), 40, 1e-4, True, seeding="random")
+        got = kmeans(x, 5, torch.Generator().manual_seed(1), 40, 1e-4, True, graphs=graphs, seeding="random")
+        assert torch.equal(got.centers, want.centers) and got.iterations == want.iterations
+        kmeans(x, 5, torch.Generator().manual_seed(1), 40, 1e-4, True, graphs=graphs)
+        assert graphs._seen == 1  # the k-means++ call made a new problem: the seedings never share one
+    with pytest.raises(ValueError, match=r"seeding must be one of kmeans\+\+, random"):
+        kmeans(x, 5, g, seeding="forgy")
+
+
 @pytest.mark.parametrize("spherical", [False, True])
 def test_kmeans_through_its_graph_steps_gives_the_eager_numbers(spherical):
     """KMeansGraphs' static-buffer steps (run eagerly on the CPU, as a CUDA graph replays them) give the eager

@@ -15,7 +15,15 @@ def test_method_flags():
     assert method_flags("cl+argpartition") == ["--buffer", "cl", "--cl-authors-argpartition"]
     assert method_flags("cl+allanchors") == ["--buffer", "cl", "--cl-anchors", "all"]
     assert method_flags("random+accumulate") == ["--buffer", "random", "--isb-mode", "accumulate"]
-    for bad in ("bogus", "none+accumulate", "obs+argpartition", "random+allanchors", "cl+nope"):
+    assert method_flags("obs+randomseeding") == ["--buffer", "obs", "--kmeans-seeding", "random"]
+    for bad in (
+        "bogus",
+        "none+accumulate",
+        "obs+argpartition",
+        "random+allanchors",
+        "cl+nope",
+        "random+randomseeding",
+    ):
         with pytest.raises(ValueError):
             method_flags(bad)
 

@@ -68,7 +68,8 @@ def test_a_detached_grid_runs_on_between_calls_and_a_vanished_one_resumes(tmp_pa
     while not (run / "checkpoint.pt").exists() and time.monotonic() < deadline:
         time.sleep(0.5)
     assert (run / "checkpoint.pt").exists()
-    subprocess.run(["pkill", "-KILL", "-s", str(leader)], check=False)  # the whole session, timeout's group too
+    # the whole session, timeout's process group too
+    subprocess.run(["pkill", "-KILL", "-s", str(leader)], check=False)
     while subprocess.run(["pgrep", "-s", str(leader)], capture_output=True).returncode == 0:
         time.sleep(0.1)
     log = _grid(tmp_path, "out2", "grid", 150, **detach)

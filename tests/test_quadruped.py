@@ -338,6 +338,42 @@ def probe_trained_policy(run_dir, capsys):
     assert got["command_speed"] == pytest.approx(expected, rel=1e-5)
     with pytest.raises(SystemExit, match="policy must be a run directory"):
         probe_main(["--policy", str(run_dir / "missing")])
+    probe_main(["--policy", str(run_dir), "--num-envs", "4", "--steps", "20", "--env.terrain.num-rows", "2",
+                "--env.terrain.types", *TYPES, "--select", "random", "obs"])  # fmt: skip
+    got = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert got["v_states"] < 256 and np.isnan(got["select_obs_distance_m"])  # V too small to select from
+    with pytest.raises(SystemExit, match=r"select takes random, obs, obs\+randomseeding"):
+        probe_main(["--select", "cl"])
+
+
+def test_the_probe_says_where_a_selection_picks_from_v():
+    """``selection_figures``: V's and each strategy's median distance from the middle and the share of distinct
+    picks -- the random strategy's picks are exactly the draws of its generator, and where every state of V is
+    at one distance every strategy picks at that distance."""
+    from apps.probe_quadruped import ProbeConfig, selection_figures
+
+    g = torch.Generator().manual_seed(0)
+    m, middle = 600, torch.tensor([40.0, 20.0])
+    angle = torch.rand(m, generator=g) * 6.283
+    planar = middle + torch.stack([angle.cos(), angle.sin()], dim=1) * torch.linspace(1.0, 7.0, m)[:, None]
+    obs = torch.randn(m, 8, generator=g)
+    cfg = ProbeConfig(select=["random", "obs", "obs+randomseeding"], select_draws=2, seed=3)
+    got = selection_figures(obs, planar, middle, cfg)
+    distance = torch.linspace(1.0, 7.0, m)
+    draws = [torch.randint(m, (256,), generator=torch.Generator().manual_seed(3 + d)) for d in (0, 1)]
+    assert got["v_states"] == m and got["v_distance_m"] == pytest.approx(float(distance.median()), abs=1e-5)
+    assert got["select_random_distance_m"] == pytest.approx(
+        float(distance[torch.cat(draws)].median()), abs=1e-5
+    )
+    assert got["select_random_unique_share"] == sum(d.unique().numel() for d in draws) / 512
+    assert (
+        0.0 < got["select_obs_unique_share"] <= 1.0
+        and 0.0 < got["select_obs+randomseeding_unique_share"] <= 1.0
+    )
+    ring = middle + torch.stack([angle.cos(), angle.sin()], dim=1) * 2.5
+    same = selection_figures(obs, ring, middle, cfg)
+    assert same["select_obs_distance_m"] == pytest.approx(2.5) == same["select_random_distance_m"]
+    assert same["select_obs+randomseeding_distance_m"] == pytest.approx(2.5)
 
 
 @pytest.mark.parametrize("buffer", ["none", "cl"])

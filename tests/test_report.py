@@ -144,3 +144,11 @@ def test_over_training_keeps_at_most_eight_evaluations_and_the_last():
     assert len(table["iterations"]) == PROGRESS_COLUMNS == 8
     assert table["iterations"][0] == 100 and table["iterations"][-1] == 2000
     assert [c["mean"] for c in table["methods"]["none"]] == [i / 100 + 0.5 for i in table["iterations"]]
+
+
+def test_random_seeding_is_a_method_of_its_own():
+    from apps.report import method_name
+
+    assert method_name({"isb": {"buffer": "obs", "kmeans_seeding": "random"}}) == "obs+randomseeding"
+    assert method_name({"isb": {"buffer": "cl", "kmeans_seeding": "kmeans++"}}) == "cl"
+    assert method_name({"isb": {"buffer": "obs"}}) == "obs"  # runs saved before the option: k-means++
