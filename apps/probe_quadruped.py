@@ -121,8 +121,9 @@ def selection_figures(
 ) -> dict[str, float]:
     """Where the ``cfg.select`` strategies' picks from V stand: V's observations ``obs`` (M, O) and base positions
     ``planar`` (M, 2) [m]; ``middle`` (2,) the middle of the tiles. ``v_distance_m``: V's median distance from the
-    middle; per method ``select_<method>_distance_m`` (the median over ``cfg.select_draws`` selections of N =
-    ``isb_size`` states) and ``select_<s>_unique_share`` (distinct states among the picks)."""
+    middle; per method ``select_<method>_distance_m`` (the median over the pooled picks of ``cfg.select_draws``
+    selections of N = ``isb_size`` states) and ``select_<method>_unique_share`` (the share of distinct states
+    among each selection's picks)."""
     from apps.train_quadruped import quadruped_buffer
     from buffer.strategies import SelectionContext, select
 
@@ -139,7 +140,7 @@ def selection_figures(
         for draw in range(cfg.select_draws):
             ctx = SelectionContext(obs=obs, terminal_candidates=None, values=None, embed=None,
                                    num_clusters=b.num_clusters, kmeans_iters=b.kmeans_iters, kmeans_tol=b.kmeans_tol,
-                                   kmeans_max_points=b.kmeans_max_points, kmeans_seeding="random" if tag else "kmeans++",
+                                   kmeans_max_points=b.kmeans_max_points, kmeans_seeding="random" if tag == "randomseeding" else "kmeans++",
                                    generator=torch.Generator().manual_seed(cfg.seed + draw))  # fmt: skip
             picks.append(select(strategy, ctx, isb_size)[0])
         idx = torch.cat(picks)

@@ -135,6 +135,8 @@ def progress(runs: list[Run]) -> dict:
         key = TASKS[task].report_metrics[0][0]
         curves = [(r.method, dict(zip(*(a.tolist() for a in r.curves[key]), strict=True)))
                   for r in runs if r.task == task and key in r.curves]  # fmt: skip
+        if not curves:
+            continue
         common = sorted(set.intersection(*(set(c) for _, c in curves)))
         if not common:
             continue
@@ -159,7 +161,11 @@ def progress_markdown(table: dict, label: str) -> list[str]:
              "| method | " + " | ".join(str(i) for i in its) + " | / none at " + str(its[-1]) + " |",
              "|---" * (len(its) + 2) + "|"]  # fmt: skip
     for method, cells in methods.items():
-        ratio = f"{cells[-1]['mean'] / base['mean']:.3f}" if base and base["mean"] else "–"
+        ratio = (
+            f"{cells[-1]['mean'] / base['mean']:.3f}"
+            if base and np.isfinite(base["mean"]) and base["mean"]
+            else "–"
+        )
         row = [_cell(c["mean"], c["std"] if c["n"] > 1 else None) for c in cells]
         lines.append(f"| {method} | " + " | ".join(row) + f" | {ratio} |")
     return lines

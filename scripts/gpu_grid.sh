@@ -40,32 +40,36 @@ fi
 mps=--mps
 command -v nvidia-cuda-mps-control > /dev/null || { mps=; echo "MPS: no nvidia-cuda-mps-control, runs take turns"; }
 echo "grid: $task, methods [$methods], seeds [$seeds], ${GRID_PARALLEL:-$n_runs} at a time, ${budget}s, into $grid"
-if [ -n "${GRID_FERRY_IN:-}" ]; then python -m apps.ferry in "$grid" "$GRID_FERRY_IN" || exit 1; fi
 # shellcheck disable=SC2086  # word lists
 experiment=(python -m apps.experiment --task "$task" $selection --iterations "${GRID_ITERATIONS:-2000}"
   --parallel "${GRID_PARALLEL:-$n_runs}" --pack "${GRID_PACK:-1}" $mps ${GRID_EXPERIMENT_ARGS:-} --out "$grid" --
   --device "${GRID_DEVICE:-cuda:0}" --no-progress ${GRID_ARGS---eval-every 250 --save-every 100})
 state=$grid.detached
 alive() { [ ! -f "$state/rc" ] && [ -s "$state/pid" ] && kill -0 "$(cat "$state/pid")" 2> /dev/null; }
-if [ -z "${GRID_DETACH:-}" ]; then
+if [ -n "${GRID_FERRY_IN:-}" ] && ! alive; then python -m apps.ferry in "$grid" "$GRID_FERRY_IN" || exit 1; fi
+if [ -z "${GRID_DETACH:-}" ] && alive; then
+  echo "grid: a detached grid trains into $grid (pid $(cat "$state/pid")); call with GRID_DETACH to attach"
+  exit 1
+elif [ -z "${GRID_DETACH:-}" ]; then
   timeout -k 40 "$budget" "${experiment[@]}"
   rc=$?
 elif alive || [ -f "$state/rc" ]; then
   echo "grid: detached grid of $(cat "$state/started") found, waiting up to ${budget}s"
 else
   if [ -f "$state/pid" ]; then echo "grid: the detached grid vanished without an exit status; starting it again"; fi
-  mkdir -p "$state" && rm -f "$state/rc" "$state/pid" && echo 0 > "$state/printed" && date -u +%T > "$state/started"
+  mkdir -p "$state" && rm -f "$state/rc" "$state/pid" && touch "$state/log" && date -u +%T > "$state/started"
+  [ -f "$state/printed" ] || echo 0 > "$state/printed"  # a restarted grid's log goes on after the vanished one's
   # the session's leader writes its pid, and the grid's exit status where a later call finds them
   setsid bash -c 'echo $$ > "$1/pid"; "${@:2}"; echo $? > "$1/rc"' _ "$state" timeout -k 40 "$GRID_DETACH" \
-    "${experiment[@]}" > "$state/log" 2>&1 < /dev/null &
+    "${experiment[@]}" >> "$state/log" 2>&1 < /dev/null &
   for _ in $(seq 100); do [ -s "$state/pid" ] && break; sleep 0.1; done
   echo "grid: detached (pid $(cat "$state/pid" 2> /dev/null)), at most ${GRID_DETACH}s; waiting up to ${budget}s"
 fi
 if [ -n "${GRID_DETACH:-}" ]; then
   while alive && [ "$SECONDS" -lt "$budget" ]; do sleep 2; done
-  printed=$(cat "$state/printed")  # the log's lines since the last call
-  tail -n +"$((printed + 1))" "$state/log"
-  wc -l < "$state/log" > "$state/printed"
+  printed=$(cat "$state/printed") lines=$(wc -l < "$state/log")  # the log's whole lines since the last call
+  if [ "$lines" -gt "$printed" ]; then sed -n "$((printed + 1)),${lines}p" "$state/log"; fi
+  echo "$lines" > "$state/printed"
   if alive; then rc=running; else rc=$(cat "$state/rc" 2> /dev/null || echo lost); fi
 fi
 case $rc in 0) echo "grid: every run finished" ;; 124|137|143) echo "grid: stopped at the time limit" ;;

@@ -63,6 +63,16 @@ def test_a_detached_grid_runs_on_between_calls_and_a_vanished_one_resumes(tmp_pa
     assert "grid: detached (pid " in log and "grid: still running (detached)" in log, log
     state = tmp_path / "grid.detached"
     leader = int((state / "pid").read_text())
+    plain = {
+        **os.environ,
+        "OUT": str(tmp_path / "out0"),
+        "GRID_OUT": str(tmp_path / "grid"),
+        "GRID_DEVICE": "cpu",
+    }
+    refused = subprocess.run(
+        ["bash", "scripts/gpu_grid.sh", "5"], cwd=ROOT, env=plain, capture_output=True, text=True
+    )
+    assert refused.returncode == 1 and "a detached grid trains into" in refused.stdout  # no second writer
     run = tmp_path / "grid" / "none_s0"
     deadline = time.monotonic() + 120
     while not (run / "checkpoint.pt").exists() and time.monotonic() < deadline:

@@ -152,3 +152,17 @@ def test_random_seeding_is_a_method_of_its_own():
     assert method_name({"isb": {"buffer": "obs", "kmeans_seeding": "random"}}) == "obs+randomseeding"
     assert method_name({"isb": {"buffer": "cl", "kmeans_seeding": "kmeans++"}}) == "cl"
     assert method_name({"isb": {"buffer": "obs"}}) == "obs"  # runs saved before the option: k-means++
+
+
+def test_over_training_skips_a_task_without_its_headline_figure_and_a_nan_vanilla():
+    import numpy as np
+
+    from apps.report import Run, progress, progress_markdown
+
+    its = np.array([100.0, 200.0])
+    easy_only = Run(Path("e"), "quadruped", "cl", 0, {"eval/return_easy": (its, its)})
+    assert progress([easy_only]) == {}  # no run of the task logged eval/return: no table, no crash
+    runs = [Run(Path("n"), "quadruped", "none", 0, {"eval/return": (its, np.array([1.0, np.nan]))}),
+            Run(Path("c"), "quadruped", "cl", 0, {"eval/return": (its, its)})]  # fmt: skip
+    lines = progress_markdown(progress(runs)["quadruped"], "Overall")
+    assert lines[-1] == "| cl | 100.000 | 200.000 | – |"  # against a NaN Vanilla: no ratio
