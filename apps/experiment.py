@@ -8,7 +8,8 @@ one resumes from its checkpoint, so the same command can be repeated until the g
 ``--`` go to every run (e.g. ``-- --track circle``).
 Methods are buffer names (the paper's variants), optionally with ablation tags: ``cl+argpartition`` (the authors'
 mining slip), ``cl+allanchors`` (our SupCon-style loss, every positive an anchor), ``<buffer>+accumulate`` (ISB
-accumulate mode), ``obs+randomseeding`` / ``cl+randomseeding`` (k-means seeded at random, as the authors' code). ``python -m apps.report OUT`` turns the grid into tables and curves.
+accumulate mode), ``obs+randomseeding`` / ``cl+randomseeding`` (k-means seeded at random, as the authors' code).
+``python -m apps.report OUT`` turns the grid into tables and curves.
 """
 
 from __future__ import annotations

@@ -136,11 +136,11 @@ def selection_figures(
         if m < isb_size:  # the ISB selects once V holds N states
             out[f"select_{method}_distance_m"] = out[f"select_{method}_unique_share"] = float("nan")
             continue
-        picks = []
+        picks, seeding = [], "random" if tag == "randomseeding" else "kmeans++"
         for draw in range(cfg.select_draws):
             ctx = SelectionContext(obs=obs, terminal_candidates=None, values=None, embed=None,
                                    num_clusters=b.num_clusters, kmeans_iters=b.kmeans_iters, kmeans_tol=b.kmeans_tol,
-                                   kmeans_max_points=b.kmeans_max_points, kmeans_seeding="random" if tag == "randomseeding" else "kmeans++",
+                                   kmeans_max_points=b.kmeans_max_points, kmeans_seeding=seeding,
                                    generator=torch.Generator().manual_seed(cfg.seed + draw))  # fmt: skip
             picks.append(select(strategy, ctx, isb_size)[0])
         idx = torch.cat(picks)
