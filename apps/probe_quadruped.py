@@ -20,6 +20,7 @@ states among them (the Obs-Buffer takes the N/K nearest states of every centre, 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from dataclasses import dataclass, field
@@ -125,10 +126,10 @@ def selection_figures(
     selections of N = ``isb_size`` states) and ``select_<method>_unique_share`` (the share of distinct states
     among each selection's picks)."""
     from apps.train_quadruped import quadruped_buffer
-    from buffer.strategies import SelectionContext, select
+    from buffer.isb import selection_context
+    from buffer.strategies import select
 
     distance = (planar - middle).norm(dim=1)
-    b = quadruped_buffer()
     m = obs.shape[0]
     out = {"v_states": m, "v_distance_m": float(distance.median()) if m else float("nan")}
     for method in cfg.select:
@@ -136,12 +137,12 @@ def selection_figures(
         if m < isb_size:  # the ISB selects once V holds N states
             out[f"select_{method}_distance_m"] = out[f"select_{method}_unique_share"] = float("nan")
             continue
-        picks, seeding = [], "random" if tag == "randomseeding" else "kmeans++"
+        isb_cfg = dataclasses.replace(
+            quadruped_buffer(), kmeans_seeding="random" if tag == "randomseeding" else "kmeans++"
+        )
+        picks = []
         for draw in range(cfg.select_draws):
-            ctx = SelectionContext(obs=obs, terminal_candidates=None, values=None, embed=None,
-                                   num_clusters=b.num_clusters, kmeans_iters=b.kmeans_iters, kmeans_tol=b.kmeans_tol,
-                                   kmeans_max_points=b.kmeans_max_points, kmeans_seeding=seeding,
-                                   generator=torch.Generator().manual_seed(cfg.seed + draw))  # fmt: skip
+            ctx = selection_context(isb_cfg, obs, torch.Generator().manual_seed(cfg.seed + draw))
             picks.append(select(strategy, ctx, isb_size)[0])
         idx = torch.cat(picks)
         out[f"select_{method}_distance_m"] = float(distance[idx].median())

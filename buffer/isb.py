@@ -124,6 +124,18 @@ def validate_buffer(cfg: BufferConfig) -> None:
         raise ValueError("need 1 <= cl_min_len <= cl_max_len")
 
 
+def selection_context(
+    cfg: BufferConfig, obs: torch.Tensor, generator: torch.Generator, **lazy
+) -> SelectionContext:
+    """What a strategy selects from (``buffer.strategies.SelectionContext``): V's observations ``obs``, the clustering
+    settings of ``cfg`` and ``generator``; ``lazy``: the context's other fields (``terminal_candidates``,
+    ``values``, ``embed``, ``kmeans_graphs``; None where a caller has none)."""
+    fields = {"terminal_candidates": None, "values": None, "embed": None, **lazy}
+    return SelectionContext(obs=obs, num_clusters=cfg.num_clusters, kmeans_iters=cfg.kmeans_iters,
+                            kmeans_tol=cfg.kmeans_tol, kmeans_max_points=cfg.kmeans_max_points,
+                            kmeans_seeding=cfg.kmeans_seeding, generator=generator, **fields)  # fmt: skip
+
+
 class _Rollout:
     """Per-step bookkeeping of the current rollout (which episodes began from the ISB), in buffers allocated once
     and written in place (a CUDA graph of the rollout records them: ``learn.captured_rollout``).
@@ -327,19 +339,15 @@ class InitialStateBuffer(RunnerHooks):
 
     def _select(self) -> None:
         v = self.visited
-        ctx = SelectionContext(
-            obs=v.obs[: v.size],
+        ctx = selection_context(
+            self.cfg,
+            v.obs[: v.size],
+            self.generator,
             terminal_candidates=lambda: v.terminal_candidates(
                 *self.cfg.terminal_window, self.cfg.terminal_per_episode, self.generator
             ),
             values=lambda: self._critic_values(v.obs[: v.size]),
             embed=(lambda: self._embed(v.obs[: v.size])) if self.projection is not None else None,
-            num_clusters=self.cfg.num_clusters,
-            kmeans_iters=self.cfg.kmeans_iters,
-            kmeans_tol=self.cfg.kmeans_tol,
-            kmeans_max_points=self.cfg.kmeans_max_points,
-            kmeans_seeding=self.cfg.kmeans_seeding,
-            generator=self.generator,
             kmeans_graphs=self.kmeans_graphs,
         )
         idx, labels = select(self.cfg.buffer, ctx, self.cfg.isb_size)
