@@ -122,6 +122,16 @@ def summarise(runs: list[Run]) -> dict:
     return out
 
 
+def values_at(curves: list[tuple[np.ndarray, np.ndarray]], iterations: list) -> np.ndarray:
+    """(curves, iterations) values of each (iterations, values) curve at ``iterations``; NaN where it has none."""
+    return np.array(
+        [
+            [dict(zip(it.tolist(), v.tolist(), strict=True)).get(i, np.nan) for i in iterations]
+            for it, v in curves
+        ]
+    )
+
+
 PROGRESS_COLUMNS = 8
 """At most this many evaluated iterations in ``progress``'s table (evenly spread, the last one always)."""
 
@@ -133,11 +143,10 @@ def progress(runs: list[Run]) -> dict:
     out = {}
     for task in sorted({r.task for r in runs}):
         key = TASKS[task].report_metrics[0][0]
-        curves = [(r.method, dict(zip(*(a.tolist() for a in r.curves[key]), strict=True)))
-                  for r in runs if r.task == task and key in r.curves]  # fmt: skip
+        curves = [(r.method, r.curves[key]) for r in runs if r.task == task and key in r.curves]
         if not curves:
             continue
-        common = sorted(set.intersection(*(set(c) for _, c in curves)))
+        common = sorted(set.intersection(*(set(it.tolist()) for _, (it, _) in curves)))
         if not common:
             continue
         picks = np.unique(
@@ -146,7 +155,7 @@ def progress(runs: list[Run]) -> dict:
         iterations = [int(common[i]) for i in picks]
         methods: dict = {}
         for method in sorted({m for m, _ in curves}, key=_order):
-            vals = np.array([[c[it] for it in iterations] for m, c in curves if m == method])
+            vals = values_at([c for m, c in curves if m == method], iterations)
             methods[method] = [{"mean": float(np.nanmean(col)), "std": float(np.nanstd(col)),
                                 "n": int(np.isfinite(col).sum())} for col in vals.T]  # fmt: skip
         out[task] = {"metric": key, "iterations": iterations, "methods": methods}
@@ -220,12 +229,7 @@ def plot_curves(
         if not curves:
             continue
         common = sorted(set().union(*(it.tolist() for it, _ in curves)))
-        vals = np.array(
-            [
-                [dict(zip(it.tolist(), v.tolist(), strict=True)).get(c, np.nan) for c in common]
-                for it, v in curves
-            ]
-        )
+        vals = values_at(curves, common)
         mean, std = np.nanmean(vals, axis=0), np.nanstd(vals, axis=0)
         marker = "o" if len(common) <= 50 else None  # evaluations get points, per-iteration curves a line
         ax.plot(common, mean, marker=marker, markersize=3, label=f"{method} (n={len(curves)})")
