@@ -71,9 +71,8 @@ def method_flags(method: str) -> list[str]:
     buffer, *tags = method.split("+")
     if buffer not in BUFFERS:
         raise ValueError(f"unknown method {method!r}: buffer must be one of {', '.join(BUFFERS)}")
-    flags = ["--buffer", buffer]
+    flags, clustering = ["--buffer", buffer], buffer in ("obs", "cl")
     for tag in tags:
-        clustering = buffer in ("obs", "cl")
         if (
             tag not in TAGS
             or buffer == "none"
