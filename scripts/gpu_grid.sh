@@ -22,7 +22,9 @@
 # same command again attaches to it (state in GRID_OUT.detached/). So a lease starts the grid once, instead of
 # once per call (~40 s each for a quadruped pack), and a run never stops between calls. A grid that ended is not
 # started again by a later call with GRID_DETACH (remove GRID_OUT.detached/ for a new one); one that vanished
-# without its exit status (the machine ended it) is started again and resumes from its checkpoints.
+# without its exit status (the machine ended it) is started again and resumes from its checkpoints. A call whose
+# grid command (runs, flags, GRID_DETACH) differs from the detached grid's is refused, as is a plain call while
+# it runs; its leader's pid counts as alive only with the start time recorded for it (a reused pid does not).
 # Back in $OUT: grid_runs.tgz (config.json and metrics.jsonl of every run; unpack it under docs/data/ and run
 # python -m apps.report on that folder), grid_logs.tgz (the runs' train.log), the experiment's stdout below.
 set -u
@@ -45,7 +47,12 @@ experiment=(python -m apps.experiment --task "$task" $selection --iterations "${
   --parallel "${GRID_PARALLEL:-$n_runs}" --pack "${GRID_PACK:-1}" $mps ${GRID_EXPERIMENT_ARGS:-} --out "$grid" --
   --device "${GRID_DEVICE:-cuda:0}" --no-progress ${GRID_ARGS---eval-every 250 --save-every 100})
 state=$grid.detached
-alive() { [ ! -f "$state/rc" ] && [ -s "$state/pid" ] && kill -0 "$(cat "$state/pid")" 2> /dev/null; }
+started_at() { sed 's/.*) //' "/proc/$1/stat" 2> /dev/null | cut -d' ' -f20; }  # its start, ticks after boot
+# alive: the leader of the detached grid runs, and its pid was not reused (the start time recorded beside it)
+alive() {
+  [ ! -f "$state/rc" ] && [ -s "$state/pid" ] && kill -0 "$(cat "$state/pid")" 2> /dev/null &&
+    { [ ! -s "$state/pid_start" ] || [ "$(started_at "$(cat "$state/pid")")" = "$(cat "$state/pid_start")" ]; }
+}
 if [ -n "${GRID_FERRY_IN:-}" ] && ! alive; then python -m apps.ferry in "$grid" "$GRID_FERRY_IN" || exit 1; fi
 if [ -z "${GRID_DETACH:-}" ] && alive; then
   echo "grid: a detached grid trains into $grid (pid $(cat "$state/pid")); call with GRID_DETACH to attach"
@@ -53,16 +60,21 @@ if [ -z "${GRID_DETACH:-}" ] && alive; then
 elif [ -z "${GRID_DETACH:-}" ]; then
   timeout -k 40 "$budget" "${experiment[@]}"
   rc=$?
+elif { alive || [ -f "$state/rc" ]; } && [ "$(cat "$state/command" 2> /dev/null)" != "${experiment[*]} $GRID_DETACH" ]; then
+  echo "grid: the detached grid in $state was started with another command: $(cat "$state/command" 2> /dev/null)"
+  exit 1
 elif alive || [ -f "$state/rc" ]; then
   echo "grid: detached grid of $(cat "$state/started") found, waiting up to ${budget}s"
 else
   if [ -f "$state/pid" ]; then echo "grid: the detached grid vanished without an exit status; starting it again"; fi
-  mkdir -p "$state" && rm -f "$state/rc" "$state/pid" && touch "$state/log" && date -u +%T > "$state/started"
+  mkdir -p "$state" && rm -f "$state/rc" "$state/pid" "$state/pid_start" && touch "$state/log" &&
+    date -u +%T > "$state/started" && echo "${experiment[*]} $GRID_DETACH" > "$state/command"
   [ -f "$state/printed" ] || echo 0 > "$state/printed"  # a restarted grid's log goes on after the vanished one's
   # the session's leader writes its pid, and the grid's exit status where a later call finds them
   setsid bash -c 'echo $$ > "$1/pid"; "${@:2}"; echo $? > "$1/rc"' _ "$state" timeout -k 40 "$GRID_DETACH" \
     "${experiment[@]}" >> "$state/log" 2>&1 < /dev/null &
   for _ in $(seq 100); do [ -s "$state/pid" ] && break; sleep 0.1; done
+  started_at "$(cat "$state/pid" 2> /dev/null)" > "$state/pid_start"
   echo "grid: detached (pid $(cat "$state/pid" 2> /dev/null)), at most ${GRID_DETACH}s; waiting up to ${budget}s"
 fi
 if [ -n "${GRID_DETACH:-}" ]; then

@@ -54,9 +54,10 @@ def test_the_time_limit_stops_the_grid_and_the_ferry_carries_it_to_the_next_mach
 
 
 def test_a_detached_grid_runs_on_between_calls_and_a_vanished_one_resumes(tmp_path):
-    """GRID_DETACH: the first call starts the grid in a session of its own and returns while it trains; the
-    device tool's end of a call (here: the session killed) loses no more than the runs' checkpoint interval: the
-    next call starts it again from the checkpoints, and the one after finds it ended and starts nothing."""
+    """GRID_DETACH: the first call starts the grid in a session of its own and returns while it trains, and a
+    call with another grid command is refused; the device tool's end of a call (here: the session killed, its pid
+    then taken by a live process) loses no more than the runs' checkpoint interval: the next call starts it again
+    from the checkpoints, and the one after finds it ended and starts nothing."""
     detach = {"GRID_DETACH": "200", "GRID_ITERATIONS": "60", "GRID_METHODS": "none",
               "GRID_ARGS": f"{FLAGS} --save-every 5"}  # fmt: skip
     log = _grid(tmp_path, "out1", "grid", 1, **detach)
@@ -73,6 +74,10 @@ def test_a_detached_grid_runs_on_between_calls_and_a_vanished_one_resumes(tmp_pa
         ["bash", "scripts/gpu_grid.sh", "5"], cwd=ROOT, env=plain, capture_output=True, text=True
     )
     assert refused.returncode == 1 and "a detached grid trains into" in refused.stdout  # no second writer
+    other = {**detach, "GRID_METHODS": "cl"}
+    res = subprocess.run(["bash", "scripts/gpu_grid.sh", "5"], cwd=ROOT, capture_output=True, text=True,
+                         env={**plain, "GRID_TASK": "drone", "GRID_ARGS": FLAGS, **other})  # fmt: skip
+    assert res.returncode == 1 and "was started with another command" in res.stdout, res.stdout
     run = tmp_path / "grid" / "none_s0"
     deadline = time.monotonic() + 120
     while not (run / "checkpoint.pt").exists() and time.monotonic() < deadline:
@@ -82,6 +87,7 @@ def test_a_detached_grid_runs_on_between_calls_and_a_vanished_one_resumes(tmp_pa
     subprocess.run(["pkill", "-KILL", "-s", str(leader)], check=False)
     while subprocess.run(["pgrep", "-s", str(leader)], capture_output=True).returncode == 0:
         time.sleep(0.1)
+    (state / "pid").write_text(f"{os.getpid()}\n")  # the dead leader's pid reused by a live process
     log = _grid(tmp_path, "out2", "grid", 150, **detach)
     assert "the detached grid vanished without an exit status; starting it again" in log, log
     assert "grid: every run finished" in log and "none_s0: iteration 60" in log, log
