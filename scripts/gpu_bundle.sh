@@ -5,10 +5,12 @@
 # - anymal.urdf beside the bundle's last part: example-robot-data's ANYmal C without <visual>
 #   (sim/quadruped/anymal.py, via $WARP_ISB_ANYMAL_URDF).
 # make-bundle.sh reuses an unchanged bundle and deletes .gpu/ when it rebuilds, so the URDF is written after it.
-# A device call carries 64 MiB including the working tree: once docs/data grew, the tree (~13 MB) and one of
-# make-bundle's halves (~57 MB) no longer fit together, so the bundle is cut again into parts that fit beside the
-# tree: .gpu/a/part00, .gpu/b/part01, ... (one call each: cp .gpu/?/part* /tmp/gpu/), the last folder also
-# holding install.sh (source it in the last part's call: it joins /tmp/gpu/part* in order) and anymal.urdf.
+# A device call carries 64 MiB including the working tree: once docs/data grew, the tree (~21 MiB in 2026-12) and
+# one of make-bundle's halves (~54 MiB) no longer fit together, so the bundle (~108 MiB) is cut again into parts
+# that fit beside the tree and the call's other files (6 MiB: the Warp cache of .gpu/cache, 1.5 MiB, travels with
+# the first part): .gpu/a/part00, .gpu/b/part01, ... (one call each: cp .gpu/?/part* /tmp/gpu/), the last folder
+# also holding install.sh (source it in the last part's call: it joins /tmp/gpu/part* in order) and anymal.urdf.
+# Re-run it whenever the tree grew: a call whose tree and carry pass 64 MiB is refused before any machine starts.
 #   scripts/gpu_bundle.sh        (then scripts/gpu_grid.sh on the device; its header has the calls)
 set -euo pipefail
 cd "$(git rev-parse --show-toplevel)"
@@ -17,9 +19,9 @@ if [ -d .gpu/orig ]; then  # make-bundle.sh's own halves, kept from the last cut
   cp .gpu/orig/part00 .gpu/a/ && cp .gpu/orig/part01 .gpu/b/
 fi
 ../shared/gpu/make-bundle.sh tyro==1.0.17 docstring_parser==0.18.0 typeguard==4.7.0 typing_extensions==4.16.0
-# re-cut the bundle into parts that fit a call beside the tree (8 MiB spare for the call's other files)
+# re-cut the bundle into parts that fit a call beside the tree (6 MiB spare for the call's other files)
 tree=$(git ls-files -z | xargs -0 du -cb | tail -1 | cut -f1)
-part=$(( 64 * 1048576 - tree - 8 * 1048576 ))
+part=$(( 64 * 1048576 - tree - 6 * 1048576 ))
 [ "$part" -gt 1048576 ] || { echo "the tree ($tree bytes) leaves no room for the bundle in a call"; exit 1; }
 rm -rf .gpu/parts .gpu/orig && mkdir .gpu/parts .gpu/orig
 cp .gpu/a/part00 .gpu/b/part01 .gpu/orig/
