@@ -121,21 +121,26 @@ def selection_figures(
     obs: torch.Tensor, planar: torch.Tensor, middle: torch.Tensor, cfg: ProbeConfig, isb_size: int = 256
 ) -> dict[str, float]:
     """Where the ``cfg.select`` strategies' picks from V stand: V's observations ``obs`` (M, O) and base positions
-    ``planar`` (M, 2) [m]; ``middle`` (2,) the middle of the tiles. ``v_distance_m``: V's median distance from the
-    middle; per method ``select_<method>_distance_m`` (the median over the pooled picks of ``cfg.select_draws``
-    selections of N = ``isb_size`` states) and ``select_<method>_unique_share`` (the share of distinct states
-    among each selection's picks)."""
+    ``planar`` (M, 2) [m]; ``middle`` (2,) the middle of the tiles. ``v_distance_m`` and ``v_distance_p90_m``:
+    V's median and 90th percentile distance from the middle; per method ``select_<method>_distance_m`` and
+    ``select_<method>_distance_p90_m`` (the same over the pooled picks of ``cfg.select_draws`` selections of
+    N = ``isb_size`` states: whether a strategy favours the far states, its tail, that a new episode may take
+    off the field) and ``select_<method>_unique_share`` (the share of distinct states among each selection's
+    picks)."""
     from apps.train_quadruped import quadruped_buffer
     from buffer.isb import selection_context
     from buffer.strategies import select
 
     distance = (planar - middle).norm(dim=1)
     m = obs.shape[0]
-    out = {"v_states": m, "v_distance_m": float(distance.median()) if m else float("nan")}
+    nan = float("nan")
+    out = {"v_states": m, "v_distance_m": float(distance.median()) if m else nan,
+           "v_distance_p90_m": float(distance.quantile(0.9)) if m else nan}  # fmt: skip
     for method in cfg.select:
         strategy, _, tag = method.partition("+")
         if m < isb_size:  # the ISB selects once V holds N states
-            out[f"select_{method}_distance_m"] = out[f"select_{method}_unique_share"] = float("nan")
+            for figure in ("distance_m", "distance_p90_m", "unique_share"):
+                out[f"select_{method}_{figure}"] = nan
             continue
         isb_cfg = dataclasses.replace(
             quadruped_buffer(), kmeans_seeding="random" if tag == "randomseeding" else "kmeans++"
@@ -146,6 +151,7 @@ def selection_figures(
             picks.append(select(strategy, ctx, isb_size)[0])
         idx = torch.cat(picks)
         out[f"select_{method}_distance_m"] = float(distance[idx].median())
+        out[f"select_{method}_distance_p90_m"] = float(distance[idx].quantile(0.9))
         out[f"select_{method}_unique_share"] = sum(p.unique().numel() for p in picks) / idx.numel()
     return out
 

@@ -342,13 +342,14 @@ def probe_trained_policy(run_dir, capsys):
                 "--env.terrain.types", *TYPES, "--select", "random", "obs"])  # fmt: skip
     got = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert got["v_states"] < 256 and np.isnan(got["select_obs_distance_m"])  # V too small to select from
+    assert np.isnan(got["select_random_distance_p90_m"])
     with pytest.raises(SystemExit, match=r"select takes random, obs, obs\+randomseeding"):
         probe_main(["--select", "cl"])
 
 
 def test_the_probe_says_where_a_selection_picks_from_v():
-    """``selection_figures``: V's and each strategy's median distance from the middle and the share of distinct
-    picks -- the random strategy's picks are exactly the draws of its generator, and where every state of V is
+    """``selection_figures``: V's and each strategy's median and 90th percentile distance from the middle and the
+    share of distinct picks -- the random strategy's picks are exactly the draws of its generator, and where every state of V is
     at one distance every strategy picks at that distance."""
     from apps.probe_quadruped import ProbeConfig, selection_figures
 
@@ -365,6 +366,10 @@ def test_the_probe_says_where_a_selection_picks_from_v():
     assert got["select_random_distance_m"] == pytest.approx(
         float(distance[torch.cat(draws)].median()), abs=1e-5
     )
+    assert got["v_distance_p90_m"] == pytest.approx(float(distance.quantile(0.9)), abs=1e-5)
+    assert got["select_random_distance_p90_m"] == pytest.approx(
+        float(distance[torch.cat(draws)].quantile(0.9)), abs=1e-5
+    )
     assert got["select_random_unique_share"] == sum(d.unique().numel() for d in draws) / 512
     assert (
         0.0 < got["select_obs_unique_share"] <= 1.0
@@ -374,6 +379,7 @@ def test_the_probe_says_where_a_selection_picks_from_v():
     same = selection_figures(obs, ring, middle, cfg)
     assert same["select_obs_distance_m"] == pytest.approx(2.5) == same["select_random_distance_m"]
     assert same["select_obs+randomseeding_distance_m"] == pytest.approx(2.5)
+    assert same["select_obs_distance_p90_m"] == pytest.approx(2.5) == same["v_distance_p90_m"]
 
 
 @pytest.mark.parametrize("buffer", ["none", "cl"])
