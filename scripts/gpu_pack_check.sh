@@ -1,24 +1,48 @@
 #!/usr/bin/env bash
-# Issue 15's GPU check of a pack's interleaved updates (learn.pack): one drone pack of Vanilla, Random and CL
-# runs trained twice, interleaved and one after another (--no-interleave-updates), must log the same numbers
-# (apps.same_runs); on CUDA the runs' update graphs then replay at once, each on its own stream.
-#   [PACK_CHECK_DEVICE=cuda:0] [PACK_CHECK_ITERATIONS=6] [PACK_CHECK_ARGS="--track split_s --eval-every 0"]
-#   [PACK_CHECK_WORK=/tmp/gpu/pack_check] scripts/gpu_pack_check.sh
-# Exit 0 when they agree; 1 when not: then train packs with --no-interleave-updates
-# (scripts/gpu_grid.sh: GRID_EXPERIMENT_ARGS="--no-interleave-updates") until the streams are fixed.
+# Issue 15's GPU checks of a pack (learn.pack) that must not change the numbers of training: one pack trained
+# in several ways side by side must log the same numbers (apps.same_runs).
+#   PACK_CHECK=updates (default): interleaved updates against one after another (--no-interleave-updates); on
+#     CUDA the runs' update graphs then replay at once, each on its own stream. When they differ, train packs
+#     with --no-interleave-updates (scripts/gpu_grid.sh: GRID_EXPERIMENT_ARGS="--no-interleave-updates").
+#   PACK_CHECK=rollout-graph: the eager rollout twice (whether the GPU gives one run the same numbers twice at
+#     all: atomics in the physics need not) and the rollout as one CUDA graph (--rollout-graph): the graph
+#     must give the eager numbers before a grid may train with it (scripts/gpu_grid.sh: GRID_ARGS).
+#   [PACK_CHECK_TASK=drone] [PACK_CHECK_RUNS="none_s0 random_s1 cl_s2"] [PACK_CHECK_DEVICE=cuda:0]
+#   [PACK_CHECK_ITERATIONS=6] [PACK_CHECK_ARGS="--track split_s --eval-every 0" (the drone's; the quadruped's
+#   "--eval-every 0")] [PACK_CHECK_WORK=/tmp/gpu/pack_check] scripts/gpu_pack_check.sh
+# The variants train at once, one process each. Exit 0 when every comparison agrees, 1 when one does not.
 set -u
 source "$(dirname "$0")/gpu_env.sh"
 work=${PACK_CHECK_WORK:-/tmp/gpu/pack_check}
-rm -rf "$work"
-for order in interleaved serial; do
-  flag=()
-  [ "$order" = serial ] && flag=(--no-interleave-updates)
-  # shellcheck disable=SC2086  # a word list of train flags
-  python -m apps.train_pack --task drone --runs none_s0 random_s1 cl_s2 --out "$work/$order" \
-    --iterations "${PACK_CHECK_ITERATIONS:-6}" --device "${PACK_CHECK_DEVICE:-cuda:0}" --no-progress "${flag[@]}" \
-    -- ${PACK_CHECK_ARGS:---track split_s --eval-every 0} 2>&1 | grep -v "^Module\|^Warning\|^To disable" | tail -4
+task=${PACK_CHECK_TASK:-drone}
+if [ "$task" = drone ]; then default_args="--track split_s --eval-every 0"; else default_args="--eval-every 0"; fi
+case ${PACK_CHECK:-updates} in
+  # variant name, then apps.train_pack flags | run flags
+  updates) variants=("interleaved|" "serial|--no-interleave-updates"); pairs=("interleaved serial") ;;
+  rollout-graph) variants=("eager|" "eager_again|" "graph||--rollout-graph")
+    pairs=("eager eager_again" "eager graph") ;;
+  *) echo "pack check: PACK_CHECK must be updates or rollout-graph, got ${PACK_CHECK}"; exit 2 ;;
+esac
+rm -rf "$work" && mkdir -p "$work"
+for variant in "${variants[@]}"; do
+  IFS='|' read -r name pack_flags run_flags <<< "$variant"
+  # shellcheck disable=SC2086  # word lists of flags
+  python -m apps.train_pack --task "$task" --runs ${PACK_CHECK_RUNS:-none_s0 random_s1 cl_s2} --out "$work/$name" \
+    --iterations "${PACK_CHECK_ITERATIONS:-6}" --device "${PACK_CHECK_DEVICE:-cuda:0}" --no-progress $pack_flags \
+    -- ${PACK_CHECK_ARGS:-$default_args} $run_flags > "$work/$name.log" 2>&1 &
 done
-python -m apps.same_runs "$work/interleaved" "$work/serial"
-rc=$?
-echo "pack check: $([ $rc -eq 0 ] && echo "interleaved == one after another" || echo "DIFFERENT (rc $rc)")"
+wait
+for variant in "${variants[@]}"; do
+  name=${variant%%|*}
+  # its notes (a rollout that stays eager says so) and its last lines
+  echo "--- $name"; grep "^note:" "$work/$name.log"; grep -v "^Module\|^Warning\|^To disable\|^note:" "$work/$name.log" | tail -4
+done
+rc=0
+for pair in "${pairs[@]}"; do
+  read -r a b <<< "$pair"
+  python -m apps.same_runs "$work/$a" "$work/$b"
+  got=$?
+  echo "pack check: $a $([ $got -eq 0 ] && echo "==" || echo "DIFFERENT from (rc $got)") $b"
+  [ $got -eq 0 ] || rc=1
+done
 exit $rc
