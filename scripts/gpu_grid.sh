@@ -60,7 +60,8 @@ if [ -z "${GRID_DETACH:-}" ] && alive; then
 elif [ -z "${GRID_DETACH:-}" ]; then
   timeout -k 40 "$budget" "${experiment[@]}"
   rc=$?
-elif { alive || [ -f "$state/rc" ]; } && [ "$(cat "$state/command" 2> /dev/null)" != "${experiment[*]} $GRID_DETACH" ]; then
+elif { alive || [ -f "$state/rc" ]; } &&
+  [ "$(cat "$state/command" 2> /dev/null)" != "${experiment[*]} $GRID_DETACH" ]; then
   echo "grid: the detached grid in $state was started with another command: $(cat "$state/command" 2> /dev/null)"
   exit 1
 elif alive || [ -f "$state/rc" ]; then

@@ -35,7 +35,8 @@ wait
 for variant in "${variants[@]}"; do
   name=${variant%%|*}
   # its notes (a rollout that stays eager says so) and its last lines
-  echo "--- $name"; grep "^note:" "$work/$name.log"; grep -v "^Module\|^Warning\|^To disable\|^note:" "$work/$name.log" | tail -4
+  echo "--- $name"; grep "^note:" "$work/$name.log"
+  grep -v "^Module\|^Warning\|^To disable\|^note:" "$work/$name.log" | tail -4
 done
 rc=0
 for pair in "${pairs[@]}"; do
