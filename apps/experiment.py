@@ -23,6 +23,7 @@ from pathlib import Path
 
 from apps.mps import check_mps_available, mps_daemon
 from apps.tasks import get_task
+from buffer.strategies import CLUSTERING
 from buffer.strategies import STRATEGIES as BUFFERS
 from learn.config import cli
 from learn.io import read_metrics
@@ -71,7 +72,7 @@ def method_flags(method: str) -> list[str]:
     buffer, *tags = method.split("+")
     if buffer not in BUFFERS:
         raise ValueError(f"unknown method {method!r}: buffer must be one of {', '.join(BUFFERS)}")
-    flags, clustering = ["--buffer", buffer], buffer in ("obs", "cl")
+    flags, clustering = ["--buffer", buffer], buffer in CLUSTERING
     for tag in tags:
         if (
             tag not in TAGS

@@ -24,7 +24,7 @@ import numpy as np
 import tyro
 
 from apps.tasks import TASKS, task_of_run
-from buffer.strategies import STRATEGIES
+from buffer.strategies import CLUSTERING, STRATEGIES
 from learn.config import cli
 from learn.io import metrics_file, read_metrics, write_json, write_text
 
@@ -53,14 +53,14 @@ class Run:
 def method_name(cfg: dict) -> str:
     """The run's buffer, tagged with the ablation settings that differ from the defaults."""
     isb = cfg.get("isb", {})
-    name = isb.get("buffer", "none")
+    buffer = name = isb.get("buffer", "none")
     if name != "none" and isb.get("isb_mode", "replace") != "replace":
         name += f"+{isb['isb_mode']}"
     if name.startswith("cl") and isb.get("cl_authors_argpartition"):
         name += "+argpartition"
     if name.startswith("cl") and isb.get("cl_anchors", "single") == "all":
         name += "+allanchors"
-    if name.startswith(("obs", "cl")) and isb.get("kmeans_seeding", "kmeans++") == "random":
+    if buffer in CLUSTERING and isb.get("kmeans_seeding", "kmeans++") == "random":
         name += "+randomseeding"
     return name
 

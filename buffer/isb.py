@@ -19,7 +19,7 @@ from buffer.cl_step import CLStep, padded_length
 from buffer.contrastive import Projection, Segments, contrastive_loss, draw_segments, mine, value_improvement
 from buffer.kmeans import SEEDINGS, KMeansGraphs
 from buffer.restarts import Restarts
-from buffer.strategies import SelectionContext, Strategy, select
+from buffer.strategies import CLUSTERING, SelectionContext, Strategy, select
 from buffer.visited import RolloutVisits, VisitedStates, VisitFilter
 from learn import distributed
 from learn.graph_capture import CaptureFailed, eager_adam
@@ -108,7 +108,7 @@ def validate_buffer(cfg: BufferConfig) -> None:
         raise ValueError(
             f"need 0 < isb_size <= visited_capacity (got {cfg.isb_size}, {cfg.visited_capacity})"
         )
-    if cfg.buffer in ("obs", "cl") and not 0 < cfg.num_clusters <= cfg.isb_size:
+    if cfg.buffer in CLUSTERING and not 0 < cfg.num_clusters <= cfg.isb_size:
         raise ValueError(
             f"need 0 < num_clusters (K) <= isb_size (N), got K={cfg.num_clusters}, N={cfg.isb_size}"
         )

@@ -14,6 +14,8 @@ Strategy = Literal["none", "random", "obs", "cl", "terminal", "value"]
 """The buffers: none (Vanilla PPO), the paper's Random-, Obs- and CL-Buffer, and its Terminal and Value
 baselines."""
 STRATEGIES: tuple[str, ...] = get_args(Strategy)
+CLUSTERING: tuple[str, ...] = ("obs", "cl")
+"""The strategies that cluster V with k-means (their K, k-means settings and seeding apply to them only)."""
 
 
 @dataclass

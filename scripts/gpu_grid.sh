@@ -47,6 +47,7 @@ experiment=(python -m apps.experiment --task "$task" $selection --iterations "${
   --parallel "${GRID_PARALLEL:-$n_runs}" --pack "${GRID_PACK:-1}" $mps ${GRID_EXPERIMENT_ARGS:-} --out "$grid" --
   --device "${GRID_DEVICE:-cuda:0}" --no-progress ${GRID_ARGS---eval-every 250 --save-every 100})
 state=$grid.detached
+detached_command="${experiment[*]} ${GRID_DETACH:-}"  # what a detached grid is started with and attached by
 started_at() { sed 's/.*) //' "/proc/$1/stat" 2> /dev/null | cut -d' ' -f20; }  # its start, ticks after boot
 # alive: the leader of the detached grid runs, and its pid was not reused (the start time recorded beside it)
 alive() {
@@ -60,16 +61,16 @@ if [ -z "${GRID_DETACH:-}" ] && alive; then
 elif [ -z "${GRID_DETACH:-}" ]; then
   timeout -k 40 "$budget" "${experiment[@]}"
   rc=$?
-elif { alive || [ -f "$state/rc" ]; } &&
-  [ "$(cat "$state/command" 2> /dev/null)" != "${experiment[*]} $GRID_DETACH" ]; then
-  echo "grid: the detached grid in $state was started with another command: $(cat "$state/command" 2> /dev/null)"
-  exit 1
 elif alive || [ -f "$state/rc" ]; then
+  if [ "$(cat "$state/command" 2> /dev/null)" != "$detached_command" ]; then
+    echo "grid: the detached grid in $state was started with another command: $(cat "$state/command" 2> /dev/null)"
+    exit 1
+  fi
   echo "grid: detached grid of $(cat "$state/started") found, waiting up to ${budget}s"
 else
   if [ -f "$state/pid" ]; then echo "grid: the detached grid vanished without an exit status; starting it again"; fi
   mkdir -p "$state" && rm -f "$state/rc" "$state/pid" "$state/pid_start" && touch "$state/log" &&
-    date -u +%T > "$state/started" && echo "${experiment[*]} $GRID_DETACH" > "$state/command"
+    date -u +%T > "$state/started" && echo "$detached_command" > "$state/command"
   [ -f "$state/printed" ] || echo 0 > "$state/printed"  # a restarted grid's log goes on after the vanished one's
   # the session's leader writes its pid, and the grid's exit status where a later call finds them
   setsid bash -c 'echo $$ > "$1/pid"; "${@:2}"; echo $? > "$1/rc"' _ "$state" timeout -k 40 "$GRID_DETACH" \
