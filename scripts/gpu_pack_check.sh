@@ -6,7 +6,8 @@
 #     with --no-interleave-updates (scripts/gpu_grid.sh: GRID_EXPERIMENT_ARGS="--no-interleave-updates").
 #   PACK_CHECK=rollout-graph: the eager rollout twice (whether the GPU gives one run the same numbers twice at
 #     all: atomics in the physics need not) and the rollout as one CUDA graph (--rollout-graph): the graph
-#     must give the eager numbers before a grid may train with it (scripts/gpu_grid.sh: GRID_ARGS).
+#     must give the eager numbers before a grid may train with it (scripts/gpu_grid.sh: GRID_ARGS). A quadruped
+#     pack did not repeat on an H200 (2026-12-23, docs/BENCHMARKS.md): there the second pair says nothing.
 #   [PACK_CHECK_TASK=drone] [PACK_CHECK_RUNS="none_s0 random_s1 cl_s2"] [PACK_CHECK_DEVICE=cuda:0]
 #   [PACK_CHECK_ITERATIONS=6] [PACK_CHECK_ARGS="--track split_s --eval-every 0" (the drone's; the quadruped's
 #   "--eval-every 0")] [PACK_CHECK_WORK=/tmp/gpu/pack_check] scripts/gpu_pack_check.sh
