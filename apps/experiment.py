@@ -2,7 +2,8 @@
 
 Runs {task} x {methods} x {seeds} (or the runs ``--runs cl_s0 none_s1 ...`` names) as separate training
 processes (``apps.train_<task>``), ``--parallel`` at a time (several share one GPU, or the CPU cores); with
-``--pack K`` up to K runs share one process and one batched env (``apps.train_pack``). Each run lives in
+``--pack K`` up to K runs share one process and one batched env (``apps.train_pack``); ``--gpus 0 1`` spreads the
+processes over GPUs 0 and 1 of this machine (each process sees one of them as its ``cuda:0``). Each run lives in
 ``OUT/<method>_s<seed>``; a finished run (its metrics reached ``--iterations``) is never redone, an interrupted
 one resumes from its checkpoint, so the same command can be repeated until the grid is complete. Flags after
 ``--`` go to every run (e.g. ``-- --track circle``).
@@ -59,6 +60,11 @@ class ExperimentConfig:
     interleave_updates: bool = True
     """With ``--pack``: the packs interleave their runs' updates (``apps.train_pack``); ``--no-interleave-updates``
     runs them one after another (the same numbers)."""
+    gpus: list[int] = field(default_factory=list)
+    """GPUs of this machine to spread the processes over: each process starts on the one that runs the fewest
+    of them, as its only visible GPU (``CUDA_VISIBLE_DEVICES``), so a run's ``--device cuda:0`` is that GPU. With
+    ``--pack`` the packs are the processes (``--runs`` of 6 in packs of 3 on ``--gpus 0 1``: one pack per GPU).
+    Empty: the processes inherit this one's visible GPUs."""
     mps: bool = False
     """Run the processes under a CUDA MPS daemon (started and stopped here): on one GPU they then run at the same
     time instead of taking turns (apps.mps)."""
@@ -152,6 +158,8 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
         )
     if min(cfg.seeds) < 0 or len(set(cfg.seeds)) != len(cfg.seeds):
         raise ValueError(f"seeds must be distinct and >= 0, got {cfg.seeds}")
+    if cfg.gpus and (min(cfg.gpus) < 0 or len(set(cfg.gpus)) != len(cfg.gpus)):
+        raise ValueError(f"--gpus must be distinct GPU indices >= 0, got {cfg.gpus}")
     pairs = grid_runs(cfg)
     check_methods([method for method, _ in pairs])
     if cfg.mps:
@@ -166,19 +174,21 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
             jobs.append((name, cmd, cfg.out / name / "train.log"))
     if cfg.pack > 1:
         jobs = pack_jobs(cfg, [name for name, _, _ in jobs], extra)
+    if cfg.gpus:
+        print(f"processes spread over GPUs {', '.join(map(str, cfg.gpus))}")
     if cfg.dry_run:
         for name, cmd, _ in jobs:
             print(name, " ".join(cmd))
         return []
     failed: list[str] = []
-    running: list[tuple[str, subprocess.Popen, float]] = []
+    running: list[tuple[str, subprocess.Popen, float, int | None]] = []
     with mps_daemon(cfg.mps) as env:  # the daemon quits only after its clients, the runs, have ended
         try:
             _drain(cfg, jobs, running, failed, env)
         finally:  # interrupted (Ctrl-C, SIGTERM): stop the children; their last checkpoints stay resumable
-            for _, proc, _ in running:
+            for _, proc, *_ in running:
                 proc.terminate()
-            for _, proc, _ in running:
+            for _, proc, *_ in running:
                 proc.wait()
     return failed
 
@@ -209,18 +219,28 @@ def pack_jobs(cfg: ExperimentConfig, names: list[str], extra: list[str]) -> list
     return jobs
 
 
+def least_busy_gpu(gpus: list[int], busy: list[int]) -> int:
+    """The GPU of ``gpus`` that the fewest running processes use (``busy``: each one's GPU), the first on a tie."""
+    return min(gpus, key=busy.count)
+
+
 def _drain(cfg: ExperimentConfig, jobs: list, running: list, failed: list[str], env: dict) -> None:
+    """Start the jobs, ``cfg.parallel`` at a time (each on the least busy of ``cfg.gpus`` when given), until all
+    ended; ``running`` holds (name, process, start time, GPU or None)."""
     while jobs or running:
         while jobs and len(running) < cfg.parallel:
             name, cmd, log_path = jobs.pop(0)
             log_path.parent.mkdir(parents=True, exist_ok=True)
             log = open(log_path, "a")  # noqa: SIM115 -- owned by the child process
-            running.append(
-                (name, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), time.time())
-            )
+            gpu = least_busy_gpu(cfg.gpus, [g for *_, g in running]) if cfg.gpus else None
+            child_env = env if gpu is None else {**env, "CUDA_VISIBLE_DEVICES": str(gpu)}
+            if gpu is not None:
+                print(f"{name}: on GPU {gpu}", flush=True)
+            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=child_env)
+            running.append((name, proc, time.time(), gpu))
         time.sleep(0.5)
         for item in list(running):
-            name, proc, t0 = item
+            name, proc, t0, _ = item
             if proc.poll() is not None:
                 running.remove(item)
                 status = {0: "done", STOPPED_EXIT_CODE: "stopped by SIGTERM, checkpointed (resumable)"}.get(

@@ -5,6 +5,7 @@
 # the same warm machine resumes them with nothing lost (a finished run is skipped).
 #   [GRID_TASK=quadruped] [GRID_METHODS="none random obs cl"] [GRID_SEEDS="0"] [GRID_RUNS="random_s0 none_s1" (these
 #   runs instead of methods x seeds)] [GRID_PARALLEL=#runs]
+#   [GRID_GPUS="0 1" (spread the processes over these GPUs; default: every GPU nvidia-smi lists, when more than one)]
 #   [GRID_PACK=1 (runs per process, apps.train_pack)] [GRID_ITERATIONS=2000] [GRID_ARGS="--eval-every 250 --save-every 100" (empty: no flags)] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
 #   [GRID_EXPERIMENT_ARGS="--no-interleave-updates" (more apps.experiment flags)]
 #   [GPU_CACHE_DIR=DIR] [GRID_FERRY_IN=DIR] [GRID_FERRY_OUT=1] [GRID_FERRY_WORK=/tmp/gpu/ferry] scripts/gpu_grid.sh SECONDS
@@ -39,12 +40,16 @@ if [ -n "${GRID_RUNS:-}" ]; then
 else
   selection="--methods $methods --seeds $seeds"; n_runs=$(( $(wc -w <<< "$methods") * $(wc -w <<< "$seeds") ))
 fi
+if [ -z "${GRID_GPUS+set}" ]; then  # a machine of several GPUs: the processes (packs) spread over all of them
+  n_gpus=$(nvidia-smi -L 2> /dev/null | grep -c '^GPU')
+  if [ "$n_gpus" -gt 1 ]; then GRID_GPUS=$(seq -s ' ' 0 $((n_gpus - 1))); fi
+fi
 mps=--mps
 command -v nvidia-cuda-mps-control > /dev/null || { mps=; echo "MPS: no nvidia-cuda-mps-control, runs take turns"; }
-echo "grid: $task, methods [$methods], seeds [$seeds], ${GRID_PARALLEL:-$n_runs} at a time, ${budget}s, into $grid"
+echo "grid: $task, methods [$methods], seeds [$seeds], ${GRID_PARALLEL:-$n_runs} at a time${GRID_GPUS:+ on GPUs [$GRID_GPUS]}, ${budget}s, into $grid"
 # shellcheck disable=SC2086  # word lists
 experiment=(python -m apps.experiment --task "$task" $selection --iterations "${GRID_ITERATIONS:-2000}"
-  --parallel "${GRID_PARALLEL:-$n_runs}" --pack "${GRID_PACK:-1}" $mps ${GRID_EXPERIMENT_ARGS:-} --out "$grid" --
+  --parallel "${GRID_PARALLEL:-$n_runs}" --pack "${GRID_PACK:-1}" ${GRID_GPUS:+--gpus $GRID_GPUS} $mps ${GRID_EXPERIMENT_ARGS:-} --out "$grid" --
   --device "${GRID_DEVICE:-cuda:0}" --no-progress ${GRID_ARGS---eval-every 250 --save-every 100})
 state=$grid.detached
 detached_command="${experiment[*]} ${GRID_DETACH:-}"  # what a detached grid is started with and attached by

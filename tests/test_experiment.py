@@ -103,6 +103,41 @@ def test_mps_grid_starts_a_daemon_its_runs_share(tmp_path, monkeypatch, fake_mps
     assert len(envs) == 2 and all(e["CUDA_MPS_PIPE_DIRECTORY"] == pipe for e in envs)
 
 
+def test_gpus_spread_the_processes_over_the_least_busy_gpu(tmp_path, monkeypatch, capsys):
+    """--gpus 0 1: each process starts with one GPU visible, the one fewest running processes use (0, 1, then 0
+    again for a third); without --gpus a process inherits this one's CUDA_VISIBLE_DEVICES."""
+    import apps.experiment as experiment
+
+    assert experiment.least_busy_gpu([0, 1], []) == 0
+    assert experiment.least_busy_gpu([0, 1], [0]) == 1
+    assert experiment.least_busy_gpu([3, 1], [3, 1, 1]) == 3
+    visible = []
+
+    class Finished:
+        returncode = 0
+
+        def poll(self):
+            return 0
+
+    def popen(cmd, *args, env=None, **kwargs):
+        visible.append(env.get("CUDA_VISIBLE_DEVICES"))
+        return Finished()
+
+    monkeypatch.setattr(experiment.subprocess, "Popen", popen)
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "7")
+    grid = ["--task", "drone", "--methods", "none", "random", "cl", "--seeds", "0", "--parallel", "3",
+            "--iterations", "1"]  # fmt: skip
+    main([*grid, "--gpus", "0", "1", "--out", str(tmp_path / "a"), *TINY])
+    assert visible == ["0", "1", "0"]
+    out = capsys.readouterr().out
+    assert "processes spread over GPUs 0, 1" in out and "cl_s0: on GPU 0" in out
+    visible.clear()
+    main([*grid, "--out", str(tmp_path / "b"), *TINY])
+    assert visible == ["7", "7", "7"]
+    with pytest.raises(SystemExit, match="--gpus must be distinct GPU indices"):
+        main([*grid, "--gpus", "0", "0", "--out", str(tmp_path / "c")])
+
+
 def test_mps_without_the_driver_tools_is_a_one_line_error(tmp_path, monkeypatch):
     monkeypatch.setenv("PATH", str(tmp_path))
     with pytest.raises(SystemExit, match="--mps needs nvidia-cuda-mps-control"):

@@ -53,6 +53,23 @@ def test_the_time_limit_stops_the_grid_and_the_ferry_carries_it_to_the_next_mach
         assert iterations == list(range(1, len(iterations) + 1)) and len(iterations) > iteration
 
 
+def test_a_machine_of_several_gpus_spreads_the_packs_over_all_of_them(tmp_path):
+    """Where nvidia-smi lists two GPUs the grid's processes spread over both (apps.experiment --gpus 0 1), unless
+    GRID_GPUS names others; a dry run shows it without training."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    smi = bin_dir / "nvidia-smi"
+    smi.write_text("#!/bin/sh\necho 'GPU 0: NVIDIA H100 (UUID: a)'\necho 'GPU 1: NVIDIA H100 (UUID: b)'\n")
+    smi.chmod(0o755)
+    path = f"{bin_dir}{os.pathsep}{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"
+    log = _grid(tmp_path, "out1", "grid1", 5, PATH=path, GRID_EXPERIMENT_ARGS="--dry-run")
+    assert "processes spread over GPUs 0, 1" in log, log
+    log = _grid(tmp_path, "out2", "grid2", 5, PATH=path, GRID_EXPERIMENT_ARGS="--dry-run", GRID_GPUS="1")
+    assert "processes spread over GPUs 1\n" in log, log
+    log = _grid(tmp_path, "out3", "grid3", 5, GRID_EXPERIMENT_ARGS="--dry-run")  # no nvidia-smi: no --gpus
+    assert "--gpus" not in log and "spread over" not in log, log
+
+
 def test_a_detached_grid_runs_on_between_calls_and_a_vanished_one_resumes(tmp_path):
     """GRID_DETACH: the first call starts the grid in a session of its own and returns while it trains, and a
     call with another grid command is refused; the device tool's end of a call (here: the session killed, its pid
