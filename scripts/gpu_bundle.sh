@@ -21,10 +21,14 @@ fi
 ../shared/gpu/make-bundle.sh tyro==1.0.17 docstring_parser==0.18.0 typeguard==4.7.0 typing_extensions==4.16.0
 # re-cut the bundle into parts that fit a call beside the tree (6 MiB spare for the call's other files)
 tree=$(git ls-files -z | xargs -0 du -cb | tail -1 | cut -f1)
-part=$(( 64 * 1048576 - tree - 6 * 1048576 ))
-[ "$part" -gt 1048576 ] || { echo "the tree ($tree bytes) leaves no room for the bundle in a call"; exit 1; }
+room=$(( 64 * 1048576 - tree - 6 * 1048576 ))
+[ "$room" -gt 1048576 ] || { echo "the tree ($tree bytes) leaves no room for the bundle in a call"; exit 1; }
 rm -rf .gpu/parts .gpu/orig && mkdir .gpu/parts .gpu/orig
 cp .gpu/a/part00 .gpu/b/part01 .gpu/orig/
+# as few parts as fit, of even size (no small last part costing a call of its own)
+bundle=$(cat .gpu/orig/part00 .gpu/orig/part01 | wc -c)
+n_parts=$(( (bundle + room - 1) / room ))
+part=$(( (bundle + n_parts - 1) / n_parts ))
 cat .gpu/orig/part00 .gpu/orig/part01 | split -b "$part" -d - .gpu/parts/part
 [ "$(find .gpu/parts -type f | wc -l)" -le 5 ] || { echo "more than 5 parts: shrink the tree"; exit 1; }
 rm -rf .gpu/a .gpu/b .gpu/c .gpu/d .gpu/e .gpu/stamp.cut
