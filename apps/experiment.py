@@ -64,7 +64,8 @@ class ExperimentConfig:
     """GPUs of this machine to spread the processes over: each process starts on the one that runs the fewest
     of them, as its only visible GPU (``CUDA_VISIBLE_DEVICES``), so a run's ``--device cuda:0`` is that GPU. With
     ``--pack`` the packs are the processes (``--runs`` of 6 in packs of 3 on ``--gpus 0 1``: one pack per GPU).
-    Empty: the processes inherit this one's visible GPUs."""
+    Indices as ``nvidia-smi`` numbers the GPUs (with ``--mps`` the daemon sees them all). Empty: the processes
+    inherit this one's visible GPUs."""
     mps: bool = False
     """Run the processes under a CUDA MPS daemon (started and stopped here): on one GPU they then run at the same
     time instead of taking turns (apps.mps)."""
@@ -182,7 +183,7 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
         return []
     failed: list[str] = []
     running: list[tuple[str, subprocess.Popen, float, int | None]] = []
-    with mps_daemon(cfg.mps) as env:  # the daemon quits only after its clients, the runs, have ended
+    with mps_daemon(cfg.mps, every_gpu=bool(cfg.gpus)) as env:  # it quits only after its clients, the runs
         try:
             _drain(cfg, jobs, running, failed, env)
         finally:  # interrupted (Ctrl-C, SIGTERM): stop the children; their last checkpoints stay resumable

@@ -20,13 +20,18 @@ def check_mps_available() -> None:
 
 
 @contextlib.contextmanager
-def mps_daemon(enabled: bool):
+def mps_daemon(enabled: bool, every_gpu: bool = False):
     """The environment for the child processes: under a fresh MPS daemon (pipe and log folders of its own in a
-    temp folder, so that it neither needs nor disturbs a system daemon) when enabled, else this process's."""
+    temp folder, so that it neither needs nor disturbs a system daemon) when enabled, else this process's.
+    ``every_gpu``: the daemon sees all of the machine's GPUs (no ``CUDA_VISIBLE_DEVICES``), so that a child
+    that sets ``CUDA_VISIBLE_DEVICES`` names a GPU by the machine's index (a daemon started with a subset
+    renumbers its GPUs for the clients)."""
     env = dict(os.environ)
     if not enabled:
         yield env
         return
+    if every_gpu:
+        env.pop("CUDA_VISIBLE_DEVICES", None)
     with tempfile.TemporaryDirectory() as tmp:
         env["CUDA_MPS_PIPE_DIRECTORY"], env["CUDA_MPS_LOG_DIRECTORY"] = f"{tmp}/pipe", f"{tmp}/log"
         os.makedirs(env["CUDA_MPS_PIPE_DIRECTORY"]), os.makedirs(env["CUDA_MPS_LOG_DIRECTORY"])

@@ -101,6 +101,18 @@ def test_mps_grid_starts_a_daemon_its_runs_share(tmp_path, monkeypatch, fake_mps
     pipe = calls[0].split("pipe=")[1]
     assert [c.split(" pipe=")[0] for c in calls] == ["args=-d stdin=", "args= stdin=quit"]
     assert len(envs) == 2 and all(e["CUDA_MPS_PIPE_DIRECTORY"] == pipe for e in envs)
+    # --gpus under MPS: the daemon sees every GPU (machine indices), each run the one it was given
+    fake_mps_control.write_text("")
+    envs.clear()
+    tool = fake_mps_control.parent / "bin" / "nvidia-cuda-mps-control"
+    tool.write_text(
+        f'#!/bin/sh\ncat > /dev/null; echo "visible=${{CUDA_VISIBLE_DEVICES-unset}}" >> {fake_mps_control}\n'
+    )
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,5")
+    main(["--task", "drone", "--methods", "none", "random", "--seeds", "0", "--parallel", "2", "--mps",
+          "--gpus", "0", "1", "--out", str(tmp_path / "grid_gpus"), "--iterations", "1", *TINY])  # fmt: skip
+    assert fake_mps_control.read_text().splitlines() == ["visible=unset", "visible=unset"]
+    assert [e["CUDA_VISIBLE_DEVICES"] for e in envs] == ["0", "1"]
 
 
 def test_gpus_spread_the_processes_over_the_least_busy_gpu(tmp_path, monkeypatch, capsys):
