@@ -78,6 +78,10 @@ class Task:
     """method -> metric -> (mean, std or None) as the paper reports them, shown beside ours by ``apps.report``."""
     paper_note: str = ""
     """What the paper's figures are and how they differ from ours (printed under the report's table)."""
+    diagnostics: tuple[tuple[str, str, str | None], ...] = ()
+    """(metric, column label, per) of the report's training figures over iteration windows (``apps.report
+    --windows``): each run's mean of the metric over the window, or with ``per`` (a count such as
+    ``train/episodes``) the window's sum of the metric over the sum of ``per``, a share of those."""
     seed_share: tuple[str, str] | None = None
     """(metric, column label): the report also counts the seeds whose final value is >= 0.5 (the drone: seeds
     whose policy completes the lap from at least half of the evaluation starts, the paper's success rate)."""

@@ -8,7 +8,9 @@ method (the ``--buffer`` of the run, with ablation tags), and writes to ``--out`
   task's training curves (the quadruped's terrain level and episode length) where the runs log them;
 - ``summary.json``: the same numbers, machine-readable; ``paper_order.json``: per task, whether the paper's order
   of the methods holds (see ``ordering``); ``progress.json``: the headline figure over training, mean ± std over
-  seeds at up to 8 evaluated iterations (``progress``; also a table in ``summary.md``).
+  seeds at up to 8 evaluated iterations (``progress``; also a table in ``summary.md``); ``diagnostics.json``: the
+  task's training figures (``Task.diagnostics``: training return, the ISB's share of starts, ...) over the
+  iteration windows of ``--windows``, per method the mean over seeds and its range (``diagnostics``; also tables).
 """
 
 from __future__ import annotations
@@ -38,6 +40,16 @@ class ReportConfig:
     roots: tyro.conf.Positional[list[Path]]
     """Folders searched (recursively) for run directories."""
     out: Path = Path("docs/results")
+    windows: list[int] = field(default_factory=lambda: [100, 400, 1500, 2000])
+    """Iteration windows of the training figures, as first last pairs (default: 100-400 and 1500-2000)."""
+
+
+def check_windows(windows: list[int]) -> list[tuple[int, int]]:
+    """``--windows`` as (first, last) pairs; a one-line ValueError unless pairs of 0 <= first <= last."""
+    pairs = list(zip(windows[::2], windows[1::2], strict=False))
+    if len(windows) % 2 or any(not 0 <= a <= b for a, b in pairs):
+        raise ValueError(f"--windows takes pairs of iterations first <= last, got {windows}")
+    return pairs
 
 
 @dataclass
@@ -71,7 +83,8 @@ def load_run(path: Path) -> Run | None:
     cfg = json.loads((path / "config.json").read_text())
     run = Run(path, task, method_name(cfg), int(cfg.get("seed", 0)))
     records = read_metrics(path / "metrics.jsonl")
-    for key, _ in TASKS[task].report_metrics + TASKS[task].training_curves:
+    diagnostics = [k for key, _, per in TASKS[task].diagnostics for k in (key, per) if k is not None]
+    for key in [k for k, _ in TASKS[task].report_metrics + TASKS[task].training_curves] + diagnostics:
         pts = [(r["iteration"], r[key]) for r in records if r.get(key) is not None]
         if pts:
             it, v = np.array(pts, dtype=np.float64).T
@@ -160,6 +173,73 @@ def progress(runs: list[Run]) -> dict:
                                 "n": int(np.isfinite(col).sum())} for col in vals.T]  # fmt: skip
         out[task] = {"metric": key, "iterations": iterations, "methods": methods}
     return out
+
+
+def window_figure(run: Run, key: str, per: str | None, first: int, last: int) -> float:
+    """One run's ``key`` over iterations first..last: its mean, or with ``per`` the sum of ``key`` over the sum of
+    ``per`` at the iterations that logged both; NaN where the run logged none of it there."""
+    if key not in run.curves or (per is not None and per not in run.curves):
+        return float("nan")
+    it, v = run.curves[key]
+    inside = (it >= first) & (it <= last)
+    if per is None:
+        return float(v[inside].mean()) if inside.any() else float("nan")
+    counts = dict(zip(*run.curves[per], strict=True))
+    pairs = [(x, counts[i]) for i, x in zip(it[inside], v[inside], strict=True) if i in counts]
+    total = sum(c for _, c in pairs)
+    return float(sum(x for x, _ in pairs) / total) if total > 0 else float("nan")
+
+
+def diagnostics(runs: list[Run], windows: list[tuple[int, int]]) -> dict:
+    """task -> "first-last" -> method -> metric -> {mean, min, max, n}: ``window_figure`` of every seed of the
+    method, for the task's ``Task.diagnostics``. Why a method learns faster or slower shows here before the
+    validation does (the ISB's share of starts, the rewarded steps its restarts give)."""
+    out: dict = {}
+    for task in sorted({r.task for r in runs}):
+        specs = TASKS[task].diagnostics
+        if not specs:
+            continue
+        methods = sorted({r.method for r in runs if r.task == task}, key=_order)
+        out[task] = {}
+        for first, last in windows:
+            table = {}
+            for method in methods:
+                group = [r for r in runs if r.task == task and r.method == method]
+                cells = {}
+                for key, _, per in specs:
+                    vals = np.array([window_figure(r, key, per, first, last) for r in group])
+                    vals = vals[np.isfinite(vals)]
+                    if vals.size:
+                        cells[key] = {"mean": float(vals.mean()), "min": float(vals.min()),
+                                      "max": float(vals.max()), "n": int(vals.size)}  # fmt: skip
+                table[method] = cells
+            out[task][f"{first}-{last}"] = table
+    return out
+
+
+def diagnostics_markdown(task: str, windows: dict) -> list[str]:
+    """``diagnostics``' tables of one task: mean over seeds [min, max], shares in %."""
+    specs = TASKS[task].diagnostics
+    lines = []
+    for window, table in windows.items():
+        header = "| method | " + " | ".join(label for _, label, _ in specs) + " |"
+        title = (f"Training figures over iterations {window} (each run's mean over the window, or its sum per "
+                 "ended episode; mean over seeds [min, max]):")  # fmt: skip
+        lines += [title, "", header, "|---" * (len(specs) + 1) + "|"]
+        for method, cells in table.items():
+            row = [_range_cell(cells.get(key), per is not None) for key, _, per in specs]
+            lines.append(f"| {method} | " + " | ".join(row) + " |")
+        lines.append("")
+    return lines
+
+
+def _range_cell(stats: dict | None, share: bool) -> str:
+    """``mean [min, max]`` over seeds (the mean alone for one seed or no spread; a share in %), a dash for none."""
+    if stats is None:
+        return "–"
+    scale, unit = (100.0, " %") if share else (1.0, "")
+    mean, lo, hi = (scale * stats[k] for k in ("mean", "min", "max"))
+    return f"{mean:.3g}{unit}" if stats["n"] == 1 or lo == hi else f"{mean:.3g}{unit} [{lo:.3g}, {hi:.3g}]"
 
 
 def progress_markdown(table: dict, label: str) -> list[str]:
@@ -260,13 +340,18 @@ def paper_orders(summary: dict) -> dict:
 
 
 def markdown(
-    summary: dict, images: dict[str, list[str]], orders: dict, over_training: dict | None = None
+    summary: dict,
+    images: dict[str, list[str]],
+    orders: dict,
+    over_training: dict | None = None,
+    training_figures: dict | None = None,
 ) -> str:
     """Per task: our final figures (mean ± std over seeds), the paper's beside them where it gives them, whether
-    the paper's order of the methods holds (``orders``: ``paper_orders(summary)``) and, from ``over_training``
-    (``progress(runs)``), the headline figure over training."""
+    the paper's order of the methods holds (``orders``: ``paper_orders(summary)``), from ``over_training``
+    (``progress(runs)``) the headline figure over training and from ``training_figures`` (``diagnostics``) the
+    training figures over iteration windows."""
     lines = []
-    over_training = over_training or {}
+    over_training, training_figures = over_training or {}, training_figures or {}
     for task, methods in summary.items():
         cols, paper, share = TASKS[task].report_metrics, TASKS[task].paper_results, TASKS[task].seed_share
         paper_cols = [(k, lbl) for k, lbl in cols if any(k in v for v in paper.values())]
@@ -290,6 +375,8 @@ def markdown(
         lines += ["", ordering_line(orders[task])]
         if task in over_training:
             lines += ["", *progress_markdown(over_training[task], cols[0][1])]
+        if task in training_figures:
+            lines += ["", *diagnostics_markdown(task, training_figures[task])]
         if TASKS[task].paper_note:
             lines += ["", TASKS[task].paper_note]
         lines += [""] + [f"![{task}]({name})" for name in images.get(task, [])] + [""]
@@ -298,6 +385,10 @@ def markdown(
 
 def main(argv: list[str] | None = None) -> None:
     cfg = cli(ReportConfig, argv)
+    try:
+        windows = check_windows(cfg.windows)
+    except ValueError as e:
+        sys.exit(f"error: {e}")
     runs = find_runs(cfg.roots)
     if not runs:
         sys.exit(
@@ -317,10 +408,12 @@ def main(argv: list[str] | None = None) -> None:
                 images[task].append(name)
     orders = paper_orders(summary)
     over_training = progress(runs)
-    text = markdown(summary, images, orders, over_training)
+    training_figures = diagnostics(runs, windows)
+    text = markdown(summary, images, orders, over_training, training_figures)
     write_json(cfg.out / "summary.json", summary)
     write_json(cfg.out / "progress.json", over_training)
     write_json(cfg.out / "paper_order.json", orders)
+    write_json(cfg.out / "diagnostics.json", training_figures)
     write_text(cfg.out / "summary.md", text)
     print(text)
 

@@ -110,6 +110,8 @@ DRONE = Task(
     report_metrics=(("eval/success_rate", "success rate"), ("eval/lap_time", "lap time [s]"),
                     ("eval/return", "validation return")),
     training_curves=(("train/episode_length", "training episode length [steps]"),),
+    diagnostics=(("train/episode_return", "training return", None), ("train/success_rate", "successful episodes", None),
+                 ("buffer/isb_start_fraction", "ISB starts", None)),
     paper_results={"none": {"eval/success_rate": (0.2, None)}, "cl": {"eval/success_rate": (0.9, None)}},
     paper_note="paper: Split-S, 10 seeds; its success rate is the share of seeds whose policy completes a lap "
                "(Sec. V), ours the share of evaluation envs (the mean over seeds of it); 'seeds completing the lap' "

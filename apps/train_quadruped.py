@@ -135,6 +135,11 @@ QUADRUPED = Task(
     report_metrics=(("eval/return", "Overall"), ("eval/return_easy", "Easy"), ("eval/return_hard", "Hard")),
     training_curves=(("env/terrain_level", "mean terrain level"),
                      ("train/episode_length", "episode length [steps]")),
+    diagnostics=(("train/episode_return", "training return", None),
+                 ("train/rewarded_step_share", "rewarded steps", None),
+                 ("buffer/isb_start_fraction", "ISB starts", None), ("buffer/filter_kept", "V's filter kept", None),
+                 ("env/off_field", "off field / ended", "train/episodes"),
+                 ("train/nonfinite_resets", "diverged / ended", "train/episodes")),
     paper_results=PAPER_TABLE_I,
     paper_note="paper: Table I, mean ± std over 5 seeds at iteration 2000. Our validation sums the dt-scaled reward "
                "over 20 s episodes, so the absolute scale differs; compare ratios and the order of the methods.",

@@ -166,3 +166,38 @@ def test_over_training_skips_a_task_without_its_headline_figure_and_a_nan_vanill
             Run(Path("c"), "quadruped", "cl", 0, {"eval/return": (its, its)})]  # fmt: skip
     lines = progress_markdown(progress(runs)["quadruped"], "Overall")
     assert lines[-1] == "| cl | 100.000 | 200.000 | – |"  # against a NaN Vanilla: no ratio
+
+
+def test_training_figures_over_iteration_windows(tmp_path):
+    """--windows 1 5 6 10: each run's window mean (or its sum per ended episode), then mean [min, max] over the
+    seeds; a figure a method never logs (Vanilla's ISB starts) is a dash; bad windows are a one-line error."""
+    for seed, scale, off_from in ((0, 1.0, 6), (1, 2.0, 99)):
+        d = tmp_path / f"cl_s{seed}"
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps({"seed": seed, "isb": {"buffer": "cl"}}))
+        rows = [{"iteration": i, "train/episode_return": scale * i, "train/episodes": 2.0 * scale,
+                 "env/off_field": float(i >= off_from), "buffer/isb_start_fraction": 0.8}
+                for i in range(1, 11)]  # fmt: skip
+        rows[-1]["eval/return"] = 1.0
+        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    d = tmp_path / "none_s0"
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps({"seed": 0, "isb": {"buffer": "none"}}))
+    rows = [{"iteration": i, "train/episode_return": 1.0} for i in range(1, 11)] + [
+        {"iteration": 10, "eval/return": 1.0}
+    ]
+    (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    out = tmp_path / "report"
+    main([str(tmp_path), "--out", str(out), "--windows", "1", "5", "6", "10"])
+    figures = json.loads((out / "diagnostics.json").read_text())["quadruped"]
+    early, late = figures["1-5"]["cl"], figures["6-10"]["cl"]
+    assert early["train/episode_return"] == {"mean": 4.5, "min": 3.0, "max": 6.0, "n": 2}  # means 3 and 6
+    assert late["env/off_field"]["mean"] == pytest.approx(0.25)  # 5 of 10 ended episodes, 0 of 20
+    assert early["env/off_field"]["max"] == 0.0 and "buffer/isb_start_fraction" not in figures["1-5"]["none"]
+    md = (out / "summary.md").read_text()
+    assert "Training figures over iterations 6-10" in md
+    assert "| cl | 4.5 [3, 6] | – | 0.8 | – | 0 % | – |" in md
+    assert "| none | 1 | – | – | – | – | – |" in md
+    for bad in (["5", "1"], ["1", "5", "6"], ["-1", "3"]):
+        with pytest.raises(SystemExit, match="--windows takes pairs"):
+            main([str(tmp_path), "--out", str(out), "--windows", *bad])
