@@ -17,7 +17,7 @@ import torch
 
 from buffer.cl_step import CLStep, padded_length
 from buffer.contrastive import Projection, Segments, contrastive_loss, draw_segments, mine, value_improvement
-from buffer.kmeans import SEEDINGS, KMeansGraphs
+from buffer.kmeans import SEEDINGS, KMeansGraphs, cluster_counts
 from buffer.restarts import Restarts
 from buffer.strategies import CLUSTERING, SelectionContext, Strategy, select
 from buffer.visited import RolloutVisits, VisitedStates, VisitFilter
@@ -27,7 +27,7 @@ from learn.hooks import RunnerHooks
 from learn.io import atomic_write_bytes
 from learn.ppo import PPO
 from learn.storage import RolloutStorage
-from sim.protocol import RewardTerms, StatePositions, VecEnv, supports
+from sim.protocol import RewardTerms, StateGroups, StatePositions, VecEnv, supports
 
 
 @dataclass(kw_only=True)
@@ -177,6 +177,13 @@ def restart_counts(
     return torch.stack([dones.sum(), restarted.sum() + (dones[-1] & from_isb_now).sum()])
 
 
+def group_shares(groups: torch.Tensor, picked: torch.Tensor, n_groups: int) -> torch.Tensor:
+    """(2, n_groups): the shares of V's states (``groups`` (M,), each state's group index) and of the picked ones
+    (``picked``: indices into V, repeats counted) in every group, without a host sync."""
+    visited = cluster_counts(groups, n_groups).float() / max(groups.numel(), 1)
+    return torch.stack([visited, cluster_counts(groups[picked], n_groups).float() / max(picked.numel(), 1)])
+
+
 def visit_filter(cfg: BufferConfig) -> VisitFilter:
     """The filter of V that the settings ``cfg`` describe."""
     return VisitFilter(
@@ -234,6 +241,9 @@ class InitialStateBuffer(RunnerHooks):
         which the pack steps (kept current by every member's ``_set_isb``)."""
         self._timing: dict[str, float] = {}
         self._kmeans_iterations: int | None = None  # Lloyd iterations of the latest selection's clustering
+        self._group_shares: torch.Tensor | None = (
+            None  # (2, G): V's and the latest picks' shares per state group
+        )
         self._last_rollout = (0, 0)  # (episodes ended, of which restarted from the ISB) in the latest rollout
         self._filter_stats = [0.0, 0.0]  # the latest rollout's mean filter reward and share of states V kept
         self._cl_time = 0.0
@@ -354,6 +364,9 @@ class InitialStateBuffer(RunnerHooks):
         self.centers, self._kmeans_iterations = ctx.centers, ctx.kmeans_iterations
         self.selected_obs = v.obs[idx]
         chosen = v.states[idx]
+        if supports(self.env, StateGroups):  # read with the iteration's other figures (no host sync here)
+            groups = self.env.state_groups(v.states[: v.size])
+            self._group_shares = group_shares(groups, idx, len(self.env.state_group_names))
         if self.cfg.isb_mode == "replace":
             self._set_isb(chosen, labels)
         else:
@@ -466,6 +479,10 @@ class InitialStateBuffer(RunnerHooks):
         }
         if self._kmeans_iterations is not None:
             out["buffer/kmeans_iterations"] = float(self._kmeans_iterations)
+        if self._group_shares is not None:
+            visited, picked = self._group_shares.tolist()
+            for name, v, p in zip(self.env.state_group_names, visited, picked, strict=True):
+                out[f"buffer/visited_share/{name}"], out[f"buffer/isb_share/{name}"] = v, p
         if self.projection is not None:
             out["buffer/cl_train_s"] = self._cl_time
             if self._cl_loss:

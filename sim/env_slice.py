@@ -75,8 +75,8 @@ class EnvSlice:
             return self.base.reward_terms[self.sl]
         if name == "log_metrics":  # the block's own figures
             return functools.partial(self.base.log_metrics, self.sl)
-        if name in ("reward_term_names", "episode_metrics", "positions", "scene", "graph_safe_step", "warp_device",
-                    "graph_recording"):  # fmt: skip
+        if name in ("reward_term_names", "episode_metrics", "positions", "state_group_names", "state_groups", "scene",
+                    "graph_safe_step", "warp_device", "graph_recording"):  # fmt: skip
             return getattr(self.base, name)
         raise AttributeError(f"{type(self).__name__} has no attribute {name!r}")
 

@@ -131,6 +131,17 @@ class StatePositions(Protocol):
         ...
 
 
+class StateGroups(Protocol):
+    """Named groups of captured states, e.g. the terrain type under a robot (without it: the ISB logs no shares
+    of its picks per group)."""
+
+    state_group_names: tuple[str, ...]
+
+    def state_groups(self, states: torch.Tensor) -> torch.Tensor:
+        """(M, state_dim) captured states -> (M,) int64 index into ``state_group_names``."""
+        ...
+
+
 class Scene(Protocol):
     """Static geometry for recordings (without it: a recording shows no scene)."""
 

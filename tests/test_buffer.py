@@ -60,6 +60,16 @@ def test_restart_counts_hand_computed():
     ]
 
 
+def test_group_shares_of_v_and_of_the_picks():
+    """V's states and the picked ones (a state picked twice counts twice) per group, as shares; an empty group
+    is 0."""
+    from buffer.isb import group_shares
+
+    groups = torch.tensor([0, 0, 1, 3, 3, 3])
+    shares = group_shares(groups, torch.tensor([5, 5, 0]), 4)
+    torch.testing.assert_close(shares, torch.tensor([[2 / 6, 1 / 6, 0.0, 3 / 6], [1 / 3, 0.0, 0.0, 2 / 3]]))
+
+
 def test_fifo_wraps_around_and_keeps_newest():
     v = VisitedStates(10, 3, 3, 2, "cpu", VisitFilter())
     v.insert(rollout(4, 2, offset=0.0))  # 8 entries

@@ -163,6 +163,7 @@ def test_an_env_block_has_its_batched_envs_capabilities_on_any_python(env):
         P.Scene,
         P.GraphSafeStep,
         P.Stateful,
+        P.StateGroups,
     ):
         assert P.supports(block, cap), cap.__name__
     with pytest.raises(AttributeError):
@@ -177,6 +178,19 @@ def test_an_env_block_has_its_batched_envs_capabilities_on_any_python(env):
     assert (
         not P.supports(EnvSlice(bare, 0, 2), P.RewardTerms) and reward_term_names(EnvSlice(bare, 0, 2)) == ()
     )
+
+
+def test_a_states_group_is_the_terrain_type_under_its_base(env):
+    """Each env moved to its tile's centre is in that tile's type; one moved past the terrain's edge is on the
+    border; an env block groups its states the same way."""
+    assert env.state_group_names == (*TYPES, "border")
+    s = env.capture()
+    for e in range(4):
+        row, col = (e // len(TYPES)) % 2, e % len(TYPES)
+        s[e, 0:2] = torch.as_tensor(env.terrain.tile_center(row, col)[:2])
+    s[3, 0] = -1.0  # x < 0: beyond the border
+    assert env.state_groups(s).tolist() == [0, 1, 0, 2]
+    assert EnvSlice(env, 1, 3).state_groups(s[1:3]).tolist() == [1, 0]
 
 
 def yawed_state(env, e: int, yaw: float, lin_vel_world) -> torch.Tensor:
@@ -432,6 +446,9 @@ def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
         assert act.shape == (2, K.NUM_JOINTS)
     if buffer == "cl":
         assert last["buffer/visited"] > 0
+        for share in ("visited_share", "isb_share"):  # the terrain under V's states and under the ISB's picks
+            shares = [last[f"buffer/{share}/{name}"] for name in (*TYPES, "border")]
+            assert min(shares) >= 0 and sum(shares) == pytest.approx(1.0), shares
         store = RrdReader(str(out / "train.rrd")).stream().collect()
         mesh = column(store, "/scene/terrain", "Mesh3D:vertex_positions")
         assert len(mesh[None]) == 330 * 330  # (16 m + 2 x 25 m border) a side at 0.1 m, every 2nd sample

@@ -79,6 +79,22 @@ def test_discrete_obstacles_heights(terrain):
     assert levels <= allowed and len(levels) > 2
 
 
+def test_the_type_under_a_point_is_its_tiles_column_and_the_border_around_them(terrain):
+    """World x runs along the rows (difficulty), y along the columns (types); off the tiles, or at a non-finite
+    position, the point is on the border (index len(types))."""
+    import torch
+
+    cols = len(terrain.cfg.types)
+    centres = torch.as_tensor(terrain.tile_centers()[..., :2].reshape(-1, 2))
+    assert terrain.type_under(centres).tolist() == list(range(cols)) * terrain.cfg.num_rows
+    b, side = terrain.cfg.border_size, terrain.cfg.tile_size
+    corners = torch.tensor([[b + 0.01, b + 0.01], [b + 5 * side - 0.01, b + cols * side - 0.01]])
+    assert terrain.type_under(corners).tolist() == [0, cols - 1]
+    off = torch.tensor([[b - 0.01, b + 1.0], [b + 1.0, b - 0.01], [b + 5 * side + 0.01, b + 1.0],
+                        [b + 1.0, b + cols * side + 0.01], [float("nan"), b + 1.0], [float("inf"), 0.0]])  # fmt: skip
+    assert terrain.type_under(off).tolist() == [cols] * 6
+
+
 def test_unknown_terrain_type_is_rejected():
     with pytest.raises(ValueError, match="unknown terrain type"):
         generate_terrain(TerrainConfig(types=("flat", "lava")))

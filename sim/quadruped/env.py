@@ -703,6 +703,16 @@ class QuadrupedEnv(WarpVecEnv):
         """Base positions [m] of captured states (M, state_dim) -> (M, 3)."""
         return states[:, K.S_Q : K.S_Q + 3]
 
+    @property
+    def state_group_names(self) -> tuple[str, ...]:
+        """The groups of ``state_groups``: the terrain types, then "border" (off the tiles)."""
+        return (*self.terrain.cfg.types, "border")
+
+    def state_groups(self, states: torch.Tensor) -> torch.Tensor:
+        """The terrain type under each captured state's base (M,), an index into ``state_group_names``: where the
+        ISB's picks stand against V's states (``buffer.isb``)."""
+        return self.terrain.type_under(self.positions(states)[:, :2])
+
     def scene(self) -> dict:
         """Static geometry for visualisation: the terrain as a triangle mesh coloured by height."""
         return {"mesh": self.terrain.mesh()}

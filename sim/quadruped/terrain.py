@@ -118,6 +118,17 @@ class Terrain:
         rows, cols = self.cfg.num_rows, len(self.cfg.types)
         return np.array([(b + rows * p / 2) * hs, (b + cols * p / 2) * hs], dtype=np.float32)
 
+    def type_under(self, xy):
+        """(M, 2) world x, y [m] (a torch tensor) -> (M,) int64: the column, i.e. the index into ``cfg.types``, of
+        the tile under each point, ``len(cfg.types)`` off the tiles (the border, or a non-finite position)."""
+        import torch
+
+        p, b, hs = self.tile_pixels, self.border_pixels, self.cfg.horizontal_scale
+        tile = torch.nan_to_num(torch.floor((xy / hs - b) / p), nan=-1.0, posinf=-1.0, neginf=-1.0).long()
+        rows, cols = self.cfg.num_rows, len(self.cfg.types)
+        inside = (tile[:, 0] >= 0) & (tile[:, 0] < rows) & (tile[:, 1] >= 0) & (tile[:, 1] < cols)
+        return torch.where(inside, tile[:, 1], torch.full_like(tile[:, 1], cols))
+
     def add_to_builder(self, builder) -> None:
         """Add the field to a ``newton.ModelBuilder`` (with SolverMuJoCo's custom attributes registered) as one
         heightfield shape shared by all worlds, ``ground_depth`` deep, placed so that sample (i, j) sits at world
