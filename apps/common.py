@@ -72,6 +72,9 @@ class Task:
     """Progress-bar label -> metric."""
     report_metrics: tuple[tuple[str, str], ...] = ()
     """(metric, column label) of the report's final table, the paper's figures first."""
+    report_groups: tuple[tuple[str, str], ...] = ()
+    """(metric, column label) of a second table of final validation figures, one per group of evaluation envs
+    (the quadruped: per terrain type), where a run logs them."""
     training_curves: tuple[tuple[str, str], ...] = ()
     """(metric, axis label) of per-iteration training figures the report also plots, where a run logs them."""
     paper_results: dict[str, dict[str, tuple[float, float | None]]] = field(default_factory=dict)

@@ -84,7 +84,8 @@ def load_run(path: Path) -> Run | None:
     run = Run(path, task, method_name(cfg), int(cfg.get("seed", 0)))
     records = read_metrics(path / "metrics.jsonl")
     diagnostics = [k for key, _, per in TASKS[task].diagnostics for k in (key, per) if k is not None]
-    for key in [k for k, _ in TASKS[task].report_metrics + TASKS[task].training_curves] + diagnostics:
+    tables = TASKS[task].report_metrics + TASKS[task].report_groups + TASKS[task].training_curves
+    for key in [k for k, _ in tables] + diagnostics:
         pts = [(r["iteration"], r[key]) for r in records if r.get(key) is not None]
         if pts:
             it, v = np.array(pts, dtype=np.float64).T
@@ -117,8 +118,11 @@ def summarise(runs: list[Run]) -> dict:
     for r in runs:
         groups[(r.task, r.method)].append(r)
     for (task, method), group in sorted(groups.items(), key=lambda kv: (kv[0][0], _order(kv[0][1]))):
-        for key, _ in TASKS[task].report_metrics:
+        group_keys = {k for k, _ in TASKS[task].report_groups}
+        for key, _ in TASKS[task].report_metrics + TASKS[task].report_groups:
             finals = [r.curves[key] for r in group if key in r.curves]
+            if not finals and key in group_keys:  # a group of evaluation envs these runs do not have
+                continue
             vals = np.array([v[-1] for _, v in finals])
             vals = vals[np.isfinite(vals)]
             out[task][method][key] = {
@@ -334,6 +338,11 @@ def _cell(mean: float, std: float | None) -> str:
     return f"{mean:.3f}" if std is None else f"{mean:.3f} ± {std:.3f}"
 
 
+def _seed_cell(stat: dict) -> str:
+    """``summarise``'s figure of a method as ``_cell``: one seed has no spread, its figure alone, not "± 0.000"."""
+    return _cell(stat["mean"], stat["std"] if stat["n"] > 1 else None)
+
+
 def paper_orders(summary: dict) -> dict:
     """task -> ``ordering`` of its methods on the task's first report metric (the paper's headline figure)."""
     return {task: ordering(methods, TASKS[task].report_metrics[0][0]) for task, methods in summary.items()}
@@ -364,8 +373,7 @@ def markdown(
             "|---" * (len(header) + 1) + "|",
         ]
         for method, stats in methods.items():
-            # one seed has no spread: its figure alone, not "± 0.000"
-            cells = [_cell(stats[k]["mean"], stats[k]["std"] if stats[k]["n"] > 1 else None) for k, _ in cols]
+            cells = [_seed_cell(stats[k]) for k, _ in cols]
             if share:
                 cells.append(f"{stats['seed_share']['k']} / {stats['seed_share']['n']}")
             first = stats[cols[0][0]]
@@ -373,6 +381,14 @@ def markdown(
             cells += [_cell(*paper[method][k]) if k in paper.get(method, {}) else "–" for k, _ in paper_cols]
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
         lines += ["", ordering_line(orders[task])]
+        groups = [(k, lbl) for k, lbl in TASKS[task].report_groups if any(k in s for s in methods.values())]
+        if groups:
+            header = "| method | " + " | ".join(lbl for _, lbl in groups) + " |"
+            title = "Validation per group of evaluation envs at the last evaluation (mean ± std over seeds):"
+            lines += ["", title, "", header, "|---" * (len(groups) + 1) + "|"]
+            for method, stats in methods.items():
+                cells = [_seed_cell(stats[k]) if k in stats else "–" for k, _ in groups]
+                lines.append(f"| {method} | " + " | ".join(cells) + " |")
         if task in over_training:
             lines += ["", *progress_markdown(over_training[task], cols[0][1])]
         if task in training_figures:

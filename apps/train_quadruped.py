@@ -20,7 +20,7 @@ from apps.common import RunSettings, Task, train, train_main, validate_common
 from buffer.isb import BufferConfig
 from learn.ppo import PPOConfig
 from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
-from sim.quadruped.terrain import generate_terrain
+from sim.quadruped.terrain import TERRAIN_TYPES, generate_terrain
 
 GPU_NUM_ENVS, CPU_NUM_ENVS = 1024, 16
 
@@ -133,6 +133,7 @@ QUADRUPED = Task(
     make_play_env=make_play_env, owns=lambda data: "track" not in data,
     progress_keys={"easy": "eval/return_easy", "hard": "eval/return_hard", "isb": "buffer/isb_start_fraction"},
     report_metrics=(("eval/return", "Overall"), ("eval/return_easy", "Easy"), ("eval/return_hard", "Hard")),
+    report_groups=tuple((f"eval/return_{kind}", kind.replace("_", " ")) for kind in TERRAIN_TYPES),
     training_curves=(("env/terrain_level", "mean terrain level"),
                      ("train/episode_length", "episode length [steps]")),
     diagnostics=(("train/episode_return", "training return", None),

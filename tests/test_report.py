@@ -201,3 +201,24 @@ def test_training_figures_over_iteration_windows(tmp_path):
     for bad in (["5", "1"], ["1", "5", "6"], ["-1", "3"]):
         with pytest.raises(SystemExit, match="--windows takes pairs"):
             main([str(tmp_path), "--out", str(out), "--windows", *bad])
+
+
+def test_validation_per_terrain_type_beside_the_table(tmp_path):
+    """The quadruped's per-group validation figures (eval/return_<type>) as a second table, only the types some
+    run logged, mean ± std over seeds; a method without the figure gets a dash."""
+    for seed, stairs in enumerate((4.0, 6.0)):
+        fake_run(
+            tmp_path,
+            f"cl_{seed}",
+            "quadruped",
+            "cl",
+            seed,
+            {"eval/return": 9.0, "eval/return_stairs_up": stairs},
+        )
+    fake_run(tmp_path, "none_0", "quadruped", "none", 0, {"eval/return": 8.0})
+    out = tmp_path / "report"
+    main([str(tmp_path), "--out", str(out)])
+    md = (out / "summary.md").read_text()
+    assert "| method | stairs up |" in md and "| cl | 5.000 ± 1.000 |" in md and "| none | – |" in md
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["quadruped"]["cl"]["eval/return_stairs_up"]["n"] == 2
