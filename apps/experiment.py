@@ -15,6 +15,7 @@ accumulate mode), ``obs+randomseeding`` / ``cl+randomseeding`` (k-means seeded a
 
 from __future__ import annotations
 
+import itertools
 import signal
 import subprocess
 import sys
@@ -63,7 +64,8 @@ class ExperimentConfig:
     gpus: list[int] = field(default_factory=list)
     """GPUs of this machine to spread the processes over: each process starts on the one that runs the fewest
     of them, as its only visible GPU (``CUDA_VISIBLE_DEVICES``), so a run's ``--device cuda:0`` is that GPU. With
-    ``--pack`` the packs are the processes (``--runs`` of 6 in packs of 3 on ``--gpus 0 1``: one pack per GPU).
+    ``--pack`` the packs are the processes (``--runs`` of 6 in packs of 3 on ``--gpus 0 1``: one pack per GPU);
+    ``--parallel`` below the number of GPUs leaves some idle.
     Indices as ``nvidia-smi`` numbers the GPUs (with ``--mps`` the daemon sees them all). Empty: the processes
     inherit this one's visible GPUs."""
     mps: bool = False
@@ -161,6 +163,11 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
         raise ValueError(f"seeds must be distinct and >= 0, got {cfg.seeds}")
     if cfg.gpus and (min(cfg.gpus) < 0 or len(set(cfg.gpus)) != len(cfg.gpus)):
         raise ValueError(f"--gpus must be distinct GPU indices >= 0, got {cfg.gpus}")
+    devices = [b for a, b in itertools.pairwise(extra) if a == "--device"]
+    if cfg.gpus and any(d.startswith("cuda:") and d != "cuda:0" for d in devices):
+        raise ValueError(
+            f"--gpus shows each process one GPU, as cuda:0: its runs take --device cuda:0, got {devices}"
+        )
     pairs = grid_runs(cfg)
     check_methods([method for method, _ in pairs])
     if cfg.mps:
@@ -234,7 +241,12 @@ def _drain(cfg: ExperimentConfig, jobs: list, running: list, failed: list[str], 
             log_path.parent.mkdir(parents=True, exist_ok=True)
             log = open(log_path, "a")  # noqa: SIM115 -- owned by the child process
             gpu = least_busy_gpu(cfg.gpus, [g for *_, g in running]) if cfg.gpus else None
-            child_env = env if gpu is None else {**env, "CUDA_VISIBLE_DEVICES": str(gpu)}
+            # nvidia-smi's numbering (by PCI bus), not CUDA's default (fastest first)
+            child_env = (
+                env
+                if gpu is None
+                else {**env, "CUDA_VISIBLE_DEVICES": str(gpu), "CUDA_DEVICE_ORDER": "PCI_BUS_ID"}
+            )
             if gpu is not None:
                 print(f"{name}: on GPU {gpu}", flush=True)
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=child_env)

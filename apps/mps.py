@@ -32,6 +32,7 @@ def mps_daemon(enabled: bool, every_gpu: bool = False):
         return
     if every_gpu:
         env.pop("CUDA_VISIBLE_DEVICES", None)
+        env["CUDA_DEVICE_ORDER"] = "PCI_BUS_ID"  # the machine's (nvidia-smi's) numbering, as the runs use it
     with tempfile.TemporaryDirectory() as tmp:
         env["CUDA_MPS_PIPE_DIRECTORY"], env["CUDA_MPS_LOG_DIRECTORY"] = f"{tmp}/pipe", f"{tmp}/log"
         os.makedirs(env["CUDA_MPS_PIPE_DIRECTORY"]), os.makedirs(env["CUDA_MPS_LOG_DIRECTORY"])

@@ -181,15 +181,22 @@ def progress(runs: list[Run]) -> dict:
 
 def window_figure(run: Run, key: str, per: str | None, first: int, last: int) -> float:
     """One run's ``key`` over iterations first..last: its mean, or with ``per`` the sum of ``key`` over the sum of
-    ``per`` at the iterations that logged both; NaN where the run logged none of it there."""
+    ``per`` at the iterations that logged both (non-finite values left out); NaN where the run logged none of it
+    there, or did not train to ``last`` (a part of the window is not the window)."""
     if key not in run.curves or (per is not None and per not in run.curves):
         return float("nan")
     it, v = run.curves[key]
-    inside = (it >= first) & (it <= last)
+    inside = (it >= first) & (it <= last) & np.isfinite(v)
+    if it.max() < last or not inside.any():
+        return float("nan")
     if per is None:
-        return float(v[inside].mean()) if inside.any() else float("nan")
+        return float(v[inside].mean())
     counts = dict(zip(*run.curves[per], strict=True))
-    pairs = [(x, counts[i]) for i, x in zip(it[inside], v[inside], strict=True) if i in counts]
+    pairs = [
+        (x, counts[i])
+        for i, x in zip(it[inside], v[inside], strict=True)
+        if np.isfinite(counts.get(i, np.nan))
+    ]
     total = sum(c for _, c in pairs)
     return float(sum(x for x, _ in pairs) / total) if total > 0 else float("nan")
 
@@ -222,7 +229,7 @@ def diagnostics(runs: list[Run], windows: list[tuple[int, int]]) -> dict:
 
 
 def diagnostics_markdown(task: str, windows: dict) -> list[str]:
-    """``diagnostics``' tables of one task: mean over seeds [min, max], shares in %."""
+    """``diagnostics``' tables of one task: mean over seeds [min, max], a figure per ended episode in %."""
     specs = TASKS[task].diagnostics
     lines = []
     for window, table in windows.items():

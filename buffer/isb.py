@@ -241,9 +241,7 @@ class InitialStateBuffer(RunnerHooks):
         which the pack steps (kept current by every member's ``_set_isb``)."""
         self._timing: dict[str, float] = {}
         self._kmeans_iterations: int | None = None  # Lloyd iterations of the latest selection's clustering
-        self._group_shares: torch.Tensor | None = (
-            None  # (2, G): V's and the latest picks' shares per state group
-        )
+        self._group_shares: torch.Tensor | None = None  # (2, G): V's, the latest picks' shares per group
         self._last_rollout = (0, 0)  # (episodes ended, of which restarted from the ISB) in the latest rollout
         self._filter_stats = [0.0, 0.0]  # the latest rollout's mean filter reward and share of states V kept
         self._cl_time = 0.0

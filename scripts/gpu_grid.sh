@@ -5,7 +5,8 @@
 # the same warm machine resumes them with nothing lost (a finished run is skipped).
 #   [GRID_TASK=quadruped] [GRID_METHODS="none random obs cl"] [GRID_SEEDS="0"] [GRID_RUNS="random_s0 none_s1" (these
 #   runs instead of methods x seeds)] [GRID_PARALLEL=#runs]
-#   [GRID_GPUS="0 1" (spread the processes over these GPUs; default: every GPU nvidia-smi lists, when more than one)]
+#   [GRID_GPUS="0 1" (spread the processes over these GPUs; default with GRID_DEVICE=cuda:0: every GPU, where there
+#   are several: those of CUDA_VISIBLE_DEVICES, else nvidia-smi's)]
 #   [GRID_PACK=1 (runs per process, apps.train_pack)] [GRID_ITERATIONS=2000] [GRID_ARGS="--eval-every 250 --save-every 100" (empty: no flags)] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
 #   [GRID_EXPERIMENT_ARGS="--no-interleave-updates" (more apps.experiment flags)]
 #   [GPU_CACHE_DIR=DIR] [GRID_FERRY_IN=DIR] [GRID_FERRY_OUT=1] [GRID_FERRY_WORK=/tmp/gpu/ferry] scripts/gpu_grid.sh SECONDS
@@ -40,18 +41,28 @@ if [ -n "${GRID_RUNS:-}" ]; then
 else
   selection="--methods $methods --seeds $seeds"; n_runs=$(( $(wc -w <<< "$methods") * $(wc -w <<< "$seeds") ))
 fi
-if [ -z "${GRID_GPUS+set}" ]; then  # a machine of several GPUs: the processes (packs) spread over all of them
-  n_gpus=$(nvidia-smi -L 2> /dev/null | grep -c '^GPU')
-  if [ "$n_gpus" -gt 1 ]; then GRID_GPUS=$(seq -s ' ' 0 $((n_gpus - 1))); fi
+state=$grid.detached
+# a machine of several GPUs: the processes (packs) spread over all of them (those CUDA_VISIBLE_DEVICES names, where
+# set), as nvidia-smi numbers them; a detached grid keeps the GPUs it was started with (its command names them)
+if [ -z "${GRID_GPUS+set}" ] && [ "${GRID_DEVICE:-cuda:0}" = cuda:0 ]; then
+  if [ -n "${GRID_DETACH:-}" ] && [ -f "$state/gpus" ]; then
+    GRID_GPUS=$(cat "$state/gpus")
+  elif [ -n "${CUDA_VISIBLE_DEVICES:-}" ]; then
+    [ "$(tr ',' ' ' <<< "$CUDA_VISIBLE_DEVICES" | wc -w)" -gt 1 ] && GRID_GPUS=$(tr ',' ' ' <<< "$CUDA_VISIBLE_DEVICES")
+  else
+    n_gpus=$(nvidia-smi -L 2> /dev/null | grep -c '^GPU')
+    if [ "$n_gpus" -gt 1 ]; then GRID_GPUS=$(seq -s ' ' 0 $((n_gpus - 1))); fi
+  fi
 fi
 mps=--mps
 command -v nvidia-cuda-mps-control > /dev/null || { mps=; echo "MPS: no nvidia-cuda-mps-control, runs take turns"; }
-echo "grid: $task, methods [$methods], seeds [$seeds], ${GRID_PARALLEL:-$n_runs} at a time${GRID_GPUS:+ on GPUs [$GRID_GPUS]}, ${budget}s, into $grid"
+echo "grid: $task, methods [$methods], seeds [$seeds], ${GRID_PARALLEL:-$n_runs} at a time" \
+  "${GRID_GPUS:+on GPUs [$GRID_GPUS] }${budget}s, into $grid"
 # shellcheck disable=SC2086  # word lists
 experiment=(python -m apps.experiment --task "$task" $selection --iterations "${GRID_ITERATIONS:-2000}"
-  --parallel "${GRID_PARALLEL:-$n_runs}" --pack "${GRID_PACK:-1}" ${GRID_GPUS:+--gpus $GRID_GPUS} $mps ${GRID_EXPERIMENT_ARGS:-} --out "$grid" --
+  --parallel "${GRID_PARALLEL:-$n_runs}" --pack "${GRID_PACK:-1}" ${GRID_GPUS:+--gpus $GRID_GPUS} $mps
+  ${GRID_EXPERIMENT_ARGS:-} --out "$grid" --
   --device "${GRID_DEVICE:-cuda:0}" --no-progress ${GRID_ARGS---eval-every 250 --save-every 100})
-state=$grid.detached
 detached_command="${experiment[*]} ${GRID_DETACH:-}"  # what a detached grid is started with and attached by
 started_at() { sed 's/.*) //' "/proc/$1/stat" 2> /dev/null | cut -d' ' -f20; }  # its start, ticks after boot
 # alive: the leader of the detached grid runs, and its pid was not reused (the start time recorded beside it)
@@ -75,7 +86,8 @@ elif alive || [ -f "$state/rc" ]; then
 else
   if [ -f "$state/pid" ]; then echo "grid: the detached grid vanished without an exit status; starting it again"; fi
   mkdir -p "$state" && rm -f "$state/rc" "$state/pid" "$state/pid_start" && touch "$state/log" &&
-    date -u +%T > "$state/started" && echo "$detached_command" > "$state/command"
+    date -u +%T > "$state/started" && echo "$detached_command" > "$state/command" &&
+    echo "${GRID_GPUS:-}" > "$state/gpus"
   [ -f "$state/printed" ] || echo 0 > "$state/printed"  # a restarted grid's log goes on after the vanished one's
   # the session's leader writes its pid, and the grid's exit status where a later call finds them
   setsid bash -c 'echo $$ > "$1/pid"; "${@:2}"; echo $? > "$1/rc"' _ "$state" timeout -k 40 "$GRID_DETACH" \

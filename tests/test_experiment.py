@@ -123,7 +123,7 @@ def test_gpus_spread_the_processes_over_the_least_busy_gpu(tmp_path, monkeypatch
     assert experiment.least_busy_gpu([0, 1], []) == 0
     assert experiment.least_busy_gpu([0, 1], [0]) == 1
     assert experiment.least_busy_gpu([3, 1], [3, 1, 1]) == 3
-    visible = []
+    visible, orders = [], []
 
     class Finished:
         returncode = 0
@@ -133,6 +133,7 @@ def test_gpus_spread_the_processes_over_the_least_busy_gpu(tmp_path, monkeypatch
 
     def popen(cmd, *args, env=None, **kwargs):
         visible.append(env.get("CUDA_VISIBLE_DEVICES"))
+        orders.append(env.get("CUDA_DEVICE_ORDER"))
         return Finished()
 
     monkeypatch.setattr(experiment.subprocess, "Popen", popen)
@@ -140,7 +141,7 @@ def test_gpus_spread_the_processes_over_the_least_busy_gpu(tmp_path, monkeypatch
     grid = ["--task", "drone", "--methods", "none", "random", "cl", "--seeds", "0", "--parallel", "3",
             "--iterations", "1"]  # fmt: skip
     main([*grid, "--gpus", "0", "1", "--out", str(tmp_path / "a"), *TINY])
-    assert visible == ["0", "1", "0"]
+    assert visible == ["0", "1", "0"] and orders == ["PCI_BUS_ID"] * 3  # numbered as nvidia-smi numbers them
     out = capsys.readouterr().out
     assert "processes spread over GPUs 0, 1" in out and "cl_s0: on GPU 0" in out
     visible.clear()
@@ -148,6 +149,8 @@ def test_gpus_spread_the_processes_over_the_least_busy_gpu(tmp_path, monkeypatch
     assert visible == ["7", "7", "7"]
     with pytest.raises(SystemExit, match="--gpus must be distinct GPU indices"):
         main([*grid, "--gpus", "0", "0", "--out", str(tmp_path / "c")])
+    with pytest.raises(SystemExit, match="its runs take --device cuda:0"):  # each sees its one GPU as cuda:0
+        main([*grid, "--gpus", "0", "1", "--out", str(tmp_path / "d"), "--", "--device", "cuda:1"])
 
 
 def test_mps_without_the_driver_tools_is_a_one_line_error(tmp_path, monkeypatch):

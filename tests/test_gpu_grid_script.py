@@ -55,19 +55,35 @@ def test_the_time_limit_stops_the_grid_and_the_ferry_carries_it_to_the_next_mach
 
 def test_a_machine_of_several_gpus_spreads_the_packs_over_all_of_them(tmp_path):
     """Where nvidia-smi lists two GPUs the grid's processes spread over both (apps.experiment --gpus 0 1), unless
-    GRID_GPUS names others; a dry run shows it without training."""
+    GRID_GPUS names others, CUDA_VISIBLE_DEVICES gave the call some, or the runs name a device of their own; a
+    dry run shows it without training."""
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
     smi = bin_dir / "nvidia-smi"
     smi.write_text("#!/bin/sh\necho 'GPU 0: NVIDIA H100 (UUID: a)'\necho 'GPU 1: NVIDIA H100 (UUID: b)'\n")
     smi.chmod(0o755)
     path = f"{bin_dir}{os.pathsep}{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"
-    log = _grid(tmp_path, "out1", "grid1", 5, PATH=path, GRID_EXPERIMENT_ARGS="--dry-run")
+    dry = {
+        "PATH": path,
+        "GRID_EXPERIMENT_ARGS": "--dry-run",
+        "GRID_DEVICE": "cuda:0",
+        "CUDA_VISIBLE_DEVICES": "",
+    }
+    log = _grid(tmp_path, "out1", "grid1", 5, **dry)
     assert "processes spread over GPUs 0, 1" in log, log
-    log = _grid(tmp_path, "out2", "grid2", 5, PATH=path, GRID_EXPERIMENT_ARGS="--dry-run", GRID_GPUS="1")
+    log = _grid(tmp_path, "out2", "grid2", 5, **dry, GRID_GPUS="1")
     assert "processes spread over GPUs 1\n" in log, log
-    log = _grid(tmp_path, "out3", "grid3", 5, GRID_EXPERIMENT_ARGS="--dry-run")  # no nvidia-smi: no --gpus
-    assert "--gpus" not in log and "spread over" not in log, log
+    log = _grid(tmp_path, "out3", "grid3", 5, **{**dry, "CUDA_VISIBLE_DEVICES": "2,3"})
+    assert "processes spread over GPUs 2, 3" in log, log  # the GPUs this machine gave the call
+    for one in (
+        {"GRID_DEVICE": "cuda:1"},
+        {"CUDA_VISIBLE_DEVICES": "3"},
+    ):  # a device of its own: nothing to spread
+        log = _grid(tmp_path, "out4", "grid4", 5, **{**dry, **one})
+        assert "spread over" not in log, log
+    smi.write_text("#!/bin/sh\nexit 1\n")  # a machine without GPUs, or its tool failing
+    log = _grid(tmp_path, "out5", "grid5", 5, **dry)
+    assert "spread over" not in log, log
 
 
 def test_a_detached_grid_runs_on_between_calls_and_a_vanished_one_resumes(tmp_path):

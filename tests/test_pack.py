@@ -188,6 +188,8 @@ def test_packed_quadruped_runs_equal_the_runs_alone(tmp_path):
                "--device", "cpu", "--no-progress", "--", *QUAD_FLAGS])  # fmt: skip
     for name in runs:
         _same_run(tmp_path / "alone" / name, tmp_path / "packed" / name)
+    last = read_metrics(tmp_path / "packed" / "random_s1" / "metrics.jsonl")[-1]  # compared above, alone too
+    assert sum(last[f"buffer/isb_share/{t}"] for t in ("flat", "rough_slope", "border")) == pytest.approx(1.0)
 
 
 def _pack(task_name, out, runs, flags, iterations=6, interleave=True):

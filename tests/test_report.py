@@ -222,3 +222,17 @@ def test_validation_per_terrain_type_beside_the_table(tmp_path):
     assert "| method | stairs up |" in md and "| cl | 5.000 ± 1.000 |" in md and "| none | – |" in md
     summary = json.loads((out / "summary.json").read_text())
     assert summary["quadruped"]["cl"]["eval/return_stairs_up"]["n"] == 2
+
+
+def test_a_window_figure_leaves_out_non_finite_values_and_runs_that_stopped_short():
+    import numpy as np
+
+    from apps.report import Run, window_figure
+
+    it = np.arange(1.0, 11.0)
+    run = Run(Path("r"), "quadruped", "cl", 0, curves={"a": (it, np.where(it == 3, np.nan, it)),
+                                                        "n": (it, np.where(it == 4, np.inf, 2.0))})  # fmt: skip
+    assert window_figure(run, "a", None, 1, 5) == pytest.approx((1 + 2 + 4 + 5) / 4)
+    assert window_figure(run, "a", "n", 1, 5) == pytest.approx((1 + 2 + 5) / 6)  # iteration 4's count is inf
+    assert np.isnan(window_figure(run, "a", None, 6, 11))  # the run ended at 10: not the whole window
+    assert np.isnan(window_figure(run, "missing", None, 1, 5))

@@ -88,11 +88,13 @@ def test_the_type_under_a_point_is_its_tiles_column_and_the_border_around_them(t
     centres = torch.as_tensor(terrain.tile_centers()[..., :2].reshape(-1, 2))
     assert terrain.type_under(centres).tolist() == list(range(cols)) * terrain.cfg.num_rows
     b, side = terrain.cfg.border_size, terrain.cfg.tile_size
-    corners = torch.tensor([[b + 0.01, b + 0.01], [b + 5 * side - 0.01, b + cols * side - 0.01]])
+    rows = terrain.cfg.num_rows
+    corners = torch.tensor([[b + 0.01, b + 0.01], [b + rows * side - 0.01, b + cols * side - 0.01]])
     assert terrain.type_under(corners).tolist() == [0, cols - 1]
-    off = torch.tensor([[b - 0.01, b + 1.0], [b + 1.0, b - 0.01], [b + 5 * side + 0.01, b + 1.0],
-                        [b + 1.0, b + cols * side + 0.01], [float("nan"), b + 1.0], [float("inf"), 0.0]])  # fmt: skip
-    assert terrain.type_under(off).tolist() == [cols] * 6
+    off = torch.tensor([[b - 0.01, b + 1.0], [b + 1.0, b - 0.01], [b + rows * side + 0.01, b + 1.0],
+                        [b + 1.0, b + cols * side + 0.01], [float("nan"), b + 1.0], [float("inf"), 0.0],
+                        [1e30, 1e30]])  # fmt: skip
+    assert terrain.type_under(off).tolist() == [cols] * 7
 
 
 def test_unknown_terrain_type_is_rejected():

@@ -124,7 +124,8 @@ class Terrain:
         import torch
 
         p, b, hs = self.tile_pixels, self.border_pixels, self.cfg.horizontal_scale
-        tile = torch.nan_to_num(torch.floor((xy / hs - b) / p), nan=-1.0, posinf=-1.0, neginf=-1.0).long()
+        tile = torch.floor((xy / hs - b) / p)
+        tile = torch.nan_to_num(tile, nan=-1.0, posinf=-1.0, neginf=-1.0).clamp(-1.0, 1e6).long()
         rows, cols = self.cfg.num_rows, len(self.cfg.types)
         inside = (tile[:, 0] >= 0) & (tile[:, 0] < rows) & (tile[:, 1] >= 0) & (tile[:, 1] < cols)
         return torch.where(inside, tile[:, 1], torch.full_like(tile[:, 1], cols))
