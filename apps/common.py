@@ -14,7 +14,7 @@ from apps.mps import apply_blocking_sync
 from buffer.isb import InitialStateBuffer, validate_buffer
 from learn import distributed
 from learn.config import parse_cli, save_config, to_dict
-from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT, OnPolicyRunner, RunnerConfig
+from learn.runner import CHECKPOINT, POLICY_ONLY, PREVIOUS_CHECKPOINT, OnPolicyRunner, RunnerConfig
 from learn.stop import STOPPED_EXIT_CODE
 from sim.protocol import resolve_device
 
@@ -121,6 +121,10 @@ def validate_common(cfg: Any, num_envs: int) -> None:
         (cfg.resume / n).exists() for n in (CHECKPOINT, PREVIOUS_CHECKPOINT)
     ):
         raise ValueError(f"no checkpoint to resume from in {cfg.resume}")
+    if cfg.resume is not None and (cfg.resume / POLICY_ONLY).exists():
+        raise ValueError(
+            f"{cfg.resume} holds only a policy (apps.policies): it plays and exports, it cannot resume"
+        )
 
 
 def resolve_run(cfg: Any, task: Task) -> str:

@@ -31,6 +31,8 @@ ACTION_SEED_OFFSET = 1_000_003
 """The action generator's seed is the run's seed plus this (apart from the other generators' streams)."""
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
+POLICY_ONLY = "POLICY_ONLY"
+"""Marker file of a run folder whose checkpoint holds only the policy (``apps.policies``): it plays, not resumes."""
 
 
 @dataclass(kw_only=True)
@@ -312,6 +314,10 @@ class OnPolicyRunner:
 
     def load(self, ck: dict) -> None:
         """Restore everything ``save`` wrote, so that training continues exactly (CPU, fixed seed)."""
+        if ck.get("policy_only"):
+            raise ValueError(
+                "the checkpoint holds only the policy (apps.policies): it plays, it does not resume"
+            )
         self.iteration = self.saved_iteration = int(ck["iteration"])
         self.policy.load_state_dict(ck["policy"])
         self.ppo.load_optimizer(ck["optimizer"], ck["learning_rate"])

@@ -28,7 +28,10 @@
 # grid command (runs, flags, GRID_DETACH) differs from the detached grid's is refused, as is a plain call while
 # it runs; its leader's pid counts as alive only with the start time recorded for it (a reused pid does not).
 # Back in $OUT: grid_runs.tgz (config.json and metrics.jsonl of every run; unpack it under docs/data/ and run
-# python -m apps.report on that folder), grid_logs.tgz (the runs' train.log), the experiment's stdout below.
+# python -m apps.report on that folder), grid_logs.tgz (the runs' train.log), the experiment's stdout below;
+# with GRID_POLICIES_OUT=1 also grid_policies.tgz.partNN, every run's policy alone (apps.policies: ~2 MB a
+# quadruped run; here `cat grid_policies.tgz.part* | tar xz -C .gpu/policies` gives runs that apps.play,
+# apps.export and apps.probe_quadruped --policy take).
 set -u
 budget=${1:-450}
 source "$(dirname "$0")/gpu_env.sh"
@@ -130,6 +133,10 @@ bring_back() {  # tarball $1 of the files under the grid folder matching the pat
 bring_back grid_runs.tgz "*/config.json" "*/metrics.jsonl"
 bring_back grid_logs.tgz "*/train.log" packs
 if [ "${GRID_CACHE_OUT:-0}" = 1 ]; then gpu_cache_out; fi
+if [ "${GRID_POLICIES_OUT:-0}" = 1 ]; then  # every run's policy alone (apps.policies), in parts of <= 15 MiB
+  mkdir -p /tmp/gpu && python -m apps.policies "$grid" /tmp/gpu/grid_policies.tgz &&
+    split -b 15M -d /tmp/gpu/grid_policies.tgz "$out/grid_policies.tgz.part"
+fi
 if [ "${GRID_FERRY_OUT:-0}" = 1 ] && [ "$rc" = running ]; then
   echo "ferry: not while the detached grid writes its checkpoints; in a call after it ended"
 elif [ "${GRID_FERRY_OUT:-0}" = 1 ]; then  # as many parts as fit beside $out's files; the rest in later calls

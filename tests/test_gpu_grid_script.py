@@ -5,6 +5,7 @@ unpacks the parts and resumes every run where it stopped; a detached grid (GRID_
 import os
 import subprocess
 import sys
+import tarfile
 import time
 from pathlib import Path
 
@@ -27,7 +28,8 @@ def _grid(tmp_path: Path, out: str, grid: str, seconds: int, **extra: str) -> st
 
 
 def test_the_time_limit_stops_the_grid_and_the_ferry_carries_it_to_the_next_machine(tmp_path):
-    log = _grid(tmp_path, "out1", "grid1", 30, GRID_FERRY_OUT="1", GRID_FERRY_WORK=str(tmp_path / "ferry"))
+    log = _grid(tmp_path, "out1", "grid1", 30, GRID_FERRY_OUT="1", GRID_FERRY_WORK=str(tmp_path / "ferry"),
+                GRID_POLICIES_OUT="1")  # fmt: skip
     assert "grid: stopped at the time limit" in log
     summary = next(line for line in log.splitlines() if line.startswith("cl_s0: iteration"))
     assert all(
@@ -41,6 +43,9 @@ def test_the_time_limit_stops_the_grid_and_the_ferry_carries_it_to_the_next_mach
         stopped[name] = len(done)
     back = sorted(p.name for p in (tmp_path / "out1").iterdir())
     assert "grid_runs.tgz" in back and any(p.startswith("ferry_") for p in back), back
+    assert "grid_policies.tgz.part00" in back, back  # the runs' policies alone, beside the ferry's parts
+    with tarfile.open(tmp_path / "out1" / "grid_policies.tgz.part00") as tar:
+        assert {"none_s0/POLICY_ONLY", "cl_s0/checkpoint.pt"} <= set(tar.getnames())
     log = _grid(tmp_path, "out2", "grid2", 15, GRID_FERRY_IN=str(tmp_path / "out1"),
                 GRID_EXPERIMENT_ARGS="--no-interleave-updates")  # fmt: skip
     packs = [p.read_text() for p in (tmp_path / "grid1" / "packs").glob("*.log")]
