@@ -9,12 +9,14 @@ a GPU minute is spent on them.
 ``--policy RUN_DIR`` acts with a trained quadruped run's policy instead (stochastic actions, as in training). The
 probe then also says which states the ISB's reward filter (the paper's: >= 15 steps into the episode, accumulated
 unclipped reward >= 0) lets into V and how fast their velocity commands are against the dropped ones': a filter
-that prefers slow commands is why an ISB restart draws a new command (``--env.restore-keeps-command``).
+that prefers slow commands is why an ISB restart draws a new command (``--env.restore-keeps-command``), and per
+terrain type how much of it the filter keeps (``filter_kept_share_<type>``, ``_border`` off the tiles).
 
 ``--select random obs`` then runs those ISB strategies on that V (every state the filter kept, no FIFO limit) as
 the buffer would after a rollout, ``--select-draws`` times, and says where their picks stand: their median
 distance from the middle of the tiles (where the training robots spawn) against V's, and the share of distinct
-states among them (the Obs-Buffer takes the N/K nearest states of every centre, so a state may serve several).
+states among them (the Obs-Buffer takes the N/K nearest states of every centre, so a state may serve several),
+and the terrain under V's states and under the picks (``v_share_<type>``, ``select_<method>_share_<type>``).
 ``obs+randomseeding`` is the Obs-Buffer with its k-means seeded at random, as the authors' code seeds it.
 """
 
@@ -96,12 +98,17 @@ def kept_by_filter(steps: torch.Tensor, acc: torch.Tensor) -> torch.Tensor:
     return paper_filter().passes(steps, acc, torch.ones_like(steps, dtype=torch.bool))
 
 
-def filter_figures(speed: torch.Tensor, steps: torch.Tensor, acc: torch.Tensor) -> dict[str, float]:
+def filter_figures(
+    speed: torch.Tensor, steps: torch.Tensor, acc: torch.Tensor, groups: torch.Tensor | None = None,
+    names: tuple[str, ...] = (),
+) -> dict[str, float]:  # fmt: skip
     """What the paper's quadruped filter (``apps.train_quadruped.quadruped_buffer``, applied as V applies it:
     ``buffer.visited.VisitFilter.passes``) makes of the states of a run, from each state's planar command speed
     [m/s], steps since its episode start and unclipped reward accumulated before it (tensors of one shape):
     ``filter_kept_share`` of the states old enough to be considered, and the mean command speed of those states
-    (``command_speed``), of the kept ones and of the dropped ones (NaN where there are none)."""
+    (``command_speed``), of the kept ones and of the dropped ones (NaN where there are none). With ``groups``
+    (each state's index into ``names``, e.g. the terrain type under it): ``filter_kept_share_<name>`` per group,
+    whether the filter keeps some terrain's states less than others (NaN for a group without such states)."""
     old = steps >= paper_filter().min_steps_since_start
     kept = kept_by_filter(steps, acc)
     dropped = old & ~kept
@@ -109,26 +116,36 @@ def filter_figures(speed: torch.Tensor, steps: torch.Tensor, acc: torch.Tensor) 
     def mean(mask: torch.Tensor) -> float:
         return float(speed[mask].mean()) if bool(mask.any()) else float("nan")
 
-    return {
+    out = {
         "filter_kept_share": int(kept.sum()) / max(int(old.sum()), 1),
         "command_speed": mean(old),
         "command_speed_kept": mean(kept),
         "command_speed_dropped": mean(dropped),
     }
+    for g, name in enumerate(names):
+        considered = int((old & (groups == g)).sum())
+        out[f"filter_kept_share_{name}"] = (
+            int((kept & (groups == g)).sum()) / considered if considered else float("nan")
+        )
+    return out
 
 
 def selection_figures(
-    obs: torch.Tensor, planar: torch.Tensor, middle: torch.Tensor, cfg: ProbeConfig, isb_size: int = 256
-) -> dict[str, float]:
+    obs: torch.Tensor, planar: torch.Tensor, middle: torch.Tensor, cfg: ProbeConfig, isb_size: int = 256,
+    groups: torch.Tensor | None = None, names: tuple[str, ...] = (),
+) -> dict[str, float]:  # fmt: skip
     """Where the ``cfg.select`` strategies' picks from V stand: V's observations ``obs`` (M, O) and base positions
     ``planar`` (M, 2) [m]; ``middle`` (2,) the middle of the tiles. ``v_distance_m`` and ``v_distance_p90_m``:
     V's median and 90th percentile distance from the middle; per method ``select_<method>_distance_m`` and
     ``select_<method>_distance_p90_m`` (the same over the pooled picks of ``cfg.select_draws`` selections of
     N = ``isb_size`` states: whether a strategy favours the far states, its tail, that a new episode may take
     off the field) and ``select_<method>_unique_share`` (the share of distinct states among each selection's
-    picks)."""
+    picks). With ``groups`` (each V state's index into ``names``): ``v_share_<name>`` and
+    ``select_<method>_share_<name>``, the shares of V and of the pooled picks in every group
+    (``buffer.isb.group_shares``, as training logs them)."""
     from apps.train_quadruped import quadruped_buffer
-    from buffer.isb import selection_context
+    from buffer.isb import group_shares, selection_context
+    from buffer.kmeans import cluster_counts
     from buffer.strategies import select
 
     distance = (planar - middle).norm(dim=1)
@@ -136,10 +153,13 @@ def selection_figures(
     nan = float("nan")
     out = {"v_states": m, "v_distance_m": float(distance.median()) if m else nan,
            "v_distance_p90_m": float(distance.quantile(0.9)) if m else nan}  # fmt: skip
+    if groups is not None:
+        shares = (cluster_counts(groups, len(names)).float() / max(m, 1)).tolist()
+        out.update({f"v_share_{n}": share for n, share in zip(names, shares, strict=True)})
     for method in cfg.select:
         strategy, _, tag = method.partition("+")
         if m < isb_size:  # the ISB selects once V holds N states
-            for figure in ("distance_m", "distance_p90_m", "unique_share"):
+            for figure in ("distance_m", "distance_p90_m", "unique_share", *(f"share_{n}" for n in names)):
                 out[f"select_{method}_{figure}"] = nan
             continue
         isb_cfg = dataclasses.replace(
@@ -153,6 +173,9 @@ def selection_figures(
         out[f"select_{method}_distance_m"] = float(distance[idx].median())
         out[f"select_{method}_distance_p90_m"] = float(distance[idx].quantile(0.9))
         out[f"select_{method}_unique_share"] = sum(p.unique().numel() for p in picks) / idx.numel()
+        if groups is not None:
+            shares = group_shares(groups, idx, len(names))[1].tolist()
+            out.update({f"select_{method}_share_{n}": s for n, s in zip(names, shares, strict=True)})
     return out
 
 
@@ -177,13 +200,16 @@ def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[s
     # per step, of every env's state: its command speed, the unclipped reward it earns, whether its episode began
     speeds, unclipped, episode_starts = [], [], []
     observed, planar = [], []  # for --select: what V would hold of every state
+    groups = []  # the terrain type under every state (sim.protocol.StateGroups)
     with torch.no_grad():
         for _ in range(cfg.steps):
             speeds.append(env.planar_command().norm(dim=1))
             episode_starts.append(starts)
+            state = env.capture()
+            groups.append(env.state_groups(state))
             if cfg.select:
                 observed.append(obs.clone())
-                planar.append(env.positions(env.capture())[:, :2])
+                planar.append(env.positions(state)[:, :2])
             if policy is None:
                 noise = torch.randn(env.num_envs, env.num_actions, generator=gen, device=env.device)
                 actions = cfg.init_std * noise
@@ -205,12 +231,13 @@ def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[s
         "nonfinite": int(nonfinite),
         "rewarded_share": int(rewarded) / n,
         "knee_contact_share": int(knee_contact) / n,
-        **filter_figures(torch.stack(speeds), steps, acc),
+        **filter_figures(torch.stack(speeds), steps, acc, torch.stack(groups), env.state_group_names),
     }
     if cfg.select:
         kept = kept_by_filter(steps, acc)
         middle = torch.as_tensor(env.terrain.tiles_middle(), device=env.device)
-        out.update(selection_figures(torch.stack(observed)[kept], torch.stack(planar)[kept], middle, cfg))
+        out.update(selection_figures(torch.stack(observed)[kept], torch.stack(planar)[kept], middle, cfg,
+                                     groups=torch.stack(groups)[kept], names=env.state_group_names))  # fmt: skip
     return out
 
 

@@ -347,6 +347,8 @@ def probe_trained_policy(run_dir, capsys):
                 "--env.terrain.types", *TYPES])  # fmt: skip
     got = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert got["env_steps"] == 80 and 0.0 <= got["filter_kept_share"] <= 1.0
+    per_type = [got[f"filter_kept_share_{t}"] for t in (*TYPES, "border")]
+    assert all(np.isnan(v) or 0.0 <= v <= 1.0 for v in per_type) and not np.isnan(per_type[0]), per_type
     share, parts = got["filter_kept_share"], (got["command_speed_kept"], got["command_speed_dropped"])
     expected = sum(w * v for w, v in zip((share, 1 - share), parts, strict=True) if w > 0)
     assert got["command_speed"] == pytest.approx(expected, rel=1e-5)
@@ -394,6 +396,25 @@ def test_the_probe_says_where_a_selection_picks_from_v():
     assert same["select_obs_distance_m"] == pytest.approx(2.5) == same["select_random_distance_m"]
     assert same["select_obs+randomseeding_distance_m"] == pytest.approx(2.5)
     assert same["select_obs_distance_p90_m"] == pytest.approx(2.5) == same["v_distance_p90_m"]
+    groups = torch.arange(m) % 3  # each V state's group: the random picks' shares are those of its draws'
+    split = selection_figures(obs, planar, middle, cfg, groups=groups, names=("a", "b", "c"))
+    assert [split[f"v_share_{n}"] for n in "abc"] == [pytest.approx(1 / 3)] * 3
+    want = torch.bincount(groups[torch.cat(draws)], minlength=3) / 512
+    assert [split[f"select_random_share_{n}"] for n in "abc"] == pytest.approx(want.tolist())
+    assert sum(split[f"select_obs_share_{n}"] for n in "abc") == pytest.approx(1.0)
+
+
+def test_the_filter_keeps_per_group_what_it_keeps_of_the_old_enough_states():
+    """``filter_figures`` per group: of the states >= 15 steps into their episode, the share with an accumulated
+    reward >= 0 (the paper's filter); a group without such states is NaN."""
+    from apps.probe_quadruped import filter_figures
+
+    steps, acc = torch.tensor([20, 20, 20, 20, 5]), torch.tensor([1.0, -1.0, 1.0, 1.0, 1.0])
+    got = filter_figures(torch.ones(5), steps, acc, torch.tensor([0, 0, 1, 1, 2]), ("a", "b", "c"))
+    assert got["filter_kept_share"] == 0.75 and got["filter_kept_share_a"] == 0.5
+    assert got["filter_kept_share_b"] == 1.0 and np.isnan(
+        got["filter_kept_share_c"]
+    )  # its state is 5 steps in
 
 
 @pytest.mark.parametrize("buffer", ["none", "cl"])
