@@ -42,6 +42,9 @@ class ReportConfig:
     out: Path = Path("docs/results")
     windows: list[int] = field(default_factory=lambda: [100, 400, 1500, 2000])
     """Iteration windows of the training figures, as first last pairs (default: 100-400 and 1500-2000)."""
+    over_training: list[str] = field(default_factory=list)
+    """More metrics over training, each as a table like the headline figure's (e.g. ``eval/return_stairs_up``),
+    in summary.md and ``progress_more.json``."""
 
 
 def check_windows(windows: list[int]) -> list[tuple[int, int]]:
@@ -77,7 +80,7 @@ def method_name(cfg: dict) -> str:
     return name
 
 
-def load_run(path: Path) -> Run | None:
+def load_run(path: Path, extra: tuple[str, ...] = ()) -> Run | None:
     """A run directory's task, method, seed and evaluated curves; None when it has no evaluation yet."""
     task = task_of_run(path).name
     cfg = json.loads((path / "config.json").read_text())
@@ -85,7 +88,7 @@ def load_run(path: Path) -> Run | None:
     records = read_metrics(path / "metrics.jsonl")
     diagnostics = [k for key, _, per in TASKS[task].diagnostics for k in (key, per) if k is not None]
     tables = TASKS[task].report_metrics + TASKS[task].report_groups + TASKS[task].training_curves
-    for key in [k for k, _ in tables] + diagnostics:
+    for key in [k for k, _ in tables] + diagnostics + list(extra):
         pts = [(r["iteration"], r[key]) for r in records if r.get(key) is not None]
         if pts:
             it, v = np.array(pts, dtype=np.float64).T
@@ -94,13 +97,14 @@ def load_run(path: Path) -> Run | None:
     return run if evaluated else None
 
 
-def find_runs(roots: list[Path]) -> list[Run]:
+def find_runs(roots: list[Path], extra: tuple[str, ...] = ()) -> list[Run]:
+    """Every evaluated run under ``roots``, with the task's report curves and the metrics ``extra``."""
     runs = []
     for root in roots:
         for cfg in sorted(Path(root).rglob("config.json")):
             if (
                 metrics_file(cfg.parent / "metrics.jsonl") is not None
-                and (run := load_run(cfg.parent)) is not None
+                and (run := load_run(cfg.parent, extra)) is not None
             ):
                 runs.append(run)
     return runs
@@ -153,13 +157,14 @@ PROGRESS_COLUMNS = 8
 """At most this many evaluated iterations in ``progress``'s table (evenly spread, the last one always)."""
 
 
-def progress(runs: list[Run]) -> dict:
+def progress(runs: list[Run], metric: str | None = None) -> dict:
     """task -> {"metric", "iterations", "methods": method -> [{mean, std, n}, ...]}: the headline metric (the
-    task's first report metric) over training, mean ± std over the seeds at the iterations every run of the task
-    evaluated, at most ``PROGRESS_COLUMNS`` of them -- how fast each method learns, beside ``summarise``'s end."""
+    task's first report metric; or ``metric``) over training, mean ± std over the seeds at the iterations every
+    run of the task logged it, at most ``PROGRESS_COLUMNS`` of them -- how fast each method learns, beside
+    ``summarise``'s end."""
     out = {}
     for task in sorted({r.task for r in runs}):
-        key = TASKS[task].report_metrics[0][0]
+        key = metric or TASKS[task].report_metrics[0][0]
         curves = [(r.method, r.curves[key]) for r in runs if r.task == task and key in r.curves]
         if not curves:
             continue
@@ -361,13 +366,15 @@ def markdown(
     orders: dict,
     over_training: dict | None = None,
     training_figures: dict | None = None,
+    more_over_training: dict | None = None,
 ) -> str:
     """Per task: our final figures (mean ± std over seeds), the paper's beside them where it gives them, whether
     the paper's order of the methods holds (``orders``: ``paper_orders(summary)``), from ``over_training``
     (``progress(runs)``) the headline figure over training and from ``training_figures`` (``diagnostics``) the
-    training figures over iteration windows."""
+    training figures over iteration windows; ``more_over_training``: metric -> ``progress(runs, metric)``."""
     lines = []
     over_training, training_figures = over_training or {}, training_figures or {}
+    more_over_training = more_over_training or {}
     for task, methods in summary.items():
         cols, paper, share = TASKS[task].report_metrics, TASKS[task].paper_results, TASKS[task].seed_share
         paper_cols = [(k, lbl) for k, lbl in cols if any(k in v for v in paper.values())]
@@ -398,6 +405,10 @@ def markdown(
                 lines.append(f"| {method} | " + " | ".join(cells) + " |")
         if task in over_training:
             lines += ["", *progress_markdown(over_training[task], cols[0][1])]
+        labels = dict(TASKS[task].report_metrics + TASKS[task].report_groups)
+        for metric, tables in more_over_training.items():
+            if task in tables:
+                lines += ["", *progress_markdown(tables[task], labels.get(metric, metric))]
         if task in training_figures:
             lines += ["", *diagnostics_markdown(task, training_figures[task])]
         if TASKS[task].paper_note:
@@ -412,7 +423,7 @@ def main(argv: list[str] | None = None) -> None:
         windows = check_windows(cfg.windows)
     except ValueError as e:
         sys.exit(f"error: {e}")
-    runs = find_runs(cfg.roots)
+    runs = find_runs(cfg.roots, tuple(cfg.over_training))
     if not runs:
         sys.exit(
             f"error: no evaluated runs (config.json + metrics.jsonl[.gz]) under {', '.join(map(str, cfg.roots))}"
@@ -432,11 +443,14 @@ def main(argv: list[str] | None = None) -> None:
     orders = paper_orders(summary)
     over_training = progress(runs)
     training_figures = diagnostics(runs, windows)
-    text = markdown(summary, images, orders, over_training, training_figures)
+    more = {metric: progress(runs, metric) for metric in cfg.over_training}
+    text = markdown(summary, images, orders, over_training, training_figures, more)
     write_json(cfg.out / "summary.json", summary)
     write_json(cfg.out / "progress.json", over_training)
     write_json(cfg.out / "paper_order.json", orders)
     write_json(cfg.out / "diagnostics.json", training_figures)
+    if more:
+        write_json(cfg.out / "progress_more.json", more)
     write_text(cfg.out / "summary.md", text)
     print(text)
 

@@ -131,6 +131,12 @@ def test_the_headline_figure_over_training_per_method(grid, tmp_path):
     table = json.loads((out / "progress.json").read_text())["quadruped"]
     assert table["metric"] == "eval/return" and table["iterations"] == [50, 100]
     assert table["methods"]["cl"][1] == {"mean": 10.0, "std": 1.0, "n": 2}
+    assert not (out / "progress_more.json").exists()
+    main([str(grid), "--out", str(out), "--over-training", "eval/return_hard"])  # another metric, the same way
+    md = (out / "summary.md").read_text()
+    assert "Validation Hard over training" in md and "| cl | 4.500 ± 0.500 | 9.000 ± 1.000 | 2.250 |" in md
+    more = json.loads((out / "progress_more.json").read_text())["eval/return_hard"]["quadruped"]
+    assert more["metric"] == "eval/return_hard" and more["methods"]["none"][1]["mean"] == 4.0
 
 
 def test_over_training_keeps_at_most_eight_evaluations_and_the_last():
