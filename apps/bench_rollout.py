@@ -49,6 +49,10 @@ class BenchRolloutConfig:
     pack_methods: tuple[str, ...] = ("none",)
     """The pack's runs' methods, dealt in turn (``none random cl``: a pack of the drone grid's ``apps.experiment
     --pack 3``); run k is ``<method>_s<k>``."""
+    profile: Path | None = None
+    """With ``--pack-runs``: a profile of one of the pack's eager rollouts into this folder
+    (``apps.profiling.profile_pack_collect``: ``profile_pack_collect.txt``, its phases' host and device time and
+    the top ops, and ``trace_pack_collect.json.gz``), where the pack's steps spend their time beyond the physics."""
     out: Path | None = None
 
 
@@ -238,6 +242,11 @@ def bench_pack(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
         }
         sites = cleared(host_sync_sites(pack.collect))
         res["pack_collect_eager_syncs"], res["pack_collect_eager_sync_sites"] = len(sites), sites[:5]
+        if cfg.profile is not None:
+            from apps.profiling import profile_pack_collect
+
+            phases = cleared(profile_pack_collect(pack, device, cfg.profile, "pack_collect"))
+            res.update({f"pack_{k}": v for k, v in phases.items()})
         if pack.captured is not None:
             pack.captured.eager_since_key = EAGER_ROLLOUTS  # the eager rollouts above were its warm-up
             res["pack_collect_graph"] = rate(pack.captured.run)
@@ -278,6 +287,8 @@ def validate(cfg: BenchRolloutConfig) -> None:
         raise ValueError(f"need num_envs, iterations >= 1 and pack_runs >= 0, got {cfg.num_envs}, "
                          f"{cfg.iterations}, {cfg.pack_runs}")  # fmt: skip
     check_methods(cfg.pack_methods)
+    if cfg.profile is not None and cfg.pack_runs == 0:
+        raise ValueError("--profile profiles the pack's rollout: it needs --pack-runs R")
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -4,7 +4,8 @@
 steps (``PHASES``) and the buffer hooks' steps (``HOOK_PHASES``) inside named ranges and writes
 ``out_dir/profile_<label>.txt`` (each phase's host and device time, then the top ops by device time) and
 ``out_dir/trace_<label>.json.gz`` (a Chrome / Perfetto trace). Used by ``apps.bench_quadruped`` and
-``apps.bench_buffer`` (``--profile DIR``).
+``apps.bench_buffer`` (``--profile DIR``). ``profile_pack_collect(pack, ...)`` does the same for one stacked
+rollout of a pack of runs (``learn.pack``; ``PACK_PHASES``), for ``apps.bench_rollout --pack-runs R --profile``.
 """
 
 from __future__ import annotations
@@ -13,11 +14,14 @@ import contextlib
 import gzip
 import inspect
 import shutil
+import types
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
 import warp as wp
 
+from learn import rollout
 from learn.runner import OnPolicyRunner
 
 PHASES = ("rollout/act", "env/step", "rollout/observe", "rollout/returns", "rollout/end", "update")
@@ -28,6 +32,12 @@ HOOK_PHASES = ("hooks/after_rollout", "hooks/before_update", "hooks/after_grad_s
 """The buffer hooks' steps (nested in ``rollout/end`` and ``update``): the visited-state insert and the ISB
 selection (k-means), the CL-Buffer's segments and first value improvement, its projection step per PPO step."""
 
+PACK_PHASES = ("rollout/act", "env/step", "rollout/observe", "restarts/step", "restarts/flush", "rollout/returns",
+               "rollout/take")  # fmt: skip
+"""A pack's stacked rollout (``learn.pack.RunPack.collect``): the stacked policy and the states' capture, the
+batched env's step, storage and episode sums, the ISB runs' restarts and their one restore into the env, returns
+and advantages, each run's block copied into its own storage."""
+
 
 def _owners(runner: OnPolicyRunner) -> list[tuple[object, str]]:
     """(object, method) of every labelled phase, in the order of ``PHASES + HOOK_PHASES``."""
@@ -37,12 +47,29 @@ def _owners(runner: OnPolicyRunner) -> list[tuple[object, str]]:
             (hooks, "after_rollout"), (hooks, "before_update"), (hooks, "after_grad_step")]  # fmt: skip
 
 
+def _pack_phases(pack) -> list[tuple[object, str, str]]:
+    """(object or module, function, ``PACK_PHASES`` name) of a pack's phases; a phase of several owners (every
+    ISB block's restarts, every run's storage) is one name, its calls summed."""
+    return [(rollout, "act", "rollout/act"), (pack.env, "step", "env/step"), (rollout, "observe", "rollout/observe"),
+            *[(steps, "step", "restarts/step") for steps in pack.packed],
+            (pack, "_flush_restores", "restarts/flush"), (rollout, "compute_returns", "rollout/returns"),
+            *[(r.storage, "take", "rollout/take") for r in pack.runners]]  # fmt: skip
+
+
 @contextlib.contextmanager
 def labelled_phases(runner: OnPolicyRunner):
     """The phases' methods wrapped in ``torch.profiler.record_function`` ranges (instance attributes shadow the
     methods; removed on exit). A generator's range spans it from its first step to its end (the update's steps,
     ``PPO.update_steps``, which a run alone takes in one go)."""
-    owners = _owners(runner)
+    with labelled([(o, a, n) for (o, a), n in zip(_owners(runner), PHASES + HOOK_PHASES, strict=True)]):
+        yield
+
+
+@contextlib.contextmanager
+def labelled(phases: list[tuple[object, str, str]]):
+    """Each ``owner.attr`` of ``phases`` (owner, attr, name) wrapped in a ``torch.profiler.record_function`` range
+    named ``name`` for the context's length: an instance's method shadowed by an instance attribute (removed on
+    exit), a module's function replaced (put back on exit)."""
 
     def label(fn, name):
         if inspect.isgeneratorfunction(fn):
@@ -59,39 +86,61 @@ def labelled_phases(runner: OnPolicyRunner):
 
         return wrapped
 
-    for (owner, attr), name in zip(owners, PHASES + HOOK_PHASES, strict=True):
+    originals = [getattr(owner, attr) for owner, attr, _ in phases]
+    for owner, attr, name in phases:
         setattr(owner, attr, label(getattr(owner, attr), name))
     try:
         yield
     finally:
-        for owner, attr in owners:
-            delattr(owner, attr)
+        for (owner, attr, _), original in zip(phases, originals, strict=True):
+            if isinstance(owner, types.ModuleType):
+                setattr(owner, attr, original)
+            else:
+                delattr(owner, attr)
 
 
 def profile_iteration(runner: OnPolicyRunner, device: str, out_dir: Path, label: str) -> dict[str, float]:
     """One more training iteration of ``runner`` under ``torch.profiler``; writes ``profile_<label>.txt`` and
     ``trace_<label>.json.gz`` into ``out_dir``; returns each phase's host time [ms] as ``profile/<phase>_ms``
     (hook phases only where they ran)."""
+
+    def one_iteration() -> None:
+        runner.cfg.iterations = runner.iteration + 1
+        runner.learn()
+
+    with labelled_phases(runner):
+        return _profile(one_iteration, device, out_dir, label, f"one training iteration ({label})",
+                        PHASES + HOOK_PHASES, HOOK_PHASES)  # fmt: skip
+
+
+def profile_pack_collect(pack, device: str, out_dir: Path, label: str) -> dict[str, float]:
+    """One stacked rollout of ``pack`` (``RunPack.collect``: the device work a rollout graph would record) under
+    ``torch.profiler``, its ``PACK_PHASES`` labelled; files and figures as ``profile_iteration``'s."""
+    with labelled(_pack_phases(pack)):
+        return _profile(pack.collect, device, out_dir, label, f"one stacked rollout of {len(pack.runners)} runs",
+                        PACK_PHASES, ("restarts/step",))  # fmt: skip
+
+
+def _profile(fn: Callable[[], None], device: str, out_dir: Path, label: str, title: str, phases: tuple[str, ...],
+             optional: tuple[str, ...]) -> dict[str, float]:  # fmt: skip
+    """``fn()`` under ``torch.profiler``; writes ``profile_<label>.txt`` (each of ``phases``' host and device time
+    and calls, those of ``optional`` only where they ran, then the top ops) and ``trace_<label>.json.gz``."""
     activities = [torch.profiler.ProfilerActivity.CPU]
     if device.startswith("cuda"):
         activities.append(torch.profiler.ProfilerActivity.CUDA)
     out_dir.mkdir(parents=True, exist_ok=True)
-    with labelled_phases(runner), torch.profiler.profile(activities=activities) as prof:
-        runner.cfg.iterations = runner.iteration + 1
-        runner.learn()
+    with torch.profiler.profile(activities=activities) as prof:
+        fn()
         wp.synchronize_device(device)
     events = prof.key_averages()
     by_name: dict[str, list] = {}
     for e in events:  # on CUDA a range is two entries: the host's and its gpu_user_annotation (host time 0)
         by_name.setdefault(e.key, []).append(e)
-    lines = [
-        f"one training iteration ({label}) on {device}",
-        "phase: host ms, device ms (the kernels launched inside it), calls",
-    ]
+    lines = [f"{title} on {device}", "phase: host ms, device ms (the kernels launched inside it), calls"]
     res = {}
-    for name in PHASES + HOOK_PHASES:
+    for name in phases:
         found = by_name.get(name, [])
-        if not found and name in HOOK_PHASES:
+        if not found and name in optional:
             continue
         host = max((e.cpu_time_total for e in found), default=0.0) / 1e3
         dev = max((getattr(e, "device_time_total", 0.0) for e in found), default=0.0) / 1e3

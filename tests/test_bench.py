@@ -141,9 +141,9 @@ def test_bench_rollout_writes_json_and_says_why_no_graph_on_the_cpu(tmp_path):
     none to count), and the reason there is no graph."""
     from apps.bench_rollout import main
 
-    out = tmp_path / "rollout.json"
+    out, prof = tmp_path / "rollout.json", tmp_path / "prof"
     main(["--device", "cpu", "--task", "drone", "--num-envs", "8", "--iterations", "1", "--pack-runs", "3",
-          "--out", str(out)])  # fmt: skip
+          "--profile", str(prof), "--out", str(out)])  # fmt: skip
     row = json.loads(out.read_text())["results"][0]
     assert row["task"] == "drone" and row["num_envs"] == 8 and row["steps_per_rollout"] == 250
     assert (
@@ -157,8 +157,22 @@ def test_bench_rollout_writes_json_and_says_why_no_graph_on_the_cpu(tmp_path):
     # three runs in a pack: one stacked policy and bookkeeping, one noise draw per run (3 runs alone: ~138)
     assert row["pack_runs"] == 3 and row["pack_collect_eager"] > 0 and "pack_collect_graph" not in row
     assert row["launches_per_step"] < row["pack_launches_per_step"] < row["launches_per_step"] + 10
+    # the pack's profiled rollout: its phases labelled, one env step and one storage write per step (three runs'
+    # storages), no restarts in a pack without an ISB run
+    text = (prof / "profile_pack_collect.txt").read_text()
+    calls = {
+        line.split()[0]: int(line.split()[-1]) for line in text.splitlines()[2:9] if line.startswith("  ")
+    }
+    assert (
+        calls["env/step"] == calls["rollout/act"] == calls["rollout/observe"] == 250
+        and "restarts/step" not in calls
+    )
+    assert calls["rollout/take"] == 3 and calls["rollout/returns"] == 1 and calls["restarts/flush"] == 251
+    assert (prof / "trace_pack_collect.json.gz").stat().st_size > 0 and row["pack_profile/env/step_ms"] > 0
     with pytest.raises(SystemExit, match="pack_runs >= 0"):
         main(["--device", "cpu", "--pack-runs", "-1"])
+    with pytest.raises(SystemExit, match="it needs --pack-runs"):
+        main(["--device", "cpu", "--profile", str(prof)])
 
 
 def test_bench_buffer_times_each_strategy_and_profiles_the_cl_buffer(tmp_path):

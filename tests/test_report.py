@@ -132,7 +132,9 @@ def test_the_headline_figure_over_training_per_method(grid, tmp_path):
     assert table["metric"] == "eval/return" and table["iterations"] == [50, 100]
     assert table["methods"]["cl"][1] == {"mean": 10.0, "std": 1.0, "n": 2}
     assert not (out / "progress_more.json").exists()
-    main([str(grid), "--out", str(out), "--over-training", "eval/return_hard"])  # another metric, the same way
+    main(
+        [str(grid), "--out", str(out), "--over-training", "eval/return_hard"]
+    )  # another metric, the same way
     md = (out / "summary.md").read_text()
     assert "Validation Hard over training" in md and "| cl | 4.500 ± 0.500 | 9.000 ± 1.000 | 2.250 |" in md
     more = json.loads((out / "progress_more.json").read_text())["eval/return_hard"]["quadruped"]
