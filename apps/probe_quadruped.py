@@ -142,10 +142,9 @@ def selection_figures(
     off the field) and ``select_<method>_unique_share`` (the share of distinct states among each selection's
     picks). With ``groups`` (each V state's index into ``names``): ``v_share_<name>`` and
     ``select_<method>_share_<name>``, the shares of V and of the pooled picks in every group
-    (``buffer.isb.group_shares``, as training logs them)."""
+    (``buffer.isb.group_share``, as training logs them)."""
     from apps.train_quadruped import quadruped_buffer
-    from buffer.isb import group_shares, selection_context
-    from buffer.kmeans import cluster_counts
+    from buffer.isb import group_share, selection_context
     from buffer.strategies import select
 
     distance = (planar - middle).norm(dim=1)
@@ -154,7 +153,7 @@ def selection_figures(
     out = {"v_states": m, "v_distance_m": float(distance.median()) if m else nan,
            "v_distance_p90_m": float(distance.quantile(0.9)) if m else nan}  # fmt: skip
     if groups is not None:
-        shares = (cluster_counts(groups, len(names)).float() / max(m, 1)).tolist()
+        shares = group_share(groups, len(names)).tolist()
         out.update({f"v_share_{n}": share for n, share in zip(names, shares, strict=True)})
     for method in cfg.select:
         strategy, _, tag = method.partition("+")
@@ -174,7 +173,7 @@ def selection_figures(
         out[f"select_{method}_distance_p90_m"] = float(distance[idx].quantile(0.9))
         out[f"select_{method}_unique_share"] = sum(p.unique().numel() for p in picks) / idx.numel()
         if groups is not None:
-            shares = group_shares(groups, idx, len(names))[1].tolist()
+            shares = group_share(groups[idx], len(names)).tolist()
             out.update({f"select_{method}_share_{n}": s for n, s in zip(names, shares, strict=True)})
     return out
 

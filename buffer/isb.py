@@ -177,11 +177,15 @@ def restart_counts(
     return torch.stack([dones.sum(), restarted.sum() + (dones[-1] & from_isb_now).sum()])
 
 
+def group_share(groups: torch.Tensor, n_groups: int) -> torch.Tensor:
+    """(n_groups,): the share of ``groups`` (M,) group indices in each group (0 for none), without a host sync."""
+    return cluster_counts(groups, n_groups).float() / max(groups.numel(), 1)
+
+
 def group_shares(groups: torch.Tensor, picked: torch.Tensor, n_groups: int) -> torch.Tensor:
     """(2, n_groups): the shares of V's states (``groups`` (M,), each state's group index) and of the picked ones
-    (``picked``: indices into V, repeats counted) in every group, without a host sync."""
-    visited = cluster_counts(groups, n_groups).float() / max(groups.numel(), 1)
-    return torch.stack([visited, cluster_counts(groups[picked], n_groups).float() / max(picked.numel(), 1)])
+    (``picked``: indices into V, repeats counted) in every group (``group_share``)."""
+    return torch.stack([group_share(groups, n_groups), group_share(groups[picked], n_groups)])
 
 
 def visit_filter(cfg: BufferConfig) -> VisitFilter:

@@ -51,7 +51,8 @@ if [ -z "${GRID_GPUS+set}" ] && [ "${GRID_DEVICE:-cuda:0}" = cuda:0 ]; then
   if [ -n "${GRID_DETACH:-}" ] && [ -f "$state/gpus" ]; then
     GRID_GPUS=$(cat "$state/gpus")
   elif [ -n "${CUDA_VISIBLE_DEVICES:-}" ]; then
-    [ "$(tr ',' ' ' <<< "$CUDA_VISIBLE_DEVICES" | wc -w)" -gt 1 ] && GRID_GPUS=$(tr ',' ' ' <<< "$CUDA_VISIBLE_DEVICES")
+    visible=$(tr ',' ' ' <<< "$CUDA_VISIBLE_DEVICES")
+    if [ "$(wc -w <<< "$visible")" -gt 1 ]; then GRID_GPUS=$visible; fi
   else
     n_gpus=$(nvidia-smi -L 2> /dev/null | grep -c '^GPU')
     if [ "$n_gpus" -gt 1 ]; then GRID_GPUS=$(seq -s ' ' 0 $((n_gpus - 1))); fi
