@@ -52,7 +52,9 @@ class BenchRolloutConfig:
     profile: Path | None = None
     """With ``--pack-runs``: a profile of one of the pack's eager rollouts into this folder
     (``apps.profiling.profile_pack_collect``: ``profile_pack_collect.txt``, its phases' host and device time and
-    the top ops, and ``trace_pack_collect.json.gz``), where the pack's steps spend their time beyond the physics."""
+    the top ops, and ``trace_pack_collect.json.gz``), where the pack's steps spend their time beyond the physics;
+    then one whole training iteration of it (``profile_pack_iteration``: ``profile_pack_iteration.txt``, each
+    run's end of rollout, i.e. its ISB selection, and the updates apart)."""
     out: Path | None = None
 
 
@@ -243,9 +245,10 @@ def bench_pack(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
         sites = cleared(host_sync_sites(pack.collect))
         res["pack_collect_eager_syncs"], res["pack_collect_eager_sync_sites"] = len(sites), sites[:5]
         if cfg.profile is not None:
-            from apps.profiling import profile_pack_collect
+            from apps.profiling import profile_pack_collect, profile_pack_iteration
 
             phases = cleared(profile_pack_collect(pack, device, cfg.profile, "pack_collect"))
+            phases.update(profile_pack_iteration(pack, device, cfg.profile, "pack_iteration"))
             res.update({f"pack_{k}": v for k, v in phases.items()})
         if pack.captured is not None:
             pack.captured.eager_since_key = EAGER_ROLLOUTS  # the eager rollouts above were its warm-up

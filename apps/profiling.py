@@ -5,7 +5,9 @@ steps (``PHASES``) and the buffer hooks' steps (``HOOK_PHASES``) inside named ra
 ``out_dir/profile_<label>.txt`` (each phase's host and device time, then the top ops by device time) and
 ``out_dir/trace_<label>.json.gz`` (a Chrome / Perfetto trace). Used by ``apps.bench_quadruped`` and
 ``apps.bench_buffer`` (``--profile DIR``). ``profile_pack_collect(pack, ...)`` does the same for one stacked
-rollout of a pack of runs (``learn.pack``; ``PACK_PHASES``), for ``apps.bench_rollout --pack-runs R --profile``.
+rollout of a pack of runs (``learn.pack``; ``PACK_PHASES``), for ``apps.bench_rollout --pack-runs R --profile``;
+``profile_pack_iteration(pack, ...)`` one whole training iteration of a pack, each run's end of rollout (the ISB's
+selection) and the interleaved updates labelled apart (``pack_iteration_phases``).
 """
 
 from __future__ import annotations
@@ -37,6 +39,17 @@ PACK_PHASES = ("rollout/act", "env/step", "rollout/observe", "restarts/step", "r
 """A pack's stacked rollout (``learn.pack.RunPack.collect``): the stacked policy and the states' capture, the
 batched env's step, storage and episode sums, the ISB runs' restarts and their one restore into the env, returns
 and advantages, each run's block copied into its own storage."""
+
+
+def pack_iteration_phases(pack) -> tuple[str, ...]:
+    """The labelled phases of a pack's training iteration (``RunPack.learn``): its rollout, inside it the stacked
+    collect and every run's end of rollout (``end_rollout/<run>``: the ISB's insert into V and its selection, run
+    after run), then the runs' interleaved updates."""
+    return ("pack/rollout", "pack/collect", *[f"end_rollout/{_run_name(r)}" for r in pack.runners], "pack/update")
+
+
+def _run_name(runner: OnPolicyRunner) -> str:
+    return Path(runner.out_dir).name
 
 
 def _owners(runner: OnPolicyRunner) -> list[tuple[object, str]]:
@@ -119,6 +132,26 @@ def profile_pack_collect(pack, device: str, out_dir: Path, label: str) -> dict[s
     with labelled(_pack_phases(pack)):
         return _profile(pack.collect, device, out_dir, label, f"one stacked rollout of {len(pack.runners)} runs",
                         PACK_PHASES, ("restarts/step",))  # fmt: skip
+
+
+def profile_pack_iteration(pack, device: str, out_dir: Path, label: str) -> dict[str, float]:
+    """One more training iteration of ``pack`` (eager, its rollout graph set aside: a capture under the profiler
+    would fail) under ``torch.profiler``, ``pack_iteration_phases`` labelled; files and figures as
+    ``profile_iteration``'s. Where a pack's iteration goes beyond the stacked collect: each run's selection runs
+    after the one before, on the host's time (its convergence tests read the device)."""
+    names = pack_iteration_phases(pack)
+    phases = [(pack, "rollout", names[0]), (pack, "collect", names[1]),
+              *[(r, "end_rollout", n) for r, n in zip(pack.runners, names[2:-1], strict=True)],
+              (pack, "update", names[-1])]  # fmt: skip
+    captured, pack.captured = pack.captured, None
+    for runner in pack.runners:
+        runner.cfg.iterations = runner.iteration + 1
+    try:
+        with labelled(phases):
+            return _profile(pack.learn, device, out_dir, label, f"one training iteration of a pack of "
+                            f"{len(pack.runners)} runs", names, ())  # fmt: skip
+    finally:
+        pack.captured = captured
 
 
 def _profile(fn: Callable[[], None], device: str, out_dir: Path, label: str, title: str, phases: tuple[str, ...],
