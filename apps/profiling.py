@@ -45,7 +45,12 @@ def pack_iteration_phases(pack) -> tuple[str, ...]:
     """The labelled phases of a pack's training iteration (``RunPack.learn``): its rollout, inside it the stacked
     collect and every run's end of rollout (``end_rollout/<run>``: the ISB's insert into V and its selection, run
     after run), then the runs' interleaved updates."""
-    return ("pack/rollout", "pack/collect", *[f"end_rollout/{_run_name(r)}" for r in pack.runners], "pack/update")
+    return (
+        "pack/rollout",
+        "pack/collect",
+        *[f"end_rollout/{_run_name(r)}" for r in pack.runners],
+        "pack/update",
+    )
 
 
 def _run_name(runner: OnPolicyRunner) -> str:

@@ -21,8 +21,11 @@
 # GRID_DETACH=TOTAL: the grid runs on between calls, in a process session of its own (setsid: the device tool
 # ends a call's processes when it returns, except those), for at most TOTAL seconds from its start; each call
 # waits for it up to SECONDS, prints what it logged since the last call and brings back what it wrote so far. The
-# same command again attaches to it (state in GRID_OUT.detached/). So a lease starts the grid once, instead of
-# once per call (~40 s each for a quadruped pack), and a run never stops between calls. A grid that ended is not
+# same command again attaches to it (state in GRID_OUT.detached/); make that call at once: the device tool gives
+# an idle machine back ~30 s after a call ends, and the detached grid ends with it (2026-12-23: a pack of 5 lost
+# at iteration 643 of 2000 while its numbers were read between two calls; read them during the next call). So a
+# lease starts the grid once, instead of once per call (~40 s each for a quadruped pack), and a run never stops
+# between calls. A grid that ended is not
 # started again by a later call with GRID_DETACH (remove GRID_OUT.detached/ for a new one); one that vanished
 # without its exit status (the machine ended it) is started again and resumes from its checkpoints. A call whose
 # grid command (runs, flags, GRID_DETACH) differs from the detached grid's is refused, as is a plain call while
@@ -108,7 +111,8 @@ if [ -n "${GRID_DETACH:-}" ]; then
   if alive; then rc=running; else rc=$(cat "$state/rc" 2> /dev/null || echo lost); fi
 fi
 case $rc in 0) echo "grid: every run finished" ;; 124|137|143) echo "grid: stopped at the time limit" ;;
-  running) echo "grid: still running (detached), $SECONDS s into this call" ;; *) echo "grid: rc $rc" ;; esac
+  running) echo "grid: still running (detached), $SECONDS s into this call; call again at once (an idle machine goes" \
+    "back ~30 s after a call, the grid with it)" ;; *) echo "grid: rc $rc" ;; esac
 python - "$grid" <<'PY'
 import sys
 from pathlib import Path
