@@ -140,7 +140,9 @@ QUADRUPED = Task(
                  ("train/rewarded_step_share", "rewarded steps", None),
                  ("buffer/isb_start_fraction", "ISB starts", None), ("buffer/filter_kept", "V's filter kept", None),
                  ("env/off_field", "off field / ended", "train/episodes"),
-                 ("train/nonfinite_resets", "diverged / ended", "train/episodes")),
+                 ("train/nonfinite_resets", "diverged / ended", "train/episodes"),
+                 *[(f"buffer/{share}_share/{kind}", f"{who} on {kind.replace('_', ' ')}", None)
+                   for kind in ("stairs_up", "rough_slope") for share, who in (("isb", "picks"), ("visited", "V"))]),
     paper_results=PAPER_TABLE_I,
     paper_note="paper: Table I, mean ± std over 5 seeds at iteration 2000. Our validation sums the dt-scaled reward "
                "over 20 s episodes, so the absolute scale differs; compare ratios and the order of the methods.",

@@ -178,13 +178,15 @@ def test_over_training_skips_a_task_without_its_headline_figure_and_a_nan_vanill
 
 def test_training_figures_over_iteration_windows(tmp_path):
     """--windows 1 5 6 10: each run's window mean (or its sum per ended episode), then mean [min, max] over the
-    seeds; a figure a method never logs (Vanilla's ISB starts) is a dash; bad windows are a one-line error."""
+    seeds; a figure a method never logs (Vanilla's ISB starts) is a dash; the ISB's picks and V on stairs up sit
+    beside each other; bad windows are a one-line error."""
     for seed, scale, off_from in ((0, 1.0, 6), (1, 2.0, 99)):
         d = tmp_path / f"cl_s{seed}"
         d.mkdir()
         (d / "config.json").write_text(json.dumps({"seed": seed, "isb": {"buffer": "cl"}}))
         rows = [{"iteration": i, "train/episode_return": scale * i, "train/episodes": 2.0 * scale,
-                 "env/off_field": float(i >= off_from), "buffer/isb_start_fraction": 0.8}
+                 "env/off_field": float(i >= off_from), "buffer/isb_start_fraction": 0.8,
+                 "buffer/isb_share/stairs_up": 0.3 + 0.1 * seed, "buffer/visited_share/stairs_up": 0.2}
                 for i in range(1, 11)]  # fmt: skip
         rows[-1]["eval/return"] = 1.0
         (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
@@ -206,6 +208,8 @@ def test_training_figures_over_iteration_windows(tmp_path):
     assert "Training figures over iterations 6-10" in md
     assert "| cl | 4.5 [3, 6] | – | 0.8 | – | 0 % | – |" in md
     assert "| none | 1 | – | – | – | – | – |" in md
+    assert late["buffer/isb_share/stairs_up"] == pytest.approx({"mean": 0.35, "min": 0.3, "max": 0.4, "n": 2})
+    assert "| 0.35 [0.3, 0.4] | 0.2 | – | – |" in md  # picks, V on stairs up; rough slope never logged
     for bad in (["5", "1"], ["1", "5", "6"], ["-1", "3"]):
         with pytest.raises(SystemExit, match="--windows takes pairs"):
             main([str(tmp_path), "--out", str(out), "--windows", *bad])
