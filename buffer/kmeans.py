@@ -7,10 +7,16 @@ At the ISB's sizes (16 384 points, K = 64) the clustering is launch-bound on a G
 steps and a Lloyd iteration ~15 small kernels. ``KMeansGraphs`` replays both from CUDA graphs once a problem shape
 repeats (the ISB's does once V is full): the seeding as one graph, ``CHECK_EVERY`` Lloyd iterations as another,
 the convergence test read between them as the eager loop reads it.
+
+One such clustering leaves most of the GPU idle (small kernels, one after another), so a pack's clustering runs
+took turns at ~0.05 s each on an H100/H200 (docs/BENCHMARKS.md). ``kmeans_many`` runs several requests'
+(``KMeansRequest``) replayed Lloyd iterations side by side, each on a CUDA stream of its own, with the same numbers
+each gets alone.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -96,6 +102,13 @@ def kmeans(
     after ``max_iter`` Lloyd iterations. An empty cluster is re-seeded at the point farthest from its centre.
     With ``graphs`` the seeding and the Lloyd iterations run through it (the same steps; CUDA graphs where it
     captures)."""
+    x = _checked_points(x, k, seeding, spherical)
+    runs = [_lloyd(x, k, generator, max_iter, tol, spherical, graphs, seeding) for _ in range(n_init)]
+    return min(runs, key=lambda r: r.inertia)
+
+
+def _checked_points(x: torch.Tensor, k: int, seeding: str, spherical: bool) -> torch.Tensor:
+    """The points as float32 (unit norm if spherical); a one-line ValueError for a bad k, seeding or point."""
     if not 1 <= k <= x.shape[0]:
         raise ValueError(f"k-means: need 1 <= k <= number of points, got k={k}, points={x.shape[0]}")
     if seeding not in SEEDINGS:
@@ -103,10 +116,30 @@ def kmeans(
     x = x.float()
     if not bool(torch.isfinite(x).all()):  # one host sync per clustering, not per Lloyd iteration
         raise ValueError("k-means: the points contain NaN or infinite values")
-    if spherical:
-        x = torch.nn.functional.normalize(x, dim=1)
-    runs = [_lloyd(x, k, generator, max_iter, tol, spherical, graphs, seeding) for _ in range(n_init)]
-    return min(runs, key=lambda r: r.inertia)
+    return torch.nn.functional.normalize(x, dim=1) if spherical else x
+
+
+@dataclass
+class _Start:
+    """What one seeding-and-Lloyd run needs beside its problem: the points, their squared norms, the absolute
+    tolerance and ``seeding_draws``' draws."""
+
+    x: torch.Tensor
+    x_sq: torch.Tensor
+    tol_abs: float
+    u: torch.Tensor
+
+
+def _start(x: torch.Tensor, k: int, generator: torch.Generator, tol: float, seeding: str) -> _Start:
+    tol_abs = tol * x.var(0).mean().item() if x.shape[0] > 1 else 0.0
+    return _Start(x, (x * x).sum(1), tol_abs, seeding_draws(k, generator, x.device, x.shape[0], seeding))
+
+
+def _result(start: _Start, centers: torch.Tensor, iterations: int) -> KMeansResult:
+    d2 = _sq_dists(start.x, centers, start.x_sq)
+    labels = d2.argmin(1)
+    inertia = d2.gather(1, labels[:, None]).sum().item()
+    return KMeansResult(centers=centers, labels=labels, inertia=inertia, iterations=iterations)
 
 
 def _lloyd(
@@ -119,18 +152,127 @@ def _lloyd(
     graphs: KMeansGraphs | None = None,
     seeding: str = "kmeans++",
 ) -> KMeansResult:
-    x_sq = (x * x).sum(1)
-    tol_abs = tol * x.var(0).mean().item() if x.shape[0] > 1 else 0.0
-    u = seeding_draws(k, generator, x.device, x.shape[0], seeding)
+    start = _start(x, k, generator, tol, seeding)
     if graphs is not None:
-        centers, it = graphs.fit(x, u, max_iter, tol_abs, spherical)
+        centers, it = graphs.fit(x, start.u, max_iter, start.tol_abs, spherical)
     else:  # the same steps on buffers of this call's own
-        problem = _Problem(x.shape[0], x.shape[1], u, spherical, x.device)
-        centers, it = _fit(problem, x, u, max_iter, tol_abs, spherical)
-    d2 = _sq_dists(x, centers, x_sq)
-    labels = d2.argmin(1)
-    inertia = d2.gather(1, labels[:, None]).sum().item()
-    return KMeansResult(centers=centers, labels=labels, inertia=inertia, iterations=it)
+        problem = _Problem(x.shape[0], x.shape[1], start.u, spherical, x.device)
+        centers, it = _fit(problem, x, start.u, max_iter, start.tol_abs, spherical)
+    return _result(start, centers, it)
+
+
+@dataclass
+class KMeansRequest:
+    """One clustering, ``kmeans``' arguments: what a strategy asks for (``buffer.strategies.select_steps``), so that
+    a pack of runs can answer its runs' requests together (``run_many``); a run alone answers it at once
+    (``run``)."""
+
+    x: torch.Tensor
+    k: int
+    generator: torch.Generator
+    max_iter: int = 100
+    tol: float = 1e-4
+    spherical: bool = False
+    n_init: int = 1
+    graphs: KMeansGraphs | None = None
+    seeding: str = "kmeans++"
+
+    def run(self) -> KMeansResult:
+        return kmeans(self.x, self.k, self.generator, self.max_iter, self.tol, self.spherical, self.n_init,
+                      self.graphs, self.seeding)  # fmt: skip
+
+    @staticmethod
+    def run_many(requests: list[KMeansRequest]) -> list[KMeansResult]:
+        return kmeans_many(requests)
+
+
+def kmeans_many(requests: list[KMeansRequest]) -> list[KMeansResult]:
+    """Every request's ``kmeans`` result, the numbers it gets alone. The requests whose graphs are ready for their
+    problem (``KMeansGraphs.ready``: on CUDA recorded and checked, the ISB's once V is full) seed and iterate side
+    by side (``_fit_side_by_side``); the others, and all where two share a ``KMeansGraphs``, run one after
+    another."""
+    graphs = [r.graphs for r in requests if r.graphs is not None]
+    if len({id(g) for g in graphs}) < len(graphs):
+        return [r.run() for r in requests]
+    out: list[KMeansResult | None] = [None] * len(requests)
+    side: list[tuple[int, KMeansRequest, _Start]] = []
+    for i, r in enumerate(requests):
+        if r.graphs is None or r.n_init != 1:
+            out[i] = r.run()
+            continue
+        start = _start(_checked_points(r.x, r.k, r.seeding, r.spherical), r.k, r.generator, r.tol, r.seeding)
+        if r.graphs.ready(start.x, start.u, r.spherical):
+            side.append((i, r, start))
+        else:
+            centers, it = r.graphs.fit(start.x, start.u, r.max_iter, start.tol_abs, r.spherical)
+            out[i] = _result(start, centers, it)
+    problems = [r.graphs._problem_for(start.x, start.u, r.spherical) for _, r, start in side]
+    fits = _fit_side_by_side(problems, [start for *_, start in side], [r.max_iter for _, r, _ in side])
+    for (i, _, start), (centers, it) in zip(side, fits, strict=True):
+        out[i] = _result(start, centers, it)
+    return out
+
+
+_STREAMS: dict[torch.device, list[torch.cuda.Stream]] = {}
+
+
+def _side_streams(device: torch.device, n: int) -> list[torch.cuda.Stream]:
+    """n CUDA streams of ``device``, kept for later calls; none on the CPU."""
+    if device.type != "cuda":
+        return []
+    streams = _STREAMS.setdefault(device, [])
+    while len(streams) < n:
+        streams.append(torch.cuda.Stream(device))
+    return streams[:n]
+
+
+def _fit_side_by_side(
+    problems: list[_Problem], starts: list[_Start], max_iters: list[int]
+) -> list[tuple[torch.Tensor, int]]:
+    """``_fit`` of several problems at once, the (centres, iterations) ``_fit`` gives each alone: each problem's
+    seeding and ``CHECK_EVERY``-iteration blocks on a CUDA stream of its own (after the inputs' copy), the shifts of
+    a block read once every problem still iterating has queued it (each read waits for its own stream only), the
+    iterations past the last test and the centres' copies on the current stream after every stream's work. On
+    the CPU the same steps one problem after another, block by block."""
+    if not problems:
+        return []
+    device = starts[0].x.device
+    streams = _side_streams(device, len(problems))
+    main = torch.cuda.current_stream(device) if streams else None
+
+    def on(j: int):
+        return torch.cuda.stream(streams[j]) if streams else contextlib.nullcontext()
+
+    for problem, start in zip(problems, starts, strict=True):
+        problem.x.copy_(start.x)
+        problem.u.copy_(start.u)
+    for j, problem in enumerate(problems):
+        if streams:
+            streams[j].wait_stream(main)
+        with on(j):
+            problem.seed()
+    its, converged = [0] * len(problems), [False] * len(problems)
+    while block := [
+        j for j in range(len(problems)) if not converged[j] and its[j] + CHECK_EVERY <= max_iters[j]
+    ]:
+        for j in block:
+            with on(j):
+                problems[j].iterate()
+            its[j] += CHECK_EVERY
+        for j in block:
+            with on(j):
+                converged[j] = problems[j].shift.item() <= starts[j].tol_abs
+    for stream in streams:
+        main.wait_stream(stream)
+    out = []
+    for j, problem in enumerate(problems):
+        centers = problem.centers.clone()
+        if not converged[j]:  # the rest of max_iter, past the last test (eager, as kmeans runs them)
+            for _ in range(max_iters[j] - its[j]):
+                centers, _ = lloyd_step(problem.x, problem.x_sq, centers, problem.spherical)
+            its[j] = max_iters[j]
+        out.append((centers, its[j]))
+    return out
 
 
 def cluster_sums(labels: torch.Tensor, values: torch.Tensor, k: int) -> torch.Tensor:
@@ -235,8 +377,19 @@ class KMeansGraphs:
         self._problem: _Problem | None = None
         self._seen = 0
 
+    @staticmethod
+    def _key_of(x: torch.Tensor, u: torch.Tensor, spherical: bool) -> tuple:
+        return (*x.shape, *u.shape, u.dtype, spherical, x.device)
+
+    def ready(self, x: torch.Tensor, u: torch.Tensor, spherical: bool) -> bool:
+        """Whether a fit of this problem would replay checked graphs (with capture off: run the steps of a problem
+        seen before), with nothing to record or check first: what ``kmeans_many`` runs side by side."""
+        if self.failed is not None or self._problem is None or self._key_of(x, u, spherical) != self._key:
+            return False
+        return not self.capture or (self._problem.graphs is not None and self._problem.checked)
+
     def _problem_for(self, x: torch.Tensor, u: torch.Tensor, spherical: bool) -> _Problem:
-        key = (*x.shape, *u.shape, u.dtype, spherical, x.device)
+        key = self._key_of(x, u, spherical)
         if key != self._key:
             self._key, self._seen = key, 0
             self._problem = _Problem(x.shape[0], x.shape[1], u, spherical, x.device)

@@ -173,6 +173,54 @@ def test_kmeans_through_its_graph_steps_gives_the_eager_numbers(spherical):
         kmeans(torch.full((20, 2), float("nan")), 2, g, graphs=graphs)
 
 
+def test_kmeans_many_gives_every_request_its_numbers_alone_side_by_side_or_not(monkeypatch):
+    """kmeans_many over requests of other shapes, settings and stops (an early stop at a test, max_iter past the
+    last test, max_iter below CHECK_EVERY, no graphs at all) gives each request the centres, labels, inertia and
+    iteration count of kmeans alone, bit for bit: on the first call (new problems, one after another) and on the
+    second (the problems seen before run side by side, block by block); two requests on one KMeansGraphs run one
+    after another."""
+    import buffer.kmeans as km
+    from buffer.kmeans import KMeansRequest, kmeans_many
+
+    side_by_side, fit = [], km._fit_side_by_side
+
+    def spy(problems, *args):
+        if problems:
+            side_by_side.append(len(problems))
+        return fit(problems, *args)
+
+    monkeypatch.setattr(km, "_fit_side_by_side", spy)
+    g = torch.Generator().manual_seed(11)
+    centres = [torch.randn(5, d, generator=g) * 3 for d in (3, 6)]
+    blobs = [
+        c[torch.randint(5, (400,), generator=g)] + torch.randn(400, c.shape[1], generator=g) for c in centres
+    ]
+    settings = [(blobs[0], 5, 100, 1e-4, True), (blobs[1], 5, 2 * CHECK_EVERY + 3, -1.0, False),
+                (blobs[0], 4, CHECK_EVERY - 2, -1.0, True), (blobs[1], 6, 100, 1e-3, True)]  # fmt: skip
+    graphs = [KMeansGraphs(capture=False) for _ in settings[:3]] + [None]
+
+    def requests(seed):
+        return [KMeansRequest(x, k, torch.Generator().manual_seed(seed + i), it, tol, spherical, graphs=gr)
+                for i, ((x, k, it, tol, spherical), gr) in enumerate(zip(settings, graphs, strict=True))]  # fmt: skip
+
+    for call in range(2):
+        side_by_side.clear()
+        want = [kmeans(r.x, r.k, r.generator, r.max_iter, r.tol, r.spherical) for r in requests(call)]
+        got = kmeans_many(requests(call))
+        for a, b in zip(got, want, strict=True):
+            assert a.iterations == b.iterations and a.inertia == b.inertia
+            assert torch.equal(a.centers, b.centers) and torch.equal(a.labels, b.labels)
+        assert side_by_side == ([] if call == 0 else [3])  # the three problems seen before, together
+    assert [res.iterations for res in got][1:3] == [2 * CHECK_EVERY + 3, CHECK_EVERY - 2]
+    assert got[0].iterations % CHECK_EVERY == 0 and got[0].iterations < 100
+    assert all(gr._seen == 2 for gr in graphs[:3])  # each problem's second fit was a side-by-side one
+    shared = requests(5)
+    shared[1].graphs = shared[0].graphs
+    want = [r.run() for r in requests(5)]
+    for a, b in zip(kmeans_many(shared), want, strict=True):
+        assert torch.equal(a.centers, b.centers)
+
+
 class _StandInGraph:
     """A recorded step as a CUDA graph would replay it: the same eager function; ``corrupt`` spoils the centres."""
 
