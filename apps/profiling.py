@@ -7,7 +7,7 @@ steps (``PHASES``) and the buffer hooks' steps (``HOOK_PHASES``) inside named ra
 ``apps.bench_buffer`` (``--profile DIR``). ``profile_pack_collect(pack, ...)`` does the same for one stacked
 rollout of a pack of runs (``learn.pack``; ``PACK_PHASES``), for ``apps.bench_rollout --pack-runs R --profile``;
 ``profile_pack_iteration(pack, ...)`` one whole training iteration of a pack, each run's end of rollout (the ISB's
-selection) and the interleaved updates labelled apart (``pack_iteration_phases``).
+selection) and the interleaved updates labelled apart (``PACK_ITERATION_PHASES``).
 """
 
 from __future__ import annotations
@@ -41,20 +41,10 @@ batched env's step, storage and episode sums, the ISB runs' restarts and their o
 and advantages, each run's block copied into its own storage."""
 
 
-def pack_iteration_phases(pack) -> tuple[str, ...]:
-    """The labelled phases of a pack's training iteration (``RunPack.learn``): its rollout, inside it the stacked
-    collect and every run's end of rollout (``end_rollout/<run>``: the ISB's insert into V and its selection, run
-    after run), then the runs' interleaved updates."""
-    return (
-        "pack/rollout",
-        "pack/collect",
-        *[f"end_rollout/{_run_name(r)}" for r in pack.runners],
-        "pack/update",
-    )
-
-
-def _run_name(runner: OnPolicyRunner) -> str:
-    return Path(runner.out_dir).name
+PACK_ITERATION_PHASES = ("pack/rollout", "pack/collect", "pack/end_rollouts", "pack/update")
+"""A pack's training iteration (``RunPack.learn``): its rollout, inside it the stacked collect and the runs' ends
+of rollout (``RunPack.end_rollouts``: the ISB's inserts into V and selections, the k-means side by side), then the
+runs' interleaved updates."""
 
 
 def _owners(runner: OnPolicyRunner) -> list[tuple[object, str]]:
@@ -141,13 +131,11 @@ def profile_pack_collect(pack, device: str, out_dir: Path, label: str) -> dict[s
 
 def profile_pack_iteration(pack, device: str, out_dir: Path, label: str) -> dict[str, float]:
     """One more training iteration of ``pack`` (eager, its rollout graph set aside: a capture under the profiler
-    would fail) under ``torch.profiler``, ``pack_iteration_phases`` labelled; files and figures as
-    ``profile_iteration``'s. Where a pack's iteration goes beyond the stacked collect: each run's selection runs
-    after the one before, on the host's time (its convergence tests read the device)."""
-    names = pack_iteration_phases(pack)
-    phases = [(pack, "rollout", names[0]), (pack, "collect", names[1]),
-              *[(r, "end_rollout", n) for r, n in zip(pack.runners, names[2:-1], strict=True)],
-              (pack, "update", names[-1])]  # fmt: skip
+    would fail) under ``torch.profiler``, ``PACK_ITERATION_PHASES`` labelled; files and figures as
+    ``profile_iteration``'s. Where a pack's iteration goes beyond the stacked collect."""
+    names = PACK_ITERATION_PHASES
+    phases = [(pack, attr, name) for attr, name in zip(("rollout", "collect", "end_rollouts", "update"), names,
+                                                          strict=True)]  # fmt: skip
     captured, pack.captured = pack.captured, None
     for runner in pack.runners:
         runner.cfg.iterations = runner.iteration + 1

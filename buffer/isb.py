@@ -19,11 +19,11 @@ from buffer.cl_step import CLStep, padded_length
 from buffer.contrastive import Projection, Segments, contrastive_loss, draw_segments, mine, value_improvement
 from buffer.kmeans import SEEDINGS, KMeansGraphs, cluster_counts
 from buffer.restarts import Restarts
-from buffer.strategies import CLUSTERING, SelectionContext, Strategy, select
+from buffer.strategies import CLUSTERING, SelectionContext, Strategy, select_steps
 from buffer.visited import RolloutVisits, VisitedStates, VisitFilter
 from learn import distributed
 from learn.graph_capture import CaptureFailed, eager_adam
-from learn.hooks import RunnerHooks
+from learn.hooks import RunnerHooks, run_alone
 from learn.io import atomic_write_bytes
 from learn.ppo import PPO
 from learn.storage import RolloutStorage
@@ -60,7 +60,9 @@ class BufferConfig:
     uniformly (the authors' code); ``buffer.kmeans.SEEDINGS``."""
     kmeans_graph: bool = True
     """On CUDA, replay the k-means' seeding and Lloyd iterations from CUDA graphs once V is full (the clustering
-    is launch-bound at these sizes; ``buffer.kmeans.KMeansGraphs``). No effect on the CPU."""
+    is launch-bound at these sizes; ``buffer.kmeans.KMeansGraphs``); a pack then runs its runs' clusterings side
+    by side (``buffer.kmeans.kmeans_many``). On the CPU the same steps run eagerly on the graphs' buffers (the
+    same numbers)."""
     min_steps_since_start: int = 0
     """Filter: only states at least this many steps into their episode enter V (paper, quadruped: 15)."""
     min_accumulated_reward: float | None = None
@@ -222,7 +224,7 @@ class InitialStateBuffer(RunnerHooks):
         self.isb_labels = torch.zeros(0, dtype=torch.long, device=self.device)
         self.centers: torch.Tensor | None = None
         self.on_cuda = torch.device(self.device).type == "cuda"
-        self.kmeans_graphs = KMeansGraphs(capture=True) if cfg.kmeans_graph and self.on_cuda else None
+        self.kmeans_graphs = KMeansGraphs(capture=self.on_cuda) if cfg.kmeans_graph else None
         self.selected_obs: torch.Tensor | None = None
         self.last_isb_starts: torch.Tensor | None = None
         self.episode_from_isb = torch.zeros(env.num_envs, dtype=torch.bool, device=self.device)
@@ -304,6 +306,11 @@ class InitialStateBuffer(RunnerHooks):
 
     # --- after the rollout -------------------------------------------------------------------------------------
     def after_rollout(self, storage: RolloutStorage, episode_starts: torch.Tensor) -> None:
+        run_alone(self.after_rollout_steps(storage, episode_starts))
+
+    def after_rollout_steps(self, storage: RolloutStorage, episode_starts: torch.Tensor):
+        """The rollout's states into V, then the selection, whose k-means is a request (``select_steps``); in a
+        pack ``buffer/select_s`` includes the other runs' clusterings run beside this one's."""
         t0 = time.perf_counter()
         # the reward filter sums the unclipped reward terms where the env has them: with only-positive rewards the
         # clipped sum is never negative, and the paper drops states whose commands were not being followed
@@ -321,7 +328,7 @@ class InitialStateBuffer(RunnerHooks):
         self.last_isb_starts = episode_starts & ~visits.from_nominal  # (T, N): episodes begun from the ISB
         t1 = time.perf_counter()
         if self.cfg.buffer != "none" and self.visited.size >= self.cfg.isb_size:
-            self._select()
+            yield from self._select()
         t2 = time.perf_counter()
         self._timing = {"buffer/insert_s": t1 - t0, "buffer/select_s": t2 - t1}
         counts = restart_counts(storage.dones, r.from_nominal[:steps], self.episode_from_isb)
@@ -362,7 +369,7 @@ class InitialStateBuffer(RunnerHooks):
             embed=(lambda: self._embed(v.obs[: v.size])) if self.projection is not None else None,
             kmeans_graphs=self.kmeans_graphs,
         )
-        idx, labels = select(self.cfg.buffer, ctx, self.cfg.isb_size)
+        idx, labels = yield from select_steps(self.cfg.buffer, ctx, self.cfg.isb_size)
         self.centers, self._kmeans_iterations = ctx.centers, ctx.kmeans_iterations
         self.selected_obs = v.obs[idx]
         chosen = v.states[idx]

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
 from typing import Literal, get_args
 
 import torch
 
-from buffer.kmeans import KMeansGraphs, kmeans, nearest_to_centers
+from buffer.kmeans import KMeansGraphs, KMeansRequest, KMeansResult, nearest_to_centers
+from learn.hooks import run_alone
 
 Strategy = Literal["none", "random", "obs", "cl", "terminal", "value"]
 """The buffers: none (Vanilla PPO), the paper's Random-, Obs- and CL-Buffer, and its Terminal and Value
@@ -46,23 +47,22 @@ class SelectionContext:
     converge first), which bounds what a selection costs."""
 
 
-def _cluster_select(x: torch.Tensor, n: int, ctx: SelectionContext) -> tuple[torch.Tensor, torch.Tensor]:
-    """Spherical k-means with K centres, then the N/K states nearest to each centre; labels = their centre."""
+Selection = tuple[torch.Tensor, torch.Tensor]
+"""Indices into V of the selected states and a cluster label per state."""
+
+
+def _cluster_select(
+    x: torch.Tensor, n: int, ctx: SelectionContext
+) -> Generator[KMeansRequest, KMeansResult, Selection]:
+    """Spherical k-means with K centres (yielded as a request), then the N/K states nearest to each centre;
+    labels = their centre."""
     k = ctx.num_clusters
     fit_on = x
     if x.shape[0] > ctx.kmeans_max_points:
         sub = torch.randperm(x.shape[0], generator=ctx.generator)[: ctx.kmeans_max_points].to(x.device)
         fit_on = x[sub]
-    res = kmeans(
-        fit_on,
-        k,
-        ctx.generator,
-        ctx.kmeans_iters,
-        ctx.kmeans_tol,
-        spherical=True,
-        graphs=ctx.kmeans_graphs,
-        seeding=ctx.kmeans_seeding,
-    )
+    res = yield KMeansRequest(fit_on, k, ctx.generator, ctx.kmeans_iters, ctx.kmeans_tol, spherical=True,
+                              graphs=ctx.kmeans_graphs, seeding=ctx.kmeans_seeding)  # fmt: skip
     ctx.centers, ctx.kmeans_iterations = res.centers, res.iterations
     per = max(1, n // k)
     idx = nearest_to_centers(x, res.centers, per, spherical=True)
@@ -70,19 +70,27 @@ def _cluster_select(x: torch.Tensor, n: int, ctx: SelectionContext) -> tuple[tor
     return idx, labels
 
 
-def select(strategy: str, ctx: SelectionContext, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+def select(strategy: str, ctx: SelectionContext, n: int) -> Selection:
     """Indices into V of the selected states and a cluster label per state (0 for unclustered strategies)."""
+    return run_alone(select_steps(strategy, ctx, n))
+
+
+def select_steps(
+    strategy: str, ctx: SelectionContext, n: int
+) -> Generator[KMeansRequest, KMeansResult, Selection]:
+    """``select`` as a generator: the clustering strategies yield their k-means (a ``KMeansRequest``) and take back
+    its result, so that a pack runs its runs' clusterings side by side (``buffer.kmeans.kmeans_many``)."""
     m = ctx.obs.shape[0]
     zeros = torch.zeros(min(n, m), dtype=torch.long, device=ctx.obs.device)
     if strategy == "random":
         idx = torch.randint(m, (n,), generator=ctx.generator, device="cpu").to(ctx.obs.device)
         return idx, torch.zeros(n, dtype=torch.long, device=ctx.obs.device)
     if strategy == "obs":
-        return _cluster_select(ctx.obs, n, ctx)
+        return (yield from _cluster_select(ctx.obs, n, ctx))
     if strategy == "cl":
         if ctx.embed is None:
             raise ValueError("the cl strategy needs a projection network")
-        return _cluster_select(ctx.embed(), n, ctx)
+        return (yield from _cluster_select(ctx.embed(), n, ctx))
     # terminal: states close to failures, drawn from a window before the end, not its last step
     if strategy == "terminal":
         cand = ctx.terminal_candidates()

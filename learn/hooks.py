@@ -7,6 +7,7 @@ overrides what it needs.
 
 from __future__ import annotations
 
+from collections.abc import Generator
 from typing import TYPE_CHECKING, Any, Protocol
 
 import torch
@@ -83,6 +84,16 @@ class RunnerHooks(GradStepHooks):
         """After returns/advantages are computed. ``episode_starts`` (T, N) bool marks steps that began an
         episode (the first step of the rollout counts as a start only where it truly began one)."""
 
+    def after_rollout_steps(
+        self, storage: RolloutStorage, episode_starts: torch.Tensor
+    ) -> Generator[Any, Any, None]:
+        """``after_rollout`` as a generator that yields requests and takes back their results, so that a pack
+        answers its runs' requests together (``learn.pack``; a request has ``run()`` and a static
+        ``run_many(requests)``, e.g. ``buffer.kmeans.KMeansRequest``); ``run_alone`` answers them one at a time.
+        Here: ``after_rollout``, without requests."""
+        self.after_rollout(storage, episode_starts)
+        yield from ()
+
     def before_update(self, ppo: PPO, storage: RolloutStorage) -> None: ...
 
     def after_update(self, ppo: PPO) -> None: ...
@@ -94,6 +105,30 @@ class RunnerHooks(GradStepHooks):
         return {}
 
     def load_state_dict(self, state: dict[str, Any]) -> None: ...
+
+
+def run_alone(steps: Generator) -> Any:
+    """``steps`` (e.g. ``RunnerHooks.after_rollout_steps``) run to its end, each request it yields answered at
+    once (``request.run()``); its return value."""
+    result = None
+    while True:
+        try:
+            request = steps.send(result)
+        except StopIteration as done:
+            return done.value
+        result = request.run()
+
+
+def answer_together(requests: list) -> list:
+    """Each request's result, the requests of one type answered in one call (``type(request).run_many``)."""
+    out: list = [None] * len(requests)
+    by_type: dict[type, list[int]] = {}
+    for i, request in enumerate(requests):
+        by_type.setdefault(type(request), []).append(i)
+    for cls, indices in by_type.items():
+        for i, result in zip(indices, cls.run_many([requests[i] for i in indices]), strict=True):
+            out[i] = result
+    return out
 
 
 class HookGroup:

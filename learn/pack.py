@@ -30,7 +30,7 @@ from tqdm import tqdm
 from learn import rollout
 from learn.captured_rollout import captured_rollout_for
 from learn.evaluate import Validation
-from learn.hooks import HookGroup
+from learn.hooks import HookGroup, answer_together
 from learn.ppo import run_steps
 from learn.runner import OnPolicyRunner
 from learn.stacked import StackedPolicy
@@ -181,8 +181,26 @@ class RunPack:
         steps' device work, the same for every run) apart from each run's end-of-rollout work."""
         work = self.captured.run if self.captured is not None else self.collect
         collect_s = rollout.timed(work, self.env.device)
-        stats = self._each(lambda r: {**r.end_rollout(), "time/collect_s": collect_s})
+        stats = [{**st, "time/collect_s": collect_s} for st in self.end_rollouts()]
         self._flush_restores()  # a buffer's summary may restore envs too (none does today)
+        return stats
+
+    def end_rollouts(self) -> list[dict[str, float]]:
+        """Every run's end of rollout (``OnPolicyRunner.end_rollout_steps``), each run's steps under its RNG state;
+        the requests the runs' hooks yield meanwhile (the ISB's k-means) answered together
+        (``learn.hooks.answer_together``: the clusterings side by side), so every run gets its numbers alone."""
+        steps = [runner.end_rollout_steps() for runner in self.runners]
+        stats: list[dict[str, float] | None] = [None] * len(steps)
+        answers: dict[int, object] = dict.fromkeys(range(len(steps)))
+        while answers:
+            requests = {}
+            for k, answer in answers.items():
+                with self.rngs[k].active():
+                    try:
+                        requests[k] = steps[k].send(answer)
+                    except StopIteration as done:
+                        stats[k] = done.value
+            answers = dict(zip(requests, answer_together(list(requests.values())), strict=True))
         return stats
 
     def _flush_restores(self) -> None:

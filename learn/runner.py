@@ -183,8 +183,17 @@ class OnPolicyRunner:
     @torch.no_grad()
     def end_rollout(self) -> dict[str, float]:
         """After the returns (``compute_returns``): the buffer's hooks and the rollout's episode statistics."""
+        self.hooks.after_rollout(self.storage, self._roll.starts)
+        return self._rollout_stats()
+
+    def end_rollout_steps(self):
+        """``end_rollout`` as a generator of the hooks' requests (``RunnerHooks.after_rollout_steps``), for a pack
+        that answers its runs' requests together."""
+        yield from self.hooks.after_rollout_steps(self.storage, self._roll.starts)
+        return self._rollout_stats()
+
+    def _rollout_stats(self) -> dict[str, float]:
         r, env, storage = self._roll, self.env, self.storage
-        self.hooks.after_rollout(storage, r.starts)
         stats = r.episode_stats()
         stats["train/rewarded_step_share"] = float(r.rewarded.sum()) / (storage.num_steps * env.num_envs)
         if supports(env, LogMetrics):  # the task's figures (the quadruped: terrain level, overflows)

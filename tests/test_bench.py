@@ -140,6 +140,7 @@ def test_bench_rollout_writes_json_and_says_why_no_graph_on_the_cpu(tmp_path):
     """The drone's rollout comparison at 8 envs on the CPU: the eager figures, no torch host syncs (the CPU has
     none to count), and the reason there is no graph."""
     from apps.bench_rollout import main
+    from apps.profiling import PACK_ITERATION_PHASES
 
     out, prof = tmp_path / "rollout.json", tmp_path / "prof"
     main(["--device", "cpu", "--task", "drone", "--num-envs", "8", "--iterations", "1", "--pack-runs", "3",
@@ -169,14 +170,13 @@ def test_bench_rollout_writes_json_and_says_why_no_graph_on_the_cpu(tmp_path):
     )
     assert calls["rollout/take"] == 3 and calls["rollout/returns"] == 1 and calls["restarts/flush"] == 251
     assert (prof / "trace_pack_collect.json.gz").stat().st_size > 0 and row["pack_profile/env/step_ms"] > 0
-    # then one whole iteration of the pack: its rollout holds the collect and each run's end of rollout, one call
+    # then one whole iteration of the pack: its rollout holds the collect and the runs' ends of rollout, one call
     # each; the updates come after it
     phase_lines = (prof / "profile_pack_iteration.txt").read_text().split("\n\n")[0].splitlines()[2:]
     calls = {line.split()[0]: int(line.split()[-1]) for line in phase_lines}
-    runs = [f"end_rollout/none_s{k}" for k in range(3)]
-    assert all(calls[name] == 1 for name in ["pack/rollout", "pack/collect", "pack/update", *runs])
-    ms = {name: row[f"pack_profile/{name}_ms"] for name in ["pack/rollout", "pack/collect", *runs]}
-    assert ms["pack/rollout"] >= ms["pack/collect"] + sum(ms[name] for name in runs) > ms["pack/collect"]
+    assert all(calls[name] == 1 for name in PACK_ITERATION_PHASES)
+    ms = {name: row[f"pack_profile/{name}_ms"] for name in PACK_ITERATION_PHASES}
+    assert ms["pack/rollout"] >= ms["pack/collect"] + ms["pack/end_rollouts"] > ms["pack/collect"]
     with pytest.raises(SystemExit, match="pack_runs >= 0"):
         main(["--device", "cpu", "--pack-runs", "-1"])
     with pytest.raises(SystemExit, match="it needs --pack-runs"):

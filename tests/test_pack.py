@@ -173,6 +173,29 @@ QUAD_FLAGS = ["--num-envs", "4", "--ppo.num-steps-per-env", "8", "--env.terrain.
               "--min-accumulated-reward", "-1000"]  # fmt: skip
 
 
+def test_a_packs_clustering_runs_cluster_side_by_side_with_the_numbers_they_get_alone(tmp_path, monkeypatch):
+    """Two clustering runs (Obs seed 0, CL seed 1) in a pack: once V is full (its k-means problem seen before),
+    their k-means run side by side (buffer.kmeans.kmeans_many, both problems in one call) and every run still
+    equals its run alone, bit for bit."""
+    import buffer.kmeans as km
+
+    runs, side_by_side, fit = ["obs_s0", "cl_s1"], [], km._fit_side_by_side
+
+    def spy(problems, *args):
+        side_by_side.append(len(problems))
+        return fit(problems, *args)
+
+    monkeypatch.setattr(km, "_fit_side_by_side", spy)
+    for name in runs:
+        _alone(tmp_path / "alone", name, 7)
+    assert side_by_side == []  # a run alone answers its k-means at once
+    pack_main(["--task", "drone", "--runs", *runs, "--out", str(tmp_path / "packed"), "--iterations", "7",
+               "--device", "cpu", "--no-progress", "--", *FLAGS])  # fmt: skip
+    assert side_by_side.count(2) >= 2, side_by_side  # both problems seen before, in one call
+    for name in runs:
+        _same_run(tmp_path / "alone" / name, tmp_path / "packed" / name)
+
+
 def test_packed_quadruped_runs_equal_the_runs_alone(tmp_path):
     """Two quadruped runs (Vanilla seed 0, Random-Buffer seed 1) of 4 robots in one batched Newton model: each
     equals its run alone -- the same friction, mass, RNG and episode-length draws per block, the same physics."""
