@@ -2,7 +2,10 @@
 
 1. k-means on the device (torch, k-means++ seeding included) against scikit-learn on the same data
    (24576 x 64, K = 64, 50 Lloyd iterations, no early stop), eagerly and through ``KMeansGraphs`` (CUDA graphs on
-   CUDA, ``graph_*``; on the CPU the same steps eagerly).
+   CUDA, ``graph_*``; on the CPU the same steps eagerly); then ``--kmeans-side-by-side R`` clusterings of the
+   ISB's settings (``kmeans_max_points`` x ``kmeans_dim`` points in blobs, K = 64, spherical, tol 1e-4, up to 100
+   Lloyd iterations) one after another against ``kmeans_many`` (side by side, as a pack's clustering runs run),
+   ``many_*``: both times and whether they gave the same numbers.
 2. Short drone training runs, one per strategy, side by side in one process: mean iteration time and the
    buffer's share of it (insert + selection + CL training), after ``--warmup`` iterations. On CUDA the buffer's
    own times are host times around asynchronous work: the difference of iteration times to ``none`` is the fair
@@ -28,7 +31,7 @@ from sklearn.cluster import KMeans
 from apps.common import resolve_run, start_runner
 from apps.profiling import profile_iteration
 from apps.train_drone import DRONE, DroneTrainConfig, drone_buffer, drone_ppo
-from buffer.kmeans import KMeansGraphs, kmeans
+from buffer.kmeans import KMeansGraphs, KMeansRequest, kmeans, kmeans_many
 from buffer.strategies import STRATEGIES
 from learn.config import cli
 from learn.io import read_metrics, write_json
@@ -48,6 +51,10 @@ class BenchBufferConfig:
     kmeans_dim: int = 64
     kmeans_k: int = 64
     kmeans_iters: int = 50
+    kmeans_side_by_side: int = 3
+    """Clusterings of the ISB's settings timed one after another and side by side (``kmeans_many``); 0: none."""
+    kmeans_max_points: int = 16384
+    """Points per side-by-side clustering (the ISB's ``kmeans_max_points``)."""
     rollout_graph: bool = False
     """Record each run's rollout as one CUDA graph (``--rollout-graph`` of the train apps)."""
     cuda_graph: bool = True
@@ -91,6 +98,57 @@ def bench_kmeans(cfg: BenchBufferConfig, device: str) -> dict[str, float]:
         "sklearn_inertia": float(ref.inertia_),
         "graph_captures": graphs.captures,
         "graph_failed": graphs.failed,
+    }
+
+
+def bench_kmeans_many(cfg: BenchBufferConfig, device: str) -> dict[str, float | bool | list[int]]:
+    """``cfg.kmeans_side_by_side`` clusterings as a pack's clustering runs ask for them (each its own points, seed
+    and ``KMeansGraphs``), after three warm-up rounds (new problems, the graphs' recording and check): the median
+    time of five rounds one after another (``KMeansRequest.run``) and side by side (``kmeans_many``), and whether
+    both gave every clustering the same centres and iterations."""
+    cuda = device.startswith("cuda")
+    sync = torch.cuda.synchronize if cuda else (lambda: None)
+    g = torch.Generator().manual_seed(1)
+    n, d, k = cfg.kmeans_max_points, cfg.kmeans_dim, cfg.kmeans_k
+    points = []
+    for _ in range(cfg.kmeans_side_by_side):
+        centres = torch.randn(2 * k, d, generator=g)
+        points.append(
+            (centres[torch.randint(2 * k, (n,), generator=g)] + torch.randn(n, d, generator=g)).to(device)
+        )
+    graphs = [KMeansGraphs(capture=cuda) for _ in points]
+
+    def requests(round_: int) -> list[KMeansRequest]:
+        return [KMeansRequest(x, k, torch.Generator().manual_seed(round_ * 100 + i), 100, 1e-4, spherical=True,
+                              graphs=gr) for i, (x, gr) in enumerate(zip(points, graphs, strict=True))]  # fmt: skip
+
+    def timed(fn) -> tuple[float, list]:
+        sync()
+        t0 = time.perf_counter()
+        res = fn()
+        sync()
+        return time.perf_counter() - t0, res
+
+    for round_ in range(3):
+        kmeans_many(requests(round_))
+    serial, side, same = [], [], True
+    for round_ in range(3, 8):
+        t_serial, want = timed(lambda r=round_: [q.run() for q in requests(r)])
+        t_side, got = timed(lambda r=round_: kmeans_many(requests(r)))
+        serial.append(t_serial)
+        side.append(t_side)
+        same &= all(
+            a.iterations == b.iterations and torch.equal(a.centers, b.centers)
+            for a, b in zip(got, want, strict=True)
+        )
+    return {
+        "many_runs": cfg.kmeans_side_by_side,
+        "many_serial_ms": 1e3 * float(np.median(serial)),
+        "many_side_by_side_ms": 1e3 * float(np.median(side)),
+        "many_same_numbers": bool(same),
+        "many_iterations": [r.iterations for r in got],
+        "many_graph_captures": sum(gr.captures for gr in graphs),
+        "many_graph_failed": [gr.failed for gr in graphs if gr.failed],
     }
 
 
@@ -145,6 +203,8 @@ def main(argv: list[str] | None = None) -> None:
         },
     }
     out["kmeans"] = bench_kmeans(cfg, device)
+    if cfg.kmeans_side_by_side > 0:
+        out["kmeans"].update(bench_kmeans_many(cfg, device))
     print("kmeans", json.dumps(out["kmeans"]), flush=True)
     out["strategies"] = {}
     for s in cfg.strategies:

@@ -192,7 +192,7 @@ def test_bench_buffer_times_each_strategy_and_profiles_the_cl_buffer(tmp_path):
     out, prof = tmp_path / "buffer.json", tmp_path / "prof"
     main(["--device", "cpu", "--num-envs", "16", "--num-steps-per-env", "16", "--iterations", "3", "--warmup",
           "1", "--strategies", "none", "cl", "--kmeans-points", "512", "--kmeans-dim", "4", "--kmeans-k", "4",
-          "--kmeans-iters", "20", "--profile", str(prof), "--out", str(out)])  # fmt: skip
+          "--kmeans-iters", "20", "--kmeans-max-points", "600", "--profile", str(prof), "--out", str(out)])  # fmt: skip
     res = json.loads(out.read_text())
     assert res["settings"] == {
         "num_envs": 16,
@@ -203,6 +203,9 @@ def test_bench_buffer_times_each_strategy_and_profiles_the_cl_buffer(tmp_path):
     km = res["kmeans"]
     assert km["torch_ms"] > 0 and 0.8 < km["torch_inertia"] / km["sklearn_inertia"] < 1.25
     assert km["graph_ms"] > 0 and km["graph_captures"] == 0 and km["graph_failed"] is None  # eager on the CPU
+    # three clusterings one after another and side by side: the same numbers, no graphs on the CPU
+    assert km["many_runs"] == 3 and km["many_same_numbers"] is True and km["many_graph_captures"] == 0
+    assert km["many_serial_ms"] > 0 and km["many_side_by_side_ms"] > 0 and len(km["many_iterations"]) == 3
     none, cl = res["strategies"]["none"], res["strategies"]["cl"]
     assert none["buffer_ms"] == 0.0 and cl["buffer_ms"] > 0.0 and 0.0 < cl["buffer_share"] < 1.0
     assert (
