@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import time
+from collections.abc import Generator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -17,7 +18,7 @@ import torch
 
 from buffer.cl_step import CLStep, padded_length
 from buffer.contrastive import Projection, Segments, contrastive_loss, draw_segments, mine, value_improvement
-from buffer.kmeans import SEEDINGS, KMeansGraphs, cluster_counts
+from buffer.kmeans import SEEDINGS, KMeansGraphs, KMeansRequest, KMeansResult, cluster_counts
 from buffer.restarts import Restarts
 from buffer.strategies import CLUSTERING, SelectionContext, Strategy, select_steps
 from buffer.visited import RolloutVisits, VisitedStates, VisitFilter
@@ -309,8 +310,10 @@ class InitialStateBuffer(RunnerHooks):
         run_alone(self.after_rollout_steps(storage, episode_starts))
 
     def after_rollout_steps(self, storage: RolloutStorage, episode_starts: torch.Tensor):
-        """The rollout's states into V, then the selection, whose k-means is a request (``select_steps``); in a
-        pack ``buffer/select_s`` includes the other runs' clusterings run beside this one's."""
+        """The rollout's states into V, then the selection, whose k-means is a request (``select_steps``). In a
+        pack ``buffer/select_s`` spans from this run's selection to its end, the other runs' work in between
+        included (their inserts and selections, the clusterings side by side): there the pack's ``time/rollout_s``
+        minus ``time/collect_s`` is the fair figure."""
         t0 = time.perf_counter()
         # the reward filter sums the unclipped reward terms where the env has them: with only-positive rewards the
         # clipped sum is never negative, and the paper drops states whose commands were not being followed
@@ -356,7 +359,7 @@ class InitialStateBuffer(RunnerHooks):
         with torch.no_grad():
             return self.projection(self.policy.normalize(obs))
 
-    def _select(self) -> None:
+    def _select(self) -> Generator[KMeansRequest, KMeansResult, None]:
         v = self.visited
         ctx = selection_context(
             self.cfg,

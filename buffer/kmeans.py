@@ -10,8 +10,9 @@ the convergence test read between them as the eager loop reads it.
 
 One such clustering leaves most of the GPU idle (small kernels, one after another), so a pack's clustering runs
 took turns at ~0.05 s each on an H100/H200 (docs/BENCHMARKS.md). ``kmeans_many`` runs several requests'
-(``KMeansRequest``) replayed Lloyd iterations side by side, each on a CUDA stream of its own, with the same numbers
-each gets alone.
+(``KMeansRequest``) replayed Lloyd iterations side by side, each on the CUDA stream its graphs were captured on
+(``KMeansGraphs.stream``: a graph keeps its capture stream's cuBLAS workspace, so two graphs of one stream must not
+replay at the same time), with the same numbers each gets alone.
 """
 
 from __future__ import annotations
@@ -207,38 +208,31 @@ def kmeans_many(requests: list[KMeansRequest]) -> list[KMeansResult]:
             centers, it = r.graphs.fit(start.x, start.u, r.max_iter, start.tol_abs, r.spherical)
             out[i] = _result(start, centers, it)
     problems = [r.graphs._problem_for(start.x, start.u, r.spherical) for _, r, start in side]
-    fits = _fit_side_by_side(problems, [start for *_, start in side], [r.max_iter for _, r, _ in side])
+    streams = [r.graphs.stream(start.x.device) for _, r, start in side]
+    fits = _fit_side_by_side(
+        problems, [start for *_, start in side], [r.max_iter for _, r, _ in side], streams
+    )
     for (i, _, start), (centers, it) in zip(side, fits, strict=True):
         out[i] = _result(start, centers, it)
     return out
 
 
-_STREAMS: dict[torch.device, list[torch.cuda.Stream]] = {}
-
-
-def _side_streams(device: torch.device, n: int) -> list[torch.cuda.Stream]:
-    """n CUDA streams of ``device``, kept for later calls; none on the CPU."""
-    if device.type != "cuda":
-        return []
-    streams = _STREAMS.setdefault(device, [])
-    while len(streams) < n:
-        streams.append(torch.cuda.Stream(device))
-    return streams[:n]
-
-
 def _fit_side_by_side(
-    problems: list[_Problem], starts: list[_Start], max_iters: list[int]
+    problems: list[_Problem],
+    starts: list[_Start],
+    max_iters: list[int],
+    streams: list[torch.cuda.Stream | None],
 ) -> list[tuple[torch.Tensor, int]]:
     """``_fit`` of several problems at once, the (centres, iterations) ``_fit`` gives each alone: each problem's
-    seeding and ``CHECK_EVERY``-iteration blocks on a CUDA stream of its own (after the inputs' copy), the shifts of
-    a block read once every problem still iterating has queued it (each read waits for its own stream only), the
-    iterations past the last test and the centres' copies on the current stream after every stream's work. On
-    the CPU the same steps one problem after another, block by block."""
+    seeding and ``CHECK_EVERY``-iteration blocks on its stream of ``streams`` (distinct streams, those its graphs
+    were captured on; after the inputs' copy), the shifts of a block read once every problem still iterating has
+    queued it (each read waits for its own stream only), the iterations past the last test and the centres'
+    copies on the current stream after every stream's work. On the CPU (streams None) the same steps one problem
+    after another, block by block."""
     if not problems:
         return []
-    device = starts[0].x.device
-    streams = _side_streams(device, len(problems))
-    main = torch.cuda.current_stream(device) if streams else None
+    streams = [] if streams[0] is None else streams
+    main = torch.cuda.current_stream(starts[0].x.device) if streams else None
 
     def on(j: int):
         return torch.cuda.stream(streams[j]) if streams else contextlib.nullcontext()
@@ -350,15 +344,26 @@ class _Problem:
     def iterate(self) -> None:
         self.graphs[1].replay() if self.graphs is not None else self._iterate()
 
-    def record(self) -> None:
-        """Capture both steps (their eager runs before this warmed the libraries up); the buffers' contents after
-        a capture are not defined, ``fit`` fills them anew."""
+    def record(self, stream: torch.cuda.Stream) -> None:
+        """Capture both steps on ``stream``, where ``kmeans_many`` replays them side by side with other problems'
+        (a graph keeps the cuBLAS workspace of its capture stream: graphs captured on one stream, such as torch's
+        default capture stream, must not replay at the same time), after one eager run of each there (the stream's
+        cuBLAS handle and workspace exist before the capture); the buffers' contents after it are not defined,
+        ``fit`` fills them anew."""
         self.checked = False
-        seed, lloyd = torch.cuda.CUDAGraph(), torch.cuda.CUDAGraph()
-        with torch.cuda.graph(seed, capture_error_mode="thread_local"):
-            self._seed()
-        with torch.cuda.graph(lloyd, pool=seed.pool(), capture_error_mode="thread_local"):
-            self._iterate()
+        current = torch.cuda.current_stream(stream.device)
+        stream.wait_stream(current)
+        try:
+            with torch.cuda.stream(stream):
+                self._seed()
+                self._iterate()
+            seed, lloyd = torch.cuda.CUDAGraph(), torch.cuda.CUDAGraph()
+            with torch.cuda.graph(seed, stream=stream, capture_error_mode="thread_local"):
+                self._seed()
+            with torch.cuda.graph(lloyd, pool=seed.pool(), stream=stream, capture_error_mode="thread_local"):
+                self._iterate()
+        finally:
+            current.wait_stream(stream)
         self.graphs = (seed, lloyd)
 
 
@@ -376,6 +381,16 @@ class KMeansGraphs:
         self._key: tuple | None = None
         self._problem: _Problem | None = None
         self._seen = 0
+        self._stream: torch.cuda.Stream | None = None
+
+    def stream(self, device: torch.device) -> torch.cuda.Stream | None:
+        """The CUDA stream of this clustering's graphs (captured and, side by side, replayed there); a stream of
+        its own also where the steps run eagerly; None on the CPU."""
+        if device.type != "cuda":
+            return None
+        if self._stream is None:
+            self._stream = torch.cuda.Stream(device)
+        return self._stream
 
     @staticmethod
     def _key_of(x: torch.Tensor, u: torch.Tensor, spherical: bool) -> tuple:
@@ -404,7 +419,7 @@ class KMeansGraphs:
 
         try:
             with restored_on_failure(problem.x.device):
-                problem.record()
+                problem.record(self.stream(problem.x.device))
             self.captures += 1
         except UnrecoverableCapture:
             raise

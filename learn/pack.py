@@ -192,15 +192,19 @@ class RunPack:
         steps = [runner.end_rollout_steps() for runner in self.runners]
         stats: list[dict[str, float] | None] = [None] * len(steps)
         answers: dict[int, object] = dict.fromkeys(range(len(steps)))
-        while answers:
-            requests = {}
-            for k, answer in answers.items():
-                with self.rngs[k].active():
-                    try:
-                        requests[k] = steps[k].send(answer)
-                    except StopIteration as done:
-                        stats[k] = done.value
-            answers = dict(zip(requests, answer_together(list(requests.values())), strict=True))
+        try:
+            while answers:
+                requests = {}
+                for k, answer in answers.items():
+                    with self.rngs[k].active():
+                        try:
+                            requests[k] = steps[k].send(answer)
+                        except StopIteration as done:
+                            stats[k] = done.value
+                answers = dict(zip(requests, answer_together(list(requests.values())), strict=True))
+        finally:  # an error ends the other runs' ends of rollout where they are, then goes on
+            for steps_k in steps:
+                steps_k.close()
         return stats
 
     def _flush_restores(self) -> None:

@@ -243,7 +243,8 @@ def test_kmeans_graphs_record_on_the_second_call_and_check_the_first_replay(monk
     import buffer.kmeans as km
     import learn.graph_capture as gc
 
-    def record(problem):
+    def record(problem, stream):
+        assert stream is None  # no stream on the CPU
         problem.checked = False
         spoil = problem if corrupt else None
         problem.graphs = (_StandInGraph(problem._seed), _StandInGraph(problem._iterate, spoil))
