@@ -155,10 +155,9 @@ def _lloyd(
 ) -> KMeansResult:
     start = _start(x, k, generator, tol, seeding)
     if graphs is not None:
-        centers, it = graphs.fit(x, start.u, max_iter, start.tol_abs, spherical)
+        centers, it = graphs.fit(start, max_iter, spherical)
     else:  # the same steps on buffers of this call's own
-        problem = _Problem(x.shape[0], x.shape[1], start.u, spherical, x.device)
-        centers, it = _fit(problem, x, start.u, max_iter, start.tol_abs, spherical)
+        centers, it = _fit(_Problem(x.shape[0], x.shape[1], start.u, spherical, x.device), start, max_iter)
     return _result(start, centers, it)
 
 
@@ -205,7 +204,7 @@ def kmeans_many(requests: list[KMeansRequest]) -> list[KMeansResult]:
         if r.graphs.ready(start.x, start.u, r.spherical):
             side.append((i, r, start))
         else:
-            centers, it = r.graphs.fit(start.x, start.u, r.max_iter, start.tol_abs, r.spherical)
+            centers, it = r.graphs.fit(start, r.max_iter, r.spherical)
             out[i] = _result(start, centers, it)
     problems = [r.graphs._problem_for(start.x, start.u, r.spherical) for _, r, start in side]
     streams = [r.graphs.stream(start.x.device) for _, r, start in side]
@@ -223,12 +222,12 @@ def _fit_side_by_side(
     max_iters: list[int],
     streams: list[torch.cuda.Stream | None],
 ) -> list[tuple[torch.Tensor, int]]:
-    """``_fit`` of several problems at once, the (centres, iterations) ``_fit`` gives each alone: each problem's
-    seeding and ``CHECK_EVERY``-iteration blocks on its stream of ``streams`` (distinct streams, those its graphs
-    were captured on; after the inputs' copy), the shifts of a block read once every problem still iterating has
-    queued it (each read waits for its own stream only), the iterations past the last test and the centres'
-    copies on the current stream after every stream's work. On the CPU (streams None) the same steps one problem
-    after another, block by block."""
+    """Seeding and Lloyd iterations (``_fit``) of several problems at once, the (centres, iterations) each gets
+    alone: each problem's seeding and ``CHECK_EVERY``-iteration blocks on its stream of ``streams`` (distinct
+    streams, those its graphs were captured on; after the inputs' copy), the shifts of a block read once every
+    problem still iterating has queued it (each read waits for its own stream only), the iterations past the last
+    test and the centres' copies on the current stream after every stream's work. With streams None (the CPU, or ``_fit``'s one
+    problem) the same steps on the current stream, one problem after another, block by block."""
     if not problems:
         return []
     streams = [] if streams[0] is None else streams
@@ -428,17 +427,15 @@ class KMeansGraphs:
             problem.graphs = None
             print(f"note: no CUDA graph of the k-means ({self.failed}); it runs eagerly", flush=True)
 
-    def fit(
-        self, x: torch.Tensor, u: torch.Tensor, max_iter: int, tol_abs: float, spherical: bool
-    ) -> tuple[torch.Tensor, int]:
-        """Seed from ``u``, then Lloyd iterations as ``kmeans`` runs them: (centres, iterations run). The first
-        fit replayed from new graphs is checked once against the same steps run eagerly; a replay that disagrees
-        ends the graphs (with a note) and the eager result is used."""
-        problem = self._problem_for(x, u, spherical)
-        centers, it = _fit(problem, x, u, max_iter, tol_abs, spherical)
+    def fit(self, start: _Start, max_iter: int, spherical: bool) -> tuple[torch.Tensor, int]:
+        """Seed from ``start.u``, then Lloyd iterations as ``kmeans`` runs them: (centres, iterations run). The
+        first fit replayed from new graphs is checked once against the same steps run eagerly; a replay that
+        disagrees ends the graphs (with a note) and the eager result is used."""
+        problem = self._problem_for(start.x, start.u, spherical)
+        centers, it = _fit(problem, start, max_iter)
         if problem.graphs is not None and not problem.checked:
             graphs, problem.graphs = problem.graphs, None
-            want, want_it = _fit(problem, x, u, max_iter, tol_abs, spherical)
+            want, want_it = _fit(problem, start, max_iter)
             problem.graphs, problem.checked = graphs, True
             if want_it != it or not torch.allclose(centers, want, rtol=1e-3, atol=1e-4):
                 self.failed, problem.graphs = "its first replay differs from the eager steps", None
@@ -447,26 +444,11 @@ class KMeansGraphs:
         return centers, it
 
 
-def _fit(
-    problem: _Problem, x: torch.Tensor, u: torch.Tensor, max_iter: int, tol_abs: float, spherical: bool
-) -> tuple[torch.Tensor, int]:
-    """Seeding, then Lloyd iterations on ``problem``'s buffers (replayed where it holds graphs) until the centres'
-    shift, read every ``CHECK_EVERY`` iterations (a host sync each), is at most ``tol_abs``, or ``max_iter``:
-    (centres, iterations run)."""
-    problem.x.copy_(x)
-    problem.u.copy_(u)
-    problem.seed()
-    it = 0
-    while it + CHECK_EVERY <= max_iter:
-        problem.iterate()
-        it += CHECK_EVERY
-        if problem.shift.item() <= tol_abs:
-            return problem.centers.clone(), it
-    centers = problem.centers.clone()
-    for _ in range(max_iter - it):  # the rest of max_iter, past the last test (eager, as kmeans runs them)
-        centers, _ = lloyd_step(problem.x, problem.x_sq, centers, spherical)
-        it += 1
-    return centers, it
+def _fit(problem: _Problem, start: _Start, max_iter: int) -> tuple[torch.Tensor, int]:
+    """Seeding from ``start``, then Lloyd iterations on ``problem``'s buffers (replayed where it holds graphs), on
+    the current stream, until the centres' shift, read every ``CHECK_EVERY`` iterations (a host sync each), is at
+    most ``start.tol_abs``, or ``max_iter``: (centres, iterations run). ``_fit_side_by_side`` of one problem."""
+    return _fit_side_by_side([problem], [start], [max_iter], [None])[0]
 
 
 def nearest_to_centers(

@@ -1,6 +1,7 @@
 """Initial-state buffer: V's ring and filters, k-means, selection, CL mining and loss, wiring into training."""
 
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -184,8 +185,8 @@ def test_kmeans_many_gives_every_request_its_numbers_alone_side_by_side_or_not(m
 
     side_by_side, fit = [], km._fit_side_by_side
 
-    def spy(problems, *args):
-        if problems:
+    def spy(problems, *args):  # kmeans_many's calls only (every _fit is one of one problem)
+        if problems and sys._getframe(1).f_code.co_name == "kmeans_many":
             side_by_side.append(len(problems))
         return fit(problems, *args)
 

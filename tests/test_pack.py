@@ -3,6 +3,8 @@ gives alone with the same seed -- metrics, evaluation and final policy -- and ke
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 import torch
 
@@ -181,8 +183,9 @@ def test_a_packs_clustering_runs_cluster_side_by_side_with_the_numbers_they_get_
 
     runs, side_by_side, fit = ["obs_s0", "cl_s1"], [], km._fit_side_by_side
 
-    def spy(problems, *args):
-        side_by_side.append(len(problems))
+    def spy(problems, *args):  # kmeans_many's calls only (every _fit is one of one problem)
+        if sys._getframe(1).f_code.co_name == "kmeans_many":
+            side_by_side.append(len(problems))
         return fit(problems, *args)
 
     monkeypatch.setattr(km, "_fit_side_by_side", spy)
