@@ -25,9 +25,9 @@
 # an idle machine back ~30 s after a call ends, and the detached grid ends with it (2026-12-23: a pack of 5 lost
 # at iteration 643 of 2000 while its numbers were read between two calls; read them during the next call). So a
 # lease starts the grid once, instead of once per call (~40 s each for a quadruped pack), and a run never stops
-# between calls. A grid that ended is not
-# started again by a later call with GRID_DETACH (remove GRID_OUT.detached/ for a new one); one that vanished
-# without its exit status (the machine ended it) is started again and resumes from its checkpoints. A call whose
+# between calls. A grid that ended is not started again by a later call with GRID_DETACH (remove
+# GRID_OUT.detached/ for a new one); one that vanished without its exit status (the machine ended it) is started
+# again and resumes from its checkpoints. A call whose
 # grid command (runs, flags, GRID_DETACH) differs from the detached grid's is refused, as is a plain call while
 # it runs; its leader's pid counts as alive only with the start time recorded for it (a reused pid does not).
 # Back in $OUT: grid_runs.tgz (config.json and metrics.jsonl of every run; unpack it under docs/data/ and run
