@@ -279,13 +279,14 @@ def progress_markdown(table: dict, label: str) -> list[str]:
 def ordering(methods: dict, key: str) -> dict:
     """Whether the paper's order (``PAPER_CLAIM``) holds for ``key`` among the methods present: each method's
     mean - std above the mean + std of the one before it (non-overlapping +-1 std). Decided (``holds`` true or
-    false) only for two or more methods, each with at least two seeds, all at the same iteration; else None."""
+    false) only for two or more methods, each with at least two seeds, all at the same iteration; else None.
+    Each pair also carries Welch's two-sided p (``welch_p``), for a reader who wants more than the std bands."""
     present = [m for m in PAPER_CLAIM if m in methods and methods[m][key]["n"] > 0]
     pairs = []
     for lower, upper in itertools.pairwise(present):
         lo, hi = methods[lower][key], methods[upper][key]
         pairs.append({"lower": lower, "upper": upper, "higher": hi["mean"] > lo["mean"],
-                      "separated": hi["mean"] - hi["std"] > lo["mean"] + lo["std"]})  # fmt: skip
+                      "separated": hi["mean"] - hi["std"] > lo["mean"] + lo["std"], "welch_p": welch_p(lo, hi)})  # fmt: skip
     stats = [methods[m][key] for m in present]
     why_undecided = None
     if len(present) < 2:
@@ -298,15 +299,43 @@ def ordering(methods: dict, key: str) -> dict:
     return {"metric": key, "methods": present, "pairs": pairs, "holds": holds, "undecided": why_undecided}
 
 
+def welch_p(a: dict, b: dict) -> float | None:
+    """Two-sided p of Welch's t-test that two methods' seeds share one mean, from their summaries (mean, std over
+    the seeds as ``summarise`` takes it, with ddof 0, and n); None with fewer than two seeds on either side or no
+    spread on both."""
+    from scipy.stats import ttest_ind_from_stats
+
+    if min(a["n"], b["n"]) < 2 or not (a["std"] > 0 or b["std"] > 0):
+        return None
+    sample_std = [s["std"] * np.sqrt(s["n"] / (s["n"] - 1)) for s in (a, b)]  # ddof 1, as the test takes it
+    res = ttest_ind_from_stats(
+        a["mean"], sample_std[0], a["n"], b["mean"], sample_std[1], b["n"], equal_var=False
+    )
+    return float(res.pvalue)
+
+
 def ordering_line(result: dict) -> str:
     chain = " > ".join(reversed(result["methods"])) or "CL > Obs > Random > Vanilla"
     if result["holds"] is None:
         return f"The paper's order ({chain}): undecided, {result['undecided']}."
     if result["holds"]:
-        return f"The paper's order holds for {chain} with non-overlapping ±1 std."
+        return f"The paper's order holds for {chain} with non-overlapping ±1 std." + _p_values(result)
     failed = [f"{p['upper']} vs {p['lower']} ({'overlapping ±1 std' if p['higher'] else 'lower'})"
               for p in result["pairs"] if not p["separated"]]  # fmt: skip
-    return f"The paper's order {chain} does not hold with non-overlapping ±1 std: {', '.join(failed)}."
+    return (
+        f"The paper's order {chain} does not hold with non-overlapping ±1 std: {', '.join(failed)}."
+        + _p_values(result)
+    )
+
+
+def _p_values(result: dict) -> str:
+    """The pairs' Welch p-values as a sentence ("" where none is defined)."""
+    ps = [
+        f"{p['upper']} vs {p['lower']} p = {p['welch_p']:.2g}"
+        for p in result["pairs"]
+        if p["welch_p"] is not None
+    ]
+    return f" Welch's t-test (two-sided) per pair: {', '.join(ps)}." if ps else ""
 
 
 def plot_curves(

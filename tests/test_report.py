@@ -90,7 +90,9 @@ def test_gzipped_metrics_read_like_plain_ones(grid):
 def test_paper_figures_beside_ours_and_the_order_check(grid, tmp_path):
     """The quadruped table carries Table I's figures; CL (10 ± 1, 2 seeds) above Vanilla (5, 1 seed) is
     undecided (one seed); with two Vanilla seeds it holds, and a third method inside CL's band breaks it."""
-    from apps.report import ordering
+    from scipy.stats import ttest_ind
+
+    from apps.report import ordering, ordering_line, welch_p
 
     out = tmp_path / "report"
     main([str(grid), "--out", str(out)])
@@ -111,6 +113,17 @@ def test_paper_figures_beside_ours_and_the_order_check(grid, tmp_path):
     assert result["methods"] == ["none", "obs", "cl"] and result["holds"] is False
     assert [(p["lower"], p["upper"], p["separated"]) for p in result["pairs"]] == [
         ("none", "obs", True), ("obs", "cl", False)]  # fmt: skip
+    # Welch's p from the summaries equals the test on the seeds themselves (the summaries' std has ddof 0)
+    s["quadruped"]["none"]["eval/return"]["std"] = 0.5
+    result = ordering(s["quadruped"], "eval/return")
+    seeds = {"none": [4.5, 5.5], "obs": [9.3, 9.7], "cl": [9.0, 11.0]}
+    for pair in result["pairs"]:
+        raw = ttest_ind(seeds[pair["lower"]], seeds[pair["upper"]], equal_var=False).pvalue
+        assert pair["welch_p"] == pytest.approx(raw, rel=1e-9)
+    assert result["pairs"][1]["welch_p"] == pytest.approx(0.7049, abs=1e-4)
+    line = ordering_line(result)
+    assert line.endswith("Welch's t-test (two-sided) per pair: obs vs none p = 0.043, cl vs obs p = 0.7.")
+    assert welch_p(s["quadruped"]["obs"]["eval/return"], {"mean": 1.0, "std": 0.0, "n": 1}) is None
     s["quadruped"]["obs"]["eval/return"]["iteration"] = 50
     assert (
         ordering(s["quadruped"], "eval/return")["undecided"]
