@@ -1,15 +1,15 @@
 """Paper-style results from run directories: ``python -m apps.report runs/grid --out docs/results``.
 
-Finds every run (a folder with config.json and metrics.jsonl or .jsonl.gz) under the given roots, groups them by task and
-method (the ``--buffer`` of the run, with ablation tags), and writes to ``--out``:
+Finds every run (a folder with config.json and metrics.jsonl or .jsonl.gz) under the given roots, groups them by
+task and method (the ``--buffer`` of the run, with ablation tags), and writes to ``--out``:
 - ``summary.md``: per task a table of the final validation figures, mean ± std over seeds (quadruped:
   Overall / Easy / Hard validation reward, like the paper's Table I; drone: success rate and lap time);
 - ``<task>_<metric>.png``: validation curves over iterations, one line per method with a ±std band, and the
   task's training curves (the quadruped's terrain level and episode length) where the runs log them;
 - ``summary.json``: the same numbers, machine-readable; ``paper_order.json``: per task, whether the paper's order
-  of the methods holds (see ``ordering``); ``progress.json``: the headline figure over training, mean ± std over
-  seeds at up to 8 evaluated iterations (``progress``; also a table in ``summary.md``); ``diagnostics.json``: the
-  task's training figures (``Task.diagnostics``: training return, the ISB's share of starts, ...) over the
+  of the methods holds, with Welch's p per pair (see ``ordering``); ``progress.json``: the headline figure over
+  training, mean ± std over seeds at up to 8 evaluated iterations (``progress``; also a table in ``summary.md``);
+  ``diagnostics.json``: the task's training figures (``Task.diagnostics``: training return, the ISB's share of starts, ...) over the
   iteration windows of ``--windows``, per method the mean over seeds and its range (``diagnostics``; also tables).
 """
 
@@ -286,7 +286,8 @@ def ordering(methods: dict, key: str) -> dict:
     for lower, upper in itertools.pairwise(present):
         lo, hi = methods[lower][key], methods[upper][key]
         pairs.append({"lower": lower, "upper": upper, "higher": hi["mean"] > lo["mean"],
-                      "separated": hi["mean"] - hi["std"] > lo["mean"] + lo["std"], "welch_p": welch_p(lo, hi)})  # fmt: skip
+                      "separated": hi["mean"] - hi["std"] > lo["mean"] + lo["std"],
+                      "welch_p": welch_p(lo, hi)})  # fmt: skip
     stats = [methods[m][key] for m in present]
     why_undecided = None
     if len(present) < 2:
