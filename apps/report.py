@@ -9,8 +9,9 @@ task and method (the ``--buffer`` of the run, with ablation tags), and writes to
 - ``summary.json``: the same numbers, machine-readable; ``paper_order.json``: per task, whether the paper's order
   of the methods holds, with Welch's p per pair (see ``ordering``); ``progress.json``: the headline figure over
   training, mean ± std over seeds at up to 8 evaluated iterations (``progress``; also a table in ``summary.md``);
-  ``diagnostics.json``: the task's training figures (``Task.diagnostics``: training return, the ISB's share of starts, ...) over the
-  iteration windows of ``--windows``, per method the mean over seeds and its range (``diagnostics``; also tables).
+  ``diagnostics.json``: the task's training figures (``Task.diagnostics``: training return, the ISB's share of
+  starts, ...) over the iteration windows of ``--windows``, per method the mean over seeds and its range
+  (``diagnostics``; also tables).
 """
 
 from __future__ import annotations
