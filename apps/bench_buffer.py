@@ -64,21 +64,28 @@ class BenchBufferConfig:
     out: Path | None = None
 
 
+def _timed(fn, device: str) -> tuple[float, object]:
+    """(seconds until the device has done ``fn()``'s work, from an idle device; its result)."""
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    sync()
+    t0 = time.perf_counter()
+    res = fn()
+    sync()
+    return time.perf_counter() - t0, res
+
+
 def bench_kmeans(cfg: BenchBufferConfig, device: str) -> dict[str, float]:
     g = torch.Generator().manual_seed(0)
     x = torch.randn(cfg.kmeans_points, cfg.kmeans_dim, generator=g).to(device)
-    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     graphs = KMeansGraphs(capture=device.startswith("cuda"))
 
     def timed_runs(graphs):
         kmeans(x, cfg.kmeans_k, g, max_iter=cfg.kmeans_iters, tol=0.0, graphs=graphs)  # warm-up (and capture)
         times = []
         for _ in range(5):
-            sync()
-            t0 = time.perf_counter()
-            res = kmeans(x, cfg.kmeans_k, g, max_iter=cfg.kmeans_iters, tol=0.0, graphs=graphs)
-            sync()
-            times.append(time.perf_counter() - t0)
+            dt, res = _timed(lambda: kmeans(x, cfg.kmeans_k, g, max_iter=cfg.kmeans_iters, tol=0.0, graphs=graphs),
+                             device)  # fmt: skip
+            times.append(dt)
         return 1e3 * float(np.median(times)), res
 
     torch_ms, res = timed_runs(None)
@@ -107,7 +114,6 @@ def bench_kmeans_many(cfg: BenchBufferConfig, device: str) -> dict[str, float | 
     time of five rounds one after another (``KMeansRequest.run``) and side by side (``kmeans_many``), and whether
     both gave every clustering the same centres and iterations."""
     cuda = device.startswith("cuda")
-    sync = torch.cuda.synchronize if cuda else (lambda: None)
     g = torch.Generator().manual_seed(1)
     n, d, k = cfg.kmeans_max_points, cfg.kmeans_dim, cfg.kmeans_k
     points = []
@@ -122,19 +128,12 @@ def bench_kmeans_many(cfg: BenchBufferConfig, device: str) -> dict[str, float | 
         return [KMeansRequest(x, k, torch.Generator().manual_seed(round_ * 100 + i), 100, 1e-4, spherical=True,
                               graphs=gr) for i, (x, gr) in enumerate(zip(points, graphs, strict=True))]  # fmt: skip
 
-    def timed(fn) -> tuple[float, list]:
-        sync()
-        t0 = time.perf_counter()
-        res = fn()
-        sync()
-        return time.perf_counter() - t0, res
-
     for round_ in range(3):
         kmeans_many(requests(round_))
     serial, side, same = [], [], True
     for round_ in range(3, 8):
-        t_serial, want = timed(lambda r=round_: [q.run() for q in requests(r)])
-        t_side, got = timed(lambda r=round_: kmeans_many(requests(r)))
+        t_serial, want = _timed(lambda r=round_: [q.run() for q in requests(r)], device)
+        t_side, got = _timed(lambda r=round_: kmeans_many(requests(r)), device)
         serial.append(t_serial)
         side.append(t_side)
         same &= all(

@@ -104,7 +104,7 @@ def kmeans(
     With ``graphs`` the seeding and the Lloyd iterations run through it (the same steps; CUDA graphs where it
     captures)."""
     x = _checked_points(x, k, seeding, spherical)
-    runs = [_lloyd(x, k, generator, max_iter, tol, spherical, graphs, seeding) for _ in range(n_init)]
+    runs = [_lloyd(_start(x, k, generator, tol, seeding), max_iter, spherical, graphs) for _ in range(n_init)]
     return min(runs, key=lambda r: r.inertia)
 
 
@@ -143,20 +143,12 @@ def _result(start: _Start, centers: torch.Tensor, iterations: int) -> KMeansResu
     return KMeansResult(centers=centers, labels=labels, inertia=inertia, iterations=iterations)
 
 
-def _lloyd(
-    x: torch.Tensor,
-    k: int,
-    generator: torch.Generator,
-    max_iter: int,
-    tol: float,
-    spherical: bool,
-    graphs: KMeansGraphs | None = None,
-    seeding: str = "kmeans++",
-) -> KMeansResult:
-    start = _start(x, k, generator, tol, seeding)
+def _lloyd(start: _Start, max_iter: int, spherical: bool, graphs: KMeansGraphs | None) -> KMeansResult:
+    """Seeding and Lloyd iterations from ``start``, through ``graphs`` where given, one problem alone."""
     if graphs is not None:
         centers, it = graphs.fit(start, max_iter, spherical)
     else:  # the same steps on buffers of this call's own
+        x = start.x
         centers, it = _fit(_Problem(x.shape[0], x.shape[1], start.u, spherical, x.device), start, max_iter)
     return _result(start, centers, it)
 
@@ -204,8 +196,7 @@ def kmeans_many(requests: list[KMeansRequest]) -> list[KMeansResult]:
         if r.graphs.ready(start.x, start.u, r.spherical):
             side.append((i, r, start))
         else:
-            centers, it = r.graphs.fit(start, r.max_iter, r.spherical)
-            out[i] = _result(start, centers, it)
+            out[i] = _lloyd(start, r.max_iter, r.spherical, r.graphs)
     problems = [r.graphs._problem_for(start.x, start.u, r.spherical) for _, r, start in side]
     streams = [r.graphs.stream(start.x.device) for _, r, start in side]
     fits = _fit_side_by_side(
@@ -226,8 +217,8 @@ def _fit_side_by_side(
     alone: each problem's seeding and ``CHECK_EVERY``-iteration blocks on its stream of ``streams`` (distinct
     streams, those its graphs were captured on; after the inputs' copy), the shifts of a block read once every
     problem still iterating has queued it (each read waits for its own stream only), the iterations past the last
-    test and the centres' copies on the current stream after every stream's work. With streams None (the CPU, or ``_fit``'s one
-    problem) the same steps on the current stream, one problem after another, block by block."""
+    test and the centres' copies on the current stream after every stream's work. With streams None (the CPU, or
+    ``_fit``'s one problem) the same steps on the current stream, one problem after another, block by block."""
     if not problems:
         return []
     streams = [] if streams[0] is None else streams
