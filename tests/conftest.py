@@ -6,6 +6,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("WARP_LOG_LEVEL", "warning")
 
+import pytest
 import warp as wp
 
 wp.config.quiet = True
@@ -19,3 +20,20 @@ def load_script(name: str):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+@pytest.fixture
+def side_by_side_calls(monkeypatch) -> list[int]:
+    """How many problems each of ``buffer.kmeans.kmeans_many``'s side-by-side fits held (calls with none left out;
+    every ``_fit`` of one problem alone is a ``_fit_side_by_side`` too, and is not counted)."""
+    import buffer.kmeans as km
+
+    calls, fit = [], km._fit_side_by_side
+
+    def spy(problems, *args):
+        if problems and sys._getframe(1).f_code.co_name == "kmeans_many":
+            calls.append(len(problems))
+        return fit(problems, *args)
+
+    monkeypatch.setattr(km, "_fit_side_by_side", spy)
+    return calls

@@ -1,7 +1,6 @@
 """Initial-state buffer: V's ring and filters, k-means, selection, CL mining and loss, wiring into training."""
 
 import math
-import sys
 
 import numpy as np
 import pytest
@@ -174,23 +173,15 @@ def test_kmeans_through_its_graph_steps_gives_the_eager_numbers(spherical):
         kmeans(torch.full((20, 2), float("nan")), 2, g, graphs=graphs)
 
 
-def test_kmeans_many_gives_every_request_its_numbers_alone_side_by_side_or_not(monkeypatch):
+def test_kmeans_many_gives_every_request_its_numbers_alone_side_by_side_or_not(side_by_side_calls):
     """kmeans_many over requests of other shapes, settings and stops (an early stop at a test, max_iter past the
     last test, max_iter below CHECK_EVERY, no graphs at all) gives each request the centres, labels, inertia and
     iteration count of kmeans alone, bit for bit: on the first call (new problems, one after another) and on the
     second (the problems seen before run side by side, block by block); two requests on one KMeansGraphs run one
     after another."""
-    import buffer.kmeans as km
     from buffer.kmeans import KMeansRequest, kmeans_many
 
-    side_by_side, fit = [], km._fit_side_by_side
-
-    def spy(problems, *args):  # kmeans_many's calls only (every _fit is one of one problem)
-        if problems and sys._getframe(1).f_code.co_name == "kmeans_many":
-            side_by_side.append(len(problems))
-        return fit(problems, *args)
-
-    monkeypatch.setattr(km, "_fit_side_by_side", spy)
+    side_by_side = side_by_side_calls
     g = torch.Generator().manual_seed(11)
     centres = [torch.randn(5, d, generator=g) * 3 for d in (3, 6)]
     blobs = [

@@ -3,8 +3,6 @@ gives alone with the same seed -- metrics, evaluation and final policy -- and ke
 
 from __future__ import annotations
 
-import sys
-
 import pytest
 import torch
 
@@ -175,20 +173,13 @@ QUAD_FLAGS = ["--num-envs", "4", "--ppo.num-steps-per-env", "8", "--env.terrain.
               "--min-accumulated-reward", "-1000"]  # fmt: skip
 
 
-def test_a_packs_clustering_runs_cluster_side_by_side_with_the_numbers_they_get_alone(tmp_path, monkeypatch):
+def test_a_packs_clustering_runs_cluster_side_by_side_with_the_numbers_they_get_alone(
+    tmp_path, side_by_side_calls
+):
     """Two clustering runs (Obs seed 0, CL seed 1) in a pack: once V is full (its k-means problem seen before),
     their k-means run side by side (buffer.kmeans.kmeans_many, both problems in one call) and every run still
     equals its run alone, bit for bit."""
-    import buffer.kmeans as km
-
-    runs, side_by_side, fit = ["obs_s0", "cl_s1"], [], km._fit_side_by_side
-
-    def spy(problems, *args):  # kmeans_many's calls only (every _fit is one of one problem)
-        if sys._getframe(1).f_code.co_name == "kmeans_many":
-            side_by_side.append(len(problems))
-        return fit(problems, *args)
-
-    monkeypatch.setattr(km, "_fit_side_by_side", spy)
+    runs, side_by_side = ["obs_s0", "cl_s1"], side_by_side_calls
     for name in runs:
         _alone(tmp_path / "alone", name, 7)
     assert side_by_side == []  # a run alone answers its k-means at once
