@@ -9,6 +9,7 @@
 #   are several: those of CUDA_VISIBLE_DEVICES, else nvidia-smi's)]
 #   [GRID_PACK=1 (runs per process, apps.train_pack)] [GRID_ITERATIONS=2000] [GRID_ARGS="--eval-every 250 --save-every 100" (empty: no flags)] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
 #   [GRID_EXPERIMENT_ARGS="--no-interleave-updates" (more apps.experiment flags)]
+#   [GRID_MPS_OF=OTHER_GRID_OUT (join that detached grid's MPS daemon, below)]
 #   [GPU_CACHE_DIR=DIR] [GRID_FERRY_IN=DIR] [GRID_FERRY_OUT=1] [GRID_FERRY_WORK=/tmp/gpu/ferry] scripts/gpu_grid.sh SECONDS
 # To the next machine (apps/ferry.py): GRID_FERRY_OUT=1 sends the unfinished runs' checkpoints back as
 # ferry_*.tar parts of 15 MiB, as many as this call can still bring back (a quadruped pack of 4 is ~14 parts: the
@@ -30,6 +31,10 @@
 # again and resumes from its checkpoints. A call whose
 # grid command (runs, flags, GRID_DETACH) differs from the detached grid's is refused, as is a plain call while
 # it runs; its leader's pid counts as alive only with the start time recorded for it (a reused pid does not).
+# GRID_MPS_OF=OTHER: two grids side by side on one GPU (a quadruped run and the drone grid): this grid's runs start
+# as clients of the MPS daemon of the detached grid whose GRID_OUT is OTHER (the pipe directory its log names),
+# instead of a daemon of their own (two daemons' servers would take turns on the GPU). Start OTHER first; its
+# daemon quits only after every client, these runs included, so OTHER's exit status waits for this grid's end.
 # Back in $OUT: grid_runs.tgz (config.json and metrics.jsonl of every run; unpack it under docs/data/ and run
 # python -m apps.report on that folder), grid_logs.tgz (the runs' train.log), the experiment's stdout below;
 # with GRID_POLICIES_OUT=1 also grid_policies.tgz.partNN, every run's policy alone (apps.policies: ~2 MB a
@@ -63,6 +68,17 @@ if [ -z "${GRID_GPUS+set}" ] && [ "${GRID_DEVICE:-cuda:0}" = cuda:0 ]; then
 fi
 mps=--mps
 command -v nvidia-cuda-mps-control > /dev/null || { mps=; echo "MPS: no nvidia-cuda-mps-control, runs take turns"; }
+if [ -n "${GRID_MPS_OF:-}" ]; then mps=; fi  # the runs join that grid's daemon (join_mps, where they start)
+join_mps() {  # GRID_MPS_OF's daemon for the runs this call starts; none running: a one-line error
+  [ -n "${GRID_MPS_OF:-}" ] || return 0
+  local pipe
+  pipe=$(sed -n 's/^MPS daemon: pipe directory \([^ ]*\)$/\1/p' "$GRID_MPS_OF.detached/log" 2> /dev/null | tail -1)
+  if [ -z "$pipe" ] || [ ! -d "$pipe" ]; then
+    echo "grid: GRID_MPS_OF=$GRID_MPS_OF: no MPS daemon of that detached grid runs (start it first)"; exit 1
+  fi
+  export CUDA_MPS_PIPE_DIRECTORY=$pipe
+  echo "grid: the runs join the MPS daemon of $GRID_MPS_OF ($pipe)"
+}
 echo "grid: $task, methods [$methods], seeds [$seeds], ${GRID_PARALLEL:-$n_runs} at a time" \
   "${GRID_GPUS:+on GPUs [$GRID_GPUS] }${budget}s, into $grid"
 # shellcheck disable=SC2086  # word lists
@@ -82,6 +98,7 @@ if [ -z "${GRID_DETACH:-}" ] && alive; then
   echo "grid: a detached grid trains into $grid (pid $(cat "$state/pid")); call with GRID_DETACH to attach"
   exit 1
 elif [ -z "${GRID_DETACH:-}" ]; then
+  join_mps
   timeout -k 40 "$budget" "${experiment[@]}"
   rc=$?
 elif alive || [ -f "$state/rc" ]; then
@@ -91,6 +108,7 @@ elif alive || [ -f "$state/rc" ]; then
   fi
   echo "grid: detached grid of $(cat "$state/started") found, waiting up to ${budget}s"
 else
+  join_mps
   if [ -f "$state/pid" ]; then echo "grid: the detached grid vanished without an exit status; starting it again"; fi
   mkdir -p "$state" && rm -f "$state/rc" "$state/pid" "$state/pid_start" && touch "$state/log" &&
     date -u +%T > "$state/started" && echo "$detached_command" > "$state/command" &&

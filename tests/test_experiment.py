@@ -74,8 +74,9 @@ def fake_mps_control(tmp_path, monkeypatch):
     return log
 
 
-def test_mps_grid_starts_a_daemon_its_runs_share(tmp_path, monkeypatch, fake_mps_control):
-    """--mps: one daemon started before the runs and told to quit after them; every run process gets its pipe."""
+def test_mps_grid_starts_a_daemon_its_runs_share(tmp_path, monkeypatch, capsys, fake_mps_control):
+    """--mps: one daemon started before the runs and told to quit after them; every run process gets its pipe,
+    which the grid prints for another grid's runs to join (scripts/gpu_grid.sh GRID_MPS_OF)."""
     import apps.experiment as experiment
 
     envs, real_popen = [], experiment.subprocess.Popen
@@ -101,6 +102,7 @@ def test_mps_grid_starts_a_daemon_its_runs_share(tmp_path, monkeypatch, fake_mps
     pipe = calls[0].split("pipe=")[1]
     assert [c.split(" pipe=")[0] for c in calls] == ["args=-d stdin=", "args= stdin=quit"]
     assert len(envs) == 2 and all(e["CUDA_MPS_PIPE_DIRECTORY"] == pipe for e in envs)
+    assert f"MPS daemon: pipe directory {pipe}\n" in capsys.readouterr().out
     # --gpus under MPS: the daemon sees every GPU (machine indices), each run the one it was given
     fake_mps_control.write_text("")
     envs.clear()

@@ -136,3 +136,40 @@ def test_a_detached_grid_runs_on_between_calls_and_a_vanished_one_resumes(tmp_pa
     assert "detached grid of" in log and "found" in log and "grid: every run finished" in log, log
     assert ((state / "log").read_text(), (run / "metrics.jsonl").read_text()) == before  # nothing ran again
     assert (tmp_path / "out3" / "grid_runs.tgz").exists()
+
+
+def test_a_grid_joins_the_mps_daemon_of_a_detached_grid_beside_it(tmp_path):
+    """GRID_MPS_OF: the runs start as clients of the other grid's daemon (the pipe directory its log names), not
+    under a daemon of their own (no --mps, though the machine has MPS); with that daemon gone, a one-line error
+    and nothing starts. A stand-in python logs what it was called with and the pipe it was given."""
+    shim, calls = tmp_path / "bin", tmp_path / "calls.log"
+    shim.mkdir()
+    (shim / "python").write_text(f'#!/bin/bash\necho "ran $* pipe=$CUDA_MPS_PIPE_DIRECTORY" >> {calls}\n')
+    (shim / "nvidia-cuda-mps-control").write_text("#!/bin/bash\nexit 0\n")  # the machine has MPS
+    for tool in shim.iterdir():
+        tool.chmod(0o755)
+    pipe, other = tmp_path / "mps" / "pipe", tmp_path / "quadruped"
+    pipe.mkdir(parents=True)
+    (tmp_path / "quadruped.detached").mkdir()
+    (tmp_path / "quadruped.detached" / "log").write_text(
+        f"plan\nMPS daemon: pipe directory {pipe}\nnone_s0: start\n"
+    )
+    env = {**os.environ, "OUT": str(tmp_path / "out"), "GRID_TASK": "drone", "GRID_OUT": str(tmp_path / "drone"),
+           "GRID_MPS_OF": str(other), "WARP_CACHE_PATH": str(tmp_path / "cache"),
+           "PATH": f"{shim}:{os.environ['PATH']}"}  # fmt: skip
+
+    def call() -> subprocess.CompletedProcess:
+        return subprocess.run(["bash", "scripts/gpu_grid.sh", "20"], cwd=ROOT, env=env, capture_output=True,
+                              text=True, timeout=60)  # fmt: skip
+
+    joined = call()
+    assert (
+        joined.returncode == 0 and f"grid: the runs join the MPS daemon of {other} ({pipe})" in joined.stdout
+    )
+    experiment = next(line for line in calls.read_text().splitlines() if "apps.experiment" in line)
+    assert "--task drone" in experiment and "--mps" not in experiment and experiment.endswith(f"pipe={pipe}")
+    pipe.rmdir()  # the other grid ended: its daemon's temp folder went with it
+    calls.write_text("")
+    refused = call()
+    assert refused.returncode == 1 and "no MPS daemon of that detached grid runs" in refused.stdout
+    assert "apps.experiment" not in calls.read_text()
