@@ -9,7 +9,7 @@
 #   are several: those of CUDA_VISIBLE_DEVICES, else nvidia-smi's)]
 #   [GRID_PACK=1 (runs per process, apps.train_pack)] [GRID_ITERATIONS=2000] [GRID_ARGS="--eval-every 250 --save-every 100" (empty: no flags)] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
 #   [GRID_EXPERIMENT_ARGS="--no-interleave-updates" (more apps.experiment flags)]
-#   [GRID_MPS_OF=OTHER_GRID_OUT (join that detached grid's MPS daemon, below)]
+#   [GRID_MPS_OF=OTHER_GRID_OUT (join that detached grid's MPS daemon, below)] [GRID_STOP=1 (stop the detached grid now)]
 #   [GPU_CACHE_DIR=DIR] [GRID_FERRY_IN=DIR] [GRID_FERRY_OUT=1] [GRID_FERRY_WORK=/tmp/gpu/ferry] scripts/gpu_grid.sh SECONDS
 # To the next machine (apps/ferry.py): GRID_FERRY_OUT=1 sends the unfinished runs' checkpoints back as
 # ferry_*.tar parts of 15 MiB, as many as this call can still bring back (a quadruped pack of 4 is ~14 parts: the
@@ -31,6 +31,9 @@
 # again and resumes from its checkpoints. A call whose
 # grid command (runs, flags, GRID_DETACH) differs from the detached grid's is refused, as is a plain call while
 # it runs; its leader's pid counts as alive only with the start time recorded for it (a reused pid does not).
+# GRID_STOP=1, with the detached grid's command: stop it now instead of at its GRID_DETACH limit (SIGTERM to the
+# grid, which every run answers by finishing its iteration and checkpointing), wait for its end, then bring back as
+# usual; with GRID_FERRY_OUT=1 the stopped runs' checkpoints come back for the next machine. It never starts one.
 # GRID_MPS_OF=OTHER: two grids side by side on one GPU (a quadruped run and the drone grid): this grid's runs start
 # as clients of the MPS daemon of the detached grid whose GRID_OUT is OTHER (the pipe directory its log names),
 # instead of a daemon of their own (two daemons' servers would take turns on the GPU). Start OTHER first; its
@@ -93,6 +96,9 @@ alive() {
   [ ! -f "$state/rc" ] && [ -s "$state/pid" ] && kill -0 "$(cat "$state/pid")" 2> /dev/null &&
     { [ ! -s "$state/pid_start" ] || [ "$(started_at "$(cat "$state/pid")")" = "$(cat "$state/pid_start")" ]; }
 }
+if [ "${GRID_STOP:-0}" = 1 ] && [ -z "${GRID_DETACH:-}" ]; then
+  echo "grid: GRID_STOP=1 stops a detached grid: call it with that grid's command and GRID_DETACH"; exit 1
+fi
 if [ -n "${GRID_FERRY_IN:-}" ] && ! alive; then python -m apps.ferry in "$grid" "$GRID_FERRY_IN" || exit 1; fi
 if [ -z "${GRID_DETACH:-}" ] && alive; then
   echo "grid: a detached grid trains into $grid (pid $(cat "$state/pid")); call with GRID_DETACH to attach"
@@ -107,6 +113,8 @@ elif alive || [ -f "$state/rc" ]; then
     exit 1
   fi
   echo "grid: detached grid of $(cat "$state/started") found, waiting up to ${budget}s"
+elif [ "${GRID_STOP:-0}" = 1 ]; then
+  echo "grid: GRID_STOP=1: no detached grid trains into $grid; nothing started"
 else
   join_mps
   if [ -f "$state/pid" ]; then echo "grid: the detached grid vanished without an exit status; starting it again"; fi
@@ -122,13 +130,20 @@ else
   echo "grid: detached (pid $(cat "$state/pid" 2> /dev/null)), at most ${GRID_DETACH}s; waiting up to ${budget}s"
 fi
 if [ -n "${GRID_DETACH:-}" ]; then
+  if [ "${GRID_STOP:-0}" = 1 ] && alive; then  # the leader's child is timeout, which hands SIGTERM to the grid
+    echo "grid: stopping the detached grid (SIGTERM: every run checkpoints)"
+    pkill -TERM -P "$(cat "$state/pid")"
+  fi
   while alive && [ "$SECONDS" -lt "$budget" ]; do sleep 2; done
-  printed=$(cat "$state/printed") lines=$(wc -l < "$state/log")  # the log's whole lines since the last call
-  if [ "$lines" -gt "$printed" ]; then sed -n "$((printed + 1)),${lines}p" "$state/log"; fi
-  echo "$lines" > "$state/printed"
+  if [ -f "$state/log" ]; then  # (none: a GRID_STOP call found no grid)
+    printed=$(cat "$state/printed") lines=$(wc -l < "$state/log")  # the log's whole lines since the last call
+    if [ "$lines" -gt "$printed" ]; then sed -n "$((printed + 1)),${lines}p" "$state/log"; fi
+    echo "$lines" > "$state/printed"
+  fi
   if alive; then rc=running; else rc=$(cat "$state/rc" 2> /dev/null || echo lost); fi
 fi
-case $rc in 0) echo "grid: every run finished" ;; 124|137|143) echo "grid: stopped at the time limit" ;;
+case $rc in 0) echo "grid: every run finished" ;; 124|137) echo "grid: stopped at the time limit" ;;
+  143) echo "grid: stopped by SIGTERM (GRID_STOP, or the time limit of a grid it reached first)" ;;
   running) echo "grid: still running (detached), $SECONDS s into this call; call again at once (an idle machine goes" \
     "back ~30 s after a call, the grid with it)" ;; *) echo "grid: rc $rc" ;; esac
 python - "$grid" <<'PY'

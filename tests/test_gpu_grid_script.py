@@ -173,3 +173,32 @@ def test_a_grid_joins_the_mps_daemon_of_a_detached_grid_beside_it(tmp_path):
     refused = call()
     assert refused.returncode == 1 and "no MPS daemon of that detached grid runs" in refused.stdout
     assert "apps.experiment" not in calls.read_text()
+
+
+def test_grid_stop_ends_a_detached_grid_at_a_checkpoint_and_ferries_it(tmp_path):
+    """GRID_STOP=1: the detached grid stops now, not at its GRID_DETACH limit; every run checkpoints the
+    iteration it finished, so GRID_FERRY_OUT=1 in the same call carries it on. A GRID_STOP call never starts a
+    grid, and without GRID_DETACH it is a one-line error."""
+    detach = {"GRID_DETACH": "300", "GRID_ITERATIONS": "5000", "GRID_METHODS": "none",
+              "GRID_ARGS": f"{FLAGS} --save-every 50"}  # fmt: skip
+    _grid(tmp_path, "out1", "grid", 1, **detach)
+    run = tmp_path / "grid" / "none_s0"
+    deadline = time.monotonic() + 120
+    while not (run / "checkpoint.pt").exists() and time.monotonic() < deadline:
+        time.sleep(0.5)
+    stop = {**detach, "GRID_STOP": "1", "GRID_FERRY_OUT": "1", "GRID_FERRY_WORK": str(tmp_path / "ferry")}
+    log = _grid(tmp_path, "out2", "grid", 60, **stop)
+    assert "grid: stopping the detached grid" in log and "grid: stopped by SIGTERM" in log, log
+    done = read_metrics(run / "metrics.jsonl")
+    assert 50 <= len(done) < 5000  # stopped long before its 300 s or its 5000 iterations
+    assert load_checkpoint(run / "checkpoint.pt")["iteration"] == len(done)  # the last finished iteration
+    assert "ferry: none_s0 in" in log and any(p.name.startswith("ferry_") for p in (tmp_path / "out2").iterdir())
+    again = _grid(tmp_path, "out3", "grid", 5, **stop)
+    assert "grid: stopped by SIGTERM" in again and "grid: detached (pid" not in again, again
+    assert len(read_metrics(run / "metrics.jsonl")) == len(done)  # nothing trained again
+    fresh = _grid(tmp_path, "out4", "other", 5, **{**stop, "GRID_FERRY_OUT": "0"})
+    assert "no detached grid trains into" in fresh and not (tmp_path / "other.detached").exists(), fresh
+    assert "No such file" not in fresh, fresh
+    env = {**os.environ, "OUT": str(tmp_path / "out5"), "GRID_OUT": str(tmp_path / "grid"), "GRID_STOP": "1"}
+    plain = subprocess.run(["bash", "scripts/gpu_grid.sh", "5"], cwd=ROOT, env=env, capture_output=True, text=True)
+    assert plain.returncode == 1 and "GRID_STOP=1 stops a detached grid" in plain.stdout
