@@ -192,7 +192,9 @@ def test_grid_stop_ends_a_detached_grid_at_a_checkpoint_and_ferries_it(tmp_path)
     done = read_metrics(run / "metrics.jsonl")
     assert 50 <= len(done) < 5000  # stopped long before its 300 s or its 5000 iterations
     assert load_checkpoint(run / "checkpoint.pt")["iteration"] == len(done)  # the last finished iteration
-    assert "ferry: none_s0 in" in log and any(p.name.startswith("ferry_") for p in (tmp_path / "out2").iterdir())
+    assert "ferry: none_s0 in" in log and any(
+        p.name.startswith("ferry_") for p in (tmp_path / "out2").iterdir()
+    )
     again = _grid(tmp_path, "out3", "grid", 5, **stop)
     assert "grid: stopped by SIGTERM" in again and "grid: detached (pid" not in again, again
     assert len(read_metrics(run / "metrics.jsonl")) == len(done)  # nothing trained again
@@ -200,5 +202,7 @@ def test_grid_stop_ends_a_detached_grid_at_a_checkpoint_and_ferries_it(tmp_path)
     assert "no detached grid trains into" in fresh and not (tmp_path / "other.detached").exists(), fresh
     assert "No such file" not in fresh, fresh
     env = {**os.environ, "OUT": str(tmp_path / "out5"), "GRID_OUT": str(tmp_path / "grid"), "GRID_STOP": "1"}
-    plain = subprocess.run(["bash", "scripts/gpu_grid.sh", "5"], cwd=ROOT, env=env, capture_output=True, text=True)
+    plain = subprocess.run(
+        ["bash", "scripts/gpu_grid.sh", "5"], cwd=ROOT, env=env, capture_output=True, text=True
+    )
     assert plain.returncode == 1 and "GRID_STOP=1 stops a detached grid" in plain.stdout
