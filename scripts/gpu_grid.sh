@@ -38,8 +38,9 @@
 # as clients of the MPS daemon of the detached grid whose GRID_OUT is OTHER (the pipe directory its log names),
 # instead of a daemon of their own (two daemons' servers would take turns on the GPU). Start OTHER first; its
 # daemon quits only after every client, these runs included, so OTHER's exit status waits for this grid's end.
-# Back in $OUT: grid_runs.tgz (config.json and metrics.jsonl of every run; unpack it under docs/data/ and run
-# python -m apps.report on that folder), grid_logs.tgz (the runs' train.log), the experiment's stdout below;
+# Back in $OUT: grid_runs.tgz (config.json and metrics.jsonl of every run; `python -m apps.keep_runs
+# grid_runs.tgz docs/data/GRID` keeps the finished ones, then python -m apps.report on that folder), grid_logs.tgz
+# (the runs' train.log), the experiment's stdout below;
 # with GRID_POLICIES_OUT=1 also grid_policies.tgz.partNN, every run's policy alone (apps.policies: ~2 MB a
 # quadruped run; here `cat grid_policies.tgz.part* | tar xz -C .gpu/policies` gives runs that apps.play,
 # apps.export and apps.probe_quadruped --policy take).
