@@ -180,7 +180,7 @@ def test_grid_stop_ends_a_detached_grid_at_a_checkpoint_and_ferries_it(tmp_path)
     iteration it finished, so GRID_FERRY_OUT=1 in the same call carries it on. A GRID_STOP call never starts a
     grid, and without GRID_DETACH it is a one-line error."""
     detach = {"GRID_DETACH": "300", "GRID_ITERATIONS": "5000", "GRID_METHODS": "none",
-              "GRID_ARGS": f"{FLAGS} --save-every 50"}  # fmt: skip
+              "GRID_ARGS": f"{FLAGS} --save-every 10"}  # fmt: skip
     _grid(tmp_path, "out1", "grid", 1, **detach)
     run = tmp_path / "grid" / "none_s0"
     deadline = time.monotonic() + 120
@@ -190,7 +190,7 @@ def test_grid_stop_ends_a_detached_grid_at_a_checkpoint_and_ferries_it(tmp_path)
     log = _grid(tmp_path, "out2", "grid", 60, **stop)
     assert "grid: stopping the detached grid" in log and "grid: stopped by SIGTERM" in log, log
     done = read_metrics(run / "metrics.jsonl")
-    assert 50 <= len(done) < 5000  # stopped long before its 300 s or its 5000 iterations
+    assert 10 <= len(done) < 5000  # stopped long before its 300 s or its 5000 iterations
     assert load_checkpoint(run / "checkpoint.pt")["iteration"] == len(done)  # the last finished iteration
     assert "ferry: none_s0 in" in log and any(
         p.name.startswith("ferry_") for p in (tmp_path / "out2").iterdir()
