@@ -243,9 +243,10 @@ class InitialStateBuffer(RunnerHooks):
         self.policy = None
         self.iteration = 0
         self._roll = _Rollout(0, env.num_envs, self.device, supports(env, RewardTerms))
-        self._restarts = Restarts([(0, self)], 1, env.num_envs)
+        self._restarts: Restarts
         """The per-step restarts (``buffer.restarts``): this run's alone, or in a pack those of all its ISB runs,
         which the pack steps (kept current by every member's ``_set_isb``)."""
+        self._reserve(0)  # rows come with bind (hooks driven by hand grow them as they go)
         self._timing: dict[str, float] = {}
         self._kmeans_iterations: int | None = None  # Lloyd iterations of the latest selection's clustering
         self._group_shares: torch.Tensor | None = None  # (2, G): V's, the latest picks' shares per group
@@ -260,13 +261,18 @@ class InitialStateBuffer(RunnerHooks):
 
     def bind(self, runner) -> None:
         self.policy = runner.policy
-        self._roll.reserve(runner.storage.num_steps)
-        self._restarts = Restarts([(0, self)], 1, self.env.num_envs)  # on the rows just reserved
+        self._reserve(runner.storage.num_steps)
         if self.projection is not None:
             distributed.broadcast_module(self.projection)  # one projection net, kept in sync like the policy
         if (self.gamma, self.lam) != (runner.ppo_cfg.gamma, runner.ppo_cfg.lam):
             raise ValueError(f"the buffer's gamma/lam {self.gamma}/{self.lam} differ from PPO's "
                              f"{runner.ppo_cfg.gamma}/{runner.ppo_cfg.lam}")  # fmt: skip
+
+    def _reserve(self, steps: int) -> None:
+        """Rollout rows for ``steps`` steps, and this run's own restarts on them (``Restarts`` adopts the rows as
+        views, so it is built again whenever they are reallocated)."""
+        self._roll.reserve(steps)
+        self._restarts = Restarts([(0, self)], 1, self.env.num_envs)
 
     # --- during the rollout ----------------------------------------------------------------------------------
     def before_rollout(self) -> None:
