@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import argparse
 import gzip
-import io
 import json
 import sys
 import tarfile
 from pathlib import Path
 
-from learn.io import atomic_write_bytes
+from learn.io import atomic_write_bytes, parse_metrics
 
 
 def runs_in(archive: Path) -> dict[str, dict[str, bytes]]:
@@ -40,9 +39,7 @@ def check_whole(name: str, files: dict[str, bytes]) -> None:
     if missing:
         raise ValueError(f"{name}: no {', '.join(sorted(missing))} in the archive")
     target = json.loads(files["config.json"])["iterations"]
-    iterations = [
-        json.loads(line)["iteration"] for line in files["metrics.jsonl"].splitlines() if line.strip()
-    ]
+    iterations = [r["iteration"] for r in parse_metrics(files["metrics.jsonl"].decode())]
     if iterations != list(range(1, len(iterations) + 1)):
         raise ValueError(f"{name}: its metrics are not iterations 1, 2, ... in order")
     if len(iterations) != target:
@@ -64,12 +61,10 @@ def keep(archive: Path, dest: Path, names: list[str] | None = None, replace: boo
         if (dest / name).exists() and not replace:
             raise ValueError(f"{dest / name} exists (--replace to overwrite it)")
     for name in names:
-        packed = io.BytesIO()
-        with gzip.GzipFile(fileobj=packed, mode="wb", compresslevel=9, mtime=0) as gz:
-            gz.write(runs[name]["metrics.jsonl"])
+        packed = gzip.compress(runs[name]["metrics.jsonl"], compresslevel=9, mtime=0)
         (dest / name).mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(dest / name / "config.json", runs[name]["config.json"])
-        atomic_write_bytes(dest / name / "metrics.jsonl.gz", packed.getvalue())
+        atomic_write_bytes(dest / name / "metrics.jsonl.gz", packed)
     return names
 
 

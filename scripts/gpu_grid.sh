@@ -145,7 +145,7 @@ if [ -n "${GRID_DETACH:-}" ]; then
   if alive; then rc=running; else rc=$(cat "$state/rc" 2> /dev/null || echo lost); fi
 fi
 case $rc in 0) echo "grid: every run finished" ;; 124|137) echo "grid: stopped at the time limit" ;;
-  143) echo "grid: stopped by SIGTERM (GRID_STOP, or the time limit of a grid it reached first)" ;;
+  143) echo "grid: stopped by SIGTERM (GRID_STOP, or another SIGTERM to the grid)" ;;
   running) echo "grid: still running (detached), $SECONDS s into this call; call again at once (an idle machine goes" \
     "back ~30 s after a call, the grid with it)" ;; *) echo "grid: rc $rc" ;; esac
 python - "$grid" <<'PY'
