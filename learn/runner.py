@@ -18,7 +18,7 @@ from tqdm import tqdm
 from learn import distributed, rollout
 from learn.captured_rollout import captured_rollout_for
 from learn.evaluate import Validation
-from learn.hooks import RunnerHooks
+from learn.hooks import RunnerHooks, run_alone
 from learn.io import load_checkpoint, save_checkpoint
 from learn.loggers import LoggerName, RunLoggers, check_logger
 from learn.ppo import PPO, PPOConfig, UpdateSteps, build_policy, run_steps
@@ -183,8 +183,7 @@ class OnPolicyRunner:
     @torch.no_grad()
     def end_rollout(self) -> dict[str, float]:
         """After the returns (``compute_returns``): the buffer's hooks and the rollout's episode statistics."""
-        self.hooks.after_rollout(self.storage, self._roll.starts)
-        return self._rollout_stats()
+        return run_alone(self.end_rollout_steps())
 
     def end_rollout_steps(self):
         """``end_rollout`` as a generator of the hooks' requests (``RunnerHooks.after_rollout_steps``), for a pack
