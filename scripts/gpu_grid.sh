@@ -7,11 +7,13 @@
 #   runs instead of methods x seeds)] [GRID_PARALLEL=#runs]
 #   [GRID_GPUS="0 1" (spread the processes over these GPUs; default with GRID_DEVICE=cuda:0: every GPU, where there
 #   are several: those of CUDA_VISIBLE_DEVICES, else nvidia-smi's)]
-#   [GRID_PACK=1 (runs per process, apps.train_pack)] [GRID_ITERATIONS=2000] [GRID_ARGS="--eval-every 250 --save-every 100" (empty: no flags)] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
+#   [GRID_PACK=1 (runs per process, apps.train_pack)] [GRID_ITERATIONS=2000]
+#   [GRID_ARGS="--eval-every 250 --save-every 100" (empty: no flags)] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
 #   [GRID_EXPERIMENT_ARGS="--no-interleave-updates" (more apps.experiment flags)]
 #   [GRID_MPS_OF=OTHER_GRID_OUT (join that detached grid's MPS daemon, below)]
 #   [GRID_STOP=1 (stop the detached grid now)]
-#   [GPU_CACHE_DIR=DIR] [GRID_FERRY_IN=DIR] [GRID_FERRY_OUT=1] [GRID_FERRY_WORK=/tmp/gpu/ferry] scripts/gpu_grid.sh SECONDS
+#   [GPU_CACHE_DIR=DIR] [GRID_FERRY_IN=DIR] [GRID_FERRY_OUT=1] [GRID_FERRY_WORK=/tmp/gpu/ferry]
+#   scripts/gpu_grid.sh SECONDS
 # To the next machine (apps/ferry.py): GRID_FERRY_OUT=1 sends the unfinished runs' checkpoints back as
 # ferry_*.tar parts of 15 MiB, as many as this call can still bring back (a quadruped pack of 4 is ~14 parts: the
 # rest follow with `python -m apps.ferry out GRID $OUT` in short calls, 4 each); GRID_FERRY_IN=DIR
