@@ -10,7 +10,8 @@ synthetic data, each twice from the same seeds, and prints the first step at whi
 - the k-means of the ISB's selection (Euclidean and spherical; eagerly and, as the ISB runs it, from CUDA graphs)
   and the picks nearest to its centres.
 Then the probes once more under ``torch.use_deterministic_algorithms(True, warn_only=True)``, to list the ops
-PyTorch itself calls nondeterministic on this device. Needs torch only (no Warp): it runs on a GPU machine without the bundle.
+PyTorch itself calls nondeterministic on this device. Needs torch only (no Warp): it runs on a GPU machine without
+the bundle.
 """
 
 from __future__ import annotations
