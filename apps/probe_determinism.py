@@ -50,10 +50,12 @@ def projection_steps(
         torch.randint(10, length + 1, (segments,), generator=g).to(device),
         obs[0],
     )
-    torch.manual_seed(1)
-    critic = torch.nn.Sequential(torch.nn.Linear(obs_dim, 128), torch.nn.ELU(), torch.nn.Linear(128, 1))
+    with torch.random.fork_rng(devices=[]):  # the nets' weights from seed 1; the caller's RNG untouched
+        torch.manual_seed(1)
+        critic = torch.nn.Sequential(torch.nn.Linear(obs_dim, 128), torch.nn.ELU(), torch.nn.Linear(128, 1))
+        projection = Projection(obs_dim)
     critic.to(device)
-    projection = Projection(obs_dim).to(device)
+    projection.to(device)
     optimizer = torch.optim.Adam(projection.parameters(), lr=1e-3)
 
     def values(x: torch.Tensor) -> torch.Tensor:
@@ -108,19 +110,20 @@ def probes(device: str, steps: int = 150, points: int = 50_000) -> dict[str, Cal
     }
 
 
-def run_twice(probes: dict[str, Callable[[], list[str]]]) -> dict[str, int | None]:
+def run_twice(chosen: dict[str, Callable[[], list[str]]]) -> dict[str, int | None]:
     """Probe name -> first step at which two runs from the same seeds differ (None: bit for bit the same)."""
-    return {name: first_difference(probe(), probe()) for name, probe in probes.items()}
+    return {name: first_difference(probe(), probe()) for name, probe in chosen.items()}
 
 
-def nondeterministic_ops(probes: dict[str, Callable[[], list[str]]]) -> list[str]:
-    """The warnings PyTorch's deterministic mode gives for the probes' ops on ``device`` (one line each)."""
+def nondeterministic_ops(chosen: dict[str, Callable[[], list[str]]]) -> list[str]:
+    """The warnings PyTorch's deterministic mode gives for the ops of the ``chosen`` probes (``probes``: on their
+    device), one line each."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         previous = torch.are_deterministic_algorithms_enabled()
         torch.use_deterministic_algorithms(True, warn_only=True)
         try:
-            for probe in probes.values():
+            for probe in chosen.values():
                 probe()
         finally:
             torch.use_deterministic_algorithms(previous)
