@@ -9,7 +9,9 @@ one resumes from its checkpoint, so the same command can be repeated until the g
 ``--`` go to every run (e.g. ``-- --track circle``).
 Methods are buffer names (the paper's variants), optionally with ablation tags: ``cl+argpartition`` (the authors'
 mining slip), ``cl+allanchors`` (our SupCon-style loss, every positive an anchor), ``<buffer>+accumulate`` (ISB
-accumulate mode), ``obs+randomseeding`` / ``cl+randomseeding`` (k-means seeded at random, as the authors' code).
+accumulate mode), ``obs+randomseeding`` / ``cl+randomseeding`` (k-means seeded at random, as the authors' code),
+``<buffer>+gate`` / ``<buffer>+ramp`` (our remedies: the ISB used once V holds 16 384 states; p ramped over 200
+selections).
 ``python -m apps.report OUT`` turns the grid into tables and curves.
 """
 
@@ -37,7 +39,11 @@ TAGS = {
     "allanchors": ["--cl-anchors", "all"],
     "accumulate": ["--isb-mode", "accumulate"],
     "randomseeding": ["--kmeans-seeding", "random"],
+    "gate": ["--isb-min-visited", "16384"],
+    "ramp": ["--isb-prob-ramp", "200"],
 }
+"""Our remedies (beyond the paper), as ablations: ``gate`` restarts from the ISB only once V holds 16 384 states
+(64 N), ``ramp`` raises p linearly over the first 200 selections; ``random+gate+ramp`` is both."""
 CL_ONLY_TAGS = ("argpartition", "allanchors")
 CLUSTERING_TAGS = ("randomseeding",)
 """Tags of the clustering strategies (obs, cl) only."""

@@ -20,7 +20,7 @@ from apps.common import RunSettings, Task, train, train_main, validate_common
 from buffer.isb import BufferConfig
 from learn.ppo import PPOConfig
 from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
-from sim.quadruped.terrain import TERRAIN_TYPES, generate_terrain
+from sim.quadruped.terrain import KNOWN_TYPES, generate_terrain
 
 GPU_NUM_ENVS, CPU_NUM_ENVS = 1024, 16
 
@@ -105,7 +105,7 @@ def make_envs(cfgs: list[QuadrupedTrainConfig], device: str, seeds: tuple[int, .
     env = QuadrupedEnv(cfgs[0].env, n, device, seed=tuple(seeds), terrain=terrain)
     if not evaluate:
         return env, None
-    per_run = cfgs[0].eval_envs_per_tile * terrain.cfg.num_rows * len(terrain.cfg.types)
+    per_run = cfgs[0].eval_envs_per_tile * terrain.num_tiles
     eval_seeds = tuple(c.seed + 10_000 for c in cfgs)
     return env, QuadrupedEnv(
         validation_config(cfgs[0]), per_run * len(cfgs), device, seed=eval_seeds, terrain=terrain
@@ -133,7 +133,7 @@ QUADRUPED = Task(
     make_play_env=make_play_env, owns=lambda data: "track" not in data,
     progress_keys={"easy": "eval/return_easy", "hard": "eval/return_hard", "isb": "buffer/isb_start_fraction"},
     report_metrics=(("eval/return", "Overall"), ("eval/return_easy", "Easy"), ("eval/return_hard", "Hard")),
-    report_groups=tuple((f"eval/return_{kind}", kind.replace("_", " ")) for kind in TERRAIN_TYPES),
+    report_groups=tuple((f"eval/return_{kind}", kind.replace("_", " ")) for kind in KNOWN_TYPES),
     training_curves=(("env/terrain_level", "mean terrain level"),
                      ("train/episode_length", "episode length [steps]")),
     diagnostics=(("train/episode_return", "training return", None),

@@ -28,7 +28,7 @@ from learn.hooks import RunnerHooks, run_alone
 from learn.io import atomic_write_bytes
 from learn.ppo import PPO
 from learn.storage import RolloutStorage
-from sim.protocol import RewardTerms, StateGroups, StatePositions, VecEnv, supports
+from sim.protocol import NominalOrigins, RewardTerms, StateGroups, StatePositions, VecEnv, supports
 
 
 @dataclass(kw_only=True)
@@ -41,6 +41,13 @@ class BufferConfig:
     """N: states selected after each rollout."""
     isb_prob: float = 0.8
     """p: probability that an ended episode restarts from an ISB state instead of the nominal start."""
+    isb_min_visited: int = 0
+    """Remedy (ours, beyond the paper): restart from the ISB only once V holds at least this many states (0: as
+    soon as it holds N, the paper's rule). Early in training V's filter keeps few states, and N picks of a few
+    hundred early states then start most episodes (docs/RESULTS.md)."""
+    isb_prob_ramp: int = 0
+    """Remedy (ours): after the ISB's first selection, p rises linearly over this many selections from p / ramp
+    to ``isb_prob`` (0: p at once, the paper's)."""
     isb_mode: Literal["replace", "accumulate"] = "replace"
     """replace: the ISB is the latest selection (the authors' code); accumulate: selections are appended to a FIFO
     of isb_capacity states (the paper's wording). Default replace: the ISB then follows the current policy's
@@ -107,6 +114,15 @@ class BufferConfig:
 def validate_buffer(cfg: BufferConfig) -> None:
     if not 0.0 <= cfg.isb_prob <= 1.0:
         raise ValueError(f"isb_prob must be in [0, 1], got {cfg.isb_prob}")
+    if cfg.isb_min_visited < 0 or cfg.isb_prob_ramp < 0:
+        raise ValueError(
+            f"isb_min_visited and isb_prob_ramp must be >= 0, got {cfg.isb_min_visited}, {cfg.isb_prob_ramp}"
+        )
+    if cfg.isb_min_visited > cfg.visited_capacity:
+        raise ValueError(
+            f"isb_min_visited {cfg.isb_min_visited} exceeds visited_capacity {cfg.visited_capacity}: "
+            "the ISB would never be used"
+        )
     if cfg.isb_size <= 0 or cfg.visited_capacity < cfg.isb_size:
         raise ValueError(
             f"need 0 < isb_size <= visited_capacity (got {cfg.isb_size}, {cfg.visited_capacity})"
@@ -191,6 +207,44 @@ def group_shares(groups: torch.Tensor, picked: torch.Tensor, n_groups: int) -> t
     return torch.stack([group_share(groups, n_groups), group_share(groups[picked], n_groups)])
 
 
+def start_sums(
+    rewards: torch.Tensor, dones: torch.Tensor, time_outs: torch.Tensor | None, from_nominal: torch.Tensor
+) -> torch.Tensor:
+    """(6,) a rollout's [steps, reward, failures] of the episodes begun at the nominal start, then of those begun
+    from the ISB (rewards, dones, time_outs, from_nominal (T, N); a failure is a done that is not a time-out):
+    what restarted episodes earn, and how often they fall, against nominal ones. No host sync."""
+    failed = dones & ~time_outs if time_outs is not None else dones
+    rewards = rewards.reshape(from_nominal.shape)
+    sums = []
+    for kind in (from_nominal, ~from_nominal):
+        w = kind.to(rewards.dtype)
+        sums += [w.sum(), (rewards * w).sum(), (failed.reshape(kind.shape) & kind).sum().to(rewards.dtype)]
+    return torch.stack(sums)
+
+
+def start_figures(sums: list[float]) -> dict[str, float]:
+    """``start_sums`` as logged figures: ``buffer/reward_per_step_<kind>`` and ``buffer/falls_per_1k_steps_<kind>``
+    for kind nominal and restarted, where that kind ran any step."""
+    out = {}
+    for kind, (steps, reward, falls) in zip(("nominal", "restarted"), (sums[:3], sums[3:6]), strict=True):
+        if steps > 0:
+            out[f"buffer/reward_per_step_{kind}"] = reward / steps
+            out[f"buffer/falls_per_1k_steps_{kind}"] = 1000.0 * falls / steps
+    return out
+
+
+def reach_figures(env, states: torch.Tensor, env_ids: torch.Tensor, picked: torch.Tensor) -> torch.Tensor:
+    """(4,) how far from their env's nominal start [m, horizontal] V's states lie (mean, 90th percentile) and the
+    picked ones (``picked``: indices into V) -- the paper's exploration radius (Fig. 3a). No host sync."""
+    origins = env.nominal_origins()[env_ids.long()]
+    dist = torch.linalg.vector_norm(env.positions(states)[:, :2] - origins[:, :2], dim=1)
+    sample = dist[:: max(1, dist.numel() // 65536)]  # torch.quantile takes at most 16M values; 64k suffice
+    q = torch.tensor(0.9, device=dist.device)
+    return torch.stack(
+        [dist.mean(), torch.quantile(sample, q), dist[picked].mean(), torch.quantile(dist[picked], q)]
+    )
+
+
 def visit_filter(cfg: BufferConfig) -> VisitFilter:
     """The filter of V that the settings ``cfg`` describe."""
     return VisitFilter(
@@ -242,6 +296,8 @@ class InitialStateBuffer(RunnerHooks):
         )
         self.policy = None
         self.iteration = 0
+        self.selections = 0
+        """Selections made so far (the ramp of ``isb_prob_ramp`` counts them)."""
         self._roll = _Rollout(0, env.num_envs, self.device, supports(env, RewardTerms))
         self._restarts: Restarts
         """The per-step restarts (``buffer.restarts``): this run's alone, or in a pack those of all its ISB runs,
@@ -252,6 +308,10 @@ class InitialStateBuffer(RunnerHooks):
         self._group_shares: torch.Tensor | None = None  # (2, G): V's, the latest picks' shares per group
         self._last_rollout = (0, 0)  # (episodes ended, of which restarted from the ISB) in the latest rollout
         self._filter_stats = [0.0, 0.0]  # the latest rollout's mean filter reward and share of states V kept
+        self._by_start: dict[
+            str, float
+        ] = {}  # the latest rollout's figures by start kind (``start_figures``)
+        self._reach: torch.Tensor | None = None  # V's and the latest picks' reach (``reach_figures``)
         self._cl_time = 0.0
         self._cl_loss: list[float] = []
         self._segments = None
@@ -336,15 +396,19 @@ class InitialStateBuffer(RunnerHooks):
         self.visited.insert(visits)
         self.last_isb_starts = episode_starts & ~visits.from_nominal  # (T, N): episodes begun from the ISB
         t1 = time.perf_counter()
-        if self.cfg.buffer != "none" and self.visited.size >= self.cfg.isb_size:
+        if self.cfg.buffer != "none" and self.visited.size >= max(
+            self.cfg.isb_size, self.cfg.isb_min_visited
+        ):
             yield from self._select()
         t2 = time.perf_counter()
         self._timing = {"buffer/insert_s": t1 - t0, "buffer/select_s": t2 - t1}
         counts = restart_counts(storage.dones, r.from_nominal[:steps], self.episode_from_isb)
         # the filter's inputs as logged figures: a reward filter that sees clipped rewards keeps every state
         filtered = torch.stack([visits.rewards.mean(), self.visited.last_keep.float().mean()])
-        stats = torch.cat([counts.to(filtered.dtype), filtered]).tolist()  # one host read for all four
-        self._last_rollout, self._filter_stats = (int(stats[0]), int(stats[1])), stats[2:]
+        by_start = start_sums(storage.rewards, storage.dones, storage.time_outs, visits.from_nominal)
+        stats = torch.cat([counts.to(filtered.dtype), filtered, by_start]).tolist()  # one host read for all
+        self._last_rollout, self._filter_stats = (int(stats[0]), int(stats[1])), stats[2:4]
+        self._by_start = start_figures(stats[4:])
         r.clear()
         self._restarts.begin()  # rows from 0 again, also where hooks are driven by hand
         self.iteration += 1
@@ -385,11 +449,19 @@ class InitialStateBuffer(RunnerHooks):
         if supports(self.env, StateGroups):  # read with the iteration's other figures (no host sync here)
             groups = self.env.state_groups(v.states[: v.size])
             self._group_shares = group_shares(groups, idx, len(self.env.state_group_names))
+        if supports(self.env, NominalOrigins):
+            self._reach = reach_figures(self.env, v.states[: v.size], v.env_id[: v.size], idx)
+        self.selections += 1
         if self.cfg.isb_mode == "replace":
             self._set_isb(chosen, labels)
         else:
             self._set_isb(torch.cat([self.isb, chosen])[-self.cfg.isb_capacity :],
                           torch.cat([self.isb_labels, labels])[-self.cfg.isb_capacity :])  # fmt: skip
+
+    def restart_prob(self) -> float:
+        """p in force: ``isb_prob``, ramped over the first ``isb_prob_ramp`` selections (``BufferConfig``)."""
+        ramp = self.cfg.isb_prob_ramp
+        return self.cfg.isb_prob * (min(1.0, max(self.selections, 1) / ramp) if ramp else 1.0)
 
     def _set_isb(self, states: torch.Tensor, labels: torch.Tensor) -> None:
         """The ISB's new states and labels, into the same tensors while the size stays (a recorded rollout reads
@@ -497,6 +569,11 @@ class InitialStateBuffer(RunnerHooks):
         }
         if self._kmeans_iterations is not None:
             out["buffer/kmeans_iterations"] = float(self._kmeans_iterations)
+        out["buffer/isb_prob"] = self.restart_prob() if self.isb.shape[0] else 0.0
+        out.update(self._by_start)
+        if self._reach is not None:
+            names = ("visited_reach_mean", "visited_reach_p90", "isb_reach_mean", "isb_reach_p90")
+            out.update({f"buffer/{k}": v for k, v in zip(names, self._reach.tolist(), strict=True)})
         if self._group_shares is not None:
             visited, picked = self._group_shares.tolist()
             for name, v, p in zip(self.env.state_group_names, visited, picked, strict=True):
@@ -533,6 +610,7 @@ class InitialStateBuffer(RunnerHooks):
             "generator": self.generator.get_state(),
             "device_generator": self.device_generator.get_state(),
             "iteration": torch.tensor(self.iteration),
+            "selections": torch.tensor(self.selections),
         }
         if self.projection is not None:
             d["projection"] = self.projection.state_dict()
@@ -546,6 +624,9 @@ class InitialStateBuffer(RunnerHooks):
         self.generator.set_state(d["generator"].cpu())
         self.device_generator.set_state(d["device_generator"].cpu())
         self.iteration = int(d["iteration"])
+        # a checkpoint from before the ramp existed: as many selections as iterations after V first held N
+        self.selections = int(d.get("selections", self.iteration))
+        self._restarts.sync()
         if self.projection is not None:
             self.projection.load_state_dict(d["projection"])
             self.proj_optimizer.load_state_dict(d["proj_optimizer"])

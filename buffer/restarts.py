@@ -61,9 +61,7 @@ class Restarts:
                 if self.unclipped is not None:
                     isb._roll.unclipped = self.unclipped[k]
         self.prob = torch.zeros(runs, n, device=self.device)
-        """[R, n]: each env's run's restart probability p."""
-        for k, isb in self.members:
-            self.prob[k] = isb.cfg.isb_prob
+        """[R, n]: each env's run's restart probability p in force (``InitialStateBuffer.restart_prob``)."""
         self.draws = torch.zeros(runs, n, device=self.device)
         self.picks = torch.zeros(runs, n, dtype=torch.long, device=self.device)
         self.active = torch.zeros(runs, n, dtype=torch.bool, device=self.device)
@@ -89,10 +87,12 @@ class Restarts:
         return out
 
     def sync(self, changed: object | None = None) -> None:
-        """Take in the members' current ISBs (after a selection, a resume): sizes, offsets, the states. With the
+        """Take in the members' current ISBs (after a selection, a resume): p in force, sizes, offsets, the states. With the
         sizes as before, only ``changed``'s states are copied when it is given (a member's own selection);
         otherwise every member's. A new total size allocates anew (the hooks' graph key moved with it: a rollout
         graph records again)."""
+        for k, isb in self.members:  # in place: a recorded rollout reads p here
+            self.prob[k].fill_(isb.restart_prob())
         sizes = [isb.isb.shape[0] if isb.cfg.buffer != "none" else 0 for _, isb in self.members]
         starts = [sum(sizes[:i]) for i in range(len(sizes))]
         if sizes == self.sizes and changed is not None:

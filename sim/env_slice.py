@@ -73,6 +73,9 @@ class EnvSlice:
             raise AttributeError(name)
         if name == "reward_terms":
             return self.base.reward_terms[self.sl]
+        if name == "nominal_origins":  # the block's rows; missing where the batched env has none
+            origins = self.base.nominal_origins
+            return lambda: origins()[self.sl]
         if name == "log_metrics":  # the block's own figures
             return functools.partial(self.base.log_metrics, self.sl)
         if name in ("reward_term_names", "episode_metrics", "positions", "state_group_names", "state_groups", "scene",

@@ -131,6 +131,14 @@ class StatePositions(Protocol):
         ...
 
 
+class NominalOrigins(Protocol):
+    """Where each env's nominal start lies (without it: the ISB logs no reach of V's states and its picks)."""
+
+    def nominal_origins(self) -> torch.Tensor:
+        """(num_envs, 3) world position [m] of each env's nominal start."""
+        ...
+
+
 class StateGroups(Protocol):
     """Named groups of captured states, e.g. the terrain type under a robot (without it: the ISB logs no shares
     of its picks per group)."""

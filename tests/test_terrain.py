@@ -7,7 +7,7 @@ import pytest
 import warp as wp
 
 from sim.quadruped.heightscan import HeightScanner, scan_offsets
-from sim.quadruped.terrain import TERRAIN_TYPES, TerrainConfig, generate_terrain
+from sim.quadruped.terrain import TERRAIN_TYPES, TerrainConfig, generate_terrain, tile_layout
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +24,10 @@ def tile(terrain, row, kind):
 def test_layout_difficulty_and_border(terrain):
     """5 rows x 6 types of 8 m tiles inside legged_gym's 25 m flat border (250 samples of 0.1 m a side)."""
     assert terrain.heights.shape == (5 * 80 + 500, len(TERRAIN_TYPES) * 80 + 500)
-    np.testing.assert_allclose(terrain.tile_difficulty, [0.0, 0.2, 0.4, 0.6, 0.8])
+    np.testing.assert_allclose(
+        terrain.tile_difficulty, np.repeat([[0.0], [0.2], [0.4], [0.6], [0.8]], 6, axis=1)
+    )
+    assert terrain.type_names == TERRAIN_TYPES and terrain.tile_types.tolist() == [list(range(6))] * 5
     np.testing.assert_array_equal(tile(terrain, 4, "flat"), 0.0)
     c = terrain.tile_center(2, 3)
     np.testing.assert_allclose(c[:2], [25 + 2 * 8 + 4, 25 + 3 * 8 + 4])
@@ -97,6 +100,63 @@ def test_the_type_under_a_point_is_its_tiles_column_and_the_border_around_them(t
     assert terrain.type_under(off).tolist() == [cols] * 7
 
 
+LEGGED_GYM_COLUMNS = (["smooth_slope_down", "smooth_slope"] + ["rough_slope"] * 2 + ["stairs_up"] * 7
+                      + ["stairs_down"] * 5 + ["discrete"] * 4)  # fmt: skip
+"""legged_gym's 20 columns: choice j / 20 + 0.001 against the cumulative shares 0.1, 0.2, 0.55, 0.8, 1."""
+
+
+def test_legged_gym_layout_has_its_twenty_columns_by_proportion():
+    kinds, difficulty = tile_layout(TerrainConfig(layout="legged_gym", num_rows=3))
+    assert kinds.tolist() == [LEGGED_GYM_COLUMNS] * 3
+    np.testing.assert_allclose(difficulty, np.repeat([[0.0], [1 / 3], [2 / 3]], 20, axis=1))
+    kinds, _ = tile_layout(
+        TerrainConfig(layout="legged_gym", num_rows=1, num_cols=4, proportions=(0, 0, 0.5, 0, 0.5))
+    )
+    assert kinds.tolist() == [["stairs_up", "stairs_up", "discrete", "discrete"]]
+
+
+def test_random_layout_draws_types_by_proportion_and_the_three_difficulties():
+    cfg = TerrainConfig(layout="random", num_rows=40, num_cols=50, seed=3)
+    kinds, difficulty = tile_layout(cfg)
+    assert set(np.unique(difficulty).tolist()) == {0.5, 0.75, 0.9}
+    share = {k: float(np.mean(kinds == k)) for k in np.unique(kinds)}
+    expected = {"smooth_slope_down": 0.05, "smooth_slope": 0.05, "rough_slope": 0.1, "stairs_up": 0.35,
+                "stairs_down": 0.25, "discrete": 0.2}  # fmt: skip
+    assert share.keys() == expected.keys()
+    for k, p in expected.items():  # 2000 tiles: 4 standard errors
+        assert abs(share[k] - p) < 4 * np.sqrt(p * (1 - p) / kinds.size), k
+    again, _ = tile_layout(cfg)
+    other, _ = tile_layout(TerrainConfig(layout="random", num_rows=40, num_cols=50, seed=4))
+    assert (again == kinds).all() and (other != kinds).any()
+
+
+def test_a_wide_layout_reports_each_type_once_over_all_its_tiles():
+    """The legged_gym layout's 7 stair-up columns are one group; the type under a point is the type of its tile,
+    and a slope-down tile is the slope upside down."""
+    import torch
+
+    ter = generate_terrain(TerrainConfig(layout="legged_gym", num_rows=2, num_obstacles=2))
+    assert ter.type_names == ("smooth_slope_down", "smooth_slope", "rough_slope", "stairs_up", "stairs_down",
+                              "discrete")  # fmt: skip
+    assert (ter.num_rows, ter.num_cols, ter.num_tiles) == (2, 20, 40)
+    centres = torch.as_tensor(ter.tile_centers()[..., :2].reshape(-1, 2))
+    names = [ter.type_names[i] for i in ter.type_under(centres).tolist()]
+    assert names == LEGGED_GYM_COLUMNS * 2
+    p, b = ter.tile_pixels, ter.border_pixels
+    down, up = (ter.heights[b + p : b + 2 * p, b + c * p : b + (c + 1) * p] for c in (0, 1))
+    np.testing.assert_allclose(down, -up, atol=1e-6)
+    assert up[40, 40] > up[0, 40] > 0 - 1e-9
+
+
+def test_bad_layouts_are_one_line_errors():
+    with pytest.raises(ValueError, match="layout must be one of"):
+        TerrainConfig(layout="spiral").validate()
+    with pytest.raises(ValueError, match="proportions"):
+        TerrainConfig(proportions=(0.5, 0.5, 0.5, 0.0, 0.0)).validate()
+    with pytest.raises(ValueError, match="random_difficulties"):
+        TerrainConfig(random_difficulties=(1.5,)).validate()
+
+
 def test_unknown_terrain_type_is_rejected():
     with pytest.raises(ValueError, match="unknown terrain type"):
         generate_terrain(TerrainConfig(types=("flat", "lava")))
@@ -129,7 +189,13 @@ def test_newton_heightfield_has_the_terrain_orientation():
 
     h = np.zeros((160, 80), dtype=np.float32)
     h[80:, :] = 0.4
-    terr = Terrain(cfg=TerrainConfig(num_rows=2, types=("flat",)), heights=h, tile_difficulty=np.zeros(2))
+    terr = Terrain(
+        cfg=TerrainConfig(num_rows=2, types=("flat",)),
+        heights=h,
+        tile_difficulty=np.zeros((2, 1)),
+        tile_types=np.zeros((2, 1), np.int64),
+        type_names=("flat",),
+    )
     b = newton.ModelBuilder()
     newton.solvers.SolverMuJoCo.register_custom_attributes(b)
     terr.add_to_builder(b)

@@ -277,7 +277,7 @@ class QuadrupedEnv(WarpVecEnv):
         episode lengths."""
         seeds, block = self._seed_blocks(seed)
         cfg = self.cfg
-        top = min(cfg.curriculum_max_init_level, self.terrain.cfg.num_rows - 1)
+        top = min(cfg.curriculum_max_init_level, self.terrain.num_rows - 1)
         curriculum = cfg.spawn == "curriculum"
         parts: dict[str, list] = {
             "friction": [],
@@ -449,7 +449,7 @@ class QuadrupedEnv(WarpVecEnv):
         """legged_gym's terrain curriculum state: fixed column per env (types in equal shares), start levels
         U{0..curriculum_max_init_level}; disabled (and unused) unless spawn is 'curriculum'."""
         ter, cur = self.terrain, K.Curriculum()
-        cols = len(ter.cfg.types)
+        cols = ter.num_cols
         cur.enabled = int(self.cfg.spawn == "curriculum")
         cur.tile_origins = wp.array(ter.tile_centers(), dtype=wp.vec3)
         cur.column = wp.array((self._block_index() * cols // self.block_size).astype(np.int32))
@@ -461,7 +461,7 @@ class QuadrupedEnv(WarpVecEnv):
     def _spawn_origins(self) -> np.ndarray:
         """(N, 3) env origins [m] of the nominal start (see ``QuadrupedEnvConfig.spawn``)."""
         ter, n = self.terrain, self.num_envs
-        rows, cols = ter.cfg.num_rows, len(ter.cfg.types)
+        rows, cols = ter.num_rows, ter.num_cols
         if self.cfg.spawn == "middle":
             x, y = ter.tiles_middle()
             return np.tile(np.array([x, y, 0.0], np.float32), (n, 1))
@@ -478,8 +478,8 @@ class QuadrupedEnv(WarpVecEnv):
 
     def tile_of_env(self) -> tuple[np.ndarray, np.ndarray]:
         """(row, col) of each env's spawn tile (validation layout)."""
-        cols = len(self.terrain.cfg.types)
-        t = self._block_index() % (self.terrain.cfg.num_rows * cols)
+        cols = self.terrain.num_cols
+        t = self._block_index() % self.terrain.num_tiles
         return t // cols, t % cols
 
     # --- physics ------------------------------------------------------------------------------------------------
@@ -691,22 +691,31 @@ class QuadrupedEnv(WarpVecEnv):
 
     def eval_groups(self) -> dict[str, torch.Tensor]:
         """Env masks of the validation report (spawn='validation'): Easy = tiles of difficulty < 0.5, Hard = the
-        rest (legged_gym's difficulty d = row / num_rows), and one mask per terrain type."""
+        rest (legged_gym's difficulty; in the column layouts d = row / num_rows), and one mask per terrain type
+        over every tile of that type (a layout may give a type several columns, or scatter it)."""
         rows, cols = self.tile_of_env()
-        d = torch.as_tensor(self.terrain.tile_difficulty[rows], device=self.device)
+        ter = self.terrain
+        d = torch.as_tensor(ter.tile_difficulty[rows, cols], device=self.device)
         groups = {"easy": d < 0.5, "hard": d >= 0.5}
-        for c, name in enumerate(self.terrain.cfg.types):
-            groups[name] = torch.as_tensor(cols == c, device=self.device)
+        kind = ter.tile_types[rows, cols]
+        for t, name in enumerate(ter.type_names):
+            groups[name] = torch.as_tensor(kind == t, device=self.device)
         return groups
 
     def positions(self, states: torch.Tensor) -> torch.Tensor:
         """Base positions [m] of captured states (M, state_dim) -> (M, 3)."""
         return states[:, K.S_Q : K.S_Q + 3]
 
+    def nominal_origins(self) -> torch.Tensor:
+        """(N, 3) each env's nominal start [m]: the middle of the terrain, a tile centre, or (curriculum) its
+        current level's tile centre."""
+        return wp.to_torch(self._origins)
+
     @property
     def state_group_names(self) -> tuple[str, ...]:
-        """The groups of ``state_groups``: the terrain types, then "border" (off the tiles)."""
-        return (*self.terrain.cfg.types, "border")
+        """The groups of ``state_groups``: the terrain types (``Terrain.type_names``), then "border" (off the
+        tiles)."""
+        return (*self.terrain.type_names, "border")
 
     def state_groups(self, states: torch.Tensor) -> torch.Tensor:
         """The terrain type under each captured state's base (M,), an index into ``state_group_names``: where the

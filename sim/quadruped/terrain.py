@@ -1,7 +1,9 @@
 """legged_gym-style terrain (Rudin et al. 2021) as one height field of 8 m x 8 m tiles.
 
-Rows are difficulty levels (row i has difficulty d = i / num_rows, legged_gym's curriculum layout), columns are
-terrain types. Per difficulty d: slope 0.4 d; rough noise +-5 cm on top of the slope; stair height 0.05 + 0.18 d
+Three layouts (``TerrainConfig.layout``): ``columns`` (ours, the default: one column per entry of ``types``, row i
+at difficulty d = i / num_rows), ``legged_gym`` (legged_gym's curriculum layout: ``num_cols`` columns whose types
+follow ``proportions``, rows = difficulty) and ``random`` (legged_gym's randomized terrain: every tile a type drawn
+by ``proportions`` and a difficulty drawn from ``random_difficulties``). Per difficulty d: slope 0.4 d; rough noise +-5 cm on top of the slope; stair height 0.05 + 0.18 d
 with 0.31 m treads; discrete obstacles 0.05 + 0.2 d high; every tile keeps a flat 3 m platform at its centre. A flat border (legged_gym: 25 m) at height 0 surrounds the
 tiles, so that no robot walks off the ground within an episode. Heights are metres, quantised to the vertical scale (0.005 m) on a 0.1 m grid, array [x index, y index].
 The world frame has x, y in metres from the height field's corner and z up.
@@ -9,7 +11,7 @@ The world frame has x, y in metres from the height field's corner and z up.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.interpolate import RegularGridInterpolator
@@ -17,6 +19,13 @@ from scipy.interpolate import RegularGridInterpolator
 from sim.checks import integers, non_negative, positive, require
 
 TERRAIN_TYPES = ("flat", "smooth_slope", "rough_slope", "stairs_up", "stairs_down", "discrete")
+"""The columns of the default layout, in order."""
+KNOWN_TYPES = (*TERRAIN_TYPES, "smooth_slope_down")
+"""Every tile type: ``smooth_slope_down`` is the pyramid the other way up (the platform is its bottom), the first
+half of legged_gym's smooth-slope share."""
+LAYOUTS = ("columns", "legged_gym", "random")
+PROPORTION_TYPES = ("smooth_slope", "rough_slope", "stairs_up", "stairs_down", "discrete")
+"""What ``TerrainConfig.proportions`` weigh, in legged_gym's order of ``terrain_proportions``."""
 
 
 @dataclass(kw_only=True)
@@ -31,8 +40,21 @@ class TerrainConfig:
     """Height quantum [m]."""
     num_rows: int = 10
     """Difficulty levels (rows)."""
+    layout: str = "columns"
+    """columns: one column per entry of ``types`` (6 columns of 8 m: every type's edge within 16 m of the middle);
+    legged_gym: legged_gym's curriculum layout of ``num_cols`` columns, column j of the type whose share of
+    ``proportions`` holds j / num_cols (20 columns over 160 m: slopes and obstacles 48-64 m from the middle);
+    random: legged_gym's randomized terrain (no curriculum), each tile's type drawn by ``proportions`` and its
+    difficulty from ``random_difficulties``."""
     types: tuple[str, ...] = TERRAIN_TYPES
-    """Terrain type of each column."""
+    """Terrain type of each column (layout columns)."""
+    num_cols: int = 20
+    """Columns of the legged_gym and random layouts (legged_gym's num_cols)."""
+    proportions: tuple[float, float, float, float, float] = (0.1, 0.1, 0.35, 0.25, 0.2)
+    """Shares of smooth slope (its first half downwards), rough slope, stairs up, stairs down and discrete
+    obstacles in the legged_gym and random layouts (legged_gym's terrain_proportions); they sum to 1."""
+    random_difficulties: tuple[float, ...] = (0.5, 0.75, 0.9)
+    """Difficulties a tile of the random layout draws from (legged_gym's randomized_terrain)."""
     platform_size: float = 3.0
     """Flat platform at each tile centre [m]."""
     slope_per_difficulty: float = 0.4
@@ -72,12 +94,30 @@ class TerrainConfig:
                 <= self.tile_size, "in (obstacle_min_size, tile_size]")  # fmt: skip
         integers(self, "num_rows", prefix=p)
         integers(self, "num_obstacles", minimum=0, prefix=p)
-        unknown = [t for t in self.types if t not in TERRAIN_TYPES]
+        unknown = [t for t in self.types if t not in KNOWN_TYPES]
         if unknown:
-            raise ValueError(f"unknown terrain type(s) {unknown}; known: {', '.join(TERRAIN_TYPES)}")
+            raise ValueError(f"unknown terrain type(s) {unknown}; known: {', '.join(KNOWN_TYPES)}")
         if not self.types:
             raise ValueError("terrain needs at least one type")
         non_negative(self, "border_size", prefix=p)
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"env.terrain.layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
+        integers(self, "num_cols", prefix=p)
+        shares = np.asarray(self.proportions, dtype=float)
+        valid_shares = len(shares) == len(PROPORTION_TYPES) and bool(np.all(shares >= 0))
+        require(
+            p + "proportions",
+            self.proportions,
+            valid_shares and abs(shares.sum() - 1) < 1e-6,
+            f"{len(PROPORTION_TYPES)} shares >= 0 summing to 1",
+        )
+        difficulties = self.random_difficulties
+        require(
+            p + "random_difficulties",
+            difficulties,
+            len(difficulties) > 0 and all(0 <= d <= 1 for d in difficulties),
+            "one or more values in [0, 1]",
+        )
 
 
 @dataclass
@@ -88,7 +128,24 @@ class Terrain:
     heights: np.ndarray
     """(nx, ny) float32 heights [m]; sample (i, j) sits at x = i * horizontal_scale, y = j * horizontal_scale."""
     tile_difficulty: np.ndarray
-    """(num_rows,) difficulty of each row."""
+    """(num_rows, num_cols) float32 difficulty of each tile."""
+    tile_types: np.ndarray
+    """(num_rows, num_cols) int64: each tile's type, an index into ``type_names``."""
+    type_names: tuple[str, ...]
+    """The types the layout places, each once (repeated columns of a type share one name)."""
+    _type_tables: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def num_rows(self) -> int:
+        return self.tile_types.shape[0]
+
+    @property
+    def num_cols(self) -> int:
+        return self.tile_types.shape[1]
+
+    @property
+    def num_tiles(self) -> int:
+        return self.tile_types.size
 
     @property
     def tile_pixels(self) -> int:
@@ -106,8 +163,8 @@ class Terrain:
         return np.array([i * hs, j * hs, self.heights[i, j]], dtype=np.float32)
 
     def tile_centers(self) -> np.ndarray:
-        """(num_rows, num_types, 3) float32 centres of every tile (``tile_center``)."""
-        rows, cols = self.cfg.num_rows, len(self.cfg.types)
+        """(num_rows, num_cols, 3) float32 centres of every tile (``tile_center``)."""
+        rows, cols = self.num_rows, self.num_cols
         return np.array(
             [[self.tile_center(r, c) for c in range(cols)] for r in range(rows)], dtype=np.float32
         )
@@ -115,20 +172,32 @@ class Terrain:
     def tiles_middle(self) -> np.ndarray:
         """World (x, y) [m] of the middle of the tiled area (the border excluded, as it is symmetric)."""
         b, p, hs = self.border_pixels, self.tile_pixels, self.cfg.horizontal_scale
-        rows, cols = self.cfg.num_rows, len(self.cfg.types)
+        rows, cols = self.num_rows, self.num_cols
         return np.array([(b + rows * p / 2) * hs, (b + cols * p / 2) * hs], dtype=np.float32)
 
-    def type_under(self, xy):
-        """(M, 2) world x, y [m] (a torch tensor) -> (M,) int64: the column, i.e. the index into ``cfg.types``, of
-        the tile under each point, ``len(cfg.types)`` off the tiles (the border, or a non-finite position)."""
+    def tile_under(self, xy):
+        """(M, 2) world x, y [m] (a torch tensor) -> (M,) int64: the flat index row * num_cols + col of the tile
+        under each point, ``num_tiles`` off the tiles (the border, or a non-finite position)."""
         import torch
 
         p, b, hs = self.tile_pixels, self.border_pixels, self.cfg.horizontal_scale
         tile = torch.floor((xy / hs - b) / p)
         tile = torch.nan_to_num(tile, nan=-1.0, posinf=-1.0, neginf=-1.0).clamp(-1.0, 1e6).long()
-        rows, cols = self.cfg.num_rows, len(self.cfg.types)
+        rows, cols = self.num_rows, self.num_cols
         inside = (tile[:, 0] >= 0) & (tile[:, 0] < rows) & (tile[:, 1] >= 0) & (tile[:, 1] < cols)
-        return torch.where(inside, tile[:, 1], torch.full_like(tile[:, 1], cols))
+        flat = tile[:, 0] * cols + tile[:, 1]
+        return torch.where(inside, flat, torch.full_like(flat, self.num_tiles))
+
+    def type_under(self, xy):
+        """(M, 2) world x, y [m] (a torch tensor) -> (M,) int64: the type (an index into ``type_names``) of the
+        tile under each point, ``len(type_names)`` off the tiles (``tile_under``)."""
+        import torch
+
+        key = str(xy.device)
+        if key not in self._type_tables:  # once per device: no host-to-device copy per call
+            table = np.append(self.tile_types.ravel(), len(self.type_names))
+            self._type_tables[key] = torch.as_tensor(table, device=xy.device)
+        return self._type_tables[key][self.tile_under(xy)]
 
     def add_to_builder(self, builder) -> None:
         """Add the field to a ``newton.ModelBuilder`` (with SolverMuJoCo's custom attributes registered) as one
@@ -179,16 +248,64 @@ class Terrain:
 def generate_terrain(cfg: TerrainConfig) -> Terrain:
     """All tiles of the layout; deterministic in ``cfg.seed``."""
     cfg.validate()
+    kinds, difficulty = tile_layout(cfg)
+    rows, cols = kinds.shape
     rng = np.random.default_rng(cfg.seed)
     p = int(round(cfg.tile_size / cfg.horizontal_scale))
     b = int(round(cfg.border_size / cfg.horizontal_scale))
-    heights = np.zeros((cfg.num_rows * p + 2 * b, len(cfg.types) * p + 2 * b), dtype=np.float32)
-    difficulty = np.arange(cfg.num_rows) / cfg.num_rows
-    for row, d in enumerate(difficulty):
-        for col, kind in enumerate(cfg.types):
+    heights = np.zeros((rows * p + 2 * b, cols * p + 2 * b), dtype=np.float32)
+    for row in range(rows):
+        for col in range(cols):
             i, j = b + row * p, b + col * p
-            heights[i : i + p, j : j + p] = make_tile(kind, float(d), cfg, rng)
-    return Terrain(cfg=cfg, heights=heights, tile_difficulty=difficulty.astype(np.float32))
+            heights[i : i + p, j : j + p] = make_tile(kinds[row, col], float(difficulty[row, col]), cfg, rng)
+    names = (
+        tuple(dict.fromkeys(kinds.ravel().tolist())) if cfg.layout == "columns" else _proportion_names(cfg)
+    )
+    types = np.vectorize(names.index, otypes=[np.int64])(kinds)
+    return Terrain(
+        cfg=cfg,
+        heights=heights,
+        tile_difficulty=difficulty.astype(np.float32),
+        tile_types=types,
+        type_names=names,
+    )
+
+
+def tile_layout(cfg: TerrainConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) type names and (rows, cols) difficulties of the layout ``cfg.layout``. The random layout's
+    draws come from a generator of their own (seeded from ``cfg.seed``), so that the tiles' own draws (rough
+    noise, obstacles) take the same stream in every layout."""
+    rows = cfg.num_rows
+    if cfg.layout == "columns":
+        kinds = np.array([list(cfg.types)] * rows, dtype=object)
+        return kinds, np.repeat((np.arange(rows) / rows)[:, None], len(cfg.types), axis=1)
+    cols = cfg.num_cols
+    if cfg.layout == "legged_gym":  # legged_gym's curiculum(): choice = j / num_cols + 0.001 per column
+        choice = np.repeat((np.arange(cols) / cols + 0.001)[None, :], rows, axis=0)
+        return _type_of_choice(choice, cfg.proportions), np.repeat(
+            (np.arange(rows) / rows)[:, None], cols, axis=1
+        )
+    rng = np.random.default_rng([cfg.seed, 1])  # legged_gym's randomized_terrain(): per tile, row-major
+    draws = [(rng.uniform(), rng.choice(cfg.random_difficulties)) for _ in range(rows * cols)]
+    choice, difficulty = (np.array(v, dtype=float).reshape(rows, cols) for v in zip(*draws, strict=True))
+    return _type_of_choice(choice, cfg.proportions), difficulty
+
+
+def _type_of_choice(choice: np.ndarray, proportions) -> np.ndarray:
+    """legged_gym's make_terrain: the type whose cumulative share of ``proportions`` (``PROPORTION_TYPES``) first
+    exceeds each ``choice`` in [0, 1); the smooth slope's lower half slopes down (its platform the bottom)."""
+    edges = np.cumsum(proportions)
+    index = np.minimum(np.searchsorted(edges, choice, side="right"), len(PROPORTION_TYPES) - 1)
+    kinds = np.array(PROPORTION_TYPES, dtype=object)[index]
+    kinds[(index == 0) & (choice < edges[0] / 2)] = "smooth_slope_down"
+    return kinds
+
+
+def _proportion_names(cfg: TerrainConfig) -> tuple[str, ...]:
+    """The types the legged_gym and random layouts can place (a share > 0), in a fixed order, so that every seed of
+    a random layout reports the same groups."""
+    names = ["smooth_slope_down"] if cfg.proportions[0] > 0 else []
+    return (*names, *(k for k, share in zip(PROPORTION_TYPES, cfg.proportions, strict=True) if share > 0))
 
 
 def make_tile(kind: str, d: float, cfg: TerrainConfig, rng: np.random.Generator) -> np.ndarray:
@@ -198,6 +315,8 @@ def make_tile(kind: str, d: float, cfg: TerrainConfig, rng: np.random.Generator)
         h = np.zeros((p, p))
     elif kind == "smooth_slope":
         h = pyramid_slope(p, cfg.slope_per_difficulty * d, cfg)
+    elif kind == "smooth_slope_down":
+        h = pyramid_slope(p, -cfg.slope_per_difficulty * d, cfg)
     elif kind == "rough_slope":
         h = pyramid_slope(p, cfg.slope_per_difficulty * d, cfg) + rough_noise(p, cfg, rng)
     elif kind == "stairs_up":  # the platform is the pit's floor: walking out climbs
