@@ -254,6 +254,10 @@ def visit_filter(cfg: BufferConfig) -> VisitFilter:
     )
 
 
+SNAPSHOT_VISITED = 8192
+"""V's states whose positions an ISB snapshot keeps (``InitialStateBuffer.save_snapshot``)."""
+
+
 class InitialStateBuffer(RunnerHooks):
     """The ISB as runner hooks: fills V during rollouts, selects N states after each and restarts envs from them.
 
@@ -588,18 +592,29 @@ class InitialStateBuffer(RunnerHooks):
         return out
 
     def save_snapshot(self) -> Path | None:
-        """RUN/isb/iter_XXXXXX.npz: the ISB's states, world positions and cluster labels (where the ISB lies)."""
+        """RUN/isb/iter_XXXXXX.npz: the ISB's states, world positions and cluster labels (where the ISB lies), and
+        the world positions of at most ``SNAPSHOT_VISITED`` of V's states, every k-th (where the rollouts went:
+        ``apps.report --maps``)."""
         if self.run_dir is None or self.isb.shape[0] == 0:
             return None
         folder = self.run_dir / "isb"
         folder.mkdir(parents=True, exist_ok=True)
         path = folder / f"iter_{self.iteration:06d}.npz"
-        positions = self.env.positions(self.isb) if supports(self.env, StatePositions) else self.isb[:, :3]
+        v = self.visited
+        every = -(-v.size // SNAPSHOT_VISITED)  # a stride, not a draw: the run's generators stay untouched
         data = io.BytesIO()
-        np.savez(data, states=self.isb.cpu().numpy(), positions=positions.cpu().numpy(),
-                 labels=self.isb_labels.cpu().numpy(), iteration=self.iteration)  # fmt: skip
+        arrays = {
+            "states": self.isb,
+            "positions": self._positions(self.isb),
+            "labels": self.isb_labels,
+            "visited_positions": self._positions(v.states[: v.size : max(every, 1)]),
+        }
+        np.savez(data, iteration=self.iteration, **{k: t.cpu().numpy() for k, t in arrays.items()})
         atomic_write_bytes(path, data.getvalue())
         return path
+
+    def _positions(self, states: torch.Tensor) -> torch.Tensor:
+        return self.env.positions(states) if supports(self.env, StatePositions) else states[:, :3]
 
     def state_dict(self) -> dict:
         d = {

@@ -11,7 +11,7 @@
 #   [GRID_ARGS="--eval-every 250 --save-every 100" (empty: no flags)] [GRID_OUT=runs/grid_quadruped] [GRID_CACHE_OUT=1]
 #   [GRID_EXPERIMENT_ARGS="--no-interleave-updates" (more apps.experiment flags)]
 #   [GRID_MPS_OF=OTHER_GRID_OUT (join that detached grid's MPS daemon, below)]
-#   [GRID_STOP=1 (stop the detached grid now)]
+#   [GRID_STOP=1 (stop the detached grid now)] [GRID_ISB_OUT=1 (the runs' ISB snapshots back: grid_isb.tgz)]
 #   [GPU_CACHE_DIR=DIR] [GRID_FERRY_IN=DIR] [GRID_FERRY_OUT=1] [GRID_FERRY_WORK=/tmp/gpu/ferry]
 #   scripts/gpu_grid.sh SECONDS
 # To the next machine (apps/ferry.py): GRID_FERRY_OUT=1 sends the unfinished runs' checkpoints back as
@@ -174,6 +174,7 @@ bring_back() {  # tarball $1 of the files under the grid folder matching the pat
 }
 bring_back grid_runs.tgz "*/config.json" "*/metrics.jsonl"
 bring_back grid_logs.tgz "*/train.log" packs
+if [ "${GRID_ISB_OUT:-0}" = 1 ]; then bring_back grid_isb.tgz "*/isb/iter_*.npz"; fi  # for apps.report --maps
 if [ "${GRID_CACHE_OUT:-0}" = 1 ]; then gpu_cache_out; fi
 if [ "${GRID_POLICIES_OUT:-0}" = 1 ]; then  # every run's policy alone (apps.policies), in parts of <= 15 MiB
   mkdir -p /tmp/gpu && python -m apps.policies "$grid" /tmp/gpu/grid_policies.tgz &&
