@@ -78,6 +78,10 @@ def method_name(cfg: dict) -> str:
         name += "+allanchors"
     if buffer in CLUSTERING and isb.get("kmeans_seeding", "kmeans++") == "random":
         name += "+randomseeding"
+    if name != "none" and isb.get("isb_min_visited", 0) > 0:
+        name += "+gate"
+    if name != "none" and isb.get("isb_prob_ramp", 0) > 0:
+        name += "+ramp"
     return name
 
 
@@ -260,12 +264,14 @@ def _range_cell(stats: dict | None, share: bool) -> str:
 
 
 def progress_markdown(table: dict, label: str) -> list[str]:
-    """``progress``'s table of one task, with each method's last mean against Vanilla's ("none") where it ran."""
+    """``progress``'s table of one task, with each method's last mean against Vanilla's ("none") where it ran, and
+    Welch's two-sided p of that difference at every column (``welch_p``; – with fewer than two seeds)."""
     its, methods = table["iterations"], table["methods"]
-    base = methods.get("none", [None])[-1]
-    lines = [f"Validation {label} over training (mean ± std over seeds):", "",
-             "| method | " + " | ".join(str(i) for i in its) + " | / none at " + str(its[-1]) + " |",
-             "|---" * (len(its) + 2) + "|"]  # fmt: skip
+    base_cells = methods.get("none")
+    base = base_cells[-1] if base_cells else None
+    header = " | ".join(str(i) for i in its)
+    lines = [f"Validation {label} over training (mean ± std over seeds; Welch p against none below each cell):",
+             "", f"| method | {header} | / none at {its[-1]} |", "|---" * (len(its) + 2) + "|"]  # fmt: skip
     for method, cells in methods.items():
         ratio = (
             f"{cells[-1]['mean'] / base['mean']:.3f}"
@@ -273,6 +279,9 @@ def progress_markdown(table: dict, label: str) -> list[str]:
             else "–"
         )
         row = [_cell(c["mean"], c["std"] if c["n"] > 1 else None) for c in cells]
+        if base_cells and method != "none":
+            p_values = [welch_p(c, b) for c, b in zip(cells, base_cells, strict=True)]
+            row = [f"{r}<br>p {p:.2g}" if p is not None else r for r, p in zip(row, p_values, strict=True)]
         lines.append(f"| {method} | " + " | ".join(row) + f" | {ratio} |")
     return lines
 

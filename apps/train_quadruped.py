@@ -142,7 +142,14 @@ QUADRUPED = Task(
                  ("env/off_field", "off field / ended", "train/episodes"),
                  ("train/nonfinite_resets", "diverged / ended", "train/episodes"),
                  *[(f"buffer/{share}_share/{kind}", f"{who} on {kind.replace('_', ' ')}", None)
-                   for kind in ("stairs_up", "rough_slope") for share, who in (("isb", "picks"), ("visited", "V"))]),
+                   for kind in ("stairs_up", "rough_slope") for share, who in (("isb", "picks"), ("visited", "V"))],
+                 ("buffer/visited", "V's size", None), ("buffer/isb_prob", "p in force", None),
+                 ("buffer/reward_per_step_nominal", "reward/step nominal", None),
+                 ("buffer/reward_per_step_restarted", "reward/step restarted", None),
+                 ("buffer/falls_per_1k_steps_nominal", "falls/1k steps nominal", None),
+                 ("buffer/falls_per_1k_steps_restarted", "falls/1k steps restarted", None),
+                 ("buffer/visited_reach_mean", "V's reach [m]", None),
+                 ("buffer/isb_reach_mean", "picks' reach [m]", None)),
     paper_results=PAPER_TABLE_I,
     paper_note="paper: Table I, mean ± std over 5 seeds at iteration 2000. Our validation sums the dt-scaled reward "
                "over 20 s episodes, so the absolute scale differs; compare ratios and the order of the methods.",

@@ -261,3 +261,33 @@ def test_a_window_figure_leaves_out_non_finite_values_and_runs_that_stopped_shor
     assert window_figure(run, "a", "n", 1, 5) == pytest.approx((1 + 2 + 5) / 6)  # iteration 4's count is inf
     assert np.isnan(window_figure(run, "a", None, 6, 11))  # the run ended at 10: not the whole window
     assert np.isnan(window_figure(run, "missing", None, 1, 5))
+
+
+def test_the_remedies_are_methods_of_their_own_as_the_experiment_names_them():
+    """apps.experiment's random+gate+ramp run and its report row carry one name: a run of the remedies never pools
+    with the paper's Random-Buffer."""
+    from apps.experiment import method_flags
+    from apps.report import method_name
+    from apps.train_quadruped import QuadrupedTrainConfig
+    from learn.config import parse_cli, to_dict
+
+    cfg = parse_cli(QuadrupedTrainConfig, ["--device", "cpu", *method_flags("random+gate+ramp")])
+    assert method_name(to_dict(cfg)) == "random+gate+ramp"
+    assert method_name({"isb": {"buffer": "random", "isb_min_visited": 0, "isb_prob_ramp": 0}}) == "random"
+    assert method_name({"isb": {"buffer": "none", "isb_min_visited": 16384}}) == "none"
+
+
+def test_over_training_gives_welch_p_against_vanilla_under_each_cell():
+    import numpy as np
+    from scipy.stats import ttest_ind
+
+    from apps.report import Run, progress, progress_markdown
+
+    its = np.array([100.0, 200.0])
+    seeds = {"none": ([1.0, 2.0], [3.0, 5.0]), "random": ([2.0, 4.0], [3.0, 6.0])}
+    runs = [Run(Path(f"{m}{s}"), "quadruped", m, s, {"eval/return": (its, np.array([a[s], b[s]]))})
+            for m, (a, b) in seeds.items() for s in (0, 1)]  # fmt: skip
+    row = progress_markdown(progress(runs)["quadruped"], "Overall")[-1]
+    p100 = ttest_ind([2.0, 4.0], [1.0, 2.0], equal_var=False).pvalue
+    p200 = ttest_ind([3.0, 6.0], [3.0, 5.0], equal_var=False).pvalue
+    assert row == f"| random | 3.000 ± 1.000<br>p {p100:.2g} | 4.500 ± 1.500<br>p {p200:.2g} | 1.125 |"

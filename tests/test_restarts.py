@@ -17,6 +17,7 @@ def member(states: list[float], prob: float, seed: int, buffer: str = "random", 
     return SimpleNamespace(
         isb=torch.tensor(states).reshape(-1, 1),
         cfg=BufferConfig(buffer=buffer, isb_prob=prob),
+        restart_prob=lambda: prob,
         device_generator=torch.Generator().manual_seed(seed),
         episode_from_isb=torch.zeros(N, dtype=torch.bool),
         _roll=_Rollout(steps, N, "cpu", terms=False),
