@@ -46,6 +46,9 @@ class ReportConfig:
     over_training: list[str] = field(default_factory=list)
     """More metrics over training, each as a table like the headline figure's (e.g. ``eval/return_stairs_up``),
     in summary.md and ``progress_more.json``."""
+    maps: list[int] = field(default_factory=list)
+    """Iterations whose ISB snapshots (``RUN/isb/``; the GPU grid brings them with GRID_ISB_OUT=1) are drawn as
+    top-down maps of V's states and the ISB's picks per method, ``quadruped_maps.png`` (``viz.maps``)."""
 
 
 def check_windows(windows: list[int]) -> list[tuple[int, int]]:
@@ -480,6 +483,17 @@ def main(argv: list[str] | None = None) -> None:
                 name = f"{task}_train_{key.split('/')[-1]}.png"
                 plot_curves(runs, task, key, label, cfg.out / name, kind="training")
                 images[task].append(name)
+    if cfg.maps and "quadruped" in summary:
+        from viz.maps import draw_maps
+
+        by_method = defaultdict(list)
+        for r in (r for r in runs if r.task == "quadruped"):
+            by_method[r.method].append(r.path)
+        if draw_maps(dict(sorted(by_method.items(), key=lambda kv: _order(kv[0]))), cfg.maps,
+                     cfg.out / "quadruped_maps.png"):  # fmt: skip
+            images["quadruped"].append("quadruped_maps.png")
+        else:
+            print(f"note: no ISB snapshot at iterations {cfg.maps}: no maps", flush=True)
     orders = paper_orders(summary)
     over_training = progress(runs)
     training_figures = diagnostics(runs, windows)
