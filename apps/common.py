@@ -15,7 +15,7 @@ from buffer.isb import InitialStateBuffer, validate_buffer
 from learn import distributed
 from learn.config import parse_cli, save_config, to_dict
 from learn.runner import CHECKPOINT, POLICY_ONLY, PREVIOUS_CHECKPOINT, OnPolicyRunner, RunnerConfig
-from learn.stop import STOPPED_EXIT_CODE
+from learn.stop import INTERRUPTED_EXIT_CODE
 from sim.protocol import resolve_device
 
 
@@ -38,6 +38,10 @@ class RunSettings(RunnerConfig):
     blocking_sync: bool = False
     """On CUDA, wait for the GPU sleeping instead of spinning a CPU core (``apps.mps.set_blocking_sync``): for
     many runs sharing one machine, more processes than cores."""
+    force: bool = False
+    """Start anew in an ``--out`` that already holds a run (its config, metrics, checkpoints, ISB snapshots and
+    TensorBoard events are replaced) or in a folder that holds other files; without it such an ``--out`` is
+    refused. Not saved with the run."""
     tf32: bool = False
     """On CUDA, float32 matrix products on the tensor cores in TF32 (inputs rounded to 10 mantissa bits, fp32
     sums; ``apply_tf32``): the policy and the update's GEMMs several times faster on an H100. Off, as in rsl_rl
@@ -125,6 +129,105 @@ def validate_common(cfg: Any, num_envs: int) -> None:
         raise ValueError(
             f"{cfg.resume} holds only a policy (apps.policies): it plays and exports, it cannot resume"
         )
+    if cfg.resume is not None:
+        check_same_run(cfg)
+    else:
+        check_out(cfg.out, cfg.force)
+
+
+RUN_RECORDS = (
+    "config.json",
+    "metrics.jsonl",
+    "metrics.jsonl.gz",
+    CHECKPOINT,
+    PREVIOUS_CHECKPOINT,
+    "isb",
+    "tensorboard",
+)
+"""What a run directory holds of its own (``--force`` replaces these, and only these)."""
+RUN_IDENTITY = ("num_envs", "seed", "track", "track_data", "env", "isb.buffer", "ppo.actor_hidden",
+                "ppo.critic_hidden", "ppo.activation", "ppo.normalize_obs", "ppo.num_steps_per_env")  # fmt: skip
+"""What a run is: a resume that names other values for these is refused (schedule and logging settings such as
+``--iterations``, ``--eval-every`` or ``--learning-rate`` may change)."""
+
+
+def check_out(out: Path, force: bool) -> None:
+    """A one-line ValueError unless ``out`` can take a new run: a file, a folder that holds a run (without
+    ``--force``), a folder of other files (without ``--force``) or one that cannot be written is refused. Creates
+    the folder (the run would)."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a run directory")
+    if out.is_dir() and not force:
+        if any((out / n).exists() for n in RUN_RECORDS):
+            raise ValueError(f"--out {out} holds a run: continue it with --resume {out}, start it anew with --force "
+                             "(its records are replaced), or choose another --out")  # fmt: skip
+        if any(out.iterdir()):
+            raise ValueError(f"--out {out} is a folder of other files, not a run directory: choose an empty or new "
+                             "--out, or pass --force to write the run beside them")  # fmt: skip
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write_check"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise ValueError(f"cannot write the run directory {out}: {e.strerror or e}") from None
+
+
+def clear_run(out: Path) -> None:
+    """Remove a run's own records from ``out`` (``RUN_RECORDS``; other files stay), for ``--force``."""
+    import shutil
+
+    for name in RUN_RECORDS:
+        path = out / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+
+
+def check_same_run(cfg: Any) -> None:
+    """A one-line ValueError when the resumed config names another value for a ``RUN_IDENTITY`` field than the
+    run's config.json: a resume continues the run, it cannot change its task, env, network or buffer."""
+    import json
+
+    try:
+        saved = json.loads((cfg.resume / "config.json").read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"cannot read {cfg.resume / 'config.json'}: {e}") from None
+    now = json.loads(json.dumps(to_dict(cfg), default=str))
+    for key in RUN_IDENTITY:
+        path = key.split(".")
+        ours, theirs = _lookup(now, path), _lookup(saved, path)
+        if theirs is _MISSING or ours is _MISSING:
+            continue
+        where = _first_difference(ours, theirs, key)
+        if where is not None:
+            field, a, b = where
+            raise ValueError(f"--resume {cfg.resume}: {field} is {b!r} in the run, {a!r} here; a resume continues "
+                             "the run as it is (start a new run for another one)")  # fmt: skip
+
+
+_MISSING = object()
+
+
+def _lookup(data: Any, path: list[str]) -> Any:
+    for part in path:
+        if not isinstance(data, dict) or part not in data:
+            return _MISSING
+        data = data[part]
+    return data
+
+
+def _first_difference(a: Any, b: Any, where: str) -> tuple[str, Any, Any] | None:
+    """The first dotted field at which ``a`` and ``b`` (JSON values) differ, with both values; None if equal. A key
+    only one side has does not count (a field the run's code did not have yet)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in a.keys() & b.keys():
+            found = _first_difference(a[k], b[k], f"{where}.{k}")
+            if found is not None:
+                return found
+        return None
+    return None if a == b else (where, a, b)
 
 
 def resolve_run(cfg: Any, task: Task) -> str:
@@ -141,6 +244,9 @@ def start_runner(cfg: Any, task: Task, env, eval_env, env_seed: int, is_main: bo
     if cfg.resume is not None:
         cfg.out = cfg.resume
     if is_main:
+        if cfg.resume is None and cfg.force:
+            clear_run(cfg.out)
+        cfg.force = False  # a flag of this start, not of the run (a --config of it must not overwrite)
         cfg.out.mkdir(parents=True, exist_ok=True)
         save_config(cfg, cfg.out / "config.json")
     hooks = None
@@ -195,8 +301,12 @@ def train(cfg: Any, task: Task) -> dict[str, float]:
     summary = {k: v for k, v in {**final, **runner.last_eval}.items() if k.startswith(("eval/", "train/"))}
     if rank_info.is_main:
         print("final:", " ".join(f"{k}={v:.4g}" for k, v in summary.items() if v is not None), flush=True)
-    if runner.stopped:  # SIGTERM: checkpointed, resumable; the exit code says it did not finish
-        sys.exit(STOPPED_EXIT_CODE)
+    if runner.stopped:  # SIGTERM or Ctrl-C: checkpointed, resumable; the exit code says it did not finish
+        print(
+            f"stopped at iteration {runner.iteration}, checkpointed: continue with --resume {cfg.out}",
+            flush=True,
+        )
+        sys.exit(runner.stop_code)
     return final
 
 
@@ -208,3 +318,25 @@ def train_main(task: Task, argv: list[str] | None = None) -> None:
         train(cfg, task)
     except ValueError as e:
         sys.exit(f"error: {e}")
+    except (
+        KeyboardInterrupt
+    ):  # a Ctrl-C before training started, or a second one: no checkpoint of this start
+        print(f"aborted (Ctrl-C); continue from the last checkpoint with --resume {cfg.out}", file=sys.stderr)
+        sys.exit(INTERRUPTED_EXIT_CODE)
+    except MemoryError as e:
+        sys.exit(f"error: out of memory: {resource_hint(cfg)} ({e or 'MemoryError'})")
+    except RuntimeError as e:
+        if not is_out_of_memory(e):
+            raise
+        sys.exit(f"error: out of memory: {resource_hint(cfg)} ({str(e).splitlines()[0]})")
+
+
+def is_out_of_memory(e: BaseException) -> bool:
+    """A failed allocation of torch, Warp or CUDA (their errors are RuntimeErrors, torch's OOM a subclass)."""
+    text = str(e).lower()
+    return "out of memory" in text or "failed to allocate" in text or "cannot allocate" in text
+
+
+def resource_hint(cfg: Any) -> str:
+    """What the run asked for, as the one-line out-of-memory error names it."""
+    return f"num_envs={cfg.num_envs} on {cfg.device}; try fewer envs (--num-envs)"

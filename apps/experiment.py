@@ -32,7 +32,7 @@ from buffer.strategies import STRATEGIES as BUFFERS
 from learn.config import cli
 from learn.io import read_metrics
 from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT
-from learn.stop import STOPPED_EXIT_CODE
+from learn.stop import INTERRUPTED_EXIT_CODE, STOPPED_EXIT_CODE
 
 TAGS = {
     "argpartition": ["--cl-authors-argpartition"],
@@ -153,7 +153,8 @@ def run_command(cfg: ExperimentConfig, method: str, seed: int, extra: list[str])
     app = [sys.executable, "-m", get_task(cfg.task).app, "--no-progress", "--iterations", str(cfg.iterations)]
     if has_checkpoint:
         return [*app, "--resume", str(run_dir)]
-    return [*app, *method_flags(method), "--seed", str(seed), "--out", str(run_dir), *extra]
+    # no checkpoint: nothing to keep (at most a start that died before its first one), so it starts anew
+    return [*app, *method_flags(method), "--seed", str(seed), "--out", str(run_dir), "--force", *extra]
 
 
 def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
@@ -262,11 +263,12 @@ def _drain(cfg: ExperimentConfig, jobs: list, running: list, failed: list[str], 
             name, proc, t0, _ = item
             if proc.poll() is not None:
                 running.remove(item)
-                status = {0: "done", STOPPED_EXIT_CODE: "stopped by SIGTERM, checkpointed (resumable)"}.get(
+                status = {0: "done", STOPPED_EXIT_CODE: "stopped by SIGTERM, checkpointed (resumable)",
+                          INTERRUPTED_EXIT_CODE: "stopped by Ctrl-C, checkpointed (resumable)"}.get(
                     proc.returncode, f"FAILED (exit {proc.returncode}, see its log)"
-                )
+                )  # fmt: skip
                 print(f"{name}: {status} in {time.time() - t0:.0f} s", flush=True)
-                if proc.returncode not in (0, STOPPED_EXIT_CODE):  # a stopped run resumes next time
+                if proc.returncode not in (0, STOPPED_EXIT_CODE, INTERRUPTED_EXIT_CODE):  # resumes next time
                     failed.append(name)
 
 

@@ -21,7 +21,7 @@ from apps.common import Task, quiet_warp
 from apps.tasks import task_of_run
 from learn.config import cli, load_config
 from learn.evaluate import evaluate_first_episodes
-from learn.modules import ActorCritic
+from learn.modules import ActorCritic, load_weights
 from learn.ppo import build_policy
 from learn.runner import load_latest_checkpoint
 from sim.protocol import resolve_device
@@ -62,7 +62,7 @@ def load_policy(run_dir: Path, device: str) -> tuple[Task, object, ActorCritic]:
     """The run's task and config, and its deterministic policy in eval mode."""
     task, cfg, ck = load_run(run_dir, device)
     policy = build_policy(task.env.num_obs, task.env.num_actions, cfg.ppo).to(device)
-    policy.load_state_dict(ck["policy"])
+    load_weights(policy, ck["policy"], f"the checkpoint of {run_dir}")
     policy.eval()
     return task, cfg, policy
 

@@ -23,7 +23,6 @@ from apps.tasks import get_task
 from learn.config import cli, parse_cli, to_dict
 from learn.pack import RunPack, TorchRng
 from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT
-from learn.stop import STOPPED_EXIT_CODE
 from sim.env_slice import EnvSlice, SharedRestore
 
 PER_RUN = ("seed", "out", "resume", "isb", "progress")
@@ -63,7 +62,8 @@ def run_config(task: Task, cfg: PackConfig, name: str, extra: list[str]):
     if any((run_dir / n).exists() for n in (CHECKPOINT, PREVIOUS_CHECKPOINT)):
         return parse_cli(task.config, ["--resume", str(run_dir), *common])
     return parse_cli(
-        task.config, [*method_flags(method), "--seed", str(seed), "--out", str(run_dir), *common, *extra]
+        task.config,
+        [*method_flags(method), "--seed", str(seed), "--out", str(run_dir), "--force", *common, *extra],
     )
 
 
@@ -114,8 +114,10 @@ def run_pack(cfg: PackConfig, extra: list[str]) -> list[dict[str, float]]:
         records = pack.learn()
     finally:
         pack.close()
-    if pack.stopped:  # SIGTERM: every run checkpointed, resumable; the exit code says they did not finish
-        sys.exit(STOPPED_EXIT_CODE)
+    if (
+        pack.stopped
+    ):  # SIGTERM or Ctrl-C: every run checkpointed, resumable; the exit code says they did not finish
+        sys.exit(pack.runners[0].stop_code)
     return records
 
 

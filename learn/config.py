@@ -24,32 +24,106 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 
 
-def from_dict(cls: type[T], data: dict[str, Any]) -> T:
-    """Rebuild a (nested) config dataclass from ``to_dict`` output; unknown keys are a one-line error. A field
-    the saved config lacks takes the class's ``SAVED_BEFORE`` value where it has one (what the code did before
-    the field existed, so an older run plays and resumes as it trained), else its default."""
+def from_dict(
+    cls: type[T], data: dict[str, Any], base: T | None = None, saved: bool = True, where: str = ""
+) -> T:
+    """Rebuild a (nested) config dataclass from ``to_dict`` output, or from a partial file of some of its fields,
+    onto ``base`` (default: ``cls()``, the defaults the CLI starts from, so a task's own PPO and buffer defaults
+    stay where a file names only some of their fields). Every value is checked against its field's type, and an
+    unknown key or a wrong type is a one-line ValueError naming the field. With ``saved`` (a run's config.json)
+    a field the file lacks takes the class's ``SAVED_BEFORE`` value where it has one (what the code did before
+    the field existed, so an older run plays and resumes as it trained)."""
+    if not isinstance(data, dict):
+        raise ValueError(f"config {where or 'file'}: expected an object of fields, got {_show(data)}")
+    base = cls() if base is None else base
     hints = typing.get_type_hints(cls, include_extras=True)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names
     if unknown:
         raise ValueError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")
-    kwargs = {k: v for k, v in getattr(cls, "SAVED_BEFORE", {}).items() if k not in data}
+    kwargs = {k: v for k, v in getattr(cls, "SAVED_BEFORE", {}).items() if k not in data} if saved else {}
     for name, value in data.items():
-        kwargs[name] = _coerce(hints[name], value)
-    return cls(**kwargs)
+        field = f"{where}.{name}" if where else name
+        kwargs[name] = _coerce(hints[name], value, field, getattr(base, name), saved)
+    return dataclasses.replace(base, **kwargs)
 
 
-def _coerce(tp: Any, value: Any) -> Any:
-    origin = typing.get_origin(tp)
+def _show(value: Any) -> str:
+    text = repr(value)
+    return f"{type(value).__name__} {text if len(text) <= 40 else text[:37] + '...'}"
+
+
+def _coerce(tp: Any, value: Any, field: str, base: Any = None, saved: bool = True) -> Any:
+    """``value`` (JSON) as a value of type ``tp`` for config field ``field``; a one-line ValueError when it is not
+    one. ``base``: the field's current value (a nested section merges onto it)."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin is typing.Annotated:
-        return _coerce(typing.get_args(tp)[0], value)
-    if dataclasses.is_dataclass(tp) and isinstance(value, dict):
-        return from_dict(tp, value)
-    if tp is Path or (origin in (typing.Union, types.UnionType) and Path in typing.get_args(tp)):
-        return None if value is None else Path(value)
-    if origin is tuple and isinstance(value, list):
-        return tuple(value)
-    return value
+        return _coerce(args[0], value, field, base, saved)
+    if dataclasses.is_dataclass(tp):
+        section = base if dataclasses.is_dataclass(base) else None
+        return from_dict(tp, value, section, saved, field)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        for option in (a for a in args if a is not type(None)):
+            try:
+                return _coerce(option, value, field, base, saved)
+            except ValueError:
+                continue
+        raise ValueError(f"config field {field}: expected {_describe(tp)}, got {_show(value)}")
+    ok, out = _scalar(tp, origin, args, value, field)
+    if not ok:
+        raise ValueError(f"config field {field}: expected {_describe(tp)}, got {_show(value)}")
+    return out
+
+
+def _scalar(tp: Any, origin: Any, args: tuple, value: Any, field: str) -> tuple[bool, Any]:
+    """(whether ``value`` is a ``tp``, the value as one) for the non-section types of the configs."""
+    if tp is Any or tp is dict or origin is dict:
+        return True, value
+    if tp is bool:
+        return isinstance(value, bool), value
+    if tp is int:
+        return isinstance(value, int) and not isinstance(value, bool), value
+    if tp is float:
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        return number, float(value) if number else value
+    if tp is str:
+        return isinstance(value, str), value
+    if tp is Path:
+        return isinstance(value, str | Path), Path(value) if isinstance(value, str | Path) else value
+    if origin is typing.Literal:
+        return value in args, value
+    if origin in (tuple, list):
+        if not isinstance(value, list | tuple):
+            return False, value
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(args) != len(value):
+                return False, value
+            items = [_coerce(a, v, f"{field}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True))]
+        else:
+            item = args[0] if args else Any
+            items = [_coerce(item, v, f"{field}[{i}]") for i, v in enumerate(value)]
+        return True, tuple(items) if origin is tuple else items
+    return True, value  # a type the configs do not use: taken as it is
+
+
+def _describe(tp: Any) -> str:
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is typing.Annotated:
+        return _describe(args[0])
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join("null" if a is type(None) else _describe(a) for a in args)
+    if origin is typing.Literal:
+        return "one of " + ", ".join(repr(a) for a in args)
+    if origin is tuple:
+        inner = _describe(args[0]) if args else "any"
+        return f"a list of {inner}" if not args or args[-1] is Ellipsis else f"a list of {len(args)} values"
+    if origin is list:
+        return f"a list of {_describe(args[0]) if args else 'any'}"
+    if tp is Path:
+        return "a path (a string)"
+    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(tp, str(tp))
 
 
 def save_config(cfg: Any, path: Path) -> None:
@@ -58,12 +132,14 @@ def save_config(cfg: Any, path: Path) -> None:
     write_json(path, to_dict(cfg))
 
 
-def load_config(cls: type[T], path: Path) -> T:
+def load_config(cls: type[T], path: Path, saved: bool = True) -> T:
+    """A config file onto the class's defaults (``from_dict``); ``saved``: a run's own config.json (False: a
+    user's file, for ``--config``)."""
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, json.JSONDecodeError) as e:
         raise ValueError(f"cannot read config {path}: {e}") from None
-    return from_dict(cls, data)
+    return from_dict(cls, data, saved=saved)
 
 
 def parse_cli(cls: type[T], argv: list[str] | None = None) -> T:
@@ -81,7 +157,8 @@ def parse_cli(cls: type[T], argv: list[str] | None = None) -> T:
             raise SystemExit(f"error: {flag} needs a path")
         path = Path(args[i + 1])
         try:
-            default = load_config(cls, path / "config.json" if flag == "--resume" else path)
+            resume = flag == "--resume"
+            default = load_config(cls, path / "config.json" if resume else path, saved=resume)
         except ValueError as e:
             raise SystemExit(f"error: {e}") from None
         if flag == "--config":

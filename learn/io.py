@@ -67,14 +67,27 @@ class MetricsLog:
         os.fsync(self._f.fileno())
 
     def truncate_after(self, iteration: int) -> None:
-        """Rewrite the file without records past ``iteration`` (and without a torn last line), atomically."""
+        """Rewrite the file as the history up to ``iteration``, atomically: records past it go, and so do earlier
+        copies of an iteration that a later record repeats (a run overwritten without --resume before this check
+        existed left [1, 2, 3, 4, 1, 2]), and a torn last line."""
         self._f.close()
-        keep = [r for r in read_metrics(self.path) if r.get("iteration", 0) <= iteration]
+        keep = history_until(read_metrics(self.path), iteration)
         atomic_write_bytes(self.path, "".join(json.dumps(r) + "\n" for r in keep).encode())
         self._f = open(self.path, "a", buffering=1)  # noqa: SIM115 -- held open for the whole run
 
     def close(self) -> None:
         self._f.close()
+
+
+def history_until(records: list[dict[str, Any]], iteration: int) -> list[dict[str, Any]]:
+    """The last record of each iteration <= ``iteration``, in iteration order: what a run resumed from its checkpoint
+    at ``iteration`` logged on the way there."""
+    last: dict[int, dict[str, Any]] = {}
+    for r in records:
+        it = int(r.get("iteration", 0))
+        if it <= iteration:
+            last[it] = r
+    return [last[k] for k in sorted(last)]
 
 
 def metrics_file(path: Path) -> Path | None:

@@ -110,3 +110,17 @@ class ActorCritic(nn.Module):
     def update_normalizer(self, obs: torch.Tensor) -> None:
         if isinstance(self.obs_normalizer, EmpiricalNormalization):
             self.obs_normalizer.update(obs)
+
+
+def load_weights(module: nn.Module, state: dict, source: str) -> None:
+    """``module.load_state_dict(state)``, a mismatch (a checkpoint of another task or network) as a one-line
+    ValueError naming ``source`` and the first differing tensor instead of torch's many-line RuntimeError."""
+    try:
+        module.load_state_dict(state)
+    except RuntimeError as e:
+        detail = next(
+            (line.strip() for line in str(e).splitlines()[1:] if line.strip()), str(e).splitlines()[0]
+        )
+        raise ValueError(
+            f"{source} does not fit this run's network (another task or network?): {detail}"
+        ) from None

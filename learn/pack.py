@@ -279,6 +279,8 @@ class RunPack:
                     on_iteration(records)
             # still inside the handler's block: a second SIGTERM cannot cut the saves
             if stop.requested and first.iteration < total:
+                for r in self.runners:
+                    r.stop_code = stop.exit_code
                 self._each(lambda r: r.stop_cleanly())
         bar.close()
         self._each(lambda r: r.sync_logs())

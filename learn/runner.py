@@ -21,9 +21,10 @@ from learn.evaluate import Validation
 from learn.hooks import RunnerHooks, run_alone
 from learn.io import load_checkpoint, save_checkpoint
 from learn.loggers import LoggerName, RunLoggers, check_logger
+from learn.modules import load_weights
 from learn.ppo import PPO, PPOConfig, UpdateSteps, build_policy, run_steps
 from learn.stacked import StackedPolicy
-from learn.stop import stop_on_sigterm
+from learn.stop import STOPPED_EXIT_CODE, stop_on_sigterm
 from learn.storage import RolloutStorage
 from sim.protocol import LogMetrics, Stateful, VecEnv, supports
 
@@ -105,7 +106,8 @@ class OnPolicyRunner:
         )
         self.iteration = 0
         self.saved_iteration = -1  # the iteration of the last checkpoint written
-        self.stopped = False  # stopped by SIGTERM before the last iteration (``learn.stop``)
+        self.stopped = False  # stopped by SIGTERM or Ctrl-C before the last iteration (``learn.stop``)
+        self.stop_code = STOPPED_EXIT_CODE  # the exit code that says which (``learn.stop``)
         self.metrics_log: RunLoggers | None = None  # opened by learn(), after a resume picked the iteration
         self._resumed = False
         # envs that expose their reward terms (the quadruped) get legged_gym's per-term episode log
@@ -219,6 +221,7 @@ class OnPolicyRunner:
                     on_iteration(record)
             # still inside the handler's block: a second SIGTERM cannot cut the save
             if stop.requested and self.iteration < total:
+                self.stop_code = stop.exit_code
                 self.stop_cleanly()
         bar.close()
         self.sync_logs()
@@ -327,7 +330,7 @@ class OnPolicyRunner:
                 "the checkpoint holds only the policy (apps.policies): it plays, it does not resume"
             )
         self.iteration = self.saved_iteration = int(ck["iteration"])
-        self.policy.load_state_dict(ck["policy"])
+        load_weights(self.policy, ck["policy"], f"the checkpoint of {self.out_dir}")
         self.ppo.load_optimizer(ck["optimizer"], ck["learning_rate"])
         self.hooks.load_state_dict(ck["hooks"])
         torch.set_rng_state(ck["torch_rng"].cpu())

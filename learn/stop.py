@@ -1,4 +1,4 @@
-"""A clean stop on SIGTERM: the iteration in progress finishes, every run writes its checkpoint, and the training
+"""A clean stop on SIGTERM (and on a first Ctrl-C, SIGINT): the iteration in progress finishes, every run writes its checkpoint, and the training
 loop returns, so a resume repeats nothing. A grid's time limit (``timeout`` in ``scripts/gpu_grid.sh``,
 ``apps.experiment`` stopping its children) and a cluster's preemption send SIGTERM; without this a run lost
 everything since its last periodic checkpoint. Later SIGTERMs change nothing (``timeout`` signals the whole
@@ -13,14 +13,18 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 STOPPED_EXIT_CODE = 143
-"""What a train app exits with after a clean stop (128 + SIGTERM, as if the signal had ended it)."""
+"""What a train app exits with after a clean stop on SIGTERM (128 + SIGTERM, as if the signal had ended it)."""
+INTERRUPTED_EXIT_CODE = 130
+"""The same after Ctrl-C (128 + SIGINT): the first SIGINT stops as SIGTERM does; a second one aborts at once."""
 
 
 class StopRequest:
-    """``requested`` turns true when SIGTERM arrives inside ``stop_on_sigterm``."""
+    """``requested`` turns true when SIGTERM or SIGINT arrives inside ``stop_on_sigterm``; ``exit_code`` then says
+    which (``STOPPED_EXIT_CODE`` or ``INTERRUPTED_EXIT_CODE``)."""
 
     def __init__(self) -> None:
         self.requested = False
+        self.exit_code = STOPPED_EXIT_CODE
 
 
 @contextmanager
@@ -32,16 +36,25 @@ def stop_on_sigterm(enabled: bool = True) -> Iterator[StopRequest]:
     if not enabled or threading.current_thread() is not threading.main_thread():
         yield stop
         return
-    previous = signal.getsignal(signal.SIGTERM)
-    if previous is None:  # a handler installed outside Python: cannot be put back, so leave it alone
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    if None in previous.values():  # a handler installed outside Python: cannot be put back, so leave it alone
         yield stop
         return
 
     def request(signum, frame) -> None:
+        if signum == signal.SIGINT:
+            if stop.requested and stop.exit_code == INTERRUPTED_EXIT_CODE:  # Ctrl-C twice: abort now
+                raise KeyboardInterrupt
+            print(
+                "\ninterrupted: finishing the iteration and checkpointing (Ctrl-C again aborts)", flush=True
+            )
+            stop.exit_code = INTERRUPTED_EXIT_CODE
         stop.requested = True
 
-    signal.signal(signal.SIGTERM, request)
+    for sig in previous:
+        signal.signal(sig, request)
     try:
         yield stop
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

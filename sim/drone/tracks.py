@@ -96,18 +96,18 @@ class Track:
                 f"{name}: arena must be (low corner, high corner) with low < high, got {lo}, {hi}"
             )
         box_lo, box_hi = self.frame_boxes()
-        for g in range(self.num_gates):
-            if np.any(box_lo[g] < lo) or np.any(box_hi[g] > hi):
-                raise ValueError(
-                    f"{name}: gate {g} (centre {list(self.gate_centers[g])}, frame "
-                    f"{box_lo[g].round(2).tolist()}..{box_hi[g].round(2).tolist()}) leaves the arena"
-                )
+        outside = np.flatnonzero(np.any(box_lo < lo, axis=1) | np.any(box_hi > hi, axis=1))
+        if outside.size:
+            g = int(outside[0])
+            raise ValueError(
+                f"{name}: gate {g} (centre {list(self.gate_centers[g])}, frame "
+                f"{box_lo[g].round(2).tolist()}..{box_hi[g].round(2).tolist()}) leaves the arena"
+            )
         if np.any(np.array(self.start) < lo) or np.any(np.array(self.start) > hi):
             raise ValueError(f"{name}: start {list(self.start)} lies outside the arena")
-        for a in range(self.num_gates):
-            for b in range(a + 1, self.num_gates):
-                if np.all(box_lo[a] < box_hi[b]) and np.all(box_lo[b] < box_hi[a]):
-                    raise ValueError(f"{name}: gates {a} and {b} overlap (their frames' boxes intersect)")
+        pair = first_overlap(box_lo, box_hi)
+        if pair is not None:
+            raise ValueError(f"{name}: gates {pair[0]} and {pair[1]} overlap (their frames' boxes touch or intersect)")
 
     def frame_boxes(self) -> tuple[np.ndarray, np.ndarray]:
         """(G, 3) low and high corners [m] of the axis-aligned box around each gate's frame: the opening plus
@@ -130,6 +130,21 @@ class Track:
                  for c, y, h in zip(self.gate_centers, self.gate_yaws_deg, half, strict=True)]  # fmt: skip
         return {"name": self.name, "gates": gates, "start": list(self.start), "frame_width": self.frame_width,
                 "arena": {"low": lo.tolist(), "high": hi.tolist()}}  # fmt: skip
+
+
+def first_overlap(lo: np.ndarray, hi: np.ndarray, chunk: int = 512) -> tuple[int, int] | None:
+    """The first pair (a, b), a < b, of the boxes ``lo``, ``hi`` (G, 3) that touch or intersect on every axis, or
+    None; vectorised in chunks of ``chunk`` rows against all boxes (10 000 gates: 5 10^7 pairs in a few seconds).
+    Touching counts: a gate's frame box is flat across its opening (its thickness neglected), so two identical
+    gates share a face rather than a volume."""
+    n = lo.shape[0]
+    for start in range(0, n, chunk):
+        a, b = slice(start, min(start + chunk, n)), slice(start, n)  # row i against the boxes from start on
+        touch = np.all((lo[a, None, :] <= hi[None, b, :]) & (lo[None, b, :] <= hi[a, None, :]), axis=2)
+        rows, cols = np.nonzero(np.triu(touch, k=1))
+        if rows.size:
+            return int(rows[0] + start), int(cols[0] + start)
+    return None
 
 
 def track_from_json(data: dict, name: str = "custom") -> Track:
