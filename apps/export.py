@@ -26,12 +26,18 @@ class ExportConfig:
 
 def main(argv: list[str] | None = None) -> None:
     cfg = cli(ExportConfig, argv)
+    out = cfg.out or cfg.run_dir / "export"
     try:
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"--out {out} is a file: name a folder for policy.pt and policy.onnx")
         task, _, policy = load_policy(cfg.run_dir, "cpu")
         num_obs = task.env.num_obs
     except ValueError as e:
         sys.exit(f"error: {e}")
-    paths = export_policy(policy, num_obs, cfg.out or cfg.run_dir / "export")
+    try:
+        paths = export_policy(policy, num_obs, out)
+    except OSError as e:
+        sys.exit(f"error: cannot write the export to {out}: {e.strerror or e}")
     for kind, path in paths.items():
         print(f"{kind}: {path}")
 
