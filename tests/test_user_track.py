@@ -123,3 +123,30 @@ def test_every_built_in_track_passes_validation_and_flies(name):
     env = DroneRacingEnv(DroneEnvConfig(), 4, name, "cpu", seed=0)
     obs, _, _, _ = env.step(torch.zeros(4, 4))
     assert torch.isfinite(obs).all()
+
+
+def _grid_track(n: int, spacing: float) -> dict:
+    gates = [{"center": [spacing * (k // 100), spacing * (k % 100), 2.0], "yaw_deg": 0.0} for k in range(n)]
+    return {
+        "gates": gates,
+        "start": [-3.0, 0.0, 2.0],
+        "arena": {"low": [-10, -10, 0], "high": [510, 510, 10]},
+    }
+
+
+def test_ten_thousand_gates_validate_and_identical_gates_overlap():
+    """The checks are vectorised: a 100 x 100 grid of gates 5 m apart is a valid track, 10 000 gates at one point
+    are refused at their first pair, and so are two identical gates at yaw 0 (their flat frame boxes share a
+    face). The env then steps the big track (``tests/test_run_directory.py`` trains on one)."""
+    big = track_from_json(_grid_track(10_000, 5.0))
+    assert big.num_gates == 10_000
+    same = _grid_track(10_000, 0.0)
+    with pytest.raises(ValueError, match="gates 0 and 1 overlap"):
+        track_from_json(same)
+    with pytest.raises(ValueError, match="gates 0 and 1 overlap"):
+        track_from_json(with_gates(gates=[TRIANGLE["gates"][0] | {"yaw_deg": 0.0}] * 2))
+    env = DroneRacingEnv(DroneEnvConfig(), 2, track=big, device="cpu")
+    env.reset()
+    for _ in range(3):
+        env.step(torch.zeros(2, 4))
+    assert torch.isfinite(env.obs).all()
