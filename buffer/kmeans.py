@@ -51,11 +51,13 @@ SEEDINGS = ("kmeans++", "random")
 def seeding_draws(
     k: int, generator: torch.Generator, device: torch.device | str, m: int = 0, seeding: str = "kmeans++"
 ) -> torch.Tensor:
-    """What the seeding draws from a CPU generator, up front, so that the seeding itself runs on the device without
-    host syncs: k-means++ (k, 2 + log k) uniforms; random the (k,) indices of k distinct points of the ``m``."""
+    """What the seeding draws, up front, so that the seeding itself runs on the device without host syncs: k-means++
+    (k, 2 + log k) uniforms; random the (k,) indices of k distinct points of the ``m``. Drawn where ``generator``
+    lives (the ISB's is a CPU generator; a CUDA one draws on its GPU), then moved to ``device``."""
+    on = generator.device
     if seeding == "random":
-        return torch.randperm(m, generator=generator)[:k].to(device)
-    return torch.rand(k, 2 + int(math.log(k)), generator=generator).to(device)
+        return torch.randperm(m, generator=generator, device=on)[:k].to(device)
+    return torch.rand(k, 2 + int(math.log(k)), generator=generator, device=on).to(device)
 
 
 def _seed_centers(x: torch.Tensor, x_sq: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
