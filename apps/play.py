@@ -37,6 +37,8 @@ class PlayConfig:
     seed: int = 12345
     rerun: Path | None = None
     """Write the episodes' trajectories to this .rrd file."""
+    bodies: int = 4
+    """With --rerun: animate the bodies of this many of the played envs at every step (0: trajectories only)."""
     stand_still: bool = False
     """Zero actions instead of the checkpoint's policy (a baseline on the run's task)."""
 
@@ -68,13 +70,20 @@ def load_policy(run_dir: Path, device: str) -> tuple[Task, object, ActorCritic]:
 
 
 @torch.no_grad()
-def record_episodes(env, policy: ActorCritic | StandStill, path: Path) -> None:
-    """Run one episode per env and write the trajectories (until each env's first episode ends) and the scene."""
+def record_episodes(env, policy: ActorCritic | StandStill, path: Path, bodies: int = 4) -> None:
+    """Run one episode per env and write the trajectories (until each env's first episode ends), the scene and,
+    for the first ``bodies`` envs of a task with bodies (``sim.protocol.Bodies``), their bodies at every step."""
+    from sim.protocol import Bodies, supports
+    from viz.bodies import BodyAnimation
     from viz.recording import Recording
 
     rec = Recording(path, "warp-isb-play")
     rec.scene(env.scene())
     obs = env.reset()
+    shown = range(min(bodies, env.num_envs))
+    animation = BodyAnimation(rec, env, shown) if shown and supports(env, Bodies) else None
+    if animation is not None:
+        animation.capture()
     positions = [env.positions(env.capture())]  # (N, 3) per step
     length = torch.full(
         (env.num_envs,), env.max_episode_length + 1, device=env.device
@@ -82,6 +91,8 @@ def record_episodes(env, policy: ActorCritic | StandStill, path: Path) -> None:
     for t in range(env.max_episode_length):
         obs, _, dones, _ = env.step(policy.act_inference(obs))
         positions.append(env.positions(env.capture()))
+        if animation is not None:
+            animation.capture()
         length = torch.where(dones & (length > t + 1), torch.full_like(length, t + 1), length)
         if bool((length <= t + 1).all()):
             break
@@ -90,6 +101,8 @@ def record_episodes(env, policy: ActorCritic | StandStill, path: Path) -> None:
     )  # (N, T+1, 3); after a done the row holds the reset state
     traj = [pos[i, : int(n)] for i, n in enumerate(length.tolist())]
     rec.trajectories("episodes/trajectories", traj)
+    if animation is not None:
+        animation.write(env.policy_dt)
     rec.close()
 
 
@@ -109,7 +122,7 @@ def main(argv: list[str] | None = None) -> None:
     metrics = evaluate_first_episodes(env, policy)
     print(" ".join(f"{k.removeprefix('eval/')}={v:.4g}" for k, v in metrics.items()))
     if cfg.rerun is not None:
-        record_episodes(env, policy, cfg.rerun)
+        record_episodes(env, policy, cfg.rerun, cfg.bodies)
         print(f"recording: {cfg.rerun}")
 
 

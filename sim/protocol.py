@@ -150,6 +150,26 @@ class StateGroups(Protocol):
         ...
 
 
+class Bodies(Protocol):
+    """Rigid bodies to animate in recordings, and per-step markers beside them (without it: a recording shows the
+    base trajectories only; ``viz.bodies``)."""
+
+    def body_geometry(self) -> dict:
+        """One env's bodies: ``names`` (B,) and ``shapes``, kind -> {"body" (S,) index into names, "size" (S, 3),
+        "position" (S, 3) [m] and "quaternion" (S, 4) xyzw in the body's frame}; kinds: box (half extents),
+        sphere (radius, 0, 0), cylinder (radius, half length along the local z axis, 0)."""
+        ...
+
+    def body_poses(self) -> torch.Tensor:
+        """(num_envs, B, 7) each body's world pose now: position [m], then the quaternion xyzw."""
+        ...
+
+    def body_markers(self) -> dict:
+        """Markers of this step: ``arrows``: name -> (origins, vectors), each (num_envs, A, 3) [m]; ``points``:
+        name -> (positions (num_envs, P, 3) [m], active (num_envs, P) bool)."""
+        ...
+
+
 class Scene(Protocol):
     """Static geometry for recordings (without it: a recording shows no scene)."""
 

@@ -67,6 +67,10 @@ class Recording:
             entity, self.rr.LineStrips3D([np.asarray(s, dtype=np.float32) for s in strips if len(s) > 1])
         )
 
+    def send_columns(self, entity: str, indexes, columns) -> None:
+        """Many time points of an entity at once (``rr.RecordingStream.send_columns``)."""
+        self._guard(self.rec.send_columns, entity, indexes=indexes, columns=columns)
+
     def scalar(self, entity: str, value: float) -> None:
         if value is not None and np.isfinite(value):
             self.log(entity, self.rr.Scalars(float(value)))

@@ -14,6 +14,7 @@ from sim.drone import kernels as K
 from sim.drone.quadrotor import QuadrotorParams
 from sim.drone.tracks import Track, get_track, track_to_warp
 from sim.env_base import WarpVecEnv
+from sim.quat import quat_rotate
 from sim.state_io import gather_rows, restore_inputs, scatter_rows_masked
 
 
@@ -197,6 +198,42 @@ class DroneRacingEnv(WarpVecEnv):
                 "labels": [f"G{i + 1}" for i in range(t.num_gates)],
             },
             "start": np.array(t.start, dtype=np.float32),
+        }
+
+    # --- recordings (sim.protocol.Bodies) --------------------------------------------------------------------------
+    THRUST_ARROW_M_PER_N = 0.05
+    """Length of a rotor's thrust arrow per newton (hover: ~9 cm)."""
+
+    def body_geometry(self) -> dict:
+        """The quadrotor as one body: a flat box for the frame and a disc (cylinder) per rotor at the arms' ends."""
+        q = self.cfg.quad
+        rotors = np.stack([q.arm_x, q.arm_y, np.full(4, 0.02)], axis=1).astype(np.float32)
+        no_turn = np.tile(np.array([0.0, 0.0, 0.0, 1.0], np.float32), (4, 1))
+        return {"names": ["body"], "shapes": {
+            "box": {"body": np.zeros(1, np.int64), "size": np.array([[0.06, 0.06, 0.015]], np.float32),
+                    "position": np.zeros((1, 3), np.float32), "quaternion": no_turn[:1]},
+            "cylinder": {"body": np.zeros(4, np.int64), "size": np.tile(np.array([0.05, 0.004, 0.0], np.float32), (4, 1)),
+                         "position": rotors, "quaternion": no_turn},
+        }}  # fmt: skip
+
+    def body_poses(self) -> torch.Tensor:
+        """(N, 1, 7) the body's world pose: position [m], attitude xyzw (body -> world)."""
+        return self.states[:, None, K.POS : K.QUAT + 4]
+
+    def body_markers(self) -> dict:
+        """Each rotor's thrust as an arrow along the body's z axis from the rotor (``THRUST_ARROW_M_PER_N``)."""
+        q = self.cfg.quad
+        pose = self.states[:, K.POS : K.QUAT + 4]
+        arms = torch.tensor(
+            np.stack([q.arm_x, q.arm_y, np.zeros(4)], axis=1), dtype=pose.dtype, device=pose.device
+        )
+        quat = pose[:, None, 3:].expand(-1, 4, -1)
+        origins = pose[:, None, :3] + quat_rotate(quat, arms.expand(pose.shape[0], -1, -1))
+        thrust = q.thrust_coef * self.states[:, K.MOTORS : K.MOTORS + 4] ** 2  # [N]
+        up = quat_rotate(quat, torch.tensor([0.0, 0.0, 1.0], device=pose.device).expand_as(origins))
+        return {
+            "arrows": {"thrust": (origins, up * (self.THRUST_ARROW_M_PER_N * thrust)[..., None])},
+            "points": {},
         }
 
     def positions(self, states: torch.Tensor) -> torch.Tensor:

@@ -107,7 +107,9 @@ class Track:
             raise ValueError(f"{name}: start {list(self.start)} lies outside the arena")
         pair = first_overlap(box_lo, box_hi)
         if pair is not None:
-            raise ValueError(f"{name}: gates {pair[0]} and {pair[1]} overlap (their frames' boxes touch or intersect)")
+            raise ValueError(
+                f"{name}: gates {pair[0]} and {pair[1]} overlap (their frames' boxes touch or intersect)"
+            )
 
     def frame_boxes(self) -> tuple[np.ndarray, np.ndarray]:
         """(G, 3) low and high corners [m] of the axis-aligned box around each gate's frame: the opening plus

@@ -24,6 +24,7 @@ from sim.quadruped.actuator_net import actuator_net
 from sim.quadruped.anymal import anymal_builder
 from sim.quadruped.heightscan import HeightScanner
 from sim.quadruped.terrain import Terrain, TerrainConfig, generate_terrain
+from sim.quat import quat_rotate, quat_yaw
 from sim.state_io import restore_inputs
 
 # ANYmal C default joint angles [rad], legged_gym's order LF, RF, LH, RH x (HAA, HFE, KFE)
@@ -705,6 +706,68 @@ class QuadrupedEnv(WarpVecEnv):
     def positions(self, states: torch.Tensor) -> torch.Tensor:
         """Base positions [m] of captured states (M, state_dim) -> (M, 3)."""
         return states[:, K.S_Q : K.S_Q + 3]
+
+    # --- recordings (sim.protocol.Bodies) --------------------------------------------------------------------------
+    def _world0_shapes(self) -> np.ndarray:
+        """Shape indices of the first robot (every shape of world 0; the terrain belongs to none)."""
+        return np.flatnonzero(self.model.shape_world.numpy() == 0)
+
+    def body_geometry(self) -> dict:
+        """The robot's collision primitives per body (``sim.protocol.Bodies``): the boxes, spheres (feet) and
+        cylinders of the URDF's collision model, hips included."""
+        import newton
+
+        m, shapes = self.model, self._world0_shapes()
+        kinds = {int(newton.GeoType.BOX): "box", int(newton.GeoType.SPHERE): "sphere",
+                 int(newton.GeoType.CYLINDER): "cylinder", int(newton.GeoType.CAPSULE): "cylinder"}  # fmt: skip
+        types, body = m.shape_type.numpy()[shapes], m.shape_body.numpy()[shapes]
+        scale, xform = m.shape_scale.numpy()[shapes], m.shape_transform.numpy()[shapes]
+        out: dict = {}
+        for code, kind in kinds.items():
+            sel = types == code
+            if sel.any():
+                part = {
+                    "body": body[sel],
+                    "size": scale[sel],
+                    "position": xform[sel, :3],
+                    "quaternion": xform[sel, 3:],
+                }
+                out[kind] = (
+                    {k: np.concatenate([out[kind][k], v]) for k, v in part.items()} if kind in out else part
+                )
+        names = [label.split("/")[-1] for label in m.body_label[: self._bodies_per_world()]]
+        return {"names": names, "shapes": out}
+
+    def _bodies_per_world(self) -> int:
+        return self.model.body_count // self.num_envs
+
+    def body_poses(self) -> torch.Tensor:
+        """(N, 13, 7) world poses of base, hips, thighs and shanks (Newton's body_q: position, quaternion xyzw)."""
+        return wp.to_torch(self.state_0.body_q).view(self.num_envs, self._bodies_per_world(), 7)
+
+    def body_markers(self) -> dict:
+        """The feet (points, active where the contact table holds more than ``foot_contact_force``) and the velocity
+        command as an arrow from the base (vx, vy in the base's yaw frame, as legged_gym commands them)."""
+        poses = self.body_poses()
+        if not hasattr(self, "_feet"):  # the feet's bodies and offsets in them, once
+            feet = list(FOOT_SHAPES)
+            self._feet = (torch.as_tensor(self.model.shape_body.numpy()[feet], device=self.device).long(),
+                          torch.as_tensor(self.model.shape_transform.numpy()[feet, :3], device=self.device))  # fmt: skip
+        body, offset = self._feet
+        pose = poses[:, body]  # (N, 4, 7)
+        feet_at = pose[..., :3] + quat_rotate(pose[..., 3:], offset.expand_as(pose[..., :3]))
+        touching = (
+            self.contact_forces[:, K.C_FOOT : K.C_FOOT + len(FOOT_SHAPES)] > self.cfg.foot_contact_force
+        )
+        base = poses[:, 0]
+        yaw = quat_yaw(base[:, 3:])
+        vx, vy = self.task_rows[:, K.T_CMD], self.task_rows[:, K.T_CMD + 1]
+        command = torch.stack([vx * torch.cos(yaw) - vy * torch.sin(yaw), vx * torch.sin(yaw) + vy * torch.cos(yaw),
+                               torch.zeros_like(vx)], dim=1)  # fmt: skip
+        return {
+            "points": {"feet": (feet_at, touching)},
+            "arrows": {"command": (base[:, None, :3], command[:, None])},
+        }
 
     def nominal_origins(self) -> torch.Tensor:
         """(N, 3) each env's nominal start [m]: the middle of the terrain, a tile centre, or (curriculum) its

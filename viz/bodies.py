@@ -1,0 +1,114 @@
+"""Animated rigid bodies in a Rerun recording: the robots' or drones' shapes moving at every policy step.
+
+An env with the ``sim.protocol.Bodies`` capability gives its bodies' shapes once and their world poses and markers
+(feet in contact, the velocity command, rotor thrusts) at every step. ``BodyAnimation`` logs each shape static in
+its body's frame (``bodies/env<k>/<body>``), gathers the poses step by step on the host, and writes every body's
+transforms as one column on the ``step`` and ``time`` timelines (one ``send_columns`` per body, not one log call per
+step). Newton's ``ViewerRerun`` logs a Newton model the same way, but it writes through Rerun's global recording
+and starts a gRPC server and a web viewer (or spawns a native one) unless it is given an address: our recordings
+are explicit streams written to files on headless machines, beside other streams, and the drone has no Newton model.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+BODY_COLOURS = [(90, 110, 140), (200, 120, 60), (120, 160, 90), (160, 90, 150)]
+MARKER_COLOURS = {True: (230, 40, 40), False: (120, 120, 120)}
+
+
+class BodyAnimation:
+    """Frames of the bodies of envs ``envs`` of ``env``, written to ``rec`` (a ``viz.recording.Recording``) by
+    ``write``; ``root`` is the entity under which each env's bodies go."""
+
+    def __init__(self, rec, env, envs: Sequence[int], root: str = "bodies"):
+        self.rec, self.env, self.envs, self.root = rec, env, list(envs), root
+        self.geometry = env.body_geometry()
+        self.poses: list[np.ndarray] = []  # per frame (E, B, 7)
+        self.markers: list[dict] = []
+        self._log_shapes()
+
+    def entity(self, e: int, body: str) -> str:
+        return f"{self.root}/env{e}/{body}"
+
+    def _log_shapes(self) -> None:
+        """Each body's shapes, static, in the body's frame (its transform comes with the frames)."""
+        rr, names = self.rec.rr, self.geometry["names"]
+        for e in self.envs:
+            for kind, s in self.geometry["shapes"].items():
+                for b, name in enumerate(names):
+                    sel = np.asarray(s["body"]) == b
+                    if not sel.any():
+                        continue
+                    size, pos, quat = (
+                        np.asarray(s[k], np.float32)[sel] for k in ("size", "position", "quaternion")
+                    )
+                    colour = BODY_COLOURS[b % len(BODY_COLOURS)]
+                    self.rec.log(f"{self.entity(e, name)}/{kind}", _shapes(rr, kind, size, pos, quat, colour),
+                                 static=True)  # fmt: skip
+
+    def capture(self) -> None:
+        """The current step's poses and markers of the recorded envs (one device-to-host copy each)."""
+        ids = self.envs
+        self.poses.append(self.env.body_poses()[ids].detach().cpu().numpy())
+        m = self.env.body_markers()
+        self.markers.append({
+            "arrows": {k: (o[ids].cpu().numpy(), v[ids].cpu().numpy()) for k, (o, v) in m.get("arrows", {}).items()},
+            "points": {k: (p[ids].cpu().numpy(), a[ids].cpu().numpy()) for k, (p, a) in m.get("points", {}).items()},
+        })  # fmt: skip
+
+    def write(self, policy_dt: float, first_step: int = 0, extra_times: dict[str, int] | None = None) -> None:
+        """Every captured frame: body transforms and markers at steps ``first_step``, ``first_step + 1``, ... on
+        the ``step`` timeline and at ``step * policy_dt`` seconds on ``time`` (``extra_times``: more sequence
+        timelines held at one value, e.g. the training iteration)."""
+        if not self.poses:
+            return
+        rr = self.rec.rr
+        steps = np.arange(first_step, first_step + len(self.poses))
+        indexes = [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("time", duration=steps * policy_dt)]
+        for name, value in (extra_times or {}).items():
+            indexes.append(rr.TimeColumn(name, sequence=np.full(len(steps), value)))
+        poses = np.stack(self.poses)  # (T, E, B, 7)
+        for k, e in enumerate(self.envs):
+            for b, name in enumerate(self.geometry["names"]):
+                columns = rr.Transform3D.columns(
+                    translation=poses[:, k, b, :3], quaternion=poses[:, k, b, 3:]
+                )
+                self.rec.send_columns(self.entity(e, name), indexes, columns)
+            self._write_markers(k, e, indexes)
+
+    def _write_markers(self, k: int, e: int, indexes) -> None:
+        rr, frames = self.rec.rr, self.markers
+        for name in frames[0]["arrows"]:
+            origins = np.concatenate([f["arrows"][name][0][k] for f in frames])
+            vectors = np.concatenate([f["arrows"][name][1][k] for f in frames])
+            lengths = [len(f["arrows"][name][0][k]) for f in frames]
+            columns = rr.Arrows3D.columns(origins=origins, vectors=vectors).partition(lengths)
+            self.rec.send_columns(f"{self.root}/env{e}/markers/{name}", indexes, columns)
+        for name in frames[0]["points"]:
+            positions = np.concatenate([f["points"][name][0][k] for f in frames])
+            active = np.concatenate([f["points"][name][1][k] for f in frames])
+            colours = np.array([MARKER_COLOURS[bool(a)] for a in active], np.uint8)
+            lengths = [len(f["points"][name][0][k]) for f in frames]
+            columns = rr.Points3D.columns(
+                positions=positions, colors=colours, radii=np.full(len(active), 0.03)
+            )
+            self.rec.send_columns(f"{self.root}/env{e}/markers/{name}", indexes, columns.partition(lengths))
+
+
+def _shapes(rr, kind: str, size: np.ndarray, pos: np.ndarray, quat: np.ndarray, colour):
+    """Rerun primitives for shapes of one kind in their body's frame (``sim.protocol.Bodies`` sizes)."""
+    quats = [rr.Quaternion(xyzw=q) for q in quat]
+    colours = [colour] * len(size)
+    if kind == "box":
+        return rr.Boxes3D(centers=pos, half_sizes=size, quaternions=quats, colors=colours,
+                          fill_mode=rr.components.FillMode.Solid)  # fmt: skip
+    if kind == "sphere":
+        return rr.Ellipsoids3D(centers=pos, half_sizes=np.repeat(size[:, :1], 3, axis=1), colors=colours,
+                               fill_mode=rr.components.FillMode.Solid)  # fmt: skip
+    if kind == "cylinder":
+        return rr.Cylinders3D(lengths=2 * size[:, 1], radii=size[:, 0], centers=pos, quaternions=quats,
+                              colors=colours, fill_mode=rr.components.FillMode.Solid)  # fmt: skip
+    raise ValueError(f"unknown shape kind {kind!r}")
