@@ -24,6 +24,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 from apps.mps import check_mps_available, mps_daemon
 from apps.tasks import get_task
@@ -77,6 +78,15 @@ class ExperimentConfig:
     mps: bool = False
     """Run the processes under a CUDA MPS daemon (started and stopped here): on one GPU they then run at the same
     time instead of taking turns (apps.mps)."""
+    launcher: Literal["local", "ray"] = "local"
+    """local: processes on this machine (``--parallel``, ``--gpus``, ``--mps``); ray: each process a Ray task on
+    the cluster at ``--ray-address`` or on a local one (``apps.ray_launcher``; ``pip install -e ".[cluster]"``)."""
+    ray_address: str | None = None
+    """With --launcher ray: the cluster to submit to (``auto``, ``ray://HEAD:10001``); none: a local cluster."""
+    gpus_per_run: float = 0.0
+    """With --launcher ray: the GPU share of each process (0.25: four on a GPU); 0 for a CPU grid."""
+    cpus_per_run: float = 1.0
+    """With --launcher ray: the CPU cores each process holds."""
     out: Path = Path("runs/grid")
     dry_run: bool = False
     """Print what would run and stop."""
@@ -175,12 +185,14 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
         raise ValueError(
             f"--gpus shows each process one GPU, as cuda:0: its runs take --device cuda:0, got {devices}"
         )
+    check_launcher(cfg)
     pairs = grid_runs(cfg)
     check_methods([method for method, _ in pairs])
     if cfg.mps:
         check_mps_available()
     jobs = []
-    print(f"plan ({cfg.parallel} at a time; each run reports when it ends):")
+    placed = "Ray places them" if cfg.launcher == "ray" else f"{cfg.parallel} at a time"
+    print(f"plan ({placed}; each run reports when it ends):")
     for method, seed in pairs:
         cmd = run_command(cfg, method, seed, extra)
         name = f"{method}_s{seed}"
@@ -195,6 +207,10 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
         for name, cmd, _ in jobs:
             print(name, " ".join(cmd))
         return []
+    if cfg.launcher == "ray":
+        from apps.ray_launcher import run_on_ray
+
+        return run_on_ray(jobs, cfg.ray_address, cfg.gpus_per_run, cfg.cpus_per_run)
     failed: list[str] = []
     running: list[tuple[str, subprocess.Popen, float, int | None]] = []
     with mps_daemon(cfg.mps, every_gpu=bool(cfg.gpus)) as env:  # it quits only after its clients, the runs
@@ -206,6 +222,24 @@ def run_grid(cfg: ExperimentConfig, extra: list[str]) -> list[str]:
             for _, proc, *_ in running:
                 proc.wait()
     return failed
+
+
+def check_launcher(cfg: ExperimentConfig) -> None:
+    """One-line ValueErrors for launcher settings that do not go together (before any run starts)."""
+    if cfg.launcher == "local":
+        if cfg.ray_address is not None or cfg.gpus_per_run or cfg.cpus_per_run != 1.0:
+            raise ValueError("--ray-address, --gpus-per-run and --cpus-per-run are for --launcher ray")
+        return
+    if cfg.gpus or cfg.mps:
+        raise ValueError("--gpus and --mps place processes on this machine; under --launcher ray Ray places them "
+                         "(--gpus-per-run)")  # fmt: skip
+    if cfg.gpus_per_run < 0 or cfg.cpus_per_run <= 0:
+        raise ValueError(
+            f"need --gpus-per-run >= 0 and --cpus-per-run > 0, got {cfg.gpus_per_run}, {cfg.cpus_per_run}"
+        )
+    from apps.ray_launcher import require_ray
+
+    require_ray()
 
 
 def pack_jobs(cfg: ExperimentConfig, names: list[str], extra: list[str]) -> list[tuple[str, list[str], Path]]:
