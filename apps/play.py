@@ -81,7 +81,7 @@ def record_episodes(env, policy: ActorCritic | StandStill, path: Path, bodies: i
     rec.scene(env.scene())
     obs = env.reset()
     shown = range(min(bodies, env.num_envs))
-    animation = BodyAnimation(rec, env, shown) if shown and supports(env, Bodies) else None
+    animation = BodyAnimation.of_envs(rec, env, shown) if shown and supports(env, Bodies) else None
     if animation is not None:
         animation.capture()
     positions = [env.positions(env.capture())]  # (N, 3) per step

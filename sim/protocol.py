@@ -164,6 +164,10 @@ class Bodies(Protocol):
         """(num_envs, B, 7) each body's world pose now: position [m], then the quaternion xyzw."""
         ...
 
+    def state_body_poses(self, states: torch.Tensor) -> torch.Tensor:
+        """(M, B, 7) the body poses of captured states (M, state_dim), as ``body_poses`` would give them there."""
+        ...
+
     def body_markers(self) -> dict:
         """Markers of this step: ``arrows``: name -> (origins, vectors), each (num_envs, A, 3) [m]; ``points``:
         name -> (positions (num_envs, P, 3) [m], active (num_envs, P) bool)."""

@@ -85,3 +85,21 @@ def test_the_quadruped_recording_has_every_link_its_feet_and_the_command(quadrup
     )  # spawned above, then standing
     _, command = columns(path, "/bodies/env0/markers/command", "Arrows3D:vectors")
     assert len(command) == len(steps) and len(command[0]) == 1
+
+
+def test_captured_states_give_the_bodies_the_simulation_has(quadruped_env):
+    """Forward kinematics of captured states (training trajectories) puts every link where the simulation has it;
+    the envs' own state stays as it was."""
+    env = quadruped_env
+    env.reset()
+    for _ in range(5):
+        env.step(torch.zeros(env.num_envs, 12))
+    live = env.body_poses().clone()
+    states = env.capture()
+    from_states = env.state_body_poses(torch.cat([states, states]))  # more states than envs: in chunks
+    assert from_states.shape == (4, 13, 7)
+    for half in (from_states[:2], from_states[2:]):
+        torch.testing.assert_close(half[..., :3], live[..., :3], atol=2e-4, rtol=0)
+        dots = (half[..., 3:] * live[..., 3:]).sum(-1).abs()
+        torch.testing.assert_close(dots, torch.ones_like(dots), atol=1e-4, rtol=0)
+    torch.testing.assert_close(env.body_poses(), live)

@@ -94,3 +94,21 @@ def test_training_goes_on_when_the_recording_cannot_be_written(tmp_path, capsys)
     run_drone(cfg)
     assert capsys.readouterr().out.count("recording") == 1
     assert (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_bodies_move_along_the_isb_trajectories_of_a_snapshot(recorded):
+    """The drone's body along the first ISB trajectories of each logged iteration: its transforms on the step
+    timeline, at the iteration of the snapshot, where the trajectory's positions are."""
+    _, store = recorded
+    rows = []
+    for ch in store.stream().filter(
+        content="/buffer/bodies/traj0/body", components="Transform3D:translation"
+    ):
+        rb = ch.to_record_batch()
+        rows += zip(rb.column("iteration").to_pylist(), rb.column("step").to_pylist(),
+                    rb.column("Transform3D:translation").to_pylist(), strict=True)  # fmt: skip
+    assert rows and {it for it, _, _ in rows} <= {2, 4}
+    first = sorted(r for r in rows if r[0] == rows[0][0])
+    assert [s for _, s, _ in first] == list(range(len(first)))  # one frame per policy step from the start
+    strip = column(store, "/buffer/trajectories", "LineStrips3D:strips")[rows[0][0]][0]
+    assert first[0][2][0] == pytest.approx(strip[0], abs=1e-5)  # the body starts where the trajectory does

@@ -22,7 +22,7 @@ import torch
 
 from buffer.isb import InitialStateBuffer
 from learn.storage import RolloutStorage
-from sim.protocol import Scene, supports
+from sim.protocol import Bodies, Scene, supports
 from viz.recording import Recording
 
 SCALARS = {
@@ -68,13 +68,22 @@ class TrainingRecorder:
     """Writes the recording; pass ``recorder.on_iteration`` to ``OnPolicyRunner.learn``."""
 
     def __init__(self, path: Path, env, isb: InitialStateBuffer | None, storage: RolloutStorage, every: int = 10,
-                 max_points: int = 4000, num_trajectories: int = 8, seed: int = 0):  # fmt: skip
+                 max_points: int = 4000, num_trajectories: int = 8, seed: int = 0, num_bodies: int = 2):  # fmt: skip
         self.env, self.isb, self.storage = env, isb, storage
         self.every, self.max_points, self.num_trajectories = every, max_points, num_trajectories
         self.generator = torch.Generator().manual_seed(seed)
         self.rec = Recording(path, "warp-isb-train", blueprint=default_blueprint())
         if supports(env, Scene):
             self.rec.scene(env.scene())
+        self.bodies = None
+        """The bodies moving along the first ``num_bodies`` ISB trajectories of a snapshot (``viz.bodies``)."""
+        if isb is not None and num_bodies > 0 and supports(env, Bodies):
+            from viz.bodies import BodyAnimation
+
+            items = [f"traj{j}" for j in range(min(num_bodies, num_trajectories))]
+            self.bodies = [
+                BodyAnimation(self.rec, env.body_geometry(), [item], "buffer/bodies") for item in items
+            ]
         if isb is not None:
             import rerun as rr
 
@@ -85,7 +94,7 @@ class TrainingRecorder:
             self.rec.log("/", rr.AnnotationContext(classes), static=True)
 
     def on_iteration(self, record: dict) -> None:
-        it = int(record["iteration"])
+        it = self.iteration = int(record["iteration"])
         self.rec.set_time("iteration", it)
         for key, entity in SCALARS.items():
             if record.get(key) is not None:
@@ -98,13 +107,21 @@ class TrainingRecorder:
         import rerun as rr
 
         isb, v = self.isb, self.isb.visited
+        trajectories = self._isb_trajectories()
         sub = torch.randperm(v.size, generator=self.generator)[: self.max_points].to(v.states.device)
         visited_pos = self.env.positions(v.states[sub]).cpu().numpy()
         isb_pos = self.env.positions(isb.isb).cpu().numpy()
         labels = isb.isb_labels.cpu().numpy()
         self.rec.log("buffer/visited", rr.Points3D(visited_pos, radii=0.03, colors=[160, 160, 160]))
         self.rec.log("buffer/isb", rr.Points3D(isb_pos, radii=0.12, class_ids=labels))
-        self.rec.trajectories("buffer/trajectories", self._isb_trajectories())
+        self.rec.trajectories(
+            "buffer/trajectories", [self.env.positions(s).cpu().numpy() for s in trajectories]
+        )
+        for animation, states in zip(self.bodies or [], trajectories, strict=False):
+            animation.reset()
+            for pose in self.env.state_body_poses(states).cpu().numpy():
+                animation.add_frame(pose[None])
+            animation.write(self.env.policy_dt, extra_times={"iteration": self.iteration})
         if isb.selected_obs is not None and isb.centers is not None:
             feats = isb.features(v.obs[sub])
             sel = isb.features(isb.selected_obs)
@@ -117,8 +134,9 @@ class TrainingRecorder:
             self.rec.log("embedding/centers", rr.Points2D(c2.cpu().numpy(), radii=0.04,
                                                           class_ids=np.arange(c2.shape[0])))  # fmt: skip
 
-    def _isb_trajectories(self) -> list[np.ndarray]:
-        """Positions of up to num_trajectories episodes of the last rollout that began at an ISB state."""
+    def _isb_trajectories(self) -> list[torch.Tensor]:
+        """The captured states (L, state_dim) of up to num_trajectories episodes of the last rollout that began at
+        an ISB state."""
         starts, states = self.isb.last_isb_starts, self.storage.states
         if starts is None or states is None:
             return []
@@ -128,7 +146,7 @@ class TrainingRecorder:
         for t0, e in list(zip(t_idx.tolist(), e_idx.tolist(), strict=True))[: self.num_trajectories]:
             after = torch.nonzero(dones[t0:, e]).flatten()
             t1 = t0 + (int(after[0]) + 1 if after.numel() else dones.shape[0] - t0)
-            out.append(self.env.positions(states[t0:t1, e]).cpu().numpy())
+            out.append(states[t0:t1, e])
         return out
 
     def close(self) -> None:

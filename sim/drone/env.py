@@ -220,6 +220,10 @@ class DroneRacingEnv(WarpVecEnv):
         """(N, 1, 7) the body's world pose: position [m], attitude xyzw (body -> world)."""
         return self.states[:, None, K.POS : K.QUAT + 4]
 
+    def state_body_poses(self, states: torch.Tensor) -> torch.Tensor:
+        """(M, 1, 7) the body pose of captured states (M, state_dim): their position and attitude."""
+        return states[:, None, K.POS : K.QUAT + 4]
+
     def body_markers(self) -> dict:
         """Each rotor's thrust as an arrow along the body's z axis from the rotor (``THRUST_ARROW_M_PER_N``)."""
         q = self.cfg.quad

@@ -745,6 +745,27 @@ class QuadrupedEnv(WarpVecEnv):
         """(N, 13, 7) world poses of base, hips, thighs and shanks (Newton's body_q: position, quaternion xyzw)."""
         return wp.to_torch(self.state_0.body_q).view(self.num_envs, self._bodies_per_world(), 7)
 
+    def state_body_poses(self, states: torch.Tensor) -> torch.Tensor:
+        """(M, 13, 7) the body poses of captured states (M, state_dim), by Newton's forward kinematics of their joint
+        coordinates on a scratch state, ``num_envs`` states at a time (the envs' own state is not touched)."""
+        import newton
+
+        n, b = self.num_envs, self._bodies_per_world()
+        if not hasattr(self, "_fk"):  # scratch joint coordinates and state, once
+            self._fk = (
+                wp.clone(self.state_0.joint_q),
+                wp.zeros_like(self.state_0.joint_qd),
+                self.model.state(),
+            )
+        q, qd, scratch = self._fk
+        out = []
+        for chunk in states.split(n):
+            rows = wp.to_torch(q).view(n, K.COORDS)
+            rows[: chunk.shape[0]] = chunk[:, K.S_Q : K.S_Q + K.COORDS].to(rows.dtype)
+            newton.eval_fk(self.model, q, qd, scratch)
+            out.append(wp.to_torch(scratch.body_q).view(n, b, 7)[: chunk.shape[0]].clone())
+        return torch.cat(out) if out else torch.zeros(0, b, 7, device=self.device)
+
     def body_markers(self) -> dict:
         """The feet (points, active where the contact table holds more than ``foot_contact_force``) and the velocity
         command as an arrow from the base (vx, vy in the base's yaw frame, as legged_gym commands them)."""
