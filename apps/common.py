@@ -145,6 +145,8 @@ RUN_RECORDS = (
     "tensorboard",
 )
 """What a run directory holds of its own (``--force`` replaces these, and only these)."""
+LAUNCH_LOG = "train.log"
+"""The output a launcher (apps.experiment, apps.bench_grid) writes into a run's folder before the run starts."""
 RUN_IDENTITY = ("num_envs", "seed", "track", "track_data", "env", "isb.buffer", "ppo.actor_hidden",
                 "ppo.critic_hidden", "ppo.activation", "ppo.normalize_obs", "ppo.num_steps_per_env")  # fmt: skip
 """What a run is: a resume that names other values for these is refused (schedule and logging settings such as
@@ -161,7 +163,7 @@ def check_out(out: Path, force: bool) -> None:
         if any((out / n).exists() for n in RUN_RECORDS):
             raise ValueError(f"--out {out} holds a run: continue it with --resume {out}, start it anew with --force "
                              "(its records are replaced), or choose another --out")  # fmt: skip
-        if any(out.iterdir()):
+        if any(p.name != LAUNCH_LOG for p in out.iterdir()):
             raise ValueError(f"--out {out} is a folder of other files, not a run directory: choose an empty or new "
                              "--out, or pass --force to write the run beside them")  # fmt: skip
     try:
