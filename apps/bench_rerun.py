@@ -30,6 +30,9 @@ class BenchRerunConfig:
     num_envs: int = 100
     iterations: int = 30
     rerun_every: int = 10
+    play_envs: int = 4
+    """Then the cost of a play recording (``apps.play --rerun``: trajectories and these envs' bodies at every
+    step) against the same episodes unrecorded; 0 skips it."""
     out: Path | None = None
 
 
@@ -64,11 +67,35 @@ def main(argv: list[str] | None = None) -> None:
         runner.learn(on_iteration=timed)
         recorder.close()
         size = (Path(tmp) / "bench.rrd").stat().st_size
+        play = (
+            play_cost(task, run, runner.policy, cfg.play_envs, device, Path(tmp)) if cfg.play_envs > 0 else {}
+        )
     res = {"task": cfg.task, "device": device, "scene_ms": scene_ms, "rerun_every": cfg.rerun_every, "recorder_ms_per_iteration": 1e3 * sum(rec_s) / len(rec_s),
-           "iteration_ms": 1e3 * sum(it_s) / len(it_s), "share": sum(rec_s) / sum(it_s), "rrd_bytes": size}  # fmt: skip
+           "iteration_ms": 1e3 * sum(it_s) / len(it_s), "share": sum(rec_s) / sum(it_s), "rrd_bytes": size, **play}  # fmt: skip
     print(json.dumps(res))
     if cfg.out is not None:
         write_json(cfg.out, res)
+
+
+def play_cost(task, run, policy, envs: int, device: str, tmp: Path) -> dict:
+    """Seconds of ``envs`` first episodes played without a recording and with ``apps.play``'s (its bodies on every
+    env), from the same starts; the recording's share of the unrecorded time."""
+    from apps.play import record_episodes
+    from learn.evaluate import evaluate_first_episodes
+
+    policy.eval()
+    env = task.make_play_env(run, envs, device, 0)
+    start = env.state_dict() if hasattr(env, "state_dict") else None
+    t0 = time.perf_counter()
+    evaluate_first_episodes(env, policy)
+    plain = time.perf_counter() - t0
+    if start is not None:
+        env.load_state_dict(start)
+    t0 = time.perf_counter()
+    record_episodes(env, policy, tmp / "play.rrd", bodies=envs)
+    recorded = time.perf_counter() - t0
+    return {"play_envs": envs, "play_s": plain, "play_recorded_s": recorded, "play_share": recorded / plain - 1,
+            "play_rrd_bytes": (tmp / "play.rrd").stat().st_size}  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -47,13 +47,27 @@ def test_bench_rerun_quadruped_writes_json(tmp_path):
             "2",
             "--rerun-every",
             "1",
+            "--play-envs",
+            "0",
             "--out",
             str(out),
         ]
     )
     res = json.loads(out.read_text())
     assert res["task"] == "quadruped" and res["rrd_bytes"] > 0
-    assert 0 < res["share"] < 1 and res["scene_ms"] > 0
+    assert 0 < res["share"] < 1 and res["scene_ms"] > 0 and "play_s" not in res
+
+
+def test_bench_rerun_times_a_play_recording_with_bodies(tmp_path):
+    from apps.bench_rerun import main
+
+    out = tmp_path / "rr.json"
+    main(["--task", "drone", "--num-envs", "8", "--iterations", "2", "--play-envs", "2", "--out", str(out)])
+    res = json.loads(out.read_text())
+    assert res["play_envs"] == 2 and res["play_s"] > 0 and res["play_recorded_s"] > 0
+    assert res["play_rrd_bytes"] > 0 and res["play_share"] == pytest.approx(
+        res["play_recorded_s"] / res["play_s"] - 1
+    )
 
 
 def test_bench_grid_runs_drone_processes_side_by_side(tmp_path):
