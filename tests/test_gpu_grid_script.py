@@ -58,6 +58,9 @@ def test_the_time_limit_stops_the_grid_and_the_ferry_carries_it_to_the_next_mach
         assert iterations == list(range(1, len(iterations) + 1)) and len(iterations) > iteration
 
 
+DRY_BUDGET = 60
+
+
 def test_a_machine_of_several_gpus_spreads_the_packs_over_all_of_them(tmp_path):
     """Where nvidia-smi lists two GPUs the grid's processes spread over both (apps.experiment --gpus 0 1), unless
     GRID_GPUS names others, CUDA_VISIBLE_DEVICES gave the call some, or the runs name a device of their own; a
@@ -74,20 +77,21 @@ def test_a_machine_of_several_gpus_spreads_the_packs_over_all_of_them(tmp_path):
         "GRID_DEVICE": "cuda:0",
         "CUDA_VISIBLE_DEVICES": "",
     }
-    log = _grid(tmp_path, "out1", "grid1", 5, **dry)
+    # a dry run ends at once; the budget only bounds a slow start on a loaded machine
+    log = _grid(tmp_path, "out1", "grid1", DRY_BUDGET, **dry)
     assert "processes spread over GPUs 0, 1" in log, log
-    log = _grid(tmp_path, "out2", "grid2", 5, **dry, GRID_GPUS="1")
+    log = _grid(tmp_path, "out2", "grid2", DRY_BUDGET, **dry, GRID_GPUS="1")
     assert "processes spread over GPUs 1\n" in log, log
-    log = _grid(tmp_path, "out3", "grid3", 5, **{**dry, "CUDA_VISIBLE_DEVICES": "2,3"})
+    log = _grid(tmp_path, "out3", "grid3", DRY_BUDGET, **{**dry, "CUDA_VISIBLE_DEVICES": "2,3"})
     assert "processes spread over GPUs 2, 3" in log, log  # the GPUs this machine gave the call
     for one in (
         {"GRID_DEVICE": "cuda:1"},
         {"CUDA_VISIBLE_DEVICES": "3"},
     ):  # a device of its own: nothing to spread
-        log = _grid(tmp_path, "out4", "grid4", 5, **{**dry, **one})
+        log = _grid(tmp_path, "out4", "grid4", DRY_BUDGET, **{**dry, **one})
         assert "spread over" not in log, log
     smi.write_text("#!/bin/sh\nexit 1\n")  # a machine without GPUs, or its tool failing
-    log = _grid(tmp_path, "out5", "grid5", 5, **dry)
+    log = _grid(tmp_path, "out5", "grid5", DRY_BUDGET, **dry)
     assert "spread over" not in log, log
 
 
