@@ -70,8 +70,17 @@ def main(argv: list[str] | None = None) -> None:
         play = (
             play_cost(task, run, runner.policy, cfg.play_envs, device, Path(tmp)) if cfg.play_envs > 0 else {}
         )
-    res = {"task": cfg.task, "device": device, "scene_ms": scene_ms, "rerun_every": cfg.rerun_every, "recorder_ms_per_iteration": 1e3 * sum(rec_s) / len(rec_s),
-           "iteration_ms": 1e3 * sum(it_s) / len(it_s), "share": sum(rec_s) / sum(it_s), "rrd_bytes": size, **play}  # fmt: skip
+    res = {
+        "task": cfg.task,
+        "device": device,
+        "scene_ms": scene_ms,
+        "rerun_every": cfg.rerun_every,
+        "recorder_ms_per_iteration": 1e3 * sum(rec_s) / len(rec_s),
+        "iteration_ms": 1e3 * sum(it_s) / len(it_s),
+        "share": sum(rec_s) / sum(it_s),
+        "rrd_bytes": size,
+        **play,
+    }
     print(json.dumps(res))
     if cfg.out is not None:
         write_json(cfg.out, res)
@@ -94,8 +103,13 @@ def play_cost(task, run, policy, envs: int, device: str, tmp: Path) -> dict:
     t0 = time.perf_counter()
     record_episodes(env, policy, tmp / "play.rrd", bodies=envs)
     recorded = time.perf_counter() - t0
-    return {"play_envs": envs, "play_s": plain, "play_recorded_s": recorded, "play_share": recorded / plain - 1,
-            "play_rrd_bytes": (tmp / "play.rrd").stat().st_size}  # fmt: skip
+    return {
+        "play_envs": envs,
+        "play_s": plain,
+        "play_recorded_s": recorded,
+        "play_share": recorded / plain - 1,
+        "play_rrd_bytes": (tmp / "play.rrd").stat().st_size,
+    }
 
 
 if __name__ == "__main__":

@@ -147,8 +147,19 @@ RUN_RECORDS = (
 """What a run directory holds of its own (``--force`` replaces these, and only these)."""
 LAUNCH_LOG = "train.log"
 """The output a launcher (apps.experiment, apps.bench_grid) writes into a run's folder before the run starts."""
-RUN_IDENTITY = ("num_envs", "seed", "track", "track_data", "env", "isb.buffer", "ppo.actor_hidden",
-                "ppo.critic_hidden", "ppo.activation", "ppo.normalize_obs", "ppo.num_steps_per_env")  # fmt: skip
+RUN_IDENTITY = (
+    "num_envs",
+    "seed",
+    "track",
+    "track_data",
+    "env",
+    "isb.buffer",
+    "ppo.actor_hidden",
+    "ppo.critic_hidden",
+    "ppo.activation",
+    "ppo.normalize_obs",
+    "ppo.num_steps_per_env",
+)
 """What a run is: a resume that names other values for these is refused (schedule and logging settings such as
 ``--iterations``, ``--eval-every`` or ``--learning-rate`` may change)."""
 
@@ -161,11 +172,15 @@ def check_out(out: Path, force: bool) -> None:
         raise ValueError(f"--out {out} is a file, not a run directory")
     if out.is_dir() and not force:
         if any((out / n).exists() for n in RUN_RECORDS):
-            raise ValueError(f"--out {out} holds a run: continue it with --resume {out}, start it anew with --force "
-                             "(its records are replaced), or choose another --out")  # fmt: skip
+            raise ValueError(
+                f"--out {out} holds a run: continue it with --resume {out}, start it anew with --force "
+                "(its records are replaced), or choose another --out"
+            )
         if any(p.name != LAUNCH_LOG for p in out.iterdir()):
-            raise ValueError(f"--out {out} is a folder of other files, not a run directory: choose an empty or new "
-                             "--out, or pass --force to write the run beside them")  # fmt: skip
+            raise ValueError(
+                f"--out {out} is a folder of other files, not a run directory: choose an empty or new "
+                "--out, or pass --force to write the run beside them"
+            )
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".write_check"
@@ -205,8 +220,10 @@ def check_same_run(cfg: Any) -> None:
         where = _first_difference(ours, theirs, key)
         if where is not None:
             field, a, b = where
-            raise ValueError(f"--resume {cfg.resume}: {field} is {b!r} in the run, {a!r} here; a resume continues "
-                             "the run as it is (start a new run for another one)")  # fmt: skip
+            raise ValueError(
+                f"--resume {cfg.resume}: {field} is {b!r} in the run, {a!r} here; a resume continues "
+                "the run as it is (start a new run for another one)"
+            )
 
 
 _MISSING = object()

@@ -231,8 +231,10 @@ def check_launcher(cfg: ExperimentConfig) -> None:
             raise ValueError("--ray-address, --gpus-per-run and --cpus-per-run are for --launcher ray")
         return
     if cfg.gpus or cfg.mps:
-        raise ValueError("--gpus and --mps place processes on this machine; under --launcher ray Ray places them "
-                         "(--gpus-per-run)")  # fmt: skip
+        raise ValueError(
+            "--gpus and --mps place processes on this machine; under --launcher ray Ray places them "
+            "(--gpus-per-run)"
+        )
     if cfg.gpus_per_run < 0 or cfg.cpus_per_run <= 0:
         raise ValueError(
             f"need --gpus-per-run >= 0 and --cpus-per-run > 0, got {cfg.gpus_per_run}, {cfg.cpus_per_run}"
@@ -297,10 +299,11 @@ def _drain(cfg: ExperimentConfig, jobs: list, running: list, failed: list[str], 
             name, proc, t0, _ = item
             if proc.poll() is not None:
                 running.remove(item)
-                status = {0: "done", STOPPED_EXIT_CODE: "stopped by SIGTERM, checkpointed (resumable)",
-                          INTERRUPTED_EXIT_CODE: "stopped by Ctrl-C, checkpointed (resumable)"}.get(
-                    proc.returncode, f"FAILED (exit {proc.returncode}, see its log)"
-                )  # fmt: skip
+                status = {
+                    0: "done",
+                    STOPPED_EXIT_CODE: "stopped by SIGTERM, checkpointed (resumable)",
+                    INTERRUPTED_EXIT_CODE: "stopped by Ctrl-C, checkpointed (resumable)",
+                }.get(proc.returncode, f"FAILED (exit {proc.returncode}, see its log)")
                 print(f"{name}: {status} in {time.time() - t0:.0f} s", flush=True)
                 if proc.returncode not in (0, STOPPED_EXIT_CODE, INTERRUPTED_EXIT_CODE):  # resumes next time
                     failed.append(name)

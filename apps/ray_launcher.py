@@ -38,15 +38,20 @@ def run_job(cmd: list[str], log_path: str, cwd: str) -> int:
         ).returncode
 
 
-def run_on_ray(jobs: list[tuple[str, list[str], Path]], address: str | None, gpus_per_run: float,
-               cpus_per_run: float) -> list[str]:  # fmt: skip
+def run_on_ray(
+    jobs: list[tuple[str, list[str], Path]], address: str | None, gpus_per_run: float, cpus_per_run: float
+) -> list[str]:
     """Every job as a Ray task (``address`` None: a local cluster of this machine, stopped at the end; else the
     cluster there, e.g. ``auto`` or ``ray://head:10001``); returns the names of the jobs that failed, a job whose
     worker died among them (its run resumes at the next submission)."""
     ray = require_ray()
     local = address is None
-    ray.init(address=address, include_dashboard=False, log_to_driver=False,
-             **({"object_store_memory": 100 * 2**20} if local else {}))  # fmt: skip
+    ray.init(
+        address=address,
+        include_dashboard=False,
+        log_to_driver=False,
+        **({"object_store_memory": 100 * 2**20} if local else {}),
+    )
     try:
         task = ray.remote(run_job).options(num_gpus=gpus_per_run, num_cpus=cpus_per_run, max_retries=0)
         pending = {task.remote(cmd, str(log), os.getcwd()): (name, time.time()) for name, cmd, log in jobs}
@@ -59,9 +64,11 @@ def run_on_ray(jobs: list[tuple[str, list[str], Path]], address: str | None, gpu
                 rc = ray.get(done[0])
             except Exception as e:  # the worker died (killed, node lost): the run's checkpoint stays
                 rc, why = None, type(e).__name__
-            status = {0: "done", STOPPED_EXIT_CODE: "stopped by SIGTERM, checkpointed (resumable)",
-                      INTERRUPTED_EXIT_CODE: "stopped by Ctrl-C, checkpointed (resumable)"}.get(
-                rc, f"FAILED ({f'exit {rc}' if rc is not None else why}; resubmit to resume)")  # fmt: skip
+            status = {
+                0: "done",
+                STOPPED_EXIT_CODE: "stopped by SIGTERM, checkpointed (resumable)",
+                INTERRUPTED_EXIT_CODE: "stopped by Ctrl-C, checkpointed (resumable)",
+            }.get(rc, f"FAILED ({f'exit {rc}' if rc is not None else why}; resubmit to resume)")
             print(f"{name}: {status} in {time.time() - t0:.0f} s", flush=True)
             if rc not in (0, STOPPED_EXIT_CODE, INTERRUPTED_EXIT_CODE):
                 failed.append(name)

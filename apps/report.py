@@ -273,8 +273,12 @@ def progress_markdown(table: dict, label: str) -> list[str]:
     base_cells = methods.get("none")
     base = base_cells[-1] if base_cells else None
     header = " | ".join(str(i) for i in its)
-    lines = [f"Validation {label} over training (mean ± std over seeds; Welch p against none below each cell):",
-             "", f"| method | {header} | / none at {its[-1]} |", "|---" * (len(its) + 2) + "|"]  # fmt: skip
+    lines = [
+        f"Validation {label} over training (mean ± std over seeds; Welch p against none below each cell):",
+        "",
+        f"| method | {header} | / none at {its[-1]} |",
+        "|---" * (len(its) + 2) + "|",
+    ]
     for method, cells in methods.items():
         ratio = (
             f"{cells[-1]['mean'] / base['mean']:.3f}"
@@ -489,8 +493,11 @@ def main(argv: list[str] | None = None) -> None:
         by_method = defaultdict(list)
         for r in (r for r in runs if r.task == "quadruped"):
             by_method[r.method].append(r.path)
-        if draw_maps(dict(sorted(by_method.items(), key=lambda kv: _order(kv[0]))), cfg.maps,
-                     cfg.out / "quadruped_maps.png"):  # fmt: skip
+        if draw_maps(
+            dict(sorted(by_method.items(), key=lambda kv: _order(kv[0]))),
+            cfg.maps,
+            cfg.out / "quadruped_maps.png",
+        ):
             images["quadruped"].append("quadruped_maps.png")
         else:
             print(f"note: no ISB snapshot at iterations {cfg.maps}: no maps", flush=True)

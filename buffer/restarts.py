@@ -87,8 +87,8 @@ class Restarts:
         return out
 
     def sync(self, changed: object | None = None) -> None:
-        """Take in the members' current ISBs (after a selection, a resume): p in force, sizes, offsets, the states. With the
-        sizes as before, only ``changed``'s states are copied when it is given (a member's own selection);
+        """Take in the members' current ISBs (after a selection, a resume): p in force, sizes, offsets, the states.
+        With the sizes as before, only ``changed``'s states are copied when it is given (a member's own selection);
         otherwise every member's. A new total size allocates anew (the hooks' graph key moved with it: a rollout
         graph records again)."""
         for k, isb in self.members:  # in place: a recorded rollout reads p here

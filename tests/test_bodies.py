@@ -58,8 +58,12 @@ def quadruped_env():
     from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
     from sim.quadruped.terrain import TerrainConfig
 
-    cfg = QuadrupedEnvConfig(terrain=TerrainConfig(num_rows=1, types=("flat",)), episode_length_s=0.3,
-                             spawn="validation", random_initial_episode_length=False)  # fmt: skip
+    cfg = QuadrupedEnvConfig(
+        terrain=TerrainConfig(num_rows=1, types=("flat",)),
+        episode_length_s=0.3,
+        spawn="validation",
+        random_initial_episode_length=False,
+    )
     return QuadrupedEnv(cfg, 2, "cpu")
 
 

@@ -35,8 +35,14 @@ class _PlaneEnv:
 def _storage(T, N, value=1.0):
     states = torch.full((T, N, 3), value)
     z = torch.zeros(T, N, dtype=torch.bool)
-    return SimpleNamespace(states=states, observations=states.clone(), rewards=torch.ones(T, N), dones=z,
-                           time_outs=z.clone(), num_steps=T)  # fmt: skip
+    return SimpleNamespace(
+        states=states,
+        observations=states.clone(),
+        rewards=torch.ones(T, N),
+        dones=z,
+        time_outs=z.clone(),
+        num_steps=T,
+    )
 
 
 def _rollout(isb, T, value=1.0):
@@ -112,9 +118,12 @@ def test_without_remedies_p_is_the_papers_from_the_first_selection():
 
 @pytest.mark.parametrize(
     ("change", "message"),
-    [({"isb_min_visited": -1}, "isb_min_visited"), ({"isb_prob_ramp": -2}, "isb_prob_ramp"),
-     ({"isb_min_visited": 60_000}, "never be used")],
-)  # fmt: skip
+    [
+        ({"isb_min_visited": -1}, "isb_min_visited"),
+        ({"isb_prob_ramp": -2}, "isb_prob_ramp"),
+        ({"isb_min_visited": 60_000}, "never be used"),
+    ],
+)
 def test_bad_remedy_settings_are_one_line_errors(change, message):
     with pytest.raises(ValueError, match=message):
         validate_buffer(BufferConfig(buffer="random", **change))

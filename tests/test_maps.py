@@ -20,8 +20,13 @@ def _run(root, name, buffer, seed, snapshots):
     ]
     (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     for it in snapshots:
-        np.savez(d / "isb" / f"iter_{it:06d}.npz", positions=np.full((4, 3), 30.0),
-                 visited_positions=np.full((8, 3), 31.0), labels=np.zeros(4), iteration=it)  # fmt: skip
+        np.savez(
+            d / "isb" / f"iter_{it:06d}.npz",
+            positions=np.full((4, 3), 30.0),
+            visited_positions=np.full((8, 3), 31.0),
+            labels=np.zeros(4),
+            iteration=it,
+        )
     return d
 
 

@@ -16,8 +16,22 @@ from learn.io import read_metrics
 
 pytest.importorskip("ray")
 ROOT = Path(__file__).resolve().parents[1]
-RUN = ["--device", "cpu", "--track", "circle", "--num-envs", "4", "--ppo.num-steps-per-env", "8",
-       "--num-eval-envs", "4", "--eval-every", "1", "--save-every", "1"]  # fmt: skip
+RUN = [
+    "--device",
+    "cpu",
+    "--track",
+    "circle",
+    "--num-envs",
+    "4",
+    "--ppo.num-steps-per-env",
+    "8",
+    "--num-eval-envs",
+    "4",
+    "--eval-every",
+    "1",
+    "--save-every",
+    "1",
+]
 
 
 def iterations(run: Path) -> list[int]:
@@ -26,8 +40,22 @@ def iterations(run: Path) -> list[int]:
 
 def test_a_grid_runs_through_a_local_ray_cluster_and_a_second_submission_skips_it(tmp_path, capsys):
     out = tmp_path / "grid"
-    grid = ["--task", "drone", "--methods", "none", "random", "--seeds", "0", "--iterations", "2",
-            "--launcher", "ray", "--out", str(out), "--"]  # fmt: skip
+    grid = [
+        "--task",
+        "drone",
+        "--methods",
+        "none",
+        "random",
+        "--seeds",
+        "0",
+        "--iterations",
+        "2",
+        "--launcher",
+        "ray",
+        "--out",
+        str(out),
+        "--",
+    ]
     experiment([*grid, *RUN])
     assert iterations(out / "none_s0") == iterations(out / "random_s0") == [1, 2]
     text = capsys.readouterr().out
@@ -43,10 +71,28 @@ def _pids_of(pattern: str) -> list[int]:
 
 def test_a_killed_workers_run_resumes_on_the_next_submission(tmp_path):
     out = tmp_path / "grid"
-    grid = [sys.executable, "-m", "apps.experiment", "--task", "drone", "--methods", "none", "--seeds", "0",
-            "--launcher", "ray", "--out", str(out)]  # fmt: skip
-    proc = subprocess.Popen([*grid, "--iterations", "100000", "--", *RUN], cwd=ROOT, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)  # fmt: skip
+    grid = [
+        sys.executable,
+        "-m",
+        "apps.experiment",
+        "--task",
+        "drone",
+        "--methods",
+        "none",
+        "--seeds",
+        "0",
+        "--launcher",
+        "ray",
+        "--out",
+        str(out),
+    ]
+    proc = subprocess.Popen(
+        [*grid, "--iterations", "100000", "--", *RUN],
+        cwd=ROOT,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     run = out / "none_s0"
     deadline = time.time() + 240
     while not (run / "checkpoint.pt").exists() or len(iterations(run)) < 3:
@@ -57,8 +103,13 @@ def test_a_killed_workers_run_resumes_on_the_next_submission(tmp_path):
     text, _ = proc.communicate(timeout=120)
     assert proc.returncode == 1 and "none_s0: FAILED" in text and "resubmit to resume" in text
     saved = int(torch.load(run / "checkpoint.pt", weights_only=False)["iteration"])
-    again = subprocess.run([*grid, "--iterations", str(saved + 2), "--", *RUN], cwd=ROOT, text=True,
-                           capture_output=True, timeout=300)  # fmt: skip
+    again = subprocess.run(
+        [*grid, "--iterations", str(saved + 2), "--", *RUN],
+        cwd=ROOT,
+        text=True,
+        capture_output=True,
+        timeout=300,
+    )
     assert again.returncode == 0, again.stdout + again.stderr
     assert "none_s0: resume" in again.stdout
     assert iterations(run) == list(range(1, saved + 3))  # nothing lost, nothing twice
@@ -66,9 +117,11 @@ def test_a_killed_workers_run_resumes_on_the_next_submission(tmp_path):
 
 def test_ray_settings_that_do_not_fit_are_one_line(tmp_path, monkeypatch):
     base = ["--task", "drone", "--methods", "none", "--seeds", "0", "--out", str(tmp_path)]
-    for flags, message in ((["--gpus-per-run", "0.5"], "are for --launcher ray"),
-                           (["--launcher", "ray", "--gpus", "0"], "Ray places them"),
-                           (["--launcher", "ray", "--cpus-per-run", "0"], "--cpus-per-run > 0")):  # fmt: skip
+    for flags, message in (
+        (["--gpus-per-run", "0.5"], "are for --launcher ray"),
+        (["--launcher", "ray", "--gpus", "0"], "Ray places them"),
+        (["--launcher", "ray", "--cpus-per-run", "0"], "--cpus-per-run > 0"),
+    ):
         with pytest.raises(SystemExit, match=rf"^error: .*{message}"):
             experiment([*base, *flags])
     monkeypatch.setitem(sys.modules, "ray", None)  # as without the extra

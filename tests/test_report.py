@@ -285,8 +285,11 @@ def test_over_training_gives_welch_p_against_vanilla_under_each_cell():
 
     its = np.array([100.0, 200.0])
     seeds = {"none": ([1.0, 2.0], [3.0, 5.0]), "random": ([2.0, 4.0], [3.0, 6.0])}
-    runs = [Run(Path(f"{m}{s}"), "quadruped", m, s, {"eval/return": (its, np.array([a[s], b[s]]))})
-            for m, (a, b) in seeds.items() for s in (0, 1)]  # fmt: skip
+    runs = [
+        Run(Path(f"{m}{s}"), "quadruped", m, s, {"eval/return": (its, np.array([a[s], b[s]]))})
+        for m, (a, b) in seeds.items()
+        for s in (0, 1)
+    ]
     row = progress_markdown(progress(runs)["quadruped"], "Overall")[-1]
     p100 = ttest_ind([2.0, 4.0], [1.0, 2.0], equal_var=False).pvalue
     p200 = ttest_ind([3.0, 6.0], [3.0, 5.0], equal_var=False).pvalue

@@ -105,8 +105,12 @@ def test_bodies_move_along_the_isb_trajectories_of_a_snapshot(recorded):
         content="/buffer/bodies/traj0/body", components="Transform3D:translation"
     ):
         rb = ch.to_record_batch()
-        rows += zip(rb.column("iteration").to_pylist(), rb.column("step").to_pylist(),
-                    rb.column("Transform3D:translation").to_pylist(), strict=True)  # fmt: skip
+        rows += zip(
+            rb.column("iteration").to_pylist(),
+            rb.column("step").to_pylist(),
+            rb.column("Transform3D:translation").to_pylist(),
+            strict=True,
+        )
     assert rows and {it for it, _, _ in rows} <= {2, 4}
     first = sorted(r for r in rows if r[0] == rows[0][0])
     assert [s for _, s, _ in first] == list(range(len(first)))  # one frame per policy step from the start

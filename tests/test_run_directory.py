@@ -20,8 +20,23 @@ from learn.config import parse_cli
 from learn.io import history_until, read_metrics
 
 ROOT = Path(__file__).resolve().parents[1]
-BASE = ["--device", "cpu", "--track", "circle", "--num-envs", "4", "--ppo.num-steps-per-env", "8",
-        "--num-eval-envs", "4", "--eval-every", "0", "--save-every", "1", "--no-progress"]  # fmt: skip
+BASE = [
+    "--device",
+    "cpu",
+    "--track",
+    "circle",
+    "--num-envs",
+    "4",
+    "--ppo.num-steps-per-env",
+    "8",
+    "--num-eval-envs",
+    "4",
+    "--eval-every",
+    "0",
+    "--save-every",
+    "1",
+    "--no-progress",
+]
 
 
 def iterations(run: Path) -> list[int]:
@@ -81,9 +96,13 @@ def test_out_that_cannot_hold_a_run_is_one_line(tmp_path):
 
 
 def test_a_resume_cannot_change_the_task_but_may_extend_the_schedule(finished, tmp_path):
-    for flags, field in ((["--track", "split_s"], "track"), (["--num-envs", "8"], "num_envs"),
-                         (["--ppo.actor-hidden", "32"], "ppo.actor_hidden"), (["--env.laps", "2"], "env.laps"),
-                         (["--buffer", "random"], "isb.buffer")):  # fmt: skip
+    for flags, field in (
+        (["--track", "split_s"], "track"),
+        (["--num-envs", "8"], "num_envs"),
+        (["--ppo.actor-hidden", "32"], "ppo.actor_hidden"),
+        (["--env.laps", "2"], "env.laps"),
+        (["--buffer", "random"], "isb.buffer"),
+    ):
         with pytest.raises(SystemExit, match=rf"^error: --resume .*: {field} is .* in the run"):
             train(["--resume", str(finished), "--iterations", "3", *flags])
     assert iterations(finished) == [1, 2]
@@ -126,12 +145,14 @@ def test_a_config_file_merges_onto_the_tasks_defaults_and_checks_every_type(tmp_
     cfg, default = parse_cli(DroneTrainConfig, ["--config", str(path)]), DroneTrainConfig()
     assert cfg.ppo.learning_rate == 1e-4 and cfg.ppo.num_steps_per_env == default.ppo.num_steps_per_env == 250
     assert cfg.ppo.actor_hidden == default.ppo.actor_hidden and cfg.isb == default.isb
-    bad = [({"ppo": 5}, "config ppo: expected an object of fields, got int 5"),
-           ({"num_envs": "abc"}, "config field num_envs: expected an integer, got str 'abc'"),
-           ({"env": {"quad": {"mass": "heavy"}}}, "config field env.quad.mass: expected a number"),
-           ({"ppo": {"actor_hidden": [64, "a"]}}, r"config field ppo.actor_hidden\[1\]: expected an integer"),
-           ({"isb": {"buffer": "best"}}, "config field isb.buffer: expected one of"),
-           ([1, 2], "config file: expected an object of fields")]  # fmt: skip
+    bad = [
+        ({"ppo": 5}, "config ppo: expected an object of fields, got int 5"),
+        ({"num_envs": "abc"}, "config field num_envs: expected an integer, got str 'abc'"),
+        ({"env": {"quad": {"mass": "heavy"}}}, "config field env.quad.mass: expected a number"),
+        ({"ppo": {"actor_hidden": [64, "a"]}}, r"config field ppo.actor_hidden\[1\]: expected an integer"),
+        ({"isb": {"buffer": "best"}}, "config field isb.buffer: expected one of"),
+        ([1, 2], "config file: expected an object of fields"),
+    ]
     for data, message in bad:
         path.write_text(json.dumps(data))
         with pytest.raises(SystemExit, match=rf"^error: {message}"):
@@ -163,8 +184,15 @@ def test_a_checkpoint_of_another_network_is_one_line_in_train_play_and_export(fi
 
 def _cli(args: list[str], **kw) -> subprocess.Popen:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen([sys.executable, "-m", "apps.train_drone", *args], cwd=ROOT, env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, **kw)  # fmt: skip
+    return subprocess.Popen(
+        [sys.executable, "-m", "apps.train_drone", *args],
+        cwd=ROOT,
+        env=env,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        **kw,
+    )
 
 
 def test_ctrl_c_finishes_the_iteration_checkpoints_and_exits_130(tmp_path):

@@ -17,9 +17,18 @@ def submit(index: int, tmp_path: Path, **env) -> subprocess.CompletedProcess:
     bin_dir.mkdir(exist_ok=True)
     (bin_dir / "python").write_text(f'#!/bin/sh\nexec "{sys.executable}" "$@"\n')
     (bin_dir / "python").chmod(0o755)
-    full = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "SLURM_ARRAY_TASK_ID": str(index),
-            "GRID_TASK": "drone", "GRID_METHODS": "none cl", "GRID_SEEDS": "3 4", "GRID_OUT": str(tmp_path / "g"),
-            "GRID_DRY_RUN": "1", "GRID_ARGS": "--track circle", **env}  # fmt: skip
+    full = {
+        **os.environ,
+        "PATH": f"{bin_dir}:{os.environ['PATH']}",
+        "SLURM_ARRAY_TASK_ID": str(index),
+        "GRID_TASK": "drone",
+        "GRID_METHODS": "none cl",
+        "GRID_SEEDS": "3 4",
+        "GRID_OUT": str(tmp_path / "g"),
+        "GRID_DRY_RUN": "1",
+        "GRID_ARGS": "--track circle",
+        **env,
+    }
     return subprocess.run(
         ["bash", str(SCRIPT)], cwd=ROOT, env=full, capture_output=True, text=True, timeout=120
     )

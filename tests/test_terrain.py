@@ -100,8 +100,13 @@ def test_the_type_under_a_point_is_its_tiles_column_and_the_border_around_them(t
     assert terrain.type_under(off).tolist() == [cols] * 7
 
 
-LEGGED_GYM_COLUMNS = (["smooth_slope_down", "smooth_slope"] + ["rough_slope"] * 2 + ["stairs_up"] * 7
-                      + ["stairs_down"] * 5 + ["discrete"] * 4)  # fmt: skip
+LEGGED_GYM_COLUMNS = (
+    ["smooth_slope_down", "smooth_slope"]
+    + ["rough_slope"] * 2
+    + ["stairs_up"] * 7
+    + ["stairs_down"] * 5
+    + ["discrete"] * 4
+)
 """legged_gym's 20 columns: choice j / 20 + 0.001 against the cumulative shares 0.1, 0.2, 0.55, 0.8, 1."""
 
 
@@ -120,8 +125,14 @@ def test_random_layout_draws_types_by_proportion_and_the_three_difficulties():
     kinds, difficulty = tile_layout(cfg)
     assert set(np.unique(difficulty).tolist()) == {0.5, 0.75, 0.9}
     share = {k: float(np.mean(kinds == k)) for k in np.unique(kinds)}
-    expected = {"smooth_slope_down": 0.05, "smooth_slope": 0.05, "rough_slope": 0.1, "stairs_up": 0.35,
-                "stairs_down": 0.25, "discrete": 0.2}  # fmt: skip
+    expected = {
+        "smooth_slope_down": 0.05,
+        "smooth_slope": 0.05,
+        "rough_slope": 0.1,
+        "stairs_up": 0.35,
+        "stairs_down": 0.25,
+        "discrete": 0.2,
+    }
     assert share.keys() == expected.keys()
     for k, p in expected.items():  # 2000 tiles: 4 standard errors
         assert abs(share[k] - p) < 4 * np.sqrt(p * (1 - p) / kinds.size), k
@@ -136,8 +147,14 @@ def test_a_wide_layout_reports_each_type_once_over_all_its_tiles():
     import torch
 
     ter = generate_terrain(TerrainConfig(layout="legged_gym", num_rows=2, num_obstacles=2))
-    assert ter.type_names == ("smooth_slope_down", "smooth_slope", "rough_slope", "stairs_up", "stairs_down",
-                              "discrete")  # fmt: skip
+    assert ter.type_names == (
+        "smooth_slope_down",
+        "smooth_slope",
+        "rough_slope",
+        "stairs_up",
+        "stairs_down",
+        "discrete",
+    )
     assert (ter.num_rows, ter.num_cols, ter.num_tiles) == (2, 20, 40)
     centres = torch.as_tensor(ter.tile_centers()[..., :2].reshape(-1, 2))
     names = [ter.type_names[i] for i in ter.type_under(centres).tolist()]

@@ -2,11 +2,12 @@
 
 An env with the ``sim.protocol.Bodies`` capability gives its bodies' shapes once and their world poses and markers
 (feet in contact, the velocity command, rotor thrusts) at every step, or the poses of captured states (training
-trajectories). ``BodyAnimation`` logs each shape static in its body's frame (``bodies/env<k>/<body>``), gathers
-the poses frame by frame on the host, and writes every body's transforms as one column on the ``step`` and
-``time`` timelines (one ``send_columns`` per body, not one log call per step). Newton's ``ViewerRerun`` logs a Newton model the same way, but it writes through Rerun's global recording
-and starts a gRPC server and a web viewer (or spawns a native one) unless it is given an address: our recordings
-are explicit streams written to files on headless machines, beside other streams, and the drone has no Newton model.
+trajectories). ``BodyAnimation`` logs each shape static in its body's frame (``bodies/env<k>/<body>``), gathers the
+poses frame by frame on the host, and writes every body's transforms as one column on the ``step`` and ``time``
+timelines (one ``send_columns`` per body, not one log call per step). Newton's ``ViewerRerun`` logs a Newton model
+the same way, but it writes through Rerun's global recording and starts a gRPC server and a web viewer (or spawns a
+native one) unless it is given an address: our recordings are explicit streams written to files on headless
+machines, beside other streams, and the drone has no Newton model.
 """
 
 from __future__ import annotations
@@ -53,8 +54,11 @@ class BodyAnimation:
                         np.asarray(s[k], np.float32)[sel] for k in ("size", "position", "quaternion")
                     )
                     colour = BODY_COLOURS[b % len(BODY_COLOURS)]
-                    self.rec.log(f"{self.entity(item, name)}/{kind}", _shapes(rr, kind, size, pos, quat, colour),
-                                 static=True)  # fmt: skip
+                    self.rec.log(
+                        f"{self.entity(item, name)}/{kind}",
+                        _shapes(rr, kind, size, pos, quat, colour),
+                        static=True,
+                    )
 
     def reset(self) -> None:
         """Drop the frames written (a new snapshot follows)."""
@@ -70,10 +74,19 @@ class BodyAnimation:
         """The current step of the envs of ``of_envs``: their poses and markers (one device-to-host copy each)."""
         ids = self.envs
         m = self.env.body_markers()
-        self.add_frame(self.env.body_poses()[ids].detach().cpu().numpy(), {
-            "arrows": {k: (o[ids].cpu().numpy(), v[ids].cpu().numpy()) for k, (o, v) in m.get("arrows", {}).items()},
-            "points": {k: (p[ids].cpu().numpy(), a[ids].cpu().numpy()) for k, (p, a) in m.get("points", {}).items()},
-        })  # fmt: skip
+        self.add_frame(
+            self.env.body_poses()[ids].detach().cpu().numpy(),
+            {
+                "arrows": {
+                    k: (o[ids].cpu().numpy(), v[ids].cpu().numpy())
+                    for k, (o, v) in m.get("arrows", {}).items()
+                },
+                "points": {
+                    k: (p[ids].cpu().numpy(), a[ids].cpu().numpy())
+                    for k, (p, a) in m.get("points", {}).items()
+                },
+            },
+        )
 
     def write(self, policy_dt: float, first_step: int = 0, extra_times: dict[str, int] | None = None) -> None:
         """Every frame: body transforms and markers at steps ``first_step``, ``first_step + 1``, ... on the ``step``
@@ -119,12 +132,27 @@ def _shapes(rr, kind: str, size: np.ndarray, pos: np.ndarray, quat: np.ndarray, 
     quats = [rr.Quaternion(xyzw=q) for q in quat]
     colours = [colour] * len(size)
     if kind == "box":
-        return rr.Boxes3D(centers=pos, half_sizes=size, quaternions=quats, colors=colours,
-                          fill_mode=rr.components.FillMode.Solid)  # fmt: skip
+        return rr.Boxes3D(
+            centers=pos,
+            half_sizes=size,
+            quaternions=quats,
+            colors=colours,
+            fill_mode=rr.components.FillMode.Solid,
+        )
     if kind == "sphere":
-        return rr.Ellipsoids3D(centers=pos, half_sizes=np.repeat(size[:, :1], 3, axis=1), colors=colours,
-                               fill_mode=rr.components.FillMode.Solid)  # fmt: skip
+        return rr.Ellipsoids3D(
+            centers=pos,
+            half_sizes=np.repeat(size[:, :1], 3, axis=1),
+            colors=colours,
+            fill_mode=rr.components.FillMode.Solid,
+        )
     if kind == "cylinder":
-        return rr.Cylinders3D(lengths=2 * size[:, 1], radii=size[:, 0], centers=pos, quaternions=quats,
-                              colors=colours, fill_mode=rr.components.FillMode.Solid)  # fmt: skip
+        return rr.Cylinders3D(
+            lengths=2 * size[:, 1],
+            radii=size[:, 0],
+            centers=pos,
+            quaternions=quats,
+            colors=colours,
+            fill_mode=rr.components.FillMode.Solid,
+        )
     raise ValueError(f"unknown shape kind {kind!r}")

@@ -15,8 +15,13 @@ import numpy as np
 
 from sim.quadruped.terrain import KNOWN_TYPES, TerrainConfig, tile_layout
 
-TYPE_COLOURS = dict(zip(KNOWN_TYPES, ("#f2f2f2", "#c6dbef", "#9ecae1", "#fdd0a2", "#fdae6b", "#c7e9c0", "#dadaeb"),
-                        strict=True))  # fmt: skip
+TYPE_COLOURS = dict(
+    zip(
+        KNOWN_TYPES,
+        ("#f2f2f2", "#c6dbef", "#9ecae1", "#fdd0a2", "#fdae6b", "#c7e9c0", "#dadaeb"),
+        strict=True,
+    )
+)
 
 
 def snapshot_path(run: Path, iteration: int) -> Path:
@@ -44,8 +49,16 @@ def draw_tiles(ax, cfg: TerrainConfig) -> tuple[float, float]:
     b, s = cfg.border_size, cfg.tile_size
     for r in range(rows):
         for c in range(cols):
-            ax.add_patch(Rectangle((b + c * s, b + r * s), s, s, facecolor=TYPE_COLOURS[kinds[r, c]],
-                                   edgecolor="white", linewidth=0.3))  # fmt: skip
+            ax.add_patch(
+                Rectangle(
+                    (b + c * s, b + r * s),
+                    s,
+                    s,
+                    facecolor=TYPE_COLOURS[kinds[r, c]],
+                    edgecolor="white",
+                    linewidth=0.3,
+                )
+            )
     ax.set_xlim(b - 2, b + cols * s + 2)
     ax.set_ylim(b - 2, b + rows * s + 2)
     ax.set_aspect("equal")
@@ -68,8 +81,12 @@ def draw_maps(runs: dict[str, list[Path]], iterations: list[int], path: Path) ->
 
     cfg = terrain_config(next(iter(rows.values()))[0])
     wide = (cfg.num_cols if cfg.layout != "columns" else len(cfg.types)) / cfg.num_rows
-    fig, axes = plt.subplots(len(rows), len(iterations), squeeze=False,
-                             figsize=(2.2 * wide * len(iterations) + 1, 2.7 * len(rows) + 0.6))  # fmt: skip
+    fig, axes = plt.subplots(
+        len(rows),
+        len(iterations),
+        squeeze=False,
+        figsize=(2.2 * wide * len(iterations) + 1, 2.7 * len(rows) + 0.6),
+    )
     for (method, dirs), line in zip(rows.items(), axes, strict=True):
         for it, ax in zip(iterations, line, strict=True):
             mx, my = draw_tiles(ax, cfg)
@@ -83,8 +100,14 @@ def draw_maps(runs: dict[str, list[Path]], iterations: list[int], path: Path) ->
             ax.set_title(f"{method}, iteration {it}", fontsize=7)
             ax.tick_params(labelsize=6)
     handles = [plt.Rectangle((0, 0), 1, 1, color=TYPE_COLOURS[k]) for k in KNOWN_TYPES]
-    fig.legend(handles, [k.replace("_", " ") for k in KNOWN_TYPES], loc="lower center", ncol=len(KNOWN_TYPES),
-               fontsize=7, frameon=False)  # fmt: skip
+    fig.legend(
+        handles,
+        [k.replace("_", " ") for k in KNOWN_TYPES],
+        loc="lower center",
+        ncol=len(KNOWN_TYPES),
+        fontsize=7,
+        frameon=False,
+    )
     fig.suptitle(
         "V's states (grey) and the ISB's picks (red), seeds pooled; y [m] right, x [m] up", fontsize=9
     )

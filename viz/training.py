@@ -67,8 +67,18 @@ def cluster_colors(k: int) -> np.ndarray:
 class TrainingRecorder:
     """Writes the recording; pass ``recorder.on_iteration`` to ``OnPolicyRunner.learn``."""
 
-    def __init__(self, path: Path, env, isb: InitialStateBuffer | None, storage: RolloutStorage, every: int = 10,
-                 max_points: int = 4000, num_trajectories: int = 8, seed: int = 0, num_bodies: int = 2):  # fmt: skip
+    def __init__(
+        self,
+        path: Path,
+        env,
+        isb: InitialStateBuffer | None,
+        storage: RolloutStorage,
+        every: int = 10,
+        max_points: int = 4000,
+        num_trajectories: int = 8,
+        seed: int = 0,
+        num_bodies: int = 2,
+    ):
         self.env, self.isb, self.storage = env, isb, storage
         self.every, self.max_points, self.num_trajectories = every, max_points, num_trajectories
         self.generator = torch.Generator().manual_seed(seed)

@@ -209,12 +209,23 @@ class DroneRacingEnv(WarpVecEnv):
         q = self.cfg.quad
         rotors = np.stack([q.arm_x, q.arm_y, np.full(4, 0.02)], axis=1).astype(np.float32)
         no_turn = np.tile(np.array([0.0, 0.0, 0.0, 1.0], np.float32), (4, 1))
-        return {"names": ["body"], "shapes": {
-            "box": {"body": np.zeros(1, np.int64), "size": np.array([[0.06, 0.06, 0.015]], np.float32),
-                    "position": np.zeros((1, 3), np.float32), "quaternion": no_turn[:1]},
-            "cylinder": {"body": np.zeros(4, np.int64), "size": np.tile(np.array([0.05, 0.004, 0.0], np.float32), (4, 1)),
-                         "position": rotors, "quaternion": no_turn},
-        }}  # fmt: skip
+        return {
+            "names": ["body"],
+            "shapes": {
+                "box": {
+                    "body": np.zeros(1, np.int64),
+                    "size": np.array([[0.06, 0.06, 0.015]], np.float32),
+                    "position": np.zeros((1, 3), np.float32),
+                    "quaternion": no_turn[:1],
+                },
+                "cylinder": {
+                    "body": np.zeros(4, np.int64),
+                    "size": np.tile(np.array([0.05, 0.004, 0.0], np.float32), (4, 1)),
+                    "position": rotors,
+                    "quaternion": no_turn,
+                },
+            },
+        }
 
     def body_poses(self) -> torch.Tensor:
         """(N, 1, 7) the body's world pose: position [m], attitude xyzw (body -> world)."""

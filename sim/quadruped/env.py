@@ -718,8 +718,12 @@ class QuadrupedEnv(WarpVecEnv):
         import newton
 
         m, shapes = self.model, self._world0_shapes()
-        kinds = {int(newton.GeoType.BOX): "box", int(newton.GeoType.SPHERE): "sphere",
-                 int(newton.GeoType.CYLINDER): "cylinder", int(newton.GeoType.CAPSULE): "cylinder"}  # fmt: skip
+        kinds = {
+            int(newton.GeoType.BOX): "box",
+            int(newton.GeoType.SPHERE): "sphere",
+            int(newton.GeoType.CYLINDER): "cylinder",
+            int(newton.GeoType.CAPSULE): "cylinder",
+        }
         types, body = m.shape_type.numpy()[shapes], m.shape_body.numpy()[shapes]
         scale, xform = m.shape_scale.numpy()[shapes], m.shape_transform.numpy()[shapes]
         out: dict = {}
@@ -772,8 +776,10 @@ class QuadrupedEnv(WarpVecEnv):
         poses = self.body_poses()
         if not hasattr(self, "_feet"):  # the feet's bodies and offsets in them, once
             feet = list(FOOT_SHAPES)
-            self._feet = (torch.as_tensor(self.model.shape_body.numpy()[feet], device=self.device).long(),
-                          torch.as_tensor(self.model.shape_transform.numpy()[feet, :3], device=self.device))  # fmt: skip
+            self._feet = (
+                torch.as_tensor(self.model.shape_body.numpy()[feet], device=self.device).long(),
+                torch.as_tensor(self.model.shape_transform.numpy()[feet, :3], device=self.device),
+            )
         body, offset = self._feet
         pose = poses[:, body]  # (N, 4, 7)
         feet_at = pose[..., :3] + quat_rotate(pose[..., 3:], offset.expand_as(pose[..., :3]))
@@ -783,8 +789,14 @@ class QuadrupedEnv(WarpVecEnv):
         base = poses[:, 0]
         yaw = quat_yaw(base[:, 3:])
         vx, vy = self.task_rows[:, K.T_CMD], self.task_rows[:, K.T_CMD + 1]
-        command = torch.stack([vx * torch.cos(yaw) - vy * torch.sin(yaw), vx * torch.sin(yaw) + vy * torch.cos(yaw),
-                               torch.zeros_like(vx)], dim=1)  # fmt: skip
+        command = torch.stack(
+            [
+                vx * torch.cos(yaw) - vy * torch.sin(yaw),
+                vx * torch.sin(yaw) + vy * torch.cos(yaw),
+                torch.zeros_like(vx),
+            ],
+            dim=1,
+        )
         return {
             "points": {"feet": (feet_at, touching)},
             "arrows": {"command": (base[:, None, :3], command[:, None])},

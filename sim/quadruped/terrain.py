@@ -3,10 +3,12 @@
 Three layouts (``TerrainConfig.layout``): ``columns`` (ours, the default: one column per entry of ``types``, row i
 at difficulty d = i / num_rows), ``legged_gym`` (legged_gym's curriculum layout: ``num_cols`` columns whose types
 follow ``proportions``, rows = difficulty) and ``random`` (legged_gym's randomized terrain: every tile a type drawn
-by ``proportions`` and a difficulty drawn from ``random_difficulties``). Per difficulty d: slope 0.4 d; rough noise +-5 cm on top of the slope; stair height 0.05 + 0.18 d
-with 0.31 m treads; discrete obstacles 0.05 + 0.2 d high; every tile keeps a flat 3 m platform at its centre. A flat border (legged_gym: 25 m) at height 0 surrounds the
-tiles, so that no robot walks off the ground within an episode. Heights are metres, quantised to the vertical scale (0.005 m) on a 0.1 m grid, array [x index, y index].
-The world frame has x, y in metres from the height field's corner and z up.
+by ``proportions`` and a difficulty drawn from ``random_difficulties``). Per difficulty d: slope 0.4 d; rough noise
++-5 cm on top of the slope; stair height 0.05 + 0.18 d with 0.31 m treads; discrete obstacles 0.05 + 0.2 d high;
+every tile keeps a flat 3 m platform at its centre. A flat border (legged_gym: 25 m) at height 0 surrounds the
+tiles, so that no robot walks off the ground within an episode. Heights are metres, quantised to the vertical scale
+(0.005 m) on a 0.1 m grid, array [x index, y index]. The world frame has x, y in metres from the height field's
+corner and z up.
 """
 
 from __future__ import annotations
