@@ -4,8 +4,11 @@ resume, Rerun recording)."""
 
 from __future__ import annotations
 
+import os
 import sys
+import tempfile
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -100,11 +103,38 @@ def quiet_warp(verbose: bool) -> None:
     import warp as wp
 
     wp.config.log_level = wp.LOG_INFO if verbose else wp.LOG_WARNING
-    wp.init()
+    if verbose:
+        wp.init()
+    else:
+        with without_native_line(NO_DRIVER_WARNING):
+            wp.init()
     cache = Path(wp.config.kernel_cache_dir or "")
     if not verbose and not any(cache.glob("wp_sim.*")):
         print("note: compiling the Warp kernels for this machine (first run only: a few minutes, then cached in "
               f"{cache})", flush=True)  # fmt: skip
+
+
+NO_DRIVER_WARNING = "Could not find or load the NVIDIA CUDA driver"
+"""What Warp's native init prints on every machine without an NVIDIA driver (the CPU runs), whatever the log level."""
+
+
+@contextmanager
+def without_native_line(text: str):
+    """Within the block, the process's C-level stderr goes to a file; on leaving, everything it got is written on,
+    but for the lines that contain ``text`` (Warp prints its driver warning with fprintf, past Python's streams)."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as caught:
+        os.dup2(caught.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            caught.seek(0)
+            lines = caught.read().decode(errors="replace").splitlines(keepends=True)
+            sys.stderr.write("".join(line for line in lines if text not in line))
+            sys.stderr.flush()
 
 
 def validate_common(cfg: Any, num_envs: int) -> None:

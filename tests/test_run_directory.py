@@ -14,6 +14,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from apps.common import NO_DRIVER_WARNING
 from apps.train_drone import DroneTrainConfig
 from apps.train_drone import main as train
 from learn.config import parse_cli
@@ -205,6 +206,7 @@ def test_ctrl_c_finishes_the_iteration_checkpoints_and_exits_130(tmp_path):
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "continue with --resume" in out
+    assert NO_DRIVER_WARNING not in err  # Warp's native driver warning is dropped on a CPU machine
     done = iterations(run)
     assert (
         checkpoint_iteration(run) == len(done) == done[-1] >= 3
