@@ -24,7 +24,20 @@ class ViewConfig:
 
 
 def find_recording(run_dir: Path) -> Path:
-    files = sorted(Path(run_dir).glob("*.rrd"), key=lambda p: p.stat().st_mtime)
+    """The run's training recording: the ``--rerun`` its config.json names, else the newest .rrd in the folder (a
+    play recording there, e.g. ``play.rrd``, is not the training's when the config names another)."""
+    import json
+
+    run_dir = Path(run_dir)
+    try:
+        named = json.loads((run_dir / "config.json").read_text()).get("rerun")
+    except (OSError, json.JSONDecodeError):
+        named = None
+    if named:
+        path = Path(named) if Path(named).is_absolute() else run_dir / named
+        if path.exists():
+            return path
+    files = sorted(run_dir.glob("*.rrd"), key=lambda p: p.stat().st_mtime)
     if not files:
         raise ValueError(f"no .rrd recording in {run_dir} (train with --rerun NAME.rrd)")
     return files[-1]

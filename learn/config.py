@@ -163,15 +163,23 @@ def parse_cli(cls: type[T], argv: list[str] | None = None) -> T:
             raise SystemExit(f"error: {e}") from None
         if flag == "--config":
             del args[i : i + 2]
-    return cli(cls, args, default)
+    doc = (cls.__doc__ or cls.__name__).strip()
+    extra = (
+        "--config FILE: start from a config file (a run's config.json, or some of its fields), merged onto "
+        "these defaults; --resume RUN_DIR: continue a run (its config.json gives the defaults)."
+    )
+    return cli(cls, args, default, description=f"{doc}\n\n{extra}")
 
 
-def cli(cls: type[T], args: list[str] | None = None, default: T | None = None) -> T:
-    """tyro.cli, with its boxed parse errors turned into the one-line ``error: ...`` every app prints."""
+def cli(
+    cls: type[T], args: list[str] | None = None, default: T | None = None, description: str | None = None
+) -> T:
+    """tyro.cli, with its boxed parse errors turned into the one-line ``error: ...`` every app prints; the usage
+    line names the app as it is run (``python -m apps.train_drone``, ``program_name``)."""
     buf = io.StringIO()
     try:
         with contextlib.redirect_stderr(buf), contextlib.redirect_stdout(buf):
-            cfg = tyro.cli(cls, args=args, default=default)
+            cfg = tyro.cli(cls, args=args, default=default, prog=program_name(), description=description)
     except SystemExit as e:
         if e.code in (0, None):  # --help
             sys.stdout.write(buf.getvalue())
@@ -179,6 +187,20 @@ def cli(cls: type[T], args: list[str] | None = None, default: T | None = None) -
         raise SystemExit(f"error: {tyro_message(buf.getvalue())}") from None
     sys.stdout.write(buf.getvalue())
     return cfg
+
+
+def program_name() -> str | None:
+    """``python -m PACKAGE.MODULE`` when this process runs a module of this project by path or with ``-m`` (what
+    ``sys.argv[0]`` holds then), else None (tyro's own default)."""
+    script = Path(sys.argv[0]) if sys.argv and sys.argv[0] else None
+    root = Path(__file__).resolve().parents[1]
+    if script is None or script.suffix != ".py" or not script.exists():
+        return None
+    try:
+        module = script.resolve().relative_to(root).with_suffix("")
+    except ValueError:
+        return None
+    return f"python -m {'.'.join(module.parts)}"
 
 
 def tyro_message(text: str) -> str:

@@ -116,3 +116,18 @@ def test_bodies_move_along_the_isb_trajectories_of_a_snapshot(recorded):
     assert [s for _, s, _ in first] == list(range(len(first)))  # one frame per policy step from the start
     strip = column(store, "/buffer/trajectories", "LineStrips3D:strips")[rows[0][0]][0]
     assert first[0][2][0] == pytest.approx(strip[0], abs=1e-5)  # the body starts where the trajectory does
+
+
+def test_view_clusters_opens_the_training_recording_not_a_newer_play_one(tmp_path):
+    """The README's own `apps.play RUN --rerun play.rrd` writes a newer .rrd into the run; the run's config names
+    train.rrd, and that is the one to open. Without a config (or a named file) the newest .rrd is taken."""
+    import json
+    import os
+
+    (tmp_path / "config.json").write_text(json.dumps({"rerun": "train.rrd"}))
+    (tmp_path / "train.rrd").write_bytes(b"t")
+    (tmp_path / "play.rrd").write_bytes(b"p")
+    os.utime(tmp_path / "train.rrd", (1, 1))
+    assert find_recording(tmp_path) == tmp_path / "train.rrd"
+    (tmp_path / "config.json").write_text(json.dumps({"rerun": None}))
+    assert find_recording(tmp_path) == tmp_path / "play.rrd"

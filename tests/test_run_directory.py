@@ -220,3 +220,16 @@ def test_too_many_envs_is_one_line_with_the_figure(tmp_path):
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 1 and "Traceback" not in err
     assert err.strip().splitlines()[-1].startswith("error: out of memory: num_envs=1000000000 on cpu")
+
+
+def test_help_names_the_app_as_it_is_run_and_tells_of_config_and_resume():
+    done = subprocess.run(
+        [sys.executable, "-m", "apps.train_drone", "--help"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0
+    assert done.stdout.startswith("usage: python -m apps.train_drone [-h]")
+    assert "--config FILE: start from a config file" in done.stdout and "--resume RUN_DIR" in done.stdout
