@@ -40,7 +40,8 @@ PAPER_CLAIM = ("none", "random", "obs", "cl")
 class ReportConfig:
     roots: tyro.conf.Positional[list[Path]]
     """Folders searched (recursively) for run directories."""
-    out: Path = Path("docs/results")
+    out: Path = Path("runs/report")
+    """Where the tables, curves and JSON go (default under the ignored runs/; docs/results holds the kept reports)."""
     windows: list[int] = field(default_factory=lambda: [100, 400, 1500, 2000])
     """Iteration windows of the training figures, as first last pairs (default: 100-400 and 1500-2000)."""
     over_training: list[str] = field(default_factory=list)
