@@ -92,6 +92,11 @@ class Task:
     """(metric, column label, per) of the report's training figures over iteration windows (``apps.report
     --windows``): each run's mean of the metric over the window, or with ``per`` (a count such as
     ``train/episodes``) the window's sum of the metric over the sum of ``per``, a share of those."""
+    paper_protocol: Callable[[dict], bool] = lambda cfg: True
+    """Whether a run's config.json (as a dict) follows the paper's protocol, so that ``apps.report`` puts the
+    paper's figures beside its own (the drone: the Split-S track only)."""
+    final_note: str = ""
+    """What a run's final figures mean, printed under them (a reference to read them by)."""
     seed_share: tuple[str, str] | None = None
     """(metric, column label): the report also counts the seeds whose final value is >= 0.5 (the drone: seeds
     whose policy completes the lap from at least half of the evaluation starts, the paper's success rate)."""
@@ -350,6 +355,8 @@ def train(cfg: Any, task: Task) -> dict[str, float]:
     summary = {k: v for k, v in {**final, **runner.last_eval}.items() if k.startswith(("eval/", "train/"))}
     if rank_info.is_main:
         print("final:", " ".join(f"{k}={v:.4g}" for k, v in summary.items() if v is not None), flush=True)
+        if task.final_note:
+            print(f"       ({task.final_note})", flush=True)
     if runner.stopped:  # SIGTERM or Ctrl-C: checkpointed, resumable; the exit code says it did not finish
         print(
             f"stopped at iteration {runner.iteration}, checkpointed: continue with --resume {cfg.out}",

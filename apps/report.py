@@ -68,6 +68,9 @@ class Run:
     seed: int
     curves: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     """metric -> (iterations, values) of the iterations that logged it (validation: the evaluated ones)."""
+    paper: bool = True
+    """Whether the run follows the paper's protocol (``Task.paper_protocol``): only then do its figures sit beside
+    the paper's."""
 
 
 def method_name(cfg: dict) -> str:
@@ -93,7 +96,7 @@ def load_run(path: Path, extra: tuple[str, ...] = ()) -> Run | None:
     """A run directory's task, method, seed and evaluated curves; None when it has no evaluation yet."""
     task = task_of_run(path).name
     cfg = json.loads((path / "config.json").read_text())
-    run = Run(path, task, method_name(cfg), int(cfg.get("seed", 0)))
+    run = Run(path, task, method_name(cfg), int(cfg.get("seed", 0)), paper=TASKS[task].paper_protocol(cfg))
     records = read_metrics(path / "metrics.jsonl")
     diagnostics = [k for key, _, per in TASKS[task].diagnostics for k in (key, per) if k is not None]
     tables = TASKS[task].report_metrics + TASKS[task].report_groups + TASKS[task].training_curves
@@ -247,6 +250,9 @@ def diagnostics_markdown(task: str, windows: dict) -> list[str]:
     specs = TASKS[task].diagnostics
     lines = []
     for window, table in windows.items():
+        if not any(table.values()):  # no run reached the window (a short grid): no table of dashes
+            lines += [f"Training figures over iterations {window}: no run logged any.", ""]
+            continue
         header = "| method | " + " | ".join(label for _, label, _ in specs) + " |"
         title = (f"Training figures over iterations {window} (each run's mean over the window, or its sum per "
                  "ended episode; mean over seeds [min, max]):")  # fmt: skip
@@ -415,6 +421,7 @@ def markdown(
     over_training: dict | None = None,
     training_figures: dict | None = None,
     more_over_training: dict | None = None,
+    paper_tasks: set[str] | None = None,
 ) -> str:
     """Per task: our final figures (mean ± std over seeds), the paper's beside them where it gives them, whether
     the paper's order of the methods holds (``orders``: ``paper_orders(summary)``), from ``over_training``
@@ -425,6 +432,8 @@ def markdown(
     more_over_training = more_over_training or {}
     for task, methods in summary.items():
         cols, paper, share = TASKS[task].report_metrics, TASKS[task].paper_results, TASKS[task].seed_share
+        if paper_tasks is not None and task not in paper_tasks:  # e.g. a drone grid on the circle track
+            paper = {}
         paper_cols = [(k, lbl) for k, lbl in cols if any(k in v for v in paper.values())]
         header = [lbl for _, lbl in cols] + ([share[1]] if share else []) + ["seeds", "iteration"]
         header += [f"paper {lbl}" for _, lbl in paper_cols]
@@ -459,7 +468,7 @@ def markdown(
                 lines += ["", *progress_markdown(tables[task], labels.get(metric, metric))]
         if task in training_figures:
             lines += ["", *diagnostics_markdown(task, training_figures[task])]
-        if TASKS[task].paper_note:
+        if TASKS[task].paper_note and paper:
             lines += ["", TASKS[task].paper_note]
         lines += [""] + [f"![{task}]({name})" for name in images.get(task, [])] + [""]
     return "\n".join(lines)
@@ -506,7 +515,8 @@ def main(argv: list[str] | None = None) -> None:
     over_training = progress(runs)
     training_figures = diagnostics(runs, windows)
     more = {metric: progress(runs, metric) for metric in cfg.over_training}
-    text = markdown(summary, images, orders, over_training, training_figures, more)
+    paper_tasks = {t for t in summary if all(r.paper for r in runs if r.task == t)}
+    text = markdown(summary, images, orders, over_training, training_figures, more, paper_tasks)
     write_json(cfg.out / "summary.json", summary)
     write_json(cfg.out / "progress.json", over_training)
     write_json(cfg.out / "paper_order.json", orders)

@@ -117,6 +117,9 @@ DRONE = Task(
                "(Sec. V), ours the share of evaluation envs (the mean over seeds of it); 'seeds completing the lap' "
                "counts ours the paper's way (a seed counts at success >= 0.5).",
     seed_share=("eval/success_rate", "seeds completing the lap"),
+    paper_protocol=lambda data: data.get("track") == "split_s" and data.get("track_data") is None,
+    final_note="success_rate: the share of validation drones that complete a lap from the start; lap_time: their "
+               "mean lap [s], nan when none did; episode_length in 20 ms policy steps",
 )  # fmt: skip
 
 

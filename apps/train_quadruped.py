@@ -151,6 +151,9 @@ QUADRUPED = Task(
                  ("buffer/visited_reach_mean", "V's reach [m]", None),
                  ("buffer/isb_reach_mean", "picks' reach [m]", None)),
     paper_results=PAPER_TABLE_I,
+    final_note="validation return: the dt-scaled reward of one 20 s episode per robot; standing still scores ~6.2, a "
+               "policy trained on a GPU (1024 robots, 2000 iterations) ~21; success_rate: robots that walk the 20 s "
+               "without a base contact; episode_length in 20 ms policy steps",
     paper_note="paper: Table I, mean ± std over 5 seeds at iteration 2000. Our validation sums the dt-scaled reward "
                "over 20 s episodes, so the absolute scale differs; compare ratios and the order of the methods.",
 )  # fmt: skip

@@ -24,6 +24,7 @@ def fake_run(root, name, task, buffer, seed, finals, **isb):
                 rec[k] = v * frac
         lines.append(json.dumps(rec))
     (d / "metrics.jsonl").write_text("\n".join(lines) + "\n")
+    return d
 
 
 @pytest.fixture
@@ -294,3 +295,18 @@ def test_over_training_gives_welch_p_against_vanilla_under_each_cell():
     p100 = ttest_ind([2.0, 4.0], [1.0, 2.0], equal_var=False).pvalue
     p200 = ttest_ind([3.0, 6.0], [3.0, 5.0], equal_var=False).pvalue
     assert row == f"| random | 3.000 ± 1.000<br>p {p100:.2g} | 4.500 ± 1.500<br>p {p200:.2g} | 1.125 |"
+
+
+def test_a_circle_track_grid_gets_no_split_s_figures_and_an_empty_window_one_line(tmp_path):
+    """The paper's Split-S success rates sit beside Split-S runs only; a window no run reached is one line, not a
+    table of dashes."""
+    for seed in (0, 1):
+        d = fake_run(tmp_path / "runs", f"none_{seed}", "drone", "none", seed, {"eval/success_rate": 1.0})
+        cfg = json.loads((d / "config.json").read_text())
+        (d / "config.json").write_text(json.dumps({**cfg, "track": "circle"}))
+    out = tmp_path / "report"
+    main([str(tmp_path / "runs"), "--out", str(out), "--windows", "1", "100", "5000", "6000"])
+    md = (out / "summary.md").read_text()
+    assert "paper success rate" not in md and "paper: Split-S" not in md
+    assert "Training figures over iterations 5000-6000: no run logged any." in md
+    assert "| none | – | – | – |" not in md  # no row of dashes for the windows without figures
