@@ -211,8 +211,9 @@ def start_sums(
     rewards: torch.Tensor, dones: torch.Tensor, time_outs: torch.Tensor | None, from_nominal: torch.Tensor
 ) -> torch.Tensor:
     """(6,) a rollout's [steps, reward, failures] of the episodes begun at the nominal start, then of those begun
-    from the ISB (rewards, dones, time_outs, from_nominal (T, N); a failure is a done that is not a time-out):
-    what restarted episodes earn, and how often they fall, against nominal ones. No host sync."""
+    from the ISB (rewards, dones, time_outs, from_nominal (T, N); a failure is a done that is not a time-out: the
+    quadruped's falls, the drone's crashes and also its completed laps): what restarted episodes earn, and how
+    often they end, against nominal ones. No host sync."""
     failed = dones & ~time_outs if time_outs is not None else dones
     rewards = rewards.reshape(from_nominal.shape)
     sums = []
