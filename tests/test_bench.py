@@ -6,6 +6,8 @@ import pytest
 
 from apps.train_drone import drone_ppo
 
+pytestmark = pytest.mark.slow  # every bench app at tiny sizes
+
 
 def test_bench_quadruped_writes_json(tmp_path):
     from apps.bench_quadruped import main

@@ -280,6 +280,7 @@ def test_cluster_counts_count_each_labels_members():
     assert cluster_counts(labels, 6).tolist() == [2, 0, 3, 0, 1, 0]
 
 
+@pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA's atomics are what the sorted sums avoid")
 def test_cluster_sums_on_cuda_give_the_same_bits_every_call():
     """index_add_'s atomics on CUDA add 200k rows into 64 clusters in a different order from call to call (so the

@@ -6,10 +6,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 import torch.multiprocessing as mp
 
 from learn.io import read_metrics
+
+pytestmark = pytest.mark.slow  # torchrun processes
 
 ROOT = Path(__file__).resolve().parents[1]
 

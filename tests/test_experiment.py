@@ -7,6 +7,8 @@ import pytest
 from apps.experiment import main, method_flags
 from learn.io import read_metrics
 
+pytestmark = pytest.mark.slow  # grids of training processes
+
 TINY = ["--", "--device", "cpu", "--track", "circle", "--num-envs", "8", "--ppo.num-steps-per-env", "16",
         "--eval-every", "0", "--save-every", "1", "--num-clusters", "4", "--isb-size", "8"]  # fmt: skip
 

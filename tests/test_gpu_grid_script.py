@@ -9,7 +9,11 @@ import tarfile
 import time
 from pathlib import Path
 
+import pytest
+
 from learn.io import load_checkpoint, read_metrics
+
+pytestmark = pytest.mark.slow  # the GPU scripts' grids run tiny CPU grids end to end
 
 ROOT = Path(__file__).resolve().parents[1]
 FLAGS = "--track circle --num-envs 16 --ppo.num-steps-per-env 30 --eval-every 0"

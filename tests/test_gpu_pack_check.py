@@ -8,7 +8,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from apps import same_runs
+
+pytestmark = pytest.mark.slow  # the pack check script's CPU grids
 
 ROOT = Path(__file__).resolve().parents[1]
 

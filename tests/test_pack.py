@@ -11,6 +11,8 @@ from apps.train_pack import main as pack_main
 from learn.config import parse_cli
 from learn.io import load_checkpoint, read_metrics
 
+pytestmark = pytest.mark.slow  # packs of runs trained against the same runs alone
+
 FLAGS = ["--track", "circle", "--num-envs", "8", "--num-eval-envs", "8", "--ppo.num-steps-per-env", "20",
          "--eval-every", "2", "--save-every", "2", "--isb-size", "16", "--num-clusters", "4",
          "--visited-capacity", "500", "--cl-num-segments", "8", "--cl-min-len", "4"]  # fmt: skip

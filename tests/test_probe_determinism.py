@@ -29,6 +29,7 @@ def test_bad_sizes_are_refused(argv, capsys):
     assert "--steps must be >= 1" in capsys.readouterr().err
 
 
+@pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="a CUDA device: the probe's GPU path (issue 47)")
 def test_on_cuda_the_probe_runs_every_piece(capsys):
     """CPU-only suites did not see that the probe handed a CUDA generator to the CPU draws of the seeding; on a

@@ -13,6 +13,8 @@ from sim.quadruped import kernels as K
 from sim.quadruped.env import DEFAULT_JOINT_ANGLES, QuadrupedEnv, QuadrupedEnvConfig
 from sim.quadruped.terrain import TerrainConfig
 
+pytestmark = pytest.mark.slow  # quadruped envs with every drive, the curriculum and contacts
+
 QUIET = {
     "noise_level": 0.0,
     "push_interval_s": 0.0,

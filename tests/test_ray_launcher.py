@@ -14,6 +14,8 @@ import torch
 from apps.experiment import main as experiment
 from learn.io import read_metrics
 
+pytestmark = pytest.mark.slow  # a local Ray cluster
+
 pytest.importorskip("ray")
 ROOT = Path(__file__).resolve().parents[1]
 RUN = [
