@@ -166,7 +166,7 @@ def validate_common(cfg: Any, num_envs: int) -> None:
         )
     if cfg.resume is not None:
         check_same_run(cfg)
-    else:
+    elif int(os.environ.get("RANK", "0")) == 0:  # under torchrun rank 0 alone owns the run directory
         check_out(cfg.out, cfg.force)
 
 
