@@ -33,7 +33,7 @@ from buffer.strategies import STRATEGIES as BUFFERS
 from learn.config import cli
 from learn.io import read_metrics
 from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT
-from learn.stop import INTERRUPTED_EXIT_CODE, STOPPED_EXIT_CODE
+from learn.stop import RESUMABLE_EXIT_CODES
 
 TAGS = {
     "argpartition": ["--cl-authors-argpartition"],
@@ -299,13 +299,10 @@ def _drain(cfg: ExperimentConfig, jobs: list, running: list, failed: list[str], 
             name, proc, t0, _ = item
             if proc.poll() is not None:
                 running.remove(item)
-                status = {
-                    0: "done",
-                    STOPPED_EXIT_CODE: "stopped by SIGTERM, checkpointed (resumable)",
-                    INTERRUPTED_EXIT_CODE: "stopped by Ctrl-C, checkpointed (resumable)",
-                }.get(proc.returncode, f"FAILED (exit {proc.returncode}, see its log)")
+                rc = proc.returncode
+                status = RESUMABLE_EXIT_CODES.get(rc, f"FAILED (exit {rc}, see its log)")
                 print(f"{name}: {status} in {time.time() - t0:.0f} s", flush=True)
-                if proc.returncode not in (0, STOPPED_EXIT_CODE, INTERRUPTED_EXIT_CODE):  # resumes next time
+                if rc not in RESUMABLE_EXIT_CODES:
                     failed.append(name)
 
 

@@ -83,7 +83,7 @@ def record_episodes(env, policy: ActorCritic | StandStill, path: Path, bodies: i
     shown = range(min(bodies, env.num_envs))
     animation = BodyAnimation.of_envs(rec, env, shown) if shown and supports(env, Bodies) else None
     if animation is not None:
-        animation.capture()
+        animation.capture(env, shown)
     positions = [env.positions(env.capture())]  # (N, 3) per step
     length = torch.full(
         (env.num_envs,), env.max_episode_length + 1, device=env.device
@@ -92,7 +92,7 @@ def record_episodes(env, policy: ActorCritic | StandStill, path: Path, bodies: i
         obs, _, dones, _ = env.step(policy.act_inference(obs))
         positions.append(env.positions(env.capture()))
         if animation is not None:
-            animation.capture()
+            animation.capture(env, shown)
         length = torch.where(dones & (length > t + 1), torch.full_like(length, t + 1), length)
         if bool((length <= t + 1).all()):
             break

@@ -86,9 +86,8 @@ def clustering(
     """Digests of the k-means centres and of the picks nearest to them (4 per centre). ``graphs``: three
     clusterings through one ``KMeansGraphs``, as the ISB's (eager, recorded, replayed; eager on the CPU)."""
     x = torch.randn(points, dim, generator=torch.Generator().manual_seed(0)).to(device)
-    generator = torch.Generator().manual_seed(
-        3
-    )  # a CPU generator, as the ISB's (InitialStateBuffer.generator)
+    # a CPU generator, as the ISB's (InitialStateBuffer.generator)
+    generator = torch.Generator().manual_seed(3)
     shared = KMeansGraphs(capture=device.startswith("cuda")) if graphs else None
     out = []
     for _ in range(3 if graphs else 1):

@@ -17,7 +17,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from learn.stop import INTERRUPTED_EXIT_CODE, STOPPED_EXIT_CODE
+from learn.stop import RESUMABLE_EXIT_CODES
 
 
 def require_ray():
@@ -64,13 +64,9 @@ def run_on_ray(
                 rc = ray.get(done[0])
             except Exception as e:  # the worker died (killed, node lost): the run's checkpoint stays
                 rc, why = None, type(e).__name__
-            status = {
-                0: "done",
-                STOPPED_EXIT_CODE: "stopped by SIGTERM, checkpointed (resumable)",
-                INTERRUPTED_EXIT_CODE: "stopped by Ctrl-C, checkpointed (resumable)",
-            }.get(rc, f"FAILED ({f'exit {rc}' if rc is not None else why}; resubmit to resume)")
-            print(f"{name}: {status} in {time.time() - t0:.0f} s", flush=True)
-            if rc not in (0, STOPPED_EXIT_CODE, INTERRUPTED_EXIT_CODE):
+            failure = f"FAILED ({f'exit {rc}' if rc is not None else why}; resubmit to resume)"
+            print(f"{name}: {RESUMABLE_EXIT_CODES.get(rc, failure)} in {time.time() - t0:.0f} s", flush=True)
+            if rc not in RESUMABLE_EXIT_CODES:
                 failed.append(name)
         return failed
     finally:

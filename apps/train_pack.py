@@ -114,9 +114,7 @@ def run_pack(cfg: PackConfig, extra: list[str]) -> list[dict[str, float]]:
         records = pack.learn()
     finally:
         pack.close()
-    if (
-        pack.stopped
-    ):  # SIGTERM or Ctrl-C: every run checkpointed, resumable; the exit code says they did not finish
+    if pack.stopped:  # SIGTERM or Ctrl-C: every run checkpointed, resumable; the exit code says which
         sys.exit(pack.runners[0].stop_code)
     return records
 

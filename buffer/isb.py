@@ -240,10 +240,8 @@ def reach_figures(env, states: torch.Tensor, env_ids: torch.Tensor, picked: torc
     origins = env.nominal_origins()[env_ids.long()]
     dist = torch.linalg.vector_norm(env.positions(states)[:, :2] - origins[:, :2], dim=1)
     sample = dist[:: max(1, dist.numel() // 65536)]  # torch.quantile takes at most 16M values; 64k suffice
-    q = torch.tensor(0.9, device=dist.device)
-    return torch.stack(
-        [dist.mean(), torch.quantile(sample, q), dist[picked].mean(), torch.quantile(dist[picked], q)]
-    )
+    q, picks = torch.tensor(0.9, device=dist.device), dist[picked]
+    return torch.stack([dist.mean(), torch.quantile(sample, q), picks.mean(), torch.quantile(picks, q)])
 
 
 def visit_filter(cfg: BufferConfig) -> VisitFilter:
@@ -401,9 +399,8 @@ class InitialStateBuffer(RunnerHooks):
         self.visited.insert(visits)
         self.last_isb_starts = episode_starts & ~visits.from_nominal  # (T, N): episodes begun from the ISB
         t1 = time.perf_counter()
-        if self.cfg.buffer != "none" and self.visited.size >= max(
-            self.cfg.isb_size, self.cfg.isb_min_visited
-        ):
+        enough = self.visited.size >= max(self.cfg.isb_size, self.cfg.isb_min_visited)
+        if self.cfg.buffer != "none" and enough:
             yield from self._select()
         t2 = time.perf_counter()
         self._timing = {"buffer/insert_s": t1 - t0, "buffer/select_s": t2 - t1}
@@ -634,15 +631,14 @@ class InitialStateBuffer(RunnerHooks):
         return d
 
     def load_state_dict(self, d: dict) -> None:
-        self.visited.load_state_dict(d["visited"])
-        self._set_isb(d["isb"], d["isb_labels"])
-        self.episode_from_isb.copy_(d["episode_from_isb"])
-        self.generator.set_state(d["generator"].cpu())
-        self.device_generator.set_state(d["device_generator"].cpu())
         self.iteration = int(d["iteration"])
         # a checkpoint from before the ramp existed: as many selections as iterations after V first held N
         self.selections = int(d.get("selections", self.iteration))
-        self._restarts.sync()
+        self.visited.load_state_dict(d["visited"])
+        self._set_isb(d["isb"], d["isb_labels"])  # the restarts take in the ISB and the p in force
+        self.episode_from_isb.copy_(d["episode_from_isb"])
+        self.generator.set_state(d["generator"].cpu())
+        self.device_generator.set_state(d["device_generator"].cpu())
         if self.projection is not None:
             self.projection.load_state_dict(d["projection"])
             self.proj_optimizer.load_state_dict(d["proj_optimizer"])

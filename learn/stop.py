@@ -17,6 +17,13 @@ STOPPED_EXIT_CODE = 143
 """What a train app exits with after a clean stop on SIGTERM (128 + SIGTERM, as if the signal had ended it)."""
 INTERRUPTED_EXIT_CODE = 130
 """The same after Ctrl-C (128 + SIGINT): the first SIGINT stops as SIGTERM does; a second one aborts at once."""
+RESUMABLE_EXIT_CODES = {
+    0: "done",
+    STOPPED_EXIT_CODE: "stopped by SIGTERM, checkpointed (resumable)",
+    INTERRUPTED_EXIT_CODE: "stopped by Ctrl-C, checkpointed (resumable)",
+}
+"""A train app's exit codes that leave nothing to repair (a stopped run resumes next time), as a launcher reports
+them (``apps.experiment``, ``apps.ray_launcher``)."""
 
 
 class StopRequest:

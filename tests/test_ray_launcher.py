@@ -6,58 +6,23 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 import torch
 
 from apps.experiment import main as experiment
-from learn.io import read_metrics
+from tests.tiny_runs import ROOT, TINY_DRONE, iterations
 
 pytestmark = pytest.mark.slow  # a local Ray cluster
 
 pytest.importorskip("ray")
-ROOT = Path(__file__).resolve().parents[1]
-RUN = [
-    "--device",
-    "cpu",
-    "--track",
-    "circle",
-    "--num-envs",
-    "4",
-    "--ppo.num-steps-per-env",
-    "8",
-    "--num-eval-envs",
-    "4",
-    "--eval-every",
-    "1",
-    "--save-every",
-    "1",
-]
-
-
-def iterations(run: Path) -> list[int]:
-    return [r["iteration"] for r in read_metrics(run / "metrics.jsonl")]
+RUN = [*TINY_DRONE, "--eval-every", "1"]
 
 
 def test_a_grid_runs_through_a_local_ray_cluster_and_a_second_submission_skips_it(tmp_path, capsys):
     out = tmp_path / "grid"
-    grid = [
-        "--task",
-        "drone",
-        "--methods",
-        "none",
-        "random",
-        "--seeds",
-        "0",
-        "--iterations",
-        "2",
-        "--launcher",
-        "ray",
-        "--out",
-        str(out),
-        "--",
-    ]
+    flags = ["--task", "drone", "--methods", "none", "random", "--seeds", "0", "--iterations", "2"]
+    grid = [*flags, "--launcher", "ray", "--out", str(out), "--"]
     experiment([*grid, *RUN])
     assert iterations(out / "none_s0") == iterations(out / "random_s0") == [1, 2]
     text = capsys.readouterr().out
@@ -73,21 +38,8 @@ def _pids_of(pattern: str) -> list[int]:
 
 def test_a_killed_workers_run_resumes_on_the_next_submission(tmp_path):
     out = tmp_path / "grid"
-    grid = [
-        sys.executable,
-        "-m",
-        "apps.experiment",
-        "--task",
-        "drone",
-        "--methods",
-        "none",
-        "--seeds",
-        "0",
-        "--launcher",
-        "ray",
-        "--out",
-        str(out),
-    ]
+    flags = ["--task", "drone", "--methods", "none", "--seeds", "0", "--launcher", "ray", "--out", str(out)]
+    grid = [sys.executable, "-m", "apps.experiment", *flags]
     proc = subprocess.Popen(
         [*grid, "--iterations", "100000", "--", *RUN],
         cwd=ROOT,

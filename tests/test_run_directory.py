@@ -19,29 +19,9 @@ from apps.train_drone import DroneTrainConfig
 from apps.train_drone import main as train
 from learn.config import parse_cli
 from learn.io import history_until, read_metrics
+from tests.tiny_runs import ROOT, TINY_DRONE, iterations
 
-ROOT = Path(__file__).resolve().parents[1]
-BASE = [
-    "--device",
-    "cpu",
-    "--track",
-    "circle",
-    "--num-envs",
-    "4",
-    "--ppo.num-steps-per-env",
-    "8",
-    "--num-eval-envs",
-    "4",
-    "--eval-every",
-    "0",
-    "--save-every",
-    "1",
-    "--no-progress",
-]
-
-
-def iterations(run: Path) -> list[int]:
-    return [r["iteration"] for r in read_metrics(run / "metrics.jsonl")]
+BASE = [*TINY_DRONE, "--eval-every", "0", "--no-progress"]
 
 
 def checkpoint_iteration(run: Path) -> int:

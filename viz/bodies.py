@@ -33,10 +33,8 @@ class BodyAnimation:
 
     @classmethod
     def of_envs(cls, rec, env, envs: Sequence[int], root: str = "bodies") -> BodyAnimation:
-        """Envs ``envs`` of ``env`` (a ``sim.protocol.Bodies``), as ``env<k>``; ``capture`` adds their frames."""
-        animation = cls(rec, env.body_geometry(), [f"env{e}" for e in envs], root)
-        animation.env, animation.envs = env, list(envs)
-        return animation
+        """Envs ``envs`` of ``env`` (a ``sim.protocol.Bodies``) as items ``env<k>`` (``capture`` adds their frames)."""
+        return cls(rec, env.body_geometry(), [f"env{e}" for e in envs], root)
 
     def entity(self, item: str, body: str) -> str:
         return f"{self.root}/{item}/{body}"
@@ -70,12 +68,13 @@ class BodyAnimation:
         self.poses.append(np.asarray(poses, np.float32))
         self.markers.append(markers or {"arrows": {}, "points": {}})
 
-    def capture(self) -> None:
-        """The current step of the envs of ``of_envs``: their poses and markers (one device-to-host copy each)."""
-        ids = self.envs
-        m = self.env.body_markers()
+    def capture(self, env, ids: Sequence[int]) -> None:
+        """The current step of envs ``ids`` of ``env`` (the items of ``of_envs``): their poses and markers (one
+        device-to-host copy each)."""
+        ids = list(ids)
+        m = env.body_markers()
         self.add_frame(
-            self.env.body_poses()[ids].detach().cpu().numpy(),
+            env.body_poses()[ids].detach().cpu().numpy(),
             {
                 "arrows": {
                     k: (o[ids].cpu().numpy(), v[ids].cpu().numpy())

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from learn.config import from_dict
 from sim.quadruped.terrain import KNOWN_TYPES, TerrainConfig, tile_layout
 
 TYPE_COLOURS = dict(
@@ -29,22 +30,17 @@ def snapshot_path(run: Path, iteration: int) -> Path:
 
 
 def terrain_config(run: Path) -> TerrainConfig:
-    """The run's terrain settings from its config.json (the fields it saved; defaults for the rest)."""
+    """The run's terrain settings from its config.json (``learn.config.from_dict``: defaults for what it lacks)."""
     saved = json.loads((run / "config.json").read_text()).get("env", {}).get("terrain", {})
-    known = {
-        k: tuple(v) if isinstance(v, list) else v
-        for k, v in saved.items()
-        if k in TerrainConfig.__dataclass_fields__
-    }
-    return TerrainConfig(**known)
+    return from_dict(TerrainConfig, saved)
 
 
-def draw_tiles(ax, cfg: TerrainConfig) -> tuple[float, float]:
-    """The tiles as rectangles coloured by type on ``ax`` (x along the rows, as the world has it, drawn upwards;
-    y along the columns, drawn to the right); returns the tiled area's (x, y) middle [m], the paper's spawn."""
+def draw_tiles(ax, cfg: TerrainConfig, kinds: np.ndarray) -> tuple[float, float]:
+    """The tiles (``kinds``: (rows, cols) type names, ``tile_layout``) as rectangles coloured by type on ``ax`` (x
+    along the rows, as the world has it, drawn upwards; y along the columns, drawn to the right); returns the tiled
+    area's (x, y) middle [m], the paper's spawn."""
     from matplotlib.patches import Rectangle
 
-    kinds, _ = tile_layout(cfg)
     rows, cols = kinds.shape
     b, s = cfg.border_size, cfg.tile_size
     for r in range(rows):
@@ -80,7 +76,8 @@ def draw_maps(runs: dict[str, list[Path]], iterations: list[int], path: Path) ->
     import matplotlib.pyplot as plt
 
     cfg = terrain_config(next(iter(rows.values()))[0])
-    wide = (cfg.num_cols if cfg.layout != "columns" else len(cfg.types)) / cfg.num_rows
+    kinds, _ = tile_layout(cfg)
+    wide = kinds.shape[1] / kinds.shape[0]
     fig, axes = plt.subplots(
         len(rows),
         len(iterations),
@@ -89,7 +86,7 @@ def draw_maps(runs: dict[str, list[Path]], iterations: list[int], path: Path) ->
     )
     for (method, dirs), line in zip(rows.items(), axes, strict=True):
         for it, ax in zip(iterations, line, strict=True):
-            mx, my = draw_tiles(ax, cfg)
+            mx, my = draw_tiles(ax, cfg, kinds)
             for d in dirs:
                 if snapshot_path(d, it).exists():
                     snap = np.load(snapshot_path(d, it))

@@ -6,6 +6,8 @@ Logged on the ``iteration`` timeline every ``every`` iterations (training scalar
 - ``/buffer/isb``: the selected ISB states, larger, ``class_ids`` = k-means cluster (named by the annotation
   context at ``/``);
 - ``/buffer/trajectories``: a few rollout trajectories that began at ISB states, as line strips;
+- ``/buffer/bodies/traj<j>``: the task's bodies (``sim.protocol.Bodies``) along the first of them, on the ``step``
+  timeline at the snapshot's iteration;
 - ``/embedding/{visited,isb,centers}``: the CL embedding (cl) or normalised observation (obs) projected to 2-D by
   PCA on the training device, coloured by cluster;
 - ``/metrics/...``: mean reward, validation reward (Overall/Easy/Hard for the quadruped), success rate, lap time,
@@ -104,16 +106,16 @@ class TrainingRecorder:
             self.rec.log("/", rr.AnnotationContext(classes), static=True)
 
     def on_iteration(self, record: dict) -> None:
-        it = self.iteration = int(record["iteration"])
+        it = int(record["iteration"])
         self.rec.set_time("iteration", it)
         for key, entity in SCALARS.items():
             if record.get(key) is not None:
                 self.rec.scalar(entity, record[key])
         if self.isb is not None and it % self.every == 0 and self.isb.isb.shape[0] > 0:
-            self._log_buffer()
+            self._log_buffer(it)
 
     @torch.no_grad()
-    def _log_buffer(self) -> None:
+    def _log_buffer(self, iteration: int) -> None:
         import rerun as rr
 
         isb, v = self.isb, self.isb.visited
@@ -131,7 +133,7 @@ class TrainingRecorder:
             animation.reset()
             for pose in self.env.state_body_poses(states).cpu().numpy():
                 animation.add_frame(pose[None])
-            animation.write(self.env.policy_dt, extra_times={"iteration": self.iteration})
+            animation.write(self.env.policy_dt, extra_times={"iteration": iteration})
         if isb.selected_obs is not None and isb.centers is not None:
             feats = isb.features(v.obs[sub])
             sel = isb.features(isb.selected_obs)

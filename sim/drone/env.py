@@ -229,7 +229,7 @@ class DroneRacingEnv(WarpVecEnv):
 
     def body_poses(self) -> torch.Tensor:
         """(N, 1, 7) the body's world pose: position [m], attitude xyzw (body -> world)."""
-        return self.states[:, None, K.POS : K.QUAT + 4]
+        return self.state_body_poses(self.states)
 
     def state_body_poses(self, states: torch.Tensor) -> torch.Tensor:
         """(M, 1, 7) the body pose of captured states (M, state_dim): their position and attitude."""
@@ -238,7 +238,7 @@ class DroneRacingEnv(WarpVecEnv):
     def body_markers(self) -> dict:
         """Each rotor's thrust as an arrow along the body's z axis from the rotor (``THRUST_ARROW_M_PER_N``)."""
         q = self.cfg.quad
-        pose = self.states[:, K.POS : K.QUAT + 4]
+        pose = self.body_poses()[:, 0]
         arms = torch.tensor(
             np.stack([q.arm_x, q.arm_y, np.zeros(4)], axis=1), dtype=pose.dtype, device=pose.device
         )

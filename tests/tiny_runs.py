@@ -1,0 +1,28 @@
+"""What the end-to-end tests of a run directory share: a drone run small enough for the CPU, and the iterations a
+run logged."""
+
+from pathlib import Path
+
+from learn.io import read_metrics
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY_DRONE = [
+    "--device",
+    "cpu",
+    "--track",
+    "circle",
+    "--num-envs",
+    "4",
+    "--ppo.num-steps-per-env",
+    "8",
+    "--num-eval-envs",
+    "4",
+    "--save-every",
+    "1",
+]
+"""A drone run of 4 envs x 8 steps on the circle track, checkpointing every iteration (add --eval-every)."""
+
+
+def iterations(run: Path) -> list[int]:
+    """The iterations of a run's metrics records, in the file's order."""
+    return [r["iteration"] for r in read_metrics(run / "metrics.jsonl")]
