@@ -107,3 +107,55 @@ def test_captured_states_give_the_bodies_the_simulation_has(quadruped_env):
         dots = (half[..., 3:] * live[..., 3:]).sum(-1).abs()
         torch.testing.assert_close(dots, torch.ones_like(dots), atol=1e-4, rtol=0)
     torch.testing.assert_close(env.body_poses(), live)
+
+
+def one_shape(body: int, size: list[float], position: list[float]) -> dict:
+    """One shape of ``Bodies.body_geometry`` on ``body``, unrotated in its frame."""
+    return {"body": [body], "size": [size], "position": [position], "quaternion": [[0.0, 0.0, 0.0, 1.0]]}
+
+
+def test_the_strobe_puts_each_shape_where_its_body_and_frame_say():
+    from viz.strobe import body_polygons, shape_mesh
+
+    turn = np.array([0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)], np.float32)  # 90 degrees about z
+    geometry = {
+        "names": ["base", "wheel"],
+        "shapes": {
+            "box": one_shape(0, [1.0, 0.5, 0.25], [0.0, 0.0, 0.0]),
+            "sphere": one_shape(1, [0.2, 0.0, 0.0], [1.0, 0.0, 0.0]),
+        },
+    }
+    poses = np.array([[2.0, 0.0, 1.0, *turn], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]], np.float32)
+    polygons = body_polygons(geometry, poses)
+    box = np.concatenate([p for p, b in polygons if b == 0])
+    np.testing.assert_allclose(box.min(0), [1.5, -1.0, 0.75], atol=1e-6)  # x and y swapped by the turn
+    np.testing.assert_allclose(box.max(0), [2.5, 1.0, 1.25], atol=1e-6)
+    ball = np.concatenate([p for p, b in polygons if b == 1])
+    np.testing.assert_allclose(np.linalg.norm(ball - [1.0, 0.0, 0.0], axis=1), 0.2, atol=1e-6)
+    vertices, faces = shape_mesh("cylinder", np.array([0.1, 0.3, 0.0]))
+    np.testing.assert_allclose(np.abs(vertices[:, 2]), 0.3, atol=1e-6)
+    assert len(faces) == 2 + len(vertices) // 2  # two caps and a side per edge
+    with pytest.raises(ValueError, match="unknown shape kind"):
+        shape_mesh("cone", np.zeros(3))
+
+
+def test_the_strobe_draws_a_png_and_refuses_poses_of_the_wrong_shape(tmp_path):
+    from viz.strobe import write_strobe
+
+    geometry = {"names": ["base"], "shapes": {"box": one_shape(0, [0.3, 0.2, 0.1], [0.0, 0.0, 0.0])}}
+    t = np.linspace(0.0, 3.0, 40, dtype=np.float32)
+    poses = np.zeros((40, 1, 7), np.float32)
+    poses[:, 0, 0], poses[:, 0, 2], poses[:, 0, 6] = t, 0.5, 1.0
+    xx, yy = np.meshgrid(np.arange(-2.0, 6.0, 0.5), np.arange(-2.0, 2.0, 0.5), indexing="ij")
+    vertices = np.stack([xx.ravel(), yy.ravel(), np.zeros(xx.size)], 1).astype(np.float32)
+    n = yy.shape[1]
+    triangles = np.array([[i, i + 1, i + n] for i in range(xx.size - n - 1)], np.int32)
+    colours = np.full((len(vertices), 3), 120, np.uint8)
+    scene = {"mesh": {"vertices": vertices, "triangles": triangles, "colors": colours}}
+    path = write_strobe(tmp_path / "still.png", geometry, poses, scene, frames=5)
+    from PIL import Image
+
+    image = np.asarray(Image.open(path).convert("L"))
+    assert image.shape[0] > 200 and (image < 128).mean() > 0.001  # drawn, not blank
+    with pytest.raises(ValueError, match="poses must be"):
+        write_strobe(tmp_path / "bad.png", geometry, poses[:, 0])

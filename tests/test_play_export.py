@@ -53,6 +53,14 @@ def test_play_prints_metrics_and_records(run_dir, tmp_path, capsys):
     assert strips and 1 <= len(strips[0].to_record_batch().column("LineStrips3D:strips").to_pylist()[0]) <= 6
 
 
+def test_play_draws_a_still_of_the_chosen_env_and_checks_it_first(run_dir, tmp_path, capsys):
+    still = tmp_path / "still.png"
+    play_main([str(run_dir), "--episodes", "3", "--still-env", "2", "--still", str(still)])
+    assert f"still: {still}" in capsys.readouterr().out and still.stat().st_size > 10_000
+    with pytest.raises(SystemExit, match="--still-env must be in"):
+        play_main([str(run_dir), "--episodes", "3", "--still-env", "3", "--still", str(still)])
+
+
 def test_play_rejects_a_run_without_checkpoint(tmp_path):
     with pytest.raises(SystemExit):
         play_main([str(tmp_path)])

@@ -23,7 +23,8 @@ MARKER_COLOURS = {True: (230, 40, 40), False: (120, 120, 120)}
 class BodyAnimation:
     """Frames of animated bodies written to ``rec`` (a ``viz.recording.Recording``): one item per animated env or
     trajectory, named by ``items`` under ``root`` (``root/<item>/<body>``), with the shapes of ``geometry``
-    (``Bodies.body_geometry``), logged static once."""
+    (``Bodies.body_geometry``), logged static once. With ``rec`` None the frames are only gathered (``poses``:
+    what ``viz.strobe`` draws) and ``write`` is not called."""
 
     def __init__(self, rec, geometry: dict, items: Sequence[str], root: str = "bodies"):
         self.rec, self.geometry, self.items, self.root = rec, geometry, list(items), root
@@ -41,6 +42,8 @@ class BodyAnimation:
 
     def _log_shapes(self) -> None:
         """Each body's shapes, static, in the body's frame (its transform comes with the frames)."""
+        if self.rec is None:
+            return
         rr, names = self.rec.rr, self.geometry["names"]
         for item in self.items:
             for kind, s in self.geometry["shapes"].items():
