@@ -162,7 +162,7 @@ def validate_common(cfg: Any, num_envs: int) -> None:
         raise ValueError(f"no checkpoint to resume from in {cfg.resume}")
     if cfg.resume is not None and (cfg.resume / POLICY_ONLY).exists():
         raise ValueError(
-            f"{cfg.resume} holds only a policy (apps.policies): it plays and exports, it cannot resume"
+            f"{cfg.resume} holds only a policy (tools.policies): it plays and exports, it cannot resume"
         )
     if cfg.resume is not None:
         check_same_run(cfg)
@@ -181,7 +181,7 @@ RUN_RECORDS = (
 )
 """What a run directory holds of its own (``--force`` replaces these, and only these)."""
 LAUNCH_LOG = "train.log"
-"""The output a launcher (apps.experiment, apps.bench_grid) writes into a run's folder before the run starts."""
+"""The output a launcher (apps.experiment, apps.bench.grid) writes into a run's folder before the run starts."""
 RUN_IDENTITY = (
     "num_envs",
     "seed",

@@ -38,7 +38,7 @@ def mps_daemon(enabled: bool, every_gpu: bool = False):
         os.makedirs(env["CUDA_MPS_PIPE_DIRECTORY"]), os.makedirs(env["CUDA_MPS_LOG_DIRECTORY"])
         if subprocess.run([CONTROL, "-d"], env=env).returncode != 0:
             raise ValueError(f"{CONTROL} -d could not start an MPS daemon")
-        # the line scripts/gpu_grid.sh's GRID_MPS_OF reads: another grid's runs join this daemon through it
+        # the line tools/gpu/gpu_grid.sh's GRID_MPS_OF reads: another grid's runs join this daemon through it
         print(f"MPS daemon: pipe directory {env['CUDA_MPS_PIPE_DIRECTORY']}", flush=True)
         try:
             yield env

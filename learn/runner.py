@@ -33,7 +33,7 @@ ACTION_SEED_OFFSET = 1_000_003
 CHECKPOINT = "checkpoint.pt"
 PREVIOUS_CHECKPOINT = "checkpoint.prev.pt"
 POLICY_ONLY = "POLICY_ONLY"
-"""Marker file of a run folder whose checkpoint holds only the policy (``apps.policies``): it plays, not resumes."""
+"""Marker file of a run folder whose checkpoint holds only the policy (``tools.policies``): it plays, not resumes."""
 
 
 @dataclass(kw_only=True)
@@ -327,7 +327,7 @@ class OnPolicyRunner:
         """Restore everything ``save`` wrote, so that training continues exactly (CPU, fixed seed)."""
         if ck.get("policy_only"):
             raise ValueError(
-                "the checkpoint holds only the policy (apps.policies): it plays, it does not resume"
+                "the checkpoint holds only the policy (tools.policies): it plays, it does not resume"
             )
         self.iteration = self.saved_iteration = int(ck["iteration"])
         load_weights(self.policy, ck["policy"], f"the checkpoint of {self.out_dir}")

@@ -1,6 +1,6 @@
 """A clean stop on SIGTERM (and on a first Ctrl-C, SIGINT): the iteration in progress finishes, every run writes
 its checkpoint, and the training loop returns, so a resume repeats nothing. A grid's time limit (``timeout`` in
-``scripts/gpu_grid.sh``, ``apps.experiment`` stopping its children) and a cluster's preemption send SIGTERM;
+``tools/gpu/gpu_grid.sh``, ``apps.experiment`` stopping its children) and a cluster's preemption send SIGTERM;
 without this a run lost everything since its last periodic checkpoint. Later SIGTERMs change nothing (``timeout``
 signals the whole process group, and ``apps.experiment`` then signals its children again); SIGKILL still stops at
 once.

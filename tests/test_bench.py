@@ -10,7 +10,7 @@ pytestmark = pytest.mark.slow  # every bench app at tiny sizes
 
 
 def test_bench_quadruped_writes_json(tmp_path):
-    from apps.bench_quadruped import main
+    from apps.bench.quadruped import main
 
     out = tmp_path / "bench.json"
     main(["--device", "cpu", "--sizes", "4", "--min-time-s", "0.05", "--iterations", "1", "--ppo.num-steps-per-env",
@@ -24,7 +24,7 @@ def test_bench_quadruped_writes_json(tmp_path):
     assert row["physics"] >= row["iteration"]  # a training iteration does the physics and more
     assert row["env_step_over_physics"] == row["physics"] / row["env_step"]
     # the profiled iteration: every phase seen, the env steps (4 of them) inside the rollout's time
-    from apps.profiling import PHASES
+    from apps.bench.profiling import PHASES
 
     phases = {p: row[f"profile/{p}_ms"] for p in PHASES}
     assert all(ms > 0 for ms in phases.values()), phases
@@ -36,7 +36,7 @@ def test_bench_quadruped_writes_json(tmp_path):
 
 
 def test_bench_rerun_quadruped_writes_json(tmp_path):
-    from apps.bench_rerun import main
+    from apps.bench.rerun import main
 
     out = tmp_path / "rr.json"
     main(
@@ -61,7 +61,7 @@ def test_bench_rerun_quadruped_writes_json(tmp_path):
 
 
 def test_bench_rerun_times_a_play_recording_with_bodies(tmp_path):
-    from apps.bench_rerun import main
+    from apps.bench.rerun import main
 
     out = tmp_path / "rr.json"
     main(["--task", "drone", "--num-envs", "8", "--iterations", "2", "--play-envs", "2", "--out", str(out)])
@@ -77,7 +77,7 @@ def test_bench_grid_runs_drone_processes_side_by_side(tmp_path):
     env-steps, the aggregate of two runs counts both, and the physics floor is measured at 2 x 8 envs."""
     import json
 
-    from apps.bench_grid import main
+    from apps.bench.grid import main
 
     out = tmp_path / "grid.json"
     main(["--task", "drone", "--runs", "1", "2", "--num-envs", "8", "--iterations", "4", "--warmup", "1",
@@ -94,7 +94,7 @@ def test_bench_grid_credits_each_iteration_to_the_common_window_pro_rata():
     """Run A ends its warm-up at t = 0 and its iterations at 1, 2, 3 s; run B at 0.5 and 1.5, 2.5, 3.5 s; 100
     env-steps each. Both run in 0.5..3 s, where each did 2.5 iterations: 2 x 250 steps / 2.5 s = 200 env-steps/s,
     the sum of their rates (100 each); iteration times come from the records."""
-    from apps.bench_grid import BenchGridConfig, _Run, group_figures
+    from apps.bench.grid import BenchGridConfig, _Run, group_figures
 
     def run(stamps):
         r = _Run("r", None, None, None)
@@ -117,7 +117,7 @@ def test_bench_grid_pack_holds_the_runs_in_one_process(tmp_path):
     and both are counted in the aggregate."""
     import json
 
-    from apps.bench_grid import main
+    from apps.bench.grid import main
 
     out = tmp_path / "pack.json"
     main(["--task", "drone", "--runs", "2", "--pack", "--num-envs", "8", "--iterations", "4", "--warmup", "1",
@@ -133,7 +133,7 @@ def test_bench_grid_pack_holds_the_runs_in_one_process(tmp_path):
 def test_bench_grid_packs_of_a_size_deal_the_methods(tmp_path, capsys):
     """--pack --pack-size 2 --methods none random over 3 runs: two pack processes (none_s0 + none_s2, random_s1),
     every run's iterations counted; a size without --pack, or an unknown method, is a one-line error."""
-    from apps.bench_grid import main
+    from apps.bench.grid import main
     from apps.experiment import dealt_runs
 
     assert dealt_runs(["none", "random", "cl"], 4) == ["none_s0", "random_s1", "cl_s2", "none_s3"]
@@ -155,8 +155,8 @@ def test_bench_grid_packs_of_a_size_deal_the_methods(tmp_path, capsys):
 def test_bench_rollout_writes_json_and_says_why_no_graph_on_the_cpu(tmp_path):
     """The drone's rollout comparison at 8 envs on the CPU: the eager figures, no torch host syncs (the CPU has
     none to count), and the reason there is no graph."""
-    from apps.bench_rollout import main
-    from apps.profiling import PACK_ITERATION_PHASES
+    from apps.bench.profiling import PACK_ITERATION_PHASES
+    from apps.bench.rollout import main
 
     out, prof = tmp_path / "rollout.json", tmp_path / "prof"
     main(["--device", "cpu", "--task", "drone", "--num-envs", "8", "--iterations", "1", "--pack-runs", "3",
@@ -203,7 +203,7 @@ def test_bench_buffer_times_each_strategy_and_profiles_the_cl_buffer(tmp_path):
     """k-means against scikit-learn on the same points, then a vanilla and a CL-Buffer run of 16 drone envs on
     the CPU: the CL run's buffer work is timed (its projection steps run), and its profile labels the buffer's
     hooks, one ``after_grad_step`` per PPO gradient step."""
-    from apps.bench_buffer import main
+    from apps.bench.buffer import main
 
     out, prof = tmp_path / "buffer.json", tmp_path / "prof"
     main(["--device", "cpu", "--num-envs", "16", "--num-steps-per-env", "16", "--iterations", "3", "--warmup",

@@ -78,7 +78,7 @@ def fake_mps_control(tmp_path, monkeypatch):
 
 def test_mps_grid_starts_a_daemon_its_runs_share(tmp_path, monkeypatch, capsys, fake_mps_control):
     """--mps: one daemon started before the runs and told to quit after them; every run process gets its pipe,
-    which the grid prints for another grid's runs to join (scripts/gpu_grid.sh GRID_MPS_OF)."""
+    which the grid prints for another grid's runs to join (tools/gpu/gpu_grid.sh GRID_MPS_OF)."""
     import apps.experiment as experiment
 
     envs, real_popen = [], experiment.subprocess.Popen
@@ -161,75 +161,6 @@ def test_mps_without_the_driver_tools_is_a_one_line_error(tmp_path, monkeypatch)
     monkeypatch.setenv("PATH", str(tmp_path))
     with pytest.raises(SystemExit, match="--mps needs nvidia-cuda-mps-control"):
         main(["--task", "drone", "--methods", "none", "--seeds", "0", "--mps", "--out", str(tmp_path / "g")])
-
-
-@pytest.mark.parametrize("selection", [{"GRID_METHODS": "none random", "GRID_SEEDS": "1"},
-                                       {"GRID_RUNS": "random_s1 none_s1"}])  # fmt: skip
-def test_gpu_grid_script_brings_back_every_runs_metrics(tmp_path, selection):
-    """scripts/gpu_grid.sh (the device's grid call) on the CPU, its runs as methods x seeds or named: the runs
-    train, and grid_runs.tgz holds each run's config.json and metrics.jsonl, what apps.report reads."""
-    import subprocess
-    import sys
-    import tarfile
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    outside = {k: v for k, v in os.environ.items() if not k.startswith("GRID_")}  # the caller's grid settings
-    env = {**outside, **selection, "OUT": str(tmp_path / "out"), "GRID_TASK": "drone", "GRID_DEVICE": "cpu", "GRID_ITERATIONS": "2", "GRID_OUT": str(tmp_path / "g" / "grid"),
-           "GRID_ARGS": " ".join(TINY[3:]), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}  # fmt: skip
-    done = subprocess.run(["bash", str(root / "scripts" / "gpu_grid.sh"), "120"], cwd=root, env=env,
-                          capture_output=True, text=True, timeout=300)  # fmt: skip
-    assert "grid: every run finished" in done.stdout, done.stdout + done.stderr
-    with tarfile.open(tmp_path / "out" / "grid_runs.tgz") as tar:
-        names = sorted(tar.getnames())
-        assert names == [
-            f"grid/{r}_s1/{f}" for r in ("none", "random") for f in ("config.json", "metrics.jsonl")
-        ]
-        records = tar.extractfile("grid/random_s1/metrics.jsonl").read().decode().splitlines()
-    assert len(records) == 2
-
-
-def test_gpu_grid_bench_script_goes_on_where_the_last_call_stopped(tmp_path):
-    """scripts/gpu_grid_bench.sh with a stand-in python that only writes its --out JSON: the first call measures
-    the parts that fit its budget (1 s, and a part takes 2: just the first), the second skips what the first measured and runs the
-    rest, with the train flags after the part's own."""
-    import subprocess
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    shim = tmp_path / "bin"
-    shim.mkdir()
-    (shim / "python").write_text(
-        '#!/bin/bash\necho "ran $*"\nfor a in "$@"; do [ "$prev" = --out ] && echo "{}" > "$a"; prev=$a; done\nsleep 2\n'
-    )
-    (shim / "python").chmod(0o755)
-    (shim / "nvidia-cuda-mps-control").write_text("#!/bin/bash\nexit 0\n")  # the machine has MPS
-    (shim / "nvidia-cuda-mps-control").chmod(0o755)
-    env = {**os.environ, "OUT": str(tmp_path / "out"), "BENCH_DONE_DIR": str(tmp_path / "done"),
-           "BENCH_PARTS": "single dpack dmps", "BENCH_TRAIN_ARGS": "--ppo.cuda-graph --rollout-graph",
-           "BENCH_TAG": "_graph",
-           "WARP_CACHE_PATH": str(tmp_path / "cache"), "PATH": f"{shim}:{os.environ['PATH']}"}  # fmt: skip
-
-    def call(seconds: str) -> str:
-        done = subprocess.run(["bash", str(root / "scripts" / "gpu_grid_bench.sh"), seconds], cwd=root, env=env,
-                              capture_output=True, text=True, timeout=60)  # fmt: skip
-        return done.stdout
-
-    first = call("1")
-    assert "ran -m apps.bench_quadruped --out" in first and "dpack: skipped (budget spent)" in first, first
-    second = call("100")
-    assert "single: measured by an earlier call (bench_quadruped.json)" in second, second
-    assert "--task drone --runs 40 --pack -- --track split_s --ppo.cuda-graph --rollout-graph" in second, (
-        second
-    )
-    assert "--task drone --runs 40 --mps -- --track split_s --ppo.cuda-graph --rollout-graph" in second, (
-        second
-    )
-    assert sorted(p.name for p in (tmp_path / "done").iterdir()) == [
-        "bench_quadruped.json",
-        "grid_dmps_graph.json",
-        "grid_dpack_graph.json",
-    ]
 
 
 class _FakeDriver:

@@ -140,7 +140,7 @@ def test_bad_packs_are_one_line_errors(tmp_path, capsys):
         pack_main(["--runs", "cl", "--out", str(tmp_path), "--device", "cpu"])
     with pytest.raises(SystemExit, match="distinct"):
         pack_main(["--runs", "none_s0", "none_s0", "--out", str(tmp_path), "--device", "cpu"])
-    from apps.bench_grid import main as bench_grid
+    from apps.bench.grid import main as bench_grid
     from apps.experiment import main as experiment
 
     with pytest.raises(SystemExit, match="--no-interleave-updates needs --pack K > 1"):

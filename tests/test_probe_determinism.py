@@ -1,9 +1,9 @@
-"""apps.probe_determinism: it finds the step at which two runs part, and on the CPU the CL pieces repeat."""
+"""apps.probe.determinism: it finds the step at which two runs part, and on the CPU the CL pieces repeat."""
 
 import pytest
 import torch
 
-from apps import probe_determinism as probe
+from apps.probe import determinism as probe
 
 
 def test_the_probe_names_the_step_at_which_two_runs_part():

@@ -339,9 +339,9 @@ def test_bad_spawn_is_rejected_before_work():
 
 
 def probe_trained_policy(run_dir, capsys):
-    """apps.probe_quadruped with a run's policy: the learning signal plus the filter's figures, which split the
+    """apps.probe.quadruped with a run's policy: the learning signal plus the filter's figures, which split the
     considered states' mean command speed into kept and dropped ones; a directory without a run is refused."""
-    from apps.probe_quadruped import main as probe_main
+    from apps.probe.quadruped import main as probe_main
 
     probe_main(["--policy", str(run_dir), "--num-envs", "4", "--steps", "20", "--env.terrain.num-rows", "2",
                 "--env.terrain.types", *TYPES])  # fmt: skip
@@ -367,7 +367,7 @@ def test_the_probe_says_where_a_selection_picks_from_v():
     """``selection_figures``: V's and each strategy's median and 90th percentile distance from the middle and the
     share of distinct picks -- the random strategy's picks are exactly the draws of its generator, and where every state of V is
     at one distance every strategy picks at that distance."""
-    from apps.probe_quadruped import ProbeConfig, selection_figures
+    from apps.probe.quadruped import ProbeConfig, selection_figures
 
     g = torch.Generator().manual_seed(0)
     m, middle = 600, torch.tensor([40.0, 20.0])
@@ -407,7 +407,7 @@ def test_the_probe_says_where_a_selection_picks_from_v():
 def test_the_filter_keeps_per_group_what_it_keeps_of_the_old_enough_states():
     """``filter_figures`` per group: of the states >= 15 steps into their episode, the share with an accumulated
     reward >= 0 (the paper's filter); a group without such states is NaN."""
-    from apps.probe_quadruped import filter_figures
+    from apps.probe.quadruped import filter_figures
 
     steps, acc = torch.tensor([20, 20, 20, 20, 5]), torch.tensor([1.0, -1.0, 1.0, 1.0, 1.0])
     got = filter_figures(torch.ones(5), steps, acc, torch.tensor([0, 0, 1, 1, 2]), ("a", "b", "c"))

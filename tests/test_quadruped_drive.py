@@ -8,7 +8,7 @@ import pytest
 import torch
 import warp as wp
 
-from apps.probe_quadruped import ProbeConfig, filter_figures, learning_signal
+from apps.probe.quadruped import ProbeConfig, filter_figures, learning_signal
 from sim.quadruped import kernels as K
 from sim.quadruped.env import DEFAULT_JOINT_ANGLES, QuadrupedEnv, QuadrupedEnvConfig
 from sim.quadruped.terrain import TerrainConfig

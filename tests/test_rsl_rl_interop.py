@@ -5,7 +5,7 @@ import io
 
 import torch
 
-from apps.bench_ppo import EpisodeReturns
+from apps.bench.ppo import EpisodeReturns
 from apps.train_drone import drone_ppo
 from learn.rsl_rl_interop import RslRlVecEnv, rsl_rl_train_cfg
 from sim.drone.env import DroneEnvConfig, DroneRacingEnv
