@@ -17,7 +17,14 @@ from apps.mps import apply_blocking_sync
 from buffer.isb import InitialStateBuffer, validate_buffer
 from learn import distributed
 from learn.config import parse_cli, save_config, to_dict
-from learn.runner import CHECKPOINT, POLICY_ONLY, PREVIOUS_CHECKPOINT, OnPolicyRunner, RunnerConfig
+from learn.runner import (
+    CHECKPOINT,
+    POLICY_ONLY,
+    PREVIOUS_CHECKPOINT,
+    OnPolicyRunner,
+    RunnerConfig,
+    has_checkpoint,
+)
 from learn.stop import INTERRUPTED_EXIT_CODE
 from sim.protocol import resolve_device
 
@@ -156,9 +163,7 @@ def validate_common(cfg: Any, num_envs: int) -> None:
     validate_buffer(cfg.isb)
     if cfg.rerun_every <= 0:
         raise ValueError(f"rerun_every must be positive, got {cfg.rerun_every}")
-    if cfg.resume is not None and not any(
-        (cfg.resume / n).exists() for n in (CHECKPOINT, PREVIOUS_CHECKPOINT)
-    ):
+    if cfg.resume is not None and not has_checkpoint(cfg.resume):
         raise ValueError(f"no checkpoint to resume from in {cfg.resume}")
     if cfg.resume is not None and (cfg.resume / POLICY_ONLY).exists():
         raise ValueError(

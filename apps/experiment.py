@@ -32,7 +32,7 @@ from buffer.strategies import CLUSTERING
 from buffer.strategies import STRATEGIES as BUFFERS
 from learn.config import cli
 from learn.io import read_metrics
-from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT
+from learn.runner import has_checkpoint
 from learn.stop import RESUMABLE_EXIT_CODES
 
 TAGS = {
@@ -157,11 +157,11 @@ def iterations_done(run_dir: Path) -> int:
 def run_command(cfg: ExperimentConfig, method: str, seed: int, extra: list[str]) -> list[str] | None:
     """The command that brings one run to cfg.iterations: fresh, resumed, or None when it is finished."""
     run_dir = cfg.out / f"{method}_s{seed}"
-    has_checkpoint = any((run_dir / n).exists() for n in (CHECKPOINT, PREVIOUS_CHECKPOINT))
-    if has_checkpoint and iterations_done(run_dir) >= cfg.iterations:
+    resumable = has_checkpoint(run_dir)
+    if resumable and iterations_done(run_dir) >= cfg.iterations:
         return None
     app = [sys.executable, "-m", get_task(cfg.task).app, "--no-progress", "--iterations", str(cfg.iterations)]
-    if has_checkpoint:
+    if resumable:
         return [*app, "--resume", str(run_dir)]
     # no checkpoint: nothing to keep (at most a start that died before its first one), so it starts anew
     return [*app, *method_flags(method), "--seed", str(seed), "--out", str(run_dir), "--force", *extra]

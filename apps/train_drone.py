@@ -58,7 +58,7 @@ class DroneTrainConfig(RunSettings):
     num_envs: int = 100
     """Training envs."""
     track: str = "split_s"
-    """Race track: split_s | circle | PATH.json (a user-defined track, format in the README)."""
+    """Race track: split_s | circle | PATH.json (a user-defined track, format in docs/usage.md)."""
     track_data: tyro.conf.Suppress[dict | None] = None
     """A user track's contents, stored with the run so that play, resume and export need only the run directory."""
     out: Path = Path("runs/drone")

@@ -22,7 +22,7 @@ from apps.mps import apply_blocking_sync
 from apps.tasks import get_task
 from learn.config import cli, parse_cli, to_dict
 from learn.pack import RunPack, TorchRng
-from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT
+from learn.runner import has_checkpoint
 from sim.env_slice import EnvSlice, SharedRestore
 
 PER_RUN = ("seed", "out", "resume", "isb", "progress")
@@ -59,7 +59,7 @@ def run_config(task: Task, cfg: PackConfig, name: str, extra: list[str]):
     method, seed = split_name(name)
     run_dir = cfg.out / name
     common = ["--iterations", str(cfg.iterations), "--device", cfg.device, "--no-progress"]
-    if any((run_dir / n).exists() for n in (CHECKPOINT, PREVIOUS_CHECKPOINT)):
+    if has_checkpoint(run_dir):
         return parse_cli(task.config, ["--resume", str(run_dir), *common])
     return parse_cli(
         task.config,

@@ -376,6 +376,11 @@ class OnPolicyRunner:
             self.metrics_log = None
 
 
+def has_checkpoint(run_dir: Path) -> bool:
+    """Whether ``run_dir`` holds a checkpoint to resume from (the newest or the previous one)."""
+    return any((Path(run_dir) / n).exists() for n in (CHECKPOINT, PREVIOUS_CHECKPOINT))
+
+
 def load_latest_checkpoint(run_dir: Path, map_location: str = "cpu") -> tuple[Path, dict]:
     """checkpoint.pt, or checkpoint.prev.pt when the newest is unreadable (with a warning); ValueError if none."""
     errors = []

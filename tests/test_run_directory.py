@@ -213,3 +213,16 @@ def test_help_names_the_app_as_it_is_run_and_tells_of_config_and_resume():
     assert done.returncode == 0
     assert done.stdout.startswith("usage: python -m apps.train_drone [-h]")
     assert "--config FILE: start from a config file" in done.stdout and "--resume RUN_DIR" in done.stdout
+
+
+def test_a_run_has_a_checkpoint_with_either_file_and_not_with_others(tmp_path):
+    from learn.runner import CHECKPOINT, PREVIOUS_CHECKPOINT, has_checkpoint
+
+    assert not has_checkpoint(tmp_path)
+    (tmp_path / "metrics.jsonl").write_text("")
+    assert not has_checkpoint(tmp_path)
+    (tmp_path / PREVIOUS_CHECKPOINT).write_bytes(b"")  # the newest lost: the previous one still resumes
+    assert has_checkpoint(tmp_path)
+    (tmp_path / PREVIOUS_CHECKPOINT).unlink()
+    (tmp_path / CHECKPOINT).write_bytes(b"")
+    assert has_checkpoint(tmp_path)

@@ -1,5 +1,5 @@
 """Race tracks: gates as (centre, yaw, opening width x height), the start pose and the arena bounds; built in
-(``TRACKS``) or read from a JSON file (``load_track_file``, format in the README).
+(``TRACKS``) or read from a JSON file (``load_track_file``, format in docs/usage.md).
 
 A gate's local frame has x along its normal (the passing direction, yaw about world z), y lateral and z up. A gate
 is passed when the drone's path crosses its plane from local x < 0 to x >= 0 inside the square opening. The frame
