@@ -15,7 +15,7 @@ from typing import Any
 
 from apps.mps import apply_blocking_sync
 from buffer.isb import InitialStateBuffer, validate_buffer
-from learn import distributed
+from learn import distributed, seeds
 from learn.config import parse_cli, save_config, to_dict
 from learn.runner import (
     CHECKPOINT,
@@ -340,7 +340,7 @@ def train(cfg: Any, task: Task) -> dict[str, float]:
     apply_tf32(device, cfg.tf32)
     quiet_warp(cfg.verbose)
     rank_info, device = distributed.init_from_env(device)
-    env_seed = cfg.seed + 1000 * rank_info.rank  # ranks explore different episodes
+    env_seed = seeds.rank_seed(cfg.seed, rank_info.rank)
     env, eval_env = task.make_envs([cfg], device, (env_seed,), rank_info.is_main and cfg.eval_every > 0)
     runner = start_runner(cfg, task, env, eval_env, env_seed, rank_info.is_main)
     hooks = runner.hooks if cfg.isb.buffer != "none" else None

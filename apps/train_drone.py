@@ -18,6 +18,7 @@ import tyro
 from apps.common import RunSettings, Task, train, train_main, validate_common
 from buffer.isb import BufferConfig
 from learn.ppo import PPOConfig
+from learn.seeds import eval_seed
 from sim.drone.env import DroneEnvConfig, DroneRacingEnv
 from sim.drone.tracks import Track, get_track, track_from_json
 
@@ -89,12 +90,12 @@ def prepare(cfg: DroneTrainConfig, device: str) -> None:
 
 def make_envs(cfgs: list[DroneTrainConfig], device: str, seeds: tuple[int, ...], evaluate: bool):
     """The runs' training envs as one env (block k seeded with seeds[k]) and, with ``evaluate``, their evaluation
-    envs as another (block k seeded with run k's seed + 10000; else None)."""
+    envs as another (block k seeded with ``learn.seeds.eval_seed`` of run k's seed; else None)."""
     track = drone_track(cfgs[0])
     env = DroneRacingEnv(cfgs[0].env, cfgs[0].num_envs * len(cfgs), track, device, seed=tuple(seeds))
     if not evaluate:
         return env, None
-    eval_seeds = tuple(c.seed + 10_000 for c in cfgs)
+    eval_seeds = tuple(eval_seed(c.seed) for c in cfgs)
     return env, DroneRacingEnv(cfgs[0].env, cfgs[0].num_eval_envs * len(cfgs), track, device, seed=eval_seeds)
 
 

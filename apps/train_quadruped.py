@@ -19,6 +19,7 @@ import tyro
 from apps.common import RunSettings, Task, train, train_main, validate_common
 from buffer.isb import BufferConfig
 from learn.ppo import PPOConfig
+from learn.seeds import eval_seed
 from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
 from sim.quadruped.terrain import KNOWN_TYPES, generate_terrain
 
@@ -99,14 +100,15 @@ def validation_config(cfg: QuadrupedTrainConfig) -> QuadrupedEnvConfig:
 
 def make_envs(cfgs: list[QuadrupedTrainConfig], device: str, seeds: tuple[int, ...], evaluate: bool):
     """The runs' training robots as one env (block k drawn with seeds[k]) and, with ``evaluate``, their
-    validation robots as another (block k drawn with run k's seed + 10000; else None), all on one terrain."""
+    validation robots as another (block k drawn with ``learn.seeds.eval_seed`` of run k's seed; else None), all
+    on one terrain."""
     terrain = generate_terrain(cfgs[0].env.terrain)
     n = cfgs[0].num_envs * len(cfgs)
     env = QuadrupedEnv(cfgs[0].env, n, device, seed=tuple(seeds), terrain=terrain)
     if not evaluate:
         return env, None
     per_run = cfgs[0].eval_envs_per_tile * terrain.num_tiles
-    eval_seeds = tuple(c.seed + 10_000 for c in cfgs)
+    eval_seeds = tuple(eval_seed(c.seed) for c in cfgs)
     return env, QuadrupedEnv(
         validation_config(cfgs[0]), per_run * len(cfgs), device, seed=eval_seeds, terrain=terrain
     )

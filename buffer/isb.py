@@ -22,7 +22,7 @@ from buffer.kmeans import SEEDINGS, KMeansGraphs, KMeansRequest, KMeansResult, c
 from buffer.restarts import Restarts
 from buffer.strategies import CLUSTERING, SelectionContext, Strategy, select_steps
 from buffer.visited import RolloutVisits, VisitedStates, VisitFilter
-from learn import distributed
+from learn import distributed, seeds
 from learn.graph_capture import CaptureFailed, eager_adam
 from learn.hooks import RunnerHooks, run_alone
 from learn.io import atomic_write_bytes
@@ -273,8 +273,8 @@ class InitialStateBuffer(RunnerHooks):
         self.gamma, self.lam = gamma, lam
         self.cfg, self.env, self.device = cfg, env, env.device
         self.run_dir = Path(run_dir) if run_dir is not None else None
-        self.generator = torch.Generator().manual_seed(seed + 7919)
-        self.device_generator = torch.Generator(device=self.device).manual_seed(seed + 104729)
+        self.generator = torch.Generator().manual_seed(seed + seeds.ISB_HOST)
+        self.device_generator = torch.Generator(device=self.device).manual_seed(seed + seeds.ISB_DEVICE)
         self.visited = VisitedStates(
             cfg.visited_capacity, env.state_dim, env.num_obs, env.num_envs, self.device, visit_filter(cfg)
         )
@@ -290,7 +290,7 @@ class InitialStateBuffer(RunnerHooks):
         if cfg.buffer == "cl":
             # initialise from the run's seed, not the global RNG state
             with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(seed + 15485863)
+                torch.manual_seed(seed + seeds.PROJECTION)
                 self.projection = Projection(env.num_obs).to(self.device)
         self.proj_optimizer = (
             torch.optim.Adam(self.projection.parameters(), lr=cfg.cl_lr)

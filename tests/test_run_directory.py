@@ -226,3 +226,12 @@ def test_a_run_has_a_checkpoint_with_either_file_and_not_with_others(tmp_path):
     (tmp_path / PREVIOUS_CHECKPOINT).unlink()
     (tmp_path / CHECKPOINT).write_bytes(b"")
     assert has_checkpoint(tmp_path)
+
+
+def test_the_seed_table_keeps_the_offsets_the_kept_runs_were_trained_with():
+    """docs/data's runs drew their validation episodes, ranks and ISB streams from these offsets: a change would
+    make new runs incomparable with them without anyone noticing."""
+    from learn import seeds
+
+    assert (seeds.eval_seed(3), seeds.rank_seed(3, 2)) == (10_003, 2003)
+    assert (seeds.ISB_HOST, seeds.ISB_DEVICE, seeds.PROJECTION) == (7919, 104_729, 15_485_863)
