@@ -263,9 +263,23 @@ def pack_jobs(cfg: ExperimentConfig, names: list[str], extra: list[str]) -> list
     jobs = []
     for group in by_start.values():
         for members in deal(group, cfg.pack):
-            cmd = [sys.executable, "-m", "apps.train_pack", "--task", cfg.task, "--iterations", str(cfg.iterations),
-                   "--out", str(cfg.out), "--no-progress", *([] if cfg.interleave_updates else ["--no-interleave-updates"]),
-                   "--runs", *members, "--", *extra]  # fmt: skip
+            cmd = [
+                sys.executable,
+                "-m",
+                "apps.train_pack",
+                "--task",
+                cfg.task,
+                "--iterations",
+                str(cfg.iterations),
+                "--out",
+                str(cfg.out),
+                "--no-progress",
+                *([] if cfg.interleave_updates else ["--no-interleave-updates"]),
+                "--runs",
+                *members,
+                "--",
+                *extra,
+            ]
             jobs.append(("+".join(members), cmd, cfg.out / "packs" / f"{members[0]}.log"))
     return jobs
 

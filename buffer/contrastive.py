@@ -104,7 +104,8 @@ def draw_segments(
 ) -> Segments | None:
     """Draw ``num`` segments from a rollout (obs (T, N, O), rewards/dones (T, N)) starting at eligible (T, N)
     states: each runs to its episode's end or is truncated (at ``max_len`` when given, or one step before the
-    rollout's end, so that V(s_L) exists for the bootstrap). Segments shorter than ``min_len`` are not drawn. None if none qualify.
+    rollout's end, so that V(s_L) exists for the bootstrap). Segments shorter than ``min_len`` are not drawn.
+    None if none qualify.
     The tensors are padded to the longest drawn segment, or to ``pad_to`` steps (a shape that stays)."""
     T, N = rewards.shape
     t = torch.arange(T, device=rewards.device)[:, None].expand(T, N)

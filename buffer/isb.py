@@ -137,8 +137,10 @@ def validate_buffer(cfg: BufferConfig) -> None:
         raise ValueError("isb_capacity must be >= isb_size in accumulate mode")
     lo, hi = cfg.terminal_window
     if not 0 <= lo <= hi or cfg.terminal_per_episode < 1:
-        raise ValueError(f"need 0 <= terminal_window lo <= hi and terminal_per_episode >= 1, got {cfg.terminal_window}, "
-                         f"{cfg.terminal_per_episode}")  # fmt: skip
+        raise ValueError(
+            f"need 0 <= terminal_window lo <= hi and terminal_per_episode >= 1, got {cfg.terminal_window}, "
+            f"{cfg.terminal_per_episode}"
+        )
     if cfg.cl_min_len < 1 or (cfg.cl_max_len is not None and cfg.cl_max_len < cfg.cl_min_len):
         raise ValueError("need 1 <= cl_min_len <= cl_max_len")
 

@@ -124,6 +124,7 @@ class CapturedUpdate:
         self.sums += torch.where(ok, stats, torch.zeros_like(stats))
 
     def _capture(self) -> None:
-        """Record ``_step`` as the graph (``learn.graph_capture.record_step``: warm-up undone, on the stream it replays on)."""
+        """Record ``_step`` as the graph (``learn.graph_capture.record_step``: warm-up undone, on the stream it
+        replays on)."""
         tracked = [*self.guarded, self.lr, self.bad, self.sums]
         self.graph = record_step(self._step, tracked, self.device, self.ppo.optimizer)

@@ -1,7 +1,7 @@
 """On-policy runner: rollout -> hooks -> PPO update -> log -> evaluate -> checkpoint.
 
-The hook points are where an initial-state buffer plugs in (``learn.hooks.RunnerHooks``); the runner itself knows nothing
-about buffers or tasks beyond the ``VecEnv`` protocol.
+The hook points are where an initial-state buffer plugs in (``learn.hooks.RunnerHooks``); the runner itself knows
+nothing about buffers or tasks beyond the ``VecEnv`` protocol.
 """
 
 from __future__ import annotations

@@ -80,8 +80,30 @@ def test_bench_grid_runs_drone_processes_side_by_side(tmp_path):
     from apps.bench.grid import main
 
     out = tmp_path / "grid.json"
-    main(["--task", "drone", "--runs", "1", "2", "--num-envs", "8", "--iterations", "4", "--warmup", "1",
-          "--device", "cpu", "--out", str(out), "--", "--track", "circle", "--ppo.num-steps-per-env", "20"])  # fmt: skip
+    main(
+        [
+            "--task",
+            "drone",
+            "--runs",
+            "1",
+            "2",
+            "--num-envs",
+            "8",
+            "--iterations",
+            "4",
+            "--warmup",
+            "1",
+            "--device",
+            "cpu",
+            "--out",
+            str(out),
+            "--",
+            "--track",
+            "circle",
+            "--ppo.num-steps-per-env",
+            "20",
+        ]
+    )
     res = json.loads(out.read_text())
     assert [r["runs"] for r in res["results"]] == [1, 2]
     for row in res["results"]:

@@ -365,8 +365,8 @@ def probe_trained_policy(run_dir, capsys):
 
 def test_the_probe_says_where_a_selection_picks_from_v():
     """``selection_figures``: V's and each strategy's median and 90th percentile distance from the middle and the
-    share of distinct picks -- the random strategy's picks are exactly the draws of its generator, and where every state of V is
-    at one distance every strategy picks at that distance."""
+    share of distinct picks -- the random strategy's picks are exactly the draws of its generator, and where every
+    state of V is at one distance every strategy picks at that distance."""
     from apps.probe.quadruped import ProbeConfig, selection_figures
 
     g = torch.Generator().manual_seed(0)
@@ -426,8 +426,26 @@ def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
     from tests.test_rerun import column
 
     out = tmp_path / buffer
-    isb = ["--isb-prob", "1.0", "--min-steps-since-start", "2", "--min-accumulated-reward", "-1e9", "--isb-size", "16",
-           "--num-clusters", "4", "--cl-num-segments", "16", "--cl-min-len", "4", "--rerun", "train.rrd", "--rerun-every", "1"]  # fmt: skip
+    isb = [
+        "--isb-prob",
+        "1.0",
+        "--min-steps-since-start",
+        "2",
+        "--min-accumulated-reward",
+        "-1e9",
+        "--isb-size",
+        "16",
+        "--num-clusters",
+        "4",
+        "--cl-num-segments",
+        "16",
+        "--cl-min-len",
+        "4",
+        "--rerun",
+        "train.rrd",
+        "--rerun-every",
+        "1",
+    ]
     main(["--device", "cpu", "--num-envs", "4", "--iterations", "2", "--eval-every", "2", "--eval-episode-s", "0.2",
           "--env.terrain.num-rows", "2", "--env.terrain.types", *TYPES, "--no-progress", "--out", str(out),
           "--buffer", buffer, *(isb if buffer == "cl" else [])])  # fmt: skip

@@ -159,8 +159,11 @@ def test_actuator_net_obeys_the_torque_speed_line(flat_env):
 
 @pytest.fixture(scope="module")
 def curriculum_env():
-    cfg = QuadrupedEnvConfig(spawn="curriculum", **{**QUIET, "random_initial_episode_length": True},
-                             terrain=TerrainConfig(num_rows=3, types=("flat", "smooth_slope"), border_size=2.0))  # fmt: skip
+    cfg = QuadrupedEnvConfig(
+        spawn="curriculum",
+        **{**QUIET, "random_initial_episode_length": True},
+        terrain=TerrainConfig(num_rows=3, types=("flat", "smooth_slope"), border_size=2.0),
+    )
     return QuadrupedEnv(cfg, 4, "cpu", seed=3)
 
 

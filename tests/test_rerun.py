@@ -31,8 +31,20 @@ def recorded(tmp_path_factory):
     ppo.num_steps_per_env = 40
     isb = BufferConfig(buffer="cl", isb_size=32, num_clusters=8, visited_capacity=4000, only_nominal_starts=True,
                        cl_num_segments=32, cl_min_len=8, isb_log_every=0)  # fmt: skip
-    cfg = DroneTrainConfig(device="cpu", num_envs=32, iterations=4, track="circle", out=out, eval_every=2,
-                           num_eval_envs=8, progress=False, ppo=ppo, isb=isb, rerun=Path("train.rrd"), rerun_every=2)  # fmt: skip
+    cfg = DroneTrainConfig(
+        device="cpu",
+        num_envs=32,
+        iterations=4,
+        track="circle",
+        out=out,
+        eval_every=2,
+        num_eval_envs=8,
+        progress=False,
+        ppo=ppo,
+        isb=isb,
+        rerun=Path("train.rrd"),
+        rerun_every=2,
+    )
     run_drone(cfg)
     return out, RrdReader(str(out / "train.rrd")).stream().collect()
 

@@ -258,9 +258,22 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(f"error: {e}")
     if cfg.out is not None:
         cfg.out.parent.mkdir(parents=True, exist_ok=True)
-        write_json(cfg.out, {"task": cfg.task, "device": device, "num_envs": num_envs, "mps": cfg.mps, "pack": cfg.pack,
-                             "pack_size": cfg.pack_size, "interleave_updates": cfg.interleave_updates, "methods": cfg.methods, "iterations": cfg.iterations,
-                             "warmup": cfg.warmup, "results": rows})  # fmt: skip
+        write_json(
+            cfg.out,
+            {
+                "task": cfg.task,
+                "device": device,
+                "num_envs": num_envs,
+                "mps": cfg.mps,
+                "pack": cfg.pack,
+                "pack_size": cfg.pack_size,
+                "interleave_updates": cfg.interleave_updates,
+                "methods": cfg.methods,
+                "iterations": cfg.iterations,
+                "warmup": cfg.warmup,
+                "results": rows,
+            },
+        )
 
 
 if __name__ == "__main__":

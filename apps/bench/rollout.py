@@ -200,7 +200,8 @@ def task_run(cfg: BenchRolloutConfig, device: str):
 
 def bench_pack(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
     """A pack of ``cfg.pack_runs`` runs of ``cfg.pack_methods`` (seeds 0..R-1), set up as ``apps.train_pack``
-    sets up a grid's pack, after one warm-up iteration: ``pack_launches_per_step`` (its eager rollout), ``pack_collect_eager``
+    sets up a grid's pack, after one warm-up iteration: ``pack_launches_per_step`` (its eager rollout),
+    ``pack_collect_eager``
     and, on CUDA, ``pack_collect_graph`` [env-steps/s of all runs: the rollout's device work, best of
     ``cfg.iterations``], or ``pack_rollout_graph_error``."""
     from apps.tasks import get_task

@@ -2,8 +2,8 @@
 
 Per joint, every physics substep: x = [target_q - q, qd] * in_scale, a 2-layer LSTM (hidden 8, PyTorch's gate
 order i, f, g, o) carries its own recurrent state, torque [N m] = out_scale * (w_out . h_top + b_out). The weights
-(``sim/quadruped/data/anydrive_v3_lstm.npz``, from legged_gym's ``anydrive_v3_lstm.pt``, BSD-3: see the NOTICE file beside
-it) are loaded once into a ``wp.struct``; the state is an array [env, joint, STATE_SIZE] owned by the env, zeroed
+(``sim/quadruped/data/anydrive_v3_lstm.npz``, from legged_gym's ``anydrive_v3_lstm.pt``, BSD-3: see the NOTICE file
+beside it) are loaded once into a ``wp.struct``; the state is an array [env, joint, STATE_SIZE] owned by the env, zeroed
 for an env when it resets or is restored (legged_gym zeroes it on reset).
 """
 

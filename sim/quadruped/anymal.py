@@ -49,7 +49,8 @@ def urdf_without_visuals(src: Path, dst_dir: Path | None = None) -> Path:
 
 def anymal_builder(kp: float, kd: float, base_height: float = 0.62):
     """A ``newton.ModelBuilder`` holding one floating-base ANYmal C with PD joint gains ``kp`` [N m/rad], ``kd``
-    [N m s/rad] (the defaults are ``QuadrupedEnvConfig``'s), ready to be replicated over worlds. Registers SolverMuJoCo's custom attributes."""
+    [N m s/rad] (the defaults are ``QuadrupedEnvConfig``'s), ready to be replicated over worlds. Registers
+    SolverMuJoCo's custom attributes."""
     import newton
     import warp as wp
 

@@ -73,8 +73,12 @@ def main() -> None:
     parser.add_argument("out", type=Path, help="the packed cache (.txz, xz-compressed tar)")
     parser.add_argument("--arch", type=int, default=90, help="CUDA compute capability (90: H100 and H200)")
     parser.add_argument("--num-envs", type=int, default=1024, help="training envs of the GPU runs")
-    parser.add_argument("--eval-envs-per-tile", type=int, default=4,
-                        help="validation robots per tile (a pack of R runs: 4 R, its batched evaluation env)")  # fmt: skip
+    parser.add_argument(
+        "--eval-envs-per-tile",
+        type=int,
+        default=4,
+        help="validation robots per tile (a pack of R runs: 4 R, its batched evaluation env)",
+    )
     parser.add_argument("--settings", nargs="+", choices=sorted(SETTINGS), default=list(SETTINGS),
                         help="which of the ladder's settings to run (a pack of R runs of N envs: 'paper' at "
                              "--num-envs R*N --eval-envs-per-tile 4R, the pack's batched envs)")  # fmt: skip

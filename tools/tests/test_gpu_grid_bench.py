@@ -12,13 +12,14 @@ pytestmark = pytest.mark.slow  # shell script runs
 
 def test_gpu_grid_bench_script_goes_on_where_the_last_call_stopped(tmp_path):
     """tools/gpu/gpu_grid_bench.sh with a stand-in python that only writes its --out JSON: the first call measures
-    the parts that fit its budget (1 s, and a part takes 2: just the first), the second skips what the first measured and runs the
-    rest, with the train flags after the part's own."""
+    the parts that fit its budget (1 s, and a part takes 2: just the first), the second skips what the first
+    measured and runs the rest, with the train flags after the part's own."""
     root = Path(__file__).resolve().parents[2]
     shim = tmp_path / "bin"
     shim.mkdir()
     (shim / "python").write_text(
-        '#!/bin/bash\necho "ran $*"\nfor a in "$@"; do [ "$prev" = --out ] && echo "{}" > "$a"; prev=$a; done\nsleep 2\n'
+        '#!/bin/bash\necho "ran $*"\n'
+        'for a in "$@"; do [ "$prev" = --out ] && echo "{}" > "$a"; prev=$a; done\nsleep 2\n'
     )
     (shim / "python").chmod(0o755)
     (shim / "nvidia-cuda-mps-control").write_text("#!/bin/bash\nexit 0\n")  # the machine has MPS

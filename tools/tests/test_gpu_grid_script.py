@@ -239,8 +239,17 @@ def test_gpu_grid_script_brings_back_every_runs_metrics(tmp_path, selection):
     train, and grid_runs.tgz holds each run's config.json and metrics.jsonl, what apps.report reads."""
     root = ROOT
     outside = {k: v for k, v in os.environ.items() if not k.startswith("GRID_")}  # the caller's grid settings
-    env = {**outside, **selection, "OUT": str(tmp_path / "out"), "GRID_TASK": "drone", "GRID_DEVICE": "cpu", "GRID_ITERATIONS": "2", "GRID_OUT": str(tmp_path / "g" / "grid"),
-           "GRID_ARGS": " ".join(TINY_GRID_ARGS), "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}  # fmt: skip
+    env = {
+        **outside,
+        **selection,
+        "OUT": str(tmp_path / "out"),
+        "GRID_TASK": "drone",
+        "GRID_DEVICE": "cpu",
+        "GRID_ITERATIONS": "2",
+        "GRID_OUT": str(tmp_path / "g" / "grid"),
+        "GRID_ARGS": " ".join(TINY_GRID_ARGS),
+        "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}",
+    }
     done = subprocess.run(["bash", str(root / "tools" / "gpu" / "gpu_grid.sh"), "120"], cwd=root, env=env,
                           capture_output=True, text=True, timeout=300)  # fmt: skip
     assert "grid: every run finished" in done.stdout, done.stdout + done.stderr
