@@ -21,7 +21,7 @@ from buffer.isb import BufferConfig
 from learn.ppo import PPOConfig
 from learn.seeds import eval_seed
 from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
-from sim.quadruped.terrain import KNOWN_TYPES, generate_terrain
+from sim.quadruped.terrain import KNOWN_TYPES, TerrainConfig, generate_terrain
 
 GPU_NUM_ENVS, CPU_NUM_ENVS = 1024, 16
 
@@ -130,6 +130,20 @@ PAPER_TABLE_I = {  # validation reward Overall / Easy / Hard, 5 seeds (Messikomm
 }
 
 
+def paper_protocol(data: dict) -> bool:
+    """Whether a run's config.json (as a dict) has Table I's setting: our field of one column per default type
+    (layout ``columns``), the robots starting from its middle. Other layouts and spawns are the regime study's:
+    the paper's figures do not belong beside them."""
+    env = data.get("env", {})
+    terrain = env.get("terrain", {})
+    default = TerrainConfig()
+    return (
+        terrain.get("layout", default.layout) == "columns"
+        and tuple(terrain.get("types", default.types)) == default.types
+        and env.get("spawn", QuadrupedEnvConfig().spawn) == "middle"
+    )
+
+
 QUADRUPED = Task(
     name="quadruped",
     app="apps.train_quadruped",
@@ -139,6 +153,7 @@ QUADRUPED = Task(
     make_envs=make_envs,
     make_play_env=make_play_env,
     owns=lambda data: "track" not in data,
+    paper_protocol=paper_protocol,
     progress_keys={
         "easy": "eval/return_easy",
         "hard": "eval/return_hard",

@@ -297,6 +297,23 @@ def test_over_training_gives_welch_p_against_vanilla_under_each_cell():
     assert row == f"| random | 3.000 ± 1.000<br>p {p100:.2g} | 4.500 ± 1.500<br>p {p200:.2g} | 1.125 |"
 
 
+def test_table_i_figures_sit_beside_the_paper_field_only(grid, tmp_path):
+    """A quadruped grid on legged_gym's randomized layout (or spawned on every tile) is the regime study's, not
+    Table I's protocol: no paper columns; on our default field, with the layout saved or not, they are there."""
+    for setting in (
+        {"terrain": {"layout": "random"}},
+        {"spawn": "tiles"},
+        {"terrain": {"layout": "columns"}},
+    ):
+        for cfg_path in grid.glob("q_*/config.json"):
+            cfg = json.loads(cfg_path.read_text())
+            cfg_path.write_text(json.dumps({**cfg, "env": setting}))
+        out = tmp_path / "report"
+        main([str(grid), "--out", str(out)])
+        md = (out / "summary.md").read_text().split("## quadruped")[1].split("## drone")[0]
+        assert ("paper Overall" in md) == (setting == {"terrain": {"layout": "columns"}}), setting
+
+
 def test_a_circle_track_grid_gets_no_split_s_figures_and_an_empty_window_one_line(tmp_path):
     """The paper's Split-S success rates sit beside Split-S runs only; a window no run reached is one line, not a
     table of dashes."""
