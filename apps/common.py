@@ -1,5 +1,5 @@
-"""What every train app shares: the settings every run has, the ``Task`` entry a task app fills in for the
-registry (``apps.tasks``), validation, and the train loop around ``OnPolicyRunner`` (buffer hooks, torchrun ranks,
+"""What every train app shares: validation of the settings every run has (``tasks.base.RunSettings``), the run
+directory's rules, and the train loop around ``OnPolicyRunner`` (buffer hooks, torchrun ranks,
 resume, Rerun recording)."""
 
 from __future__ import annotations
@@ -7,9 +7,7 @@ from __future__ import annotations
 import os
 import sys
 import tempfile
-from collections.abc import Callable
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -22,91 +20,11 @@ from learn.runner import (
     POLICY_ONLY,
     PREVIOUS_CHECKPOINT,
     OnPolicyRunner,
-    RunnerConfig,
     has_checkpoint,
 )
 from learn.stop import INTERRUPTED_EXIT_CODE
 from sim.protocol import resolve_device
-
-
-@dataclass(kw_only=True)
-class RunSettings(RunnerConfig):
-    """Settings every train app has: the runner's schedule and logging (``RunnerConfig``, so the runner takes
-    the train config itself) and these; a task's config adds its envs, PPO, buffer and output folder."""
-
-    device: str = "auto"
-    """auto (CUDA when present) | cpu | cuda | cuda:N."""
-    seed: int = 0
-    resume: Path | None = None
-    """Continue the run in this directory from its checkpoint (its config.json supplies the defaults)."""
-    rerun: Path | None = None
-    """Write a Rerun recording (ISB states and clusters, trajectories, scalars); a relative path goes in --out."""
-    rerun_every: int = 10
-    """Log the buffer to the recording every this many iterations."""
-    verbose: bool = False
-    """Print Warp's start-up banner and a line per kernel module it loads or compiles."""
-    blocking_sync: bool = False
-    """On CUDA, wait for the GPU sleeping instead of spinning a CPU core (``apps.mps.set_blocking_sync``): for
-    many runs sharing one machine, more processes than cores."""
-    force: bool = False
-    """Start anew in an ``--out`` that already holds a run (its config, metrics, checkpoints, ISB snapshots and
-    TensorBoard events are replaced) or in a folder that holds other files; without it such an ``--out`` is
-    refused. Not saved with the run."""
-    tf32: bool = False
-    """On CUDA, float32 matrix products on the tensor cores in TF32 (inputs rounded to 10 mantissa bits, fp32
-    sums; ``apply_tf32``): the policy and the update's GEMMs several times faster on an H100. Off, as in rsl_rl
-    (full fp32); no effect on the CPU."""
-
-
-@dataclass(frozen=True)
-class Task:
-    """One task of the registry (``apps.tasks``): what train, play, export, experiment and report need of it.
-
-    The callables take the task's train config ``cfg`` (a ``RunSettings`` subclass) and the resolved device."""
-
-    name: str
-    app: str
-    """Module of its train CLI (``python -m <app>``; the experiment grid starts runs with it)."""
-    config: type
-    """Its train config dataclass (a ``RunSettings``); ``config.json`` of a run holds one."""
-    env: type
-    """Its env class (``num_obs``, ``num_actions`` as class attributes: a policy is built without an env)."""
-    prepare: Callable[[Any, str], None]
-    """(cfg, device): fill the device-dependent defaults (env counts), then reject bad settings with a one-line
-    ValueError -- before anything compiles."""
-    make_envs: Callable[[list, str, tuple[int, ...], bool], tuple[Any, Any]]
-    """(cfgs, device, seeds, evaluate) -> (training envs, evaluation envs or None unless evaluate): the training
-    envs of the runs ``cfgs`` as one env, run k's block of num_envs envs seeded with seeds[k] like an env of its
-    own, and their evaluation envs likewise, one block per run (one run alone, or a pack: ``apps.train_pack``)."""
-    make_play_env: Callable[[Any, int, str, int], Any]
-    """(cfg, num_envs, device, seed) -> the envs ``apps.play`` runs one episode each on."""
-    owns: Callable[[dict], bool]
-    """Whether a run's config.json (as a dict) was written by this task."""
-    progress_keys: dict[str, str] = field(default_factory=dict)
-    """Progress-bar label -> metric."""
-    report_metrics: tuple[tuple[str, str], ...] = ()
-    """(metric, column label) of the report's final table, the paper's figures first."""
-    report_groups: tuple[tuple[str, str], ...] = ()
-    """(metric, column label) of a second table of final validation figures, one per group of evaluation envs
-    (the quadruped: per terrain type), where a run logs them."""
-    training_curves: tuple[tuple[str, str], ...] = ()
-    """(metric, axis label) of per-iteration training figures the report also plots, where a run logs them."""
-    paper_results: dict[str, dict[str, tuple[float, float | None]]] = field(default_factory=dict)
-    """method -> metric -> (mean, std or None) as the paper reports them, shown beside ours by ``apps.report``."""
-    paper_note: str = ""
-    """What the paper's figures are and how they differ from ours (printed under the report's table)."""
-    diagnostics: tuple[tuple[str, str, str | None], ...] = ()
-    """(metric, column label, per) of the report's training figures over iteration windows (``apps.report
-    --windows``): each run's mean of the metric over the window, or with ``per`` (a count such as
-    ``train/episodes``) the window's sum of the metric over the sum of ``per``, a share of those."""
-    paper_protocol: Callable[[dict], bool] = lambda cfg: True
-    """Whether a run's config.json (as a dict) follows the paper's protocol, so that ``apps.report`` puts the
-    paper's figures beside its own (the drone: the Split-S track only)."""
-    final_note: str = ""
-    """What a run's final figures mean, printed under them (a reference to read them by)."""
-    seed_share: tuple[str, str] | None = None
-    """(metric, column label): the report also counts the seeds whose final value is >= 0.5 (the drone: seeds
-    whose policy completes the lap from at least half of the evaluation starts, the paper's success rate)."""
+from tasks.base import Task
 
 
 def quiet_warp(verbose: bool) -> None:
@@ -291,9 +209,12 @@ def _first_difference(a: Any, b: Any, where: str) -> tuple[str, Any, Any] | None
 
 def resolve_run(cfg: Any, task: Task) -> str:
     """The settings of a run, resolved and checked once before any work: the device (returned), then
-    ``task.prepare`` (the defaults that depend on it, validation). A bad setting is a one-line ValueError."""
+    ``task.prepare`` (the defaults that depend on it, the task's own checks), then the checks every run has
+    (``validate_common``). A bad setting is a one-line ValueError."""
     device = resolve_device(cfg.device)
+    task.check_config(cfg)
     task.prepare(cfg, device)
+    validate_common(cfg, cfg.num_envs)
     return device
 
 
@@ -312,7 +233,7 @@ def start_runner(cfg: Any, task: Task, env, eval_env, env_seed: int, is_main: bo
     if cfg.isb.buffer != "none":
         hooks = InitialStateBuffer(cfg.isb, env, cfg.out, seed=env_seed, gamma=cfg.ppo.gamma, lam=cfg.ppo.lam)
     runner = OnPolicyRunner(env, cfg.ppo, cfg, cfg.out, seed=cfg.seed, eval_env=eval_env, hooks=hooks,
-                            progress_keys=task.progress_keys)  # fmt: skip
+                            progress_keys=task.info.progress_keys)  # fmt: skip
     if cfg.resume is not None:
         used = runner.resume()
         print(f"resumed from {used} at iteration {runner.iteration}", flush=True)
@@ -360,8 +281,8 @@ def train(cfg: Any, task: Task) -> dict[str, float]:
     summary = {k: v for k, v in {**final, **runner.last_eval}.items() if k.startswith(("eval/", "train/"))}
     if rank_info.is_main:
         print("final:", " ".join(f"{k}={v:.4g}" for k, v in summary.items() if v is not None), flush=True)
-        if task.final_note:
-            print(f"       ({task.final_note})", flush=True)
+        if task.info.final_note:
+            print(f"       ({task.info.final_note})", flush=True)
     if runner.stopped:  # SIGTERM or Ctrl-C: checkpointed, resumable; the exit code says it did not finish
         print(
             f"stopped at iteration {runner.iteration}, checkpointed: continue with --resume {cfg.out}",

@@ -27,13 +27,13 @@ from pathlib import Path
 from typing import Literal
 
 from apps.mps import check_mps_available, mps_daemon
-from apps.tasks import get_task
 from buffer.strategies import CLUSTERING
 from buffer.strategies import STRATEGIES as BUFFERS
 from learn.config import cli
 from learn.io import read_metrics
 from learn.runner import has_checkpoint
 from learn.stop import RESUMABLE_EXIT_CODES
+from tasks import get_task
 
 TAGS = {
     "argpartition": ["--cl-authors-argpartition"],
@@ -53,7 +53,7 @@ CLUSTERING_TAGS = ("randomseeding",)
 @dataclass(kw_only=True)
 class ExperimentConfig:
     task: str = "drone"
-    """A task of the registry (apps.tasks): drone | quadruped."""
+    """A task of the registry (tasks): drone | quadruped."""
     methods: list[str] = field(default_factory=lambda: list(BUFFERS))
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2, 3, 4])
     runs: list[str] = field(default_factory=list)

@@ -20,14 +20,15 @@ import numpy as np
 import torch
 import tyro
 
-from apps.common import Task, quiet_warp
-from apps.tasks import task_of_run
+from apps.common import quiet_warp
 from learn.config import cli, load_config
 from learn.evaluate import evaluate_first_episodes
 from learn.modules import ActorCritic, load_weights
 from learn.ppo import build_policy
 from learn.runner import load_latest_checkpoint
 from sim.protocol import Bodies, resolve_device, supports
+from tasks import task_of_run
+from tasks.base import Task
 
 
 @dataclass(kw_only=True)

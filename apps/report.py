@@ -26,10 +26,10 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from apps.tasks import TASKS, task_of_run
 from buffer.strategies import CLUSTERING, STRATEGIES
 from learn.config import cli
 from learn.io import metrics_file, read_metrics, write_json, write_text
+from tasks import INFOS, info_of_run
 
 METHOD_ORDER = STRATEGIES
 PAPER_CLAIM = ("none", "random", "obs", "cl")
@@ -94,18 +94,18 @@ def method_name(cfg: dict) -> str:
 
 def load_run(path: Path, extra: tuple[str, ...] = ()) -> Run | None:
     """A run directory's task, method, seed and evaluated curves; None when it has no evaluation yet."""
-    task = task_of_run(path).name
+    task = info_of_run(path).name
     cfg = json.loads((path / "config.json").read_text())
-    run = Run(path, task, method_name(cfg), int(cfg.get("seed", 0)), paper=TASKS[task].paper_protocol(cfg))
+    run = Run(path, task, method_name(cfg), int(cfg.get("seed", 0)), paper=INFOS[task].paper_protocol(cfg))
     records = read_metrics(path / "metrics.jsonl")
-    diagnostics = [k for key, _, per in TASKS[task].diagnostics for k in (key, per) if k is not None]
-    tables = TASKS[task].report_metrics + TASKS[task].report_groups + TASKS[task].training_curves
+    diagnostics = [k for key, _, per in INFOS[task].diagnostics for k in (key, per) if k is not None]
+    tables = INFOS[task].report_metrics + INFOS[task].report_groups + INFOS[task].training_curves
     for key in [k for k, _ in tables] + diagnostics + list(extra):
         pts = [(r["iteration"], r[key]) for r in records if r.get(key) is not None]
         if pts:
             it, v = np.array(pts, dtype=np.float64).T
             run.curves[key] = (it, v)
-    evaluated = any(key in run.curves for key, _ in TASKS[task].report_metrics)
+    evaluated = any(key in run.curves for key, _ in INFOS[task].report_metrics)
     return run if evaluated else None
 
 
@@ -134,8 +134,8 @@ def summarise(runs: list[Run]) -> dict:
     for r in runs:
         groups[(r.task, r.method)].append(r)
     for (task, method), group in sorted(groups.items(), key=lambda kv: (kv[0][0], _order(kv[0][1]))):
-        group_keys = {k for k, _ in TASKS[task].report_groups}
-        for key, _ in TASKS[task].report_metrics + TASKS[task].report_groups:
+        group_keys = {k for k, _ in INFOS[task].report_groups}
+        for key, _ in INFOS[task].report_metrics + INFOS[task].report_groups:
             finals = [r.curves[key] for r in group if key in r.curves]
             if not finals and key in group_keys:  # a group of evaluation envs these runs do not have
                 continue
@@ -147,8 +147,8 @@ def summarise(runs: list[Run]) -> dict:
                 "n": int(vals.size),
                 "iteration": int(min(it[-1] for it, _ in finals)) if finals else 0,
             }
-        if TASKS[task].seed_share is not None:
-            key = TASKS[task].seed_share[0]
+        if INFOS[task].seed_share is not None:
+            key = INFOS[task].seed_share[0]
             finals = np.array([r.curves[key][1][-1] for r in group if key in r.curves])
             finals = finals[np.isfinite(finals)]
             out[task][method]["seed_share"] = {"k": int((finals >= 0.5).sum()), "n": int(finals.size)}
@@ -176,7 +176,7 @@ def progress(runs: list[Run], metric: str | None = None) -> dict:
     ``summarise``'s end."""
     out = {}
     for task in sorted({r.task for r in runs}):
-        key = metric or TASKS[task].report_metrics[0][0]
+        key = metric or INFOS[task].report_metrics[0][0]
         curves = [(r.method, r.curves[key]) for r in runs if r.task == task and key in r.curves]
         if not curves:
             continue
@@ -224,7 +224,7 @@ def diagnostics(runs: list[Run], windows: list[tuple[int, int]]) -> dict:
     validation does (the ISB's share of starts, the rewarded steps its restarts give)."""
     out: dict = {}
     for task in sorted({r.task for r in runs}):
-        specs = TASKS[task].diagnostics
+        specs = INFOS[task].diagnostics
         if not specs:
             continue
         methods = sorted({r.method for r in runs if r.task == task}, key=_order)
@@ -247,7 +247,7 @@ def diagnostics(runs: list[Run], windows: list[tuple[int, int]]) -> dict:
 
 def diagnostics_markdown(task: str, windows: dict) -> list[str]:
     """``diagnostics``' tables of one task: mean over seeds [min, max], a figure per ended episode in %."""
-    specs = TASKS[task].diagnostics
+    specs = INFOS[task].diagnostics
     lines = []
     for window, table in windows.items():
         if not any(table.values()):  # no run reached the window (a short grid): no table of dashes
@@ -411,7 +411,7 @@ def _seed_cell(stat: dict) -> str:
 
 def paper_orders(summary: dict) -> dict:
     """task -> ``ordering`` of its methods on the task's first report metric (the paper's headline figure)."""
-    return {task: ordering(methods, TASKS[task].report_metrics[0][0]) for task, methods in summary.items()}
+    return {task: ordering(methods, INFOS[task].report_metrics[0][0]) for task, methods in summary.items()}
 
 
 def markdown(
@@ -431,7 +431,7 @@ def markdown(
     over_training, training_figures = over_training or {}, training_figures or {}
     more_over_training = more_over_training or {}
     for task, methods in summary.items():
-        cols, paper, share = TASKS[task].report_metrics, TASKS[task].paper_results, TASKS[task].seed_share
+        cols, paper, share = INFOS[task].report_metrics, INFOS[task].paper_results, INFOS[task].seed_share
         if paper_tasks is not None and task not in paper_tasks:  # e.g. a drone grid on the circle track
             paper = {}
         paper_cols = [(k, lbl) for k, lbl in cols if any(k in v for v in paper.values())]
@@ -452,7 +452,7 @@ def markdown(
             cells += [_cell(*paper[method][k]) if k in paper.get(method, {}) else "–" for k, _ in paper_cols]
             lines.append(f"| {method} | " + " | ".join(cells) + " |")
         lines += ["", ordering_line(orders[task])]
-        groups = [(k, lbl) for k, lbl in TASKS[task].report_groups if any(k in s for s in methods.values())]
+        groups = [(k, lbl) for k, lbl in INFOS[task].report_groups if any(k in s for s in methods.values())]
         if groups:
             header = "| method | " + " | ".join(lbl for _, lbl in groups) + " |"
             title = "Validation per group of evaluation envs at the last evaluation (mean ± std over seeds):"
@@ -462,14 +462,14 @@ def markdown(
                 lines.append(f"| {method} | " + " | ".join(cells) + " |")
         if task in over_training:
             lines += ["", *progress_markdown(over_training[task], cols[0][1])]
-        labels = dict(TASKS[task].report_metrics + TASKS[task].report_groups)
+        labels = dict(INFOS[task].report_metrics + INFOS[task].report_groups)
         for metric, tables in more_over_training.items():
             if task in tables:
                 lines += ["", *progress_markdown(tables[task], labels.get(metric, metric))]
         if task in training_figures:
             lines += ["", *diagnostics_markdown(task, training_figures[task])]
-        if TASKS[task].paper_note and paper:
-            lines += ["", TASKS[task].paper_note]
+        if INFOS[task].paper_note and paper:
+            lines += ["", INFOS[task].paper_note]
         lines += [""] + [f"![{task}]({name})" for name in images.get(task, [])] + [""]
     return "\n".join(lines)
 
@@ -488,11 +488,11 @@ def main(argv: list[str] | None = None) -> None:
     summary = summarise(runs)
     images: dict[str, list[str]] = defaultdict(list)
     for task in summary:
-        for key, label in TASKS[task].report_metrics:
+        for key, label in INFOS[task].report_metrics:
             name = f"{task}_{key.split('/')[-1]}.png"
             plot_curves(runs, task, key, label, cfg.out / name)
             images[task].append(name)
-        for key, label in TASKS[task].training_curves:
+        for key, label in INFOS[task].training_curves:
             if any(key in r.curves for r in runs if r.task == task):
                 name = f"{task}_train_{key.split('/')[-1]}.png"
                 plot_curves(runs, task, key, label, cfg.out / name, kind="training")

@@ -16,14 +16,15 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from apps.common import Task, apply_tf32, quiet_warp, resolve_run, start_runner
+from apps.common import apply_tf32, quiet_warp, resolve_run, start_runner
 from apps.experiment import method_flags
 from apps.mps import apply_blocking_sync
-from apps.tasks import get_task
 from learn.config import cli, parse_cli, to_dict
 from learn.pack import RunPack, TorchRng
 from learn.runner import has_checkpoint
 from sim.env_slice import EnvSlice, SharedRestore
+from tasks import get_task
+from tasks.base import Task
 
 PER_RUN = ("seed", "out", "resume", "isb", "progress")
 """Config fields in which the runs of a pack may differ."""
@@ -32,7 +33,7 @@ PER_RUN = ("seed", "out", "resume", "isb", "progress")
 @dataclass(kw_only=True)
 class PackConfig:
     task: str = "drone"
-    """A task of the registry (apps.tasks): drone | quadruped."""
+    """A task of the registry (tasks): drone | quadruped."""
     runs: list[str]
     """Run names METHOD_sSEED (as apps.experiment names them), e.g. none_s0 cl+argpartition_s3."""
     out: Path = Path("runs/grid")

@@ -1,198 +1,37 @@
 """Train ANYmal C on legged_gym terrain with PPO: ``python -m apps.train_quadruped`` (the paper's main task).
 
-Training robots start in the middle of the whole terrain (the paper's setting); validation every ``--eval-every``
-iterations starts ``--eval-envs-per-tile`` robots at the centre of every tile and reports the mean episode reward
-Overall (``eval/return``), Easy (tiles of difficulty < 0.5: ``eval/return_easy``) and Hard (difficulty >= 0.5:
-``eval/return_hard``), as in the paper's Table I, plus one figure per terrain type.
-Every field of ``QuadrupedTrainConfig`` is a flag (``--help``); ``--config`` / ``--resume`` as in train_drone.
+Every field of ``QuadrupedTrainConfig`` (``tasks/quadruped/task.py``) is a flag (``--help``); ``--config`` /
+``--resume`` as in train_drone. The same as ``python -m apps.train --task quadruped``.
 """
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Annotated
-
-import tyro
-
-from apps.common import RunSettings, Task, train, train_main, validate_common
-from buffer.isb import BufferConfig
-from learn.ppo import PPOConfig
-from learn.seeds import eval_seed
-from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
-from sim.quadruped.terrain import KNOWN_TYPES, TerrainConfig, generate_terrain
-
-GPU_NUM_ENVS, CPU_NUM_ENVS = 1024, 16
-
-
-def quadruped_ppo() -> PPOConfig:
-    """rsl_rl's PPO defaults (legged_gym's ANYmal-C rough runner); no observation normalisation, as the rsl_rl of
-    the paper's era runs it (legged_gym scales the observations itself)."""
-    return PPOConfig(normalize_obs=False)
-
-
-def quadruped_buffer() -> BufferConfig:
-    """The paper's quadruped filters: states >= 15 steps into their episode with accumulated reward >= 0."""
-    return BufferConfig(min_steps_since_start=15, min_accumulated_reward=0.0)
-
-
-@dataclass(kw_only=True)
-class QuadrupedTrainConfig(RunSettings):
-    """Quadruped locomotion training run (defaults: the paper's 1024 envs x 2000 iterations on a GPU)."""
-
-    num_envs: int | None = None
-    """Training envs (default 1024 on CUDA, 16 on CPU)."""
-    out: Path = Path("runs/quadruped")
-    """Run directory."""
-    eval_envs_per_tile: int | None = None
-    """Validation robots started at the centre of each tile (default 4 on CUDA, 1 on CPU)."""
-    eval_episode_s: float | None = None
-    """Length of a validation episode [s] (default: the training episode length)."""
-    env: QuadrupedEnvConfig = field(default_factory=QuadrupedEnvConfig)
-    ppo: PPOConfig = field(default_factory=quadruped_ppo)
-    """rsl_rl's PPO defaults (legged_gym's ANYmal-C rough runner) without observation normalisation."""
-    isb: Annotated[BufferConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=quadruped_buffer)
-    """Initial-state buffer (flags without prefix: --buffer, --isb-mode, --isb-prob, ...)."""
-
-
-def resolve_num_envs(cfg: QuadrupedTrainConfig, device: str) -> int:
-    """The explicit --num-envs, else 1024 on CUDA / 16 on CPU (with a note)."""
-    if cfg.num_envs is not None:
-        return cfg.num_envs
-    if device.startswith("cuda"):
-        return GPU_NUM_ENVS
-    print(f"note: no CUDA device, training {CPU_NUM_ENVS} envs on the CPU (the paper uses {GPU_NUM_ENVS}); "
-          "pass --num-envs to change", flush=True)  # fmt: skip
-    return CPU_NUM_ENVS
-
-
-def resolve_eval_envs_per_tile(cfg: QuadrupedTrainConfig, device: str) -> int:
-    if cfg.eval_envs_per_tile is not None:
-        return cfg.eval_envs_per_tile
-    return 4 if device.startswith("cuda") else 1
-
-
-def prepare(cfg: QuadrupedTrainConfig, device: str) -> None:
-    """Fill the env counts the device decides, then validate."""
-    cfg.num_envs = resolve_num_envs(cfg, device)
-    cfg.eval_envs_per_tile = resolve_eval_envs_per_tile(cfg, device)
-    validate(cfg)
-
-
-def validate(cfg: QuadrupedTrainConfig) -> None:
-    """Reject bad settings with a one-line error before anything compiles (env counts resolved)."""
-    validate_common(cfg, cfg.num_envs)
-    if cfg.eval_envs_per_tile <= 0:
-        raise ValueError(f"eval_envs_per_tile must be positive, got {cfg.eval_envs_per_tile}")
-    if cfg.eval_episode_s is not None and cfg.eval_episode_s <= 0:
-        raise ValueError(f"eval_episode_s must be positive, got {cfg.eval_episode_s}")
-    cfg.env.validate()
-
-
-def validation_config(cfg: QuadrupedTrainConfig) -> QuadrupedEnvConfig:
-    """The training task with robots at the tile centres (and the validation episode length); every validation
-    episode starts at time 0."""
-    length = cfg.eval_episode_s if cfg.eval_episode_s is not None else cfg.env.episode_length_s
-    return dataclasses.replace(cfg.env, spawn="validation", episode_length_s=length,
-                               random_initial_episode_length=False)  # fmt: skip
-
-
-def make_envs(cfgs: list[QuadrupedTrainConfig], device: str, seeds: tuple[int, ...], evaluate: bool):
-    """The runs' training robots as one env (block k drawn with seeds[k]) and, with ``evaluate``, their
-    validation robots as another (block k drawn with ``learn.seeds.eval_seed`` of run k's seed; else None), all
-    on one terrain."""
-    terrain = generate_terrain(cfgs[0].env.terrain)
-    n = cfgs[0].num_envs * len(cfgs)
-    env = QuadrupedEnv(cfgs[0].env, n, device, seed=tuple(seeds), terrain=terrain)
-    if not evaluate:
-        return env, None
-    per_run = cfgs[0].eval_envs_per_tile * terrain.num_tiles
-    eval_seeds = tuple(eval_seed(c.seed) for c in cfgs)
-    return env, QuadrupedEnv(
-        validation_config(cfgs[0]), per_run * len(cfgs), device, seed=eval_seeds, terrain=terrain
-    )
-
-
-def make_play_env(cfg: QuadrupedTrainConfig, num_envs: int, device: str, seed: int) -> QuadrupedEnv:
-    """Robots at the tile centres, as in validation."""
-    return QuadrupedEnv(validation_config(cfg), num_envs, device, seed=seed)
-
-
-PAPER_TABLE_I = {  # validation reward Overall / Easy / Hard, 5 seeds (Messikommer et al. 2024, Table I)
-    method: dict(zip(("eval/return", "eval/return_easy", "eval/return_hard"), cells, strict=True))
-    for method, cells in {
-        "none": ((9.21, 0.43), (10.19, 0.46), (7.62, 0.44)),
-        "random": ((9.58, 0.36), (10.45, 0.35), (8.14, 0.43)),
-        "obs": ((10.40, 0.33), (11.13, 0.30), (9.19, 0.38)),
-        "cl": ((10.90, 0.15), (11.81, 0.08), (9.46, 0.36)),
-    }.items()
-}
-
-
-def paper_protocol(data: dict) -> bool:
-    """Whether a run's config.json (as a dict) has Table I's setting: our field of one column per default type
-    (layout ``columns``), the robots starting from its middle. Other layouts and spawns are the regime study's:
-    the paper's figures do not belong beside them."""
-    env = data.get("env", {})
-    terrain = env.get("terrain", {})
-    default = TerrainConfig()
-    return (
-        terrain.get("layout", default.layout) == "columns"
-        and tuple(terrain.get("types", default.types)) == default.types
-        and env.get("spawn", QuadrupedEnvConfig().spawn) == "middle"
-    )
-
-
-QUADRUPED = Task(
-    name="quadruped",
-    app="apps.train_quadruped",
-    config=QuadrupedTrainConfig,
-    env=QuadrupedEnv,
-    prepare=prepare,
-    make_envs=make_envs,
-    make_play_env=make_play_env,
-    owns=lambda data: "track" not in data,
-    paper_protocol=paper_protocol,
-    progress_keys={
-        "easy": "eval/return_easy",
-        "hard": "eval/return_hard",
-        "isb": "buffer/isb_start_fraction",
-    },
-    report_metrics=(("eval/return", "Overall"), ("eval/return_easy", "Easy"), ("eval/return_hard", "Hard")),
-    report_groups=tuple((f"eval/return_{kind}", kind.replace("_", " ")) for kind in KNOWN_TYPES),
-    training_curves=(
-        ("env/terrain_level", "mean terrain level"),
-        ("train/episode_length", "episode length [steps]"),
-    ),
-    diagnostics=(
-        ("train/episode_return", "training return", None),
-        ("train/rewarded_step_share", "rewarded steps", None),
-        ("buffer/isb_start_fraction", "ISB starts", None),
-        ("buffer/filter_kept", "V's filter kept", None),
-        ("env/off_field", "off field / ended", "train/episodes"),
-        ("train/nonfinite_resets", "diverged / ended", "train/episodes"),
-        *[
-            (f"buffer/{share}_share/{kind}", f"{who} on {kind.replace('_', ' ')}", None)
-            for kind in ("stairs_up", "rough_slope")
-            for share, who in (("isb", "picks"), ("visited", "V"))
-        ],
-        ("buffer/visited", "V's size", None),
-        ("buffer/isb_prob", "p in force", None),
-        ("buffer/reward_per_step_nominal", "reward/step nominal", None),
-        ("buffer/reward_per_step_restarted", "reward/step restarted", None),
-        ("buffer/falls_per_1k_steps_nominal", "falls/1k steps nominal", None),
-        ("buffer/falls_per_1k_steps_restarted", "falls/1k steps restarted", None),
-        ("buffer/visited_reach_mean", "V's reach [m]", None),
-        ("buffer/isb_reach_mean", "picks' reach [m]", None),
-    ),
-    paper_results=PAPER_TABLE_I,
-    final_note="validation return: the dt-scaled reward of one 20 s episode per robot; standing still scores ~6.2, a "
-    "policy trained on a GPU (1024 robots, 2000 iterations) ~21; success_rate: robots that walk the 20 s "
-    "without a base contact; episode_length in 20 ms policy steps",
-    paper_note="paper: Table I, mean ± std over 5 seeds at iteration 2000. Our validation sums the dt-scaled reward "
-    "over 20 s episodes, so the absolute scale differs; compare ratios and the order of the methods.",
+from apps.common import train, train_main
+from tasks.quadruped.task import (
+    CPU_NUM_ENVS,
+    GPU_NUM_ENVS,
+    QuadrupedTrainConfig,
+    make_envs,
+    make_play_env,
+    quadruped_buffer,
+    quadruped_ppo,
+    validation_config,
 )
+from tasks.quadruped.task import TASK as QUADRUPED
+
+__all__ = [
+    "CPU_NUM_ENVS",
+    "GPU_NUM_ENVS",
+    "QUADRUPED",
+    "QuadrupedTrainConfig",
+    "main",
+    "make_envs",
+    "make_play_env",
+    "quadruped_buffer",
+    "quadruped_ppo",
+    "run_quadruped",
+    "validation_config",
+]
 
 
 def run_quadruped(cfg: QuadrupedTrainConfig) -> dict[str, float]:

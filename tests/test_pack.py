@@ -213,8 +213,8 @@ def test_packed_quadruped_runs_equal_the_runs_alone(tmp_path):
 
 def _pack(task_name, out, runs, flags, iterations=6, interleave=True):
     """A pack of the task's runs as apps.train_pack builds it, on the CPU."""
-    from apps.tasks import get_task
     from apps.train_pack import PackConfig, build_pack, run_config
+    from tasks import get_task
 
     task = get_task(task_name)
     cfg = PackConfig(task=task_name, runs=runs, out=out, iterations=iterations, device="cpu", progress=False)

@@ -47,3 +47,26 @@ def test_bad_config_is_rejected_before_work(change, message):
     cfg = DroneTrainConfig(**change)
     with pytest.raises(ValueError, match=message):
         resolve_run(cfg, DRONE)
+
+
+def test_one_train_cli_for_every_task_names_the_task_in_the_run(tmp_path, capsys):
+    """``apps.train --task drone`` trains what ``apps.train_drone`` does; the run's config.json names its task,
+    the report finds it from there, and a config of another task or no task is refused in one line."""
+    from apps.train import main as train
+    from tasks import info_of_run
+
+    out = tmp_path / "run"
+    flags = "--device cpu --track circle --num-envs 4 --iterations 1 --ppo.num-steps-per-env 8 --eval-every 0"
+    train(["--task", "drone", *flags.split(), "--out", str(out)])
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["task"] == "drone" and info_of_run(out).name == "drone"
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({**saved, "task": "quadruped"}))
+    with pytest.raises(SystemExit, match="names task 'quadruped': this is the drone app"):
+        train(["--task", "drone", "--config", str(other), "--out", str(tmp_path / "x")])
+    with pytest.raises(SystemExit, match="task must be one of drone, quadruped, got 'walker'"):
+        train(["--task", "walker"])
+    with pytest.raises(SystemExit, match="--task is required"):
+        train(["--device", "cpu"])
+    train(["--help"])
+    assert "usage: python -m apps.train --task {drone,quadruped}" in capsys.readouterr().out

@@ -27,16 +27,16 @@ from pathlib import Path
 from apps.common import quiet_warp
 from apps.experiment import check_methods, deal, dealt_runs, method_flags
 from apps.mps import check_mps_available, mps_daemon
-from apps.tasks import get_task
 from learn.config import cli
 from learn.io import write_json
 from sim.protocol import resolve_device
+from tasks import get_task
 
 
 @dataclass(kw_only=True)
 class BenchGridConfig:
     task: str = "quadruped"
-    """A task of the registry (apps.tasks): drone | quadruped."""
+    """A task of the registry (tasks): drone | quadruped."""
     runs: list[int] = field(default_factory=lambda: [1, 4, 8])
     """Numbers of runs side by side, one measurement each."""
     num_envs: int | None = None

@@ -13,19 +13,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from tempfile import TemporaryDirectory
 
-from apps.tasks import get_task
 from buffer.isb import InitialStateBuffer
 from learn.config import cli
 from learn.io import write_json
 from learn.runner import OnPolicyRunner, RunnerConfig
 from sim.protocol import resolve_device
+from tasks import get_task
 from viz.training import TrainingRecorder
 
 
 @dataclass(kw_only=True)
 class BenchRerunConfig:
     task: str = "drone"
-    """A task of the registry (apps.tasks): drone | quadruped."""
+    """A task of the registry (tasks): drone | quadruped."""
     device: str = "cpu"
     num_envs: int = 100
     iterations: int = 30

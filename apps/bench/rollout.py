@@ -204,8 +204,8 @@ def bench_pack(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
     ``pack_collect_eager``
     and, on CUDA, ``pack_collect_graph`` [env-steps/s of all runs: the rollout's device work, best of
     ``cfg.iterations``], or ``pack_rollout_graph_error``."""
-    from apps.tasks import get_task
     from apps.train_pack import PackConfig, build_pack, run_config
+    from tasks import get_task
 
     task = get_task(cfg.task)
     with tempfile.TemporaryDirectory() as out:

@@ -1,0 +1,1 @@
+"""Drone racing: ``info`` (report metadata, no simulator) and ``task`` (config and env factories)."""

@@ -1,0 +1,1 @@
+"""Quadruped locomotion: ``info`` (report metadata, no simulator) and ``task`` (config and env factories)."""
