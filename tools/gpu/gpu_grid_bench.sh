@@ -42,11 +42,13 @@ finish() {  # json: keep it for later calls when the part wrote it
 
 left() { echo $((budget - (SECONDS - start) + 60)); }
 
-single() {  # name, json, bench app (apps.<app>), then its arguments
-  local name=$1 json=$2 app=$3; shift 3
+single() {  # name, json, bench app (apps.bench.<app>; an older checkout's apps.bench_<app>), then its arguments
+  local name=$1 json=$2 app=$3 module; shift 3
   wanted "$name" "$json" || return
-  echo "== $name: $app $*"
-  timeout -k 10 "$(left)" python -m "apps.$app" --out "$out/$json" "$@" 2>&1 | grep -v "^Module\|^Warning\|^To disable" | tail -16
+  module=apps.bench.$app
+  [ -f "apps/bench/$app.py" ] || [ ! -f "apps/bench_$app.py" ] || module=apps.bench_$app
+  echo "== $name: $module $*"
+  timeout -k 10 "$(left)" python -m "$module" --out "$out/$json" "$@" 2>&1 | grep -v "^Module\|^Warning\|^To disable" | tail -16
   finish "$json"
 }
 
@@ -65,16 +67,16 @@ part() {  # name, then apps.bench.grid arguments
   finish "$json"
 }
 
-single drollout bench_rollout_drone.json bench_rollout --task drone --pack-runs "${BENCH_PACK_RUNS:-15}" \
+single drollout bench_rollout_drone.json rollout --task drone --pack-runs "${BENCH_PACK_RUNS:-15}" \
   --pack-methods ${BENCH_PACK_METHODS:-none random cl}
-single dbuffer bench_buffer_drone.json bench_buffer --num-envs 100 --num-steps-per-env 250 --iterations 8 \
+single dbuffer bench_buffer_drone.json buffer --num-envs 100 --num-steps-per-env 250 --iterations 8 \
   --warmup 3 --strategies none random obs cl --rollout-graph --profile /tmp/gpu/prof_buffer
 if [ -d /tmp/gpu/prof_buffer ]; then tar czf "$out/profiles_buffer.tgz" --exclude='*.gz' -C /tmp/gpu/prof_buffer .; fi
-single single bench_quadruped.json bench_quadruped --sizes ${BENCH_SIZES:-1024 4096}
+single single bench_quadruped.json quadruped --sizes ${BENCH_SIZES:-1024 4096}
 if [ -n "${BENCH_BASE_DIR:-}" ]; then  # the older checkout's own apps, sim and learn come first on the path
   (cd "$BENCH_BASE_DIR" && export PYTHONPATH="$PWD:${PYTHONPATH:-}" &&
-    single base bench_quadruped_base.json bench_quadruped --sizes 1024;
-    single dbase bench_rollout_drone_base.json bench_rollout --task drone)
+    single base bench_quadruped_base.json quadruped --sizes 1024;
+    single dbase bench_rollout_drone_base.json rollout --task drone)
 fi
 
 part qproc --task quadruped --runs 1 4 8
