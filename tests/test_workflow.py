@@ -235,10 +235,10 @@ def test_warp_is_quiet_unless_verbose(tmp_path, capsys):
 
 
 def test_a_config_saved_before_tanh_actions_loads_with_clipped_actions():
-    """The first Split-S grid (docs/data/grid_drone_h200) was saved before ``env.actions`` existed: it loads with
-    the clipped actions it trained with, and with the PPO it saved, not today's defaults; a new config keeps
-    tanh."""
-    old = load_config(DroneTrainConfig, ROOT / "docs/data/grid_drone_h200/none_s0/config.json")
+    """The first Split-S grid (docs/data/grid_drone_h200 until 2026-12-25; its none_s0 config is in tests/data)
+    was saved before ``env.actions`` existed: it loads with the clipped actions it trained with, and with the PPO
+    it saved, not today's defaults; a new config keeps tanh."""
+    old = load_config(DroneTrainConfig, ROOT / "tests/data/drone_config_2026-12-14.json")
     assert old.env.actions == "clip"
     assert old.ppo.schedule == "adaptive" and old.ppo.actor_hidden == (128, 128)
     assert DroneTrainConfig().env.actions == "tanh" and DroneTrainConfig().ppo.schedule == "fixed"
