@@ -265,7 +265,7 @@ def test_a_pack_with_the_rollout_graph_flag_records_its_whole_rollout_once(tmp_p
     pack's rollout (not the runs' own) is recorded at rollout 2, after the ISB's first selection moved the key,
     and the replays fill every run's storage as the eager rollouts do."""
     import learn.captured_rollout as cr
-    from tests.test_captured_rollout import ReplayingCapture
+    from tests.learn.test_captured_rollout import ReplayingCapture
 
     cr._noted.clear()
     pack = _drone_pack(tmp_path / "cpu", ["none_s0"], "--rollout-graph")

@@ -20,7 +20,7 @@ from learn.runner import OnPolicyRunner, RunnerConfig
 from sim.drone import kernels as K
 from sim.drone.env import DroneEnvConfig, DroneRacingEnv
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def tiny(out: Path, iterations: int, buffer: str = "cl", **kw) -> DroneTrainConfig:

@@ -9,7 +9,7 @@ import torch
 
 from learn.captured_update import CapturedUpdate, adapted_learning_rate
 from learn.ppo import PPO, PPOConfig, adapt_learning_rate, build_policy
-from tests.test_ppo import filled_storage
+from tests.learn.test_ppo import filled_storage
 
 
 def twin_ppos(cfg: PPOConfig, updates_before: int = 0) -> tuple[PPO, PPO]:

@@ -423,7 +423,7 @@ def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
     from rerun.chunk import RrdReader
 
     from apps.train_quadruped import main
-    from tests.test_rerun import column
+    from tests.viz.test_rerun import column
 
     out = tmp_path / buffer
     isb = [
@@ -609,7 +609,7 @@ def test_quadruped_rollout_changes_nothing_on_the_host(env, tmp_path):
     """What a rollout graph needs of the task (learn.captured_rollout): the runner's rollout on the quadruped
     writes every buffer in place and keeps no step state in Python."""
     from learn.runner import OnPolicyRunner, RunnerConfig
-    from tests.test_captured_rollout import PPO_SMALL, assert_rollout_is_static
+    from tests.learn.test_captured_rollout import PPO_SMALL, assert_rollout_is_static
 
     cfg = RunnerConfig(iterations=3, eval_every=0, save_every=100, progress=False)
     assert_rollout_is_static(OnPolicyRunner(env, PPO_SMALL, cfg, tmp_path, seed=0))

@@ -14,7 +14,7 @@ from learn.io import read_metrics
 
 pytestmark = pytest.mark.slow  # torchrun processes
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def free_port() -> int:

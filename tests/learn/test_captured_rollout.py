@@ -269,7 +269,7 @@ def test_host_sync_sites_name_the_projects_lines_that_synced(monkeypatch):
 
     sites = graph_capture.host_sync_sites(rollout)
     assert len(sites) == 2 and graph_capture.count_host_syncs(rollout) == 2
-    here = "tests/test_captured_rollout.py"
+    here = "tests/learn/test_captured_rollout.py"
     assert sites[0].startswith(f"{here}:") and "(synced_op) <- " in sites[0] and "(rollout) <- " in sites[0]
     assert "graph_capture" not in sites[0] and "site-packages" not in sites[0]
     assert warnings.showwarning is not None and graph_capture.host_sync_sites(lambda: None) == []

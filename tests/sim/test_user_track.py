@@ -9,7 +9,7 @@ import torch
 
 from sim.drone.env import DroneEnvConfig, DroneRacingEnv
 from sim.drone.tracks import TRACKS, Track, load_track_file, track_from_json
-from tests.test_drone_env import classify
+from tests.sim.test_drone_env import classify
 
 TRIANGLE = {
     "name": "triangle",
@@ -137,7 +137,7 @@ def _grid_track(n: int, spacing: float) -> dict:
 def test_ten_thousand_gates_validate_and_identical_gates_overlap():
     """The checks are vectorised: a 100 x 100 grid of gates 5 m apart is a valid track, 10 000 gates at one point
     are refused at their first pair, and so are two identical gates at yaw 0 (their flat frame boxes share a
-    face). The env then steps the big track (``tests/test_run_directory.py`` trains on one)."""
+    face). The env then steps the big track (``tests/apps/test_run_directory.py`` trains on one)."""
     big = track_from_json(_grid_track(10_000, 5.0))
     assert big.num_gates == 10_000
     same = _grid_track(10_000, 0.0)
