@@ -11,7 +11,7 @@ Methods are buffer names (the paper's variants), optionally with ablation tags: 
 mining slip), ``cl+allanchors`` (our SupCon-style loss, every positive an anchor), ``<buffer>+accumulate`` (ISB
 accumulate mode), ``obs+randomseeding`` / ``cl+randomseeding`` (k-means seeded at random, as the authors' code),
 ``<buffer>+gate`` / ``<buffer>+ramp`` (our remedies: the ISB used once V holds 16 384 states; p ramped over 200
-selections).
+selections); the presets are ``buffer.methods.TAGS``.
 ``python -m apps.report OUT`` turns the grid into tables and curves.
 """
 
@@ -27,27 +27,13 @@ from pathlib import Path
 from typing import Literal
 
 from apps.mps import check_mps_available, mps_daemon
-from buffer.strategies import CLUSTERING
+from buffer.methods import method_flags
 from buffer.strategies import STRATEGIES as BUFFERS
 from learn.config import cli
 from learn.io import read_metrics
 from learn.runner import has_checkpoint
 from learn.stop import RESUMABLE_EXIT_CODES
 from tasks import get_task
-
-TAGS = {
-    "argpartition": ["--cl-authors-argpartition"],
-    "allanchors": ["--cl-anchors", "all"],
-    "accumulate": ["--isb-mode", "accumulate"],
-    "randomseeding": ["--kmeans-seeding", "random"],
-    "gate": ["--isb-min-visited", "16384"],
-    "ramp": ["--isb-prob-ramp", "200"],
-}
-"""Our remedies (beyond the paper), as ablations: ``gate`` restarts from the ISB only once V holds 16 384 states
-(64 N), ``ramp`` raises p linearly over the first 200 selections; ``random+gate+ramp`` is both."""
-CL_ONLY_TAGS = ("argpartition", "allanchors")
-CLUSTERING_TAGS = ("randomseeding",)
-"""Tags of the clustering strategies (obs, cl) only."""
 
 
 @dataclass(kw_only=True)
@@ -90,24 +76,6 @@ class ExperimentConfig:
     out: Path = Path("runs/grid")
     dry_run: bool = False
     """Print what would run and stop."""
-
-
-def method_flags(method: str) -> list[str]:
-    """--buffer and ablation flags of a method spec such as 'cl+argpartition'; ValueError when unknown."""
-    buffer, *tags = method.split("+")
-    if buffer not in BUFFERS:
-        raise ValueError(f"unknown method {method!r}: buffer must be one of {', '.join(BUFFERS)}")
-    flags, clustering = ["--buffer", buffer], buffer in CLUSTERING
-    for tag in tags:
-        if (
-            tag not in TAGS
-            or buffer == "none"
-            or (tag in CL_ONLY_TAGS and buffer != "cl")
-            or (tag in CLUSTERING_TAGS and not clustering)
-        ):
-            raise ValueError(f"unknown or inapplicable tag {tag!r} in method {method!r}")
-        flags += TAGS[tag]
-    return flags
 
 
 def check_methods(methods) -> None:

@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from buffer.strategies import CLUSTERING, STRATEGIES
+from buffer.methods import method_of
+from buffer.strategies import STRATEGIES
 from learn.config import cli
 from learn.io import metrics_file, read_metrics, write_json, write_text
 from tasks import INFOS, info_of_run
@@ -74,22 +75,8 @@ class Run:
 
 
 def method_name(cfg: dict) -> str:
-    """The run's buffer, tagged with the ablation settings that differ from the defaults."""
-    isb = cfg.get("isb", {})
-    buffer = name = isb.get("buffer", "none")
-    if name != "none" and isb.get("isb_mode", "replace") != "replace":
-        name += f"+{isb['isb_mode']}"
-    if name.startswith("cl") and isb.get("cl_authors_argpartition"):
-        name += "+argpartition"
-    if name.startswith("cl") and isb.get("cl_anchors", "single") == "all":
-        name += "+allanchors"
-    if buffer in CLUSTERING and isb.get("kmeans_seeding", "kmeans++") == "random":
-        name += "+randomseeding"
-    if name != "none" and isb.get("isb_min_visited", 0) > 0:
-        name += "+gate"
-    if name != "none" and isb.get("isb_prob_ramp", 0) > 0:
-        name += "+ramp"
-    return name
+    """The run's buffer, tagged with the ablation settings that differ from the defaults (``buffer.methods``)."""
+    return method_of(cfg.get("isb", {}))
 
 
 def load_run(path: Path, extra: tuple[str, ...] = ()) -> Run | None:
