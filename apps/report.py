@@ -241,8 +241,10 @@ def diagnostics_markdown(task: str, windows: dict) -> list[str]:
             lines += [f"Training figures over iterations {window}: no run logged any.", ""]
             continue
         header = "| method | " + " | ".join(label for _, label, _ in specs) + " |"
-        title = (f"Training figures over iterations {window} (each run's mean over the window, or its sum per "
-                 "ended episode; mean over seeds [min, max]):")  # fmt: skip
+        title = (
+            f"Training figures over iterations {window} (each run's mean over the window, or its sum per "
+            "ended episode; mean over seeds [min, max]):"
+        )
         lines += [title, "", header, "|---" * (len(specs) + 1) + "|"]
         for method, cells in table.items():
             row = [_range_cell(cells.get(key), per is not None) for key, _, per in specs]

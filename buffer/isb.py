@@ -330,8 +330,10 @@ class InitialStateBuffer(RunnerHooks):
         if self.projection is not None:
             distributed.broadcast_module(self.projection)  # one projection net, kept in sync like the policy
         if (self.gamma, self.lam) != (runner.ppo_cfg.gamma, runner.ppo_cfg.lam):
-            raise ValueError(f"the buffer's gamma/lam {self.gamma}/{self.lam} differ from PPO's "
-                             f"{runner.ppo_cfg.gamma}/{runner.ppo_cfg.lam}")  # fmt: skip
+            raise ValueError(
+                f"the buffer's gamma/lam {self.gamma}/{self.lam} differ from PPO's "
+                f"{runner.ppo_cfg.gamma}/{runner.ppo_cfg.lam}"
+            )
 
     def _reserve(self, steps: int) -> None:
         """Rollout rows for ``steps`` steps, and this run's own restarts on them (``Restarts`` adopts the rows as
@@ -459,8 +461,10 @@ class InitialStateBuffer(RunnerHooks):
         if self.cfg.isb_mode == "replace":
             self._set_isb(chosen, labels)
         else:
-            self._set_isb(torch.cat([self.isb, chosen])[-self.cfg.isb_capacity :],
-                          torch.cat([self.isb_labels, labels])[-self.cfg.isb_capacity :])  # fmt: skip
+            self._set_isb(
+                torch.cat([self.isb, chosen])[-self.cfg.isb_capacity :],
+                torch.cat([self.isb_labels, labels])[-self.cfg.isb_capacity :],
+            )
 
     def restart_prob(self) -> float:
         """p in force: ``isb_prob``, ramped over the first ``isb_prob_ramp`` selections (``BufferConfig``)."""

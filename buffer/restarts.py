@@ -29,8 +29,9 @@ class Restarts:
     of a pack) only takes up room. ``writer`` None: restores go to the env ``step`` gets (a run alone);
     else into the writer (a pack's shared restore)."""
 
-    def __init__(self, members: Sequence[tuple[int, object]], runs: int, n: int,
-                 writer: RestoreWriter | None = None):  # fmt: skip
+    def __init__(
+        self, members: Sequence[tuple[int, object]], runs: int, n: int, writer: RestoreWriter | None = None
+    ):
         if (
             not members
             or len({k for k, _ in members}) != len(members)

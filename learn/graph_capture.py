@@ -90,8 +90,10 @@ def restored_on_failure(device: str | torch.device, generators: list[torch.Gener
         try:
             torch.randn(1, device=device)
         except RuntimeError as e:
-            raise UnrecoverableCapture(f"torch's CUDA generator did not recover from a failed graph capture ({e}); "
-                               "train without the CUDA graph flags") from e  # fmt: skip
+            raise UnrecoverableCapture(
+                f"torch's CUDA generator did not recover from a failed graph capture ({e}); "
+                "train without the CUDA graph flags"
+            ) from e
         raise
 
 

@@ -158,8 +158,10 @@ class PPO:
             except CaptureFailed as e:
                 self.graph_failed = str(e)
                 self.eager_optimizer()
-                print(f"note: CUDA graph capture of the PPO update failed ({e}); the update runs eagerly",
-                      flush=True)  # fmt: skip
+                print(
+                    f"note: CUDA graph capture of the PPO update failed ({e}); the update runs eagerly",
+                    flush=True,
+                )
         cfg = self.cfg
         sums = None  # (4,) float64 on the device, in the order of LOSS_NAMES
         n = 0

@@ -148,8 +148,9 @@ class OnPolicyRunner:
     @torch.no_grad()
     def act(self) -> torch.Tensor:
         """The policy's actions for the env's current observations (the rollout step's first half)."""
-        return rollout.act(self._roll, self.env, self.rollout_policy, [self.action_generator],
-                           self.hooks.needs_states)  # fmt: skip
+        return rollout.act(
+            self._roll, self.env, self.rollout_policy, [self.action_generator], self.hooks.needs_states
+        )
 
     @torch.no_grad()
     def observe(self, obs: torch.Tensor, rewards: torch.Tensor, dones: torch.Tensor, extras: dict) -> None:
@@ -233,8 +234,10 @@ class OnPolicyRunner:
         if self.dist.is_main and self.saved_iteration != self.iteration:
             self.save()
         if self.dist.is_main:
-            print(f"{self.out_dir}: stopped by SIGTERM after iteration {self.iteration}, checkpoint written",
-                  flush=True)  # fmt: skip
+            print(
+                f"{self.out_dir}: stopped by SIGTERM after iteration {self.iteration}, checkpoint written",
+                flush=True,
+            )
 
     def finish_iteration(self, stats: dict[str, float], rollout_s: float) -> dict[str, float]:
         """After a rollout: the PPO update, the iteration's record (logged on rank 0), evaluation and checkpoint

@@ -114,8 +114,10 @@ class StackedPolicy:
         that sigma >= 0 would read the device every step, which a CUDA graph cannot record."""
         runs, n, actions = self._noise.shape
         if len(generators) != runs or obs.shape[0] != runs * n:
-            raise ValueError(f"need one generator per run ({runs}) and {runs} x {n} observations, got "
-                             f"{len(generators)} and {obs.shape[0]}")  # fmt: skip
+            raise ValueError(
+                f"need one generator per run ({runs}) and {runs} x {n} observations, got "
+                f"{len(generators)} and {obs.shape[0]}"
+            )
         x = self._normalize(obs)
         mu = self._mlp(self.actor, x)
         for noise, generator in zip(self._noise, generators, strict=True):

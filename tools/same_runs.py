@@ -16,8 +16,10 @@ from learn.io import read_metrics
 
 def numbers(path: Path) -> list[dict]:
     """The metrics records of ``path`` (``learn.io.read_metrics``) without their wall-clock figures."""
-    return [{k: v for k, v in record.items() if not k.startswith("time/") and not k.endswith("_s")}
-            for record in read_metrics(path)]  # fmt: skip
+    return [
+        {k: v for k, v in record.items() if not k.startswith("time/") and not k.endswith("_s")}
+        for record in read_metrics(path)
+    ]
 
 
 def compare(a: Path, b: Path) -> dict[str, str]:

@@ -62,8 +62,10 @@ def pca_2d(x: torch.Tensor, *others: torch.Tensor) -> list[torch.Tensor]:
 
 
 def cluster_colors(k: int) -> np.ndarray:
-    return np.array([[int(255 * c) for c in colorsys.hsv_to_rgb(i / max(k, 1), 0.8, 0.95)] for i in range(k)],
-                    dtype=np.uint8)  # fmt: skip
+    return np.array(
+        [[int(255 * c) for c in colorsys.hsv_to_rgb(i / max(k, 1), 0.8, 0.95)] for i in range(k)],
+        dtype=np.uint8,
+    )
 
 
 class TrainingRecorder:
@@ -101,8 +103,10 @@ class TrainingRecorder:
 
             k = isb.cfg.num_clusters
             colors = cluster_colors(k)
-            classes = [rr.AnnotationInfo(id=i, label=f"cluster {i}", color=tuple(int(c) for c in colors[i]))
-                       for i in range(k)]  # fmt: skip
+            classes = [
+                rr.AnnotationInfo(id=i, label=f"cluster {i}", color=tuple(int(c) for c in colors[i]))
+                for i in range(k)
+            ]
             self.rec.log("/", rr.AnnotationContext(classes), static=True)
 
     def on_iteration(self, record: dict) -> None:
@@ -143,8 +147,10 @@ class TrainingRecorder:
                 "embedding/visited", rr.Points2D(f2.cpu().numpy(), radii=0.005, colors=[160, 160, 160])
             )
             self.rec.log("embedding/isb", rr.Points2D(s2.cpu().numpy(), radii=0.02, class_ids=sel_labels))
-            self.rec.log("embedding/centers", rr.Points2D(c2.cpu().numpy(), radii=0.04,
-                                                          class_ids=np.arange(c2.shape[0])))  # fmt: skip
+            self.rec.log(
+                "embedding/centers",
+                rr.Points2D(c2.cpu().numpy(), radii=0.04, class_ids=np.arange(c2.shape[0])),
+            )
 
     def _isb_trajectories(self) -> list[torch.Tensor]:
         """The captured states (L, state_dim) of up to num_trajectories episodes of the last rollout that began at

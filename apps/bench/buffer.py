@@ -83,8 +83,9 @@ def bench_kmeans(cfg: BenchBufferConfig, device: str) -> dict[str, float]:
         kmeans(x, cfg.kmeans_k, g, max_iter=cfg.kmeans_iters, tol=0.0, graphs=graphs)  # warm-up (and capture)
         times = []
         for _ in range(5):
-            dt, res = _timed(lambda: kmeans(x, cfg.kmeans_k, g, max_iter=cfg.kmeans_iters, tol=0.0, graphs=graphs),
-                             device)  # fmt: skip
+            dt, res = _timed(
+                lambda: kmeans(x, cfg.kmeans_k, g, max_iter=cfg.kmeans_iters, tol=0.0, graphs=graphs), device
+            )
             times.append(dt)
         return 1e3 * float(np.median(times)), res
 

@@ -73,8 +73,9 @@ def bench_one(device: str, n: int, cfg: BenchConfig) -> dict[str, float]:
         ) as cap:  # the env's stream (a Warp stream torch also uses)
             for _ in range(cfg.graph_steps):
                 env.step_kernel()
-        res["env_step_graph"] = n * timed(lambda: wp.capture_launch(cap.graph), device, cfg.min_time_s,
-                                          per_call=cfg.graph_steps)  # fmt: skip
+        res["env_step_graph"] = n * timed(
+            lambda: wp.capture_launch(cap.graph), device, cfg.min_time_s, per_call=cfg.graph_steps
+        )
     actions = env.hover_policy_action().repeat(n, 1)
     res["env_step_torch"] = n * timed(lambda: env.step(actions), device, cfg.min_time_s)
 

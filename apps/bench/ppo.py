@@ -114,8 +114,10 @@ def main(argv: list[str] | None = None) -> None:
     for name in ("ours", "rsl_rl"):
         r = res[name]
         tail = [v for v in r["curve"][-5:] if v is not None and np.isfinite(v)]
-        print(f"{name:7s} update {1e3 * r['update_s']:.1f} ms  iteration {1e3 * r['iteration_s']:.1f} ms  "
-              f"return(first) {r['curve'][0]:.2f}  return(last 5) {np.mean(tail):.2f}")  # fmt: skip
+        print(
+            f"{name:7s} update {1e3 * r['update_s']:.1f} ms  iteration {1e3 * r['iteration_s']:.1f} ms  "
+            f"return(first) {r['curve'][0]:.2f}  return(last 5) {np.mean(tail):.2f}"
+        )
     if cfg.out is not None:
         cfg.out.parent.mkdir(parents=True, exist_ok=True)
         write_json(cfg.out, res)

@@ -134,8 +134,10 @@ def profile_pack_iteration(pack, device: str, out_dir: Path, label: str) -> dict
     would fail) under ``torch.profiler``, ``PACK_ITERATION_PHASES`` labelled; files and figures as
     ``profile_iteration``'s. Where a pack's iteration goes beyond the stacked collect."""
     names = PACK_ITERATION_PHASES
-    phases = [(pack, attr, name) for attr, name in zip(("rollout", "collect", "end_rollouts", "update"), names,
-                                                          strict=True)]  # fmt: skip
+    phases = [
+        (pack, attr, name)
+        for attr, name in zip(("rollout", "collect", "end_rollouts", "update"), names, strict=True)
+    ]
     captured, pack.captured = pack.captured, None
     for runner in pack.runners:
         runner.cfg.iterations = runner.iteration + 1

@@ -241,8 +241,10 @@ def main(argv: list[str] | None = None) -> None:
     for r in rows:
         extra = {k: v for k, v in r.items() if k.startswith(GRAPH_FIGURES)}
         if extra:
-            print(f"{r['num_envs']:>6} " + ", ".join(f"{k} {v:,.6g}" if isinstance(v, float) else f"{k} {v}"
-                                                   for k, v in extra.items()))  # fmt: skip
+            print(
+                f"{r['num_envs']:>6} "
+                + ", ".join(f"{k} {v:,.6g}" if isinstance(v, float) else f"{k} {v}" for k, v in extra.items())
+            )
     if cfg.out is not None:
         cfg.out.parent.mkdir(parents=True, exist_ok=True)
         write_json(cfg.out, {"device": device, "name": name, "results": rows})

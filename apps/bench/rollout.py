@@ -288,8 +288,10 @@ def bench(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
 
 def validate(cfg: BenchRolloutConfig) -> None:
     if cfg.num_envs <= 0 or cfg.iterations <= 0 or cfg.pack_runs < 0:
-        raise ValueError(f"need num_envs, iterations >= 1 and pack_runs >= 0, got {cfg.num_envs}, "
-                         f"{cfg.iterations}, {cfg.pack_runs}")  # fmt: skip
+        raise ValueError(
+            f"need num_envs, iterations >= 1 and pack_runs >= 0, got {cfg.num_envs}, "
+            f"{cfg.iterations}, {cfg.pack_runs}"
+        )
     check_methods(cfg.pack_methods)
     if cfg.profile is not None and cfg.pack_runs == 0:
         raise ValueError("--profile profiles the pack's rollout: it needs --pack-runs R")

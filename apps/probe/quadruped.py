@@ -66,8 +66,10 @@ class ProbeConfig:
             raise ValueError("need num_envs > 0, steps > 0 and init_std >= 0")
         unknown = [s for s in self.select if s not in SELECTABLE]
         if unknown or self.select_draws < 1:
-            raise ValueError(f"select takes {', '.join(SELECTABLE)} and select_draws >= 1, got {self.select}, "
-                             f"{self.select_draws}")  # fmt: skip
+            raise ValueError(
+                f"select takes {', '.join(SELECTABLE)} and select_draws >= 1, got {self.select}, "
+                f"{self.select_draws}"
+            )
         resolve_device(self.device)
         self.env.validate()
         if self.policy is not None and not (self.policy / "config.json").is_file():

@@ -107,9 +107,9 @@ class DroneRacingEnv(WarpVecEnv):
     def _seed_rng(self, seed: int | tuple[int, ...]) -> np.ndarray:
         """Per-env RNG seeds, per block of envs (``WarpVecEnv._seed_blocks``)."""
         seeds, block = self._seed_blocks(seed)
-        return np.concatenate([
-            np.random.default_rng(s).integers(1, 2**32 - 1, size=block, dtype=np.uint32) for s in seeds
-        ])  # fmt: skip
+        return np.concatenate(
+            [np.random.default_rng(s).integers(1, 2**32 - 1, size=block, dtype=np.uint32) for s in seeds]
+        )
 
     def _launch_envs(self, kernel, inputs: list) -> None:
         """One thread per env."""

@@ -128,8 +128,10 @@ class Track:
         """The track in the file format of ``load_track_file``."""
         lo, hi = self.bounds()
         half = self.half_sizes()
-        gates = [{"center": list(c), "yaw_deg": y, "width": float(2 * h[0]), "height": float(2 * h[1])}
-                 for c, y, h in zip(self.gate_centers, self.gate_yaws_deg, half, strict=True)]  # fmt: skip
+        gates = [
+            {"center": list(c), "yaw_deg": y, "width": float(2 * h[0]), "height": float(2 * h[1])}
+            for c, y, h in zip(self.gate_centers, self.gate_yaws_deg, half, strict=True)
+        ]
         return {"name": self.name, "gates": gates, "start": list(self.start), "frame_width": self.frame_width,
                 "arena": {"low": lo.tolist(), "high": hi.tolist()}}  # fmt: skip
 

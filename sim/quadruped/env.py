@@ -385,8 +385,7 @@ class QuadrupedEnv(WarpVecEnv):
         self.curriculum = self._make_curriculum()
         self._origins = wp.array(self._spawn_origins(), dtype=wp.vec3)
         self._rows = wp.zeros((n, K.TASK_DIM), dtype=wp.float32)
-        self._allocate_outputs(self._draws["rng"],
-                               wp.zeros((n, K.NUM_JOINTS), dtype=wp.float32))  # fmt: skip
+        self._allocate_outputs(self._draws["rng"], wp.zeros((n, K.NUM_JOINTS), dtype=wp.float32))
         self._contact_f = wp.zeros((n, K.NUM_CONTACT_SLOTS), dtype=wp.float32)
         self._terms = wp.zeros((n, K.NUM_TERMS), dtype=wp.float32)
         self._world_mask = wp.zeros(n + 1, dtype=wp.bool)
@@ -470,8 +469,10 @@ class QuadrupedEnv(WarpVecEnv):
             centers = ter.tile_centers()
             return centers[self.curriculum.level.numpy(), self.curriculum.column.numpy()]
         if self.cfg.spawn == "tiles":
-            tiles = np.tile(np.random.default_rng(ter.cfg.seed).integers(0, rows * cols, size=self.block_size),
-                            n // self.block_size)  # fmt: skip
+            tiles = np.tile(
+                np.random.default_rng(ter.cfg.seed).integers(0, rows * cols, size=self.block_size),
+                n // self.block_size,
+            )
             return np.stack([ter.tile_center(t // cols, t % cols) for t in tiles]).astype(np.float32)
         return np.stack([ter.tile_center(r, c) for r, c in zip(*self.tile_of_env(), strict=True)]).astype(
             np.float32
@@ -570,10 +571,12 @@ class QuadrupedEnv(WarpVecEnv):
                      [self.task, self.scanner.field, self._origins, self._all, s.joint_q, s.joint_qd, self._rows,
                       self._rng])  # fmt: skip
         if self.cfg.random_initial_episode_length:
-            steps = np.concatenate([
-                g.integers(0, self.max_episode_length, size=self.block_size)
-                for g in self._draws["episode_length_rngs"]
-            ])  # fmt: skip
+            steps = np.concatenate(
+                [
+                    g.integers(0, self.max_episode_length, size=self.block_size)
+                    for g in self._draws["episode_length_rngs"]
+                ]
+            )
             self.task_rows[:, K.T_STEPS] = torch.as_tensor(steps, dtype=torch.float32, device=self.device)
         self.contact_forces.zero_()
         self._world_mask.fill_(True)

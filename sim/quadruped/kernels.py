@@ -428,8 +428,9 @@ class StepOutputs:
 
 
 @wp.func
-def step_command(task: LocoTask, rows: wp.array2d(dtype=wp.float32), i: int, q: wp.quat, steps: int,
-                 rng: wp.uint32) -> wp.uint32:  # fmt: skip
+def step_command(
+    task: LocoTask, rows: wp.array2d(dtype=wp.float32), i: int, q: wp.quat, steps: int, rng: wp.uint32
+) -> wp.uint32:
     """The command of this step: a new one every resample_steps; in heading mode the yaw-rate command is
     clip(0.5 x heading error, +-1) [rad/s] (legged_gym). Returns the advanced RNG state."""
     if steps % task.resample_steps == 0:
@@ -459,8 +460,9 @@ def divergence_cause(task: LocoTask, p: wp.vec3, v_b: wp.vec3, w_b: wp.vec3, rew
 
 
 @wp.func
-def episode_outcome(task: LocoTask, cause: int, contact_f: wp.array2d(dtype=wp.float32), i: int,
-                    steps: int, over_ground: bool) -> int:  # fmt: skip
+def episode_outcome(
+    task: LocoTask, cause: int, contact_f: wp.array2d(dtype=wp.float32), i: int, steps: int, over_ground: bool
+) -> int:
     """How env i's episode stands after this step: OUTCOME_NONFINITE when the state is non-finite or diverged
     (``cause`` >= 0: speeds no solver step should produce), else OUTCOME_FALL on a base contact, else
     OUTCOME_OFF_FIELD when the base is no longer ``over_ground`` (it walked off the terrain's border, where it

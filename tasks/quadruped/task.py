@@ -95,8 +95,9 @@ def validation_config(cfg: QuadrupedTrainConfig) -> QuadrupedEnvConfig:
     """The training task with robots at the tile centres (and the validation episode length); every validation
     episode starts at time 0."""
     length = cfg.eval_episode_s if cfg.eval_episode_s is not None else cfg.env.episode_length_s
-    return dataclasses.replace(cfg.env, spawn="validation", episode_length_s=length,
-                               random_initial_episode_length=False)  # fmt: skip
+    return dataclasses.replace(
+        cfg.env, spawn="validation", episode_length_s=length, random_initial_episode_length=False
+    )
 
 
 def make_envs(cfgs: list[QuadrupedTrainConfig], device: str, seeds: tuple[int, ...], evaluate: bool):

@@ -120,8 +120,10 @@ def test_bench_grid_credits_each_iteration_to_the_common_window_pro_rata():
 
     def run(stamps):
         r = _Run("r", None, None, None)
-        r.records = [(t, {"iteration": k + 1, "env_steps": 100 * (k + 1), "time/rollout_s": 0.7,
-                          "time/update_s": 0.2}) for k, t in enumerate(stamps)]  # fmt: skip
+        r.records = [
+            (t, {"iteration": k + 1, "env_steps": 100 * (k + 1), "time/rollout_s": 0.7, "time/update_s": 0.2})
+            for k, t in enumerate(stamps)
+        ]
         return r
 
     fig = group_figures(

@@ -109,8 +109,10 @@ def test_fuzzed_play_and_export(flag, value, where, run_dir, tmp_path_factory):
 
 
 @FAST
-@given(flag=st.sampled_from(["--task", "--methods", "--seeds", "--parallel", "--iterations"]),
-       value=st.sampled_from(["", "abc", "-1", "0", "cl+nope", "bogus"]))  # fmt: skip
+@given(
+    flag=st.sampled_from(["--task", "--methods", "--seeds", "--parallel", "--iterations"]),
+    value=st.sampled_from(["", "abc", "-1", "0", "cl+nope", "bogus"]),
+)
 def test_fuzzed_experiment(flag, value, tmp_path_factory):
     from apps.experiment import main as experiment
 

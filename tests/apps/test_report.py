@@ -113,7 +113,9 @@ def test_paper_figures_beside_ours_and_the_order_check(grid, tmp_path):
     result = ordering(s["quadruped"], "eval/return")
     assert result["methods"] == ["none", "obs", "cl"] and result["holds"] is False
     assert [(p["lower"], p["upper"], p["separated"]) for p in result["pairs"]] == [
-        ("none", "obs", True), ("obs", "cl", False)]  # fmt: skip
+        ("none", "obs", True),
+        ("obs", "cl", False),
+    ]
     # Welch's p from the summaries equals the test on the seeds themselves (the summaries' std has ddof 0)
     s["quadruped"]["none"]["eval/return"]["std"] = 0.5
     result = ordering(s["quadruped"], "eval/return")
@@ -184,8 +186,10 @@ def test_over_training_skips_a_task_without_its_headline_figure_and_a_nan_vanill
     its = np.array([100.0, 200.0])
     easy_only = Run(Path("e"), "quadruped", "cl", 0, {"eval/return_easy": (its, its)})
     assert progress([easy_only]) == {}  # no run of the task logged eval/return: no table, no crash
-    runs = [Run(Path("n"), "quadruped", "none", 0, {"eval/return": (its, np.array([1.0, np.nan]))}),
-            Run(Path("c"), "quadruped", "cl", 0, {"eval/return": (its, its)})]  # fmt: skip
+    runs = [
+        Run(Path("n"), "quadruped", "none", 0, {"eval/return": (its, np.array([1.0, np.nan]))}),
+        Run(Path("c"), "quadruped", "cl", 0, {"eval/return": (its, its)}),
+    ]
     lines = progress_markdown(progress(runs)["quadruped"], "Overall")
     assert lines[-1] == "| cl | 100.000 | 200.000 | – |"  # against a NaN Vanilla: no ratio
 

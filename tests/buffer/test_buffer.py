@@ -192,8 +192,10 @@ def test_kmeans_many_gives_every_request_its_numbers_alone_side_by_side_or_not(s
     graphs = [KMeansGraphs(capture=False) for _ in settings[:3]] + [None]
 
     def requests(seed):
-        return [KMeansRequest(x, k, torch.Generator().manual_seed(seed + i), it, tol, spherical, graphs=gr)
-                for i, ((x, k, it, tol, spherical), gr) in enumerate(zip(settings, graphs, strict=True))]  # fmt: skip
+        return [
+            KMeansRequest(x, k, torch.Generator().manual_seed(seed + i), it, tol, spherical, graphs=gr)
+            for i, ((x, k, it, tol, spherical), gr) in enumerate(zip(settings, graphs, strict=True))
+        ]
 
     for call in range(2):
         side_by_side.clear()
@@ -443,16 +445,18 @@ def test_reward_filter_sums_the_unclipped_terms():
         isb.after_env_step(env, torch.zeros(2, dtype=torch.bool))
     clipped = torch.tensor([[0.1, 0.0]]).expand(T, 2)  # what PPO got: max(sum, 0)
     r = rollout(T, 2)
-    storage = SimpleNamespace(states=r.states, observations=r.obs, rewards=clipped, dones=r.dones, time_outs=r.dones,
-                              num_steps=T)  # fmt: skip
+    storage = SimpleNamespace(
+        states=r.states, observations=r.obs, rewards=clipped, dones=r.dones, time_outs=r.dones, num_steps=T
+    )
     starts = torch.zeros(T, 2, dtype=torch.bool)
     starts[0] = True
     isb.after_rollout(storage, starts)
     v = isb.visited
     assert v.env_id[: v.size].tolist().count(1) == 1  # env 1's first state (nothing accumulated yet) only
     assert v.env_id[: v.size].tolist().count(0) == T
-    np.testing.assert_allclose(v.accumulated_reward[: v.size][v.env_id[: v.size] == 0].numpy(), [0, 0.1, 0.2, 0.3, 0.4],
-                               atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(
+        v.accumulated_reward[: v.size][v.env_id[: v.size] == 0].numpy(), [0, 0.1, 0.2, 0.3, 0.4], atol=1e-6
+    )
     m = isb.metrics()  # what the filter saw (the terms' mean, not the clipped 0.05) and the share it kept
     assert m["buffer/filter_reward"] == pytest.approx(0.025) and m["buffer/filter_kept"] == pytest.approx(0.6)
 

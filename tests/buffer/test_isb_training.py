@@ -46,8 +46,9 @@ def test_cl_run_restarts_about_p_of_episodes_from_isb(tmp_path):
     ppo = drone_ppo()
     hooks = CheckedBuffer(small_buffer("cl"), env, tmp_path, seed=1, gamma=ppo.gamma, lam=ppo.lam)
     ppo.num_steps_per_env = 50
-    runner = OnPolicyRunner(env, ppo, RunnerConfig(iterations=12, eval_every=0, progress=False), tmp_path,
-                            seed=1, hooks=hooks)  # fmt: skip
+    runner = OnPolicyRunner(
+        env, ppo, RunnerConfig(iterations=12, eval_every=0, progress=False), tmp_path, seed=1, hooks=hooks
+    )
     runner.learn()
     assert hooks.checked_dones > 300
     frac = hooks.matched / hooks.checked_dones
@@ -84,8 +85,9 @@ def test_accumulate_mode_grows_the_isb(tmp_path):
     hooks = InitialStateBuffer(small_buffer("random", isb_mode="accumulate", isb_capacity=80), env, None, seed=2,
                                gamma=ppo.gamma, lam=ppo.lam)  # fmt: skip
     ppo.num_steps_per_env = 40
-    runner = OnPolicyRunner(env, ppo, RunnerConfig(iterations=3, eval_every=0, progress=False), tmp_path,
-                            hooks=hooks)  # fmt: skip
+    runner = OnPolicyRunner(
+        env, ppo, RunnerConfig(iterations=3, eval_every=0, progress=False), tmp_path, hooks=hooks
+    )
     runner.learn()
     assert hooks.isb.shape[0] == 80  # 3 x 32 selected, capped at the capacity
 
@@ -125,8 +127,9 @@ def _cl_run(tmp_path, monkeypatch, static: bool, capture_fails: bool = False):
     ppo = drone_ppo()
     ppo.num_steps_per_env = 24
     hooks = InitialStateBuffer(small_buffer("cl"), env, tmp_path, seed=3, gamma=ppo.gamma, lam=ppo.lam)
-    runner = OnPolicyRunner(env, ppo, RunnerConfig(iterations=2, eval_every=0, progress=False), tmp_path,
-                            seed=3, hooks=hooks)  # fmt: skip
+    runner = OnPolicyRunner(
+        env, ppo, RunnerConfig(iterations=2, eval_every=0, progress=False), tmp_path, seed=3, hooks=hooks
+    )
     runner.learn()
     return hooks, read_metrics(tmp_path / "metrics.jsonl")
 
@@ -145,8 +148,9 @@ def test_static_cl_step_trains_the_projection_as_the_eager_step(tmp_path, monkey
     assert eager._cl_step is None
     untrained = InitialStateBuffer(small_buffer("cl"), DroneRacingEnv(DroneEnvConfig(), 16, "circle", "cpu"), None,
                                    seed=3, gamma=0.99, lam=0.95).projection  # fmt: skip
-    for a, b, before in zip(eager.projection.parameters(), static.projection.parameters(), untrained.parameters(),
-                            strict=True):  # fmt: skip
+    for a, b, before in zip(
+        eager.projection.parameters(), static.projection.parameters(), untrained.parameters(), strict=True
+    ):
         assert torch.allclose(a, b, rtol=1e-4, atol=1e-6) and not torch.equal(
             a, before
         )  # 2 x 20 steps moved it

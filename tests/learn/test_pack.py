@@ -349,8 +349,10 @@ def test_blocks_restores_wait_for_the_shared_flush_and_then_equal_restores_at_on
     states = envs[0].capture().flip(0) + 0.01  # other envs' states, moved a little
     mask = torch.tensor([True, False, True, False])
     shared = SharedRestore(envs[0])
-    blocks = {0: (EnvSlice(envs[0], 0, 4, shared), EnvSlice(envs[1], 0, 4)),
-              1: (EnvSlice(envs[0], 4, 8, shared), EnvSlice(envs[1], 4, 8))}  # fmt: skip
+    blocks = {
+        0: (EnvSlice(envs[0], 0, 4, shared), EnvSlice(envs[1], 0, 4)),
+        1: (EnvSlice(envs[0], 4, 8, shared), EnvSlice(envs[1], 4, 8)),
+    }
     before = envs[0].capture()
     for k, (deferred, at_once) in blocks.items():
         rows = slice(4 * k, 4 * k + 4)
@@ -377,7 +379,7 @@ def test_a_quadruped_packs_rollout_changes_nothing_on_the_host(tmp_path):
     restarts (written into the shared restore, one masked FK and solver reset of the batched model per step
     that restored; 10-step episodes, so that some end) it changes no host-side state of the pack or its runs
     over 3 iterations."""
-    flags = [*QUAD_FLAGS, "--ppo.num-steps-per-env", "24", "--env.episode-length-s", "0.2"]  # fmt: skip
+    flags = [*QUAD_FLAGS, "--ppo.num-steps-per-env", "24", "--env.episode-length-s", "0.2"]
     pack = _pack("quadruped", tmp_path, ["none_s0", "random_s1"], flags, iterations=3)
     assert len(pack.packed) == 1 and pack.unpacked == [
         pack.runners[0]

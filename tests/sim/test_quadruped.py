@@ -173,8 +173,9 @@ def test_an_env_block_has_its_batched_envs_capabilities_on_any_python(env):
     assert reward_term_names(block) == K.REWARD_TERMS
     isb = InitialStateBuffer(BufferConfig(buffer="random"), block, gamma=0.99, lam=0.95)
     assert isb._roll.unclipped is not None and isb._roll.unclipped.shape[1] == 2  # the filter sums the terms
-    bare = SimpleNamespace(num_envs=4, num_obs=3, num_actions=2, state_dim=5, max_episode_length=10, device="cpu",
-                           policy_dt=0.02)  # fmt: skip
+    bare = SimpleNamespace(
+        num_envs=4, num_obs=3, num_actions=2, state_dim=5, max_episode_length=10, device="cpu", policy_dt=0.02
+    )
     assert (
         not P.supports(EnvSlice(bare, 0, 2), P.RewardTerms) and reward_term_names(EnvSlice(bare, 0, 2)) == ()
     )

@@ -56,8 +56,9 @@ def test_stairs_have_the_parametrised_step_height(terrain):
     np.testing.assert_allclose(
         steps, -round(step / 0.005) * 0.005, atol=1e-6
     )  # stairs up: the centre is lowest
-    assert down[40] > down[0] and np.allclose(np.diff(down[:40])[np.abs(np.diff(down[:40])) > 1e-6],
-                                              round(step / 0.005) * 0.005, atol=1e-6)  # fmt: skip
+    assert down[40] > down[0] and np.allclose(
+        np.diff(down[:40])[np.abs(np.diff(down[:40])) > 1e-6], round(step / 0.005) * 0.005, atol=1e-6
+    )
     treads = np.diff(np.flatnonzero(np.abs(rise) > 1e-6))
     assert set(treads.tolist()) == {3}  # 0.31 m treads on the 0.1 m grid
 

@@ -232,8 +232,9 @@ def test_grid_stop_ends_a_detached_grid_at_a_checkpoint_and_ferries_it(tmp_path)
     assert plain.returncode == 1 and "GRID_STOP=1 stops a detached grid" in plain.stdout
 
 
-@pytest.mark.parametrize("selection", [{"GRID_METHODS": "none random", "GRID_SEEDS": "1"},
-                                       {"GRID_RUNS": "random_s1 none_s1"}])  # fmt: skip
+@pytest.mark.parametrize(
+    "selection", [{"GRID_METHODS": "none random", "GRID_SEEDS": "1"}, {"GRID_RUNS": "random_s1 none_s1"}]
+)
 def test_gpu_grid_script_brings_back_every_runs_metrics(tmp_path, selection):
     """tools/gpu/gpu_grid.sh (the device's grid call) on the CPU, its runs as methods x seeds or named: the runs
     train, and grid_runs.tgz holds each run's config.json and metrics.jsonl, what apps.report reads."""

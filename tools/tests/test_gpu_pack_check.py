@@ -27,20 +27,26 @@ def _grid(root: Path, runs: dict[str, list[dict]]) -> Path:
 def test_same_runs_leaves_out_wall_clock_figures_and_names_what_differs(tmp_path):
     line = {"iteration": 1, "loss/kl": 0.01, "time/update_s": 0.5, "buffer/select_s": 0.1}
     a = _grid(tmp_path / "a", {"none_s0": [line, {**line, "iteration": 2}], "cl_s2": [line]})
-    b = _grid(tmp_path / "b", {"none_s0": [{**line, "time/update_s": 9.0}, {**line, "iteration": 2}],
-                               "cl_s2": [line]})  # fmt: skip
+    b = _grid(
+        tmp_path / "b",
+        {"none_s0": [{**line, "time/update_s": 9.0}, {**line, "iteration": 2}], "cl_s2": [line]},
+    )
     assert same_runs.compare(a, b) == {"cl_s2": "same", "none_s0": "same"}
     assert same_runs.main([str(a), str(b)]) == 0
     c = _grid(tmp_path / "c", {"none_s0": [line, {**line, "iteration": 2, "loss/kl": 0.02}]})
-    assert same_runs.compare(a, c) == {"cl_s2": f"missing in {c}",
-                                       "none_s0": "differs from iteration 2 in loss/kl"}  # fmt: skip
+    assert same_runs.compare(a, c) == {
+        "cl_s2": f"missing in {c}",
+        "none_s0": "differs from iteration 2 in loss/kl",
+    }
     assert same_runs.main([str(a), str(c)]) == 1
     assert same_runs.main([str(tmp_path / "none"), str(b)]) == 1  # no runs at all is no agreement
 
 
 def _pack_check(tmp_path: Path, **extra: str) -> subprocess.CompletedProcess:
-    flags = ("--track circle --num-envs 8 --ppo.num-steps-per-env 20 --eval-every 0 --isb-size 16 --num-clusters 4 "
-             "--visited-capacity 500 --cl-num-segments 8 --cl-min-len 4")  # fmt: skip
+    flags = (
+        "--track circle --num-envs 8 --ppo.num-steps-per-env 20 --eval-every 0 --isb-size 16 --num-clusters 4 "
+        "--visited-capacity 500 --cl-num-segments 8 --cl-min-len 4"
+    )
     env = {**os.environ, "OUT": str(tmp_path / "out"), "PACK_CHECK_DEVICE": "cpu", "PACK_CHECK_ITERATIONS": "3",
            "PACK_CHECK_ARGS": flags, "PACK_CHECK_WORK": str(tmp_path / "work"),
            "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",

@@ -48,8 +48,9 @@ def test_a_grids_policies_come_back_small_and_play_but_do_not_resume(run_dir, tm
     out = capsys.readouterr().out
     assert "cl_s1 left out" in out and "policies: 1 runs (none_s0)" in out
     with tarfile.open(tmp_path / "policies.tgz") as tar:
-        assert sorted(tar.getnames()) == [f"none_s0/{n}" for n in ("POLICY_ONLY", "checkpoint.pt", "config.json",
-                                                                  "metrics.jsonl")]  # fmt: skip
+        assert sorted(tar.getnames()) == [
+            f"none_s0/{n}" for n in ("POLICY_ONLY", "checkpoint.pt", "config.json", "metrics.jsonl")
+        ]
         tar.extractall(tmp_path / "back", filter="data")
     back = tmp_path / "back" / "none_s0"
     full, slim = load_checkpoint(run_dir / "checkpoint.pt"), load_checkpoint(back / "checkpoint.pt")
