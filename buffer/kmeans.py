@@ -43,6 +43,11 @@ def _sq_dists(x: torch.Tensor, c: torch.Tensor, x_sq: torch.Tensor) -> torch.Ten
 CHECK_EVERY = 5
 """Lloyd iterations between two convergence tests (each test reads the device once)."""
 
+SUMS = ("sorted", "onehot")
+"""How a Lloyd step sums each cluster's points, the same bits on every call either way: ``sorted`` (CUDA's
+``index_put_(accumulate=True)``, which sorts the labels; the CPU's row-order ``index_add_``) or ``onehot`` (a
+(K, M) one-hot matrix times the points: one GEMM, no sort; other rounding than ``sorted``)."""
+
 SEEDINGS = ("kmeans++", "random")
 """k-means++ (scikit-learn's greedy variant, ours by default) or k distinct points drawn uniformly (the authors'
 ``fast_pytorch_kmeans`` with its random init)."""
@@ -97,21 +102,30 @@ def kmeans(
     n_init: int = 1,
     graphs: KMeansGraphs | None = None,
     seeding: str = "kmeans++",
+    sums: str = "sorted",
 ) -> KMeansResult:
     """Cluster the rows of ``x`` (M, D) into ``k`` groups; the best (lowest inertia) of ``n_init`` seedings
-    (``SEEDINGS``).
+    (``SEEDINGS``); the clusters' sums as ``sums`` says (``SUMS``).
 
     Stops when the centres move less than ``tol`` (relative to the data's mean variance, like scikit-learn) or
     after ``max_iter`` Lloyd iterations. An empty cluster is re-seeded at the point farthest from its centre.
     With ``graphs`` the seeding and the Lloyd iterations run through it (the same steps; CUDA graphs where it
     captures)."""
-    x = _checked_points(x, k, seeding, spherical)
-    runs = [_lloyd(_start(x, k, generator, tol, seeding), max_iter, spherical, graphs) for _ in range(n_init)]
+    x = _checked_points(x, k, seeding, spherical, sums)
+    runs = [
+        _lloyd(_start(x, k, generator, tol, seeding, sums), max_iter, spherical, graphs)
+        for _ in range(n_init)
+    ]
     return min(runs, key=lambda r: r.inertia)
 
 
-def _checked_points(x: torch.Tensor, k: int, seeding: str, spherical: bool) -> torch.Tensor:
-    """The points as float32 (unit norm if spherical); a one-line ValueError for a bad k, seeding or point."""
+def _checked_points(
+    x: torch.Tensor, k: int, seeding: str, spherical: bool, sums: str = "sorted"
+) -> torch.Tensor:
+    """The points as float32 (unit norm if spherical); a one-line ValueError for a bad k, seeding, sums or
+    point."""
+    if sums not in SUMS:
+        raise ValueError(f"k-means: sums must be one of {', '.join(SUMS)}, got {sums!r}")
     if not 1 <= k <= x.shape[0]:
         raise ValueError(f"k-means: need 1 <= k <= number of points, got k={k}, points={x.shape[0]}")
     if seeding not in SEEDINGS:
@@ -125,17 +139,21 @@ def _checked_points(x: torch.Tensor, k: int, seeding: str, spherical: bool) -> t
 @dataclass
 class _Start:
     """What one seeding-and-Lloyd run needs beside its problem: the points, their squared norms, the absolute
-    tolerance and ``seeding_draws``' draws."""
+    tolerance, ``seeding_draws``' draws and how the Lloyd steps sum the clusters (``SUMS``)."""
 
     x: torch.Tensor
     x_sq: torch.Tensor
     tol_abs: float
     u: torch.Tensor
+    sums: str = "sorted"
 
 
-def _start(x: torch.Tensor, k: int, generator: torch.Generator, tol: float, seeding: str) -> _Start:
+def _start(
+    x: torch.Tensor, k: int, generator: torch.Generator, tol: float, seeding: str, sums: str = "sorted"
+) -> _Start:
     tol_abs = tol * x.var(0).mean().item() if x.shape[0] > 1 else 0.0
-    return _Start(x, (x * x).sum(1), tol_abs, seeding_draws(k, generator, x.device, x.shape[0], seeding))
+    u = seeding_draws(k, generator, x.device, x.shape[0], seeding)
+    return _Start(x, (x * x).sum(1), tol_abs, u, sums)
 
 
 def _result(start: _Start, centers: torch.Tensor, iterations: int) -> KMeansResult:
@@ -151,7 +169,8 @@ def _lloyd(start: _Start, max_iter: int, spherical: bool, graphs: KMeansGraphs |
         centers, it = graphs.fit(start, max_iter, spherical)
     else:  # the same steps on buffers of this call's own
         x = start.x
-        centers, it = _fit(_Problem(x.shape[0], x.shape[1], start.u, spherical, x.device), start, max_iter)
+        problem = _Problem(x.shape[0], x.shape[1], start.u, spherical, x.device, start.sums)
+        centers, it = _fit(problem, start, max_iter)
     return _result(start, centers, it)
 
 
@@ -170,10 +189,11 @@ class KMeansRequest:
     n_init: int = 1
     graphs: KMeansGraphs | None = None
     seeding: str = "kmeans++"
+    sums: str = "sorted"
 
     def run(self) -> KMeansResult:
         return kmeans(self.x, self.k, self.generator, self.max_iter, self.tol, self.spherical, self.n_init,
-                      self.graphs, self.seeding)  # fmt: skip
+                      self.graphs, self.seeding, self.sums)  # fmt: skip
 
     @staticmethod
     def run_many(requests: list[KMeansRequest]) -> list[KMeansResult]:
@@ -194,12 +214,13 @@ def kmeans_many(requests: list[KMeansRequest]) -> list[KMeansResult]:
         if r.graphs is None or r.n_init != 1:
             out[i] = r.run()
             continue
-        start = _start(_checked_points(r.x, r.k, r.seeding, r.spherical), r.k, r.generator, r.tol, r.seeding)
-        if r.graphs.ready(start.x, start.u, r.spherical):
+        x = _checked_points(r.x, r.k, r.seeding, r.spherical, r.sums)
+        start = _start(x, r.k, r.generator, r.tol, r.seeding, r.sums)
+        if r.graphs.ready(start, r.spherical):
             side.append((i, r, start))
         else:
             out[i] = _lloyd(start, r.max_iter, r.spherical, r.graphs)
-    problems = [r.graphs._problem_for(start.x, start.u, r.spherical) for _, r, start in side]
+    problems = [r.graphs._problem_for(start, r.spherical) for _, r, start in side]
     streams = [r.graphs.stream(start.x.device) for _, r, start in side]
     fits = _fit_side_by_side(
         problems, [start for *_, start in side], [r.max_iter for _, r, _ in side], streams
@@ -255,20 +276,24 @@ def _fit_side_by_side(
         centers = problem.centers.clone()
         if not converged[j]:  # the rest of max_iter, past the last test (eager, as kmeans runs them)
             for _ in range(max_iters[j] - its[j]):
-                centers, _ = lloyd_step(problem.x, problem.x_sq, centers, problem.spherical)
+                centers, _ = lloyd_step(problem.x, problem.x_sq, centers, problem.spherical, problem.sums)
             its[j] = max_iters[j]
         out.append((centers, its[j]))
     return out
 
 
-def cluster_sums(labels: torch.Tensor, values: torch.Tensor, k: int) -> torch.Tensor:
+def cluster_sums(labels: torch.Tensor, values: torch.Tensor, k: int, sums: str = "sorted") -> torch.Tensor:
     """(k, D) sums of the rows of ``values`` (M, D) per label in [0, k), the same bits on every call.
 
     CUDA's ``index_add_`` adds with atomics in whatever order its threads arrive, so two runs (or a graph's replay
     and the eager steps) could end with other centres and pick other ISB states; CUDA's
     ``index_put_(accumulate=True)`` sorts the labels and adds each cluster's rows in order. On the CPU
     ``index_add_`` already adds in row order, where ``index_put_`` may not. (No ``bincount``: it sizes its
-    output from the data, a host sync on CUDA.)"""
+    output from the data, a host sync on CUDA.) ``sums="onehot"``: a (K, M) one-hot matrix times ``values``, one
+    GEMM and no sort (``SUMS``)."""
+    if sums == "onehot":
+        onehot = labels[None, :] == torch.arange(k, device=labels.device)[:, None]
+        return onehot.to(values.dtype) @ values
     out = values.new_zeros(k, values.shape[1])
     if values.is_cuda:
         return out.index_put_((labels,), values, accumulate=True)
@@ -282,15 +307,16 @@ def cluster_counts(labels: torch.Tensor, k: int) -> torch.Tensor:
 
 
 def lloyd_step(
-    x: torch.Tensor, x_sq: torch.Tensor, centers: torch.Tensor, spherical: bool
+    x: torch.Tensor, x_sq: torch.Tensor, centers: torch.Tensor, spherical: bool, sums: str = "sorted"
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One Lloyd iteration: (new centres (K, D), their squared shift summed over the centres), no host sync."""
+    """One Lloyd iteration: (new centres (K, D), their squared shift summed over the centres), no host sync;
+    ``sums`` as ``cluster_sums`` takes it."""
     k = centers.shape[0]
     d2 = _sq_dists(x, centers, x_sq)
     labels = d2.argmin(1)
-    sums = cluster_sums(labels, x, k)
+    totals = cluster_sums(labels, x, k, sums)
     counts = cluster_counts(labels, k).to(x.dtype)
-    new = sums / counts.clamp_min(1.0)[:, None]
+    new = totals / counts.clamp_min(1.0)[:, None]
     # empty clusters take the points farthest from their centres (vectorised: no host sync)
     empty = counts == 0
     far = d2.gather(1, labels[:, None]).squeeze(1).topk(min(k, x.shape[0])).indices
@@ -307,14 +333,16 @@ class _Problem:
     out). ``record`` captures each step as a CUDA graph; until then (and on the CPU) ``seed`` / ``iterate`` run
     them eagerly."""
 
-    def __init__(self, m: int, d: int, u: torch.Tensor, spherical: bool, device: torch.device):
+    def __init__(
+        self, m: int, d: int, u: torch.Tensor, spherical: bool, device: torch.device, sums: str = "sorted"
+    ):
         f32 = {"dtype": torch.float32, "device": device}  # kmeans clusters float32 points
         self.x = torch.empty(m, d, **f32)
         self.u = torch.empty(u.shape, dtype=u.dtype, device=device)
         self.x_sq = torch.empty(m, **f32)
         self.centers = torch.empty(u.shape[0], d, **f32)
         self.shift = torch.empty((), **f32)
-        self.spherical = spherical
+        self.spherical, self.sums = spherical, sums
         self.graphs: tuple[torch.cuda.CUDAGraph, torch.cuda.CUDAGraph] | None = None
         self.checked = False
         """Whether a replay of ``graphs`` was compared with the eager steps (``KMeansGraphs.fit``)."""
@@ -326,7 +354,7 @@ class _Problem:
     def _iterate(self) -> None:
         centers = self.centers
         for _ in range(CHECK_EVERY):
-            centers, shift = lloyd_step(self.x, self.x_sq, centers, self.spherical)
+            centers, shift = lloyd_step(self.x, self.x_sq, centers, self.spherical, self.sums)
         self.centers.copy_(centers)
         self.shift.copy_(shift)
 
@@ -385,21 +413,22 @@ class KMeansGraphs:
         return self._stream
 
     @staticmethod
-    def _key_of(x: torch.Tensor, u: torch.Tensor, spherical: bool) -> tuple:
-        return (*x.shape, *u.shape, u.dtype, spherical, x.device)
+    def _key_of(start: _Start, spherical: bool) -> tuple:
+        return (*start.x.shape, *start.u.shape, start.u.dtype, spherical, start.sums, start.x.device)
 
-    def ready(self, x: torch.Tensor, u: torch.Tensor, spherical: bool) -> bool:
+    def ready(self, start: _Start, spherical: bool) -> bool:
         """Whether a fit of this problem would replay checked graphs (with capture off: run the steps of a problem
         seen before), with nothing to record or check first: what ``kmeans_many`` runs side by side."""
-        if self.failed is not None or self._problem is None or self._key_of(x, u, spherical) != self._key:
+        if self.failed is not None or self._problem is None or self._key_of(start, spherical) != self._key:
             return False
         return not self.capture or (self._problem.graphs is not None and self._problem.checked)
 
-    def _problem_for(self, x: torch.Tensor, u: torch.Tensor, spherical: bool) -> _Problem:
-        key = self._key_of(x, u, spherical)
+    def _problem_for(self, start: _Start, spherical: bool) -> _Problem:
+        x, u = start.x, start.u
+        key = self._key_of(start, spherical)
         if key != self._key:
             self._key, self._seen = key, 0
-            self._problem = _Problem(x.shape[0], x.shape[1], u, spherical, x.device)
+            self._problem = _Problem(x.shape[0], x.shape[1], u, spherical, x.device, start.sums)
         self._seen += 1
         problem = self._problem
         if self.capture and self.failed is None and problem.graphs is None and self._seen >= 2:
@@ -424,7 +453,7 @@ class KMeansGraphs:
         """Seed from ``start.u``, then Lloyd iterations as ``kmeans`` runs them: (centres, iterations run). The
         first fit replayed from new graphs is checked once against the same steps run eagerly; a replay that
         disagrees ends the graphs (with a note) and the eager result is used."""
-        problem = self._problem_for(start.x, start.u, spherical)
+        problem = self._problem_for(start, spherical)
         centers, it = _fit(problem, start, max_iter)
         if problem.graphs is not None and not problem.checked:
             graphs, problem.graphs = problem.graphs, None

@@ -260,3 +260,22 @@ def test_bench_buffer_times_each_strategy_and_profiles_the_cl_buffer(tmp_path):
         and cl["profile/update_ms"] > cl["profile/hooks/after_grad_step_ms"]
     )
     assert (prof / "trace_none.json.gz").stat().st_size > 0
+
+
+def test_bench_kmeans_times_each_way_of_summing_and_checks_its_bits(tmp_path, capsys):
+    """The torch-only k-means bench: a row per dimension and way of summing, with its time, seeding time, Lloyd
+    iterations and whether the same clustering twice gave the same bits; bad sizes are one-line errors."""
+    from apps.bench.kmeans import main
+
+    out = tmp_path / "kmeans.json"
+    main(
+        ["--device", "cpu", "--points", "600", "--k", "6", "--dims", "8", "--repeats", "2", "--out", str(out)]
+    )
+    rows = json.loads(out.read_text())["results"]
+    assert [(r["dim"], r["sums"]) for r in rows] == [(8, "sorted"), (8, "onehot")]
+    assert all(
+        r["same_bits"] and r["lloyd_iterations"] >= 1 and 0 < r["seeding_ms"] < r["select_ms"] for r in rows
+    )
+    assert "same bits twice: True" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["--device", "cpu", "--points", "4", "--k", "6"])

@@ -276,6 +276,24 @@ def test_cluster_sums_add_each_clusters_rows():
     assert torch.equal(got, want) and not got[5:].any()
 
 
+def test_onehot_sums_are_the_sorted_sums_to_rounding_and_cluster_alike():
+    """``sums="onehot"`` (one GEMM instead of a sort) adds the same rows per label, in another order; a
+    clustering with it finds the same groups on well-separated data; an unknown way is a one-line error."""
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(2000, 7, generator=g)
+    labels = torch.randint(5, (2000,), generator=g)
+    onehot = cluster_sums(labels, x, 7, "onehot")
+    torch.testing.assert_close(onehot, cluster_sums(labels, x, 7), rtol=1e-5, atol=1e-4)
+    assert not onehot[5:].any()
+    centres = torch.tensor([[5.0, 0.0], [0.0, 5.0], [-5.0, -5.0]])
+    points = centres[torch.arange(300) % 3] + 0.3 * torch.randn(300, 2, generator=g)
+    runs = [kmeans(points, 3, torch.Generator().manual_seed(0), sums=sums) for sums in ("sorted", "onehot")]
+    assert torch.equal(runs[0].labels, runs[1].labels)
+    torch.testing.assert_close(runs[0].centers, runs[1].centers)
+    with pytest.raises(ValueError, match="sums must be one of sorted, onehot"):
+        kmeans(points, 3, torch.Generator(), sums="atomic")
+
+
 def test_cluster_counts_count_each_labels_members():
     """What a Lloyd step divides the sums by: members per label, zero for a label nobody has."""
     labels = torch.tensor([2, 0, 2, 2, 4, 0])
