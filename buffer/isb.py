@@ -18,7 +18,7 @@ import torch
 
 from buffer.cl_step import CLStep, padded_length
 from buffer.contrastive import Projection, Segments, contrastive_loss, draw_segments, mine, value_improvement
-from buffer.kmeans import SEEDINGS, KMeansGraphs, KMeansRequest, KMeansResult, cluster_counts
+from buffer.kmeans import SEEDINGS, SUMS, KMeansGraphs, KMeansRequest, KMeansResult, cluster_counts
 from buffer.restarts import Restarts
 from buffer.strategies import CLUSTERING, SelectionContext, Strategy, select_steps
 from buffer.visited import RolloutVisits, VisitedStates, VisitFilter
@@ -66,6 +66,10 @@ class BufferConfig:
     kmeans_seeding: Literal["kmeans++", "random"] = "kmeans++"
     """How the k-means picks its first centres: k-means++ (ours) or K distinct states of the sample drawn
     uniformly (the authors' code); ``buffer.kmeans.SEEDINGS``."""
+    kmeans_sums: Literal["sorted", "onehot"] = "sorted"
+    """How a Lloyd step sums each cluster's states (``buffer.kmeans.SUMS``): sorted (the default; fastest on the
+    CPU) or onehot (one GEMM: 1.6x faster a selection on an H100, docs/BENCHMARKS.md; other rounding, so other
+    picks than sorted's). Both repeat bit for bit."""
     kmeans_graph: bool = True
     """On CUDA, replay the k-means' seeding and Lloyd iterations from CUDA graphs once V is full (the clustering
     is launch-bound at these sizes; ``buffer.kmeans.KMeansGraphs``); a pack then runs its runs' clusterings side
@@ -133,6 +137,8 @@ def validate_buffer(cfg: BufferConfig) -> None:
         )
     if cfg.kmeans_seeding not in SEEDINGS:
         raise ValueError(f"kmeans_seeding must be one of {', '.join(SEEDINGS)}, got {cfg.kmeans_seeding!r}")
+    if cfg.kmeans_sums not in SUMS:
+        raise ValueError(f"kmeans_sums must be one of {', '.join(SUMS)}, got {cfg.kmeans_sums!r}")
     if cfg.isb_mode == "accumulate" and cfg.isb_capacity < cfg.isb_size:
         raise ValueError("isb_capacity must be >= isb_size in accumulate mode")
     lo, hi = cfg.terminal_window
@@ -154,7 +160,8 @@ def selection_context(
     fields = {"terminal_candidates": None, "values": None, "embed": None, **lazy}
     return SelectionContext(obs=obs, num_clusters=cfg.num_clusters, kmeans_iters=cfg.kmeans_iters,
                             kmeans_tol=cfg.kmeans_tol, kmeans_max_points=cfg.kmeans_max_points,
-                            kmeans_seeding=cfg.kmeans_seeding, generator=generator, **fields)  # fmt: skip
+                            kmeans_seeding=cfg.kmeans_seeding, kmeans_sums=cfg.kmeans_sums, generator=generator,
+                            **fields)  # fmt: skip
 
 
 class _Rollout:

@@ -38,6 +38,8 @@ class SelectionContext:
     generator: torch.Generator
     kmeans_seeding: str = "kmeans++"
     """``buffer.kmeans.SEEDINGS``: how the clustering strategies' k-means seeds."""
+    kmeans_sums: str = "sorted"
+    """``buffer.kmeans.SUMS``: how their Lloyd steps sum the clusters."""
     kmeans_graphs: KMeansGraphs | None = None
     """The k-means' CUDA graphs (None: eager)."""
     centers: torch.Tensor | None = None
@@ -62,7 +64,7 @@ def _cluster_select(
         sub = torch.randperm(x.shape[0], generator=ctx.generator)[: ctx.kmeans_max_points].to(x.device)
         fit_on = x[sub]
     res = yield KMeansRequest(fit_on, k, ctx.generator, ctx.kmeans_iters, ctx.kmeans_tol, spherical=True,
-                              graphs=ctx.kmeans_graphs, seeding=ctx.kmeans_seeding)  # fmt: skip
+                              graphs=ctx.kmeans_graphs, seeding=ctx.kmeans_seeding, sums=ctx.kmeans_sums)  # fmt: skip
     ctx.centers, ctx.kmeans_iterations = res.centers, res.iterations
     per = max(1, n // k)
     idx = nearest_to_centers(x, res.centers, per, spherical=True)

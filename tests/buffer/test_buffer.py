@@ -540,3 +540,26 @@ def test_non_finite_states_never_enter_v_and_kmeans_rejects_them():
     x[3, 1] = float("nan")
     with pytest.raises(ValueError, match="NaN or infinite"):
         kmeans(x, 2, torch.Generator().manual_seed(0))
+
+
+def test_the_buffers_kmeans_sums_setting_reaches_the_clustering(monkeypatch):
+    """``--kmeans-sums onehot`` is what the Obs-Buffer's k-means is asked for (``selection_context`` into the
+    request), and an unknown value is refused with the other settings."""
+    import buffer.kmeans as km
+    from buffer.isb import BufferConfig, selection_context, validate_buffer
+    from buffer.strategies import select
+
+    asked = []
+    real = km.kmeans
+
+    def spy(*args, **kwargs):
+        asked.append(args[9] if len(args) > 9 else kwargs.get("sums"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(km, "kmeans", spy)
+    cfg = BufferConfig(buffer="obs", num_clusters=4, isb_size=8, kmeans_sums="onehot")
+    obs = torch.randn(64, 5, generator=torch.Generator().manual_seed(0))
+    select("obs", selection_context(cfg, obs, torch.Generator().manual_seed(1)), 8)
+    assert asked == ["onehot"]
+    with pytest.raises(ValueError, match="kmeans_sums must be one of sorted, onehot"):
+        validate_buffer(BufferConfig(buffer="obs", kmeans_sums="atomic"))
