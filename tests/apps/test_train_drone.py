@@ -10,6 +10,7 @@ from apps.train_drone import DRONE, DroneTrainConfig, drone_ppo, run_drone
 from learn.io import read_metrics
 
 
+@pytest.mark.slow  # 50 s of training on the circle track
 def test_training_on_circle_track_raises_return(tmp_path):
     ppo = drone_ppo()
     ppo.num_steps_per_env = 100

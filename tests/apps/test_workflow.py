@@ -98,6 +98,7 @@ def test_non_finite_state_is_reset_counted_and_kept_from_the_update(tmp_path):
     runner.ppo.update(runner.storage)  # runs: the loss is finite
 
 
+@pytest.mark.slow  # a training process killed and resumed
 def test_sigkill_then_resume_loses_at_most_one_interval(tmp_path):
     out = tmp_path / "killed"
     args = [sys.executable, "-m", "apps.train_drone", "--device", "cpu", "--track", "circle", "--num-envs", "16",
@@ -123,6 +124,7 @@ def test_sigkill_then_resume_loses_at_most_one_interval(tmp_path):
     assert [json.loads(line)["iteration"] for line in lines] == list(range(1, 13))
 
 
+@pytest.mark.slow  # a training process stopped and resumed
 def test_sigterm_stops_after_the_iteration_with_a_checkpoint_and_the_resume_repeats_nothing(tmp_path):
     """SIGTERM (a grid's time limit, a preemption) mid-run: the run ends the iteration in progress, checkpoints it
     although no periodic checkpoint is due, and exits 143; the resume then continues from the last logged

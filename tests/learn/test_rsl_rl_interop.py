@@ -3,6 +3,7 @@
 import contextlib
 import io
 
+import pytest
 import torch
 
 from apps.bench.ppo import EpisodeReturns
@@ -26,6 +27,7 @@ def test_adapter_follows_rsl_rl_contract():
     assert (vec.episode_length_buf == 0).all()
 
 
+@pytest.mark.slow  # rsl-rl-lib's runner trains a few iterations
 def test_rsl_rl_runner_trains_our_env():
     from rsl_rl.runners import OnPolicyRunner
 
