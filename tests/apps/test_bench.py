@@ -21,8 +21,9 @@ def test_bench_quadruped_writes_json(tmp_path):
     assert res["device"] == "cpu" and row["num_envs"] == 4
     for key in ("physics", "env_step", "rollout", "iteration"):
         assert row[key] > 0
-    assert row["physics"] >= row["iteration"]  # a training iteration does the physics and more
+    # the ratios are the measured figures' (their values are timings: benchmarks judge them, not tests)
     assert row["env_step_over_physics"] == row["physics"] / row["env_step"]
+    assert row["iteration_over_physics"] == row["physics"] / row["iteration"]
     # the profiled iteration: every phase seen, the env steps (4 of them) inside the rollout's time
     from apps.bench.profiling import PHASES
 
