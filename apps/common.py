@@ -24,6 +24,7 @@ from learn.runner import (
 )
 from learn.stop import INTERRUPTED_EXIT_CODE
 from sim.protocol import resolve_device
+from tasks import read_run_config
 from tasks.base import Task
 
 
@@ -165,10 +166,7 @@ def check_same_run(cfg: Any) -> None:
     run's config.json: a resume continues the run, it cannot change its task, env, network or buffer."""
     import json
 
-    try:
-        saved = json.loads((cfg.resume / "config.json").read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"cannot read {cfg.resume / 'config.json'}: {e}") from None
+    saved = read_run_config(cfg.resume)
     now = json.loads(json.dumps(to_dict(cfg), default=str))
     for key in RUN_IDENTITY:
         path = key.split(".")

@@ -292,12 +292,16 @@ def cluster_sums(labels: torch.Tensor, values: torch.Tensor, k: int, sums: str =
     output from the data, a host sync on CUDA.) ``sums="onehot"``: a (K, M) one-hot matrix times ``values``, one
     GEMM and no sort (``SUMS``)."""
     if sums == "onehot":
-        onehot = labels[None, :] == torch.arange(k, device=labels.device)[:, None]
-        return onehot.to(values.dtype) @ values
+        return _onehot(labels, k).to(values.dtype) @ values
     out = values.new_zeros(k, values.shape[1])
     if values.is_cuda:
         return out.index_put_((labels,), values, accumulate=True)
     return out.index_add_(0, labels, values)
+
+
+def _onehot(labels: torch.Tensor, k: int) -> torch.Tensor:
+    """(k, M) bool: row j marks the points labelled j."""
+    return labels[None, :] == torch.arange(k, device=labels.device)[:, None]
 
 
 def cluster_counts(labels: torch.Tensor, k: int) -> torch.Tensor:
@@ -314,8 +318,11 @@ def lloyd_step(
     k = centers.shape[0]
     d2 = _sq_dists(x, centers, x_sq)
     labels = d2.argmin(1)
-    totals = cluster_sums(labels, x, k, sums)
-    counts = cluster_counts(labels, k).to(x.dtype)
+    if sums == "onehot":  # one one-hot matrix gives the GEMM's sums and, exactly, the counts
+        onehot = _onehot(labels, k).to(x.dtype)
+        totals, counts = onehot @ x, onehot.sum(1)
+    else:
+        totals, counts = cluster_sums(labels, x, k), cluster_counts(labels, k).to(x.dtype)
     new = totals / counts.clamp_min(1.0)[:, None]
     # empty clusters take the points farthest from their centres (vectorised: no host sync)
     empty = counts == 0

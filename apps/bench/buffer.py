@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from sklearn.cluster import KMeans
 
+from apps.bench.kmeans import timed
 from apps.bench.profiling import profile_iteration
 from apps.common import resolve_run, start_runner
 from apps.train_drone import DRONE, DroneTrainConfig, drone_buffer, drone_ppo
@@ -64,16 +65,6 @@ class BenchBufferConfig:
     out: Path | None = None
 
 
-def _timed(fn, device: str) -> tuple[float, object]:
-    """(seconds until the device has done ``fn()``'s work, from an idle device; its result)."""
-    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
-    sync()
-    t0 = time.perf_counter()
-    res = fn()
-    sync()
-    return time.perf_counter() - t0, res
-
-
 def bench_kmeans(cfg: BenchBufferConfig, device: str) -> dict[str, float]:
     g = torch.Generator().manual_seed(0)
     x = torch.randn(cfg.kmeans_points, cfg.kmeans_dim, generator=g).to(device)
@@ -83,7 +74,7 @@ def bench_kmeans(cfg: BenchBufferConfig, device: str) -> dict[str, float]:
         kmeans(x, cfg.kmeans_k, g, max_iter=cfg.kmeans_iters, tol=0.0, graphs=graphs)  # warm-up (and capture)
         times = []
         for _ in range(5):
-            dt, res = _timed(
+            dt, res = timed(
                 lambda: kmeans(x, cfg.kmeans_k, g, max_iter=cfg.kmeans_iters, tol=0.0, graphs=graphs), device
             )
             times.append(dt)
@@ -133,8 +124,8 @@ def bench_kmeans_many(cfg: BenchBufferConfig, device: str) -> dict[str, float | 
         kmeans_many(requests(round_))
     serial, side, same = [], [], True
     for round_ in range(3, 8):
-        t_serial, want = _timed(lambda r=round_: [q.run() for q in requests(r)], device)
-        t_side, got = _timed(lambda r=round_: kmeans_many(requests(r)), device)
+        t_serial, want = timed(lambda r=round_: [q.run() for q in requests(r)], device)
+        t_side, got = timed(lambda r=round_: kmeans_many(requests(r)), device)
         serial.append(t_serial)
         side.append(t_side)
         same &= all(

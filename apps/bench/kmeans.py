@@ -33,7 +33,8 @@ def blobs(m: int, d: int, k: int, seed: int, device: str, spread: float = 4.0) -
 
 
 def timed(fn, device: str) -> tuple[float, object]:
-    """(seconds, result) of ``fn()``, the device's queue drained before and after."""
+    """(seconds until the device has done ``fn()``'s work, from an idle device; its result). The benches' timer
+    (``apps.bench.buffer`` too); torch only."""
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     sync()
     t0 = time.perf_counter()

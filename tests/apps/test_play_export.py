@@ -8,18 +8,13 @@ import torch
 from apps.export import main as export_main
 from apps.play import load_policy
 from apps.play import main as play_main
-from apps.train_drone import DroneTrainConfig, drone_ppo, run_drone
 from learn.export import DeployedActor
+from tests.tiny_runs import trained_drone_run
 
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("run")
-    ppo = drone_ppo()
-    ppo.num_steps_per_env = 30
-    run_drone(DroneTrainConfig(device="cpu", num_envs=16, iterations=2, track="circle", out=out, eval_every=0,
-                               progress=False, ppo=ppo))  # fmt: skip
-    return out
+    return trained_drone_run(tmp_path_factory.mktemp("run"))
 
 
 def test_export_matches_torch_outputs(run_dir, tmp_path):

@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from apps.play import main as play_main
-from apps.train_drone import DroneTrainConfig, drone_ppo, run_drone
 from apps.train_drone import main as train_main
 from learn.io import load_checkpoint
+from tests.tiny_runs import trained_drone_run
 from tools.policies import main as policies_main
 
 pytestmark = pytest.mark.slow  # a tiny training run and three plays
@@ -18,22 +18,7 @@ pytestmark = pytest.mark.slow  # a tiny training run and three plays
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
-    out = tmp_path_factory.mktemp("run")
-    ppo = drone_ppo()
-    ppo.num_steps_per_env = 30
-    run_drone(
-        DroneTrainConfig(
-            device="cpu",
-            num_envs=16,
-            iterations=2,
-            track="circle",
-            out=out,
-            eval_every=0,
-            progress=False,
-            ppo=ppo,
-        )
-    )
-    return out
+    return trained_drone_run(tmp_path_factory.mktemp("run"))
 
 
 def test_a_grids_policies_come_back_small_and_play_but_do_not_resume(run_dir, tmp_path, capsys):
