@@ -23,15 +23,32 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 
 def save_checkpoint(path: Path, payload: dict[str, Any], keep_previous: Path | None = None) -> None:
-    """torch.save ``payload`` atomically (temp file + rename); the file it replaces moves to ``keep_previous``."""
+    """torch.save ``payload`` atomically (temp file + rename); the file it replaces is kept as ``keep_previous``.
+
+    ``path`` exists at every instant once written: the old file is hard-linked (copied where links are not
+    supported) to ``keep_previous`` before the new one is renamed over it, so a process killed mid-save leaves
+    both the newest complete checkpoint and the one before."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     torch.save(payload, tmp)
     with open(tmp, "rb+") as f:
         os.fsync(f.fileno())
     if keep_previous is not None and path.exists():
-        os.replace(path, keep_previous)
+        _keep_copy(path, Path(keep_previous))
     os.replace(tmp, path)
+
+
+def _keep_copy(path: Path, keep: Path) -> None:
+    """Make ``keep`` the content of ``path`` without ever removing ``path`` (link or copy, then rename)."""
+    import shutil
+
+    tmp = keep.with_name(f".{keep.name}.tmp-{os.getpid()}")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(path, tmp)
+    except OSError:  # a filesystem without hard links
+        shutil.copyfile(path, tmp)
+    os.replace(tmp, keep)
 
 
 def load_checkpoint(path: Path, map_location: str = "cpu") -> dict[str, Any]:

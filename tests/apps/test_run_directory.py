@@ -228,6 +228,27 @@ def test_a_run_has_a_checkpoint_with_either_file_and_not_with_others(tmp_path):
     assert has_checkpoint(tmp_path)
 
 
+def test_a_checkpoint_save_never_leaves_the_run_without_its_newest_file(tmp_path, monkeypatch):
+    """A worker killed between two renames once left only checkpoint.prev.pt: every step of a save now keeps
+    checkpoint.pt in place, and the file it replaces becomes the previous one."""
+    import learn.io as io
+
+    path, prev = tmp_path / "checkpoint.pt", tmp_path / "checkpoint.prev.pt"
+    io.save_checkpoint(path, {"iteration": 1}, keep_previous=prev)
+    seen = []
+    real_replace = os.replace
+
+    def watched_replace(src, dst):
+        seen.append(path.exists())
+        real_replace(src, dst)
+
+    monkeypatch.setattr(io.os, "replace", watched_replace)
+    io.save_checkpoint(path, {"iteration": 2}, keep_previous=prev)
+    assert seen == [True, True]  # the previous kept, then the newest renamed in
+    assert torch.load(path)["iteration"] == 2 and torch.load(prev)["iteration"] == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.prev.pt", "checkpoint.pt"]  # no temp left
+
+
 def test_the_seed_table_keeps_the_offsets_the_kept_runs_were_trained_with():
     """docs/data's runs drew their validation episodes, ranks and ISB streams from these offsets: a change would
     make new runs incomparable with them without anyone noticing."""
