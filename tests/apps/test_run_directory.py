@@ -246,7 +246,8 @@ def test_a_checkpoint_save_never_leaves_the_run_without_its_newest_file(tmp_path
     io.save_checkpoint(path, {"iteration": 2}, keep_previous=prev)
     assert seen == [True, True]  # the previous kept, then the newest renamed in
     assert torch.load(path)["iteration"] == 2 and torch.load(prev)["iteration"] == 1
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.prev.pt", "checkpoint.pt"]  # no temp left
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left == ["checkpoint.prev.pt", "checkpoint.pt"]  # no temp file left
 
 
 def test_the_seed_table_keeps_the_offsets_the_kept_runs_were_trained_with():
