@@ -19,7 +19,7 @@ import torch
 from buffer.cl_step import CLStep, padded_length
 from buffer.contrastive import Projection, Segments, contrastive_loss, draw_segments, mine, value_improvement
 from buffer.kmeans import SEEDINGS, SUMS, KMeansGraphs, KMeansRequest, KMeansResult, cluster_counts
-from buffer.restarts import Restarts
+from buffer.restarts import ROWS, Restarts
 from buffer.strategies import CLUSTERING, SelectionContext, Strategy, select_steps
 from buffer.visited import RolloutVisits, VisitedStates, VisitFilter
 from learn import distributed, seeds
@@ -28,7 +28,15 @@ from learn.hooks import RunnerHooks, run_alone
 from learn.io import atomic_write_bytes
 from learn.ppo import PPO
 from learn.storage import RolloutStorage
-from sim.protocol import NominalOrigins, RewardTerms, StateGroups, StatePositions, VecEnv, supports
+from sim.protocol import (
+    EpisodeMetrics,
+    NominalOrigins,
+    RewardTerms,
+    StateGroups,
+    StatePositions,
+    VecEnv,
+    supports,
+)
 
 
 @dataclass(kw_only=True)
@@ -48,6 +56,16 @@ class BufferConfig:
     isb_prob_ramp: int = 0
     """Remedy (ours): after the ISB's first selection, p rises linearly over this many selections from p / ramp
     to ``isb_prob`` (0: p at once, the paper's)."""
+    isb_fail_guard: float = 0.0
+    """Remedy (ours): p scaled down while the episodes begun from the ISB fail (fall, crash; laps and time-outs
+    are no failures) more often per step than nominal ones: p * clip(guard * f_nominal / f_restarted,
+    ``GUARD_FLOOR``, 1), the failure rates f from the recent rollouts' counts (``FOLLOW_DECAY``), one failure added
+    to each kind's (0: off, the paper's). The drone's lost CL seeds were the runs whose restarts crashed more
+    often than nominal episodes (docs/RESULTS.md)."""
+    isb_follow_success: bool = False
+    """Remedy (ours): p scaled by the share of the recent rollouts' ended nominal episodes that succeeded (the
+    drone's laps, the quadruped's time-outs; ``FOLLOW_DECAY``): restarts grow as the policy masters the nominal
+    start."""
     isb_mode: Literal["replace", "accumulate"] = "replace"
     """replace: the ISB is the latest selection (the authors' code); accumulate: selections are appended to a FIFO
     of isb_capacity states (the paper's wording). Default replace: the ISB then follows the current policy's
@@ -122,6 +140,8 @@ def validate_buffer(cfg: BufferConfig) -> None:
         raise ValueError(
             f"isb_min_visited and isb_prob_ramp must be >= 0, got {cfg.isb_min_visited}, {cfg.isb_prob_ramp}"
         )
+    if not cfg.isb_fail_guard >= 0.0:
+        raise ValueError(f"isb_fail_guard must be >= 0 (0: off), got {cfg.isb_fail_guard}")
     if cfg.isb_min_visited > cfg.visited_capacity:
         raise ValueError(
             f"isb_min_visited {cfg.isb_min_visited} exceeds visited_capacity {cfg.visited_capacity}: "
@@ -169,13 +189,15 @@ class _Rollout:
     and written in place (a CUDA graph of the rollout records them: ``learn.captured_rollout``).
 
     ``from_nominal`` (steps, N) bool: the step's episode began at the nominal start; ``unclipped`` (steps, N): the
-    sum of the env's reward terms before any clipping (tasks that expose them, else None). How many episodes
-    ended and how many of them restarted from the ISB is read off these after the rollout (``restart_counts``),
-    not counted per step."""
+    sum of the env's reward terms before any clipping (tasks that expose them, else None); ``succeeded`` (steps, N)
+    bool: the episode ended at this step with the task's success (a lap, a quadruped's time-out: tasks with
+    ``EpisodeMetrics``, else None). How many episodes ended and how many of them restarted from the ISB is read off
+    these after the rollout (``restart_counts``), not counted per step."""
 
-    def __init__(self, steps: int, num_envs: int, device: str, terms: bool):
+    def __init__(self, steps: int, num_envs: int, device: str, terms: bool, outcomes: bool = False):
         self.from_nominal = torch.zeros(steps, num_envs, dtype=torch.bool, device=device)
         self.unclipped = torch.zeros(steps, num_envs, device=device) if terms else None
+        self.succeeded = torch.zeros(steps, num_envs, dtype=torch.bool, device=device) if outcomes else None
         self.t = 0
         """The next step's row (host-side; a replayed rollout writes the rows its capture counted)."""
 
@@ -183,13 +205,10 @@ class _Rollout:
         """Room for ``steps`` rows: the runner's rollout length from ``bind``; more only for hooks driven by hand."""
         grow = steps - self.from_nominal.shape[0]
         if grow > 0:
-
-            def grown(t: torch.Tensor) -> torch.Tensor:
-                return torch.cat([t, t.new_zeros(grow, *t.shape[1:])])
-
-            self.from_nominal = grown(self.from_nominal)
-            if self.unclipped is not None:
-                self.unclipped = grown(self.unclipped)
+            for name in ROWS:
+                t = getattr(self, name)
+                if t is not None:
+                    setattr(self, name, torch.cat([t, t.new_zeros(grow, *t.shape[1:])]))
 
     def clear(self) -> None:
         self.t = 0
@@ -216,31 +235,83 @@ def group_shares(groups: torch.Tensor, picked: torch.Tensor, n_groups: int) -> t
     return torch.stack([group_share(groups, n_groups), group_share(groups[picked], n_groups)])
 
 
+START_SUMS = ("steps", "reward", "failures", "ends", "successes")
+"""What ``start_sums`` adds up for each kind of start, in its order."""
+
+
 def start_sums(
-    rewards: torch.Tensor, dones: torch.Tensor, time_outs: torch.Tensor | None, from_nominal: torch.Tensor
+    rewards: torch.Tensor,
+    dones: torch.Tensor,
+    time_outs: torch.Tensor | None,
+    from_nominal: torch.Tensor,
+    succeeded: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """(6,) a rollout's [steps, reward, failures] of the episodes begun at the nominal start, then of those begun
-    from the ISB (rewards, dones, time_outs, from_nominal (T, N); a failure is a done that is not a time-out: the
-    quadruped's falls, the drone's crashes and also its completed laps): what restarted episodes earn, and how
-    often they end, against nominal ones. No host sync."""
-    failed = dones & ~time_outs if time_outs is not None else dones
+    """(10,) a rollout's ``START_SUMS`` -- steps, reward, failures, ended episodes, successes -- of the episodes
+    begun at the nominal start, then of those begun from the ISB (rewards, dones, time_outs, from_nominal and
+    ``succeeded`` (T, N), the last the episodes that ended with the task's success, None: no outcomes). A failure
+    is a done that is neither a time-out nor a success: the quadruped's falls, the drone's crashes (not its
+    completed laps). What restarted episodes earn, how often they fail and succeed, against nominal ones. No host
+    sync."""
+    failed = dones & ~time_outs if time_outs is not None else dones.clone()
+    won = succeeded if succeeded is not None else torch.zeros_like(dones)
+    failed &= ~won
     rewards = rewards.reshape(from_nominal.shape)
     sums = []
     for kind in (from_nominal, ~from_nominal):
         w = kind.to(rewards.dtype)
-        sums += [w.sum(), (rewards * w).sum(), (failed.reshape(kind.shape) & kind).sum().to(rewards.dtype)]
+        counts = [
+            (flags.reshape(kind.shape) & kind).sum().to(rewards.dtype) for flags in (failed, dones, won)
+        ]
+        sums += [w.sum(), (rewards * w).sum(), *counts]
     return torch.stack(sums)
 
 
 def start_figures(sums: list[float]) -> dict[str, float]:
-    """``start_sums`` as logged figures: ``buffer/reward_per_step_<kind>`` and ``buffer/falls_per_1k_steps_<kind>``
-    for kind nominal and restarted, where that kind ran any step."""
+    """``start_sums`` as logged figures for kind nominal and restarted, where that kind ran any step:
+    ``buffer/reward_per_step_<kind>``, ``buffer/falls_per_1k_steps_<kind>`` (failures) and, where such episodes
+    ended, ``buffer/success_share_<kind>`` (of the ended episodes, those that succeeded)."""
     out = {}
-    for kind, (steps, reward, falls) in zip(("nominal", "restarted"), (sums[:3], sums[3:6]), strict=True):
+    n = len(START_SUMS)
+    for kind, (steps, reward, falls, ends, wins) in zip(
+        ("nominal", "restarted"), (sums[:n], sums[n:]), strict=True
+    ):
         if steps > 0:
             out[f"buffer/reward_per_step_{kind}"] = reward / steps
             out[f"buffer/falls_per_1k_steps_{kind}"] = 1000.0 * falls / steps
+        if ends > 0:
+            out[f"buffer/success_share_{kind}"] = wins / ends
     return out
+
+
+GUARD_FLOOR = 0.1
+"""The least share of p that ``isb_fail_guard`` leaves: some episodes still restart, so their rate is measured."""
+FOLLOW_DECAY = 0.8
+"""The weight of the past in the counts that ``isb_fail_guard`` and ``isb_follow_success`` follow (per rollout: a
+memory of about five rollouts), so that a rollout of few ended episodes does not swing p."""
+
+
+def follow_sums(previous: list[float] | None, sums: list[float]) -> list[float]:
+    """The decayed ``start_sums`` after a rollout with ``sums``: FOLLOW_DECAY * previous + sums."""
+    if previous is None:
+        return list(sums)
+    return [FOLLOW_DECAY * a + b for a, b in zip(previous, sums, strict=True)]
+
+
+def prob_scale(cfg: BufferConfig, sums: list[float] | None) -> float:
+    """The factor (in [0, 1]) that the remedies ``isb_fail_guard`` and ``isb_follow_success`` put on p, from
+    ``follow_sums``' counts; 1 where neither is on or nothing was counted yet, each factor 1 where its counts are
+    empty."""
+    if sums is None:
+        return 1.0
+    n = len(START_SUMS)
+    (steps_n, _, fails_n, ends_n, wins_n), (steps_r, _, fails_r, _, _) = sums[:n], sums[n:]
+    scale = 1.0
+    if cfg.isb_fail_guard > 0 and steps_n > 0 and steps_r > 0:
+        ratio = ((fails_n + 1.0) / steps_n) / ((fails_r + 1.0) / steps_r)
+        scale *= min(1.0, max(GUARD_FLOOR, cfg.isb_fail_guard * ratio))
+    if cfg.isb_follow_success and ends_n > 0:
+        scale *= wins_n / ends_n
+    return scale
 
 
 def reach_figures(env, states: torch.Tensor, env_ids: torch.Tensor, picked: torch.Tensor) -> torch.Tensor:
@@ -310,7 +381,11 @@ class InitialStateBuffer(RunnerHooks):
         self.iteration = 0
         self.selections = 0
         """Selections made so far (the ramp of ``isb_prob_ramp`` counts them)."""
-        self._roll = _Rollout(0, env.num_envs, self.device, supports(env, RewardTerms))
+        self.followed: list[float] | None = None
+        """The decayed ``start_sums`` that ``prob_scale`` reads (``follow_sums``; None before the first rollout)."""
+        self._roll = _Rollout(
+            0, env.num_envs, self.device, supports(env, RewardTerms), supports(env, EpisodeMetrics)
+        )
         self._restarts: Restarts
         """The per-step restarts (``buffer.restarts``): this run's alone, or in a pack those of all its ISB runs,
         which the pack steps (kept current by every member's ``_set_isb``)."""
@@ -353,11 +428,11 @@ class InitialStateBuffer(RunnerHooks):
         self._roll.t = 0
         self._restarts.begin()
 
-    def after_env_step(self, env: VecEnv, dones: torch.Tensor) -> None:
+    def after_env_step(self, env: VecEnv, dones: torch.Tensor, extras: dict) -> None:
         """The step's rows, then restarts of ended episodes from the ISB with probability p (``Restarts.step``)."""
         if self._restarts.runs != 1:
             raise RuntimeError("this run restarts through its pack (learn.pack), not on its own")
-        self._restarts.step(env, dones)
+        self._restarts.step(env, dones, extras)
 
     @classmethod
     def packed_steps(cls, members, runs: int, n: int, writer) -> Restarts | None:
@@ -418,10 +493,16 @@ class InitialStateBuffer(RunnerHooks):
         counts = restart_counts(storage.dones, r.from_nominal[:steps], self.episode_from_isb)
         # the filter's inputs as logged figures: a reward filter that sees clipped rewards keeps every state
         filtered = torch.stack([visits.rewards.mean(), self.visited.last_keep.float().mean()])
-        by_start = start_sums(storage.rewards, storage.dones, storage.time_outs, visits.from_nominal)
+        succeeded = r.succeeded[:steps] if r.succeeded is not None else None
+        by_start = start_sums(
+            storage.rewards, storage.dones, storage.time_outs, visits.from_nominal, succeeded
+        )
         stats = torch.cat([counts.to(filtered.dtype), filtered, by_start]).tolist()  # one host read for all
         self._last_rollout, self._filter_stats = (int(stats[0]), int(stats[1])), stats[2:4]
         self._by_start = start_figures(stats[4:])
+        if self.cfg.isb_fail_guard > 0 or self.cfg.isb_follow_success:
+            self.followed = follow_sums(self.followed, stats[4:])
+            self._restarts.refresh_prob()
         r.clear()
         self._restarts.begin()  # rows from 0 again, also where hooks are driven by hand
         self.iteration += 1
@@ -474,9 +555,11 @@ class InitialStateBuffer(RunnerHooks):
             )
 
     def restart_prob(self) -> float:
-        """p in force: ``isb_prob``, ramped over the first ``isb_prob_ramp`` selections (``BufferConfig``)."""
+        """p in force: ``isb_prob``, ramped over the first ``isb_prob_ramp`` selections and scaled by the remedies
+        that follow the rollouts (``prob_scale``; ``BufferConfig``)."""
         ramp = self.cfg.isb_prob_ramp
-        return self.cfg.isb_prob * (min(1.0, max(self.selections, 1) / ramp) if ramp else 1.0)
+        ramped = self.cfg.isb_prob * (min(1.0, max(self.selections, 1) / ramp) if ramp else 1.0)
+        return ramped * prob_scale(self.cfg, self.followed)
 
     def _set_isb(self, states: torch.Tensor, labels: torch.Tensor) -> None:
         """The ISB's new states and labels, into the same tensors while the size stays (a recorded rollout reads
@@ -638,6 +721,8 @@ class InitialStateBuffer(RunnerHooks):
             "iteration": torch.tensor(self.iteration),
             "selections": torch.tensor(self.selections),
         }
+        if self.followed is not None:
+            d["followed"] = torch.tensor(self.followed, dtype=torch.float64)
         if self.projection is not None:
             d["projection"] = self.projection.state_dict()
             d["proj_optimizer"] = self.proj_optimizer.state_dict()
@@ -647,6 +732,7 @@ class InitialStateBuffer(RunnerHooks):
         self.iteration = int(d["iteration"])
         # a checkpoint from before the ramp existed: as many selections as iterations after V first held N
         self.selections = int(d.get("selections", self.iteration))
+        self.followed = d["followed"].tolist() if "followed" in d else None
         self.visited.load_state_dict(d["visited"])
         self._set_isb(d["isb"], d["isb_labels"])  # the restarts take in the ISB and the p in force
         self.episode_from_isb.copy_(d["episode_from_isb"])

@@ -43,6 +43,18 @@ TAGS: tuple[Tag, ...] = (
         "gate", {"isb_min_visited": 16384}, ISB_STRATEGIES, "remedy: the ISB used once V holds 16 384 states"
     ),
     Tag("ramp", {"isb_prob_ramp": 200}, ISB_STRATEGIES, "remedy: p ramped up over the first 200 selections"),
+    Tag(
+        "guard",
+        {"isb_fail_guard": 1.0},
+        ISB_STRATEGIES,
+        "remedy: p cut while restarted episodes fail more often than nominal ones",
+    ),
+    Tag(
+        "follow",
+        {"isb_follow_success": True},
+        ISB_STRATEGIES,
+        "remedy: p scaled by the nominal episodes' success share",
+    ),
 )
 """In the order ``method_of`` appends them to a name."""
 TAG_NAMES = {tag.name: tag for tag in TAGS}

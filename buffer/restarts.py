@@ -15,6 +15,18 @@ from typing import Protocol
 
 import torch
 
+ROWS = ("from_nominal", "unclipped", "succeeded")
+"""The per-step rows of a member's rollout (``buffer.isb._Rollout``) that these restarts write, [R, T, n] each."""
+
+
+def ended_with_success(env, dones: torch.Tensor, extras: dict) -> torch.Tensor:
+    """(N,) bool: the episodes that ended at the step (``dones``) with the task's success
+    (``sim.protocol.EpisodeMetrics`` of ``extras["episode"]``); none where the step reports no outcomes."""
+    ep = extras.get("episode", {})
+    if "outcome" not in ep:
+        return torch.zeros_like(dones)
+    return dones & env.episode_metrics(ep["outcome"], ep["steps"])["success"]
+
 
 class RestoreWriter(Protocol):
     """Where a pack's restarts go (``sim.env_slice.SharedRestore``, applied once per step for all runs)."""
@@ -44,23 +56,30 @@ class Restarts:
         steps = first._roll.from_nominal.shape[0]
         if any(isb._roll.from_nominal.shape[0] != steps for _, isb in self.members):
             raise ValueError("the members' rollouts must have one length")
-        with_terms = {isb._roll.unclipped is not None for _, isb in self.members}
-        if len(with_terms) != 1:
-            raise ValueError("the members' envs must all have reward terms, or none")
+        rows = {}
+        for name in ROWS:
+            present = {getattr(isb._roll, name) is not None for _, isb in self.members}
+            if len(present) != 1:
+                raise ValueError(f"the members' rollouts must all keep {name} rows, or none")
+            rows[name] = (
+                self._adopt([getattr(isb._roll, name) for _, isb in self.members])
+                if True in present
+                else None
+            )
         self.episode_from_isb = self._adopt([isb.episode_from_isb for _, isb in self.members])
         """[R, n] bool: the env's current episode began from the ISB."""
-        self.from_nominal = self._adopt([isb._roll.from_nominal for _, isb in self.members])
+        self.from_nominal = rows["from_nominal"]
         """[R, T, n] bool: the step's episode began at the nominal start (run k's rows: ``[k]``, contiguous)."""
-        self.unclipped = (
-            self._adopt([isb._roll.unclipped for _, isb in self.members]) if True in with_terms else None
-        )
+        self.unclipped = rows["unclipped"]
         """[R, T, n]: the sum of the env's reward terms before any clipping (tasks that have them)."""
+        self.succeeded = rows["succeeded"]
+        """[R, T, n] bool: the episode ended at the step with the task's success (tasks with ``EpisodeMetrics``)."""
         if runs > 1:  # the members read and checkpoint theirs through views of these
             for k, isb in self.members:
                 isb.episode_from_isb = self.episode_from_isb[k]
-                isb._roll.from_nominal = self.from_nominal[k]
-                if self.unclipped is not None:
-                    isb._roll.unclipped = self.unclipped[k]
+                for name, t in rows.items():
+                    if t is not None:
+                        setattr(isb._roll, name, t[k])
         self.prob = torch.zeros(runs, n, device=self.device)
         """[R, n]: each env's run's restart probability p in force (``InitialStateBuffer.restart_prob``)."""
         self.draws = torch.zeros(runs, n, device=self.device)
@@ -92,8 +111,7 @@ class Restarts:
         With the sizes as before, only ``changed``'s states are copied when it is given (a member's own selection);
         otherwise every member's. A new total size allocates anew (the hooks' graph key moved with it: a rollout
         graph records again)."""
-        for k, isb in self.members:  # in place: a recorded rollout reads p here
-            self.prob[k].fill_(isb.restart_prob())
+        self.refresh_prob()
         sizes = [isb.isb.shape[0] if isb.cfg.buffer != "none" else 0 for _, isb in self.members]
         starts = [sum(sizes[:i]) for i in range(len(sizes))]
         if sizes == self.sizes and changed is not None:
@@ -113,15 +131,21 @@ class Restarts:
             else:  # not drawn while empty: its masked-out rows gather row 0, never past the end
                 self.picks[k].zero_()
 
+    def refresh_prob(self) -> None:
+        """Every member's p in force (``InitialStateBuffer.restart_prob``) into ``prob``, in place: a recorded
+        rollout reads it there."""
+        for k, isb in self.members:
+            self.prob[k].fill_(isb.restart_prob())
+
     def begin(self) -> None:
         """Before a rollout's first step."""
         self.t = 0
         for _, isb in self.members:
             isb._roll.t = 0
 
-    def step(self, env, dones: torch.Tensor) -> None:
-        """After env step t: the rows of step t, then the restarts of the envs that ended (``dones`` [R * n], the
-        env's: all blocks')."""
+    def step(self, env, dones: torch.Tensor, extras: dict) -> None:
+        """After env step t: the rows of step t, then the restarts of the envs that ended (``dones`` [R * n] and the
+        step's ``extras``: the env's, all blocks')."""
         t, runs = self.t, self.runs
         if t >= self.from_nominal.shape[1]:
             self._grow(t + 1)
@@ -130,6 +154,8 @@ class Restarts:
         if self.unclipped is not None:  # the step's terms, computed before the env reset any ended episode
             terms = torch.nan_to_num(env.reward_terms.sum(dim=1), nan=0.0, posinf=0.0, neginf=0.0)
             self.unclipped[:, t] = terms.view(runs, -1)
+        if self.succeeded is not None:
+            self.succeeded[:, t] = ended_with_success(env, dones.view(-1), extras).view(runs, -1)
         self.t = t + 1
         for _, isb in self.members:
             isb._roll.t = self.t
@@ -160,5 +186,6 @@ class Restarts:
             )
         (_, isb) = self.members[0]
         isb._roll.reserve(steps)
-        self.from_nominal = isb._roll.from_nominal[None]
-        self.unclipped = None if isb._roll.unclipped is None else isb._roll.unclipped[None]
+        for name in ROWS:
+            t = getattr(isb._roll, name)
+            setattr(self, name, None if t is None else t[None])

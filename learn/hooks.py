@@ -35,7 +35,7 @@ class PackedSteps(Protocol):
 
     def begin(self) -> None: ...
 
-    def step(self, env: VecEnv, dones: torch.Tensor) -> None: ...
+    def step(self, env: VecEnv, dones: torch.Tensor, extras: dict) -> None: ...
 
 
 class RunnerHooks(GradStepHooks):
@@ -51,8 +51,10 @@ class RunnerHooks(GradStepHooks):
     def before_rollout(self) -> None:
         """At the start of every rollout, before its first step (host-side resets of per-rollout counters)."""
 
-    def after_env_step(self, env: VecEnv, dones: torch.Tensor) -> None:
-        """After each env.step (resets already applied to nominal); may restore some envs from stored states.
+    def after_env_step(self, env: VecEnv, dones: torch.Tensor, extras: dict) -> None:
+        """After each env.step (resets already applied to nominal), with the step's ``dones`` and ``extras``
+        (``time_outs``, ``episode`` outcomes: ``sim.protocol.VecEnv.step``); may restore some envs from stored
+        states.
         Draw from generators of your own, not torch's global RNG: in a pack (``learn.pack``) this runs for every
         run's block in one rollout, outside the runs' RNG states."""
 

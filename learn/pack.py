@@ -39,6 +39,14 @@ from learn.storage import RolloutStorage
 from sim.env_slice import EnvSlice
 
 
+def sliced_extras(extras: dict, sl: slice) -> dict:
+    """A run's block of the pack env's step ``extras`` (every tensor's [sl], nested dicts alike)."""
+    return {
+        k: sliced_extras(v, sl) if isinstance(v, dict) else v[sl] if torch.is_tensor(v) else v
+        for k, v in extras.items()
+    }
+
+
 class TorchRng:
     """One run's global torch RNG state (CPU, and the CUDA device's when the run is on one)."""
 
@@ -228,9 +236,10 @@ class RunPack:
             _, rewards, dones, extras = env.step(actions)
             rollout.observe(tally, storage, env, gamma, rewards, dones, extras)
             for runner in self.unpacked:
-                runner.hooks.after_env_step(runner.env, dones[runner.env.sl])
+                sl = runner.env.sl
+                runner.hooks.after_env_step(runner.env, dones[sl], sliced_extras(extras, sl))
             for steps in self.packed:
-                steps.step(env, dones)
+                steps.step(env, dones, extras)
             self._flush_restores()
             tally.t += 1
         rollout.compute_returns(storage, env, self.policy, gamma, lam)

@@ -156,7 +156,7 @@ class OnPolicyRunner:
     def observe(self, obs: torch.Tensor, rewards: torch.Tensor, dones: torch.Tensor, extras: dict) -> None:
         """The env step's result for the actions of ``act``: storage, episode bookkeeping, buffer hooks."""
         rollout.observe(self._roll, self.storage, self.env, self.ppo_cfg.gamma, rewards, dones, extras)
-        self.hooks.after_env_step(self.env, dones)
+        self.hooks.after_env_step(self.env, dones, extras)
         self._roll.t += 1
 
     @torch.no_grad()

@@ -23,6 +23,11 @@ INFO = TaskInfo(
         ("train/episode_return", "training return", None),
         ("train/success_rate", "successful episodes", None),
         ("buffer/isb_start_fraction", "ISB starts", None),
+        ("buffer/isb_prob", "p in force", None),
+        ("buffer/falls_per_1k_steps_nominal", "crashes/1k steps nominal", None),
+        ("buffer/falls_per_1k_steps_restarted", "crashes/1k steps restarted", None),
+        ("buffer/success_share_nominal", "laps / ended nominal", None),
+        ("buffer/success_share_restarted", "laps / ended restarted", None),
     ),
     paper_results={"none": {"eval/success_rate": (0.2, None)}, "cl": {"eval/success_rate": (0.9, None)}},
     paper_note="paper: Split-S, 10 seeds; its success rate is the share of seeds whose policy completes a lap "

@@ -460,7 +460,7 @@ def test_reward_filter_sums_the_unclipped_terms():
     T = 5
     for _ in range(T):
         env.reward_terms = torch.tensor([[0.2, -0.1, 0.0, 0.0], [0.1, -0.1, -0.05, 0.0]])
-        isb.after_env_step(env, torch.zeros(2, dtype=torch.bool))
+        isb.after_env_step(env, torch.zeros(2, dtype=torch.bool), {})
     clipped = torch.tensor([[0.1, 0.0]]).expand(T, 2)  # what PPO got: max(sum, 0)
     r = rollout(T, 2)
     storage = SimpleNamespace(

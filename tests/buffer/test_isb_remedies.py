@@ -8,8 +8,12 @@ import pytest
 import torch
 
 from buffer.isb import (
+    FOLLOW_DECAY,
+    GUARD_FLOOR,
     BufferConfig,
     InitialStateBuffer,
+    follow_sums,
+    prob_scale,
     reach_figures,
     start_figures,
     start_sums,
@@ -49,31 +53,99 @@ def _rollout(isb, T, value=1.0):
     env = isb.env
     isb.before_rollout()
     for _ in range(T):
-        isb.after_env_step(env, torch.zeros(env.num_envs, dtype=torch.bool))
+        isb.after_env_step(env, torch.zeros(env.num_envs, dtype=torch.bool), {})
     starts = torch.zeros(T, env.num_envs, dtype=torch.bool)
     isb.after_rollout(_storage(T, env.num_envs, value), starts)
 
 
-def test_start_sums_split_steps_reward_and_falls_by_how_the_episode_began():
+def test_start_sums_split_steps_reward_failures_and_successes_by_how_the_episode_began():
     rewards = torch.tensor([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]])
     dones = torch.tensor([[0, 1], [1, 0], [1, 1]], dtype=torch.bool)
     time_outs = torch.tensor([[0, 0], [0, 0], [1, 0]], dtype=torch.bool)
     nominal = torch.tensor([[1, 1], [1, 0], [0, 0]], dtype=torch.bool)
-    sums = start_sums(rewards, dones, time_outs, nominal)
-    # nominal: steps (0,0) (0,1) (1,0): reward 1+2+3, falls at (0,1) and (1,0); restarted: (1,1) (2,0) (2,1):
-    # reward 4+5+6, falls at (2,1) only ((2,0) timed out)
-    assert sums.tolist() == [3.0, 6.0, 2.0, 3.0, 15.0, 1.0]
+    succeeded = torch.tensor([[0, 1], [0, 0], [0, 0]], dtype=torch.bool)  # (0, 1) ended with a lap
+    sums = start_sums(rewards, dones, time_outs, nominal, succeeded)
+    # nominal: steps (0,0) (0,1) (1,0): reward 1+2+3, 2 ends, of them 1 a success and 1 a failure ((1,0));
+    # restarted: (1,1) (2,0) (2,1): reward 4+5+6, 2 ends, a failure at (2,1) only ((2,0) timed out)
+    assert sums.tolist() == [3.0, 6.0, 1.0, 2.0, 1.0, 3.0, 15.0, 1.0, 2.0, 0.0]
+    assert start_sums(rewards, dones, time_outs, nominal).tolist()[:5] == [
+        3.0,
+        6.0,
+        2.0,
+        2.0,
+        0.0,
+    ]  # no outcomes
     figures = start_figures(sums.tolist())
-    assert (
-        figures["buffer/reward_per_step_nominal"] == 2.0
-        and figures["buffer/reward_per_step_restarted"] == 5.0
-    )
-    assert figures["buffer/falls_per_1k_steps_nominal"] == pytest.approx(2000 / 3)
-    assert figures["buffer/falls_per_1k_steps_restarted"] == pytest.approx(1000 / 3)
-    assert start_figures([2.0, 1.0, 0.0, 0.0, 0.0, 0.0]).keys() == {
+    assert figures == {
+        "buffer/reward_per_step_nominal": 2.0,
+        "buffer/falls_per_1k_steps_nominal": pytest.approx(1000 / 3),
+        "buffer/success_share_nominal": 0.5,
+        "buffer/reward_per_step_restarted": 5.0,
+        "buffer/falls_per_1k_steps_restarted": pytest.approx(1000 / 3),
+        "buffer/success_share_restarted": 0.0,
+    }
+    assert start_figures([2.0, 1.0, 0.0, 0.0, 0.0, *[0.0] * 5]).keys() == {
         "buffer/reward_per_step_nominal",
         "buffer/falls_per_1k_steps_nominal",
-    }  # no restarted step: no restarted figures
+    }  # no restarted step and no ended episode: neither's figures
+
+
+def test_the_guard_cuts_p_by_the_failure_ratio_and_follow_by_the_nominal_success_share():
+    # [steps, reward, failures, ends, successes] nominal, then restarted
+    sums = [100.0, 0.0, 1.0, 4.0, 3.0, 100.0, 0.0, 9.0, 9.0, 0.0]
+    off = BufferConfig(buffer="random")
+    assert prob_scale(off, sums) == 1.0 and prob_scale(BufferConfig(isb_fail_guard=1.0), None) == 1.0
+    assert prob_scale(BufferConfig(isb_fail_guard=1.0), sums) == pytest.approx(0.2)  # (1+1)/(9+1)
+    assert prob_scale(BufferConfig(isb_fail_guard=10.0), sums) == 1.0  # ten times the nominal rate tolerated
+    many = [*sums[:7], 99.0, *sums[8:]]
+    assert prob_scale(BufferConfig(isb_fail_guard=1.0), many) == GUARD_FLOOR
+    assert prob_scale(BufferConfig(isb_follow_success=True), sums) == pytest.approx(0.75)
+    both = BufferConfig(isb_fail_guard=1.0, isb_follow_success=True)
+    assert prob_scale(both, sums) == pytest.approx(0.15)
+    no_restarts = [*sums[:5], 0.0, 0.0, 0.0, 0.0, 0.0]
+    assert prob_scale(both, no_restarts) == pytest.approx(0.75)  # the guard has nothing to compare
+    assert follow_sums(None, sums) == sums
+    assert follow_sums([1.0] * 10, sums) == [FOLLOW_DECAY + s for s in sums]
+
+
+class _OutcomeEnv(_PlaneEnv):
+    """The plane env whose ended episodes report outcomes: code 3 is a success (as the drone's lap)."""
+
+    def episode_metrics(self, outcome, steps):
+        return {"success": outcome == 3}
+
+
+def _ending_rollout(isb, T, outcome):
+    """T steps; every env's episode ends at the last one with the given outcome codes (4,)."""
+    env, n = isb.env, isb.env.num_envs
+    dones = torch.zeros(T, n, dtype=torch.bool)
+    dones[-1] = True
+    isb.before_rollout()
+    for t in range(T):
+        extras = {
+            "time_outs": torch.zeros(n, dtype=torch.bool),
+            "episode": {"outcome": outcome, "steps": None},
+        }
+        isb.after_env_step(env, dones[t], extras)
+    storage = _storage(T, n)
+    storage.dones = dones
+    isb.after_rollout(storage, torch.zeros(T, n, dtype=torch.bool))
+
+
+def test_follow_sets_the_p_in_force_from_the_outcomes_the_steps_report_and_a_checkpoint_keeps_it():
+    cfg = BufferConfig(buffer="random", isb_size=8, isb_prob=0.8, isb_follow_success=True)
+    isb = InitialStateBuffer(cfg, _OutcomeEnv(), gamma=0.99, lam=0.95)
+    _ending_rollout(isb, 5, torch.tensor([3, 3, 3, 1]))  # 3 of the 4 nominal episodes succeed
+    m = isb.metrics()
+    assert m["buffer/success_share_nominal"] == 0.75 and m["buffer/falls_per_1k_steps_nominal"] == 50.0
+    assert m["buffer/isb_prob"] == pytest.approx(0.6)
+    torch.testing.assert_close(isb._restarts.prob, torch.full((1, 4), 0.6))
+    _ending_rollout(isb, 5, torch.tensor([1, 1, 1, 1]))  # all crash: (3 decayed) / (4 decayed + 4)
+    p = 0.8 * (3 * FOLLOW_DECAY) / (4 * FOLLOW_DECAY + 4)
+    assert isb.restart_prob() == pytest.approx(p)
+    fresh = InitialStateBuffer(cfg, _OutcomeEnv(), gamma=0.99, lam=0.95)
+    fresh.load_state_dict(isb.state_dict())
+    torch.testing.assert_close(fresh._restarts.prob, torch.full((1, 4), p))
 
 
 def test_reach_is_the_horizontal_distance_from_each_states_own_envs_start():
@@ -122,6 +194,7 @@ def test_without_remedies_p_is_the_papers_from_the_first_selection():
         ({"isb_min_visited": -1}, "isb_min_visited"),
         ({"isb_prob_ramp": -2}, "isb_prob_ramp"),
         ({"isb_min_visited": 60_000}, "never be used"),
+        ({"isb_fail_guard": -1.0}, "isb_fail_guard must be >= 0"),
     ],
 )
 def test_bad_remedy_settings_are_one_line_errors(change, message):

@@ -27,8 +27,8 @@ class CheckedBuffer(InitialStateBuffer):
     checked_dones = 0
     matched = 0
 
-    def after_env_step(self, env, dones):
-        super().after_env_step(env, dones)
+    def after_env_step(self, env, dones, extras):
+        super().after_env_step(env, dones, extras)
         if self.isb.shape[0] == 0 or not bool(dones.any()):
             return
         keep = [c for c in range(env.state_dim) if c not in EPISODE_COLS]
@@ -58,6 +58,27 @@ def test_cl_run_restarts_about_p_of_episodes_from_isb(tmp_path):
     weighted = sum(r["buffer/isb_start_fraction"] * r["train/episodes"] for r in records[1:])
     assert abs(weighted / sum(r["train/episodes"] for r in records[1:]) - 0.8) < 0.07
     assert "buffer/cl_loss" in records[-1] and records[-1]["buffer/time_s"] > 0
+
+
+def test_the_guarded_p_in_force_is_what_the_next_rollout_restarts_with(tmp_path):
+    """``--isb-fail-guard``: after every rollout the p in force follows the restarts' failures against the nominal
+    ones, and the next rollout restarts that share of its ended episodes from the ISB."""
+    env = DroneRacingEnv(DroneEnvConfig(), 32, "circle", "cpu", seed=3)
+    ppo = drone_ppo()
+    ppo.num_steps_per_env = 50
+    hooks = CheckedBuffer(small_buffer("random", isb_fail_guard=1.0), env, tmp_path, seed=3, gamma=ppo.gamma,
+                          lam=ppo.lam)  # fmt: skip
+    runner = OnPolicyRunner(
+        env, ppo, RunnerConfig(iterations=12, eval_every=0, progress=False), tmp_path, seed=3, hooks=hooks
+    )
+    runner.learn()
+    records = read_metrics(tmp_path / "metrics.jsonl")
+    prob = [r["buffer/isb_prob"] for r in records]  # the p in force for the next rollout
+    assert min(prob[1:]) < 0.7 and max(prob) <= 0.8  # restarts crashed more often: the guard cut p
+    episodes = [r["train/episodes"] for r in records[1:]]
+    expected = sum(p * n for p, n in zip(prob[:-1], episodes, strict=True)) / sum(episodes)
+    assert hooks.matched / hooks.checked_dones == pytest.approx(expected, abs=0.07)
+    assert all("buffer/falls_per_1k_steps_restarted" in r for r in records[2:])
 
 
 @pytest.mark.parametrize("strategy", ["random", "obs", "cl", "terminal", "value"])

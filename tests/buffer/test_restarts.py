@@ -59,7 +59,7 @@ def test_a_packs_restarts_by_hand():
     assert restarts.states.flatten().tolist() == [10.0, 11.0, 20.0, 21.0, 22.0]
     restarts.begin()
     dones = torch.tensor([True, False, True, True, False, True, True, True, False])
-    restarts.step(None, dones)
+    restarts.step(None, dones, {})
     ((rows, states, mask),) = rec.writes
     assert rows == slice(None) and mask.tolist() == [False] * 3 + [True, False, True] + [False] * 3
     gen = torch.Generator().manual_seed(1)
@@ -98,8 +98,8 @@ def test_a_packs_restarts_equal_each_runs_own(prob):
     for step in range(6):
         dones = torch.rand(3 * N, generator=draws) < 0.5
         for r, env, d in zip(own, envs, (dones[:N], dones[2 * N :]), strict=True):
-            r.step(env, d)
-        pack.step(None, dones)
+            r.step(env, d, {})
+        pack.step(None, dones, {})
         _, states, mask = rec.writes[step]
         for env, block in zip(envs, (slice(0, N), slice(2 * N, 3 * N)), strict=True):
             alone_states, alone_mask = env.restores[step]
@@ -109,7 +109,7 @@ def test_a_packs_restarts_equal_each_runs_own(prob):
             assert torch.equal(a.episode_from_isb, p.episode_from_isb)
             assert torch.equal(a._roll.from_nominal[: step + 1], p._roll.from_nominal[: step + 1])
     with pytest.raises(ValueError, match="rollout's length"):
-        pack.step(None, dones)  # a pack's rows are the rollout's, no more
+        pack.step(None, dones, {})  # a pack's rows are the rollout's, no more
 
 
 def test_an_empty_isb_after_a_full_one_restarts_nothing_and_gathers_in_range():
@@ -118,12 +118,12 @@ def test_an_empty_isb_after_a_full_one_restarts_nothing_and_gathers_in_range():
     a, c = member([1.0, 2.0], 1.0, seed=3), member([5.0, 6.0, 7.0], 1.0, seed=4)
     rec = Recorder()
     restarts = Restarts([(0, a), (1, c)], runs=2, n=N, writer=rec)
-    restarts.step(None, torch.ones(2 * N, dtype=torch.bool))  # c draws picks up to 2 into its rows
+    restarts.step(None, torch.ones(2 * N, dtype=torch.bool), {})  # c draws picks up to 2 into its rows
     c.isb = torch.zeros(0, 1)  # c's next selection found nothing
     restarts.sync(c)
     assert restarts.sizes == [2, 0] and restarts.states.shape[0] == 2
     restarts.begin()
-    restarts.step(None, torch.ones(2 * N, dtype=torch.bool))
+    restarts.step(None, torch.ones(2 * N, dtype=torch.bool), {})
     _, states, mask = rec.writes[-1]
     assert mask.tolist() == [True] * N + [False] * N and set(states[:N, 0].tolist()) <= {1.0, 2.0}
 

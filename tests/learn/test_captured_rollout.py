@@ -120,7 +120,7 @@ def test_graph_only_where_nothing_between_steps_needs_the_host(drone_env, tmp_pa
         needs_states = True
 
     class StepHooks(RunnerHooks):
-        def after_env_step(self, env, dones): ...
+        def after_env_step(self, env, dones, extras): ...
 
     for hooks in (StateHooks(), StepHooks()):
         assert "between env steps" in rollout_graph_blocker(SimpleNamespace(**{**cuda, "hooks": hooks}))
@@ -128,8 +128,8 @@ def test_graph_only_where_nothing_between_steps_needs_the_host(drone_env, tmp_pa
     assert rollout_graph_blocker(SimpleNamespace(**{**cuda, "hooks": isb})) is None
 
     class CheckingBuffer(InitialStateBuffer):
-        def after_env_step(self, env, dones):
-            super().after_env_step(env, dones)
+        def after_env_step(self, env, dones, extras):
+            super().after_env_step(env, dones, extras)
 
     checking = CheckingBuffer(BufferConfig(buffer="random"), drone_env, gamma=0.99, lam=0.95)
     assert "between env steps" in rollout_graph_blocker(SimpleNamespace(**{**cuda, "hooks": checking}))
