@@ -38,6 +38,9 @@ from tasks import get_task
 
 @dataclass(kw_only=True)
 class ExperimentConfig:
+    """A grid: the task, methods and seeds (or named runs), their length, where they go and how they are
+    placed (processes, packs, GPUs, Ray)."""
+
     task: str = "drone"
     """A task of the registry (tasks): drone | quadruped."""
     methods: list[str] = field(default_factory=lambda: list(BUFFERS))
@@ -289,6 +292,7 @@ def _drain(cfg: ExperimentConfig, jobs: list, running: list, failed: list[str], 
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The grid's CLI: flags after ``--`` go to every run's train command."""
     argv = sys.argv[1:] if argv is None else argv
     extra = argv[argv.index("--") + 1 :] if "--" in argv else []
     own = argv[: argv.index("--")] if "--" in argv else argv

@@ -20,11 +20,15 @@ from learn.export import export_policy
 
 @dataclass(kw_only=True)
 class ExportConfig:
+    """Export a run's policy: the run directory and where the TorchScript and ONNX files go (default
+    RUN_DIR/export)."""
+
     run_dir: tyro.conf.Positional[Path]
     out: Path | None = None
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The export CLI: the files written, or a one-line error."""
     cfg = cli(ExportConfig, argv)
     out = cfg.out or cfg.run_dir / "export"
     try:

@@ -33,6 +33,8 @@ from tasks.base import Task
 
 @dataclass(kw_only=True)
 class PlayConfig:
+    """Play a trained policy: the run, how many episodes, where and how to record them (Rerun, a still image)."""
+
     run_dir: tyro.conf.Positional[Path]
     """Run directory written by apps.train_drone or apps.train_quadruped."""
     episodes: int = 100
@@ -132,6 +134,7 @@ def record_episodes(
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The play CLI: the episodes' figures printed, the recording written where asked, or a one-line error."""
     cfg = cli(PlayConfig, argv)
     try:
         if cfg.episodes <= 0:

@@ -39,6 +39,9 @@ PAPER_CLAIM = ("none", "random", "obs", "cl")
 
 @dataclass(kw_only=True)
 class ReportConfig:
+    """A report over grids: the folders searched for runs, where the tables and figures go, and which windows,
+    maps and metrics to add."""
+
     roots: tyro.conf.Positional[list[Path]]
     """Folders searched (recursively) for run directories."""
     out: Path = Path("runs/report")
@@ -63,6 +66,9 @@ def check_windows(windows: list[int]) -> list[tuple[int, int]]:
 
 @dataclass
 class Run:
+    """One run directory as the report reads it: its task, method, seed and the curves of the metrics it
+    logged."""
+
     path: Path
     task: str
     method: str
@@ -329,6 +335,8 @@ def welch_p(a: dict, b: dict) -> float | None:
 
 
 def ordering_line(result: dict) -> str:
+    """One sentence on whether the paper's order of the methods holds in ``result`` (``paper_order``), holds
+    not, or is undecided."""
     chain = " > ".join(reversed(result["methods"])) or "CL > Obs > Random > Vanilla"
     if result["holds"] is None:
         return f"The paper's order ({chain}): undecided, {result['undecided']}."
@@ -464,6 +472,7 @@ def markdown(
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The report CLI: report.md, the figures and the JSON tables written to --out, or a one-line error."""
     cfg = cli(ReportConfig, argv)
     try:
         windows = check_windows(cfg.windows)

@@ -28,6 +28,7 @@ def split_task(argv: list[str]) -> tuple[str, list[str]]:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The train CLI: ``--task`` picks the task's config and app; every other flag goes to it."""
     args = list(sys.argv[1:] if argv is None else argv)
     if args in ([], ["-h"], ["--help"]):
         print(USAGE)

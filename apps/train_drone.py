@@ -31,6 +31,7 @@ def run_drone(cfg: DroneTrainConfig) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """Train the drone task from the command line (``apps.common.train_main``)."""
     train_main(DRONE, argv)
 
 

@@ -32,6 +32,9 @@ PER_RUN = ("seed", "out", "resume", "isb", "progress")
 
 @dataclass(kw_only=True)
 class PackConfig:
+    """A pack: the task, the runs (method_sSEED names) trained together in this process, and the grid folder
+    they go to."""
+
     task: str = "drone"
     """A task of the registry (tasks): drone | quadruped."""
     runs: list[str]
@@ -121,6 +124,8 @@ def run_pack(cfg: PackConfig, extra: list[str]) -> list[dict[str, float]]:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The pack CLI: flags after ``--`` go to every run's config; exits as a run alone would (resumable codes
+    included)."""
     argv = sys.argv[1:] if argv is None else argv
     extra = argv[argv.index("--") + 1 :] if "--" in argv else []
     cfg = cli(PackConfig, argv[: argv.index("--")] if "--" in argv else argv)

@@ -40,6 +40,7 @@ def run_quadruped(cfg: QuadrupedTrainConfig) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """Train the quadruped task from the command line (``apps.common.train_main``)."""
     train_main(QUADRUPED, argv)
 
 

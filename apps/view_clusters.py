@@ -18,6 +18,8 @@ from learn.config import cli
 
 @dataclass(kw_only=True)
 class ViewConfig:
+    """Open a run's recording: the run directory, or only print the recording's path."""
+
     run_dir: tyro.conf.Positional[Path]
     print_path: bool = False
     """Print the recording's path instead of opening the viewer."""
@@ -44,6 +46,8 @@ def find_recording(run_dir: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The viewer CLI: starts ``rerun`` on the run's newest recording, or prints its path, or a one-line
+    error."""
     cfg = cli(ViewConfig, argv)
     try:
         path = find_recording(cfg.run_dir)

@@ -134,6 +134,8 @@ class BufferConfig:
 
 
 def validate_buffer(cfg: BufferConfig) -> None:
+    """A one-line ValueError for ISB settings that cannot work (the app checks before anything compiles; the
+    ISB again when built directly)."""
     if not 0.0 <= cfg.isb_prob <= 1.0:
         raise ValueError(f"isb_prob must be in [0, 1], got {cfg.isb_prob}")
     if cfg.isb_min_visited < 0 or cfg.isb_prob_ramp < 0:

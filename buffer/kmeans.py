@@ -26,6 +26,8 @@ import torch
 
 @dataclass
 class KMeansResult:
+    """One clustering's outcome: centres, every point's label, the inertia and the Lloyd iterations run."""
+
     centers: torch.Tensor
     """(K, D) cluster centres (unit norm when spherical)."""
     labels: torch.Tensor

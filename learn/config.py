@@ -21,6 +21,7 @@ T = TypeVar("T")
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
+    """A config dataclass as nested plain dicts (what config.json holds)."""
     return dataclasses.asdict(cfg)
 
 
@@ -127,6 +128,7 @@ def _describe(tp: Any) -> str:
 
 
 def save_config(cfg: Any, path: Path) -> None:
+    """Write ``cfg`` as JSON to ``path``, atomically."""
     from learn.io import write_json
 
     write_json(path, to_dict(cfg))

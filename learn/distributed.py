@@ -17,6 +17,8 @@ from torch import nn
 
 @dataclass(frozen=True)
 class DistInfo:
+    """This process's place under torchrun: rank, local rank (its GPU) and world size; one process by default."""
+
     rank: int = 0
     local_rank: int = 0
     world_size: int = 1
@@ -27,10 +29,12 @@ class DistInfo:
 
 
 def active() -> bool:
+    """Whether this process is one of several under torch.distributed (torchrun with more than one rank)."""
     return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
 
 
 def info() -> DistInfo:
+    """This process's ``DistInfo`` (rank 0 of 1 outside torchrun)."""
     if not active():
         return DistInfo()
     return DistInfo(

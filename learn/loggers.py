@@ -30,6 +30,8 @@ def check_logger(name: str) -> None:
 
 
 class Logger(Protocol):
+    """Where a run's per-iteration records go besides metrics.jsonl: TensorBoard or Weights & Biases."""
+
     def write(self, record: dict[str, Any]) -> None:
         """Log one iteration's record (its ``iteration`` is the step)."""
         ...

@@ -124,6 +124,9 @@ def build_policy(num_obs: int, num_actions: int, cfg: PPOConfig) -> ActorCritic:
 
 
 class PPO:
+    """rsl_rl's PPO update (clipped surrogate, clipped value loss, entropy bonus, adaptive or fixed learning
+    rate) on a policy."""
+
     def __init__(self, policy: ActorCritic, cfg: PPOConfig, generator: torch.Generator):
         self.policy = policy
         self.cfg = cfg

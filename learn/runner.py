@@ -69,6 +69,9 @@ class RunnerConfig:
 
 
 class OnPolicyRunner:
+    """One training run: rollouts into storage, PPO updates, buffer hooks, evaluation, metrics and crash-safe
+    checkpoints."""
+
     def __init__(
         self,
         env: VecEnv,

@@ -14,8 +14,10 @@ PROJECTION = 15_485_863
 
 
 def rank_seed(seed: int, rank: int) -> int:
+    """The env seed of torchrun rank ``rank`` of a run seeded ``seed``."""
     return seed + RANK_STRIDE * rank
 
 
 def eval_seed(seed: int) -> int:
+    """The validation envs' seed of a run seeded ``seed``."""
     return seed + EVAL_ENVS

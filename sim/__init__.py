@@ -1,0 +1,1 @@
+"""Warp kernels and env classes of both tasks, and the env protocol (sim.protocol) the learner and the ISB use."""

@@ -32,6 +32,7 @@ def non_negative(obj, *names: str, prefix: str = "") -> None:
 
 
 def finite(obj, *names: str, prefix: str = "") -> None:
+    """Every listed field finite (a ValueError naming the first that is not)."""
     for name in names:
         v = getattr(obj, name)
         require(prefix + name, v, all(math.isfinite(x) for x in _values(v)), "finite")

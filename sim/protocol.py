@@ -58,6 +58,9 @@ def resolve_device(device: str) -> str:
 
 @runtime_checkable
 class VecEnv(Protocol):
+    """What every env offers the learner and the ISB: batched reset and step, and the state capture / restore
+    the ISB restarts from."""
+
     num_envs: int
     num_obs: int
     num_actions: int

@@ -192,6 +192,8 @@ def sort_parts(sources: list[Path], into: Path, per_folder: int) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The ferry's CLI: ``out`` packs the next parts of unfinished runs on the device, ``sort`` puts the
+    brought-back parts into carry folders here, ``in`` joins them into the grid on the next device."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
     out = sub.add_parser("out", help="on the device: the next parts of the unfinished runs into DEST")

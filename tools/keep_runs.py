@@ -69,6 +69,7 @@ def keep(archive: Path, dest: Path, names: list[str] | None = None, replace: boo
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The CLI: the kept runs' names printed, or a one-line error with nothing written."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("archive", type=Path, help="grid_runs.tgz of tools/gpu/gpu_grid.sh")
     parser.add_argument("dest", type=Path, help="the grid's folder under docs/data/")

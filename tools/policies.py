@@ -57,6 +57,7 @@ def pack_policies(grid: Path, out: Path) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The CLI: the grid's policies packed into OUT (a gzipped tar), their count and size printed."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("grid", type=Path, help="a grid folder (apps.experiment --out): one folder per run")
     parser.add_argument("out", type=Path, help="the gzipped tar to write")

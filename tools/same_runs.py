@@ -43,6 +43,8 @@ def compare(a: Path, b: Path) -> dict[str, str]:
 
 
 def main(argv: list[str]) -> int:
+    """The CLI: 0 when every run of GRID_A logged the same numbers as GRID_B's of its name, 1 otherwise, 2 on
+    bad arguments."""
     if len(argv) != 2:
         print(__doc__.splitlines()[0], file=sys.stderr)
         return 2

@@ -26,6 +26,7 @@ TYPE_COLOURS = dict(
 
 
 def snapshot_path(run: Path, iteration: int) -> Path:
+    """Where a run's ISB snapshot of ``iteration`` lies (``InitialStateBuffer.save_snapshot``)."""
     return run / "isb" / f"iter_{iteration:06d}.npz"
 
 

@@ -40,6 +40,7 @@ SCALARS = {
 
 
 def default_blueprint():
+    """The viewer layout of a training recording: the 3D scene beside the embedding's PCA and the curves."""
     import rerun.blueprint as rrb
 
     return rrb.Blueprint(
@@ -62,6 +63,7 @@ def pca_2d(x: torch.Tensor, *others: torch.Tensor) -> list[torch.Tensor]:
 
 
 def cluster_colors(k: int) -> np.ndarray:
+    """(k, 3) uint8 colours, one per cluster, evenly spread in hue."""
     return np.array(
         [[int(255 * c) for c in colorsys.hsv_to_rgb(i / max(k, 1), 0.8, 0.95)] for i in range(k)],
         dtype=np.uint8,

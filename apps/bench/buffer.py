@@ -41,6 +41,9 @@ from sim.protocol import resolve_device
 
 @dataclass(kw_only=True)
 class BenchBufferConfig:
+    """What the ISB bench measures: the device, the env and rollout sizes, the k-means problem and the
+    strategies."""
+
     device: str = "auto"
     num_envs: int = 1024
     num_steps_per_env: int = 24
@@ -66,6 +69,8 @@ class BenchBufferConfig:
 
 
 def bench_kmeans(cfg: BenchBufferConfig, device: str) -> dict[str, float]:
+    """Seconds per clustering of the configured problem: ours eager, from CUDA graphs and side by side, and
+    scikit-learn's."""
     g = torch.Generator().manual_seed(0)
     x = torch.randn(cfg.kmeans_points, cfg.kmeans_dim, generator=g).to(device)
     graphs = KMeansGraphs(capture=device.startswith("cuda"))
@@ -144,6 +149,8 @@ def bench_kmeans_many(cfg: BenchBufferConfig, device: str) -> dict[str, float | 
 
 
 def bench_strategy(cfg: BenchBufferConfig, device: str, strategy: str) -> dict[str, float]:
+    """Seconds per iteration of a short drone run with the strategy: the buffer's insert, select and CL-
+    training shares of it."""
     ppo = drone_ppo()
     ppo.num_steps_per_env, ppo.cuda_graph = cfg.num_steps_per_env, cfg.cuda_graph
     isb = drone_buffer()
@@ -184,6 +191,7 @@ def bench_strategy(cfg: BenchBufferConfig, device: str, strategy: str) -> dict[s
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The bench's CLI: every measurement, printed and written as JSON to --out."""
     cfg = cli(BenchBufferConfig, argv)
     device = resolve_device(cfg.device)
     out: dict = {

@@ -30,6 +30,8 @@ from sim.drone.quadrotor import QuadrotorBatch, QuadrotorParams
 
 @dataclass(kw_only=True)
 class BenchConfig:
+    """What the drone bench measures: the devices, env counts and how long each measurement runs."""
+
     devices: list[str] = field(
         default_factory=lambda: ["cpu"] + (["cuda:0"] if torch.cuda.is_available() else [])
     )
@@ -57,6 +59,7 @@ def timed(fn, device: str, min_time_s: float, per_call: int = 1) -> float:
 
 
 def bench_one(device: str, n: int, cfg: BenchConfig) -> dict[str, float]:
+    """Env-steps/s of the bare physics, the env step and a training iteration at ``n`` envs on ``device``."""
     res: dict[str, float] = {}
     params = QuadrotorParams()
     phys = QuadrotorBatch(params, n, device)
@@ -94,6 +97,7 @@ def bench_one(device: str, n: int, cfg: BenchConfig) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The bench's CLI: a row per device and env count, printed and written as JSON to --out."""
     cfg = cli(BenchConfig, argv)
     rows = []
     for device in cfg.devices:

@@ -35,6 +35,9 @@ from tasks import get_task
 
 @dataclass(kw_only=True)
 class BenchGridConfig:
+    """What the grid bench runs: the task, the numbers of side-by-side runs, the iterations and the placement
+    (MPS, packs)."""
+
     task: str = "quadruped"
     """A task of the registry (tasks): drone | quadruped."""
     runs: list[int] = field(default_factory=lambda: [1, 4, 8])
@@ -86,6 +89,7 @@ class _Run:
 
 
 def validate(cfg: BenchGridConfig) -> None:
+    """A one-line ValueError for a setting the bench cannot run, before any process starts."""
     get_task(cfg.task)
     if not cfg.runs or min(cfg.runs) < 1:
         raise ValueError(f"runs must be positive counts, got {cfg.runs}")
@@ -231,6 +235,7 @@ def physics_floor(task: str, n: int, device: str) -> float:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The bench's CLI: flags after ``--`` go to every training process."""
     argv = sys.argv[1:] if argv is None else argv
     extra = argv[argv.index("--") + 1 :] if "--" in argv else []
     cfg = cli(BenchGridConfig, argv[: argv.index("--")] if "--" in argv else argv)

@@ -75,6 +75,8 @@ def measure(x: torch.Tensor, k: int, sums: str, repeats: int, max_iter: int) -> 
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The bench's CLI: the configured k-means timed per way of summing clusters, printed and written as JSON
+    to --out."""
     ap = argparse.ArgumentParser(prog="python -m apps.bench.kmeans", description=__doc__.split("\n\n")[0])
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--points", type=int, default=16384, help="states clustered (kmeans_max_points)")

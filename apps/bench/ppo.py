@@ -27,6 +27,9 @@ from sim.protocol import resolve_device
 
 @dataclass(kw_only=True)
 class BenchPPOConfig:
+    """What the PPO comparison runs: the device, track, env count, iterations and seed shared by both
+    learners."""
+
     device: str = "cpu"
     track: str = "circle"
     num_envs: int = 64
@@ -59,6 +62,7 @@ class EpisodeReturns:
 
 
 def run_ours(cfg: BenchPPOConfig, device: str) -> dict:
+    """Our runner's iterations on the drone env: seconds per iteration and the returns it reached."""
     ppo = drone_ppo()
     ppo.num_steps_per_env = cfg.num_steps_per_env
     env = DroneRacingEnv(DroneEnvConfig(), cfg.num_envs, cfg.track, device, seed=cfg.seed)
@@ -75,6 +79,7 @@ def run_ours(cfg: BenchPPOConfig, device: str) -> dict:
 
 
 def run_rsl_rl(cfg: BenchPPOConfig, device: str) -> dict:
+    """rsl-rl-lib's runner on the same env and PPO settings: seconds per iteration and the returns it reached."""
     from rsl_rl.runners import OnPolicyRunner as RslRunner
 
     from learn.rsl_rl_interop import RslRlVecEnv, rsl_rl_train_cfg
@@ -107,6 +112,7 @@ def run_rsl_rl(cfg: BenchPPOConfig, device: str) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The bench's CLI: both learners, printed and written as JSON to --out."""
     cfg = cli(BenchPPOConfig, argv)
     device = resolve_device(cfg.device)
     res = {"config": {k: str(v) for k, v in vars(cfg).items()}, "ours": run_ours(cfg, device),

@@ -51,6 +51,9 @@ from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
 
 @dataclass(kw_only=True)
 class BenchConfig:
+    """What the quadruped bench measures: the device, env counts, the env settings (contact options included)
+    and timing lengths."""
+
     device: str = "auto"
     sizes: list[int] = field(default_factory=lambda: [1024, 4096])
     min_time_s: float = 2.0
@@ -173,6 +176,8 @@ def time_other_setting(
 
 
 def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
+    """Env-steps/s of the bare physics, the env step and a training iteration at ``n`` envs, with the build
+    time."""
     t0 = time.perf_counter()
     env = QuadrupedEnv(cfg.env, n, device, seed=0)
     res: dict[str, float] = {"num_envs": n, "build_s": time.perf_counter() - t0}
@@ -226,6 +231,7 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The bench's CLI: a row per env count, printed and written as JSON to --out."""
     cfg = cli(BenchConfig, argv)
     device = resolve_device(cfg.device)
     name = torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"

@@ -24,6 +24,9 @@ from viz.training import TrainingRecorder
 
 @dataclass(kw_only=True)
 class BenchRerunConfig:
+    """What the recording bench trains: the task, device, env count, iterations and how often the recorder
+    logs."""
+
     task: str = "drone"
     """A task of the registry (tasks): drone | quadruped."""
     device: str = "cpu"
@@ -37,6 +40,8 @@ class BenchRerunConfig:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The bench's CLI: the recorder's share of an iteration and the scene's one-off cost, printed and written
+    to --out."""
     cfg = cli(BenchRerunConfig, argv)
     try:
         device = resolve_device(cfg.device)

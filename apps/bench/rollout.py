@@ -34,6 +34,8 @@ from sim.protocol import resolve_device
 
 @dataclass(kw_only=True)
 class BenchRolloutConfig:
+    """What the rollout bench runs: the task, env count, iterations and the pack of runs beside the one timed."""
+
     task: Literal["drone", "quadruped"] = "drone"
     num_envs: int = 100
     """Envs of the one run (the paper's drone runs have 100, its quadruped runs 1024)."""
@@ -262,6 +264,8 @@ def bench_pack(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
 
 
 def bench(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
+    """The rollout's device work eagerly and replayed from one CUDA graph, from the same state: seconds and
+    launches of each."""
     env, ppo = task_run(cfg, device)
     samples = ppo.num_steps_per_env * cfg.num_envs
     res: dict[str, float] = {
@@ -287,6 +291,7 @@ def bench(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
 
 
 def validate(cfg: BenchRolloutConfig) -> None:
+    """A one-line ValueError for counts the bench cannot run, before anything compiles."""
     if cfg.num_envs <= 0 or cfg.iterations <= 0 or cfg.pack_runs < 0:
         raise ValueError(
             f"need num_envs, iterations >= 1 and pack_runs >= 0, got {cfg.num_envs}, "
@@ -298,6 +303,7 @@ def validate(cfg: BenchRolloutConfig) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The bench's CLI: the figures printed and written as JSON to --out."""
     cfg = cli(BenchRolloutConfig, argv)
     try:
         validate(cfg)

@@ -132,6 +132,8 @@ def nondeterministic_ops(chosen: dict[str, Callable[[], list[str]]]) -> list[str
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The probe's CLI: 0 when every CL piece repeats bit for bit on the device, 1 (with the piece named)
+    otherwise."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--steps", type=int, default=150, help="projection steps per run")

@@ -243,6 +243,7 @@ def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[s
 
 
 def main(argv: list[str] | None = None) -> None:
+    """The probe's CLI: the learning-signal figures as one JSON line, or a one-line error."""
     cfg = parse_cli(ProbeConfig, argv)
     try:
         print(json.dumps(learning_signal(cfg)))

@@ -56,16 +56,19 @@ class DroneState:
 
 @wp.func
 def load_vec3(rows: wp.array2d(dtype=wp.float32), i: int, o: int) -> wp.vec3:
+    """Columns o..o+2 of row i as a vec3."""
     return wp.vec3(rows[i, o], rows[i, o + 1], rows[i, o + 2])
 
 
 @wp.func
 def load_vec4(rows: wp.array2d(dtype=wp.float32), i: int, o: int) -> wp.vec4:
+    """Columns o..o+3 of row i as a vec4."""
     return wp.vec4(rows[i, o], rows[i, o + 1], rows[i, o + 2], rows[i, o + 3])
 
 
 @wp.func
 def load_state(rows: wp.array2d(dtype=wp.float32), i: int) -> DroneState:
+    """Env i's drone state from its row of the state array (the layout of the column constants above)."""
     s = DroneState()
     s.body.p = load_vec3(rows, i, POS)
     q = load_vec4(rows, i, QUAT)
@@ -83,6 +86,7 @@ def load_state(rows: wp.array2d(dtype=wp.float32), i: int) -> DroneState:
 
 @wp.func
 def store_state(rows: wp.array2d(dtype=wp.float32), i: int, s: DroneState):
+    """Env i's drone state into its row of the state array (``load_state``'s inverse)."""
     for k in range(3):
         rows[i, POS + k] = s.body.p[k]
         rows[i, VEL + k] = s.body.v[k]
@@ -178,6 +182,7 @@ def draw_nominal(
 
 @wp.func
 def inside_arena(track: TrackData, p: wp.vec3) -> bool:
+    """Whether ``p`` [m, world] lies inside the track's arena box."""
     inside = True
     for k in range(3):
         if p[k] < track.bounds_lo[k] or p[k] > track.bounds_hi[k]:
@@ -187,6 +192,7 @@ def inside_arena(track: TrackData, p: wp.vec3) -> bool:
 
 @wp.func
 def finite_state(s: DroneState) -> bool:
+    """Whether every number of the state is finite (one sum tested, NaN and inf propagate into it)."""
     total = wp.dot(s.body.p, s.body.p) + wp.dot(s.body.v, s.body.v) + wp.dot(s.body.w, s.body.w)
     total += wp.dot(s.motors, s.motors) + s.body.q[0] + s.body.q[1] + s.body.q[2] + s.body.q[3]
     return wp.isfinite(total)

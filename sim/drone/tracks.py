@@ -262,6 +262,7 @@ class TrackData:
 
 
 def track_to_warp(track: Track, device: str) -> TrackData:
+    """The track's gates and arena as a Warp struct on ``device``, for the step kernel."""
     t = TrackData()
     t.centers = wp.array(np.array(track.gate_centers, dtype=np.float32), dtype=wp.vec3, device=device)
     t.rotations = wp.array(

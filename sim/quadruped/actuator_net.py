@@ -68,6 +68,7 @@ def actuator_net(device: str, path: Path = WEIGHTS) -> ActuatorNet:
 
 @wp.func
 def sigmoid(x: float) -> float:
+    """The logistic function (the LSTM's gates)."""
     return 1.0 / (1.0 + wp.exp(-x))
 
 

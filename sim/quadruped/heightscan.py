@@ -14,6 +14,8 @@ SCAN_Y = np.round(np.arange(-0.5, 0.5001, 0.1), 6)
 
 @wp.struct
 class HeightField:
+    """A height field on a regular grid for the kernels' bilinear height queries."""
+
     heights: wp.array2d(dtype=wp.float32)
     """(nx, ny) heights [m]; sample (i, j) at x = i * spacing, y = j * spacing."""
     spacing: float

@@ -165,6 +165,7 @@ def advance_level(
 
 @wp.func
 def wrap_to_pi(a: float) -> float:
+    """An angle [rad] wrapped into (-pi, pi]."""
     return wp.atan2(wp.sin(a), wp.cos(a))
 
 
@@ -184,6 +185,7 @@ def base_frame(body_q: wp.array(dtype=wp.transform), body_qd: wp.array(dtype=wp.
 
 @wp.func
 def yaw_of(q: wp.quat) -> float:
+    """The heading [rad] of the body's x axis in the world's xy plane."""
     f = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
     return wp.atan2(f[1], f[0])
 

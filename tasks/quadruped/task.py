@@ -69,6 +69,7 @@ def resolve_num_envs(cfg: QuadrupedTrainConfig, device: str) -> int:
 
 
 def resolve_eval_envs_per_tile(cfg: QuadrupedTrainConfig, device: str) -> int:
+    """Validation robots per tile: the configured count, else 4 on a GPU and 1 on the CPU."""
     if cfg.eval_envs_per_tile is not None:
         return cfg.eval_envs_per_tile
     return 4 if device.startswith("cuda") else 1

@@ -69,6 +69,8 @@ def compile_variant(wp, module, block_dim: int, arch: int) -> None:
 
 
 def main() -> None:
+    """The cache tool's CLI: compile a GPU run's kernels for --arch on this machine and pack the cache into
+    OUT."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("out", type=Path, help="the packed cache (.txz, xz-compressed tar)")
     parser.add_argument("--arch", type=int, default=90, help="CUDA compute capability (90: H100 and H200)")
