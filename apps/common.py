@@ -98,6 +98,7 @@ RUN_RECORDS = (
     "config.json",
     "metrics.jsonl",
     "metrics.jsonl.gz",
+    "metrics.jsonl.xz",
     CHECKPOINT,
     PREVIOUS_CHECKPOINT,
     "isb",

@@ -1,7 +1,7 @@
 """Paper-style results from run directories: ``python -m apps.report runs/grid --out docs/results``.
 
-Finds every run (a folder with config.json and metrics.jsonl or .jsonl.gz) under the given roots, groups them by
-task and method (the ``--buffer`` of the run, with ablation tags), and writes to ``--out``:
+Finds every run (a folder with config.json and metrics.jsonl, or its packed .xz or .gz copy) under the given roots,
+groups them by task and method (the ``--buffer`` of the run, with ablation tags), and writes to ``--out``:
 - ``summary.md``: per task a table of the final validation figures, mean ± std over seeds (quadruped:
   Overall / Easy / Hard validation reward, like the paper's Table I; drone: success rate and lap time);
 - ``<task>_<metric>.png``: validation curves over iterations, one line per method with a ±std band, and the
@@ -481,7 +481,7 @@ def main(argv: list[str] | None = None) -> None:
     runs = find_runs(cfg.roots, tuple(cfg.over_training))
     if not runs:
         sys.exit(
-            f"error: no evaluated runs (config.json + metrics.jsonl[.gz]) under {', '.join(map(str, cfg.roots))}"
+            f"error: no evaluated runs (config.json + metrics.jsonl[.xz|.gz]) under {', '.join(map(str, cfg.roots))}"
         )
     summary = summarise(runs)
     images: dict[str, list[str]] = defaultdict(list)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import lzma
 import os
 from pathlib import Path
 from typing import Any
@@ -107,23 +108,26 @@ def history_until(records: list[dict[str, Any]], iteration: int) -> list[dict[st
     return [last[k] for k in sorted(last)]
 
 
+PACKED = {".xz": lzma.decompress, ".gz": gzip.decompress}
+"""How a finished run's metrics may be packed (docs/data keeps ``.xz``: ``tools.compact_runs``), by suffix."""
+
+
 def metrics_file(path: Path) -> Path | None:
-    """``path`` if it exists, else its gzipped copy ``path.gz`` (how docs/data keeps finished runs small), else None."""
+    """``path`` if it exists, else its packed copy ``path.xz`` or ``path.gz`` (``PACKED``), else None."""
     path = Path(path)
-    for candidate in (path, path.with_name(path.name + ".gz")):
+    for candidate in (path, *(path.with_name(path.name + suffix) for suffix in PACKED)):
         if candidate.exists():
             return candidate
     return None
 
 
 def read_metrics(path: Path) -> list[dict[str, Any]]:
-    """All complete records of a metrics file or of its ``.gz`` copy (a torn last line is ignored)."""
+    """All complete records of a metrics file or of its packed copy (a torn last line is ignored)."""
     found = metrics_file(path)
     if found is None:
         return []
-    return parse_metrics(
-        gzip.decompress(found.read_bytes()).decode() if found.suffix == ".gz" else found.read_text()
-    )
+    unpack = PACKED.get(found.suffix)
+    return parse_metrics(unpack(found.read_bytes()).decode() if unpack else found.read_text())
 
 
 def parse_metrics(text: str) -> list[dict[str, Any]]:

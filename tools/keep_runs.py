@@ -2,8 +2,8 @@
 ``python -m tools.keep_runs grid_runs.tgz docs/data/GRID [--runs cl_s4 ...] [--replace]``.
 
 ``tools/gpu/gpu_grid.sh`` brings back ``grid_runs.tgz``: every run's ``config.json`` and ``metrics.jsonl`` under the
-grid's folder name. ``docs/data/`` keeps each run as ``<run>/config.json`` and ``<run>/metrics.jsonl.gz`` (gzip
-without a timestamp, so the same metrics give the same bytes; ``apps.report`` reads both forms). A run is kept only
+grid's folder name. ``docs/data/`` keeps each run as ``<run>/config.json`` and ``<run>/metrics.jsonl.xz`` (compacted:
+``tools.compact_runs``; the same metrics give the same bytes; ``apps.report`` reads every form). A run is kept only
 when it is whole: its metrics hold every iteration from 1 to the config's ``iterations``, once each, in order. An
 unfinished run (a grid stopped at its time limit) is refused with the iteration it reached, so a partial run never
 enters a report folder by mistake; a run already kept is refused unless ``--replace``.
@@ -12,13 +12,13 @@ enters a report folder by mistake; a run already kept is refused unless ``--repl
 from __future__ import annotations
 
 import argparse
-import gzip
 import json
 import sys
 import tarfile
 from pathlib import Path
 
 from learn.io import atomic_write_bytes, parse_metrics
+from tools.compact_runs import COMPACT, compact_metrics
 
 
 def runs_in(archive: Path) -> dict[str, dict[str, bytes]]:
@@ -61,10 +61,12 @@ def keep(archive: Path, dest: Path, names: list[str] | None = None, replace: boo
         if (dest / name).exists() and not replace:
             raise ValueError(f"{dest / name} exists (--replace to overwrite it)")
     for name in names:
-        packed = gzip.compress(runs[name]["metrics.jsonl"], compresslevel=9, mtime=0)
+        packed = compact_metrics(parse_metrics(runs[name]["metrics.jsonl"].decode()))
         (dest / name).mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(dest / name / "config.json", runs[name]["config.json"])
-        atomic_write_bytes(dest / name / "metrics.jsonl.gz", packed)
+        atomic_write_bytes(dest / name / COMPACT, packed)
+        for stale in ("metrics.jsonl", "metrics.jsonl.gz"):  # a replaced run's older forms
+            (dest / name / stale).unlink(missing_ok=True)
     return names
 
 

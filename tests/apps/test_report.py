@@ -76,13 +76,17 @@ def test_no_runs_is_a_one_line_error(tmp_path):
         main([str(tmp_path)])
 
 
-def test_gzipped_metrics_read_like_plain_ones(grid):
-    """docs/data keeps finished runs as metrics.jsonl.gz: the report finds them and reads the same records."""
+@pytest.mark.parametrize("suffix", [".gz", ".xz"])
+def test_packed_metrics_read_like_plain_ones(grid, suffix):
+    """docs/data keeps finished runs as metrics.jsonl.xz (older ones .gz): the report finds them and reads the same
+    records."""
     import gzip
+    import lzma
 
+    pack = {".gz": gzip.compress, ".xz": lzma.compress}[suffix]
     plain = summarise(find_runs([grid]))
     for path in grid.rglob("metrics.jsonl"):
-        path.with_name("metrics.jsonl.gz").write_bytes(gzip.compress(path.read_bytes()))
+        path.with_name("metrics.jsonl" + suffix).write_bytes(pack(path.read_bytes()))
         path.unlink()
     assert summarise(find_runs([grid])) == plain
     assert plain["quadruped"]["cl"]["eval/return"]["mean"] == pytest.approx(10.0)

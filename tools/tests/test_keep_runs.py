@@ -1,12 +1,12 @@
 """tools.keep_runs: a brought-back grid_runs.tgz into docs/data's form, whole runs only."""
 
-import gzip
 import io
 import json
 import tarfile
 
 import pytest
 
+from learn.io import read_metrics
 from tools.keep_runs import keep, main
 
 
@@ -28,18 +28,20 @@ def _archive(path, runs: dict[str, tuple[int, bytes]]):
     return path
 
 
-def test_whole_runs_are_kept_gzipped_and_the_same_metrics_give_the_same_bytes(tmp_path):
+def test_whole_runs_are_kept_compacted_and_the_same_metrics_give_the_same_bytes(tmp_path):
     archive = _archive(
         tmp_path / "grid_runs.tgz", {"none_s5": (3, _metrics([1, 2, 3])), "cl_s5": (2, _metrics([1, 2]))}
     )
     assert keep(archive, tmp_path / "data") == ["cl_s5", "none_s5"]
     kept = tmp_path / "data" / "none_s5"
     assert json.loads((kept / "config.json").read_text()) == {"iterations": 3}
-    assert gzip.decompress((kept / "metrics.jsonl.gz").read_bytes()) == _metrics([1, 2, 3])
-    first = (kept / "metrics.jsonl.gz").read_bytes()
-    assert first[4:8] == bytes(4)  # gzip's MTIME field: none
+    assert sorted(p.name for p in kept.iterdir()) == ["config.json", "metrics.jsonl.xz"]
+    assert read_metrics(kept / "metrics.jsonl") == [
+        json.loads(line) for line in _metrics([1, 2, 3]).splitlines()
+    ]
+    first = (kept / "metrics.jsonl.xz").read_bytes()
     keep(archive, tmp_path / "again")
-    assert (tmp_path / "again" / "none_s5" / "metrics.jsonl.gz").read_bytes() == first  # no timestamp inside
+    assert (tmp_path / "again" / "none_s5" / "metrics.jsonl.xz").read_bytes() == first  # no timestamp inside
 
 
 def test_an_unfinished_or_gappy_run_is_refused_and_nothing_is_written(tmp_path):
@@ -61,7 +63,9 @@ def test_a_kept_run_is_overwritten_only_with_replace_and_bad_input_is_one_line(t
     assert "kept 1 runs" in capsys.readouterr().out
     with pytest.raises(SystemExit, match=r"random_s1 exists \(--replace"):
         main([str(archive), str(tmp_path / "data")])
+    (tmp_path / "data" / "random_s1" / "metrics.jsonl.gz").write_bytes(b"an older form")
     main([str(archive), str(tmp_path / "data"), "--replace"])
+    assert not (tmp_path / "data" / "random_s1" / "metrics.jsonl.gz").exists()  # it would shadow the new one
     with pytest.raises(SystemExit, match=r"not in .*: cl_s9 \(it holds random_s1\)"):
         main([str(archive), str(tmp_path / "data"), "--runs", "cl_s9"])
     with pytest.raises(SystemExit, match="error: no archive"):
