@@ -15,6 +15,7 @@ from apps.mps import apply_blocking_sync
 from buffer.isb import InitialStateBuffer, validate_buffer
 from learn import distributed, seeds
 from learn.config import parse_cli, save_config, to_dict
+from learn.provenance import PROVENANCE, append_start, start_record
 from learn.runner import (
     CHECKPOINT,
     POLICY_ONLY,
@@ -99,6 +100,7 @@ RUN_RECORDS = (
     "metrics.jsonl",
     "metrics.jsonl.gz",
     "metrics.jsonl.xz",
+    PROVENANCE,
     CHECKPOINT,
     PREVIOUS_CHECKPOINT,
     "isb",
@@ -228,6 +230,7 @@ def start_runner(cfg: Any, task: Task, env, eval_env, env_seed: int, is_main: bo
         cfg.force = False  # a flag of this start, not of the run (a --config of it must not overwrite)
         cfg.out.mkdir(parents=True, exist_ok=True)
         save_config(cfg, cfg.out / "config.json")
+        append_start(cfg.out, start_record(str(env.device)))
     hooks = None
     if cfg.isb.buffer != "none":
         hooks = InitialStateBuffer(cfg.isb, env, cfg.out, seed=env_seed, gamma=cfg.ppo.gamma, lam=cfg.ppo.lam)

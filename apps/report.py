@@ -19,7 +19,7 @@ from __future__ import annotations
 import itertools
 import json
 import sys
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,6 +30,7 @@ from buffer.methods import method_of
 from buffer.strategies import STRATEGIES
 from learn.config import cli
 from learn.io import metrics_file, read_metrics, write_json, write_text
+from learn.provenance import read_starts
 from tasks import INFOS, info_of_run
 
 METHOD_ORDER = STRATEGIES
@@ -78,6 +79,8 @@ class Run:
     paper: bool = True
     """Whether the run follows the paper's protocol (``Task.paper_protocol``): only then do its figures sit beside
     the paper's."""
+    starts: list[dict] = field(default_factory=list)
+    """Its provenance records, one per start (``learn.provenance``; none for runs from before them)."""
 
 
 def method_name(cfg: dict) -> str:
@@ -89,7 +92,8 @@ def load_run(path: Path, extra: tuple[str, ...] = ()) -> Run | None:
     """A run directory's task, method, seed and evaluated curves; None when it has no evaluation yet."""
     task = info_of_run(path).name
     cfg = json.loads((path / "config.json").read_text())
-    run = Run(path, task, method_name(cfg), int(cfg.get("seed", 0)), paper=INFOS[task].paper_protocol(cfg))
+    paper = INFOS[task].paper_protocol(cfg)
+    run = Run(path, task, method_name(cfg), int(cfg.get("seed", 0)), paper=paper, starts=read_starts(path))
     records = read_metrics(path / "metrics.jsonl")
     diagnostics = [k for key, _, per in INFOS[task].diagnostics for k in (key, per) if k is not None]
     tables = INFOS[task].report_metrics + INFOS[task].report_groups + INFOS[task].training_curves
@@ -113,6 +117,42 @@ def find_runs(roots: list[Path], extra: tuple[str, ...] = ()) -> list[Run]:
             ):
                 runs.append(run)
     return runs
+
+
+def provenance(runs: list[Run]) -> dict[str, dict]:
+    """task -> where its runs were trained: runs per card and per commit (a run resumed elsewhere counts for each
+    of its starts'), runs with uncommitted changes, and runs without a provenance record."""
+    out: dict[str, dict] = {}
+    for task in sorted({r.task for r in runs}):
+        group = [r for r in runs if r.task == task]
+        cards, commits = Counter(), Counter()
+        for r in group:
+            cards.update({s.get("card") or "unknown" for s in r.starts})
+            commits.update({(s.get("commit") or "unknown")[:7] for s in r.starts})
+        out[task] = {
+            "cards": dict(cards.most_common()),
+            "commits": dict(commits.most_common()),
+            "dirty": sum(any(s.get("dirty") for s in r.starts) for r in group),
+            "unrecorded": sum(not r.starts for r in group),
+        }
+    return out
+
+
+def provenance_lines(found: dict[str, dict]) -> list[str]:
+    """``provenance`` as one markdown line per task."""
+
+    def counts(d: dict) -> str:
+        return ", ".join(f"{k} ({n})" for k, n in d.items()) or "none recorded"
+
+    lines = []
+    for task, p in found.items():
+        line = f"- {task}: cards {counts(p['cards'])}; code {counts(p['commits'])}"
+        if p["dirty"]:
+            line += f"; {p['dirty']} run(s) with uncommitted changes"
+        if p["unrecorded"]:
+            line += f"; {p['unrecorded']} run(s) from before provenance records"
+        lines.append(line)
+    return lines
 
 
 def _order(method: str) -> tuple[int, str]:
@@ -515,10 +555,13 @@ def main(argv: list[str] | None = None) -> None:
     more = {metric: progress(runs, metric) for metric in cfg.over_training}
     paper_tasks = {t for t in summary if all(r.paper for r in runs if r.task == t)}
     text = markdown(summary, images, orders, over_training, training_figures, more, paper_tasks)
+    trained = provenance(runs)
+    text += "\n## Where the runs were trained\n\n" + "\n".join(provenance_lines(trained)) + "\n"
     write_json(cfg.out / "summary.json", summary)
     write_json(cfg.out / "progress.json", over_training)
     write_json(cfg.out / "paper_order.json", orders)
     write_json(cfg.out / "diagnostics.json", training_figures)
+    write_json(cfg.out / "provenance.json", trained)
     if more:
         write_json(cfg.out / "progress_more.json", more)
     write_text(cfg.out / "summary.md", text)

@@ -5,7 +5,7 @@ parts of an uncompressed tar (float32 checkpoints hardly compress, and Python's 
 
 1. on the device, at the end of a call (``tools/gpu/gpu_grid.sh`` with ``GRID_FERRY_OUT=1`` does it):
    ``python -m tools.ferry out GRID $OUT`` packs every unfinished run of GRID (its config.json,
-   metrics.jsonl, train.log and checkpoint.pt; not checkpoint.prev.pt) into one tar, cut into parts
+   metrics.jsonl, provenance.jsonl, train.log and checkpoint.pt; not checkpoint.prev.pt) into one tar, cut into parts
    ``ferry_<digest>_<i>of<n>.tar``, and copies to $OUT as many parts not yet sent as the call can still bring
    back beside what $OUT holds (8 files, 64 MiB). Repeat in short calls for the rest (the parts are kept in
    /tmp/gpu/ferry while the grid is unchanged; ``--resend 3 4`` sends parts again).
@@ -31,7 +31,7 @@ from pathlib import Path
 
 from learn.io import parse_metrics
 
-RUN_FILES = ("config.json", "metrics.jsonl", "train.log", "checkpoint.pt")
+RUN_FILES = ("config.json", "metrics.jsonl", "provenance.jsonl", "train.log", "checkpoint.pt")
 PART = re.compile(r"ferry_([0-9a-f]{16})_(\d+)of(\d+)\.tar$")
 SENT = "sent.json"
 CALL_FILES, CALL_BYTES = 8, 64 * 2**20

@@ -18,24 +18,28 @@ import tarfile
 from pathlib import Path
 
 from learn.io import atomic_write_bytes, parse_metrics
+from learn.provenance import PROVENANCE
 from tools.compact_runs import COMPACT, compact_metrics
+
+RUN_FILES = ("config.json", "metrics.jsonl")
+"""What a kept run must have; its provenance.jsonl (``learn.provenance``) is kept where the archive has it."""
 
 
 def runs_in(archive: Path) -> dict[str, dict[str, bytes]]:
-    """Run name -> {"config.json": bytes, "metrics.jsonl": bytes} for every run folder in the tarball (any
-    depth: the grid's own folder name is dropped)."""
+    """Run name -> {file name: bytes} (``RUN_FILES``, and provenance.jsonl where present) for every run folder in
+    the tarball (any depth: the grid's own folder name is dropped)."""
     runs: dict[str, dict[str, bytes]] = {}
     with tarfile.open(archive) as tar:
         for member in tar.getmembers():
             path = Path(member.name)
-            if member.isfile() and path.name in ("config.json", "metrics.jsonl") and len(path.parts) >= 2:
+            if member.isfile() and path.name in (*RUN_FILES, PROVENANCE) and len(path.parts) >= 2:
                 runs.setdefault(path.parent.name, {})[path.name] = tar.extractfile(member).read()
     return runs
 
 
 def check_whole(name: str, files: dict[str, bytes]) -> None:
     """ValueError (one line) unless the run has both files and its metrics cover iterations 1..iterations."""
-    missing = {"config.json", "metrics.jsonl"} - set(files)
+    missing = set(RUN_FILES) - set(files)
     if missing:
         raise ValueError(f"{name}: no {', '.join(sorted(missing))} in the archive")
     target = json.loads(files["config.json"])["iterations"]
@@ -65,6 +69,10 @@ def keep(archive: Path, dest: Path, names: list[str] | None = None, replace: boo
         (dest / name).mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(dest / name / "config.json", runs[name]["config.json"])
         atomic_write_bytes(dest / name / COMPACT, packed)
+        if PROVENANCE in runs[name]:
+            atomic_write_bytes(dest / name / PROVENANCE, runs[name][PROVENANCE])
+        else:
+            (dest / name / PROVENANCE).unlink(missing_ok=True)
         for stale in ("metrics.jsonl", "metrics.jsonl.gz"):  # a replaced run's older forms
             (dest / name / stale).unlink(missing_ok=True)
     return names

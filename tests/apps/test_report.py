@@ -63,6 +63,26 @@ def test_report_writes_table_and_curves(grid, tmp_path):
     assert json.loads((out / "summary.json").read_text())["quadruped"]["none"]["eval/return"]["mean"] == 5.0
 
 
+def test_the_report_names_the_cards_and_code_its_runs_were_trained_on(grid, tmp_path):
+    """Two quadruped runs recorded their starts (one resumed on another card, with uncommitted changes); the
+    third and the drone run are from before provenance records."""
+    from learn.provenance import append_start
+
+    h100 = {"card": "NVIDIA H100 80GB HBM3", "commit": "d858539aaaa", "dirty": False}
+    append_start(grid / "q_cl_0", h100)
+    append_start(grid / "q_cl_1", h100)
+    append_start(grid / "q_cl_1", {**h100, "card": "NVIDIA H200", "dirty": True})
+    out = tmp_path / "report"
+    main([str(grid), "--out", str(out)])
+    md = (out / "summary.md").read_text()
+    assert (
+        "- quadruped: cards NVIDIA H100 80GB HBM3 (2), NVIDIA H200 (1); code d858539 (2); 1 run(s) with "
+        "uncommitted changes; 1 run(s) from before provenance records" in md
+    )
+    assert "- drone: cards none recorded; code none recorded; 1 run(s) from before provenance records" in md
+    assert json.loads((out / "provenance.json").read_text())["quadruped"]["unrecorded"] == 1
+
+
 def test_a_figure_no_seed_has_is_a_dash(tmp_path):
     """A drone method none of whose evaluations completed a lap has no lap time: a dash, not 'nan ± nan'."""
     fake_run(tmp_path / "runs", "d_none_0", "drone", "none", 0, {"eval/success_rate": 0.0})

@@ -19,6 +19,7 @@ from apps.train_drone import DroneTrainConfig
 from apps.train_drone import main as train
 from learn.config import parse_cli
 from learn.io import history_until, read_metrics
+from learn.provenance import git_state, read_starts
 from tests.tiny_runs import ROOT, TINY_DRONE, iterations
 
 BASE = [*TINY_DRONE, "--eval-every", "0", "--no-progress"]
@@ -91,6 +92,11 @@ def test_a_resume_cannot_change_the_task_but_may_extend_the_schedule(finished, t
     train([*BASE, "--iterations", "1", "--out", str(run)])
     train(["--resume", str(run), "--iterations", "2", "--ppo.learning-rate", "1e-4", "--eval-every", "1"])
     assert iterations(run) == [1, 2] and checkpoint_iteration(run) == 2
+    first, resumed = read_starts(run)  # a record per start: where and with what code each part was trained
+    commit, _ = git_state()
+    assert first["commit"] == resumed["commit"] == commit and first["device"] == resumed["device"] == "cpu"
+    assert first["started"] <= resumed["started"]
+    assert {"python", "torch", "warp-lang"} <= set(first["versions"])
 
 
 def test_a_resume_drops_every_record_after_its_checkpoint_duplicates_included(tmp_path):

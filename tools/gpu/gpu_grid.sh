@@ -41,8 +41,9 @@
 # as clients of the MPS daemon of the detached grid whose GRID_OUT is OTHER (the pipe directory its log names),
 # instead of a daemon of their own (two daemons' servers would take turns on the GPU). Start OTHER first; its
 # daemon quits only after every client, these runs included, so OTHER's exit status waits for this grid's end.
-# Back in $OUT: grid_runs.tgz (config.json and metrics.jsonl of every run; `python -m tools.keep_runs
-# grid_runs.tgz docs/data/GRID` keeps the finished ones, then python -m apps.report on that folder), grid_logs.tgz
+# Back in $OUT: grid_runs.tgz (config.json, metrics.jsonl and provenance.jsonl of every run; `python -m
+# tools.keep_runs grid_runs.tgz docs/data/GRID` keeps the finished ones, then python -m apps.report on that folder;
+# WARP_ISB_COMMIT=SHA in the call's environment names the carried tree's commit in provenance.jsonl), grid_logs.tgz
 # (the runs' train.log), the experiment's stdout below;
 # with GRID_POLICIES_OUT=1 also grid_policies.tgz.partNN, every run's policy alone (tools.policies: ~2 MB a
 # quadruped run; here `cat grid_policies.tgz.part* | tar xz -C .gpu/policies` gives runs that apps.play,
@@ -172,7 +173,7 @@ bring_back() {  # tarball $1 of the files under the grid folder matching the pat
   # shellcheck disable=SC2086  # a word list of paths without spaces (run names)
   tar czf "$out/$name" -C "$(dirname "$grid")" $files
 }
-bring_back grid_runs.tgz "*/config.json" "*/metrics.jsonl"
+bring_back grid_runs.tgz "*/config.json" "*/metrics.jsonl" "*/provenance.jsonl"
 bring_back grid_logs.tgz "*/train.log" packs
 if [ "${GRID_ISB_OUT:-0}" = 1 ]; then bring_back grid_isb.tgz "*/isb/iter_*.npz"; fi  # for apps.report --maps
 if [ "${GRID_CACHE_OUT:-0}" = 1 ]; then gpu_cache_out; fi

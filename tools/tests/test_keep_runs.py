@@ -70,3 +70,16 @@ def test_a_kept_run_is_overwritten_only_with_replace_and_bad_input_is_one_line(t
         main([str(archive), str(tmp_path / "data"), "--runs", "cl_s9"])
     with pytest.raises(SystemExit, match="error: no archive"):
         main([str(tmp_path / "missing.tgz"), str(tmp_path / "data")])
+
+
+def test_a_runs_provenance_comes_along_where_the_archive_has_it(tmp_path):
+    archive = _archive(tmp_path / "a.tgz", {"cl_s0": (1, _metrics([1]))})
+    with tarfile.open(archive, "r:gz") as tar:
+        members = [(m, tar.extractfile(m).read()) for m in tar.getmembers()]
+    record = b'{"card": "NVIDIA H200", "commit": "750b5dd"}\n'
+    with tarfile.open(archive, "w:gz") as tar:
+        for m, data in [*members, (tarfile.TarInfo("grid_d2/cl_s0/provenance.jsonl"), record)]:
+            m.size = len(data)
+            tar.addfile(m, io.BytesIO(data))
+    keep(archive, tmp_path / "data")
+    assert (tmp_path / "data" / "cl_s0" / "provenance.jsonl").read_bytes() == record
