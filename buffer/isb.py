@@ -186,7 +186,7 @@ def selection_context(
                             **fields)  # fmt: skip
 
 
-class _Rollout:
+class RolloutRows:
     """Per-step bookkeeping of the current rollout (which episodes began from the ISB), in buffers allocated once
     and written in place (a CUDA graph of the rollout records them: ``learn.captured_rollout``).
 
@@ -385,12 +385,13 @@ class InitialStateBuffer(RunnerHooks):
         """Selections made so far (the ramp of ``isb_prob_ramp`` counts them)."""
         self.followed: list[float] | None = None
         """The decayed ``start_sums`` that ``prob_scale`` reads (``follow_sums``; None before the first rollout)."""
-        self._roll = _Rollout(
+        self.rows = RolloutRows(
             0, env.num_envs, self.device, supports(env, RewardTerms), supports(env, EpisodeMetrics)
         )
-        self._restarts: Restarts
-        """The per-step restarts (``buffer.restarts``): this run's alone, or in a pack those of all its ISB runs,
-        which the pack steps (kept current by every member's ``_set_isb``)."""
+        """The current rollout's per-step rows; in a pack views of the pack's (``buffer.restarts.Restarts``)."""
+        self.restarts: Restarts
+        """The per-step restarts (``buffer.restarts``): this run's alone, or in a pack those of all its ISB runs
+        (``use_restarts``), which the pack steps (kept current by every member's ``_set_isb``)."""
         self._reserve(0)  # rows come with bind (hooks driven by hand grow them as they go)
         self._timing: dict[str, float] = {}
         self._kmeans_iterations: int | None = None  # Lloyd iterations of the latest selection's clustering
@@ -422,19 +423,19 @@ class InitialStateBuffer(RunnerHooks):
     def _reserve(self, steps: int) -> None:
         """Rollout rows for ``steps`` steps, and this run's own restarts on them (``Restarts`` adopts the rows as
         views, so it is built again whenever they are reallocated)."""
-        self._roll.reserve(steps)
-        self._restarts = Restarts([(0, self)], 1, self.env.num_envs)
+        self.rows.reserve(steps)
+        self.restarts = Restarts([(0, self)], 1, self.env.num_envs)
 
     # --- during the rollout ----------------------------------------------------------------------------------
     def before_rollout(self) -> None:
-        self._roll.t = 0
-        self._restarts.begin()
+        self.rows.t = 0
+        self.restarts.begin()
 
     def after_env_step(self, env: VecEnv, dones: torch.Tensor, extras: dict) -> None:
         """The step's rows, then restarts of ended episodes from the ISB with probability p (``Restarts.step``)."""
-        if self._restarts.runs != 1:
+        if self.restarts.runs != 1:
             raise RuntimeError("this run restarts through its pack (learn.pack), not on its own")
-        self._restarts.step(env, dones, extras)
+        self.restarts.step(env, dones, extras)
 
     @classmethod
     def packed_steps(cls, members, runs: int, n: int, writer) -> Restarts | None:
@@ -444,8 +445,13 @@ class InitialStateBuffer(RunnerHooks):
             return None
         packed = Restarts(members, runs, n, writer)
         for _, isb in members:
-            isb._restarts = packed
+            isb.use_restarts(packed)
         return packed
+
+    def use_restarts(self, restarts: Restarts) -> None:
+        """Restart through ``restarts`` (a pack's, over all its ISB runs, which has adopted this run's rows and
+        flags as views of its own) instead of this run's own."""
+        self.restarts = restarts
 
     def steps_graph_safe(self) -> bool:
         """The per-step work above is device-only; a subclass that adds its own is not known to be."""
@@ -474,7 +480,7 @@ class InitialStateBuffer(RunnerHooks):
         t0 = time.perf_counter()
         # the reward filter sums the unclipped reward terms where the env has them: with only-positive rewards the
         # clipped sum is never negative, and the paper drops states whose commands were not being followed
-        r, steps = self._roll, storage.num_steps  # not r.t: a replayed rollout does not count on the host
+        r, steps = self.rows, storage.num_steps  # not r.t: a replayed rollout does not count on the host
         visits = RolloutVisits(
             states=storage.states,
             obs=storage.observations,
@@ -504,9 +510,9 @@ class InitialStateBuffer(RunnerHooks):
         self._by_start = start_figures(stats[4:])
         if self.cfg.isb_fail_guard > 0 or self.cfg.isb_follow_success:
             self.followed = follow_sums(self.followed, stats[4:])
-            self._restarts.refresh_prob()
+            self.restarts.refresh_prob()
         r.clear()
-        self._restarts.begin()  # rows from 0 again, also where hooks are driven by hand
+        self.restarts.begin()  # rows from 0 again, also where hooks are driven by hand
         self.iteration += 1
         if (
             self.cfg.isb_log_every > 0
@@ -572,7 +578,7 @@ class InitialStateBuffer(RunnerHooks):
             self.isb_labels.copy_(labels)
         else:
             self.isb, self.isb_labels = states.clone(), labels.clone()
-        self._restarts.sync(self)
+        self.restarts.sync(self)
 
     def _critic_values(self, obs: torch.Tensor) -> torch.Tensor:
         with torch.no_grad():

@@ -16,7 +16,7 @@ from typing import Protocol
 import torch
 
 ROWS = ("from_nominal", "unclipped", "succeeded")
-"""The per-step rows of a member's rollout (``buffer.isb._Rollout``) that these restarts write, [R, T, n] each."""
+"""The per-step rows of a member's rollout (``buffer.isb.RolloutRows``) that these restarts write, [R, T, n] each."""
 
 
 def ended_with_success(env, dones: torch.Tensor, extras: dict) -> torch.Tensor:
@@ -36,8 +36,8 @@ class RestoreWriter(Protocol):
 
 class Restarts:
     """The per-step restart work of ``members`` ((block index, ``InitialStateBuffer``) pairs) over ``runs``
-    blocks of ``n`` envs. The members' ``episode_from_isb`` and rollout rows (``_roll.from_nominal``,
-    ``_roll.unclipped``) become views of this object's [R * n] tensors; a block without a member (a Vanilla run
+    blocks of ``n`` envs. The members' ``episode_from_isb`` and rollout rows (``rows.from_nominal``,
+    ``rows.unclipped``) become views of this object's [R * n] tensors; a block without a member (a Vanilla run
     of a pack) only takes up room. ``writer`` None: restores go to the env ``step`` gets (a run alone);
     else into the writer (a pack's shared restore)."""
 
@@ -53,18 +53,16 @@ class Restarts:
         self.members, self.runs, self.n, self.writer = list(members), runs, n, writer
         first = self.members[0][1]
         self.device = first.episode_from_isb.device
-        steps = first._roll.from_nominal.shape[0]
-        if any(isb._roll.from_nominal.shape[0] != steps for _, isb in self.members):
+        steps = first.rows.from_nominal.shape[0]
+        if any(isb.rows.from_nominal.shape[0] != steps for _, isb in self.members):
             raise ValueError("the members' rollouts must have one length")
         rows = {}
         for name in ROWS:
-            present = {getattr(isb._roll, name) is not None for _, isb in self.members}
+            present = {getattr(isb.rows, name) is not None for _, isb in self.members}
             if len(present) != 1:
                 raise ValueError(f"the members' rollouts must all keep {name} rows, or none")
             rows[name] = (
-                self._adopt([getattr(isb._roll, name) for _, isb in self.members])
-                if True in present
-                else None
+                self._adopt([getattr(isb.rows, name) for _, isb in self.members]) if True in present else None
             )
         self.episode_from_isb = self._adopt([isb.episode_from_isb for _, isb in self.members])
         """[R, n] bool: the env's current episode began from the ISB."""
@@ -79,7 +77,7 @@ class Restarts:
                 isb.episode_from_isb = self.episode_from_isb[k]
                 for name, t in rows.items():
                     if t is not None:
-                        setattr(isb._roll, name, t[k])
+                        setattr(isb.rows, name, t[k])
         self.prob = torch.zeros(runs, n, device=self.device)
         """[R, n]: each env's run's restart probability p in force (``InitialStateBuffer.restart_prob``)."""
         self.draws = torch.zeros(runs, n, device=self.device)
@@ -93,7 +91,7 @@ class Restarts:
         self.sizes: list[int] | None = None
         """Per member, the ISB size it restarts from (0: none)."""
         self.t = 0
-        """The next step's row (host-side, like ``_roll.t``, which it keeps in step)."""
+        """The next step's row (host-side, like ``rows.t``, which it keeps in step)."""
         self.sync()
 
     def _adopt(self, tensors: list[torch.Tensor]) -> torch.Tensor:
@@ -141,7 +139,7 @@ class Restarts:
         """Before a rollout's first step."""
         self.t = 0
         for _, isb in self.members:
-            isb._roll.t = 0
+            isb.rows.t = 0
 
     def step(self, env, dones: torch.Tensor, extras: dict) -> None:
         """After env step t: the rows of step t, then the restarts of the envs that ended (``dones`` [R * n] and the
@@ -158,7 +156,7 @@ class Restarts:
             self.succeeded[:, t] = ended_with_success(env, dones.view(-1), extras).view(runs, -1)
         self.t = t + 1
         for _, isb in self.members:
-            isb._roll.t = self.t
+            isb.rows.t = self.t
         if not any(self.sizes):
             self.episode_from_isb &= ~dones
             return
@@ -185,7 +183,7 @@ class Restarts:
                 f"a pack's restarts hold {self.from_nominal.shape[1]} steps, the rollout's length"
             )
         (_, isb) = self.members[0]
-        isb._roll.reserve(steps)
+        isb.rows.reserve(steps)
         for name in ROWS:
-            t = getattr(isb._roll, name)
+            t = getattr(isb.rows, name)
             setattr(self, name, None if t is None else t[None])

@@ -139,10 +139,10 @@ class RunPack:
         self.device, self.hooks = env.device, HookGroup([r.hooks for r in runners])
         self.needs_states = self.hooks.needs_states
         self.tally = rollout.EpisodeTally(
-            len(runners), slices[0].num_envs, steps, first._roll.term_names, env.device
+            len(runners), slices[0].num_envs, steps, first.tally.term_names, env.device
         )
-        for runner, part in zip(runners, self.tally.adopt([r._roll for r in runners]), strict=True):
-            runner._roll = part  # each run reads and checkpoints its episodes through views of the pack's
+        for runner, part in zip(runners, self.tally.adopt([r.tally for r in runners]), strict=True):
+            runner.use_tally(part)  # each run reads and checkpoints its episodes through views of the pack's
         self.storage = RolloutStorage(steps, env.num_envs, env.num_obs, env.num_actions, env.device,
                                       env.state_dim if self.needs_states else 0)  # fmt: skip
         shared = {id(s.shared): s.shared for s in slices}

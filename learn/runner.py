@@ -114,7 +114,7 @@ class OnPolicyRunner:
         self.metrics_log: RunLoggers | None = None  # opened by learn(), after a resume picked the iteration
         self._resumed = False
         # envs that expose their reward terms (the quadruped) get legged_gym's per-term episode log
-        self._roll = rollout.EpisodeTally(
+        self.tally = rollout.EpisodeTally(
             1, env.num_envs, self.storage.num_steps, rollout.reward_term_names(env), self.device
         )
         """The episodes' running figures and the rollout's sums (allocated once, zeroed in place by every
@@ -144,23 +144,29 @@ class OnPolicyRunner:
             self.observe(*self.env.step(self.act()))
         self.compute_returns()
 
+    def use_tally(self, tally: rollout.EpisodeTally) -> None:
+        """Keep the episodes' figures in ``tally`` (a pack's views of its own tally, with this run's figures copied
+        in: ``EpisodeTally.adopt``) instead of this run's own: the pack's rollout writes them, this run reads and
+        checkpoints them as before."""
+        self.tally = tally
+
     def begin_rollout(self) -> None:
-        self._roll.begin()
+        self.tally.begin()
         self.hooks.before_rollout()
 
     @torch.no_grad()
     def act(self) -> torch.Tensor:
         """The policy's actions for the env's current observations (the rollout step's first half)."""
         return rollout.act(
-            self._roll, self.env, self.rollout_policy, [self.action_generator], self.hooks.needs_states
+            self.tally, self.env, self.rollout_policy, [self.action_generator], self.hooks.needs_states
         )
 
     @torch.no_grad()
     def observe(self, obs: torch.Tensor, rewards: torch.Tensor, dones: torch.Tensor, extras: dict) -> None:
         """The env step's result for the actions of ``act``: storage, episode bookkeeping, buffer hooks."""
-        rollout.observe(self._roll, self.storage, self.env, self.ppo_cfg.gamma, rewards, dones, extras)
+        rollout.observe(self.tally, self.storage, self.env, self.ppo_cfg.gamma, rewards, dones, extras)
         self.hooks.after_env_step(self.env, dones, extras)
-        self._roll.t += 1
+        self.tally.t += 1
 
     @torch.no_grad()
     def compute_returns(self) -> None:
@@ -178,9 +184,9 @@ class OnPolicyRunner:
         return [self.storage]
 
     def graph_host_objects(self) -> dict[str, object]:
-        objects = {"runner": self, "rollout": self._roll, "storage": self.storage, "env": self.env,
-                   "hooks": self.hooks, "hooks_rollout": getattr(self.hooks, "_roll", None),
-                   "hooks_restarts": getattr(self.hooks, "_restarts", None)}  # fmt: skip
+        objects = {"runner": self, "rollout": self.tally, "storage": self.storage, "env": self.env,
+                   "hooks": self.hooks, "hooks_rollout": getattr(self.hooks, "rows", None),
+                   "hooks_restarts": getattr(self.hooks, "restarts", None)}  # fmt: skip
         return {name: obj for name, obj in objects.items() if obj is not None}
 
     def graph_tensors(self) -> dict[str, torch.Tensor]:
@@ -194,11 +200,11 @@ class OnPolicyRunner:
     def end_rollout_steps(self):
         """``end_rollout`` as a generator of the hooks' requests (``RunnerHooks.after_rollout_steps``), for a pack
         that answers its runs' requests together."""
-        yield from self.hooks.after_rollout_steps(self.storage, self._roll.starts)
+        yield from self.hooks.after_rollout_steps(self.storage, self.tally.starts)
         return self._rollout_stats()
 
     def _rollout_stats(self) -> dict[str, float]:
-        r, env, storage = self._roll, self.env, self.storage
+        r, env, storage = self.tally, self.env, self.storage
         stats = r.episode_stats()
         stats["train/rewarded_step_share"] = float(r.rewarded.sum()) / (storage.num_steps * env.num_envs)
         if supports(env, LogMetrics):  # the task's figures (the quadruped: terrain level, overflows)
@@ -318,10 +324,10 @@ class OnPolicyRunner:
             "action_generator": self.action_generator.get_state(),
             "env": self.env.state_dict() if supports(self.env, Stateful) else {},
             "episodes": {  # clones: in a pack these are views of every run's figures
-                "return": self._roll.ep_return.clone(),
-                "length": self._roll.ep_length.clone(),
-                "started": self._roll.ep_started.clone(),
-                "terms": self._roll.ep_terms.clone(),
+                "return": self.tally.ep_return.clone(),
+                "length": self.tally.ep_length.clone(),
+                "started": self.tally.ep_started.clone(),
+                "terms": self.tally.ep_terms.clone(),
             },
         }
         self.sync_logs()
@@ -348,7 +354,7 @@ class OnPolicyRunner:
         # the checkpoint holds rank 0's envs; other ranks keep their own
         if ck["env"] and self.dist.is_main and supports(self.env, Stateful):
             self.env.load_state_dict(ck["env"])
-        r = self._roll
+        r = self.tally
         r.ep_return.copy_(ck["episodes"]["return"])
         r.ep_length.copy_(ck["episodes"]["length"])
         r.ep_started.copy_(ck["episodes"]["started"])

@@ -80,7 +80,7 @@ def compare_rollouts(runner: OnPolicyRunner, device: str, samples: int, repeats:
     (later steps may differ: the quadruped solver's warm start is not part of the saved state). Where no graph can
     be taken, ``rollout_graph_error`` says why. The graph stays with the runner (``runner.captured_rollout``)."""
     env, st = runner.env, runner.storage
-    r = runner._roll
+    r = runner.tally
     episodes = [r.ep_return, r.ep_length, r.ep_started, r.ep_terms]
     env0, episodes0 = env.state_dict(), [t.clone() for t in episodes]
     rng0, actions0 = _rng_state(device), runner.action_generator.get_state()

@@ -139,13 +139,13 @@ def test_follow_sets_the_p_in_force_from_the_outcomes_the_steps_report_and_a_che
     m = isb.metrics()
     assert m["buffer/success_share_nominal"] == 0.75 and m["buffer/falls_per_1k_steps_nominal"] == 50.0
     assert m["buffer/isb_prob"] == pytest.approx(0.6)
-    torch.testing.assert_close(isb._restarts.prob, torch.full((1, 4), 0.6))
+    torch.testing.assert_close(isb.restarts.prob, torch.full((1, 4), 0.6))
     _ending_rollout(isb, 5, torch.tensor([1, 1, 1, 1]))  # all crash: (3 decayed) / (4 decayed + 4)
     p = 0.8 * (3 * FOLLOW_DECAY) / (4 * FOLLOW_DECAY + 4)
     assert isb.restart_prob() == pytest.approx(p)
     fresh = InitialStateBuffer(cfg, _OutcomeEnv(), gamma=0.99, lam=0.95)
     fresh.load_state_dict(isb.state_dict())
-    torch.testing.assert_close(fresh._restarts.prob, torch.full((1, 4), p))
+    torch.testing.assert_close(fresh.restarts.prob, torch.full((1, 4), p))
 
 
 def test_reach_is_the_horizontal_distance_from_each_states_own_envs_start():
@@ -168,13 +168,13 @@ def test_the_gate_waits_for_v_to_hold_enough_states_and_the_ramp_raises_p_per_se
         _rollout(isb, 5)
         seen.append((isb.isb.shape[0], round(isb.metrics()["buffer/isb_prob"], 6)))
     assert seen == [(0, 0.0), (0, 0.0), (8, round(0.8 / 3, 6)), (8, round(1.6 / 3, 6)), (8, 0.8)]
-    torch.testing.assert_close(isb._restarts.prob, torch.full((1, 4), 0.8))
+    torch.testing.assert_close(isb.restarts.prob, torch.full((1, 4), 0.8))
     fresh = InitialStateBuffer(cfg, _PlaneEnv(), gamma=0.99, lam=0.95)
     state = isb.state_dict()
     state["selections"] = torch.tensor(1)
     fresh.load_state_dict(state)
     assert fresh.selections == 1
-    torch.testing.assert_close(fresh._restarts.prob, torch.full((1, 4), 0.8 / 3))
+    torch.testing.assert_close(fresh.restarts.prob, torch.full((1, 4), 0.8 / 3))
 
 
 def test_without_remedies_p_is_the_papers_from_the_first_selection():

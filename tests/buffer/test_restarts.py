@@ -6,7 +6,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from buffer.isb import BufferConfig, _Rollout
+from buffer.isb import BufferConfig, RolloutRows
 from buffer.restarts import Restarts
 
 N = 3
@@ -20,7 +20,7 @@ def member(states: list[float], prob: float, seed: int, buffer: str = "random", 
         restart_prob=lambda: prob,
         device_generator=torch.Generator().manual_seed(seed),
         episode_from_isb=torch.zeros(N, dtype=torch.bool),
-        _roll=_Rollout(steps, N, "cpu", terms=False),
+        rows=RolloutRows(steps, N, "cpu", terms=False),
     )
 
 
@@ -68,8 +68,8 @@ def test_a_packs_restarts_by_hand():
     assert states[3:6, 0].tolist() == [[10.0, 11.0][i] for i in picks.tolist()]
     assert a.episode_from_isb.tolist() == [True, False, True]  # a view of the pack's flags
     assert b.episode_from_isb.tolist() == [False, False, True]  # ended, restarted at the nominal start
-    assert a._roll.from_nominal[0].tolist() == [True] * 3 and b._roll.from_nominal[0].tolist() == [False] * 3
-    assert a._roll.t == b._roll.t == restarts.t == 1
+    assert a.rows.from_nominal[0].tolist() == [True] * 3 and b.rows.from_nominal[0].tolist() == [False] * 3
+    assert a.rows.t == b.rows.t == restarts.t == 1
     a.isb = torch.tensor([[12.0], [13.0]])  # a's next selection, same size: only its rows are copied
     restarts.sync(a)
     assert restarts.states.flatten().tolist() == [12.0, 13.0, 20.0, 21.0, 22.0]
@@ -89,7 +89,7 @@ def test_a_packs_restarts_equal_each_runs_own(prob):
 
     alone, packed = pair(), pair()
     for m in (*alone, *packed):
-        m._roll = _Rollout(6, N, "cpu", terms=False)
+        m.rows = RolloutRows(6, N, "cpu", terms=False)
     envs = [EnvStandIn(), EnvStandIn()]
     own = [Restarts([(0, m)], runs=1, n=N) for m in alone]
     rec = Recorder()
@@ -107,7 +107,7 @@ def test_a_packs_restarts_equal_each_runs_own(prob):
             assert torch.equal(states[block][alone_mask], alone_states[alone_mask])
         for a, p in zip(alone, packed, strict=True):
             assert torch.equal(a.episode_from_isb, p.episode_from_isb)
-            assert torch.equal(a._roll.from_nominal[: step + 1], p._roll.from_nominal[: step + 1])
+            assert torch.equal(a.rows.from_nominal[: step + 1], p.rows.from_nominal[: step + 1])
     with pytest.raises(ValueError, match="rollout's length"):
         pack.step(None, dones, {})  # a pack's rows are the rollout's, no more
 

@@ -83,7 +83,7 @@ def test_isb_rollout_changes_nothing_on_the_host_and_keys_its_isb(drone_env, tmp
         assert footprint_changes(before, host_footprint(runner)) == []
         runner.finish_iteration(runner.end_rollout(), 0.0)
         keys.append(isb.graph_key())
-        restart_states.append(isb._restarts.states.data_ptr())  # what a replay gathers restarts from
+        restart_states.append(isb.restarts.states.data_ptr())  # what a replay gathers restarts from
     runner.close_logs()
     assert keys[0][0] is False and keys[1][0] is True and keys[1] == keys[2] == keys[3]
     assert restart_states[0] == restart_states[1] == restart_states[2]  # in place while the key stays
@@ -103,7 +103,7 @@ def test_footprint_sees_a_rebound_buffer_and_a_python_counter(drone_env, tmp_pat
         assert footprint_changes(before, host_footprint(runner)) == ["env.obs", "runner.steps_seen"]
     finally:
         drone_env.obs = obs
-    runner.storage.step, runner._roll.t = 3, 3  # the rollout's own counters, reset after every replay
+    runner.storage.step, runner.tally.t = 3, 3  # the rollout's own counters, reset after every replay
     assert footprint_changes(before, host_footprint(runner)) == ["runner.steps_seen"]
     assert {"storage.step", "rollout.t"} <= PER_ROLLOUT
 
@@ -241,9 +241,9 @@ def test_a_capture_that_is_not_kept_leaves_the_host_as_before(drone_env, tmp_pat
     runner = drone_runner(drone_env, tmp_path, hooks=isb)
     before, saved = host_footprint(runner), _host_state(runner)
     runner.collect()
-    assert runner.storage.step == PPO_SMALL.num_steps_per_env and isb._roll.t == PPO_SMALL.num_steps_per_env
+    assert runner.storage.step == PPO_SMALL.num_steps_per_env and isb.rows.t == PPO_SMALL.num_steps_per_env
     _put_back(saved)
-    assert runner.storage.step == 0 and isb._roll.t == 0 and runner._roll.pending == ()
+    assert runner.storage.step == 0 and isb.rows.t == 0 and runner.tally.pending == ()
     assert host_footprint(runner) == before
 
 

@@ -172,7 +172,7 @@ def test_an_env_block_has_its_batched_envs_capabilities_on_any_python(env):
         isinstance(block, P.RewardTerms)
     assert reward_term_names(block) == K.REWARD_TERMS
     isb = InitialStateBuffer(BufferConfig(buffer="random"), block, gamma=0.99, lam=0.95)
-    assert isb._roll.unclipped is not None and isb._roll.unclipped.shape[1] == 2  # the filter sums the terms
+    assert isb.rows.unclipped is not None and isb.rows.unclipped.shape[1] == 2  # the filter sums the terms
     bare = SimpleNamespace(
         num_envs=4, num_obs=3, num_actions=2, state_dim=5, max_episode_length=10, device="cpu", policy_dt=0.02
     )
