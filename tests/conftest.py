@@ -6,6 +6,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("WARP_LOG_LEVEL", "warning")
 
 import pytest
+import torch
 import warp as wp
 
 wp.config.quiet = True
@@ -27,3 +28,21 @@ def side_by_side_calls(monkeypatch) -> list[int]:
 
     monkeypatch.setattr(km, "_fit_side_by_side", spy)
     return calls
+
+
+@pytest.fixture(
+    params=[
+        "cpu",
+        pytest.param(
+            "cuda",
+            marks=[
+                pytest.mark.gpu,
+                pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device"),
+            ],
+        ),
+    ]
+)
+def device(request) -> str:
+    """The device of a device-parametrised test (Newton's style): the CPU in every tier; CUDA, where the graph
+    paths record and replay, under ``pytest -m gpu`` on a GPU machine."""
+    return request.param

@@ -146,31 +146,37 @@ def test_random_seeding_starts_from_distinct_points_drawn_uniformly():
 
 
 @pytest.mark.parametrize("spherical", [False, True])
-def test_kmeans_through_its_graph_steps_gives_the_eager_numbers(spherical):
-    """KMeansGraphs' static-buffer steps (run eagerly on the CPU, as a CUDA graph replays them) give the eager
-    clustering's centres, labels and iteration count, bit for bit: with an early stop at a convergence test, with
-    max_iter past the last test (the rest eager) and with max_iter below CHECK_EVERY; a new problem shape starts
-    a new problem, and the shape seen twice is the one a GPU would record."""
+def test_kmeans_through_its_graph_steps_gives_the_eager_numbers(spherical, device):
+    """KMeansGraphs' static-buffer steps (run eagerly on the CPU; on CUDA recorded at the shape's second call and
+    replayed after) give the eager clustering's centres, labels and iteration count: with an early stop at a
+    convergence test, with max_iter past the last test (the rest eager) and with max_iter below CHECK_EVERY; a new
+    problem shape starts a new problem. Bit for bit on the CPU; on CUDA the replay runs the eager kernels, and its
+    first replay is checked against them (``KMeansGraphs.fit``)."""
     g = torch.Generator().manual_seed(3)
     centers = torch.randn(6, 4, generator=g) * 3
-    x = (centers[torch.randint(6, (700,), generator=g)] + torch.randn(700, 4, generator=g)).float()
-    graphs = KMeansGraphs(capture=False)
+    x = (centers[torch.randint(6, (700,), generator=g)] + torch.randn(700, 4, generator=g)).float().to(device)
+    graphs = KMeansGraphs(capture=device == "cuda")
     iterations = []
     for max_iter, tol in ((100, 1e-4), (2 * CHECK_EVERY + 3, -1.0), (CHECK_EVERY - 2, -1.0)):  # -1: no stop
         want = kmeans(x, 6, torch.Generator().manual_seed(5), max_iter, tol, spherical)
         got = kmeans(x, 6, torch.Generator().manual_seed(5), max_iter, tol, spherical, graphs=graphs)
         assert got.iterations == want.iterations
-        assert torch.equal(got.centers, want.centers) and torch.equal(got.labels, want.labels)
-        assert got.inertia == want.inertia
+        if device == "cpu":
+            assert torch.equal(got.centers, want.centers) and torch.equal(got.labels, want.labels)
+            assert got.inertia == want.inertia
+        else:
+            torch.testing.assert_close(got.centers, want.centers, rtol=1e-5, atol=1e-6)
+            assert (got.labels == want.labels).float().mean() > 0.999
         iterations.append(got.iterations)
     # stopped at a test; ran to max_iter past the last test; ran no test at all
     assert iterations[0] < 100 and iterations[0] % CHECK_EVERY == 0
     assert iterations[1:] == [2 * CHECK_EVERY + 3, CHECK_EVERY - 2]
+    assert graphs.failed is None and graphs.captures == (1 if device == "cuda" else 0)
     first = graphs._problem
     kmeans(x[:500], 6, g, 10, 0.0, spherical, graphs=graphs)
-    assert graphs._problem is not first and graphs._seen == 1 and graphs.captures == 0
+    assert graphs._problem is not first and graphs._seen == 1
     with pytest.raises(ValueError, match="NaN"):  # bad points are refused before any graph work
-        kmeans(torch.full((20, 2), float("nan")), 2, g, graphs=graphs)
+        kmeans(torch.full((20, 2), float("nan"), device=device), 2, g, graphs=graphs)
 
 
 def test_kmeans_many_gives_every_request_its_numbers_alone_side_by_side_or_not(side_by_side_calls):
