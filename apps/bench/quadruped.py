@@ -30,7 +30,7 @@ from __future__ import annotations
 import copy
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -46,6 +46,7 @@ from learn.io import write_json
 from learn.ppo import PPOConfig
 from learn.runner import OnPolicyRunner, RunnerConfig
 from sim.protocol import resolve_device
+from sim.quadruped import kernels as K
 from sim.quadruped.env import QuadrupedEnv, QuadrupedEnvConfig
 
 
@@ -63,9 +64,48 @@ class BenchConfig:
     env: QuadrupedEnvConfig = field(default_factory=QuadrupedEnvConfig)
     ppo: PPOConfig = field(default_factory=quadruped_ppo)
     """The quadruped's training PPO (apps.train_quadruped)."""
+    variants: list[str] = field(default_factory=list)
+    """Contact variants (``CONTACT_VARIANTS``) measured beside the configured env at every size, in turns in this
+    process: physics and env_step of each and their ratios to the configured env's (issue 47)."""
     out: Path | None = None
     profile: Path | None = None
     """Write a profile of one training iteration per size into this folder (see the module docstring)."""
+
+
+CONTACT_VARIANTS = {
+    "trimmed": {"collision_shapes": "trimmed"},
+    "condim1": {"body_condim": 1},
+    "trimmed_condim1": {"collision_shapes": "trimmed", "body_condim": 1},
+    "solver5": {"solver_iterations": 5, "ls_iterations": 6},
+}
+"""Cheaper-contact settings of ``QuadrupedEnvConfig`` the bench compares with the configured env (``--variants``):
+15 colliding shapes instead of 25, frictionless body contacts, both, half the solver's iterations."""
+VARIANT_ROUNDS = 3
+"""Turns of the variants' measurements (each env measured once per turn; its best turn kept): machine drift
+spreads over all of them instead of favouring one."""
+
+
+def bench_variants(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
+    """``variant_<name>_physics`` / ``_env_step`` [env-steps/s] of the configured env and of every ``cfg.variants``
+    at ``n`` envs, in ``VARIANT_ROUNDS`` turns, and each variant's ``_physics_ratio`` / ``_env_step_ratio`` to
+    the configured env's."""
+    settings = {"configured": {}} | {v: CONTACT_VARIANTS[v] for v in cfg.variants}
+    envs = {name: QuadrupedEnv(replace(cfg.env, **kw), n, device, seed=0) for name, kw in settings.items()}
+    actions = torch.zeros(n, K.NUM_JOINTS, device=device)
+    for env in envs.values():
+        env.step(actions)  # compiles (and captures the physics graph on CUDA)
+    rates: dict[str, float] = {}
+    for _ in range(VARIANT_ROUNDS):
+        for name, env in envs.items():
+            for kind, step in (("physics", env.physics_step), ("env_step", lambda e=env: e.step(actions))):
+                rate = n * timed(step, device, cfg.min_time_s / VARIANT_ROUNDS)
+                key = f"variant_{name}_{kind}"
+                rates[key] = max(rates.get(key, 0.0), rate)
+    for name in cfg.variants:
+        for kind in ("physics", "env_step"):
+            own, base = rates[f"variant_{name}_{kind}"], rates[f"variant_configured_{kind}"]
+            rates[f"variant_{name}_{kind}_ratio"] = own / base
+    return rates
 
 
 GRAPH_FIGURES = (
@@ -225,6 +265,8 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
             res.update(profile_iteration(runner, device, cfg.profile, str(n)))
         runner.close_logs()
     res["overflowed_world_substeps"] = int(env.overflow_count.sum().item())
+    if cfg.variants:
+        res.update(bench_variants(n, cfg, device))
     res["env_step_over_physics"] = res["physics"] / res["env_step"]
     res["iteration_over_physics"] = res["physics"] / res["iteration"]
     return res
@@ -233,6 +275,11 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> None:
     """The bench's CLI: a row per env count, printed and written as JSON to --out."""
     cfg = cli(BenchConfig, argv)
+    unknown = [v for v in cfg.variants if v not in CONTACT_VARIANTS]
+    if unknown:
+        raise SystemExit(
+            f"error: unknown --variants {', '.join(unknown)} (known: {', '.join(CONTACT_VARIANTS)})"
+        )
     device = resolve_device(cfg.device)
     name = torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"
     rows = [bench_size(n, cfg, device) for n in cfg.sizes]
@@ -244,6 +291,13 @@ def main(argv: list[str] | None = None) -> None:
             f"{r['num_envs']:>6} "
             + " ".join(f"{r[k]:>22,.3f}" if "over" in k else f"{r[k]:>22,.0f}" for k in keys)
         )
+    for r in rows:
+        for v in cfg.variants:
+            print(
+                f"{r['num_envs']:>6} {v}: physics {r[f'variant_{v}_physics']:,.0f} "
+                f"(x{r[f'variant_{v}_physics_ratio']:.2f}), env_step {r[f'variant_{v}_env_step']:,.0f} "
+                f"(x{r[f'variant_{v}_env_step_ratio']:.2f}) against the configured env"
+            )
     for r in rows:
         extra = {k: v for k, v in r.items() if k.startswith(GRAPH_FIGURES)}
         if extra:

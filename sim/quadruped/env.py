@@ -34,6 +34,14 @@ DEFAULT_JOINT_ANGLES = (0.0, 0.4, -0.8, 0.0, 0.4, -0.8, 0.0, -0.4, 0.8, 0.0, -0.
 # termination, the collision penalty and air time need
 BASE_SHAPES = tuple(range(13))
 THIGH_SHAPES, SHANK_SHAPES, FOOT_SHAPES = (15, 23, 31, 39), (19, 27, 35, 43), (20, 28, 36, 44)
+TRIMMED_BASE_SHAPES = (0, 5, 8)
+"""The base's main box and its front and hind end boxes: the shell's length and height with 3 shapes of 13."""
+COLLISION_SETS = {
+    "full": BASE_SHAPES + THIGH_SHAPES + SHANK_SHAPES + FOOT_SHAPES,
+    "trimmed": TRIMMED_BASE_SHAPES + THIGH_SHAPES + SHANK_SHAPES + FOOT_SHAPES,
+}
+"""The robot's shapes that collide with the terrain, per ``QuadrupedEnvConfig.collision_shapes`` (25 or 15)."""
+CONDIMS = (1, 3)
 SPAWN_MODES = ("middle", "tiles", "validation", "curriculum")
 ACTUATORS = {"actuator_net": K.ACTUATOR_NET, "pd": K.ACTUATOR_PD, "dc_motor": K.ACTUATOR_DC_MOTOR}
 CONES = ("elliptic", "pyramidal")
@@ -197,6 +205,15 @@ class QuadrupedEnvConfig:
     non-finite, so a blown-up robot never stays in the batch until its time-out."""
     max_base_speed: float = 20.0
     """The same bound for the base's linear speed [m/s] (a 0.6 m fall reaches 3.4 m/s; pushes set 1 m/s)."""
+    collision_shapes: str = "full"
+    """Which robot shapes collide with the terrain (``COLLISION_SETS``): full (the URDF's 13 base shapes, the thighs,
+    shanks and feet: 25) or trimmed (the base's box and end boxes for its 13: 15). Terrain contacts are most of the
+    physics' time (issue 47); trimmed is an option to measure (``apps.bench.quadruped --variants``), not the
+    default until a Vanilla run validates within Table I's band."""
+    body_condim: int = 3
+    """MuJoCo's contact dimensionality for the terrain contacts of every shape but the feet: 3 (sliding friction,
+    MuJoCo's default) or 1 (frictionless, as mjlab's non-foot geoms: fewer constraint rows). With 1 the terrain
+    takes condim 1 and the feet keep 3 (a contact takes the larger of its two geoms')."""
     solver_iterations: int = 10
     ls_iterations: int = 10
     njmax: int = 400
@@ -228,6 +245,12 @@ class QuadrupedEnvConfig:
             raise ValueError(f"actuator must be one of {tuple(ACTUATORS)}, got {self.actuator!r}")
         if self.cone not in CONES:
             raise ValueError(f"cone must be one of {CONES}, got {self.cone!r}")
+        if self.collision_shapes not in COLLISION_SETS:
+            raise ValueError(
+                f"collision_shapes must be one of {tuple(COLLISION_SETS)}, got {self.collision_shapes!r}"
+            )
+        if self.body_condim not in CONDIMS:
+            raise ValueError(f"body_condim must be one of {CONDIMS}, got {self.body_condim}")
         if self.friction_combine not in FRICTION_COMBINE:
             raise ValueError(
                 f"friction_combine must be one of {FRICTION_COMBINE}, got {self.friction_combine!r}"
@@ -306,7 +329,7 @@ class QuadrupedEnv(WarpVecEnv):
     def _build_model(self, newton):
         explicit = self.cfg.actuator != "pd"  # explicit torques: MuJoCo's position actuators get no gains
         robot = anymal_builder(0.0 if explicit else self.cfg.kp, 0.0 if explicit else self.cfg.kd)
-        keep = set(BASE_SHAPES + THIGH_SHAPES + SHANK_SHAPES + FOOT_SHAPES)
+        keep = set(COLLISION_SETS[self.cfg.collision_shapes])
         collide = int(newton.ShapeFlags.COLLIDE_SHAPES)
         for s in range(len(robot.shape_flags)):
             if s not in keep:
@@ -330,7 +353,21 @@ class QuadrupedEnv(WarpVecEnv):
         # combined value and the terrain a coefficient below any of them (MuJoCo warns of NaNs at 0)
         average = self.cfg.friction_combine == "average"
         scene.shape_material_mu[terrain_shape] = 1e-3 if average else float(self.cfg.terrain_friction)
+        if self.cfg.body_condim != 3:
+            self._set_body_condim(scene, keep, terrain_shape)
         return scene.finalize(device=self.device)
+
+    def _set_body_condim(self, scene, colliding: set[int], terrain_shape: int) -> None:
+        """``body_condim`` on every colliding non-foot shape of every robot and on the terrain's shapes (the feet
+        keep MuJoCo's default 3, which their contacts then take)."""
+        condim = scene.custom_attributes["mujoco:condim"].values
+        spr = self.shapes_per_robot
+        body = sorted(colliding - set(FOOT_SHAPES))
+        for w in range(self.num_envs):
+            for s in body:
+                condim[w * spr + s] = self.cfg.body_condim
+        for s in range(terrain_shape, len(scene.shape_flags)):
+            condim[s] = self.cfg.body_condim
 
     def _foot_friction(self, robot_mu: np.ndarray) -> np.ndarray:
         """Friction coefficient a foot of each env sees on the terrain, from the robot's drawn coefficients."""

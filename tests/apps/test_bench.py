@@ -15,9 +15,12 @@ def test_bench_quadruped_writes_json(tmp_path):
     out = tmp_path / "bench.json"
     main(["--device", "cpu", "--sizes", "4", "--min-time-s", "0.05", "--iterations", "1", "--ppo.num-steps-per-env",
           "4", "--env.terrain.num-rows", "2", "--env.terrain.types", "flat", "stairs_up", "--out", str(out),
-          "--profile", str(tmp_path / "prof")])  # fmt: skip
+          "--profile", str(tmp_path / "prof"), "--variants", "trimmed_condim1"])  # fmt: skip
     res = json.loads(out.read_text())
     row = res["results"][0]
+    for kind in ("physics", "env_step"):  # the variant measured in turns beside the configured env
+        own, base = row[f"variant_trimmed_condim1_{kind}"], row[f"variant_configured_{kind}"]
+        assert own > 0 and base > 0 and row[f"variant_trimmed_condim1_{kind}_ratio"] == own / base
     assert res["device"] == "cpu" and row["num_envs"] == 4
     for key in ("physics", "env_step", "rollout", "iteration"):
         assert row[key] > 0
@@ -34,6 +37,13 @@ def test_bench_quadruped_writes_json(tmp_path):
     text = (tmp_path / "prof" / "profile_4.txt").read_text()
     assert all(p in text for p in PHASES)
     assert (tmp_path / "prof" / "trace_4.json.gz").stat().st_size > 0
+
+
+def test_an_unknown_contact_variant_is_one_line_before_any_env_is_built():
+    from apps.bench.quadruped import main
+
+    with pytest.raises(SystemExit, match=r"^error: unknown --variants feet_only \(known: trimmed, condim1"):
+        main(["--device", "cpu", "--variants", "feet_only"])
 
 
 def test_bench_rerun_quadruped_writes_json(tmp_path):

@@ -256,8 +256,7 @@ def test_gpu_grid_script_brings_back_every_runs_metrics(tmp_path, selection):
     assert "grid: every run finished" in done.stdout, done.stdout + done.stderr
     with tarfile.open(tmp_path / "out" / "grid_runs.tgz") as tar:
         names = sorted(tar.getnames())
-        assert names == [
-            f"grid/{r}_s1/{f}" for r in ("none", "random") for f in ("config.json", "metrics.jsonl")
-        ]
+        run_files = ("config.json", "metrics.jsonl", "provenance.jsonl")
+        assert names == [f"grid/{r}_s1/{f}" for r in ("none", "random") for f in run_files]
         records = tar.extractfile("grid/random_s1/metrics.jsonl").read().decode().splitlines()
     assert len(records) == 2
