@@ -16,7 +16,8 @@ pytestmark = pytest.mark.slow  # packs of runs trained against the same runs alo
 FLAGS = ["--track", "circle", "--num-envs", "8", "--num-eval-envs", "8", "--ppo.num-steps-per-env", "20",
          "--eval-every", "2", "--save-every", "2", "--isb-size", "16", "--num-clusters", "4",
          "--visited-capacity", "500", "--cl-num-segments", "8", "--cl-min-len", "4"]  # fmt: skip
-RUNS = ["none_s0", "random_s1", "cl_s2"]
+RUNS = ["none_s0", "random_s1", "cl_s2", "random+guard_s3"]
+"""Vanilla, two ISB strategies, and a remedy whose p follows each rollout (``--isb-fail-guard``)."""
 
 
 def _alone(out, name, iterations):
@@ -58,6 +59,18 @@ def alone_and_packed(tmp_path_factory):
 @pytest.mark.parametrize("name", RUNS)
 def test_a_packed_run_equals_the_run_alone(alone_and_packed, name):
     _same_run(alone_and_packed / "alone" / name, alone_and_packed / "packed" / name)
+
+
+def test_the_guarded_runs_p_moved_in_the_pack_as_alone(alone_and_packed):
+    """The remedy's p is refreshed into the pack's restarts after every rollout: it moved off 0.8, the same way."""
+    alone, packed = (
+        [
+            r["buffer/isb_prob"]
+            for r in read_metrics(alone_and_packed / where / "random+guard_s3" / "metrics.jsonl")
+        ]
+        for where in ("alone", "packed")
+    )
+    assert alone == packed and min(alone[1:]) < 0.8
 
 
 def test_the_rollouts_device_work_is_timed_apart_from_the_buffers_end_of_rollout_work(alone_and_packed):
@@ -291,7 +304,9 @@ def test_a_packs_updates_take_one_optimiser_step_of_each_run_in_turn(tmp_path, m
     ``--no-interleave-updates`` each run's whole update comes after the one before."""
     from learn.ppo import PPO
 
-    pack = _pack("drone", tmp_path, RUNS, FLAGS, iterations=1, interleave=interleave)
+    pack = _pack(
+        "drone", tmp_path, RUNS[:3], FLAGS, iterations=1, interleave=interleave
+    )  # Vanilla, Random, CL
     owner = {id(r.ppo): k for k, r in enumerate(pack.runners)}
     order = []
     losses = PPO.minibatch_losses
@@ -319,7 +334,7 @@ def test_a_non_finite_loss_in_one_run_ends_the_packs_interleaved_update_with_the
     other runs' updates are closed where they were; nothing is checkpointed for the bad iteration)."""
     from learn.ppo import PPO
 
-    pack = _pack("drone", tmp_path, RUNS, FLAGS, iterations=1)
+    pack = _pack("drone", tmp_path, RUNS[:3], FLAGS, iterations=1)
     bad, calls = pack.runners[1].ppo, []
     losses = PPO.minibatch_losses
 
