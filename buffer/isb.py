@@ -173,6 +173,17 @@ def validate_buffer(cfg: BufferConfig) -> None:
         raise ValueError("need 1 <= cl_min_len <= cl_max_len")
 
 
+CLUSTERING_SETTINGS = (
+    "num_clusters",
+    "kmeans_iters",
+    "kmeans_tol",
+    "kmeans_max_points",
+    "kmeans_seeding",
+    "kmeans_sums",
+)
+"""The ``BufferConfig`` fields a strategy's ``SelectionContext`` takes under the same names."""
+
+
 def selection_context(
     cfg: BufferConfig, obs: torch.Tensor, generator: torch.Generator, **lazy
 ) -> SelectionContext:
@@ -180,10 +191,8 @@ def selection_context(
     settings of ``cfg`` and ``generator``; ``lazy``: the context's other fields (``terminal_candidates``,
     ``values``, ``embed``, ``kmeans_graphs``; None where a caller has none)."""
     fields = {"terminal_candidates": None, "values": None, "embed": None, **lazy}
-    return SelectionContext(obs=obs, num_clusters=cfg.num_clusters, kmeans_iters=cfg.kmeans_iters,
-                            kmeans_tol=cfg.kmeans_tol, kmeans_max_points=cfg.kmeans_max_points,
-                            kmeans_seeding=cfg.kmeans_seeding, kmeans_sums=cfg.kmeans_sums, generator=generator,
-                            **fields)  # fmt: skip
+    clustering = {name: getattr(cfg, name) for name in CLUSTERING_SETTINGS}
+    return SelectionContext(obs=obs, generator=generator, **clustering, **fields)
 
 
 class RolloutRows:
@@ -595,10 +604,16 @@ class InitialStateBuffer(RunnerHooks):
         c = self.cfg
         static = self._static_cl_step()
         self._segments = draw_segments(
-            storage.observations, storage.rewards, storage.dones, self.visited.last_keep,
-            c.cl_num_segments, c.cl_min_len, c.cl_max_len, self.generator,
+            storage.observations,
+            storage.rewards,
+            storage.dones,
+            self.visited.last_keep,
+            c.cl_num_segments,
+            c.cl_min_len,
+            c.cl_max_len,
+            self.generator,
             pad_to=padded_length(storage.num_steps, c.cl_max_len) if static else None,
-        )  # fmt: skip
+        )
         if self._segments is not None and static:
             if self._cl_step is None:
                 self._cl_step = CLStep(self, self._segments, capture=self.on_cuda)
@@ -610,9 +625,9 @@ class InitialStateBuffer(RunnerHooks):
     def _static_cl_step(self) -> bool:
         """Whether the projection step runs as ``buffer.cl_step.CLStep`` (a CUDA graph): on CUDA, one process,
         the paper's mining, unless turned off or given up."""
-        c = self.cfg
-        return (c.cl_graph and self.cl_graph_failed is None and self.on_cuda and not c.cl_authors_argpartition
-                and not distributed.active())  # fmt: skip
+        wanted = self.cfg.cl_graph and not self.cfg.cl_authors_argpartition
+        possible = self.on_cuda and self.cl_graph_failed is None and not distributed.active()
+        return wanted and possible
 
     def after_grad_step(self, ppo: PPO) -> None:
         """One Adam step of the projection on the states whose value this PPO step improved most / least.

@@ -194,8 +194,8 @@ class KMeansRequest:
     sums: str = "sorted"
 
     def run(self) -> KMeansResult:
-        return kmeans(self.x, self.k, self.generator, self.max_iter, self.tol, self.spherical, self.n_init,
-                      self.graphs, self.seeding, self.sums)  # fmt: skip
+        """``kmeans`` of this request alone (its fields are ``kmeans``' arguments, by name)."""
+        return kmeans(**vars(self))
 
     @staticmethod
     def run_many(requests: list[KMeansRequest]) -> list[KMeansResult]:

@@ -84,8 +84,14 @@ class WandbLogger:
         import wandb
 
         run_dir = Path(run_dir)
-        self.run = wandb.init(project=project, name=run_dir.name, id=_wandb_id(run_dir), resume="allow",
-                              dir=str(run_dir), config=config)  # fmt: skip
+        self.run = wandb.init(
+            project=project,
+            name=run_dir.name,
+            id=_wandb_id(run_dir),
+            resume="allow",
+            dir=str(run_dir),
+            config=config,
+        )
 
     def write(self, record: dict[str, Any]) -> None:
         self.run.log(scalars(record), step=int(record["iteration"]))
@@ -113,8 +119,14 @@ def _wandb_id(run_dir: Path) -> str:
 class RunLoggers:
     """metrics.jsonl plus the requested logger; the runner talks to this one object."""
 
-    def __init__(self, run_dir: Path, logger: str = "jsonl", config: dict[str, Any] | None = None,
-                 resume_iteration: int | None = None, wandb_project: str = "warp-isb"):  # fmt: skip
+    def __init__(
+        self,
+        run_dir: Path,
+        logger: str = "jsonl",
+        config: dict[str, Any] | None = None,
+        resume_iteration: int | None = None,
+        wandb_project: str = "warp-isb",
+    ):
         check_logger(logger)
         self.metrics = MetricsLog(Path(run_dir) / "metrics.jsonl")
         if resume_iteration is not None:

@@ -126,9 +126,13 @@ class RunPack:
         gaps = any(a[1] != b[0] for a, b in itertools.pairwise(bounds))
         if bounds[0][0] != 0 or bounds[-1][1] != env.num_envs or gaps:
             raise ValueError("the runs' env blocks must tile the pack's env in order")
-        shared = {"iteration": [r.iteration for r in runners], "rollout length": [r.storage.num_steps for r in runners],
-                  "iteration target": [r.cfg.iterations for r in runners], "env count": [s.num_envs for s in slices],
-                  "discount and lambda": [(r.ppo_cfg.gamma, r.ppo_cfg.lam) for r in runners]}  # fmt: skip
+        shared = {
+            "iteration": [r.iteration for r in runners],
+            "rollout length": [r.storage.num_steps for r in runners],
+            "iteration target": [r.cfg.iterations for r in runners],
+            "env count": [s.num_envs for s in slices],
+            "discount and lambda": [(r.ppo_cfg.gamma, r.ppo_cfg.lam) for r in runners],
+        }
         for what, values in shared.items():
             if len(set(values)) != 1:
                 raise ValueError(f"the runs of a pack must share their {what}, got {sorted(set(values))}")
@@ -143,8 +147,10 @@ class RunPack:
         )
         for runner, part in zip(runners, self.tally.adopt([r.tally for r in runners]), strict=True):
             runner.use_tally(part)  # each run reads and checkpoints its episodes through views of the pack's
-        self.storage = RolloutStorage(steps, env.num_envs, env.num_obs, env.num_actions, env.device,
-                                      env.state_dim if self.needs_states else 0)  # fmt: skip
+        state_dim = env.state_dim if self.needs_states else 0
+        self.storage = RolloutStorage(
+            steps, env.num_envs, env.num_obs, env.num_actions, env.device, state_dim
+        )
         shared = {id(s.shared): s.shared for s in slices}
         if len(shared) != 1:
             raise ValueError("the env blocks of a pack must share one restore (or none)")
@@ -255,8 +261,13 @@ class RunPack:
         return [r.storage for r in self.runners]
 
     def graph_host_objects(self) -> dict[str, object]:
-        objects = {"pack": self, "rollout": self.tally, "storage": self.storage, "env": self.env,
-                   "policy_stack": self.policy}  # fmt: skip
+        objects = {
+            "pack": self,
+            "rollout": self.tally,
+            "storage": self.storage,
+            "env": self.env,
+            "policy_stack": self.policy,
+        }
         for k, runner in enumerate(self.runners):
             objects.update({f"run{k}.{name}": obj for name, obj in runner.graph_host_objects().items()})
         objects.update({f"pack{i}.hooks_restarts": steps for i, steps in enumerate(self.packed)})

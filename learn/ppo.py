@@ -62,8 +62,8 @@ class PPOConfig:
         from sim.checks import integers, non_negative, positive, require
 
         p = "ppo."
-        positive(self, "learning_rate", "desired_kl", "lr_min", "lr_max", "clip", "max_grad_norm", "init_std",
-                 prefix=p)  # fmt: skip
+        rates = ("learning_rate", "desired_kl", "lr_min", "lr_max", "clip", "max_grad_norm", "init_std")
+        positive(self, *rates, prefix=p)
         non_negative(self, "value_loss_coef", "entropy_coef", prefix=p)
         require(p + "gamma", self.gamma, 0.0 < self.gamma <= 1.0, "in (0, 1]")
         require(p + "lam", self.lam, 0.0 <= self.lam <= 1.0, "in [0, 1]")

@@ -68,8 +68,13 @@ class EpisodeTally:
         """Run r's figures as views of this tally's (a tally of one run)."""
         part = object.__new__(EpisodeTally)
         envs = slice(r * self.n, (r + 1) * self.n)
-        vars(part).update({k: (v[:, envs] if k == "starts" else v[r : r + 1] if k == "sums" else v[envs])
-                           for k, v in vars(self).items() if isinstance(v, torch.Tensor)})  # fmt: skip
+        vars(part).update(
+            {
+                k: (v[:, envs] if k == "starts" else v[r : r + 1] if k == "sums" else v[envs])
+                for k, v in vars(self).items()
+                if isinstance(v, torch.Tensor)
+            }
+        )
         part.runs, part.n, part.term_names, part.t, part.pending = 1, self.n, self.term_names, 0, ()
         return part
 

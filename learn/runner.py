@@ -184,9 +184,15 @@ class OnPolicyRunner:
         return [self.storage]
 
     def graph_host_objects(self) -> dict[str, object]:
-        objects = {"runner": self, "rollout": self.tally, "storage": self.storage, "env": self.env,
-                   "hooks": self.hooks, "hooks_rollout": getattr(self.hooks, "rows", None),
-                   "hooks_restarts": getattr(self.hooks, "restarts", None)}  # fmt: skip
+        objects = {
+            "runner": self,
+            "rollout": self.tally,
+            "storage": self.storage,
+            "env": self.env,
+            "hooks": self.hooks,
+            "hooks_rollout": getattr(self.hooks, "rows", None),
+            "hooks_restarts": getattr(self.hooks, "restarts", None),
+        }
         return {name: obj for name, obj in objects.items() if obj is not None}
 
     def graph_tensors(self) -> dict[str, torch.Tensor]:
@@ -373,9 +379,10 @@ class OnPolicyRunner:
         """Open metrics.jsonl (and the configured logger) on rank 0; after ``resume``, records past the resumed
         iteration are dropped. ``learn`` calls it when nothing did before."""
         if self.metrics_log is None and self.dist.is_main:
-            self.metrics_log = RunLoggers(self.out_dir, self.cfg.logger, config,
-                                          resume_iteration=self.iteration if self._resumed else None,
-                                          wandb_project=self.cfg.wandb_project)  # fmt: skip
+            resumed_at = self.iteration if self._resumed else None
+            self.metrics_log = RunLoggers(
+                self.out_dir, self.cfg.logger, config, resumed_at, wandb_project=self.cfg.wandb_project
+            )
 
     def sync_logs(self) -> None:
         """Make every record logged so far durable (rank 0; before a checkpoint and at the end of ``learn``)."""
