@@ -42,8 +42,11 @@ def quiet_warp(verbose: bool) -> None:
             wp.init()
     cache = Path(wp.config.kernel_cache_dir or "")
     if not verbose and not any(cache.glob("wp_sim.*")):
-        print("note: compiling the Warp kernels for this machine (first run only: a few minutes, then cached in "
-              f"{cache})", flush=True)  # fmt: skip
+        print(
+            "note: compiling the Warp kernels for this machine (first run only: a few minutes, then cached in "
+            f"{cache})",
+            flush=True,
+        )
 
 
 NO_DRIVER_WARNING = "Could not find or load the NVIDIA CUDA driver"

@@ -223,8 +223,14 @@ def progress(runs: list[Run], metric: str | None = None) -> dict:
         methods: dict = {}
         for method in sorted({m for m, _ in curves}, key=_order):
             vals = values_at([c for m, c in curves if m == method], iterations)
-            methods[method] = [{"mean": float(np.nanmean(col)), "std": float(np.nanstd(col)),
-                                "n": int(np.isfinite(col).sum())} for col in vals.T]  # fmt: skip
+            methods[method] = [
+                {
+                    "mean": float(np.nanmean(col)),
+                    "std": float(np.nanstd(col)),
+                    "n": int(np.isfinite(col).sum()),
+                }
+                for col in vals.T
+            ]
         out[task] = {"metric": key, "iterations": iterations, "methods": methods}
     return out
 
@@ -271,8 +277,12 @@ def diagnostics(runs: list[Run], windows: list[tuple[int, int]]) -> dict:
                     vals = np.array([window_figure(r, key, per, first, last) for r in group])
                     vals = vals[np.isfinite(vals)]
                     if vals.size:
-                        cells[key] = {"mean": float(vals.mean()), "min": float(vals.min()),
-                                      "max": float(vals.max()), "n": int(vals.size)}  # fmt: skip
+                        cells[key] = {
+                            "mean": float(vals.mean()),
+                            "min": float(vals.min()),
+                            "max": float(vals.max()),
+                            "n": int(vals.size),
+                        }
                 table[method] = cells
             out[task][f"{first}-{last}"] = table
     return out
@@ -344,9 +354,15 @@ def ordering(methods: dict, key: str) -> dict:
     pairs = []
     for lower, upper in itertools.pairwise(present):
         lo, hi = methods[lower][key], methods[upper][key]
-        pairs.append({"lower": lower, "upper": upper, "higher": hi["mean"] > lo["mean"],
-                      "separated": hi["mean"] - hi["std"] > lo["mean"] + lo["std"],
-                      "welch_p": welch_p(lo, hi)})  # fmt: skip
+        pairs.append(
+            {
+                "lower": lower,
+                "upper": upper,
+                "higher": hi["mean"] > lo["mean"],
+                "separated": hi["mean"] - hi["std"] > lo["mean"] + lo["std"],
+                "welch_p": welch_p(lo, hi),
+            }
+        )
     stats = [methods[m][key] for m in present]
     why_undecided = None
     if len(present) < 2:
@@ -382,8 +398,11 @@ def ordering_line(result: dict) -> str:
         return f"The paper's order ({chain}): undecided, {result['undecided']}."
     if result["holds"]:
         return f"The paper's order holds for {chain} with non-overlapping ±1 std." + _p_values(result)
-    failed = [f"{p['upper']} vs {p['lower']} ({'overlapping ±1 std' if p['higher'] else 'lower'})"
-              for p in result["pairs"] if not p["separated"]]  # fmt: skip
+    failed = [
+        f"{p['upper']} vs {p['lower']} ({'overlapping ±1 std' if p['higher'] else 'lower'})"
+        for p in result["pairs"]
+        if not p["separated"]
+    ]
     return (
         f"The paper's order {chain} does not hold with non-overlapping ±1 std: {', '.join(failed)}."
         + _p_values(result)

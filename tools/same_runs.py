@@ -34,8 +34,14 @@ def compare(a: Path, b: Path) -> dict[str, str]:
         if len(ra) != len(rb):
             out[name] = f"{len(ra)} against {len(rb)} iterations"
             continue
-        diff = next(((x.get("iteration"), sorted(k for k in x.keys() | y.keys() if x.get(k) != y.get(k)))
-                     for x, y in zip(ra, rb, strict=True) if x != y), None)  # fmt: skip
+        diff = next(
+            (
+                (x.get("iteration"), sorted(k for k in x.keys() | y.keys() if x.get(k) != y.get(k)))
+                for x, y in zip(ra, rb, strict=True)
+                if x != y
+            ),
+            None,
+        )
         out[name] = (
             "same" if diff is None else f"differs from iteration {diff[0]} in {', '.join(diff[1][:5])}"
         )

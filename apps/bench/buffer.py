@@ -122,8 +122,12 @@ def bench_kmeans_many(cfg: BenchBufferConfig, device: str) -> dict[str, float | 
     graphs = [KMeansGraphs(capture=cuda) for _ in points]
 
     def requests(round_: int) -> list[KMeansRequest]:
-        return [KMeansRequest(x, k, torch.Generator().manual_seed(round_ * 100 + i), 100, 1e-4, spherical=True,
-                              graphs=gr) for i, (x, gr) in enumerate(zip(points, graphs, strict=True))]  # fmt: skip
+        return [
+            KMeansRequest(
+                x, k, torch.Generator().manual_seed(round_ * 100 + i), 100, 1e-4, spherical=True, graphs=gr
+            )
+            for i, (x, gr) in enumerate(zip(points, graphs, strict=True))
+        ]
 
     for round_ in range(3):
         kmeans_many(requests(round_))

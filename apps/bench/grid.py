@@ -193,11 +193,15 @@ def group_figures(cfg: BenchGridConfig, runs: list[_Run]) -> dict:
         run_spans = _spans(r, cfg.warmup)
         spans.append(run_spans)
         start, end = max(start, run_spans[0][0]), min(end, run_spans[-1][1])
-        per_run.append({
-            "steps_per_iteration": steps,
-            "iteration_s": statistics.median(rec["time/rollout_s"] + rec["time/update_s"] for rec in recs),
-            "env_steps_per_s": len(run_spans) * steps / max(run_spans[-1][1] - run_spans[0][0], 1e-9),
-        })  # fmt: skip
+        per_run.append(
+            {
+                "steps_per_iteration": steps,
+                "iteration_s": statistics.median(
+                    rec["time/rollout_s"] + rec["time/update_s"] for rec in recs
+                ),
+                "env_steps_per_s": len(run_spans) * steps / max(run_spans[-1][1] - run_spans[0][0], 1e-9),
+            }
+        )
     if end > start:
         total = 0.0
         for p, run_spans in zip(per_run, spans, strict=True):
@@ -210,8 +214,13 @@ def group_figures(cfg: BenchGridConfig, runs: list[_Run]) -> dict:
         aggregate, overlapped = total / (end - start), True
     else:
         aggregate, overlapped = sum(p["env_steps_per_s"] for p in per_run), False
-    return {"runs": len(runs), "aggregate_env_steps_per_s": aggregate, "overlapped": overlapped,
-            "window_s": max(end - start, 0.0), "per_run": per_run}  # fmt: skip
+    return {
+        "runs": len(runs),
+        "aggregate_env_steps_per_s": aggregate,
+        "overlapped": overlapped,
+        "window_s": max(end - start, 0.0),
+        "per_run": per_run,
+    }
 
 
 def physics_floor(task: str, n: int, device: str) -> float:
@@ -257,8 +266,11 @@ def main(argv: list[str] | None = None) -> None:
                 floor = f" physics {row['physics_env_steps_per_s']:,.0f}" if cfg.floor else ""
                 per_it = statistics.median(p["iteration_s"] for p in row["per_run"])
                 packs = f" in {row['packs']} packs" if cfg.pack else ""
-                print(f"{cfg.task} {k:>3} x {num_envs} envs{packs}: aggregate {row['aggregate_env_steps_per_s']:,.0f} "
-                      f"env-steps/s, iteration {per_it:.3f} s{floor}", flush=True)  # fmt: skip
+                print(
+                    f"{cfg.task} {k:>3} x {num_envs} envs{packs}: aggregate {row['aggregate_env_steps_per_s']:,.0f} "
+                    f"env-steps/s, iteration {per_it:.3f} s{floor}",
+                    flush=True,
+                )
     except ValueError as e:
         sys.exit(f"error: {e}")
     if cfg.out is not None:

@@ -67,8 +67,13 @@ def run_ours(cfg: BenchPPOConfig, device: str) -> dict:
     ppo.num_steps_per_env = cfg.num_steps_per_env
     env = DroneRacingEnv(DroneEnvConfig(), cfg.num_envs, cfg.track, device, seed=cfg.seed)
     with TemporaryDirectory() as tmp:
-        runner = OnPolicyRunner(env, ppo, RunnerConfig(iterations=cfg.iterations, eval_every=0, save_every=10**9,
-                                                       progress=False), Path(tmp), seed=cfg.seed)  # fmt: skip
+        runner = OnPolicyRunner(
+            env,
+            ppo,
+            RunnerConfig(iterations=cfg.iterations, eval_every=0, save_every=10**9, progress=False),
+            Path(tmp),
+            seed=cfg.seed,
+        )
         runner.learn()
         recs = read_metrics(Path(tmp) / "metrics.jsonl")
     return {
@@ -115,8 +120,11 @@ def main(argv: list[str] | None = None) -> None:
     """The bench's CLI: both learners, printed and written as JSON to --out."""
     cfg = cli(BenchPPOConfig, argv)
     device = resolve_device(cfg.device)
-    res = {"config": {k: str(v) for k, v in vars(cfg).items()}, "ours": run_ours(cfg, device),
-           "rsl_rl": run_rsl_rl(cfg, device)}  # fmt: skip
+    res = {
+        "config": {k: str(v) for k, v in vars(cfg).items()},
+        "ours": run_ours(cfg, device),
+        "rsl_rl": run_rsl_rl(cfg, device),
+    }
     for name in ("ours", "rsl_rl"):
         r = res[name]
         tail = [v for v in r["curve"][-5:] if v is not None and np.isfinite(v)]

@@ -58,10 +58,15 @@ def _owners(runner: OnPolicyRunner) -> list[tuple[object, str]]:
 def _pack_phases(pack) -> list[tuple[object, str, str]]:
     """(object or module, function, ``PACK_PHASES`` name) of a pack's phases; a phase of several owners (every
     ISB block's restarts, every run's storage) is one name, its calls summed."""
-    return [(rollout, "act", "rollout/act"), (pack.env, "step", "env/step"), (rollout, "observe", "rollout/observe"),
-            *[(steps, "step", "restarts/step") for steps in pack.packed],
-            (pack, "_flush_restores", "restarts/flush"), (rollout, "compute_returns", "rollout/returns"),
-            *[(r.storage, "take", "rollout/take") for r in pack.runners]]  # fmt: skip
+    return [
+        (rollout, "act", "rollout/act"),
+        (pack.env, "step", "env/step"),
+        (rollout, "observe", "rollout/observe"),
+        *[(steps, "step", "restarts/step") for steps in pack.packed],
+        (pack, "_flush_restores", "restarts/flush"),
+        (rollout, "compute_returns", "rollout/returns"),
+        *[(r.storage, "take", "rollout/take") for r in pack.runners],
+    ]
 
 
 @contextlib.contextmanager

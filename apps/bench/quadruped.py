@@ -229,8 +229,12 @@ def bench_size(n: int, cfg: BenchConfig, device: str) -> dict[str, float]:
     res["physics"] = n * timed(env.physics_step, device, cfg.min_time_s)
     res["env_step"] = n * timed(lambda: env.step(actions), device, cfg.min_time_s)
     with tempfile.TemporaryDirectory() as out:
-        runner = OnPolicyRunner(env, cfg.ppo, RunnerConfig(iterations=10**6, eval_every=0, save_every=10**6,
-                                                           progress=False), Path(out))  # fmt: skip
+        runner = OnPolicyRunner(
+            env,
+            cfg.ppo,
+            RunnerConfig(iterations=10**6, eval_every=0, save_every=10**6, progress=False),
+            Path(out),
+        )
         samples = cfg.ppo.num_steps_per_env * n
 
         def rollout() -> None:

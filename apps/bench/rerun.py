@@ -54,8 +54,13 @@ def main(argv: list[str] | None = None) -> None:
     env, _ = task.make_envs([run], device, (0,), False)
     with TemporaryDirectory() as tmp:
         hooks = InitialStateBuffer(run.isb, env, None, gamma=run.ppo.gamma, lam=run.ppo.lam)
-        runner = OnPolicyRunner(env, run.ppo, RunnerConfig(iterations=cfg.iterations, eval_every=0,
-                                save_every=10**9, progress=False), Path(tmp), hooks=hooks)  # fmt: skip
+        runner = OnPolicyRunner(
+            env,
+            run.ppo,
+            RunnerConfig(iterations=cfg.iterations, eval_every=0, save_every=10**9, progress=False),
+            Path(tmp),
+            hooks=hooks,
+        )
         t0 = time.perf_counter()
         recorder = TrainingRecorder(
             Path(tmp) / "bench.rrd", env, hooks, runner.storage, every=cfg.rerun_every

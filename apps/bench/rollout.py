@@ -274,8 +274,12 @@ def bench(cfg: BenchRolloutConfig, device: str) -> dict[str, float]:
         "steps_per_rollout": ppo.num_steps_per_env,
     }
     with tempfile.TemporaryDirectory() as out:
-        runner = OnPolicyRunner(env, ppo, RunnerConfig(iterations=10**6, eval_every=0, save_every=10**6,
-                                                       progress=False), Path(out))  # fmt: skip
+        runner = OnPolicyRunner(
+            env,
+            ppo,
+            RunnerConfig(iterations=10**6, eval_every=0, save_every=10**6, progress=False),
+            Path(out),
+        )
         runner.cfg.iterations = 1
         runner.learn()  # warm-up: compiles, sets up cuBLAS, captures the update graph on CUDA
         wp.synchronize_device(device)

@@ -36,9 +36,14 @@ def digest(*tensors: torch.Tensor) -> str:
 
 
 def projection_steps(
-    device: str, steps: int = 150, obs_dim: int = 48, length: int = 50, segments: int = 256, k: int = 32,
+    device: str,
+    steps: int = 150,
+    obs_dim: int = 48,
+    length: int = 50,
+    segments: int = 256,
+    k: int = 32,
     perturb_at: int | None = None,
-) -> list[str]:  # fmt: skip
+) -> list[str]:
     """Digests of (D(s), mined indices, projection parameters) after every projection step. ``perturb_at``: nudge
     one parameter at that step (what a test checks the probe by)."""
     g = torch.Generator().manual_seed(0)

@@ -101,9 +101,12 @@ def kept_by_filter(steps: torch.Tensor, acc: torch.Tensor) -> torch.Tensor:
 
 
 def filter_figures(
-    speed: torch.Tensor, steps: torch.Tensor, acc: torch.Tensor, groups: torch.Tensor | None = None,
+    speed: torch.Tensor,
+    steps: torch.Tensor,
+    acc: torch.Tensor,
+    groups: torch.Tensor | None = None,
     names: tuple[str, ...] = (),
-) -> dict[str, float]:  # fmt: skip
+) -> dict[str, float]:
     """What the paper's quadruped filter (``apps.train_quadruped.quadruped_buffer``, applied as V applies it:
     ``buffer.visited.VisitFilter.passes``) makes of the states of a run, from each state's planar command speed
     [m/s], steps since its episode start and unclipped reward accumulated before it (tensors of one shape):
@@ -133,9 +136,14 @@ def filter_figures(
 
 
 def selection_figures(
-    obs: torch.Tensor, planar: torch.Tensor, middle: torch.Tensor, cfg: ProbeConfig, isb_size: int = 256,
-    groups: torch.Tensor | None = None, names: tuple[str, ...] = (),
-) -> dict[str, float]:  # fmt: skip
+    obs: torch.Tensor,
+    planar: torch.Tensor,
+    middle: torch.Tensor,
+    cfg: ProbeConfig,
+    isb_size: int = 256,
+    groups: torch.Tensor | None = None,
+    names: tuple[str, ...] = (),
+) -> dict[str, float]:
     """Where the ``cfg.select`` strategies' picks from V stand: V's observations ``obs`` (M, O) and base positions
     ``planar`` (M, 2) [m]; ``middle`` (2,) the middle of the tiles. ``v_distance_m`` and ``v_distance_p90_m``:
     V's median and 90th percentile distance from the middle; per method ``select_<method>_distance_m`` and
@@ -152,8 +160,11 @@ def selection_figures(
     distance = (planar - middle).norm(dim=1)
     m = obs.shape[0]
     nan = float("nan")
-    out = {"v_states": m, "v_distance_m": float(distance.median()) if m else nan,
-           "v_distance_p90_m": float(distance.quantile(0.9)) if m else nan}  # fmt: skip
+    out = {
+        "v_states": m,
+        "v_distance_m": float(distance.median()) if m else nan,
+        "v_distance_p90_m": float(distance.quantile(0.9)) if m else nan,
+    }
     if groups is not None:
         shares = group_share(groups, len(names)).tolist()
         out.update({f"v_share_{n}": share for n, share in zip(names, shares, strict=True)})

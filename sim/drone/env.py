@@ -74,9 +74,13 @@ class DroneRacingEnv(WarpVecEnv):
     """``step`` is an action copy and one kernel, no host work: a CUDA graph may record many steps."""
 
     def __init__(
-        self, cfg: DroneEnvConfig, num_envs: int, track: str | Track = "split_s", device: str = "cpu",
+        self,
+        cfg: DroneEnvConfig,
+        num_envs: int,
+        track: str | Track = "split_s",
+        device: str = "cpu",
         seed: int | tuple[int, ...] = 0,
-    ):  # fmt: skip
+    ):
         cfg.validate()
         self.cfg = cfg
         self.track: Track = track if isinstance(track, Track) else get_track(track)

@@ -67,11 +67,19 @@ class QuadrotorParams:
                  "rate_gain", "rate_max", "policy_dt", "max_substep_dt", prefix=prefix)  # fmt: skip
         non_negative(self, "kappa", "motor_omega_min", "drag", "gravity", prefix=prefix)
         finite(self, "arm_x", "arm_y", "spin", prefix=prefix)
-        require(prefix + "motor_omega_min", self.motor_omega_min, self.motor_omega_min < self.motor_omega_max,
-                f"< motor_omega_max ({self.motor_omega_max})")  # fmt: skip
+        require(
+            prefix + "motor_omega_min",
+            self.motor_omega_min,
+            self.motor_omega_min < self.motor_omega_max,
+            f"< motor_omega_max ({self.motor_omega_max})",
+        )
         hover = self.mass * self.gravity
-        require(prefix + "motor_thrust_max", self.motor_thrust_max, 4 * self.motor_thrust_max > hover,
-                f"> mass * gravity / 4 = {hover / 4:.3g} N (the drone must be able to hover)")  # fmt: skip
+        require(
+            prefix + "motor_thrust_max",
+            self.motor_thrust_max,
+            4 * self.motor_thrust_max > hover,
+            f"> mass * gravity / 4 = {hover / 4:.3g} N (the drone must be able to hover)",
+        )
 
     @property
     def num_substeps(self) -> int:

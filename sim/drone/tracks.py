@@ -132,8 +132,13 @@ class Track:
             {"center": list(c), "yaw_deg": y, "width": float(2 * h[0]), "height": float(2 * h[1])}
             for c, y, h in zip(self.gate_centers, self.gate_yaws_deg, half, strict=True)
         ]
-        return {"name": self.name, "gates": gates, "start": list(self.start), "frame_width": self.frame_width,
-                "arena": {"low": lo.tolist(), "high": hi.tolist()}}  # fmt: skip
+        return {
+            "name": self.name,
+            "gates": gates,
+            "start": list(self.start),
+            "frame_width": self.frame_width,
+            "arena": {"low": lo.tolist(), "high": hi.tolist()},
+        }
 
 
 def first_overlap(lo: np.ndarray, hi: np.ndarray, chunk: int = 512) -> tuple[int, int] | None:

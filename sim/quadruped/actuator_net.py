@@ -153,8 +153,12 @@ def reference_torques(inputs: np.ndarray, path: Path = WEIGHTS) -> np.ndarray:
     for step in range(t):
         layer_in = x[:, step]
         for layer in (0, 1):
-            gates = (layer_in @ w[f"lstm_weight_ih_l{layer}"].T + w[f"lstm_bias_ih_l{layer}"]
-                     + h[layer] @ w[f"lstm_weight_hh_l{layer}"].T + w[f"lstm_bias_hh_l{layer}"])  # fmt: skip
+            gates = (
+                layer_in @ w[f"lstm_weight_ih_l{layer}"].T
+                + w[f"lstm_bias_ih_l{layer}"]
+                + h[layer] @ w[f"lstm_weight_hh_l{layer}"].T
+                + w[f"lstm_bias_hh_l{layer}"]
+            )
             i, f, g, o = np.split(gates, 4, axis=1)
             sig = lambda z: 1.0 / (1.0 + np.exp(-z))  # noqa: E731
             c[layer] = sig(f) * c[layer] + sig(i) * np.tanh(g)

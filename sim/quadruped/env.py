@@ -274,8 +274,14 @@ class QuadrupedEnv(WarpVecEnv):
     graph_safe_step = True
     """``step`` needs no host work (its counters live on the device): a CUDA graph may record many steps."""
 
-    def __init__(self, cfg: QuadrupedEnvConfig, num_envs: int, device: str = "cpu",
-                 seed: int | tuple[int, ...] = 0, terrain: Terrain | None = None):  # fmt: skip
+    def __init__(
+        self,
+        cfg: QuadrupedEnvConfig,
+        num_envs: int,
+        device: str = "cpu",
+        seed: int | tuple[int, ...] = 0,
+        terrain: Terrain | None = None,
+    ):
         """``seed``: one seed, or a tuple of R seeds for R equal blocks of envs, block k drawn like an env of
         num_envs / R envs with seed k (the runs of ``learn.pack`` share one batched env)."""
         import newton
@@ -380,10 +386,16 @@ class QuadrupedEnv(WarpVecEnv):
 
         cfg, model = self.cfg, self.model
         self.solver = newton.solvers.SolverMuJoCo(
-            model, use_mujoco_contacts=True, solver="newton", iterations=cfg.solver_iterations,
-            ls_iterations=cfg.ls_iterations, njmax=cfg.njmax, nconmax=cfg.nconmax, cone=cfg.cone,
+            model,
+            use_mujoco_contacts=True,
+            solver="newton",
+            iterations=cfg.solver_iterations,
+            ls_iterations=cfg.ls_iterations,
+            njmax=cfg.njmax,
+            nconmax=cfg.nconmax,
+            cone=cfg.cone,
             impratio=cfg.impratio,
-        )  # fmt: skip
+        )
         groups = (BASE_SHAPES, THIGH_SHAPES, SHANK_SHAPES, FOOT_SHAPES)
         local = [s for g in groups for s in g]  # slot order of the contact table
         shapes = [w * self.shapes_per_robot + s for w in range(self.num_envs) for s in local]
@@ -530,14 +542,26 @@ class QuadrupedEnv(WarpVecEnv):
                 self.task, self.net, self.control.joint_target_q, self.state_0.joint_q, self.state_0.joint_qd,
                 self._actuator_state, self.control.joint_f, self._torques,
             ])  # fmt: skip
-            self.solver.step(self.state_0, self.state_1, self.control, self.contacts, self.cfg.sim_dt,
-                             observables=self.observables)  # fmt: skip
+            self.solver.step(
+                self.state_0,
+                self.state_1,
+                self.control,
+                self.contacts,
+                self.cfg.sim_dt,
+                observables=self.observables,
+            )
             self.state_0, self.state_1 = self.state_1, self.state_0
-            self._launch(K.count_overflow_kernel, self.num_envs,
-                         [self.observables.overflow, self._capacity_bits, self._overflow])  # fmt: skip
+            self._launch(
+                K.count_overflow_kernel,
+                self.num_envs,
+                [self.observables.overflow, self._capacity_bits, self._overflow],
+            )
         self.sensor.update(self.state_0, self.contacts, observables=self.observables)
-        self._launch(K.contact_table_kernel, len(self.sensor.sensing_indices),
-                     [self.sensor.total_force, self._sensor_env, self._sensor_slot, self._contact_f])  # fmt: skip
+        self._launch(
+            K.contact_table_kernel,
+            len(self.sensor.sensing_indices),
+            [self.sensor.total_force, self._sensor_env, self._sensor_slot, self._contact_f],
+        )
 
     def physics_step(self) -> None:
         """One policy step of physics with the joint targets already in ``control`` (``_simulate``), replayed
@@ -649,15 +673,21 @@ class QuadrupedEnv(WarpVecEnv):
     def _gather(self, ids: torch.Tensor) -> torch.Tensor:
         out = torch.empty((ids.shape[0], self.state_dim), dtype=torch.float32, device=self.device)
         s = self.state_0
-        self._launch(K.gather_state_kernel, tuple(out.shape),
-                     [wp.from_torch(ids), s.joint_q, s.joint_qd, self._rows, wp.from_torch(out)])  # fmt: skip
+        self._launch(
+            K.gather_state_kernel,
+            tuple(out.shape),
+            [wp.from_torch(ids), s.joint_q, s.joint_qd, self._rows, wp.from_torch(out)],
+        )
         return out
 
     def restore(self, states: torch.Tensor, mask: torch.Tensor, new_episode: bool = False) -> None:
         src, m = restore_inputs(states, mask, self)
         s = self.state_0
-        self._launch(K.scatter_state_kernel, (self.num_envs, self.state_dim),
-                     [src, m, int(new_episode), s.joint_q, s.joint_qd, self._rows])  # fmt: skip
+        self._launch(
+            K.scatter_state_kernel,
+            (self.num_envs, self.state_dim),
+            [src, m, int(new_episode), s.joint_q, s.joint_qd, self._rows],
+        )
         if new_episode and not self.cfg.restore_keeps_command:
             self._launch(K.restart_command_kernel, self.num_envs, [self.task, m, self._rows, self._rng])
         self._launch(K.world_mask_kernel, self.num_envs, [m, self._world_mask])

@@ -101,5 +101,9 @@ class HeightScanner:
         n = base_pos.shape[0]
         if out.shape != (n, self.num_points):
             raise ValueError(f"height scan output must be {(n, self.num_points)}, got {out.shape}")
-        wp.launch(height_scan_kernel, dim=(n, self.num_points),
-                  inputs=[self.field, base_pos, base_quat, self.offsets, out], device=self.device)  # fmt: skip
+        wp.launch(
+            height_scan_kernel,
+            dim=(n, self.num_points),
+            inputs=[self.field, base_pos, base_quat, self.offsets, out],
+            device=self.device,
+        )

@@ -144,9 +144,13 @@ def joint_qd_index(env: int, j: int) -> int:
 
 @wp.func
 def advance_level(
-    cur: Curriculum, p: wp.vec3, rows: wp.array2d(dtype=wp.float32), origins: wp.array(dtype=wp.vec3), i: int,
+    cur: Curriculum,
+    p: wp.vec3,
+    rows: wp.array2d(dtype=wp.float32),
+    origins: wp.array(dtype=wp.vec3),
+    i: int,
     rng: wp.uint32,
-) -> wp.uint32:  # fmt: skip
+) -> wp.uint32:
     """The curriculum step of env i whose episode ended at base position p; moves its origin to the new tile."""
     o = origins[i]
     dist = wp.sqrt((p[0] - o[0]) * (p[0] - o[0]) + (p[1] - o[1]) * (p[1] - o[1]))
@@ -621,9 +625,13 @@ def advance_step_kernel(step: wp.array(dtype=wp.int32)):
 
 @wp.kernel
 def push_kernel(
-    push_vel: float, every: int, step: wp.array(dtype=wp.int32), mask: wp.array(dtype=wp.bool),
-    joint_qd: wp.array(dtype=wp.float32), rng_state: wp.array(dtype=wp.uint32),
-):  # fmt: skip
+    push_vel: float,
+    every: int,
+    step: wp.array(dtype=wp.int32),
+    mask: wp.array(dtype=wp.bool),
+    joint_qd: wp.array(dtype=wp.float32),
+    rng_state: wp.array(dtype=wp.uint32),
+):
     """legged_gym's push, at every ``every``-th step of the counter: set the base's horizontal velocity to
     U(+-push_vel) [m/s] (envs not just reset)."""
     i = wp.tid()

@@ -88,12 +88,24 @@ class TerrainConfig:
         non_negative(self, "slope_per_difficulty", "rough_noise", "stair_height_base", "stair_height_per_difficulty",
                      "obstacle_height_base", "obstacle_height_per_difficulty", prefix=p)  # fmt: skip
         pixels = self.tile_size / self.horizontal_scale
-        require(p + "tile_size", self.tile_size, pixels >= 8 and abs(pixels - round(pixels)) < 1e-6,
-                f"a whole multiple (>= 8) of horizontal_scale {self.horizontal_scale}")  # fmt: skip
-        require(p + "platform_size", self.platform_size, self.platform_size <= self.tile_size,
-                f"<= tile_size {self.tile_size}")  # fmt: skip
-        require(p + "obstacle_max_size", self.obstacle_max_size, self.obstacle_min_size < self.obstacle_max_size
-                <= self.tile_size, "in (obstacle_min_size, tile_size]")  # fmt: skip
+        require(
+            p + "tile_size",
+            self.tile_size,
+            pixels >= 8 and abs(pixels - round(pixels)) < 1e-6,
+            f"a whole multiple (>= 8) of horizontal_scale {self.horizontal_scale}",
+        )
+        require(
+            p + "platform_size",
+            self.platform_size,
+            self.platform_size <= self.tile_size,
+            f"<= tile_size {self.tile_size}",
+        )
+        require(
+            p + "obstacle_max_size",
+            self.obstacle_max_size,
+            self.obstacle_min_size < self.obstacle_max_size <= self.tile_size,
+            "in (obstacle_min_size, tile_size]",
+        )
         integers(self, "num_rows", prefix=p)
         integers(self, "num_obstacles", minimum=0, prefix=p)
         unknown = [t for t in self.types if t not in KNOWN_TYPES]

@@ -63,8 +63,11 @@ def resolve_num_envs(cfg: QuadrupedTrainConfig, device: str) -> int:
         return cfg.num_envs
     if device.startswith("cuda"):
         return GPU_NUM_ENVS
-    print(f"note: no CUDA device, training {CPU_NUM_ENVS} envs on the CPU (the paper uses {GPU_NUM_ENVS}); "
-          "pass --num-envs to change", flush=True)  # fmt: skip
+    print(
+        f"note: no CUDA device, training {CPU_NUM_ENVS} envs on the CPU (the paper uses {GPU_NUM_ENVS}); "
+        "pass --num-envs to change",
+        flush=True,
+    )
     return CPU_NUM_ENVS
 
 

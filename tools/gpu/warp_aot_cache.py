@@ -81,9 +81,14 @@ def main() -> None:
         default=4,
         help="validation robots per tile (a pack of R runs: 4 R, its batched evaluation env)",
     )
-    parser.add_argument("--settings", nargs="+", choices=sorted(SETTINGS), default=list(SETTINGS),
-                        help="which of the ladder's settings to run (a pack of R runs of N envs: 'paper' at "
-                             "--num-envs R*N --eval-envs-per-tile 4R, the pack's batched envs)")  # fmt: skip
+    parser.add_argument(
+        "--settings",
+        nargs="+",
+        choices=sorted(SETTINGS),
+        default=list(SETTINGS),
+        help="which of the ladder's settings to run (a pack of R runs of N envs: 'paper' at "
+        "--num-envs R*N --eval-envs-per-tile 4R, the pack's batched envs)",
+    )
     args = parser.parse_args()
     cache = Path(tempfile.mkdtemp(prefix="warp_aot_"))
     os.environ["WARP_CACHE_PATH"] = str(cache)  # before Warp initialises

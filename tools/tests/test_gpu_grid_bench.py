@@ -24,14 +24,26 @@ def test_gpu_grid_bench_script_goes_on_where_the_last_call_stopped(tmp_path):
     (shim / "python").chmod(0o755)
     (shim / "nvidia-cuda-mps-control").write_text("#!/bin/bash\nexit 0\n")  # the machine has MPS
     (shim / "nvidia-cuda-mps-control").chmod(0o755)
-    env = {**os.environ, "OUT": str(tmp_path / "out"), "BENCH_DONE_DIR": str(tmp_path / "done"),
-           "BENCH_PARTS": "single dpack dmps", "BENCH_TRAIN_ARGS": "--ppo.cuda-graph --rollout-graph",
-           "BENCH_TAG": "_graph",
-           "WARP_CACHE_PATH": str(tmp_path / "cache"), "PATH": f"{shim}:{os.environ['PATH']}"}  # fmt: skip
+    env = {
+        **os.environ,
+        "OUT": str(tmp_path / "out"),
+        "BENCH_DONE_DIR": str(tmp_path / "done"),
+        "BENCH_PARTS": "single dpack dmps",
+        "BENCH_TRAIN_ARGS": "--ppo.cuda-graph --rollout-graph",
+        "BENCH_TAG": "_graph",
+        "WARP_CACHE_PATH": str(tmp_path / "cache"),
+        "PATH": f"{shim}:{os.environ['PATH']}",
+    }
 
     def call(seconds: str) -> str:
-        done = subprocess.run(["bash", str(root / "tools" / "gpu" / "gpu_grid_bench.sh"), seconds], cwd=root, env=env,
-                              capture_output=True, text=True, timeout=60)  # fmt: skip
+        done = subprocess.run(
+            ["bash", str(root / "tools" / "gpu" / "gpu_grid_bench.sh"), seconds],
+            cwd=root,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
         return done.stdout
 
     first = call("1")

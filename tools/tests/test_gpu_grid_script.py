@@ -41,8 +41,14 @@ def _grid(tmp_path: Path, out: str, grid: str, seconds: int, **extra: str) -> st
            "GRID_ARGS": FLAGS, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
            "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(Path.home() / ".cache/warp")),
            **extra}  # fmt: skip
-    res = subprocess.run(["bash", "tools/gpu/gpu_grid.sh", str(seconds)], cwd=ROOT, env=env, capture_output=True,
-                         text=True, timeout=240)  # fmt: skip
+    res = subprocess.run(
+        ["bash", "tools/gpu/gpu_grid.sh", str(seconds)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     return res.stdout + res.stderr  # the script's log and the experiment's errors, if any
 
@@ -66,8 +72,14 @@ def test_the_time_limit_stops_the_grid_and_the_ferry_carries_it_to_the_next_mach
     assert "grid_policies.tgz.part00" in back, back  # the runs' policies alone, beside the ferry's parts
     with tarfile.open(tmp_path / "out1" / "grid_policies.tgz.part00") as tar:
         assert {"none_s0/POLICY_ONLY", "cl_s0/checkpoint.pt"} <= set(tar.getnames())
-    log = _grid(tmp_path, "out2", "grid2", 15, GRID_FERRY_IN=str(tmp_path / "out1"),
-                GRID_EXPERIMENT_ARGS="--no-interleave-updates")  # fmt: skip
+    log = _grid(
+        tmp_path,
+        "out2",
+        "grid2",
+        15,
+        GRID_FERRY_IN=str(tmp_path / "out1"),
+        GRID_EXPERIMENT_ARGS="--no-interleave-updates",
+    )
     packs = [p.read_text() for p in (tmp_path / "grid1" / "packs").glob("*.log")]
     assert len(packs) == 1 and "(none_s0, cl_s0), updates interleaved" in packs[0]
     resumed = (tmp_path / "grid2" / "packs" / "none_s0.log").read_text()
@@ -120,8 +132,12 @@ def test_a_detached_grid_runs_on_between_calls_and_a_vanished_one_resumes(tmp_pa
     call with another grid command is refused; the device tool's end of a call (here: the session killed, its pid
     then taken by a live process) loses no more than the runs' checkpoint interval: the next call starts it again
     from the checkpoints, and the one after finds it ended and starts nothing."""
-    detach = {"GRID_DETACH": "200", "GRID_ITERATIONS": "60", "GRID_METHODS": "none",
-              "GRID_ARGS": f"{FLAGS} --save-every 5"}  # fmt: skip
+    detach = {
+        "GRID_DETACH": "200",
+        "GRID_ITERATIONS": "60",
+        "GRID_METHODS": "none",
+        "GRID_ARGS": f"{FLAGS} --save-every 5",
+    }
     log = _grid(tmp_path, "out1", "grid", 1, **detach)
     assert "grid: detached (pid " in log and "grid: still running (detached)" in log, log
     state = tmp_path / "grid.detached"
@@ -137,8 +153,13 @@ def test_a_detached_grid_runs_on_between_calls_and_a_vanished_one_resumes(tmp_pa
     )
     assert refused.returncode == 1 and "a detached grid trains into" in refused.stdout  # no second writer
     other = {**detach, "GRID_METHODS": "cl"}
-    res = subprocess.run(["bash", "tools/gpu/gpu_grid.sh", "5"], cwd=ROOT, capture_output=True, text=True,
-                         env={**plain, "GRID_TASK": "drone", "GRID_ARGS": FLAGS, **other})  # fmt: skip
+    res = subprocess.run(
+        ["bash", "tools/gpu/gpu_grid.sh", "5"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env={**plain, "GRID_TASK": "drone", "GRID_ARGS": FLAGS, **other},
+    )
     assert res.returncode == 1 and "was started with another command" in res.stdout, res.stdout
     run = tmp_path / "grid" / "none_s0"
     deadline = time.monotonic() + 120
@@ -178,13 +199,25 @@ def test_a_grid_joins_the_mps_daemon_of_a_detached_grid_beside_it(tmp_path):
     (tmp_path / "quadruped.detached" / "log").write_text(
         f"plan\nMPS daemon: pipe directory {pipe}\nnone_s0: start\n"
     )
-    env = {**os.environ, "OUT": str(tmp_path / "out"), "GRID_TASK": "drone", "GRID_OUT": str(tmp_path / "drone"),
-           "GRID_MPS_OF": str(other), "WARP_CACHE_PATH": str(tmp_path / "cache"),
-           "PATH": f"{shim}:{os.environ['PATH']}"}  # fmt: skip
+    env = {
+        **os.environ,
+        "OUT": str(tmp_path / "out"),
+        "GRID_TASK": "drone",
+        "GRID_OUT": str(tmp_path / "drone"),
+        "GRID_MPS_OF": str(other),
+        "WARP_CACHE_PATH": str(tmp_path / "cache"),
+        "PATH": f"{shim}:{os.environ['PATH']}",
+    }
 
     def call() -> subprocess.CompletedProcess:
-        return subprocess.run(["bash", "tools/gpu/gpu_grid.sh", "20"], cwd=ROOT, env=env, capture_output=True,
-                              text=True, timeout=60)  # fmt: skip
+        return subprocess.run(
+            ["bash", "tools/gpu/gpu_grid.sh", "20"],
+            cwd=ROOT,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
 
     joined = call()
     assert (
@@ -203,8 +236,12 @@ def test_grid_stop_ends_a_detached_grid_at_a_checkpoint_and_ferries_it(tmp_path)
     """GRID_STOP=1: the detached grid stops now, not at its GRID_DETACH limit; every run checkpoints the
     iteration it finished, so GRID_FERRY_OUT=1 in the same call carries it on. A GRID_STOP call never starts a
     grid, and without GRID_DETACH it is a one-line error."""
-    detach = {"GRID_DETACH": "300", "GRID_ITERATIONS": "5000", "GRID_METHODS": "none",
-              "GRID_ARGS": f"{FLAGS} --save-every 10"}  # fmt: skip
+    detach = {
+        "GRID_DETACH": "300",
+        "GRID_ITERATIONS": "5000",
+        "GRID_METHODS": "none",
+        "GRID_ARGS": f"{FLAGS} --save-every 10",
+    }
     _grid(tmp_path, "out1", "grid", 1, **detach)
     run = tmp_path / "grid" / "none_s0"
     deadline = time.monotonic() + 120
@@ -251,8 +288,14 @@ def test_gpu_grid_script_brings_back_every_runs_metrics(tmp_path, selection):
         "GRID_ARGS": " ".join(TINY_GRID_ARGS),
         "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}",
     }
-    done = subprocess.run(["bash", str(root / "tools" / "gpu" / "gpu_grid.sh"), "120"], cwd=root, env=env,
-                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    done = subprocess.run(
+        ["bash", str(root / "tools" / "gpu" / "gpu_grid.sh"), "120"],
+        cwd=root,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert "grid: every run finished" in done.stdout, done.stdout + done.stderr
     with tarfile.open(tmp_path / "out" / "grid_runs.tgz") as tar:
         names = sorted(tar.getnames())

@@ -51,8 +51,14 @@ def _pack_check(tmp_path: Path, **extra: str) -> subprocess.CompletedProcess:
            "PACK_CHECK_ARGS": flags, "PACK_CHECK_WORK": str(tmp_path / "work"),
            "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
            "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(Path.home() / ".cache/warp")), **extra}  # fmt: skip
-    return subprocess.run(["bash", "tools/gpu/gpu_pack_check.sh"], cwd=ROOT, env=env, capture_output=True, text=True,
-                          timeout=300)  # fmt: skip
+    return subprocess.run(
+        ["bash", "tools/gpu/gpu_pack_check.sh"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def test_the_pack_check_finds_interleaved_and_serial_updates_equal_on_the_cpu(tmp_path):
