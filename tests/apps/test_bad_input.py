@@ -3,20 +3,31 @@
 import pytest
 
 DRONE = [
-    ("--env.quad.mass", "0", "env.quad.mass"), ("--env.quad.mass", "-1", "env.quad.mass"),
-    ("--env.quad.motor-tau", "0", "env.quad.motor_tau"), ("--env.quad.policy-dt", "0", "env.quad.policy_dt"),
-    ("--env.quad.policy-dt", "nan", "env.quad.policy_dt"), ("--env.quad.inertia", "0.0025 0 0.0043", "inertia"),
-    ("--env.quad.motor-thrust-max", "1.0", "hover"), ("--env.episode-length-s", "0", "env.episode_length_s"),
-    ("--env.laps", "0", "env.laps"), ("--env.start-pos-noise", "-0.1", "env.start_pos_noise"),
-]  # fmt: skip
+    ("--env.quad.mass", "0", "env.quad.mass"),
+    ("--env.quad.mass", "-1", "env.quad.mass"),
+    ("--env.quad.motor-tau", "0", "env.quad.motor_tau"),
+    ("--env.quad.policy-dt", "0", "env.quad.policy_dt"),
+    ("--env.quad.policy-dt", "nan", "env.quad.policy_dt"),
+    ("--env.quad.inertia", "0.0025 0 0.0043", "inertia"),
+    ("--env.quad.motor-thrust-max", "1.0", "hover"),
+    ("--env.episode-length-s", "0", "env.episode_length_s"),
+    ("--env.laps", "0", "env.laps"),
+    ("--env.start-pos-noise", "-0.1", "env.start_pos_noise"),
+]
 QUADRUPED = [
-    ("--env.sim-dt", "0", "env.sim_dt"), ("--env.decimation", "0", "env.decimation"), ("--env.kp", "-1", "env.kp"),
-    ("--env.terrain.tile-size", "8.05", "env.terrain.tile_size"), ("--env.friction-range", "1 0.5", "friction_range"),
-    ("--env.rewards.torques", "nan", "env.rewards.torques"), ("--env.njmax", "0", "env.njmax"),
-    ("--env.terrain.platform-size", "9", "platform_size"), ("--env.episode-length-s", "-1", "episode_length_s"),
-    ("--env.impratio", "0", "env.impratio"), ("--env.terrain.border-size", "-1", "border_size"),
+    ("--env.sim-dt", "0", "env.sim_dt"),
+    ("--env.decimation", "0", "env.decimation"),
+    ("--env.kp", "-1", "env.kp"),
+    ("--env.terrain.tile-size", "8.05", "env.terrain.tile_size"),
+    ("--env.friction-range", "1 0.5", "friction_range"),
+    ("--env.rewards.torques", "nan", "env.rewards.torques"),
+    ("--env.njmax", "0", "env.njmax"),
+    ("--env.terrain.platform-size", "9", "platform_size"),
+    ("--env.episode-length-s", "-1", "episode_length_s"),
+    ("--env.impratio", "0", "env.impratio"),
+    ("--env.terrain.border-size", "-1", "border_size"),
     ("--env.terrain.horizontal-scale", "0", "horizontal_scale"),
-]  # fmt: skip
+]
 
 
 @pytest.mark.parametrize("flag, value, field", DRONE)

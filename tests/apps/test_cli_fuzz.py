@@ -15,14 +15,20 @@ NOT_POSITIVE = st.integers(max_value=0).map(str) | NEGATIVE | st.sampled_from(["
 # flag -> values that must be rejected (for both training apps unless the flag is task-specific)
 # (--num-envs: the quadruped's is optional, where "None" means its default -- a valid value)
 BAD_TRAIN = {
-    "--num-envs": NOT_POSITIVE | NON_NUMBERS.filter(lambda s: s != "None"), "--iterations": NOT_POSITIVE | NON_NUMBERS,
-    "--save-every": st.integers(max_value=0).map(str), "--eval-every": st.integers(max_value=-1).map(str),
+    "--num-envs": NOT_POSITIVE | NON_NUMBERS.filter(lambda s: s != "None"),
+    "--iterations": NOT_POSITIVE | NON_NUMBERS,
+    "--save-every": st.integers(max_value=0).map(str),
+    "--eval-every": st.integers(max_value=-1).map(str),
     "--isb-prob": st.floats(min_value=1.0001, allow_nan=False, allow_infinity=False).map(repr) | NEGATIVE,
-    "--isb-size": st.integers(max_value=0).map(str), "--buffer": st.sampled_from(["", "cl2", "CL", "0"]),
-    "--ppo.learning-rate": NOT_POSITIVE, "--ppo.gamma": st.sampled_from(["0", "1.5", "-0.1", "nan"]),
-    "--ppo.num-minibatches": st.integers(max_value=0).map(str), "--ppo.init-std": NOT_POSITIVE,
-    "--device": st.sampled_from(["gpu", "cuda:7", "tpu", ""]), "--seed": NEGATIVE | NON_NUMBERS,
-}  # fmt: skip
+    "--isb-size": st.integers(max_value=0).map(str),
+    "--buffer": st.sampled_from(["", "cl2", "CL", "0"]),
+    "--ppo.learning-rate": NOT_POSITIVE,
+    "--ppo.gamma": st.sampled_from(["0", "1.5", "-0.1", "nan"]),
+    "--ppo.num-minibatches": st.integers(max_value=0).map(str),
+    "--ppo.init-std": NOT_POSITIVE,
+    "--device": st.sampled_from(["gpu", "cuda:7", "tpu", ""]),
+    "--seed": NEGATIVE | NON_NUMBERS,
+}
 BAD_TASK = {
     "drone": {"--env.quad.mass": NOT_POSITIVE, "--env.quad.motor-tau": NOT_POSITIVE, "--env.laps": NOT_POSITIVE,
               "--track": st.sampled_from(["", "nowhere", "SPLIT_S"])},
@@ -93,8 +99,11 @@ def test_fuzzed_training_command_lines(task, data, run_dir):
 
 
 @FAST
-@given(flag=st.sampled_from(["--episodes", "--seed"]), value=NON_NUMBERS | st.integers(max_value=0).map(str),
-       where=st.sampled_from(["run", "missing"]))  # fmt: skip
+@given(
+    flag=st.sampled_from(["--episodes", "--seed"]),
+    value=NON_NUMBERS | st.integers(max_value=0).map(str),
+    where=st.sampled_from(["run", "missing"]),
+)
 def test_fuzzed_play_and_export(flag, value, where, run_dir, tmp_path_factory):
     from apps.export import main as export
     from apps.play import main as play

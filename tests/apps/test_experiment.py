@@ -256,7 +256,11 @@ def test_named_runs_replace_the_method_seed_product(tmp_path, capsys):
     out = capsys.readouterr().out
     assert _planned_packs(out) == ["random_s0 cl+allanchors_s0 none_s1"]
     assert "none_s0" not in out
-    for runs, message in ((["cl0"], "named <method>_s<seed>"), (["cl_sx"], "named <method>_s<seed>"),
-                          (["cl_s0", "cl_s0"], "must be distinct"), (["nope_s0"], "unknown method")):  # fmt: skip
+    for runs, message in (
+        (["cl0"], "named <method>_s<seed>"),
+        (["cl_sx"], "named <method>_s<seed>"),
+        (["cl_s0", "cl_s0"], "must be distinct"),
+        (["nope_s0"], "unknown method"),
+    ):
         with pytest.raises(SystemExit, match=message):
             main(["--task", "drone", "--runs", *runs, "--out", str(tmp_path), "--dry-run"])

@@ -30,10 +30,22 @@ def fake_run(root, name, task, buffer, seed, finals, **isb):
 @pytest.fixture
 def grid(tmp_path):
     for seed, (o, e, h) in enumerate([(9.0, 10.0, 8.0), (11.0, 12.0, 10.0)]):
-        fake_run(tmp_path, f"q_cl_{seed}", "quadruped", "cl", seed,
-                 {"eval/return": o, "eval/return_easy": e, "eval/return_hard": h})  # fmt: skip
-    fake_run(tmp_path, "q_none_0", "quadruped", "none", 0,
-             {"eval/return": 5.0, "eval/return_easy": 6.0, "eval/return_hard": 4.0})  # fmt: skip
+        fake_run(
+            tmp_path,
+            f"q_cl_{seed}",
+            "quadruped",
+            "cl",
+            seed,
+            {"eval/return": o, "eval/return_easy": e, "eval/return_hard": h},
+        )
+    fake_run(
+        tmp_path,
+        "q_none_0",
+        "quadruped",
+        "none",
+        0,
+        {"eval/return": 5.0, "eval/return_easy": 6.0, "eval/return_hard": 4.0},
+    )
     fake_run(tmp_path, "d_cl_acc", "drone", "cl", 0, {"eval/success_rate": 0.5, "eval/lap_time": 10.0,
                                                     "eval/return": 20.0},
              isb_mode="accumulate", cl_authors_argpartition=True)  # fmt: skip
@@ -55,8 +67,12 @@ def test_report_writes_table_and_curves(grid, tmp_path):
     main([str(grid), "--out", str(out)])
     md = (out / "summary.md").read_text()
     assert "| cl | 10.000 ± 1.000 | 11.000 ± 1.000 | 9.000 ± 1.000 | 2 | 100 |" in md
-    for name in ("quadruped_return.png", "quadruped_return_hard.png", "drone_success_rate.png",
-                 "quadruped_train_episode_length.png"):  # fmt: skip
+    for name in (
+        "quadruped_return.png",
+        "quadruped_return_hard.png",
+        "drone_success_rate.png",
+        "quadruped_train_episode_length.png",
+    ):
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
     assert not (out / "quadruped_train_terrain_level.png").exists()  # no run logged a terrain level
     assert "![quadruped](quadruped_train_episode_length.png)" in md
@@ -284,8 +300,13 @@ def test_a_window_figure_leaves_out_non_finite_values_and_runs_that_stopped_shor
     from apps.report import Run, window_figure
 
     it = np.arange(1.0, 11.0)
-    run = Run(Path("r"), "quadruped", "cl", 0, curves={"a": (it, np.where(it == 3, np.nan, it)),
-                                                        "n": (it, np.where(it == 4, np.inf, 2.0))})  # fmt: skip
+    run = Run(
+        Path("r"),
+        "quadruped",
+        "cl",
+        0,
+        curves={"a": (it, np.where(it == 3, np.nan, it)), "n": (it, np.where(it == 4, np.inf, 2.0))},
+    )
     assert window_figure(run, "a", None, 1, 5) == pytest.approx((1 + 2 + 4 + 5) / 4)
     assert window_figure(run, "a", "n", 1, 5) == pytest.approx((1 + 2 + 5) / 6)  # iteration 4's count is inf
     assert np.isnan(window_figure(run, "a", None, 6, 11))  # the run ended at 10: not the whole window

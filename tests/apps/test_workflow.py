@@ -117,8 +117,14 @@ def test_sigkill_then_resume_loses_at_most_one_interval(tmp_path):
     assert 7 <= len(done) < 12
     ck = load_checkpoint(out / "checkpoint.pt")
     assert len(done) - ck["iteration"] <= 3  # at most one checkpoint interval lost
-    res = subprocess.run([sys.executable, "-m", "apps.train_drone", "--resume", str(out)], cwd=ROOT, env=env,
-                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    res = subprocess.run(
+        [sys.executable, "-m", "apps.train_drone", "--resume", str(out)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     lines = (out / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(line)["iteration"] for line in lines] == list(range(1, 13))
@@ -147,8 +153,14 @@ def test_sigterm_stops_after_the_iteration_with_a_checkpoint_and_the_resume_repe
     assert 3 <= len(done) < 12
     assert load_checkpoint(out / "checkpoint.pt")["iteration"] == len(done)  # no periodic one was due
     assert f"stopped by SIGTERM after iteration {len(done)}" in log
-    res = subprocess.run([sys.executable, "-m", "apps.train_drone", "--resume", str(out)], cwd=ROOT, env=env,
-                         capture_output=True, text=True, timeout=300)  # fmt: skip
+    res = subprocess.run(
+        [sys.executable, "-m", "apps.train_drone", "--resume", str(out)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     assert [r["iteration"] for r in read_metrics(out / "metrics.jsonl")] == list(range(1, 13))
 

@@ -193,8 +193,12 @@ def test_kmeans_many_gives_every_request_its_numbers_alone_side_by_side_or_not(s
     blobs = [
         c[torch.randint(5, (400,), generator=g)] + torch.randn(400, c.shape[1], generator=g) for c in centres
     ]
-    settings = [(blobs[0], 5, 100, 1e-4, True), (blobs[1], 5, 2 * CHECK_EVERY + 3, -1.0, False),
-                (blobs[0], 4, CHECK_EVERY - 2, -1.0, True), (blobs[1], 6, 100, 1e-3, True)]  # fmt: skip
+    settings = [
+        (blobs[0], 5, 100, 1e-4, True),
+        (blobs[1], 5, 2 * CHECK_EVERY + 3, -1.0, False),
+        (blobs[0], 4, CHECK_EVERY - 2, -1.0, True),
+        (blobs[1], 6, 100, 1e-3, True),
+    ]
     graphs = [KMeansGraphs(capture=False) for _ in settings[:3]] + [None]
 
     def requests(seed):

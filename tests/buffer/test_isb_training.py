@@ -66,8 +66,9 @@ def test_the_guarded_p_in_force_is_what_the_next_rollout_restarts_with(tmp_path)
     env = DroneRacingEnv(DroneEnvConfig(), 32, "circle", "cpu", seed=3)
     ppo = drone_ppo()
     ppo.num_steps_per_env = 50
-    hooks = CheckedBuffer(small_buffer("random", isb_fail_guard=1.0), env, tmp_path, seed=3, gamma=ppo.gamma,
-                          lam=ppo.lam)  # fmt: skip
+    hooks = CheckedBuffer(
+        small_buffer("random", isb_fail_guard=1.0), env, tmp_path, seed=3, gamma=ppo.gamma, lam=ppo.lam
+    )
     runner = OnPolicyRunner(
         env, ppo, RunnerConfig(iterations=12, eval_every=0, progress=False), tmp_path, seed=3, hooks=hooks
     )
@@ -103,8 +104,14 @@ def test_every_strategy_trains_and_records_where_its_states_lie(tmp_path, strate
 def test_accumulate_mode_grows_the_isb(tmp_path):
     env = DroneRacingEnv(DroneEnvConfig(), 32, "circle", "cpu", seed=2)
     ppo = drone_ppo()
-    hooks = InitialStateBuffer(small_buffer("random", isb_mode="accumulate", isb_capacity=80), env, None, seed=2,
-                               gamma=ppo.gamma, lam=ppo.lam)  # fmt: skip
+    hooks = InitialStateBuffer(
+        small_buffer("random", isb_mode="accumulate", isb_capacity=80),
+        env,
+        None,
+        seed=2,
+        gamma=ppo.gamma,
+        lam=ppo.lam,
+    )
     ppo.num_steps_per_env = 40
     runner = OnPolicyRunner(
         env, ppo, RunnerConfig(iterations=3, eval_every=0, progress=False), tmp_path, hooks=hooks
@@ -167,8 +174,14 @@ def test_static_cl_step_trains_the_projection_as_the_eager_step(tmp_path, monkey
         static._cl_step is not None and static._cl_step.seg.obs.shape[0] == padded_length(24, None) + 1 == 25
     )
     assert eager._cl_step is None
-    untrained = InitialStateBuffer(small_buffer("cl"), DroneRacingEnv(DroneEnvConfig(), 16, "circle", "cpu"), None,
-                                   seed=3, gamma=0.99, lam=0.95).projection  # fmt: skip
+    untrained = InitialStateBuffer(
+        small_buffer("cl"),
+        DroneRacingEnv(DroneEnvConfig(), 16, "circle", "cpu"),
+        None,
+        seed=3,
+        gamma=0.99,
+        lam=0.95,
+    ).projection
     for a, b, before in zip(
         eager.projection.parameters(), static.projection.parameters(), untrained.parameters(), strict=True
     ):

@@ -24,8 +24,13 @@ def free_port() -> int:
 
 
 def _join(rank: int, world: int, port: int):
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(world), RANK=str(rank),
-                      LOCAL_RANK=str(rank))  # fmt: skip
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(port),
+        WORLD_SIZE=str(world),
+        RANK=str(rank),
+        LOCAL_RANK=str(rank),
+    )
     sys.path.insert(0, str(ROOT))
     from learn.distributed import init_from_env
 
@@ -130,11 +135,23 @@ def _train_parameters_worker(rank: int, world: int, port: int, out: str):
                        cl_num_segments=16, cl_min_len=4, isb_log_every=0)  # fmt: skip
     torch.manual_seed(rank)  # different global RNG per rank: the broadcast must make the nets agree
     hooks = InitialStateBuffer(isb, env, None, seed=1000 * rank, gamma=ppo.gamma, lam=ppo.lam)
-    runner = OnPolicyRunner(env, ppo, RunnerConfig(iterations=3, eval_every=0, progress=False),
-                            Path(out) / "run", seed=rank, hooks=hooks)  # fmt: skip
+    runner = OnPolicyRunner(
+        env,
+        ppo,
+        RunnerConfig(iterations=3, eval_every=0, progress=False),
+        Path(out) / "run",
+        seed=rank,
+        hooks=hooks,
+    )
     runner.learn()
-    torch.save({"policy": runner.policy.state_dict(), "projection": hooks.projection.state_dict(),
-                "states": env.capture()}, Path(out) / f"params{rank}.pt")  # fmt: skip
+    torch.save(
+        {
+            "policy": runner.policy.state_dict(),
+            "projection": hooks.projection.state_dict(),
+            "states": env.capture(),
+        },
+        Path(out) / f"params{rank}.pt",
+    )
     from learn.distributed import shutdown
 
     shutdown()

@@ -117,8 +117,12 @@ def test_a_packed_grid_resumes_each_run_from_its_checkpoint(alone_and_packed, tm
     for name in RUNS:
         from apps.train_drone import DroneTrainConfig, run_drone
 
-        run_drone(parse_cli(DroneTrainConfig, ["--resume", str(tmp_path / "alone" / name), "--iterations", "4",
-                                               "--no-progress"]))  # fmt: skip
+        run_drone(
+            parse_cli(
+                DroneTrainConfig,
+                ["--resume", str(tmp_path / "alone" / name), "--iterations", "4", "--no-progress"],
+            )
+        )
     pack_main(["--task", "drone", "--runs", *RUNS, "--out", str(tmp_path / "packed"), "--iterations", "4",
                "--device", "cpu", "--no-progress"])  # fmt: skip
     for name in RUNS:

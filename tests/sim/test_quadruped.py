@@ -20,9 +20,15 @@ TYPES = ("flat", "stairs_up")
 
 @pytest.fixture(scope="module")
 def env():
-    cfg = QuadrupedEnvConfig(spawn="validation", noise_level=0.0, push_interval_s=0.0, friction_range=(1.0, 1.0),
-                             added_mass_range=(0.0, 0.0), random_initial_episode_length=False,
-                             terrain=TerrainConfig(num_rows=2, types=TYPES, border_size=2.0))  # fmt: skip
+    cfg = QuadrupedEnvConfig(
+        spawn="validation",
+        noise_level=0.0,
+        push_interval_s=0.0,
+        friction_range=(1.0, 1.0),
+        added_mass_range=(0.0, 0.0),
+        random_initial_episode_length=False,
+        terrain=TerrainConfig(num_rows=2, types=TYPES, border_size=2.0),
+    )
     return QuadrupedEnv(cfg, 4, "cpu", seed=0)
 
 

@@ -27,8 +27,12 @@ QUIET = {
 def flat_env():
     """4 robots on one flat tile inside the default 25 m border, at the lowest friction of the range (a foot
     sees (0.5 + 1.0) / 2 = 0.75); every other setting the default (actuator net, elliptic cone, impratio 10)."""
-    cfg = QuadrupedEnvConfig(spawn="validation", friction_range=(0.5, 0.5), **QUIET,
-                             terrain=TerrainConfig(num_rows=1, types=("flat",)))  # fmt: skip
+    cfg = QuadrupedEnvConfig(
+        spawn="validation",
+        friction_range=(0.5, 0.5),
+        **QUIET,
+        terrain=TerrainConfig(num_rows=1, types=("flat",)),
+    )
     return QuadrupedEnv(cfg, 4, "cpu", seed=0)
 
 
@@ -130,8 +134,12 @@ def drive_torques(env, task, err: float, qd: float, substeps: int = 8) -> np.nda
     state = wp.zeros_like(env._actuator_state)
     joint_f, torques = wp.zeros_like(env.control.joint_f), wp.zeros_like(env._torques)
     for _ in range(substeps):
-        wp.launch(K.drive_kernel, (env.num_envs, K.NUM_JOINTS), device=env.warp_device,
-                  inputs=[task, env.net, target, q, qd_arr, state, joint_f, torques])  # fmt: skip
+        wp.launch(
+            K.drive_kernel,
+            (env.num_envs, K.NUM_JOINTS),
+            device=env.warp_device,
+            inputs=[task, env.net, target, q, qd_arr, state, joint_f, torques],
+        )
     return torques.numpy()
 
 
@@ -237,8 +245,14 @@ def test_filter_figures_split_the_command_speeds_by_the_papers_filter():
     steps = torch.tensor([20.0, 15.0, 20.0, 30.0, 3.0])
     acc = torch.tensor([0.1, 0.0, -0.1, -0.2, 5.0])
     got = filter_figures(speed, steps, acc)
-    assert got == pytest.approx({"filter_kept_share": 0.5, "command_speed": 0.775, "command_speed_kept": 0.3,
-                                 "command_speed_dropped": 1.25})  # fmt: skip
+    assert got == pytest.approx(
+        {
+            "filter_kept_share": 0.5,
+            "command_speed": 0.775,
+            "command_speed_kept": 0.3,
+            "command_speed_dropped": 1.25,
+        }
+    )
 
 
 def test_flat_ground_is_solid():

@@ -30,16 +30,22 @@ def with_gates(**changes):
     return data
 
 
-@pytest.mark.parametrize("data, message", [
-    (with_gates(gates=[]), ">= 1 gate"),
-    (with_gates(gates=TRIANGLE["gates"] + [{"center": [4.3, 0.2, 2.0], "yaw_deg": 0.0}]), "overlap"),
-    (with_gates(gates=[{"center": [0.0, 7.5, 2.0], "yaw_deg": 0.0}]), "leaves the arena"),  # frame to y = 8.55
-    (with_gates(start=[0.0, 0.0, 9.0]), "start"),
-    (with_gates(gates=[{"center": [4.0, 0.0, 2.0], "yaw_deg": 0.0, "width": 0.0}]), "positive"),
-    (with_gates(arena={"low": [0, 0, 0], "high": [0, 1, 1]}), "low < high"),
-    ({"gates": [{"center": [0, 0, 2]}], "start": [0, 0, 1], "arena": TRIANGLE["arena"]}, "yaw_deg"),
-    (with_gates(start=[1.0, 2.0]), "3 coordinates"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "data, message",
+    [
+        (with_gates(gates=[]), ">= 1 gate"),
+        (with_gates(gates=TRIANGLE["gates"] + [{"center": [4.3, 0.2, 2.0], "yaw_deg": 0.0}]), "overlap"),
+        (
+            with_gates(gates=[{"center": [0.0, 7.5, 2.0], "yaw_deg": 0.0}]),
+            "leaves the arena",
+        ),  # frame to y = 8.55
+        (with_gates(start=[0.0, 0.0, 9.0]), "start"),
+        (with_gates(gates=[{"center": [4.0, 0.0, 2.0], "yaw_deg": 0.0, "width": 0.0}]), "positive"),
+        (with_gates(arena={"low": [0, 0, 0], "high": [0, 1, 1]}), "low < high"),
+        ({"gates": [{"center": [0, 0, 2]}], "start": [0, 0, 1], "arena": TRIANGLE["arena"]}, "yaw_deg"),
+        (with_gates(start=[1.0, 2.0]), "3 coordinates"),
+    ],
+)
 def test_bad_tracks_are_one_line_errors(data, message):
     with pytest.raises(ValueError, match=message):
         track_from_json(data)
