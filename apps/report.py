@@ -531,7 +531,7 @@ def markdown(
 
 
 def main(argv: list[str] | None = None) -> None:
-    """The report CLI: report.md, the figures and the JSON tables written to --out, or a one-line error."""
+    """The report CLI: summary.md, the figures and the JSON tables written to --out, or a one-line error."""
     cfg = cli(ReportConfig, argv)
     try:
         windows = check_windows(cfg.windows)

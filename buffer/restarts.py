@@ -15,17 +15,17 @@ from typing import Protocol
 
 import torch
 
+from sim.protocol import step_outcomes
+
 ROWS = ("from_nominal", "unclipped", "succeeded")
 """The per-step rows of a member's rollout (``buffer.isb.RolloutRows``) that these restarts write, [R, T, n] each."""
 
 
 def ended_with_success(env, dones: torch.Tensor, extras: dict) -> torch.Tensor:
     """(N,) bool: the episodes that ended at the step (``dones``) with the task's success
-    (``sim.protocol.EpisodeMetrics`` of ``extras["episode"]``); none where the step reports no outcomes."""
-    ep = extras.get("episode", {})
-    if "outcome" not in ep:
-        return torch.zeros_like(dones)
-    return dones & env.episode_metrics(ep["outcome"], ep["steps"])["success"]
+    (``sim.protocol.step_outcomes``); none where the step reports no outcomes."""
+    m = step_outcomes(env, extras)
+    return torch.zeros_like(dones) if m is None else dones & m["success"]
 
 
 class RestoreWriter(Protocol):

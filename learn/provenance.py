@@ -11,7 +11,6 @@ if set.
 from __future__ import annotations
 
 import datetime
-import json
 import os
 import platform
 import subprocess
@@ -81,16 +80,20 @@ def start_record(device: str, argv: list[str] | None = None) -> dict[str, Any]:
 
 
 def append_start(run_dir: Path, record: dict[str, Any]) -> None:
-    """Append ``record`` as one line to RUN/provenance.jsonl, flushed to disk (a torn line is skipped on read)."""
-    with open(Path(run_dir) / PROVENANCE, "a") as f:
-        f.write(json.dumps(record) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
+    """Append ``record`` as one line to RUN/provenance.jsonl, on disk before it returns (the JSON-lines log of
+    ``learn.io.MetricsLog``: a torn line is skipped on read)."""
+    from learn.io import MetricsLog
+
+    log = MetricsLog(Path(run_dir) / PROVENANCE)
+    try:
+        log.write(record)
+        log.sync()
+    finally:
+        log.close()
 
 
 def read_starts(run_dir: Path) -> list[dict[str, Any]]:
     """The run's start records, oldest first ([] for a run from before provenance was recorded)."""
-    from learn.io import parse_metrics
+    from learn.io import read_metrics
 
-    path = Path(run_dir) / PROVENANCE
-    return parse_metrics(path.read_text()) if path.exists() else []
+    return read_metrics(Path(run_dir) / PROVENANCE)

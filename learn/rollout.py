@@ -16,7 +16,7 @@ import torch
 
 from learn.stacked import StackedPolicy
 from learn.storage import RolloutStorage
-from sim.protocol import EpisodeMetrics, RewardTerms, supports
+from sim.protocol import RewardTerms, step_outcomes, supports
 
 
 def timed(device_work: Callable[[], None], device: torch.device | str) -> float:
@@ -96,9 +96,8 @@ class EpisodeTally:
     def columns(self, env, extras: dict) -> torch.Tensor:
         """Per env (R * n, 5 + K): 1, episode return, length, success, non-finite reset, then each reward term's
         rate (its episode sum per second of the episode)."""
-        ep = extras.get("episode", {})
-        if "outcome" in ep and supports(env, EpisodeMetrics):
-            m = env.episode_metrics(ep["outcome"], ep["steps"])
+        m = step_outcomes(env, extras)
+        if m is not None:
             outcome = [m["success"], m.get("nonfinite", self.no_nonfinite)]
         else:
             outcome = [self.no_success, self.no_nonfinite]

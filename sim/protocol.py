@@ -117,6 +117,15 @@ class EpisodeMetrics(Protocol):
         ...
 
 
+def step_outcomes(env, extras: dict) -> dict[str, torch.Tensor] | None:
+    """``EpisodeMetrics.episode_metrics`` of a step's ``extras["episode"]`` for every env (meaningful where the
+    env's episode ended at the step), or None where the env or the step reports no outcomes."""
+    ep = extras.get("episode", {})
+    if "outcome" not in ep or not supports(env, EpisodeMetrics):
+        return None
+    return env.episode_metrics(ep["outcome"], ep["steps"])
+
+
 class RewardTerms(Protocol):
     """The reward split into named terms (without it: no per-term episode log, and the ISB's reward filter uses
     the env's returned reward)."""

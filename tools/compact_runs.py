@@ -17,7 +17,7 @@ import lzma
 import sys
 from pathlib import Path
 
-from learn.io import atomic_write_bytes, metrics_file, read_metrics
+from learn.io import PACKED, atomic_write_bytes, metrics_file, read_metrics
 
 DIGITS = 4
 """Significant digits of a compacted float (training curves, losses, timings, buffer figures; not ``eval/*``)."""
@@ -37,18 +37,25 @@ def compact_metrics(records: list[dict]) -> bytes:
     return lzma.compress("".join(lines).encode(), preset=9 | lzma.PRESET_EXTREME)
 
 
+def write_compact(run: Path, records: list[dict]) -> int:
+    """``records`` as ``run``'s metrics.jsonl.xz, then every other form of its metrics removed (``learn.io.PACKED``:
+    ``metrics_file`` would read a plain or .gz copy before the .xz); the bytes written."""
+    packed = compact_metrics(records)
+    atomic_write_bytes(run / COMPACT, packed)
+    for suffix in ("", *PACKED):
+        if f"metrics.jsonl{suffix}" != COMPACT:
+            (run / f"metrics.jsonl{suffix}").unlink(missing_ok=True)
+    return len(packed)
+
+
 def compact_run(run: Path) -> tuple[int, int]:
-    """Rewrite ``run``'s metrics as metrics.jsonl.xz, the old file removed once the new one is written: (bytes
-    before, bytes after). A ValueError when the run has no metrics."""
+    """Rewrite ``run``'s metrics as metrics.jsonl.xz (``write_compact``): (bytes before, bytes after). A ValueError
+    when the run has no metrics."""
     found = metrics_file(run / "metrics.jsonl")
     if found is None:
         raise ValueError(f"{run}: no metrics.jsonl[.gz|.xz]")
     before = found.stat().st_size
-    packed = compact_metrics(read_metrics(run / "metrics.jsonl"))
-    atomic_write_bytes(run / COMPACT, packed)
-    if found.name != COMPACT:
-        found.unlink()
-    return before, len(packed)
+    return before, write_compact(run, read_metrics(run / "metrics.jsonl"))
 
 
 def runs_under(folder: Path) -> list[Path]:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from learn.io import atomic_write_bytes, parse_metrics
 from learn.provenance import PROVENANCE
-from tools.compact_runs import COMPACT, compact_metrics
+from tools.compact_runs import write_compact
 
 RUN_FILES = ("config.json", "metrics.jsonl")
 """What a kept run must have; its provenance.jsonl (``learn.provenance``) is kept where the archive has it."""
@@ -65,16 +65,13 @@ def keep(archive: Path, dest: Path, names: list[str] | None = None, replace: boo
         if (dest / name).exists() and not replace:
             raise ValueError(f"{dest / name} exists (--replace to overwrite it)")
     for name in names:
-        packed = compact_metrics(parse_metrics(runs[name]["metrics.jsonl"].decode()))
         (dest / name).mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(dest / name / "config.json", runs[name]["config.json"])
-        atomic_write_bytes(dest / name / COMPACT, packed)
+        write_compact(dest / name, parse_metrics(runs[name]["metrics.jsonl"].decode()))
         if PROVENANCE in runs[name]:
             atomic_write_bytes(dest / name / PROVENANCE, runs[name][PROVENANCE])
         else:
             (dest / name / PROVENANCE).unlink(missing_ok=True)
-        for stale in ("metrics.jsonl", "metrics.jsonl.gz"):  # a replaced run's older forms
-            (dest / name / stale).unlink(missing_ok=True)
     return names
 
 

@@ -98,6 +98,12 @@ def test_non_finite_state_is_reset_counted_and_kept_from_the_update(tmp_path):
     runner.ppo.update(runner.storage)  # runs: the loss is finite
 
 
+def _resume(out, env: dict) -> subprocess.CompletedProcess:
+    """``apps.train_drone --resume out`` in a process of its own, its output captured."""
+    cmd = [sys.executable, "-m", "apps.train_drone", "--resume", str(out)]
+    return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+
+
 @pytest.mark.slow  # a training process killed and resumed
 def test_sigkill_then_resume_loses_at_most_one_interval(tmp_path):
     out = tmp_path / "killed"
@@ -117,14 +123,7 @@ def test_sigkill_then_resume_loses_at_most_one_interval(tmp_path):
     assert 7 <= len(done) < 12
     ck = load_checkpoint(out / "checkpoint.pt")
     assert len(done) - ck["iteration"] <= 3  # at most one checkpoint interval lost
-    res = subprocess.run(
-        [sys.executable, "-m", "apps.train_drone", "--resume", str(out)],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    res = _resume(out, env)
     assert res.returncode == 0, res.stderr[-2000:]
     lines = (out / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(line)["iteration"] for line in lines] == list(range(1, 13))
@@ -153,14 +152,7 @@ def test_sigterm_stops_after_the_iteration_with_a_checkpoint_and_the_resume_repe
     assert 3 <= len(done) < 12
     assert load_checkpoint(out / "checkpoint.pt")["iteration"] == len(done)  # no periodic one was due
     assert f"stopped by SIGTERM after iteration {len(done)}" in log
-    res = subprocess.run(
-        [sys.executable, "-m", "apps.train_drone", "--resume", str(out)],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    res = _resume(out, env)
     assert res.returncode == 0, res.stderr[-2000:]
     assert [r["iteration"] for r in read_metrics(out / "metrics.jsonl")] == list(range(1, 13))
 

@@ -49,13 +49,25 @@ def _storage(T, N, value=1.0):
     )
 
 
-def _rollout(isb, T, value=1.0):
-    env = isb.env
+def _rollout(isb, T, value=1.0, outcome=None):
+    """T steps of the ISB's hooks. ``outcome`` None: no episode ends; else (num_envs,) outcome codes every env's
+    episode ends with at the last step (the extras report them)."""
+    env, n = isb.env, isb.env.num_envs
+    dones = torch.zeros(T, n, dtype=torch.bool)
+    if outcome is not None:
+        dones[-1] = True
     isb.before_rollout()
-    for _ in range(T):
-        isb.after_env_step(env, torch.zeros(env.num_envs, dtype=torch.bool), {})
-    starts = torch.zeros(T, env.num_envs, dtype=torch.bool)
-    isb.after_rollout(_storage(T, env.num_envs, value), starts)
+    for t in range(T):
+        extras = {}
+        if outcome is not None:
+            extras = {
+                "time_outs": torch.zeros(n, dtype=torch.bool),
+                "episode": {"outcome": outcome, "steps": None},
+            }
+        isb.after_env_step(env, dones[t], extras)
+    storage = _storage(T, n, value)
+    storage.dones = dones
+    isb.after_rollout(storage, torch.zeros(T, n, dtype=torch.bool))
 
 
 def test_start_sums_split_steps_reward_failures_and_successes_by_how_the_episode_began():
@@ -115,32 +127,15 @@ class _OutcomeEnv(_PlaneEnv):
         return {"success": outcome == 3}
 
 
-def _ending_rollout(isb, T, outcome):
-    """T steps; every env's episode ends at the last one with the given outcome codes (4,)."""
-    env, n = isb.env, isb.env.num_envs
-    dones = torch.zeros(T, n, dtype=torch.bool)
-    dones[-1] = True
-    isb.before_rollout()
-    for t in range(T):
-        extras = {
-            "time_outs": torch.zeros(n, dtype=torch.bool),
-            "episode": {"outcome": outcome, "steps": None},
-        }
-        isb.after_env_step(env, dones[t], extras)
-    storage = _storage(T, n)
-    storage.dones = dones
-    isb.after_rollout(storage, torch.zeros(T, n, dtype=torch.bool))
-
-
 def test_follow_sets_the_p_in_force_from_the_outcomes_the_steps_report_and_a_checkpoint_keeps_it():
     cfg = BufferConfig(buffer="random", isb_size=8, isb_prob=0.8, isb_follow_success=True)
     isb = InitialStateBuffer(cfg, _OutcomeEnv(), gamma=0.99, lam=0.95)
-    _ending_rollout(isb, 5, torch.tensor([3, 3, 3, 1]))  # 3 of the 4 nominal episodes succeed
+    _rollout(isb, 5, outcome=torch.tensor([3, 3, 3, 1]))  # 3 of the 4 nominal episodes succeed
     m = isb.metrics()
     assert m["buffer/success_share_nominal"] == 0.75 and m["buffer/falls_per_1k_steps_nominal"] == 50.0
     assert m["buffer/isb_prob"] == pytest.approx(0.6)
     torch.testing.assert_close(isb.restarts.prob, torch.full((1, 4), 0.6))
-    _ending_rollout(isb, 5, torch.tensor([1, 1, 1, 1]))  # all crash: (3 decayed) / (4 decayed + 4)
+    _rollout(isb, 5, outcome=torch.tensor([1, 1, 1, 1]))  # all crash: (3 decayed) / (4 decayed + 4)
     p = 0.8 * (3 * FOLLOW_DECAY) / (4 * FOLLOW_DECAY + 4)
     assert isb.restart_prob() == pytest.approx(p)
     fresh = InitialStateBuffer(cfg, _OutcomeEnv(), gamma=0.99, lam=0.95)
