@@ -356,8 +356,16 @@ class InitialStateBuffer(RunnerHooks):
 
     needs_states = True
 
-    def __init__(self, cfg: BufferConfig, env: VecEnv, run_dir: Path | None = None, seed: int = 0, *,
-                 gamma: float, lam: float):  # fmt: skip
+    def __init__(
+        self,
+        cfg: BufferConfig,
+        env: VecEnv,
+        run_dir: Path | None = None,
+        seed: int = 0,
+        *,
+        gamma: float,
+        lam: float,
+    ):
         validate_buffer(cfg)
         if not (0.0 < gamma <= 1.0 and 0.0 <= lam <= 1.0):
             raise ValueError(f"need 0 < gamma <= 1 and 0 <= lam <= 1, got {gamma}, {lam}")

@@ -63,8 +63,17 @@ def _cluster_select(
     if x.shape[0] > ctx.kmeans_max_points:
         sub = torch.randperm(x.shape[0], generator=ctx.generator)[: ctx.kmeans_max_points].to(x.device)
         fit_on = x[sub]
-    res = yield KMeansRequest(fit_on, k, ctx.generator, ctx.kmeans_iters, ctx.kmeans_tol, spherical=True,
-                              graphs=ctx.kmeans_graphs, seeding=ctx.kmeans_seeding, sums=ctx.kmeans_sums)  # fmt: skip
+    res = yield KMeansRequest(
+        fit_on,
+        k,
+        ctx.generator,
+        ctx.kmeans_iters,
+        ctx.kmeans_tol,
+        spherical=True,
+        graphs=ctx.kmeans_graphs,
+        seeding=ctx.kmeans_seeding,
+        sums=ctx.kmeans_sums,
+    )
     ctx.centers, ctx.kmeans_iterations = res.centers, res.iterations
     per = max(1, n // k)
     idx = nearest_to_centers(x, res.centers, per, spherical=True)

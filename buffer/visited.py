@@ -93,6 +93,22 @@ def next_done_index(dones: torch.Tensor) -> torch.Tensor:
 class VisitedStates:
     """FIFO ring of capacity ``capacity``; ``size`` valid entries in ``[:size]`` (order: ring order)."""
 
+    _SAVED = (
+        "states",
+        "obs",
+        "steps_since_start",
+        "accumulated_reward",
+        "from_nominal",
+        "env_id",
+        "global_step",
+        "end_step",
+        "end_failed",
+        "_steps_carry",
+        "_reward_carry",
+    )
+    """The tensors a checkpoint holds (``state_dict``): each entry's fields, then each env's carries into the next
+    rollout."""
+
     def __init__(
         self, capacity: int, state_dim: int, obs_dim: int, num_envs: int, device: str, filt: VisitFilter
     ):
@@ -202,9 +218,7 @@ class VisitedStates:
         return idx[order[rank < per_episode]]
 
     def state_dict(self) -> dict:
-        names = ["states", "obs", "steps_since_start", "accumulated_reward", "from_nominal", "env_id",
-                 "global_step", "end_step", "end_failed", "_steps_carry", "_reward_carry"]  # fmt: skip
-        d = {k: getattr(self, k) for k in names}
+        d = {k: getattr(self, k) for k in self._SAVED}
         d["meta"] = torch.tensor([self.ptr, self.size, self.steps_seen], dtype=torch.int64)
         return d
 

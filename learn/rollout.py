@@ -150,9 +150,11 @@ def observe(tally: EpisodeTally, storage: RolloutStorage, env, gamma: float, rew
         tally.ep_terms += _finite(env.reward_terms)
     # rsl_rl's bootstrap of time-outs: r += gamma * V(s_t) where the episode was cut by the time limit.
     boot = rewards.view(runs, -1) + gamma * values * time_outs.view(runs, -1)
-    storage.add(obs.view(runs, -1, obs.shape[-1]), actions.view(mu.shape), boot, dones.view(runs, -1),
-                time_outs.view(runs, -1), values, log_prob, mu, sigma,
-                None if states is None else states.view(runs, -1, states.shape[-1]))  # fmt: skip
+    # the storage takes a pack's per-env tensors per run: (R, N / R) and (R, N / R, width)
+    obs = obs.view(runs, -1, obs.shape[-1])
+    states = None if states is None else states.view(runs, -1, states.shape[-1])
+    flags = dones.view(runs, -1), time_outs.view(runs, -1)
+    storage.add(obs, actions.view(mu.shape), boot, *flags, values, log_prob, mu, sigma, states)
     tally.ep_length += 1
     # each run's sums over its ended episodes: one batched matrix-vector product for all runs
     columns = tally.columns(env, extras).view(runs, -1, tally.sums.shape[1])

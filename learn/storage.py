@@ -56,8 +56,15 @@ class RolloutStorage:
         state_dim: int = 0,
     ):
         self.num_steps, self.num_envs = num_steps, num_envs
-        widths = {"observations": num_obs, "actions": num_actions, "rewards": 0, "values": 0, "log_probs": 0,
-                  "mu": num_actions, "sigma": num_actions}  # fmt: skip
+        widths = {
+            "observations": num_obs,
+            "actions": num_actions,
+            "rewards": 0,
+            "values": 0,
+            "log_probs": 0,
+            "mu": num_actions,
+            "sigma": num_actions,
+        }
         if state_dim > 0:
             widths["states"] = state_dim
         self._steps = torch.zeros(num_steps, num_envs, sum(max(w, 1) for w in widths.values()), device=device)

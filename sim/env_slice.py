@@ -12,6 +12,19 @@ import functools
 
 import torch
 
+FORWARDED = (
+    "reward_term_names",
+    "episode_metrics",
+    "positions",
+    "state_group_names",
+    "state_groups",
+    "scene",
+    "graph_safe_step",
+    "warp_device",
+    "graph_recording",
+)
+"""The batched env's optional capabilities that a block forwards unchanged (``EnvSlice.__getattr__``)."""
+
 
 class SharedRestore:
     """The restores of every block of a batched env within one env step, applied as one restore of the batched env
@@ -78,8 +91,7 @@ class EnvSlice:
             return lambda: origins()[self.sl]
         if name == "log_metrics":  # the block's own figures
             return functools.partial(self.base.log_metrics, self.sl)
-        if name in ("reward_term_names", "episode_metrics", "positions", "state_group_names", "state_groups", "scene",
-                    "graph_safe_step", "warp_device", "graph_recording"):  # fmt: skip
+        if name in FORWARDED:
             return getattr(self.base, name)
         raise AttributeError(f"{type(self).__name__} has no attribute {name!r}")
 

@@ -50,14 +50,20 @@ class Recording:
         rr = self.rr
         if "boxes" in scene:
             b = scene["boxes"]
-            self.log("scene/gates", rr.Boxes3D(
-                centers=b["centers"], half_sizes=b["half_sizes"], quaternions=b["quaternions"], labels=b["labels"],
+            gates = rr.Boxes3D(
+                centers=b["centers"],
+                half_sizes=b["half_sizes"],
+                quaternions=b["quaternions"],
+                labels=b["labels"],
                 fill_mode=rr.components.FillMode.MajorWireframe,
-            ), static=True)  # fmt: skip
+            )
+            self.log("scene/gates", gates, static=True)
         if "mesh" in scene:
             m = scene["mesh"]
-            self.log("scene/terrain", rr.Mesh3D(vertex_positions=m["vertices"], triangle_indices=m["triangles"],
-                                                 vertex_colors=m.get("colors")), static=True)  # fmt: skip
+            terrain = rr.Mesh3D(
+                vertex_positions=m["vertices"], triangle_indices=m["triangles"], vertex_colors=m.get("colors")
+            )
+            self.log("scene/terrain", terrain, static=True)
         if "start" in scene:
             self.log("scene/start", rr.Points3D(np.asarray(scene["start"])[None], radii=0.15), static=True)
 

@@ -54,8 +54,8 @@ class DroneEnvConfig:
         positive(self, "episode_length_s", prefix="env.")
         require("env.actions", self.actions, self.actions in ("tanh", "clip"), "'tanh' or 'clip'")
         require("env.laps", self.laps, isinstance(self.laps, int) and self.laps >= 1, "an integer >= 1")
-        non_negative(self, "w_progress", "w_gate", "w_rate", "w_action_rate", "crash_penalty", "start_pos_noise",
-                     "start_yaw_noise", "start_vel_noise", prefix="env.")  # fmt: skip
+        non_negative(self, "w_progress", "w_gate", "w_rate", "w_action_rate", "crash_penalty", prefix="env.")
+        non_negative(self, "start_pos_noise", "start_yaw_noise", "start_vel_noise", prefix="env.")
         self.quad.validate(prefix="env.quad.")
 
 
@@ -133,13 +133,10 @@ class DroneRacingEnv(WarpVecEnv):
 
     def step_kernel(self) -> None:
         """Launch the fused step with the actions already in the action buffer (graph-capturable)."""
-        self._launch_envs(
-            K.drone_step_kernel,
-            [
-                self._model, self._track, self._task, self._actions, self._rows, self._rng, self._obs,
-                self._reward, self._done, self._time_out, self._outcome, self._episode_steps,
-            ],
-        )  # fmt: skip
+        # the model, track and task; the actions; the states and RNG it advances in place; then what it writes
+        inputs = [self._model, self._track, self._task, self._actions, self._rows, self._rng]
+        outputs = [self._obs, self._reward, self._done, self._time_out, self._outcome, self._episode_steps]
+        self._launch_envs(K.drone_step_kernel, inputs + outputs)
 
     def capture(self, env_ids: torch.Tensor | None = None) -> torch.Tensor:
         if env_ids is None:

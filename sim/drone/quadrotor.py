@@ -63,8 +63,8 @@ class QuadrotorParams:
 
     def validate(self, prefix: str = "quad.") -> None:
         """One-line errors for parameters no quadrotor has (non-positive masses, inertias, time constants...)."""
-        positive(self, "mass", "inertia", "thrust_coef", "motor_omega_max", "motor_thrust_max", "motor_tau",
-                 "rate_gain", "rate_max", "policy_dt", "max_substep_dt", prefix=prefix)  # fmt: skip
+        positive(self, "mass", "inertia", "thrust_coef", "motor_omega_max", "motor_thrust_max", prefix=prefix)
+        positive(self, "motor_tau", "rate_gain", "rate_max", "policy_dt", "max_substep_dt", prefix=prefix)
         non_negative(self, "kappa", "motor_omega_min", "drag", "gravity", prefix=prefix)
         finite(self, "arm_x", "arm_y", "spin", prefix=prefix)
         require(

@@ -74,9 +74,16 @@ def sigmoid(x: float) -> float:
 
 @wp.func
 def lstm_layer(
-    w_ih: wp.array2d(dtype=wp.float32), w_hh: wp.array2d(dtype=wp.float32), b: wp.array(dtype=wp.float32),
-    x: vec_h, num_in: int, state: wp.array3d(dtype=wp.float32), e: int, j: int, offset: int,
-) -> vec_h:  # fmt: skip
+    w_ih: wp.array2d(dtype=wp.float32),
+    w_hh: wp.array2d(dtype=wp.float32),
+    b: wp.array(dtype=wp.float32),
+    x: vec_h,
+    num_in: int,
+    state: wp.array3d(dtype=wp.float32),
+    e: int,
+    j: int,
+    offset: int,
+) -> vec_h:
     """One LSTM cell step on input x (its first num_in entries); reads and writes h, c at state[e, j, offset:];
     returns the new h."""
     h = vec_h()
