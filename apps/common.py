@@ -237,8 +237,10 @@ def start_runner(cfg: Any, task: Task, env, eval_env, env_seed: int, is_main: bo
     hooks = None
     if cfg.isb.buffer != "none":
         hooks = InitialStateBuffer(cfg.isb, env, cfg.out, seed=env_seed, gamma=cfg.ppo.gamma, lam=cfg.ppo.lam)
-    runner = OnPolicyRunner(env, cfg.ppo, cfg, cfg.out, seed=cfg.seed, eval_env=eval_env, hooks=hooks,
-                            progress_keys=task.info.progress_keys)  # fmt: skip
+    keys = task.info.progress_keys
+    runner = OnPolicyRunner(
+        env, cfg.ppo, cfg, cfg.out, seed=cfg.seed, eval_env=eval_env, hooks=hooks, progress_keys=keys
+    )
     if cfg.resume is not None:
         used = runner.resume()
         print(f"resumed from {used} at iteration {runner.iteration}", flush=True)

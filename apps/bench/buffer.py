@@ -162,9 +162,17 @@ def bench_strategy(cfg: BenchBufferConfig, device: str, strategy: str) -> dict[s
     isb.isb_log_every = 0
     with TemporaryDirectory() as tmp:
         run = DroneTrainConfig(
-            device=device, num_envs=cfg.num_envs, iterations=cfg.iterations, track="split_s", out=Path(tmp),
-            eval_every=0, progress=False, rollout_graph=cfg.rollout_graph, ppo=ppo, isb=isb,
-        )  # fmt: skip
+            device=device,
+            num_envs=cfg.num_envs,
+            iterations=cfg.iterations,
+            track="split_s",
+            out=Path(tmp),
+            eval_every=0,
+            progress=False,
+            rollout_graph=cfg.rollout_graph,
+            ppo=ppo,
+            isb=isb,
+        )
         resolve_run(run, DRONE)
         env, _ = DRONE.make_envs([run], device, (run.seed,), False)
         runner = start_runner(run, DRONE, env, None, run.seed)

@@ -115,19 +115,19 @@ def run_command(cfg: BenchGridConfig, device: str, num_envs: int, name: str, out
     """The training process of run ``name`` (``<method>_s<seed>``; ``_run_flags``, no progress bar)."""
     task = get_task(cfg.task)
     method, _, seed = name.rpartition("_s")
-    return [sys.executable, "-m", task.app, "--device", device, "--iterations", str(cfg.iterations),
-            "--no-progress", "--seed", seed, "--out", str(out), *method_flags(method), *_run_flags(cfg, num_envs),
-            *extra]  # fmt: skip
+    app = [sys.executable, "-m", task.app, "--device", device, "--iterations", str(cfg.iterations)]
+    flags = [*method_flags(method), *_run_flags(cfg, num_envs), *extra]
+    return [*app, "--no-progress", "--seed", seed, "--out", str(out), *flags]
 
 
 def pack_command(
     cfg: BenchGridConfig, device: str, num_envs: int, names: list[str], out: Path, extra: list[str]
 ):
     """One ``apps.train_pack`` process holding the runs ``names``, settings as in ``run_command``."""
-    return [sys.executable, "-m", "apps.train_pack", "--task", cfg.task, "--device", device, "--iterations",
-            str(cfg.iterations), "--out", str(out), "--no-progress",
-            *([] if cfg.interleave_updates else ["--no-interleave-updates"]), "--runs", *names, "--",
-            *_run_flags(cfg, num_envs), *extra]  # fmt: skip
+    app = [sys.executable, "-m", "apps.train_pack", "--task", cfg.task, "--device", device]
+    interleave = [] if cfg.interleave_updates else ["--no-interleave-updates"]
+    settings = ["--iterations", str(cfg.iterations), "--out", str(out), "--no-progress", *interleave]
+    return [*app, *settings, "--runs", *names, "--", *_run_flags(cfg, num_envs), *extra]
 
 
 def _start(cmd: list[str], log: Path, env: dict) -> subprocess.Popen:

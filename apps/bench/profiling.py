@@ -34,8 +34,15 @@ HOOK_PHASES = ("hooks/after_rollout", "hooks/before_update", "hooks/after_grad_s
 """The buffer hooks' steps (nested in ``rollout/end`` and ``update``): the visited-state insert and the ISB
 selection (k-means), the CL-Buffer's segments and first value improvement, its projection step per PPO step."""
 
-PACK_PHASES = ("rollout/act", "env/step", "rollout/observe", "restarts/step", "restarts/flush", "rollout/returns",
-               "rollout/take")  # fmt: skip
+PACK_PHASES = (
+    "rollout/act",
+    "env/step",
+    "rollout/observe",
+    "restarts/step",
+    "restarts/flush",
+    "rollout/returns",
+    "rollout/take",
+)
 """A pack's stacked rollout (``learn.pack.RunPack.collect``): the stacked policy and the states' capture, the
 batched env's step, storage and episode sums, the ISB runs' restarts and their one restore into the env, returns
 and advantages, each run's block copied into its own storage."""
@@ -50,9 +57,17 @@ runs' interleaved updates."""
 def _owners(runner: OnPolicyRunner) -> list[tuple[object, str]]:
     """(object, method) of every labelled phase, in the order of ``PHASES + HOOK_PHASES``."""
     hooks = runner.hooks
-    return [(runner, "act"), (runner.env, "step"), (runner, "observe"), (runner, "compute_returns"),
-            (runner, "end_rollout"), (runner.ppo, "update_steps"),
-            (hooks, "after_rollout"), (hooks, "before_update"), (hooks, "after_grad_step")]  # fmt: skip
+    return [
+        (runner, "act"),
+        (runner.env, "step"),
+        (runner, "observe"),
+        (runner, "compute_returns"),
+        (runner, "end_rollout"),
+        (runner.ppo, "update_steps"),
+        (hooks, "after_rollout"),
+        (hooks, "before_update"),
+        (hooks, "after_grad_step"),
+    ]
 
 
 def _pack_phases(pack) -> list[tuple[object, str, str]]:
@@ -121,17 +136,17 @@ def profile_iteration(runner: OnPolicyRunner, device: str, out_dir: Path, label:
         runner.cfg.iterations = runner.iteration + 1
         runner.learn()
 
+    title = f"one training iteration ({label})"
     with labelled_phases(runner):
-        return _profile(one_iteration, device, out_dir, label, f"one training iteration ({label})",
-                        PHASES + HOOK_PHASES, HOOK_PHASES)  # fmt: skip
+        return _profile(one_iteration, device, out_dir, label, title, PHASES + HOOK_PHASES, HOOK_PHASES)
 
 
 def profile_pack_collect(pack, device: str, out_dir: Path, label: str) -> dict[str, float]:
     """One stacked rollout of ``pack`` (``RunPack.collect``: the device work a rollout graph would record) under
     ``torch.profiler``, its ``PACK_PHASES`` labelled; files and figures as ``profile_iteration``'s."""
+    title = f"one stacked rollout of {len(pack.runners)} runs"
     with labelled(_pack_phases(pack)):
-        return _profile(pack.collect, device, out_dir, label, f"one stacked rollout of {len(pack.runners)} runs",
-                        PACK_PHASES, ("restarts/step",))  # fmt: skip
+        return _profile(pack.collect, device, out_dir, label, title, PACK_PHASES, ("restarts/step",))
 
 
 def profile_pack_iteration(pack, device: str, out_dir: Path, label: str) -> dict[str, float]:
@@ -143,19 +158,26 @@ def profile_pack_iteration(pack, device: str, out_dir: Path, label: str) -> dict
         (pack, attr, name)
         for attr, name in zip(("rollout", "collect", "end_rollouts", "update"), names, strict=True)
     ]
+    title = f"one training iteration of a pack of {len(pack.runners)} runs"
     captured, pack.captured = pack.captured, None
     for runner in pack.runners:
         runner.cfg.iterations = runner.iteration + 1
     try:
         with labelled(phases):
-            return _profile(pack.learn, device, out_dir, label, f"one training iteration of a pack of "
-                            f"{len(pack.runners)} runs", names, ())  # fmt: skip
+            return _profile(pack.learn, device, out_dir, label, title, names, ())
     finally:
         pack.captured = captured
 
 
-def _profile(fn: Callable[[], None], device: str, out_dir: Path, label: str, title: str, phases: tuple[str, ...],
-             optional: tuple[str, ...]) -> dict[str, float]:  # fmt: skip
+def _profile(
+    fn: Callable[[], None],
+    device: str,
+    out_dir: Path,
+    label: str,
+    title: str,
+    phases: tuple[str, ...],
+    optional: tuple[str, ...],
+) -> dict[str, float]:
     """``fn()`` under ``torch.profiler``; writes ``profile_<label>.txt`` (each of ``phases``' host and device time
     and calls, those of ``optional`` only where they ran, then the top ops) and ``trace_<label>.json.gz``."""
     activities = [torch.profiler.ProfilerActivity.CPU]

@@ -129,10 +129,31 @@ def compare_rollouts(runner: OnPolicyRunner, device: str, samples: int, repeats:
     return res
 
 
-VIEW_OPS = frozenset({"aten::select", "aten::slice", "aten::view", "aten::unsqueeze", "aten::squeeze", "aten::expand",
-                      "aten::expand_as", "aten::broadcast_tensors", "aten::unbind", "aten::t", "aten::numpy_T",
-                      "aten::transpose", "aten::as_strided", "aten::alias", "aten::detach", "aten::reshape",
-                      "aten::empty", "aten::empty_like", "aten::lift_fresh", "aten::to", "aten::_to_copy"})  # fmt: skip
+VIEW_OPS = frozenset(
+    {
+        "aten::select",
+        "aten::slice",
+        "aten::view",
+        "aten::unsqueeze",
+        "aten::squeeze",
+        "aten::expand",
+        "aten::expand_as",
+        "aten::broadcast_tensors",
+        "aten::unbind",
+        "aten::t",
+        "aten::numpy_T",
+        "aten::transpose",
+        "aten::as_strided",
+        "aten::alias",
+        "aten::detach",
+        "aten::reshape",
+        "aten::empty",
+        "aten::empty_like",
+        "aten::lift_fresh",
+        "aten::to",
+        "aten::_to_copy",
+    }
+)
 """torch ops that launch nothing themselves (views, allocations, ``to`` without a change), left out of the CPU's
 count unless they copy (``_launches``: ``to`` a new dtype, ``reshape`` of a strided tensor)."""
 

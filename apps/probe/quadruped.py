@@ -248,8 +248,9 @@ def learning_signal(cfg: ProbeConfig, env: QuadrupedEnv | None = None) -> dict[s
     if cfg.select:
         kept = kept_by_filter(steps, acc)
         middle = torch.as_tensor(env.terrain.tiles_middle(), device=env.device)
-        out.update(selection_figures(torch.stack(observed)[kept], torch.stack(planar)[kept], middle, cfg,
-                                     groups=torch.stack(groups)[kept], names=env.state_group_names))  # fmt: skip
+        kept_obs, kept_planar, kept_groups = (torch.stack(x)[kept] for x in (observed, planar, groups))
+        names = env.state_group_names
+        out.update(selection_figures(kept_obs, kept_planar, middle, cfg, groups=kept_groups, names=names))
     return out
 
 

@@ -99,13 +99,14 @@ def main() -> None:
 
     wp.init()
     launched = record_launches(wp)
+    # one iteration and one evaluation at the GPU run's env counts: MuJoCo Warp specialises some kernels on
+    # per-world array sizes
+    train = ["--device", "cpu", "--num-envs", str(args.num_envs), "--iterations", "1", "--eval-every", "1"]
+    evaluation = ["--eval-envs-per-tile", str(args.eval_envs_per_tile), "--eval-episode-s", "0.1"]
     for name in args.settings:
         flags = SETTINGS[name]
         with tempfile.TemporaryDirectory() as run_dir:
-            # the GPU run's env counts: MuJoCo Warp specialises some kernels on per-world array sizes
-            argv = ["--device", "cpu", "--num-envs", str(args.num_envs), "--iterations", "1", "--eval-every", "1",
-                    "--eval-envs-per-tile", str(args.eval_envs_per_tile), "--eval-episode-s", "0.1", "--no-progress",
-                    "--out", run_dir, *flags]  # fmt: skip
+            argv = [*train, *evaluation, "--no-progress", "--out", run_dir, *flags]
             start = time.perf_counter()
             train_main(argv)
             print(f"{name}: trained one iteration in {time.perf_counter() - start:.0f} s", flush=True)
