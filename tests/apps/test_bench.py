@@ -13,9 +13,10 @@ def test_bench_quadruped_writes_json(tmp_path):
     from apps.bench.quadruped import main
 
     out = tmp_path / "bench.json"
-    main(["--device", "cpu", "--sizes", "4", "--min-time-s", "0.05", "--iterations", "1", "--ppo.num-steps-per-env",
-          "4", "--env.terrain.num-rows", "2", "--env.terrain.types", "flat", "stairs_up", "--out", str(out),
-          "--profile", str(tmp_path / "prof"), "--variants", "trimmed_condim1"])  # fmt: skip
+    sizes = ["--sizes", "4", "--min-time-s", "0.05", "--iterations", "1", "--ppo.num-steps-per-env", "4"]
+    terrain = ["--env.terrain.num-rows", "2", "--env.terrain.types", "flat", "stairs_up"]
+    outputs = ["--out", str(out), "--profile", str(tmp_path / "prof")]
+    main(["--device", "cpu", *sizes, *terrain, *outputs, "--variants", "trimmed_condim1"])
     res = json.loads(out.read_text())
     row = res["results"][0]
     for kind in ("physics", "env_step"):  # the variant measured in turns beside the configured env
@@ -155,9 +156,10 @@ def test_bench_grid_pack_holds_the_runs_in_one_process(tmp_path):
     from apps.bench.grid import main
 
     out = tmp_path / "pack.json"
-    main(["--task", "drone", "--runs", "2", "--pack", "--num-envs", "8", "--iterations", "4", "--warmup", "1",
-          "--device", "cpu", "--no-floor", "--out", str(out), "--", "--track", "circle",
-          "--ppo.num-steps-per-env", "20"])  # fmt: skip
+    grid = ["--task", "drone", "--runs", "2", "--pack", "--num-envs", "8", "--iterations", "4"]
+    bench = ["--warmup", "1", "--device", "cpu", "--no-floor", "--out", str(out)]
+    run = ["--track", "circle", "--ppo.num-steps-per-env", "20"]
+    main([*grid, *bench, "--", *run])
     res = json.loads(out.read_text())
     (row,) = res["results"]
     assert res["pack"] and row["runs"] == 2 and len(row["per_run"]) == 2 and row["packs"] == 1
@@ -173,10 +175,10 @@ def test_bench_grid_packs_of_a_size_deal_the_methods(tmp_path, capsys):
 
     assert dealt_runs(["none", "random", "cl"], 4) == ["none_s0", "random_s1", "cl_s2", "none_s3"]
     out = tmp_path / "packs.json"
-    main(["--task", "drone", "--runs", "3", "--pack", "--pack-size", "2", "--methods", "none", "random",
-          "--num-envs", "8", "--iterations", "3", "--warmup", "1", "--device", "cpu", "--no-floor", "--out",
-          str(out), "--", "--track", "circle", "--ppo.num-steps-per-env", "10", "--isb-size", "4",
-          "--num-clusters", "2"])  # fmt: skip
+    grid = ["--task", "drone", "--runs", "3", "--pack", "--pack-size", "2", "--methods", "none", "random"]
+    bench = ["--num-envs", "8", "--iterations", "3", "--warmup", "1", "--device", "cpu", "--no-floor"]
+    run = ["--track", "circle", "--ppo.num-steps-per-env", "10", "--isb-size", "4", "--num-clusters", "2"]
+    main([*grid, *bench, "--out", str(out), "--", *run])
     res = json.loads(out.read_text())
     (row,) = res["results"]
     assert row["packs"] == 2 and row["runs"] == 3 and res["methods"] == ["none", "random"]
@@ -194,8 +196,8 @@ def test_bench_rollout_writes_json_and_says_why_no_graph_on_the_cpu(tmp_path):
     from apps.bench.rollout import main
 
     out, prof = tmp_path / "rollout.json", tmp_path / "prof"
-    main(["--device", "cpu", "--task", "drone", "--num-envs", "8", "--iterations", "1", "--pack-runs", "3",
-          "--profile", str(prof), "--out", str(out)])  # fmt: skip
+    tiny = ["--device", "cpu", "--task", "drone", "--num-envs", "8", "--iterations", "1", "--pack-runs", "3"]
+    main([*tiny, "--profile", str(prof), "--out", str(out)])
     row = json.loads(out.read_text())["results"][0]
     assert row["task"] == "drone" and row["num_envs"] == 8 and row["steps_per_rollout"] == 250
     assert (
@@ -241,9 +243,11 @@ def test_bench_buffer_times_each_strategy_and_profiles_the_cl_buffer(tmp_path):
     from apps.bench.buffer import main
 
     out, prof = tmp_path / "buffer.json", tmp_path / "prof"
-    main(["--device", "cpu", "--num-envs", "16", "--num-steps-per-env", "16", "--iterations", "3", "--warmup",
-          "1", "--strategies", "none", "cl", "--kmeans-points", "512", "--kmeans-dim", "4", "--kmeans-k", "4",
-          "--kmeans-iters", "20", "--kmeans-max-points", "600", "--profile", str(prof), "--out", str(out)])  # fmt: skip
+    timing = ["--num-envs", "16", "--num-steps-per-env", "16", "--iterations", "3", "--warmup", "1"]
+    points = ["--kmeans-points", "512", "--kmeans-dim", "4", "--kmeans-k", "4"]
+    fit = ["--kmeans-iters", "20", "--kmeans-max-points", "600"]
+    outputs = ["--profile", str(prof), "--out", str(out)]
+    main(["--device", "cpu", *timing, "--strategies", "none", "cl", *points, *fit, *outputs])
     res = json.loads(out.read_text())
     assert res["settings"] == {
         "num_envs": 16,

@@ -30,14 +30,30 @@ BAD_TRAIN = {
     "--seed": NEGATIVE | NON_NUMBERS,
 }
 BAD_TASK = {
-    "drone": {"--env.quad.mass": NOT_POSITIVE, "--env.quad.motor-tau": NOT_POSITIVE, "--env.laps": NOT_POSITIVE,
-              "--track": st.sampled_from(["", "nowhere", "SPLIT_S"])},
-    "quadruped": {"--env.sim-dt": NOT_POSITIVE, "--env.decimation": NOT_POSITIVE, "--env.spawn": NON_NUMBERS,
-                  "--env.actuator": st.sampled_from(["lstm", "PD", ""]), "--env.terrain.num-rows": NOT_POSITIVE},
-}  # fmt: skip
+    "drone": {
+        "--env.quad.mass": NOT_POSITIVE,
+        "--env.quad.motor-tau": NOT_POSITIVE,
+        "--env.laps": NOT_POSITIVE,
+        "--track": st.sampled_from(["", "nowhere", "SPLIT_S"]),
+    },
+    "quadruped": {
+        "--env.sim-dt": NOT_POSITIVE,
+        "--env.decimation": NOT_POSITIVE,
+        "--env.spawn": NON_NUMBERS,
+        "--env.actuator": st.sampled_from(["lstm", "PD", ""]),
+        "--env.terrain.num-rows": NOT_POSITIVE,
+    },
+}
 # harmless flags with valid values, mixed in at random (they must not rescue a bad command line)
-GOOD = st.sampled_from([["--seed", "3"], ["--no-progress"], ["--eval-every", "0"], ["--isb-prob", "0.5"],
-                        ["--ppo.entropy-coef", "0.0"], ["--device", "cpu"]])  # fmt: skip
+HARMLESS = [
+    ["--seed", "3"],
+    ["--no-progress"],
+    ["--eval-every", "0"],
+    ["--isb-prob", "0.5"],
+    ["--ppo.entropy-coef", "0.0"],
+    ["--device", "cpu"],
+]
+GOOD = st.sampled_from(HARMLESS)
 
 
 def snapshot(folder):

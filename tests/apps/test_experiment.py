@@ -9,8 +9,8 @@ from learn.io import read_metrics
 
 pytestmark = pytest.mark.slow  # grids of training processes
 
-TINY = ["--", "--device", "cpu", "--track", "circle", "--num-envs", "8", "--ppo.num-steps-per-env", "16",
-        "--eval-every", "0", "--save-every", "1", "--num-clusters", "4", "--isb-size", "8"]  # fmt: skip
+TINY_RUN = ["--device", "cpu", "--track", "circle", "--num-envs", "8", "--ppo.num-steps-per-env", "16"]
+TINY = ["--", *TINY_RUN, "--eval-every", "0", "--save-every", "1", "--num-clusters", "4", "--isb-size", "8"]
 
 
 def test_method_flags():
@@ -98,8 +98,8 @@ def test_mps_grid_starts_a_daemon_its_runs_share(tmp_path, monkeypatch, capsys, 
         return Finished()
 
     monkeypatch.setattr(experiment.subprocess, "Popen", popen)
-    main(["--task", "drone", "--methods", "none", "random", "--seeds", "0", "--parallel", "2", "--mps",
-          "--out", str(tmp_path / "grid"), "--iterations", "1", *TINY])  # fmt: skip
+    grid = ["--task", "drone", "--methods", "none", "random", "--seeds", "0", "--parallel", "2", "--mps"]
+    main([*grid, "--out", str(tmp_path / "grid"), "--iterations", "1", *TINY])
     calls = fake_mps_control.read_text().splitlines()
     pipe = calls[0].split("pipe=")[1]
     assert [c.split(" pipe=")[0] for c in calls] == ["args=-d stdin=", "args= stdin=quit"]
@@ -113,8 +113,7 @@ def test_mps_grid_starts_a_daemon_its_runs_share(tmp_path, monkeypatch, capsys, 
         f'#!/bin/sh\ncat > /dev/null; echo "visible=${{CUDA_VISIBLE_DEVICES-unset}}" >> {fake_mps_control}\n'
     )
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,5")
-    main(["--task", "drone", "--methods", "none", "random", "--seeds", "0", "--parallel", "2", "--mps",
-          "--gpus", "0", "1", "--out", str(tmp_path / "grid_gpus"), "--iterations", "1", *TINY])  # fmt: skip
+    main([*grid, "--gpus", "0", "1", "--out", str(tmp_path / "grid_gpus"), "--iterations", "1", *TINY])
     assert fake_mps_control.read_text().splitlines() == ["visible=unset", "visible=unset"]
     assert [e["CUDA_VISIBLE_DEVICES"] for e in envs] == ["0", "1"]
 
@@ -142,8 +141,8 @@ def test_gpus_spread_the_processes_over_the_least_busy_gpu(tmp_path, monkeypatch
 
     monkeypatch.setattr(experiment.subprocess, "Popen", popen)
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "7")
-    grid = ["--task", "drone", "--methods", "none", "random", "cl", "--seeds", "0", "--parallel", "3",
-            "--iterations", "1"]  # fmt: skip
+    methods = ["--methods", "none", "random", "cl"]
+    grid = ["--task", "drone", *methods, "--seeds", "0", "--parallel", "3", "--iterations", "1"]
     main([*grid, "--gpus", "0", "1", "--out", str(tmp_path / "a"), *TINY])
     assert visible == ["0", "1", "0"] and orders == ["PCI_BUS_ID"] * 3  # numbered as nvidia-smi numbers them
     out = capsys.readouterr().out
@@ -236,11 +235,10 @@ def _planned_packs(out: str) -> list[str]:
 def test_packs_deal_the_runs_in_turn_so_each_pack_mixes_methods(tmp_path, capsys):
     """3 methods x 2 seeds in packs of 3: two packs of one run per method (not a pack of Vanilla runs and one of
     ISB runs); 7 runs in packs of 3: three packs of 3, 2 and 2."""
-    main(["--task", "drone", "--methods", "none", "random", "cl", "--seeds", "0", "1", "--pack", "3", "--dry-run",
-          "--out", str(tmp_path), *TINY])  # fmt: skip
+    packs = ["--pack", "3", "--dry-run", "--out", str(tmp_path), *TINY]
+    main(["--task", "drone", "--methods", "none", "random", "cl", "--seeds", "0", "1", *packs])
     assert _planned_packs(capsys.readouterr().out) == ["none_s0 random_s0 cl_s0", "none_s1 random_s1 cl_s1"]
-    main(["--task", "drone", "--methods", "none", "--seeds", *map(str, range(7)), "--pack", "3", "--dry-run",
-          "--out", str(tmp_path), *TINY])  # fmt: skip
+    main(["--task", "drone", "--methods", "none", "--seeds", *map(str, range(7)), *packs])
     assert _planned_packs(capsys.readouterr().out) == [
         "none_s0 none_s3 none_s6",
         "none_s1 none_s4",
@@ -251,8 +249,8 @@ def test_packs_deal_the_runs_in_turn_so_each_pack_mixes_methods(tmp_path, capsys
 def test_named_runs_replace_the_method_seed_product(tmp_path, capsys):
     """--runs trains exactly the runs it names (one pack here, in the order given); a bad or repeated name is a
     one-line error before anything runs."""
-    main(["--task", "drone", "--runs", "random_s0", "cl+allanchors_s0", "none_s1", "--pack", "3", "--dry-run",
-          "--out", str(tmp_path), *TINY])  # fmt: skip
+    named = ["--runs", "random_s0", "cl+allanchors_s0", "none_s1"]
+    main(["--task", "drone", *named, "--pack", "3", "--dry-run", "--out", str(tmp_path), *TINY])
     out = capsys.readouterr().out
     assert _planned_packs(out) == ["random_s0 cl+allanchors_s0 none_s1"]
     assert "none_s0" not in out

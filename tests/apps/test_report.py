@@ -46,9 +46,10 @@ def grid(tmp_path):
         0,
         {"eval/return": 5.0, "eval/return_easy": 6.0, "eval/return_hard": 4.0},
     )
-    fake_run(tmp_path, "d_cl_acc", "drone", "cl", 0, {"eval/success_rate": 0.5, "eval/lap_time": 10.0,
-                                                    "eval/return": 20.0},
-             isb_mode="accumulate", cl_authors_argpartition=True)  # fmt: skip
+    finals = {"eval/success_rate": 0.5, "eval/lap_time": 10.0, "eval/return": 20.0}
+    fake_run(
+        tmp_path, "d_cl_acc", "drone", "cl", 0, finals, isb_mode="accumulate", cl_authors_argpartition=True
+    )
     return tmp_path
 
 
@@ -242,10 +243,18 @@ def test_training_figures_over_iteration_windows(tmp_path):
         d = tmp_path / f"cl_s{seed}"
         d.mkdir()
         (d / "config.json").write_text(json.dumps({"seed": seed, "isb": {"buffer": "cl"}}))
-        rows = [{"iteration": i, "train/episode_return": scale * i, "train/episodes": 2.0 * scale,
-                 "env/off_field": float(i >= off_from), "buffer/isb_start_fraction": 0.8,
-                 "buffer/isb_share/stairs_up": 0.3 + 0.1 * seed, "buffer/visited_share/stairs_up": 0.2}
-                for i in range(1, 11)]  # fmt: skip
+        rows = [
+            {
+                "iteration": i,
+                "train/episode_return": scale * i,
+                "train/episodes": 2.0 * scale,
+                "env/off_field": float(i >= off_from),
+                "buffer/isb_start_fraction": 0.8,
+                "buffer/isb_share/stairs_up": 0.3 + 0.1 * seed,
+                "buffer/visited_share/stairs_up": 0.2,
+            }
+            for i in range(1, 11)
+        ]
         rows[-1]["eval/return"] = 1.0
         (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     d = tmp_path / "none_s0"

@@ -15,9 +15,16 @@ def test_training_on_circle_track_raises_return(tmp_path):
     ppo = drone_ppo()
     ppo.num_steps_per_env = 100
     cfg = DroneTrainConfig(
-        device="cpu", num_envs=64, iterations=30, track="circle", out=tmp_path, num_eval_envs=16,
-        eval_every=30, progress=False, ppo=ppo,
-    )  # fmt: skip
+        device="cpu",
+        num_envs=64,
+        iterations=30,
+        track="circle",
+        out=tmp_path,
+        num_eval_envs=16,
+        eval_every=30,
+        progress=False,
+        ppo=ppo,
+    )
     run_drone(cfg)
     records = read_metrics(tmp_path / "metrics.jsonl")
     assert [r["iteration"] for r in records] == list(range(1, 31))

@@ -21,15 +21,35 @@ from sim.drone import kernels as K
 from sim.drone.env import DroneEnvConfig, DroneRacingEnv
 
 ROOT = Path(__file__).resolve().parents[2]
+TRAIN = [sys.executable, "-m", "apps.train_drone", "--device", "cpu", "--track", "circle", "--num-envs", "16"]
 
 
 def tiny(out: Path, iterations: int, buffer: str = "cl", **kw) -> DroneTrainConfig:
     ppo = drone_ppo()
     ppo.num_steps_per_env = 30
-    isb = BufferConfig(buffer=buffer, isb_size=16, num_clusters=4, visited_capacity=2000, only_nominal_starts=True,
-                       cl_num_segments=16, cl_min_len=4, isb_log_every=0)  # fmt: skip
-    return DroneTrainConfig(device="cpu", num_envs=16, iterations=iterations, track="circle", out=out,
-                            eval_every=0, save_every=2, progress=False, ppo=ppo, isb=isb, **kw)  # fmt: skip
+    isb = BufferConfig(
+        buffer=buffer,
+        isb_size=16,
+        num_clusters=4,
+        visited_capacity=2000,
+        only_nominal_starts=True,
+        cl_num_segments=16,
+        cl_min_len=4,
+        isb_log_every=0,
+    )
+    return DroneTrainConfig(
+        device="cpu",
+        num_envs=16,
+        iterations=iterations,
+        track="circle",
+        out=out,
+        eval_every=0,
+        save_every=2,
+        progress=False,
+        ppo=ppo,
+        isb=isb,
+        **kw,
+    )
 
 
 def test_config_round_trip_and_cli_overrides(tmp_path):
@@ -107,9 +127,8 @@ def _resume(out, env: dict) -> subprocess.CompletedProcess:
 @pytest.mark.slow  # a training process killed and resumed
 def test_sigkill_then_resume_loses_at_most_one_interval(tmp_path):
     out = tmp_path / "killed"
-    args = [sys.executable, "-m", "apps.train_drone", "--device", "cpu", "--track", "circle", "--num-envs", "16",
-            "--ppo.num-steps-per-env", "30", "--iterations", "12", "--save-every", "3", "--eval-every", "0",
-            "--no-progress", "--out", str(out)]  # fmt: skip
+    run = ["--ppo.num-steps-per-env", "30", "--iterations", "12", "--save-every", "3", "--eval-every", "0"]
+    args = [*TRAIN, *run, "--no-progress", "--out", str(out)]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 240
@@ -135,9 +154,8 @@ def test_sigterm_stops_after_the_iteration_with_a_checkpoint_and_the_resume_repe
     although no periodic checkpoint is due, and exits 143; the resume then continues from the last logged
     iteration, repeating none."""
     out = tmp_path / "stopped"
-    args = [sys.executable, "-m", "apps.train_drone", "--device", "cpu", "--track", "circle", "--num-envs", "16",
-            "--ppo.num-steps-per-env", "30", "--iterations", "12", "--save-every", "100", "--eval-every", "0",
-            "--no-progress", "--out", str(out)]  # fmt: skip
+    run = ["--ppo.num-steps-per-env", "30", "--iterations", "12", "--save-every", "100", "--eval-every", "0"]
+    args = [*TRAIN, *run, "--no-progress", "--out", str(out)]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     proc = subprocess.Popen(
         args, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True

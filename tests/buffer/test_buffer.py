@@ -504,9 +504,17 @@ def test_terminal_buffer_draws_from_a_window_before_failures():
     v = VisitedStates(10_000, 3, 3, N, "cpu", VisitFilter())
     v.insert(r)
     g = torch.Generator().manual_seed(0)
-    ctx = SelectionContext(obs=v.obs[: v.size], terminal_candidates=lambda: v.terminal_candidates(10, 50, 4, g),
-                           values=lambda: None, embed=None, num_clusters=1, kmeans_iters=1, kmeans_tol=0.0,
-                           kmeans_max_points=1, generator=g)  # fmt: skip
+    ctx = SelectionContext(
+        obs=v.obs[: v.size],
+        terminal_candidates=lambda: v.terminal_candidates(10, 50, 4, g),
+        values=lambda: None,
+        embed=None,
+        num_clusters=1,
+        kmeans_iters=1,
+        kmeans_tol=0.0,
+        kmeans_max_points=1,
+        generator=g,
+    )
     cand = ctx.terminal_candidates()
     assert cand.numel() == 6 * 4  # 4 of the 41 window states of each crashed episode
     assert set(v.env_id[cand].tolist()) == set(range(6))
@@ -528,9 +536,17 @@ def test_a_clustering_selection_reports_the_lloyd_iterations_its_kmeans_ran():
         torch.randperm(200, generator=g)
     ]
     for iters in (100, 3):
-        ctx = SelectionContext(obs=obs, terminal_candidates=lambda: None, values=lambda: None, embed=None,
-                               num_clusters=4, kmeans_iters=iters, kmeans_tol=1e-4, kmeans_max_points=1000,
-                               generator=torch.Generator().manual_seed(1))  # fmt: skip
+        ctx = SelectionContext(
+            obs=obs,
+            terminal_candidates=lambda: None,
+            values=lambda: None,
+            embed=None,
+            num_clusters=4,
+            kmeans_iters=iters,
+            kmeans_tol=1e-4,
+            kmeans_max_points=1000,
+            generator=torch.Generator().manual_seed(1),
+        )
         select("obs", ctx, 16)
         alone = kmeans(obs, 4, torch.Generator().manual_seed(1), iters, 1e-4, spherical=True)
         assert ctx.kmeans_iterations == alone.iterations

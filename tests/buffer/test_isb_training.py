@@ -16,9 +16,16 @@ EPISODE_COLS = [K.STEPS, K.PASSED]
 
 def small_buffer(strategy: str, **kw) -> BufferConfig:
     return BufferConfig(
-        buffer=strategy, isb_size=32, num_clusters=8, visited_capacity=4000, only_nominal_starts=True,
-        cl_num_segments=32, cl_min_len=8, isb_log_every=0, **kw,
-    )  # fmt: skip
+        buffer=strategy,
+        isb_size=32,
+        num_clusters=8,
+        visited_capacity=4000,
+        only_nominal_starts=True,
+        cl_num_segments=32,
+        cl_min_len=8,
+        isb_log_every=0,
+        **kw,
+    )
 
 
 class CheckedBuffer(InitialStateBuffer):
@@ -87,9 +94,17 @@ def test_every_strategy_trains_and_records_where_its_states_lie(tmp_path, strate
     ppo = drone_ppo()
     ppo.num_steps_per_env = 40
     cfg = DroneTrainConfig(
-        device="cpu", num_envs=32, iterations=3, track="circle", out=tmp_path, num_eval_envs=4, eval_every=0,
-        progress=False, ppo=ppo, isb=small_buffer(strategy),
-    )  # fmt: skip
+        device="cpu",
+        num_envs=32,
+        iterations=3,
+        track="circle",
+        out=tmp_path,
+        num_eval_envs=4,
+        eval_every=0,
+        progress=False,
+        ppo=ppo,
+        isb=small_buffer(strategy),
+    )
     cfg.isb.isb_log_every = 1
     run_drone(cfg)
     snap = np.load(tmp_path / "isb" / "iter_000003.npz")

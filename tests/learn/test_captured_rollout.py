@@ -38,8 +38,16 @@ def drone_runner(env, tmp_path, hooks=None, ppo=PPO_SMALL, **cfg) -> OnPolicyRun
 
 
 def small_isb(env, buffer: str = "random") -> InitialStateBuffer:
-    cfg = BufferConfig(buffer=buffer, isb_size=4, num_clusters=2, visited_capacity=500, min_steps_since_start=0,
-                       only_nominal_starts=False, isb_prob=1.0, isb_log_every=0)  # fmt: skip
+    cfg = BufferConfig(
+        buffer=buffer,
+        isb_size=4,
+        num_clusters=2,
+        visited_capacity=500,
+        min_steps_since_start=0,
+        only_nominal_starts=False,
+        isb_prob=1.0,
+        isb_log_every=0,
+    )
     return InitialStateBuffer(cfg, env, gamma=PPO_SMALL.gamma, lam=PPO_SMALL.lam)
 
 

@@ -55,10 +55,11 @@ def synthetic_storage(num_envs: int, env_slice: slice):
     }
     n = env_slice.stop - env_slice.start
     s = RolloutStorage(T, n, O, A, "cpu")
+    fields = ("obs", "actions", "rewards", "dones", "values", "log_probs", "mu")
     for t in range(T):
-        s.add(full["obs"][t, env_slice], full["actions"][t, env_slice], full["rewards"][t, env_slice],
-              full["dones"][t, env_slice], torch.zeros(n, dtype=torch.bool), full["values"][t, env_slice],
-              full["log_probs"][t, env_slice], full["mu"][t, env_slice], torch.ones(n, A))  # fmt: skip
+        obs, actions, rewards, dones, values, log_probs, mu = (full[k][t, env_slice] for k in fields)
+        no_time_outs, sigma = torch.zeros(n, dtype=torch.bool), torch.ones(n, A)
+        s.add(obs, actions, rewards, dones, no_time_outs, values, log_probs, mu, sigma)
     s.compute_returns(full["last"][env_slice], 0.99, 0.95)
     return s
 
@@ -131,8 +132,16 @@ def _train_parameters_worker(rank: int, world: int, port: int, out: str):
     ppo = drone_ppo()
     ppo.num_steps_per_env = 20
     env = DroneRacingEnv(DroneEnvConfig(), 8, "circle", "cpu", seed=1000 * rank)
-    isb = BufferConfig(buffer="cl", isb_size=16, num_clusters=4, visited_capacity=1000, only_nominal_starts=True,
-                       cl_num_segments=16, cl_min_len=4, isb_log_every=0)  # fmt: skip
+    isb = BufferConfig(
+        buffer="cl",
+        isb_size=16,
+        num_clusters=4,
+        visited_capacity=1000,
+        only_nominal_starts=True,
+        cl_num_segments=16,
+        cl_min_len=4,
+        isb_log_every=0,
+    )
     torch.manual_seed(rank)  # different global RNG per rank: the broadcast must make the nets agree
     hooks = InitialStateBuffer(isb, env, None, seed=1000 * rank, gamma=ppo.gamma, lam=ppo.lam)
     runner = OnPolicyRunner(
@@ -160,10 +169,10 @@ def _train_parameters_worker(rank: int, world: int, port: int, out: str):
 def test_torchrun_launches_the_train_app(tmp_path):
     out = tmp_path / "tr"
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
-           str(free_port()), "-m", "apps.train_drone", "--device", "cpu", "--track", "circle", "--num-envs", "8",
-           "--ppo.num-steps-per-env", "20", "--iterations", "2", "--eval-every", "2", "--num-eval-envs", "4",
-           "--no-progress", "--out", str(out)]  # fmt: skip
+    torchrun = ["-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(free_port())]
+    run = ["--device", "cpu", "--track", "circle", "--num-envs", "8", "--ppo.num-steps-per-env", "20"]
+    schedule = ["--iterations", "2", "--eval-every", "2", "--num-eval-envs", "4", "--no-progress"]
+    cmd = [sys.executable, *torchrun, "-m", "apps.train_drone", *run, *schedule, "--out", str(out)]
     res = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     records = read_metrics(out / "metrics.jsonl")

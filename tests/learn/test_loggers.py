@@ -15,8 +15,19 @@ from learn.loggers import TENSORBOARD_DIR, check_logger, scalars
 def _tiny(out, iterations, **kw):
     ppo = drone_ppo()
     ppo.num_steps_per_env = 20
-    return DroneTrainConfig(device="cpu", num_envs=8, num_eval_envs=8, iterations=iterations, track="circle",
-                            out=out, eval_every=2, save_every=2, progress=False, ppo=ppo, **kw)  # fmt: skip
+    return DroneTrainConfig(
+        device="cpu",
+        num_envs=8,
+        num_eval_envs=8,
+        iterations=iterations,
+        track="circle",
+        out=out,
+        eval_every=2,
+        save_every=2,
+        progress=False,
+        ppo=ppo,
+        **kw,
+    )
 
 
 def _event_scalars(run_dir) -> dict[str, dict[int, float]]:

@@ -13,9 +13,12 @@ from learn.io import load_checkpoint, read_metrics
 
 pytestmark = pytest.mark.slow  # packs of runs trained against the same runs alone
 
-FLAGS = ["--track", "circle", "--num-envs", "8", "--num-eval-envs", "8", "--ppo.num-steps-per-env", "20",
-         "--eval-every", "2", "--save-every", "2", "--isb-size", "16", "--num-clusters", "4",
-         "--visited-capacity", "500", "--cl-num-segments", "8", "--cl-min-len", "4"]  # fmt: skip
+FLAGS = [
+    *["--track", "circle", "--num-envs", "8", "--num-eval-envs", "8", "--ppo.num-steps-per-env", "20"],
+    *["--eval-every", "2", "--save-every", "2"],
+    *["--isb-size", "16", "--num-clusters", "4", "--visited-capacity", "500"],
+    *["--cl-num-segments", "8", "--cl-min-len", "4"],
+]
 RUNS = ["none_s0", "random_s1", "cl_s2", "random+guard_s3"]
 """Vanilla, two ISB strategies, and a remedy whose p follows each rollout (``--isb-fail-guard``)."""
 
@@ -51,8 +54,8 @@ def alone_and_packed(tmp_path_factory):
     root = tmp_path_factory.mktemp("pack")
     for name in RUNS:
         _alone(root / "alone", name, 3)
-    pack_main(["--task", "drone", "--runs", *RUNS, "--out", str(root / "packed"), "--iterations", "3", "--device",
-               "cpu", "--no-progress", "--", *FLAGS])  # fmt: skip
+    packed = ["--out", str(root / "packed"), "--iterations", "3", "--device", "cpu", "--no-progress"]
+    pack_main(["--task", "drone", "--runs", *RUNS, *packed, "--", *FLAGS])
     return root
 
 
@@ -123,8 +126,8 @@ def test_a_packed_grid_resumes_each_run_from_its_checkpoint(alone_and_packed, tm
                 ["--resume", str(tmp_path / "alone" / name), "--iterations", "4", "--no-progress"],
             )
         )
-    pack_main(["--task", "drone", "--runs", *RUNS, "--out", str(tmp_path / "packed"), "--iterations", "4",
-               "--device", "cpu", "--no-progress"])  # fmt: skip
+    resumed = ["--out", str(tmp_path / "packed"), "--iterations", "4", "--device", "cpu", "--no-progress"]
+    pack_main(["--task", "drone", "--runs", *RUNS, *resumed])
     for name in RUNS:
         _same_run(tmp_path / "alone" / name, tmp_path / "packed" / name)
 
@@ -146,8 +149,8 @@ def test_sigterm_stops_a_pack_with_every_run_checkpointed_and_the_resume_equals_
     for name in RUNS:
         assert load_checkpoint(tmp_path / name / "checkpoint.pt")["iteration"] == 1
         assert [r["iteration"] for r in read_metrics(tmp_path / name / "metrics.jsonl")] == [1]
-    pack_main(["--task", "drone", "--runs", *RUNS, "--out", str(tmp_path), "--iterations", "3", "--device", "cpu",
-               "--no-progress"])  # fmt: skip
+    resumed = ["--out", str(tmp_path), "--iterations", "3", "--device", "cpu", "--no-progress"]
+    pack_main(["--task", "drone", "--runs", *RUNS, *resumed])
     for name in RUNS:
         _same_run(alone_and_packed / "alone" / name, tmp_path / name)
 
@@ -171,8 +174,8 @@ def test_experiment_packs_the_grid_into_processes(alone_and_packed, tmp_path, ca
     alone, and a repeat of the command finds both finished."""
     from apps.experiment import main as experiment
 
-    args = ["--task", "drone", "--methods", "none", "random", "--seeds", "0", "--iterations", "3", "--pack", "2",
-            "--out", str(tmp_path), "--", *FLAGS, "--device", "cpu"]  # fmt: skip
+    grid = ["--task", "drone", "--methods", "none", "random", "--seeds", "0", "--iterations", "3"]
+    args = [*grid, "--pack", "2", "--out", str(tmp_path), "--", *FLAGS, "--device", "cpu"]
     experiment([*args[: args.index("--")], "--dry-run", *args[args.index("--") :]])
     plan = capsys.readouterr().out
     assert plan.count("apps.train_pack") == 1 and "--runs none_s0 random_s0" in plan
@@ -186,10 +189,13 @@ def test_experiment_packs_the_grid_into_processes(alone_and_packed, tmp_path, ca
     assert "none_s0: finished" in capsys.readouterr().out
 
 
-QUAD_FLAGS = ["--num-envs", "4", "--ppo.num-steps-per-env", "8", "--env.terrain.num-rows", "2",
-              "--env.terrain.types", "flat", "rough_slope", "--eval-every", "2", "--eval-envs-per-tile", "1",
-              "--eval-episode-s", "0.5", "--isb-size", "8", "--num-clusters", "2", "--min-steps-since-start", "2",
-              "--min-accumulated-reward", "-1000"]  # fmt: skip
+QUAD_FLAGS = [
+    *["--num-envs", "4", "--ppo.num-steps-per-env", "8"],
+    *["--env.terrain.num-rows", "2", "--env.terrain.types", "flat", "rough_slope"],
+    *["--eval-every", "2", "--eval-envs-per-tile", "1", "--eval-episode-s", "0.5"],
+    *["--isb-size", "8", "--num-clusters", "2"],
+    *["--min-steps-since-start", "2", "--min-accumulated-reward", "-1000"],
+]
 
 
 def test_a_packs_clustering_runs_cluster_side_by_side_with_the_numbers_they_get_alone(
@@ -202,8 +208,8 @@ def test_a_packs_clustering_runs_cluster_side_by_side_with_the_numbers_they_get_
     for name in runs:
         _alone(tmp_path / "alone", name, 7)
     assert side_by_side == []  # a run alone answers its k-means at once
-    pack_main(["--task", "drone", "--runs", *runs, "--out", str(tmp_path / "packed"), "--iterations", "7",
-               "--device", "cpu", "--no-progress", "--", *FLAGS])  # fmt: skip
+    packed = ["--out", str(tmp_path / "packed"), "--iterations", "7", "--device", "cpu", "--no-progress"]
+    pack_main(["--task", "drone", "--runs", *runs, *packed, "--", *FLAGS])
     assert side_by_side.count(2) >= 2, side_by_side  # both problems seen before, in one call
     for name in runs:
         _same_run(tmp_path / "alone" / name, tmp_path / "packed" / name)
@@ -220,8 +226,8 @@ def test_packed_quadruped_runs_equal_the_runs_alone(tmp_path):
         method, _, seed = name.rpartition("_s")
         cmd = run_command(cfg, method, int(seed), QUAD_FLAGS)
         train_quadruped([*cmd[cmd.index("--no-progress") :], "--device", "cpu"])
-    pack_main(["--task", "quadruped", "--runs", *runs, "--out", str(tmp_path / "packed"), "--iterations", "2",
-               "--device", "cpu", "--no-progress", "--", *QUAD_FLAGS])  # fmt: skip
+    packed = ["--out", str(tmp_path / "packed"), "--iterations", "2", "--device", "cpu", "--no-progress"]
+    pack_main(["--task", "quadruped", "--runs", *runs, *packed, "--", *QUAD_FLAGS])
     for name in runs:
         _same_run(tmp_path / "alone" / name, tmp_path / "packed" / name)
     last = read_metrics(tmp_path / "packed" / "random_s1" / "metrics.jsonl")[-1]  # compared above, alone too

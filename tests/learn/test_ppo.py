@@ -75,9 +75,12 @@ def filled_storage(num_steps=4, num_envs=8, num_obs=3, num_actions=2):
     s = RolloutStorage(num_steps, num_envs, num_obs, num_actions, "cpu")
     for _ in range(num_steps):
         z = torch.randn(num_envs, generator=g)
-        s.add(torch.randn(num_envs, num_obs, generator=g), torch.randn(num_envs, num_actions, generator=g), z,
-              z > 1.0, torch.zeros(num_envs, dtype=torch.bool), z * 0.5, -z.abs(),
-              torch.zeros(num_envs, num_actions), torch.ones(num_envs, num_actions))  # fmt: skip
+        obs = torch.randn(num_envs, num_obs, generator=g)
+        actions = torch.randn(num_envs, num_actions, generator=g)
+        rewards, dones, values, log_probs = z, z > 1.0, z * 0.5, -z.abs()
+        no_time_outs = torch.zeros(num_envs, dtype=torch.bool)
+        mu, sigma = torch.zeros(num_envs, num_actions), torch.ones(num_envs, num_actions)
+        s.add(obs, actions, rewards, dones, no_time_outs, values, log_probs, mu, sigma)
     s.compute_returns(torch.zeros(num_envs), 0.99, 0.95)
     return s
 

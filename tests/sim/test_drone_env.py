@@ -163,11 +163,18 @@ def test_restore_rejects_wrong_shapes(env):
         env.restore(torch.zeros(3, env.state_dim), torch.ones(3, dtype=torch.bool))
 
 
-@pytest.mark.parametrize("ids, message", [
-    (torch.tensor([0, 6]), r"\[0, 6\), got 0\.\.6"), (torch.tensor([1_000_000]), "must lie in"),
-    (torch.tensor([-1]), "must lie in"), (torch.tensor([0.0, 1.0]), "integer tensor"),
-    (torch.tensor([True, False]), "integer tensor"), (torch.tensor([[0, 1]]), "1-D"), ([0, 1], "1-D"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "ids, message",
+    [
+        (torch.tensor([0, 6]), r"\[0, 6\), got 0\.\.6"),
+        (torch.tensor([1_000_000]), "must lie in"),
+        (torch.tensor([-1]), "must lie in"),
+        (torch.tensor([0.0, 1.0]), "integer tensor"),
+        (torch.tensor([True, False]), "integer tensor"),
+        (torch.tensor([[0, 1]]), "1-D"),
+        ([0, 1], "1-D"),
+    ],
+)
 def test_capture_rejects_ids_outside_the_env(env, ids, message):
     """An id past num_envs used to read whatever lay past the arrays (1 000 000: a segmentation fault)."""
     with pytest.raises(ValueError, match=message):

@@ -95,9 +95,16 @@ def test_the_type_under_a_point_is_its_tiles_column_and_the_border_around_them(t
     rows = terrain.cfg.num_rows
     corners = torch.tensor([[b + 0.01, b + 0.01], [b + rows * side - 0.01, b + cols * side - 0.01]])
     assert terrain.type_under(corners).tolist() == [0, cols - 1]
-    off = torch.tensor([[b - 0.01, b + 1.0], [b + 1.0, b - 0.01], [b + rows * side + 0.01, b + 1.0],
-                        [b + 1.0, b + cols * side + 0.01], [float("nan"), b + 1.0], [float("inf"), 0.0],
-                        [1e30, 1e30]])  # fmt: skip
+    outside = [
+        [b - 0.01, b + 1.0],
+        [b + 1.0, b - 0.01],
+        [b + rows * side + 0.01, b + 1.0],
+        [b + 1.0, b + cols * side + 0.01],
+        [float("nan"), b + 1.0],
+        [float("inf"), 0.0],
+        [1e30, 1e30],
+    ]
+    off = torch.tensor(outside)
     assert terrain.type_under(off).tolist() == [cols] * 7
 
 

@@ -29,8 +29,16 @@ def recorded(tmp_path_factory):
     out = tmp_path_factory.mktemp("rr")
     ppo = drone_ppo()
     ppo.num_steps_per_env = 40
-    isb = BufferConfig(buffer="cl", isb_size=32, num_clusters=8, visited_capacity=4000, only_nominal_starts=True,
-                       cl_num_segments=32, cl_min_len=8, isb_log_every=0)  # fmt: skip
+    isb = BufferConfig(
+        buffer="cl",
+        isb_size=32,
+        num_clusters=8,
+        visited_capacity=4000,
+        only_nominal_starts=True,
+        cl_num_segments=32,
+        cl_min_len=8,
+        isb_log_every=0,
+    )
     cfg = DroneTrainConfig(
         device="cpu",
         num_envs=32,
@@ -101,8 +109,18 @@ def test_training_goes_on_when_the_recording_cannot_be_written(tmp_path, capsys)
     blocker.write_text("")
     ppo = drone_ppo()
     ppo.num_steps_per_env = 20
-    cfg = DroneTrainConfig(device="cpu", num_envs=8, iterations=2, track="circle", out=tmp_path / "run",
-                           eval_every=0, progress=False, ppo=ppo, rerun=blocker / "x.rrd", rerun_every=1)  # fmt: skip
+    cfg = DroneTrainConfig(
+        device="cpu",
+        num_envs=8,
+        iterations=2,
+        track="circle",
+        out=tmp_path / "run",
+        eval_every=0,
+        progress=False,
+        ppo=ppo,
+        rerun=blocker / "x.rrd",
+        rerun_every=1,
+    )
     run_drone(cfg)
     assert capsys.readouterr().out.count("recording") == 1
     assert (tmp_path / "run" / "checkpoint.pt").exists()

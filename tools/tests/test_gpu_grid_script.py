@@ -36,11 +36,20 @@ FLAGS = "--track circle --num-envs 16 --ppo.num-steps-per-env 30 --eval-every 0"
 
 
 def _grid(tmp_path: Path, out: str, grid: str, seconds: int, **extra: str) -> str:
-    env = {**os.environ, "OUT": str(tmp_path / out), "GRID_TASK": "drone", "GRID_DEVICE": "cpu",
-           "GRID_METHODS": "none cl", "GRID_PACK": "2", "GRID_ITERATIONS": "500", "GRID_OUT": str(tmp_path / grid),
-           "GRID_ARGS": FLAGS, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
-           "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(Path.home() / ".cache/warp")),
-           **extra}  # fmt: skip
+    env = {
+        **os.environ,
+        "OUT": str(tmp_path / out),
+        "GRID_TASK": "drone",
+        "GRID_DEVICE": "cpu",
+        "GRID_METHODS": "none cl",
+        "GRID_PACK": "2",
+        "GRID_ITERATIONS": "500",
+        "GRID_OUT": str(tmp_path / grid),
+        "GRID_ARGS": FLAGS,
+        "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+        "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(Path.home() / ".cache/warp")),
+        **extra,
+    }
     res = subprocess.run(
         ["bash", "tools/gpu/gpu_grid.sh", str(seconds)],
         cwd=ROOT,
@@ -54,8 +63,8 @@ def _grid(tmp_path: Path, out: str, grid: str, seconds: int, **extra: str) -> st
 
 
 def test_the_time_limit_stops_the_grid_and_the_ferry_carries_it_to_the_next_machine(tmp_path):
-    log = _grid(tmp_path, "out1", "grid1", 30, GRID_FERRY_OUT="1", GRID_FERRY_WORK=str(tmp_path / "ferry"),
-                GRID_POLICIES_OUT="1")  # fmt: skip
+    ferry = {"GRID_FERRY_OUT": "1", "GRID_FERRY_WORK": str(tmp_path / "ferry"), "GRID_POLICIES_OUT": "1"}
+    log = _grid(tmp_path, "out1", "grid1", 30, **ferry)
     assert "grid: stopped at the time limit" in log
     summary = next(line for line in log.splitlines() if line.startswith("cl_s0: iteration"))
     assert all(

@@ -47,10 +47,17 @@ def _pack_check(tmp_path: Path, **extra: str) -> subprocess.CompletedProcess:
         "--track circle --num-envs 8 --ppo.num-steps-per-env 20 --eval-every 0 --isb-size 16 --num-clusters 4 "
         "--visited-capacity 500 --cl-num-segments 8 --cl-min-len 4"
     )
-    env = {**os.environ, "OUT": str(tmp_path / "out"), "PACK_CHECK_DEVICE": "cpu", "PACK_CHECK_ITERATIONS": "3",
-           "PACK_CHECK_ARGS": flags, "PACK_CHECK_WORK": str(tmp_path / "work"),
-           "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
-           "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(Path.home() / ".cache/warp")), **extra}  # fmt: skip
+    env = {
+        **os.environ,
+        "OUT": str(tmp_path / "out"),
+        "PACK_CHECK_DEVICE": "cpu",
+        "PACK_CHECK_ITERATIONS": "3",
+        "PACK_CHECK_ARGS": flags,
+        "PACK_CHECK_WORK": str(tmp_path / "work"),
+        "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",
+        "WARP_CACHE_PATH": os.environ.get("WARP_CACHE_PATH", str(Path.home() / ".cache/warp")),
+        **extra,
+    }
     return subprocess.run(
         ["bash", "tools/gpu/gpu_pack_check.sh"],
         cwd=ROOT,
