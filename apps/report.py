@@ -9,6 +9,8 @@ groups them by task and method (the ``--buffer`` of the run, with ablation tags)
 - ``summary.json``: the same numbers, machine-readable; ``paper_order.json``: per task, whether the paper's order
   of the methods holds, with Welch's p per pair (see ``ordering``); ``progress.json``: the headline figure over
   training, mean ± std over seeds at up to 8 evaluated iterations (``progress``; also a table in ``summary.md``);
+  ``areas.json``: each method against Vanilla, the area under the validation curve and the last value, with
+  Welch's 95 % interval and p of the differences (``areas``; also a table);
   ``diagnostics.json``: the task's training figures (``Task.diagnostics``: training return, the ISB's share of
   starts, ...) over the iteration windows of ``--windows``, per method the mean over seeds and its range
   (``diagnostics``; also tables).
@@ -233,6 +235,97 @@ def progress(runs: list[Run], metric: str | None = None) -> dict:
             ]
         out[task] = {"metric": key, "iterations": iterations, "methods": methods}
     return out
+
+
+def areas(runs: list[Run], metric: str | None = None) -> dict:
+    """task -> {"metric", "iterations", "methods", "against_none"}: how fast and how far each method learned, as one
+    number per seed -- the mean of the headline metric (or ``metric``) over every evaluation all the task's runs
+    logged (the area under the validation curve over its length) -- and the last evaluation's value beside it.
+    ``methods``: method -> {"area", "last"} -> {mean, std (ddof 0), n}; ``against_none``: method -> {"area",
+    "last"} -> ``welch_difference`` against Vanilla ("none"), where it ran."""
+    out = {}
+    for task in sorted({r.task for r in runs}):
+        key = metric or INFOS[task].report_metrics[0][0]
+        curves = [(r.method, r.curves[key]) for r in runs if r.task == task and key in r.curves]
+        common = sorted(set.intersection(*(set(it.tolist()) for _, (it, _) in curves))) if curves else []
+        if not common:
+            continue
+        methods: dict = {}
+        for method in sorted({m for m, _ in curves}, key=_order):
+            vals = values_at([c for m, c in curves if m == method], common)
+            methods[method] = {
+                "area": _seed_stats(np.nanmean(vals, axis=1)),
+                "last": _seed_stats(vals[:, -1]),
+            }
+        against = {}
+        if "none" in methods:
+            base = methods["none"]
+            against = {
+                m: {k: welch_difference(base[k], stats[k]) for k in ("area", "last")}
+                for m, stats in methods.items()
+                if m != "none"
+            }
+        iterations = {"first": int(common[0]), "last": int(common[-1]), "count": len(common)}
+        out[task] = {"metric": key, "iterations": iterations, "methods": methods, "against_none": against}
+    return out
+
+
+def _seed_stats(values: np.ndarray) -> dict:
+    """{mean, std (ddof 0, as ``summarise``), n} of the finite values, one per seed."""
+    v = values[np.isfinite(values)]
+    return {
+        "mean": float(v.mean()) if v.size else float("nan"),
+        "std": float(v.std()) if v.size else float("nan"),
+        "n": int(v.size),
+    }
+
+
+CONFIDENCE = 0.95
+"""The level of ``welch_difference``'s interval."""
+
+
+def welch_difference(a: dict, b: dict) -> dict | None:
+    """b's mean minus a's, with Welch's two-sided p (``welch_p``) and its ``CONFIDENCE`` interval (Welch's t with
+    the Welch-Satterthwaite degrees of freedom), from two summaries {mean, std (ddof 0), n}: {difference,
+    ci_low, ci_high, p}; None with fewer than two seeds on either side or no spread on both."""
+    from scipy.stats import t
+
+    p = welch_p(a, b)
+    if p is None:
+        return None
+    var = [s["std"] ** 2 * s["n"] / (s["n"] - 1) / s["n"] for s in (a, b)]  # the mean's variance, ddof 1
+    se = float(np.sqrt(sum(var)))
+    dof = sum(var) ** 2 / sum(v**2 / (s["n"] - 1) for v, s in zip(var, (a, b), strict=True))
+    half = float(t.ppf(0.5 + CONFIDENCE / 2, dof)) * se
+    diff = b["mean"] - a["mean"]
+    return {"difference": diff, "ci_low": diff - half, "ci_high": diff + half, "p": p}
+
+
+def areas_markdown(table: dict, label: str) -> list[str]:
+    """``areas``' table of one task: per method the area (mean ± std over seeds) and, against Vanilla, the
+    differences of the area and of the last evaluation with their interval and p."""
+    its = table["iterations"]
+    level = f"{CONFIDENCE:.0%}"
+    lines = [
+        f"Against Vanilla: each seed's mean validation {label} over the {its['count']} evaluations at iterations "
+        f"{its['first']}-{its['last']} (the area under its curve over its length: how fast and how far it "
+        f"learned), and its value at {its['last']}; differences to none with Welch's {level} interval and p:",
+        "",
+        f"| method | area | area - none [{level}] | p | at {its['last']} - none [{level}] | p |",
+        "|---|---|---|---|---|---|",
+    ]
+    for method, stats in table["methods"].items():
+        area = stats["area"]
+        cells = [_cell(area["mean"], area["std"] if area["n"] > 1 else None)]
+        for k in ("area", "last"):
+            d = table["against_none"].get(method, {}).get(k)
+            cells += (
+                [f"{d['difference']:+.3g} [{d['ci_low']:+.3g}, {d['ci_high']:+.3g}]", f"{d['p']:.2g}"]
+                if d
+                else ["–", "–"]
+            )
+        lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def window_figure(run: Run, key: str, per: str | None, first: int, last: int) -> float:
@@ -478,12 +571,15 @@ def markdown(
     training_figures: dict | None = None,
     more_over_training: dict | None = None,
     paper_tasks: set[str] | None = None,
+    learned: dict | None = None,
 ) -> str:
     """Per task: our final figures (mean ± std over seeds), the paper's beside them where it gives them, whether
     the paper's order of the methods holds (``orders``: ``paper_orders(summary)``), from ``over_training``
     (``progress(runs)``) the headline figure over training and from ``training_figures`` (``diagnostics``) the
-    training figures over iteration windows; ``more_over_training``: metric -> ``progress(runs, metric)``."""
+    training figures over iteration windows; ``more_over_training``: metric -> ``progress(runs, metric)``;
+    ``learned``: ``areas(runs)``, each method against Vanilla."""
     lines = []
+    learned = learned or {}
     over_training, training_figures = over_training or {}, training_figures or {}
     more_over_training = more_over_training or {}
     for task, methods in summary.items():
@@ -518,6 +614,8 @@ def markdown(
                 lines.append(f"| {method} | " + " | ".join(cells) + " |")
         if task in over_training:
             lines += ["", *progress_markdown(over_training[task], cols[0][1])]
+        if learned.get(task, {}).get("against_none"):
+            lines += ["", *areas_markdown(learned[task], cols[0][1])]
         labels = dict(INFOS[task].report_metrics + INFOS[task].report_groups)
         for metric, tables in more_over_training.items():
             if task in tables:
@@ -573,11 +671,13 @@ def main(argv: list[str] | None = None) -> None:
     training_figures = diagnostics(runs, windows)
     more = {metric: progress(runs, metric) for metric in cfg.over_training}
     paper_tasks = {t for t in summary if all(r.paper for r in runs if r.task == t)}
-    text = markdown(summary, images, orders, over_training, training_figures, more, paper_tasks)
+    learned = areas(runs)
+    text = markdown(summary, images, orders, over_training, training_figures, more, paper_tasks, learned)
     trained = provenance(runs)
     text += "\n## Where the runs were trained\n\n" + "\n".join(provenance_lines(trained)) + "\n"
     write_json(cfg.out / "summary.json", summary)
     write_json(cfg.out / "progress.json", over_training)
+    write_json(cfg.out / "areas.json", learned)
     write_json(cfg.out / "paper_order.json", orders)
     write_json(cfg.out / "diagnostics.json", training_figures)
     write_json(cfg.out / "provenance.json", trained)

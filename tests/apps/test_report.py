@@ -385,3 +385,38 @@ def test_a_circle_track_grid_gets_no_split_s_figures_and_an_empty_window_one_lin
     assert "paper success rate" not in md and "paper: Split-S" not in md
     assert "Training figures over iterations 5000-6000: no run logged any." in md
     assert "| none | – | – | – |" not in md  # no row of dashes for the windows without figures
+
+
+def test_the_area_under_the_curve_and_its_interval_against_vanilla():
+    """Each seed's mean over the evaluations every run logged (the 300 of one run is left out), and the
+    differences to Vanilla with the interval and p scipy's Welch test gives from the seeds themselves."""
+    import numpy as np
+    from scipy.stats import ttest_ind
+
+    from apps.report import Run, areas, areas_markdown
+
+    its = np.array([100.0, 200.0])
+    curves = {
+        "none": [[0.0, 1.0], [1.0, 1.0], [0.0, 0.0]],
+        "cl": [[1.0, 1.0], [0.5, 1.0], [1.0, 0.5]],
+    }
+    runs = [
+        Run(Path(f"{m}{s}"), "drone", m, s, {"eval/success_rate": (its, np.array(v))})
+        for m, seeds in curves.items()
+        for s, v in enumerate(seeds)
+    ]
+    runs[0].curves["eval/success_rate"] = (np.array([100.0, 200.0, 300.0]), np.array([0.0, 1.0, 1.0]))
+    table = areas(runs)["drone"]
+    assert table["iterations"] == {"first": 100, "last": 200, "count": 2}
+    none_area, cl_area = [0.5, 1.0, 0.0], [1.0, 0.75, 0.75]
+    assert table["methods"]["cl"]["area"]["mean"] == pytest.approx(np.mean(cl_area))
+    assert table["methods"]["none"]["last"]["mean"] == pytest.approx(2 / 3)
+    for key, a, b in (("area", none_area, cl_area), ("last", [1.0, 1.0, 0.0], [1.0, 1.0, 0.5])):
+        ref = ttest_ind(b, a, equal_var=False)
+        low, high = ref.confidence_interval(0.95)
+        got = table["against_none"]["cl"][key]
+        assert got["difference"] == pytest.approx(np.mean(b) - np.mean(a))
+        assert (got["ci_low"], got["ci_high"], got["p"]) == pytest.approx((low, high, ref.pvalue))
+    rows = areas_markdown(table, "success rate")
+    assert rows[-1].startswith("| cl | 0.833 ± 0.118 | +0.333 [")
+    assert rows[-2] == "| none | 0.500 ± 0.408 | – | – | – | – |"
