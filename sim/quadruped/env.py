@@ -46,6 +46,33 @@ SPAWN_MODES = ("middle", "tiles", "validation", "curriculum")
 ACTUATORS = {"actuator_net": K.ACTUATOR_NET, "pd": K.ACTUATOR_PD, "dc_motor": K.ACTUATOR_DC_MOTOR}
 CONES = ("elliptic", "pyramidal")
 FRICTION_COMBINE = ("average", "max")
+POSITIVE_FIELDS = (
+    "episode_length_s",
+    "sim_dt",
+    "effort_limit",
+    "saturation_effort",
+    "velocity_limit",
+    "action_scale",
+    "clip_actions",
+    "tracking_sigma",
+    "resampling_time_s",
+    "max_joint_speed",
+    "max_base_speed",
+    "impratio",
+)
+"""The ``QuadrupedEnvConfig`` fields that must be > 0, in the order ``QuadrupedEnvConfig.validate`` checks them."""
+NON_NEGATIVE_FIELDS = (
+    "kp",
+    "kd",
+    "noise_level",
+    "push_interval_s",
+    "max_push_vel",
+    "terrain_friction",
+    "command_vx",
+    "command_vy",
+    "command_yaw",
+)
+"""The drive gains, noise level, pushes, terrain friction and command ranges that must be >= 0, in checking order."""
 
 
 @dataclass(kw_only=True)
@@ -224,19 +251,16 @@ class QuadrupedEnvConfig:
 
     def validate(self) -> None:
         p = "env."
-        positive(self, "episode_length_s", "sim_dt", "effort_limit", "saturation_effort", "velocity_limit",
-                 "action_scale", "clip_actions", "tracking_sigma", "resampling_time_s", "max_joint_speed",
-                 "max_base_speed", "impratio", prefix=p)  # fmt: skip
-        non_negative(self, "kp", "kd", "noise_level", "push_interval_s", "max_push_vel", "terrain_friction",
-                     "command_vx", "command_vy", "command_yaw", prefix=p)  # fmt: skip
+        positive(self, *POSITIVE_FIELDS, prefix=p)
+        non_negative(self, *NON_NEGATIVE_FIELDS, prefix=p)
         finite(self.rewards, *(f.name for f in fields(self.rewards)), prefix=p + "rewards.")
         positive(self.obs_scales, *(f.name for f in fields(self.obs_scales)), prefix=p + "obs_scales.")
         non_negative(self.noise, *(f.name for f in fields(self.noise)), prefix=p + "noise.")
         ordered_range(self.reset, "joint_scale", prefix=p + "reset.", low=0.0)
         non_negative(self.reset, "xy", "base_velocity", prefix=p + "reset.")
         positive(self.reset, "base_height", prefix=p + "reset.")
-        non_negative(self, "base_contact_force", "collision_force", "foot_contact_force", "air_time_target",
-                     "min_command_norm", prefix=p)  # fmt: skip
+        non_negative(self, "base_contact_force", "collision_force", "foot_contact_force", prefix=p)
+        non_negative(self, "air_time_target", "min_command_norm", prefix=p)
         integers(self, "decimation", "solver_iterations", "ls_iterations", "njmax", "nconmax", prefix=p)
         integers(self, "curriculum_max_init_level", minimum=0, prefix=p)
         ordered_range(self, "friction_range", prefix=p, low=0.0)
@@ -538,10 +562,12 @@ class QuadrupedEnv(WarpVecEnv):
         """``decimation`` x (drive torques from the targets in ``control``, solver substep), then the
         contact-force table."""
         for _ in range(self.cfg.decimation):
-            self._launch(K.drive_kernel, (self.num_envs, K.NUM_JOINTS), [
-                self.task, self.net, self.control.joint_target_q, self.state_0.joint_q, self.state_0.joint_qd,
-                self._actuator_state, self.control.joint_f, self._torques,
-            ])  # fmt: skip
+            # the drive and its targets; the state before the substep and the actuator net's memory (advanced in
+            # place); then where the torques go: Newton's joint_f (explicit actuators) and the torque penalty's table
+            drive = [self.task, self.net, self.control.joint_target_q]
+            state = [self.state_0.joint_q, self.state_0.joint_qd, self._actuator_state]
+            torques = [self.control.joint_f, self._torques]
+            self._launch(K.drive_kernel, (self.num_envs, K.NUM_JOINTS), drive + state + torques)
             self.solver.step(
                 self.state_0,
                 self.state_1,
@@ -620,17 +646,18 @@ class QuadrupedEnv(WarpVecEnv):
 
     def _observe(self, mask: wp.array) -> None:
         s = self.state_0
-        self._launch(K.observe_kernel, self.num_envs, [
-            self.task, self.scanner.field, self.scanner.offsets, mask, s.body_q, s.body_qd, s.joint_q, s.joint_qd,
-            self._rows, self._rng, self._obs,
-        ])  # fmt: skip
+        # the task and the height scan; the envs to observe, their bodies, joints, task rows and noise RNG; then
+        # the observations it writes
+        scan = [self.scanner.field, self.scanner.offsets]
+        state = [s.body_q, s.body_qd, s.joint_q, s.joint_qd, self._rows, self._rng]
+        self._launch(K.observe_kernel, self.num_envs, [self.task, *scan, mask, *state, self._obs])
 
     # --- VecEnv protocol ----------------------------------------------------------------------------------------
     def reset(self) -> torch.Tensor:
         s = self.state_0
-        self._launch(K.reset_kernel, self.num_envs,
-                     [self.task, self.scanner.field, self._origins, self._all, s.joint_q, s.joint_qd, self._rows,
-                      self._rng])  # fmt: skip
+        # the task, terrain and env origins, the mask (every env); then the state and RNG the draw writes
+        draw = [self.task, self.scanner.field, self._origins, self._all]
+        self._launch(K.reset_kernel, self.num_envs, [*draw, s.joint_q, s.joint_qd, self._rows, self._rng])
         if self.cfg.random_initial_episode_length:
             steps = np.concatenate(
                 [
@@ -654,18 +681,21 @@ class QuadrupedEnv(WarpVecEnv):
         self._post_step()
         self._launch(K.advance_step_kernel, 1, [self._common_step])
         if self._push_every:
-            self._launch(K.push_kernel, n, [self.cfg.max_push_vel, self._push_every, self._common_step,
-                                            self._done, self.state_0.joint_qd, self._rng])  # fmt: skip
+            # push speed, interval and the step counter; the envs it skips (just reset); the joint_qd and RNG it writes
+            push = [self.cfg.max_push_vel, self._push_every, self._common_step]
+            self._launch(K.push_kernel, n, [*push, self._done, self.state_0.joint_qd, self._rng])
         self._refresh(self._done, self._world_mask, self._all)  # the ended envs were just reset
         return self._step_result()
 
     def _post_step(self) -> None:
         """Commands, rewards, termination and resets from the current physics state and contact table."""
         s = self.state_0
-        self._launch(K.post_step_kernel, self.num_envs, [
-            self.task, self.scanner.field, self.curriculum, self._origins, s.body_q, s.body_qd, s.joint_q,
-            s.joint_qd, self._torques, self._actions, self._contact_f, self._rows, self._rng, self._step_outputs,
-        ])  # fmt: skip
+        # the task, terrain, curriculum and env origins; the step's physics (state, torques, actions, contacts);
+        # then the task rows and RNG it advances and the outputs it writes (ended envs' joint states are reset)
+        setup = [self.task, self.scanner.field, self.curriculum, self._origins]
+        physics = [s.body_q, s.body_qd, s.joint_q, s.joint_qd, self._torques, self._actions, self._contact_f]
+        written = [self._rows, self._rng, self._step_outputs]
+        self._launch(K.post_step_kernel, self.num_envs, setup + physics + written)
 
     def capture(self, env_ids: torch.Tensor | None = None) -> torch.Tensor:
         return self._gather(self._capture_ids(env_ids))

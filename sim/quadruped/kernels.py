@@ -31,9 +31,16 @@ NUM_OBS = NUM_PROPRIO + NUM_SCAN
 C_BASE, C_THIGH, C_SHANK, C_FOOT = 0, 13, 17, 21
 NUM_CONTACT_SLOTS = 25
 REWARD_TERMS = (
-    "tracking_lin_vel", "tracking_ang_vel", "lin_vel_z", "ang_vel_xy", "torques", "dof_acc", "feet_air_time",
-    "collision", "action_rate",
-)  # fmt: skip
+    "tracking_lin_vel",
+    "tracking_ang_vel",
+    "lin_vel_z",
+    "ang_vel_xy",
+    "torques",
+    "dof_acc",
+    "feet_air_time",
+    "collision",
+    "action_rate",
+)
 NUM_TERMS = len(REWARD_TERMS)
 vec_terms = wp.types.vector(length=NUM_TERMS, dtype=wp.float32)
 OUTCOME_NONE, OUTCOME_FALL, OUTCOME_TIMEOUT, OUTCOME_OFF_FIELD = 0, 1, 2, 3
@@ -286,10 +293,18 @@ def reward_terms(
     for k in range(C_THIGH, C_FOOT):
         if contact_f[i, k] > task.collision_force:
             collisions += 1.0
+    # the raw terms in the order of REWARD_TERMS
     raw = vec_terms(
-        wp.exp(-e_lin / task.tracking_sigma), wp.exp(-e_ang / task.tracking_sigma), v_b[2] * v_b[2],
-        w_b[0] * w_b[0] + w_b[1] * w_b[1], torque_sq, acc_sq, air_reward, collisions, rate_sq,
-    )  # fmt: skip
+        wp.exp(-e_lin / task.tracking_sigma),
+        wp.exp(-e_ang / task.tracking_sigma),
+        v_b[2] * v_b[2],
+        w_b[0] * w_b[0] + w_b[1] * w_b[1],
+        torque_sq,
+        acc_sq,
+        air_reward,
+        collisions,
+        rate_sq,
+    )
     total = 0.0
     for k in range(NUM_TERMS):
         r = raw[k] * task.scales[k]
@@ -451,8 +466,15 @@ DIVERGED_CAUSES = ("nonfinite", "base_speed", "joint_speed")  # slots of StepOut
 
 
 @wp.func
-def divergence_cause(task: LocoTask, p: wp.vec3, v_b: wp.vec3, w_b: wp.vec3, reward: float,
-                     joint_qd: wp.array(dtype=wp.float32), i: int) -> int:  # fmt: skip
+def divergence_cause(
+    task: LocoTask,
+    p: wp.vec3,
+    v_b: wp.vec3,
+    w_b: wp.vec3,
+    reward: float,
+    joint_qd: wp.array(dtype=wp.float32),
+    i: int,
+) -> int:
     """-1 for a healthy state, else the slot in ``DIVERGED_CAUSES`` of the first check it fails: a non-finite
     base state or reward, a base faster than max_base_speed, a joint faster than max_joint_speed (or NaN)."""
     if not (wp.isfinite(p) and wp.isfinite(v_b) and wp.isfinite(w_b) and wp.isfinite(reward)):

@@ -28,6 +28,27 @@ half of legged_gym's smooth-slope share."""
 LAYOUTS = ("columns", "legged_gym", "random")
 PROPORTION_TYPES = ("smooth_slope", "rough_slope", "stairs_up", "stairs_down", "discrete")
 """What ``TerrainConfig.proportions`` weigh, in legged_gym's order of ``terrain_proportions``."""
+POSITIVE_FIELDS = (
+    "tile_size",
+    "horizontal_scale",
+    "vertical_scale",
+    "platform_size",
+    "rough_downsample",
+    "stair_width",
+    "obstacle_min_size",
+    "obstacle_max_size",
+    "ground_depth",
+)
+"""The ``TerrainConfig`` lengths [m] that must be > 0, in the order ``validate`` checks them."""
+NON_NEGATIVE_FIELDS = (
+    "slope_per_difficulty",
+    "rough_noise",
+    "stair_height_base",
+    "stair_height_per_difficulty",
+    "obstacle_height_base",
+    "obstacle_height_per_difficulty",
+)
+"""The ``TerrainConfig`` slope and heights that must be >= 0, checked in this order after ``POSITIVE_FIELDS``."""
 
 
 @dataclass(kw_only=True)
@@ -83,10 +104,8 @@ class TerrainConfig:
 
     def validate(self) -> None:
         p = "env.terrain."
-        positive(self, "tile_size", "horizontal_scale", "vertical_scale", "platform_size", "rough_downsample",
-                 "stair_width", "obstacle_min_size", "obstacle_max_size", "ground_depth", prefix=p)  # fmt: skip
-        non_negative(self, "slope_per_difficulty", "rough_noise", "stair_height_base", "stair_height_per_difficulty",
-                     "obstacle_height_base", "obstacle_height_per_difficulty", prefix=p)  # fmt: skip
+        positive(self, *POSITIVE_FIELDS, prefix=p)
+        non_negative(self, *NON_NEGATIVE_FIELDS, prefix=p)
         pixels = self.tile_size / self.horizontal_scale
         require(
             p + "tile_size",
@@ -227,8 +246,15 @@ class Terrain:
         hs = self.cfg.horizontal_scale
         hx, hy = (nx - 1) * hs / 2, (ny - 1) * hs / 2
         lo, hi = float(self.heights.min()), float(self.heights.max())
-        field = newton.Heightfield(data=np.ascontiguousarray(self.heights.T), nrow=ny, ncol=nx, hx=hx, hy=hy,
-                                   min_z=lo, max_z=max(hi, lo + 1e-3))  # fmt: skip
+        field = newton.Heightfield(
+            data=np.ascontiguousarray(self.heights.T),
+            nrow=ny,
+            ncol=nx,
+            hx=hx,
+            hy=hy,
+            min_z=lo,
+            max_z=max(hi, lo + 1e-3),
+        )
         builder.add_shape_heightfield(
             xform=wp.transform(wp.vec3(hx, hy, 0.0), wp.quat_identity()),
             heightfield=field,

@@ -16,6 +16,8 @@ from sim.quadruped.heightscan import scan_offsets
 from sim.quadruped.terrain import TerrainConfig
 
 TYPES = ("flat", "stairs_up")
+# the apps' flags for that terrain (2 rows of the TYPES columns)
+TERRAIN_FLAGS = ("--env.terrain.num-rows", "2", "--env.terrain.types", *TYPES)
 
 
 @pytest.fixture(scope="module")
@@ -34,11 +36,18 @@ def env():
 
 @wp.kernel
 def reward_terms_kernel(
-    task: K.LocoTask, v_b: wp.vec3, w_b: wp.vec3, cmd: wp.vec3, joint_qd: wp.array(dtype=wp.float32),
-    torques: wp.array2d(dtype=wp.float32), actions: wp.array2d(dtype=wp.float32),
-    rows: wp.array2d(dtype=wp.float32), contact_f: wp.array2d(dtype=wp.float32), terms: wp.array2d(dtype=wp.float32),
+    task: K.LocoTask,
+    v_b: wp.vec3,
+    w_b: wp.vec3,
+    cmd: wp.vec3,
+    joint_qd: wp.array(dtype=wp.float32),
+    torques: wp.array2d(dtype=wp.float32),
+    actions: wp.array2d(dtype=wp.float32),
+    rows: wp.array2d(dtype=wp.float32),
+    contact_f: wp.array2d(dtype=wp.float32),
+    terms: wp.array2d(dtype=wp.float32),
     total: wp.array(dtype=wp.float32),
-):  # fmt: skip
+):
     total[0] = K.reward_terms(task, v_b, w_b, cmd, joint_qd, torques, actions, rows, contact_f, 0, terms)
 
 
@@ -58,20 +67,28 @@ def crafted_reward(task):
     arrays = [wp.array(a) for a in (qd, torques, np.full((1, 12), 0.5, np.float32), rows, contact)]
     terms = wp.zeros((1, K.NUM_TERMS), dtype=wp.float32)
     total = wp.zeros(1, dtype=wp.float32)
-    wp.launch(reward_terms_kernel, 1, inputs=[task, wp.vec3(0.5, -0.2, 0.1), wp.vec3(0.3, -0.1, 0.4),
-                                              wp.vec3(1.0, 0.0, 0.2), *arrays, terms, total], device="cpu")  # fmt: skip
+    v_b, w_b, cmd = wp.vec3(0.5, -0.2, 0.1), wp.vec3(0.3, -0.1, 0.4), wp.vec3(1.0, 0.0, 0.2)
+    wp.launch(reward_terms_kernel, 1, inputs=[task, v_b, w_b, cmd, *arrays, terms, total], device="cpu")
     return terms.numpy()[0], float(total.numpy()[0]), arrays[3].numpy()[0]
 
 
 def test_reward_terms_match_hand_computed_values(env):
     terms, total, rows = crafted_reward(env.task)
     dt = 0.02
-    # air time: foot 0 lands after 0.3 s (0.32 - 0.5), foot 2 counts through last contact (0.22 - 0.5)
-    expected = dt * np.array([
-        1.0 * math.exp(-(0.5**2 + 0.2**2) / 0.25), 0.5 * math.exp(-(0.2 - 0.4) ** 2 / 0.25), -2.0 * 0.1**2,
-        -0.05 * (0.3**2 + 0.1**2), -1e-5 * 12 * 10.0**2, -2.5e-7 * 12 * (1.0 / dt) ** 2,
-        1.0 * ((0.32 - 0.5) + (0.22 - 0.5)), -1.0 * 2, -0.01 * 12 * 0.25,
-    ])  # fmt: skip
+    # scale x term in the order of K.REWARD_TERMS (the env also multiplies by dt); air time: foot 0 lands after
+    # 0.3 s (0.32 - 0.5), foot 2 counts through last contact (0.22 - 0.5)
+    scaled = [
+        1.0 * math.exp(-(0.5**2 + 0.2**2) / 0.25),
+        0.5 * math.exp(-((0.2 - 0.4) ** 2) / 0.25),
+        -2.0 * 0.1**2,
+        -0.05 * (0.3**2 + 0.1**2),
+        -1e-5 * 12 * 10.0**2,
+        -2.5e-7 * 12 * (1.0 / dt) ** 2,
+        1.0 * ((0.32 - 0.5) + (0.22 - 0.5)),
+        -1.0 * 2,
+        -0.01 * 12 * 0.25,
+    ]
+    expected = dt * np.array(scaled)
     np.testing.assert_allclose(terms, expected, rtol=1e-5, atol=1e-7)
     assert total == 0.0  # the sum is negative: only-positive rewards clip it
     np.testing.assert_allclose(rows[K.T_AIR : K.T_AIR + 4], [0.0, 0.12, 0.0, 0.0], atol=1e-6)
@@ -399,8 +416,8 @@ def probe_trained_policy(run_dir, capsys):
     considered states' mean command speed into kept and dropped ones; a directory without a run is refused."""
     from apps.probe.quadruped import main as probe_main
 
-    probe_main(["--policy", str(run_dir), "--num-envs", "4", "--steps", "20", "--env.terrain.num-rows", "2",
-                "--env.terrain.types", *TYPES])  # fmt: skip
+    probe = ["--policy", str(run_dir), "--num-envs", "4", "--steps", "20", *TERRAIN_FLAGS]
+    probe_main(probe)
     got = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert got["env_steps"] == 80 and 0.0 <= got["filter_kept_share"] <= 1.0
     per_type = [got[f"filter_kept_share_{t}"] for t in (*TYPES, "border")]
@@ -410,8 +427,7 @@ def probe_trained_policy(run_dir, capsys):
     assert got["command_speed"] == pytest.approx(expected, rel=1e-5)
     with pytest.raises(SystemExit, match="policy must be a run directory"):
         probe_main(["--policy", str(run_dir / "missing")])
-    probe_main(["--policy", str(run_dir), "--num-envs", "4", "--steps", "20", "--env.terrain.num-rows", "2",
-                "--env.terrain.types", *TYPES, "--select", "random", "obs"])  # fmt: skip
+    probe_main([*probe, "--select", "random", "obs"])
     got = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert got["v_states"] < 256 and np.isnan(got["select_obs_distance_m"])  # V too small to select from
     assert np.isnan(got["select_random_distance_p90_m"])
@@ -502,9 +518,10 @@ def test_smoke_training_through_the_app(tmp_path, capsys, buffer):
         "--rerun-every",
         "1",
     ]
-    main(["--device", "cpu", "--num-envs", "4", "--iterations", "2", "--eval-every", "2", "--eval-episode-s", "0.2",
-          "--env.terrain.num-rows", "2", "--env.terrain.types", *TYPES, "--no-progress", "--out", str(out),
-          "--buffer", buffer, *(isb if buffer == "cl" else [])])  # fmt: skip
+    tiny = ["--device", "cpu", "--num-envs", "4", "--iterations", "2"]
+    evals = ["--eval-every", "2", "--eval-episode-s", "0.2"]
+    method = ["--buffer", buffer, *(isb if buffer == "cl" else [])]
+    main([*tiny, *evals, *TERRAIN_FLAGS, "--no-progress", "--out", str(out), *method])
     records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in records] == [1, 2]
     last = records[-1]
@@ -560,8 +577,8 @@ def test_resume_continues_the_quadruped_run(tmp_path):
 
     out = tmp_path / "run"
     common = ["--no-progress", "--eval-every", "0", "--save-every", "1"]
-    main(["--device", "cpu", "--num-envs", "4", "--iterations", "1", "--env.terrain.num-rows", "2",
-          "--env.terrain.types", *TYPES, "--out", str(out), *common])  # fmt: skip
+    tiny = ["--device", "cpu", "--num-envs", "4", "--iterations", "1", *TERRAIN_FLAGS]
+    main([*tiny, "--out", str(out), *common])
     saved = load_checkpoint(out / "checkpoint.pt")["env"]
     main(["--resume", str(out), "--iterations", "2", *common])
     records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
@@ -607,9 +624,16 @@ def test_motor_torque_pd_clip_and_dc_torque_speed_line(env):
 def test_dc_motor_env_stands_and_applies_its_torques():
     """With ``--env.actuator dc_motor`` the drive torques go through Newton's joint_f (MuJoCo's actuators get no
     gains); a robot at a tile centre stands on zero actions and every torque is inside the motor's limits."""
-    cfg = QuadrupedEnvConfig(spawn="validation", noise_level=0.0, push_interval_s=0.0, actuator="dc_motor", kp=40.0,
-                             kd=5.0, random_initial_episode_length=False,
-                             terrain=TerrainConfig(num_rows=2, types=TYPES))  # fmt: skip
+    cfg = QuadrupedEnvConfig(
+        spawn="validation",
+        noise_level=0.0,
+        push_interval_s=0.0,
+        actuator="dc_motor",
+        kp=40.0,
+        kd=5.0,
+        random_initial_episode_length=False,
+        terrain=TerrainConfig(num_rows=2, types=TYPES),
+    )
     env = QuadrupedEnv(cfg, 2, "cpu", seed=0)
     for _ in range(25):
         env.step(torch.zeros(2, K.NUM_JOINTS))
