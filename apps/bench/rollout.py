@@ -160,7 +160,7 @@ count unless they copy (``_launches``: ``to`` a new dtype, ``reshape`` of a stri
 
 def launches_per_step(runner: OnPolicyRunner, device: str) -> float:
     """Device work one eager rollout (``collect``) launches per env step (``count_launches``). A small rollout's
-    device time is this count times a few microseconds, graph or not (docs/BENCHMARKS.md)."""
+    device time is this count times a few microseconds, graph or not (docs/archive/benchmarks.md)."""
     n = count_launches(runner.collect, device)
     runner.storage.clear()
     return n / runner.storage.num_steps
