@@ -42,6 +42,8 @@ COLLISION_SETS = {
 }
 """The robot's shapes that collide with the terrain, per ``QuadrupedEnvConfig.collision_shapes`` (25 or 15)."""
 CONDIMS = (1, 3)
+FOOT_CONTACT_MODES = ("mujoco", "analytic")
+"""How the feet touch the terrain (``QuadrupedEnvConfig.foot_contacts``)."""
 SPAWN_MODES = ("middle", "tiles", "validation", "curriculum")
 ACTUATORS = {"actuator_net": K.ACTUATOR_NET, "pd": K.ACTUATOR_PD, "dc_motor": K.ACTUATOR_DC_MOTOR}
 CONES = ("elliptic", "pyramidal")
@@ -241,6 +243,12 @@ class QuadrupedEnvConfig:
     """MuJoCo's contact dimensionality for the terrain contacts of every shape but the feet: 3 (sliding friction,
     MuJoCo's default) or 1 (frictionless, as mjlab's non-foot geoms: fewer constraint rows). With 1 the terrain
     takes condim 1 and the feet keep 3 (a contact takes the larger of its two geoms')."""
+    foot_contacts: str = "mujoco"
+    """How the feet touch the terrain: mujoco (MuJoCo Warp's height-field collision, GJK / EPA on every cell's
+    prism under a foot, as for every other shape) or analytic (``sim.quadruped.foot_contacts``: each foot's
+    contact in closed form, MuJoCo's to 1e-6 m; the other shapes through Newton's collision pipeline, the solver
+    taking Newton's contacts). An option to measure (issue 47), not the default until a Vanilla run validates
+    within Table I's band."""
     solver_iterations: int = 10
     ls_iterations: int = 10
     njmax: int = 400
@@ -275,6 +283,8 @@ class QuadrupedEnvConfig:
             )
         if self.body_condim not in CONDIMS:
             raise ValueError(f"body_condim must be one of {CONDIMS}, got {self.body_condim}")
+        if self.foot_contacts not in FOOT_CONTACT_MODES:
+            raise ValueError(f"foot_contacts must be one of {FOOT_CONTACT_MODES}, got {self.foot_contacts!r}")
         if self.friction_combine not in FRICTION_COMBINE:
             raise ValueError(
                 f"friction_combine must be one of {FRICTION_COMBINE}, got {self.friction_combine!r}"
@@ -385,6 +395,10 @@ class QuadrupedEnv(WarpVecEnv):
         scene.shape_material_mu[terrain_shape] = 1e-3 if average else float(self.cfg.terrain_friction)
         if self.cfg.body_condim != 3:
             self._set_body_condim(scene, keep, terrain_shape)
+        self._terrain_shape = terrain_shape
+        if self.cfg.foot_contacts == "analytic":  # the feet's terrain contacts come from our kernel instead
+            pairs = scene.shape_collision_filter_pairs
+            pairs += [(w * spr + s, terrain_shape) for w in range(n) for s in FOOT_SHAPES]
         return scene.finalize(device=self.device)
 
     def _set_body_condim(self, scene, colliding: set[int], terrain_shape: int) -> None:
@@ -409,9 +423,10 @@ class QuadrupedEnv(WarpVecEnv):
         from newton.sensors import SensorContact
 
         cfg, model = self.cfg, self.model
+        analytic = cfg.foot_contacts == "analytic"
         self.solver = newton.solvers.SolverMuJoCo(
             model,
-            use_mujoco_contacts=True,
+            use_mujoco_contacts=not analytic,
             solver="newton",
             iterations=cfg.solver_iterations,
             ls_iterations=cfg.ls_iterations,
@@ -428,7 +443,15 @@ class QuadrupedEnv(WarpVecEnv):
         idx = np.array([order[s] for s in self.sensor.sensing_indices])  # sensor rows -> our (env, slot)
         self._sensor_env = wp.array((idx // len(local)).astype(np.int32))
         self._sensor_slot = wp.array((idx % len(local)).astype(np.int32))
-        self.contacts = newton.Contacts(self.solver.get_max_contact_count(), 0, device=self.device)
+        self.pipeline = None
+        if analytic:  # the pipeline for every shape but the feet (filtered in _build_model), then the feet
+            contact_max = self.solver.get_max_contact_count()
+            self.pipeline = newton.CollisionPipeline(model, rigid_contact_max=contact_max, deterministic=True)
+            self.contacts = self.pipeline.contacts()
+            feet = [w * self.shapes_per_robot + s for w in range(self.num_envs) for s in FOOT_SHAPES]
+            self._foot_shapes = wp.array(feet, dtype=int, device=self.device)
+        else:
+            self.contacts = newton.Contacts(self.solver.get_max_contact_count(), 0, device=self.device)
         import mujoco_warp as mjw
 
         iters = int(mjw.OverflowType.ITERATIONS) | int(mjw.OverflowType.LS_ITERATIONS)
@@ -568,6 +591,8 @@ class QuadrupedEnv(WarpVecEnv):
             state = [self.state_0.joint_q, self.state_0.joint_qd, self._actuator_state]
             torques = [self.control.joint_f, self._torques]
             self._launch(K.drive_kernel, (self.num_envs, K.NUM_JOINTS), drive + state + torques)
+            if self.pipeline is not None:
+                self._collide_analytic()
             self.solver.step(
                 self.state_0,
                 self.state_1,
@@ -588,6 +613,28 @@ class QuadrupedEnv(WarpVecEnv):
             len(self.sensor.sensing_indices),
             [self.sensor.total_force, self._sensor_env, self._sensor_slot, self._contact_f],
         )
+
+    def _collide_analytic(self) -> None:
+        """``foot_contacts = "analytic"``: Newton's pipeline collides every shape but the feet into ``contacts``,
+        then one thread per foot appends its closed-form terrain contact (``sim.quadruped.foot_contacts``)."""
+        from sim.quadruped import foot_contacts as FC
+
+        self.pipeline.collide(self.state_0, self.contacts)
+        m, c = self.model, self.contacts
+        shapes = [m.shape_body, m.shape_transform, m.shape_scale, m.shape_margin, self._foot_shapes]
+        limits = [self._terrain_shape, c.rigid_contact_max, c.rigid_contact_count]
+        slots = [
+            c.rigid_contact_shape0,
+            c.rigid_contact_shape1,
+            c.rigid_contact_point0,
+            c.rigid_contact_point1,
+        ]
+        surface = [c.rigid_contact_offset0, c.rigid_contact_offset1, c.rigid_contact_margin0]
+        written = slots + surface + [c.rigid_contact_margin1, c.rigid_contact_normal]
+        inputs = [self.scanner.field, self.state_0.body_q, *shapes, *limits, *written]
+        self._launch(FC.foot_contacts_kernel, self._foot_shapes.shape[0], inputs)
+        count = [c.rigid_contact_count, self._foot_shapes.shape[0], c.rigid_contact_max]
+        self._launch(FC.foot_contacts_count_kernel, 1, count)
 
     def physics_step(self) -> None:
         """One policy step of physics with the joint targets already in ``control`` (``_simulate``), replayed

@@ -16,12 +16,13 @@ def test_bench_quadruped_writes_json(tmp_path):
     sizes = ["--sizes", "4", "--min-time-s", "0.05", "--iterations", "1", "--ppo.num-steps-per-env", "4"]
     terrain = ["--env.terrain.num-rows", "2", "--env.terrain.types", "flat", "stairs_up"]
     outputs = ["--out", str(out), "--profile", str(tmp_path / "prof")]
-    main(["--device", "cpu", *sizes, *terrain, *outputs, "--variants", "trimmed_condim1"])
+    main(["--device", "cpu", *sizes, *terrain, *outputs, "--variants", "trimmed_condim1", "analytic_feet"])
     res = json.loads(out.read_text())
     row = res["results"][0]
-    for kind in ("physics", "env_step"):  # the variant measured in turns beside the configured env
-        own, base = row[f"variant_trimmed_condim1_{kind}"], row[f"variant_configured_{kind}"]
-        assert own > 0 and base > 0 and row[f"variant_trimmed_condim1_{kind}_ratio"] == own / base
+    for variant in ("trimmed_condim1", "analytic_feet"):  # measured in turns beside the configured env
+        for kind in ("physics", "env_step"):
+            own, base = row[f"variant_{variant}_{kind}"], row[f"variant_configured_{kind}"]
+            assert own > 0 and base > 0 and row[f"variant_{variant}_{kind}_ratio"] == own / base
     assert res["device"] == "cpu" and row["num_envs"] == 4
     for key in ("physics", "env_step", "rollout", "iteration"):
         assert row[key] > 0

@@ -152,3 +152,28 @@ def test_the_env_feet_touch_where_mujoco_warp_found_their_contacts():
         assert np.linalg.norm(on[k] - frame[j][0]) < 1e-3
         assert np.linalg.norm(op[k] - pos[j]) < 1e-4
     assert pairs >= 16
+
+
+def test_with_analytic_feet_a_robot_stands_as_with_mujoco_feet_and_one_on_its_back_falls():
+    """The env with ``foot_contacts="analytic"``: the upright robot stands on its feet, carrying its weight, at
+    the base height MuJoCo's own foot contacts give (within 2 mm over the last 20 steps); the one on its back
+    touches the ground with its base (the pipeline's contacts) and its episode ends on that fall."""
+    from sim.quadruped import kernels as K
+    from tests.quadruped_drops import drop_upright_and_on_its_back, still_env
+
+    env = still_env(foot_contacts="analytic")
+    analytic, fell = drop_upright_and_on_its_back(env)
+    assert env.pipeline is not None and fell
+    weight = env.model.body_mass.numpy().reshape(2, -1)[0].sum() * 9.81
+    assert float(env.contact_forces[0, K.C_FOOT :].sum()) == pytest.approx(weight, rel=0.3)
+    mujoco_feet, fell_mujoco = drop_upright_and_on_its_back(still_env())
+    assert fell_mujoco
+    assert np.abs(analytic[20:] - mujoco_feet[20:]).max() < 2e-3
+    assert 0.4 < analytic[-1] < 0.65  # standing, not sunk or kneeling
+
+
+def test_foot_contacts_is_checked_before_the_env_is_built():
+    from sim.quadruped.env import QuadrupedEnvConfig
+
+    with pytest.raises(ValueError, match="foot_contacts must be one of"):
+        QuadrupedEnvConfig(foot_contacts="nearest").validate()

@@ -361,36 +361,15 @@ def test_trimmed_frictionless_body_contacts_still_stand_on_the_feet_and_end_on_t
     stands on its feet, and one dropped on its back ends its episode on a base contact."""
     import newton
 
-    still = {
-        "spawn": "validation",
-        "noise_level": 0.0,
-        "push_interval_s": 0.0,
-        "friction_range": (1.0, 1.0),
-        "added_mass_range": (0.0, 0.0),
-        "random_initial_episode_length": False,
-    }
-    field = TerrainConfig(num_rows=1, types=("flat",), border_size=2.0)
-    cfg = QuadrupedEnvConfig(**still, collision_shapes="trimmed", body_condim=1, terrain=field)
-    env = QuadrupedEnv(cfg, 2, "cpu", seed=0)
+    from tests.quadruped_drops import drop_upright_and_on_its_back, still_env
+
+    env = still_env(collision_shapes="trimmed", body_condim=1)
     robot = np.flatnonzero(env.model.shape_world.numpy() == 0)
     collide = (env.model.shape_flags.numpy()[robot] & int(newton.ShapeFlags.COLLIDE_SHAPES)) != 0
     assert int(collide.sum()) == 15
     condim = env.solver.mjw_model.geom_condim.numpy()
     assert sorted(condim.tolist()) == [1] * 12 + [3] * 4  # 11 body shapes and the terrain; the 4 feet
-    c = env.terrain.tile_center(0, 0)
-    states = env.capture()
-    states[:, : K.S_TASK] = 0.0
-    states[:, 0:3] = torch.tensor([c[0], c[1], c[2] + 0.62])
-    states[:, 6] = 1.0  # upright: (x, y, z, w) = (0, 0, 0, 1)
-    states[1, 0:3] = torch.tensor([c[0], c[1], c[2] + 0.25])
-    states[1, 3:7] = torch.tensor([1.0, 0.0, 0.0, 0.0])  # on its back: 180 degrees about x
-    states[:, 7:19] = torch.tensor(DEFAULT_JOINT_ANGLES)
-    env.restore(states, torch.ones(2, dtype=torch.bool))
-    ended_on_back = False
-    for _ in range(40):
-        env.step(torch.zeros(2, K.NUM_JOINTS))
-        assert not bool(env.dones[0])
-        ended_on_back |= bool(env.dones[1]) and int(env.outcome[1]) == K.OUTCOME_FALL
+    _, ended_on_back = drop_upright_and_on_its_back(env)
     assert ended_on_back
     weight = env.model.body_mass.numpy().reshape(2, -1)[0].sum() * 9.81
     assert float(env.contact_forces[0, K.C_FOOT :].sum()) == pytest.approx(weight, rel=0.3)
