@@ -79,11 +79,13 @@ CONTACT_VARIANTS = {
     "solver5": {"solver_iterations": 5, "ls_iterations": 6},
     "analytic_feet": {"foot_contacts": "analytic"},
     "analytic_feet_solver5": {"foot_contacts": "analytic", "solver_iterations": 5, "ls_iterations": 6},
+    "feet_only": {"foot_contacts": "feet_only"},
+    "feet_only_solver5": {"foot_contacts": "feet_only", "solver_iterations": 5, "ls_iterations": 6},
 }
 """Cheaper-contact settings of ``QuadrupedEnvConfig`` the bench compares with the configured env (``--variants``):
 15 colliding shapes instead of 25, frictionless body contacts, both, half the solver's iterations, the feet's
-terrain contacts in closed form (the other shapes through Newton's pipeline), and that with half the
-iterations."""
+terrain contacts in closed form (the other shapes through Newton's pipeline), the feet's alone (the other shapes
+checked against the field, not held up), and each of the two with half the iterations."""
 VARIANT_ROUNDS = 3
 """Turns of the variants' measurements (each env measured once per turn; its best turn kept): machine drift
 spreads over all of them instead of favouring one."""

@@ -42,7 +42,7 @@ COLLISION_SETS = {
 }
 """The robot's shapes that collide with the terrain, per ``QuadrupedEnvConfig.collision_shapes`` (25 or 15)."""
 CONDIMS = (1, 3)
-FOOT_CONTACT_MODES = ("mujoco", "analytic")
+FOOT_CONTACT_MODES = ("mujoco", "analytic", "feet_only")
 """How the feet touch the terrain (``QuadrupedEnvConfig.foot_contacts``)."""
 SPAWN_MODES = ("middle", "tiles", "validation", "curriculum")
 ACTUATORS = {"actuator_net": K.ACTUATOR_NET, "pd": K.ACTUATOR_PD, "dc_motor": K.ACTUATOR_DC_MOTOR}
@@ -247,8 +247,10 @@ class QuadrupedEnvConfig:
     """How the feet touch the terrain: mujoco (MuJoCo Warp's height-field collision, GJK / EPA on every cell's
     prism under a foot, as for every other shape) or analytic (``sim.quadruped.foot_contacts``: each foot's
     contact in closed form, MuJoCo's to 1e-6 m; the other shapes through Newton's collision pipeline, the solver
-    taking Newton's contacts). An option to measure (issue 47), not the default until a Vanilla run validates
-    within Table I's band."""
+    taking Newton's contacts) or feet_only (the feet's closed-form contacts alone: no other shape is held up by
+    the terrain, and those that reach into it count as touching it for the termination and the collision
+    penalty, as in MuJoCo Playground's feet-only rough-terrain models). Options to measure (issue 47), not the
+    default until a Vanilla run validates within Table I's band."""
     solver_iterations: int = 10
     ls_iterations: int = 10
     njmax: int = 400
@@ -423,10 +425,9 @@ class QuadrupedEnv(WarpVecEnv):
         from newton.sensors import SensorContact
 
         cfg, model = self.cfg, self.model
-        analytic = cfg.foot_contacts == "analytic"
         self.solver = newton.solvers.SolverMuJoCo(
             model,
-            use_mujoco_contacts=not analytic,
+            use_mujoco_contacts=cfg.foot_contacts == "mujoco",
             solver="newton",
             iterations=cfg.solver_iterations,
             ls_iterations=cfg.ls_iterations,
@@ -443,15 +444,23 @@ class QuadrupedEnv(WarpVecEnv):
         idx = np.array([order[s] for s in self.sensor.sensing_indices])  # sensor rows -> our (env, slot)
         self._sensor_env = wp.array((idx // len(local)).astype(np.int32))
         self._sensor_slot = wp.array((idx % len(local)).astype(np.int32))
-        self.pipeline = None
-        if analytic:  # the pipeline for every shape but the feet (filtered in _build_model), then the feet
-            contact_max = self.solver.get_max_contact_count()
+        self.pipeline, contact_max = None, self.solver.get_max_contact_count()
+        if (
+            cfg.foot_contacts == "analytic"
+        ):  # the pipeline for every shape but the feet (filtered in _build_model)
             self.pipeline = newton.CollisionPipeline(model, rigid_contact_max=contact_max, deterministic=True)
             self.contacts = self.pipeline.contacts()
-            feet = [w * self.shapes_per_robot + s for w in range(self.num_envs) for s in FOOT_SHAPES]
-            self._foot_shapes = wp.array(feet, dtype=int, device=self.device)
         else:
-            self.contacts = newton.Contacts(self.solver.get_max_contact_count(), 0, device=self.device)
+            self.contacts = newton.Contacts(contact_max, 0, device=self.device)
+        if cfg.foot_contacts != "mujoco":
+            spr = self.shapes_per_robot
+            feet = [w * spr + s for w in range(self.num_envs) for s in FOOT_SHAPES]
+            self._foot_shapes = wp.array(feet, dtype=int, device=self.device)
+        if cfg.foot_contacts == "feet_only":  # the body shapes' table slots, checked against the field
+            kept = set(COLLISION_SETS[cfg.collision_shapes])
+            slots = [s if s in kept else -1 for s in local[: K.C_FOOT]]
+            checked = [[w * spr + s if s >= 0 else -1 for s in slots] for w in range(self.num_envs)]
+            self._checked_shapes = wp.array(np.array(checked, np.int32), dtype=int, device=self.device)
         import mujoco_warp as mjw
 
         iters = int(mjw.OverflowType.ITERATIONS) | int(mjw.OverflowType.LS_ITERATIONS)
@@ -591,7 +600,7 @@ class QuadrupedEnv(WarpVecEnv):
             state = [self.state_0.joint_q, self.state_0.joint_qd, self._actuator_state]
             torques = [self.control.joint_f, self._torques]
             self._launch(K.drive_kernel, (self.num_envs, K.NUM_JOINTS), drive + state + torques)
-            if self.pipeline is not None:
+            if self.cfg.foot_contacts != "mujoco":
                 self._collide_analytic()
             self.solver.step(
                 self.state_0,
@@ -613,14 +622,31 @@ class QuadrupedEnv(WarpVecEnv):
             len(self.sensor.sensing_indices),
             [self.sensor.total_force, self._sensor_env, self._sensor_slot, self._contact_f],
         )
+        if self.cfg.foot_contacts == "feet_only":
+            self._touch_body_shapes()
 
-    def _collide_analytic(self) -> None:
-        """``foot_contacts = "analytic"``: Newton's pipeline collides every shape but the feet into ``contacts``,
-        then one thread per foot appends its closed-form terrain contact (``sim.quadruped.foot_contacts``)."""
+    def _touch_body_shapes(self) -> None:
+        """``feet_only``: the body shapes that reach into the terrain marked in the contact table."""
+        import newton
+
         from sim.quadruped import foot_contacts as FC
 
-        self.pipeline.collide(self.state_0, self.contacts)
+        m = self.model
+        shapes = [m.shape_body, m.shape_transform, m.shape_scale, m.shape_type, int(newton.GeoType.BOX)]
+        inputs = [self.scanner.field, self.state_0.body_q, *shapes, self._checked_shapes, self._contact_f]
+        self._launch(FC.body_terrain_kernel, self._checked_shapes.shape, inputs)
+
+    def _collide_analytic(self) -> None:
+        """``foot_contacts`` analytic: Newton's pipeline collides every shape but the feet into ``contacts``
+        (feet_only: an empty buffer), then one thread per foot appends its closed-form terrain contact
+        (``sim.quadruped.foot_contacts``)."""
+        from sim.quadruped import foot_contacts as FC
+
         m, c = self.model, self.contacts
+        if self.pipeline is not None:
+            self.pipeline.collide(self.state_0, c)
+        else:
+            self._launch(FC.foot_contacts_begin_kernel, 1, [c.rigid_contact_count, c.contact_generation])
         shapes = [m.shape_body, m.shape_transform, m.shape_scale, m.shape_margin, self._foot_shapes]
         limits = [self._terrain_shape, c.rigid_contact_max, c.rigid_contact_count]
         slots = [

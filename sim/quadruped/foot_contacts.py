@@ -5,7 +5,9 @@ prism under the foot.
 
 ``sphere_field_contact`` is that contact; ``foot_contacts_kernel`` writes one per foot into Newton's
 ``Contacts`` after whatever the collision pipeline wrote there, for ``SolverMuJoCo(use_mujoco_contacts=False)``
-to turn into MuJoCo contacts (``QuadrupedEnvConfig.foot_contacts = "analytic"``). World frame, metres."""
+to turn into MuJoCo contacts (``QuadrupedEnvConfig.foot_contacts = "analytic"``). With ``"feet_only"`` nothing
+else touches the terrain: ``body_terrain_kernel`` tells which body shapes reach into it, from points of their
+surfaces, for the termination and the collision penalty. World frame, metres."""
 
 from __future__ import annotations
 
@@ -217,3 +219,79 @@ def foot_contacts_kernel(
 def foot_contacts_count_kernel(count: wp.array(dtype=wp.int32), num_feet: int, contact_max: int):
     """Move the contact count past the feet's slots (``foot_contacts_kernel``), within the buffer."""
     count[0] = wp.min(count[0] + num_feet, contact_max)
+
+
+@wp.kernel
+def foot_contacts_begin_kernel(count: wp.array(dtype=wp.int32), generation: wp.array(dtype=wp.int32)):
+    """An empty contact buffer for a substep without the collision pipeline: no contacts yet, and a new
+    generation, so the solver converts the buffer afresh (as the pipeline's own first launch does)."""
+    count[0] = 0
+    g = generation[0]
+    if g == 2147483647:
+        g = 0
+    else:
+        g = g + 1
+    generation[0] = g
+
+
+@wp.func
+def field_height(hf: HeightField, x: float, y: float) -> float:
+    """The field's height [m] at world (x, y) on its triangles (cut as ``sphere_field_contact`` cuts them: cell
+    (i, j) along its diagonal from grid point (i, j) to (i + 1, j + 1)); off the field the nearest edge's."""
+    u = wp.clamp(x / hf.spacing, 0.0, float(hf.nx - 1))
+    v = wp.clamp(y / hf.spacing, 0.0, float(hf.ny - 1))
+    i = wp.min(int(wp.floor(u)), hf.nx - 2)
+    j = wp.min(int(wp.floor(v)), hf.ny - 2)
+    fu = u - float(i)
+    fv = v - float(j)
+    h00 = hf.heights[i, j]
+    h11 = hf.heights[i + 1, j + 1]
+    if fu >= fv:
+        return h00 + fu * (hf.heights[i + 1, j] - h00) + fv * (h11 - hf.heights[i + 1, j])
+    return h00 + fv * (hf.heights[i, j + 1] - h00) + fu * (h11 - hf.heights[i, j + 1])
+
+
+@wp.func
+def _probe_point(kind: int, box: int, size: wp.vec3, a: int, b: int, c: int) -> wp.vec3:
+    """Point (a, b, c) of a shape's 27 surface and centre probes in its own frame: a box's corners, edge middles,
+    face centres and centre ({-1, 0, 1}^3 times its half extents); a cylinder's (radius, half height along z)
+    three rings of nine points (a, b over the ring's angles) at z = -h, 0, h."""
+    if kind == box:
+        return wp.vec3(float(a) * size[0], float(b) * size[1], float(c) * size[2])
+    angle = float((a + 1) * 3 + (b + 1)) * (2.0 * wp.pi / 9.0)
+    return wp.vec3(size[0] * wp.cos(angle), size[0] * wp.sin(angle), float(c) * size[1])
+
+
+GEOMETRIC_CONTACT_FORCE = wp.constant(1.0e3)
+"""The force [N] a body shape reaching into the terrain puts in the contact table with ``feet_only``: beyond every
+threshold of the termination and the collision penalty, which only ask whether a shape touches."""
+
+
+@wp.kernel
+def body_terrain_kernel(
+    hf: HeightField,
+    body_q: wp.array(dtype=wp.transform),
+    shape_body: wp.array(dtype=int),
+    shape_transform: wp.array(dtype=wp.transform),
+    shape_scale: wp.array(dtype=wp.vec3),
+    shape_type: wp.array(dtype=int),
+    box_type: int,
+    checked: wp.array2d(dtype=int),
+    table: wp.array2d(dtype=wp.float32),
+):
+    """[env, slot] of the contact table (``checked``: each slot's global shape index, -1 for none): the body
+    shapes with ``feet_only``, which no contact holds up, marked as touching (``GEOMETRIC_CONTACT_FORCE``) where
+    one of their 27 probe points (``_probe_point``) lies below the field's surface."""
+    env, slot = wp.tid()
+    s = checked[env, slot]
+    if s < 0:
+        return
+    x_ws = wp.transform_multiply(body_q[shape_body[s]], shape_transform[s])
+    deepest = wp.float32(-1.0e10)
+    for a in range(-1, 2):
+        for b in range(-1, 2):
+            for c in range(-1, 2):
+                p = wp.transform_point(x_ws, _probe_point(shape_type[s], box_type, shape_scale[s], a, b, c))
+                deepest = wp.max(deepest, field_height(hf, p[0], p[1]) - p[2])
+    if deepest > 0.0:
+        table[env, slot] = GEOMETRIC_CONTACT_FORCE

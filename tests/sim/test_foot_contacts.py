@@ -154,16 +154,18 @@ def test_the_env_feet_touch_where_mujoco_warp_found_their_contacts():
     assert pairs >= 16
 
 
-def test_with_analytic_feet_a_robot_stands_as_with_mujoco_feet_and_one_on_its_back_falls():
-    """The env with ``foot_contacts="analytic"``: the upright robot stands on its feet, carrying its weight, at
-    the base height MuJoCo's own foot contacts give (within 2 mm over the last 20 steps); the one on its back
-    touches the ground with its base (the pipeline's contacts) and its episode ends on that fall."""
+@pytest.mark.parametrize("mode", ["analytic", "feet_only"])
+def test_with_closed_form_feet_a_robot_stands_as_with_mujoco_feet_and_one_on_its_back_falls(mode):
+    """The env with ``foot_contacts`` analytic or feet_only: the upright robot stands on its feet, carrying its
+    weight, at the base height MuJoCo's own foot contacts give (within 2 mm over the last 20 steps); the one on
+    its back touches the ground with its base (analytic: the pipeline's contacts; feet_only: its probe points
+    below the surface) and its episode ends on that fall."""
     from sim.quadruped import kernels as K
     from tests.quadruped_drops import drop_upright_and_on_its_back, still_env
 
-    env = still_env(foot_contacts="analytic")
+    env = still_env(foot_contacts=mode)
     analytic, fell = drop_upright_and_on_its_back(env)
-    assert env.pipeline is not None and fell
+    assert (env.pipeline is not None) == (mode == "analytic") and fell
     weight = env.model.body_mass.numpy().reshape(2, -1)[0].sum() * 9.81
     assert float(env.contact_forces[0, K.C_FOOT :].sum()) == pytest.approx(weight, rel=0.3)
     mujoco_feet, fell_mujoco = drop_upright_and_on_its_back(still_env())
@@ -177,3 +179,31 @@ def test_foot_contacts_is_checked_before_the_env_is_built():
 
     with pytest.raises(ValueError, match="foot_contacts must be one of"):
         QuadrupedEnvConfig(foot_contacts="nearest").validate()
+
+
+@wp.kernel
+def _heights_kernel(hf: F.HeightField, xy: wp.array(dtype=wp.vec2), out: wp.array(dtype=float)):
+    k = wp.tid()
+    out[k] = F.field_height(hf, xy[k][0], xy[k][1])
+
+
+def test_the_field_height_lies_on_the_triangles_the_contacts_use():
+    """``field_height`` at 200 random points of a rough tile: the height of the plane through the three grid
+    points of the triangle (cut from (i, j) to (i + 1, j + 1)) the point lies over, computed here in numpy."""
+    terrain = generate_terrain(TerrainConfig(num_rows=2, types=("rough_slope",), border_size=1.0))
+    field = HeightScanner(terrain, "cpu").field
+    s, h = terrain.cfg.horizontal_scale, terrain.heights.astype(np.float64)
+    xy = np.random.default_rng(1).uniform(1.0, 9.0, size=(200, 2)).astype(np.float32)
+    out = wp.zeros(200, dtype=float)
+    wp.launch(_heights_kernel, 200, [field, wp.array(xy, dtype=wp.vec2), out])
+    u, v = xy[:, 0].astype(np.float64) / s, xy[:, 1].astype(np.float64) / s
+    i, j = np.floor(u).astype(int), np.floor(v).astype(int)
+    fu, fv = u - i, v - j
+    lower = fu >= fv  # the triangle (i, j), (i + 1, j), (i + 1, j + 1)
+    ref = np.where(
+        lower,
+        h[i, j] + fu * (h[i + 1, j] - h[i, j]) + fv * (h[i + 1, j + 1] - h[i + 1, j]),
+        h[i, j] + fv * (h[i, j + 1] - h[i, j]) + fu * (h[i + 1, j + 1] - h[i, j + 1]),
+    )
+    assert np.abs(out.numpy() - ref).max() < 1e-5
+    assert np.ptp(ref) > 0.05  # a rough field, not a flat one
