@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from sim.quadruped.heightscan import HeightField
+from sim.quadruped.heightscan import HeightField, field_cell
 
 
 @wp.struct
@@ -238,12 +238,7 @@ def foot_contacts_begin_kernel(count: wp.array(dtype=wp.int32), generation: wp.a
 def field_height(hf: HeightField, x: float, y: float) -> float:
     """The field's height [m] at world (x, y) on its triangles (cut as ``sphere_field_contact`` cuts them: cell
     (i, j) along its diagonal from grid point (i, j) to (i + 1, j + 1)); off the field the nearest edge's."""
-    u = wp.clamp(x / hf.spacing, 0.0, float(hf.nx - 1))
-    v = wp.clamp(y / hf.spacing, 0.0, float(hf.ny - 1))
-    i = wp.min(int(wp.floor(u)), hf.nx - 2)
-    j = wp.min(int(wp.floor(v)), hf.ny - 2)
-    fu = u - float(i)
-    fv = v - float(j)
+    i, j, fu, fv = field_cell(hf, x, y)
     h00 = hf.heights[i, j]
     h11 = hf.heights[i + 1, j + 1]
     if fu >= fv:

@@ -24,14 +24,20 @@ class HeightField:
 
 
 @wp.func
-def sample_height(hf: HeightField, x: float, y: float) -> float:
-    """Bilinear height [m] at world (x, y); points off the field take the nearest edge value."""
+def field_cell(hf: HeightField, x: float, y: float):
+    """The cell (i, j) under world (x, y) [m] and the point's place in it (fu, fv), each in [0, 1]: the grid
+    points (i, j) to (i + 1, j + 1) surround it; points off the field take the nearest edge cell's edge."""
     u = wp.clamp(x / hf.spacing, 0.0, float(hf.nx - 1))
     v = wp.clamp(y / hf.spacing, 0.0, float(hf.ny - 1))
     i0 = wp.min(int(wp.floor(u)), hf.nx - 2)
     j0 = wp.min(int(wp.floor(v)), hf.ny - 2)
-    fu = u - float(i0)
-    fv = v - float(j0)
+    return i0, j0, u - float(i0), v - float(j0)
+
+
+@wp.func
+def sample_height(hf: HeightField, x: float, y: float) -> float:
+    """Bilinear height [m] at world (x, y); points off the field take the nearest edge value."""
+    i0, j0, fu, fv = field_cell(hf, x, y)
     h00 = hf.heights[i0, j0]
     h10 = hf.heights[i0 + 1, j0]
     h01 = hf.heights[i0, j0 + 1]
