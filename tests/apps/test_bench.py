@@ -44,8 +44,8 @@ def test_bench_quadruped_writes_json(tmp_path):
 def test_an_unknown_contact_variant_is_one_line_before_any_env_is_built():
     from apps.bench.quadruped import main
 
-    with pytest.raises(SystemExit, match=r"^error: unknown --variants feet_only \(known: trimmed, condim1"):
-        main(["--device", "cpu", "--variants", "feet_only"])
+    with pytest.raises(SystemExit, match=r"^error: unknown --variants capsules \(known: trimmed, condim1"):
+        main(["--device", "cpu", "--variants", "capsules"])
 
 
 def test_bench_rerun_quadruped_writes_json(tmp_path):
