@@ -88,6 +88,11 @@ class BufferConfig:
     """How a Lloyd step sums each cluster's states (``buffer.kmeans.SUMS``): sorted (the default; fastest on the
     CPU) or onehot (one GEMM: 1.6x faster a selection on an H100, docs/BENCHMARKS.md; other rounding, so other
     picks than sorted's). Both repeat bit for bit."""
+    kmeans_warm_start: bool = False
+    """Start each selection's k-means from the previous selection's centres instead of a seeding (beyond the
+    paper: V changes by a rollout's states between selections, so the clustering moves little and converges in a
+    few Lloyd iterations, the cost of a selection; ``buffer.kmeans.kmeans``' ``init``). The centres are in the
+    checkpoint."""
     kmeans_graph: bool = True
     """On CUDA, replay the k-means' seeding and Lloyd iterations from CUDA graphs once V is full (the clustering
     is launch-bound at these sizes; ``buffer.kmeans.KMeansGraphs``); a pack then runs its runs' clusterings side
@@ -560,6 +565,7 @@ class InitialStateBuffer(RunnerHooks):
             values=lambda: self._critic_values(v.obs[: v.size]),
             embed=(lambda: self._embed(v.obs[: v.size])) if self.projection is not None else None,
             kmeans_graphs=self.kmeans_graphs,
+            warm_centers=self.centers if self.cfg.kmeans_warm_start else None,
         )
         idx, labels = yield from select_steps(self.cfg.buffer, ctx, self.cfg.isb_size)
         self.centers, self._kmeans_iterations = ctx.centers, ctx.kmeans_iterations
@@ -754,6 +760,8 @@ class InitialStateBuffer(RunnerHooks):
         }
         if self.followed is not None:
             d["followed"] = torch.tensor(self.followed, dtype=torch.float64)
+        if self.cfg.kmeans_warm_start and self.centers is not None:  # where the next k-means starts
+            d["centers"] = self.centers.clone()
         if self.projection is not None:
             d["projection"] = self.projection.state_dict()
             d["proj_optimizer"] = self.proj_optimizer.state_dict()
@@ -764,6 +772,8 @@ class InitialStateBuffer(RunnerHooks):
         # a checkpoint from before the ramp existed: as many selections as iterations after V first held N
         self.selections = int(d.get("selections", self.iteration))
         self.followed = d["followed"].tolist() if "followed" in d else None
+        if "centers" in d:
+            self.centers = d["centers"].to(self.device)
         self.visited.load_state_dict(d["visited"])
         self._set_isb(d["isb"], d["isb_labels"])  # the restarts take in the ISB and the p in force
         self.episode_from_isb.copy_(d["episode_from_isb"])

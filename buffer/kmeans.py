@@ -105,17 +105,22 @@ def kmeans(
     graphs: KMeansGraphs | None = None,
     seeding: str = "kmeans++",
     sums: str = "sorted",
+    init: torch.Tensor | None = None,
 ) -> KMeansResult:
     """Cluster the rows of ``x`` (M, D) into ``k`` groups; the best (lowest inertia) of ``n_init`` seedings
-    (``SEEDINGS``); the clusters' sums as ``sums`` says (``SUMS``).
+    (``SEEDINGS``); the clusters' sums as ``sums`` says (``SUMS``). ``init`` (k, D): start the Lloyd iterations
+    from these centres instead of a seeding (a warm start: the previous clustering of slowly changing points
+    converges in a few iterations; one run, ``n_init`` 1). The seeding's draws are taken either way, so the
+    generator's stream does not depend on it.
 
     Stops when the centres move less than ``tol`` (relative to the data's mean variance, like scikit-learn) or
     after ``max_iter`` Lloyd iterations. An empty cluster is re-seeded at the point farthest from its centre.
     With ``graphs`` the seeding and the Lloyd iterations run through it (the same steps; CUDA graphs where it
     captures)."""
     x = _checked_points(x, k, seeding, spherical, sums)
+    init = _checked_init(init, x, k, n_init, spherical)
     runs = [
-        _lloyd(_start(x, k, generator, tol, seeding, sums), max_iter, spherical, graphs)
+        _lloyd(_start(x, k, generator, tol, seeding, sums, init), max_iter, spherical, graphs)
         for _ in range(n_init)
     ]
     return min(runs, key=lambda r: r.inertia)
@@ -138,6 +143,21 @@ def _checked_points(
     return torch.nn.functional.normalize(x, dim=1) if spherical else x
 
 
+def _checked_init(
+    init: torch.Tensor | None, x: torch.Tensor, k: int, n_init: int, spherical: bool
+) -> torch.Tensor | None:
+    """A warm start's centres as float32 on the points' device (unit norm if spherical); a one-line ValueError
+    for a shape other than (k, D), several runs or a non-finite centre."""
+    if init is None:
+        return None
+    if tuple(init.shape) != (k, x.shape[1]) or n_init != 1:
+        raise ValueError(f"k-means: init must be ({k}, {x.shape[1]}) with n_init 1, got {tuple(init.shape)}")
+    init = init.to(device=x.device, dtype=torch.float32)
+    if not bool(torch.isfinite(init).all()):
+        raise ValueError("k-means: the initial centres contain NaN or infinite values")
+    return torch.nn.functional.normalize(init, dim=1) if spherical else init
+
+
 @dataclass
 class _Start:
     """What one seeding-and-Lloyd run needs beside its problem: the points, their squared norms, the absolute
@@ -148,14 +168,22 @@ class _Start:
     tol_abs: float
     u: torch.Tensor
     sums: str = "sorted"
+    init: torch.Tensor | None = None
+    """The warm start's centres (``kmeans``' ``init``), used instead of the seeding; None: seed."""
 
 
 def _start(
-    x: torch.Tensor, k: int, generator: torch.Generator, tol: float, seeding: str, sums: str = "sorted"
+    x: torch.Tensor,
+    k: int,
+    generator: torch.Generator,
+    tol: float,
+    seeding: str,
+    sums: str = "sorted",
+    init: torch.Tensor | None = None,
 ) -> _Start:
     tol_abs = tol * x.var(0).mean().item() if x.shape[0] > 1 else 0.0
     u = seeding_draws(k, generator, x.device, x.shape[0], seeding)
-    return _Start(x, (x * x).sum(1), tol_abs, u, sums)
+    return _Start(x, (x * x).sum(1), tol_abs, u, sums, init)
 
 
 def _result(start: _Start, centers: torch.Tensor, iterations: int) -> KMeansResult:
@@ -170,8 +198,7 @@ def _lloyd(start: _Start, max_iter: int, spherical: bool, graphs: KMeansGraphs |
     if graphs is not None:
         centers, it = graphs.fit(start, max_iter, spherical)
     else:  # the same steps on buffers of this call's own
-        x = start.x
-        problem = _Problem(x.shape[0], x.shape[1], start.u, spherical, x.device, start.sums)
+        problem = _Problem.of(start, spherical)
         centers, it = _fit(problem, start, max_iter)
     return _result(start, centers, it)
 
@@ -192,6 +219,7 @@ class KMeansRequest:
     graphs: KMeansGraphs | None = None
     seeding: str = "kmeans++"
     sums: str = "sorted"
+    init: torch.Tensor | None = None
 
     def run(self) -> KMeansResult:
         """``kmeans`` of this request alone (its fields are ``kmeans``' arguments, by name)."""
@@ -217,7 +245,8 @@ def kmeans_many(requests: list[KMeansRequest]) -> list[KMeansResult]:
             out[i] = r.run()
             continue
         x = _checked_points(r.x, r.k, r.seeding, r.spherical, r.sums)
-        start = _start(x, r.k, r.generator, r.tol, r.seeding, r.sums)
+        init = _checked_init(r.init, x, r.k, r.n_init, r.spherical)
+        start = _start(x, r.k, r.generator, r.tol, r.seeding, r.sums, init)
         if r.graphs.ready(start, r.spherical):
             side.append((i, r, start))
         else:
@@ -255,6 +284,8 @@ def _fit_side_by_side(
     for problem, start in zip(problems, starts, strict=True):
         problem.x.copy_(start.x)
         problem.u.copy_(start.u)
+        if problem.init is not None:
+            problem.init.copy_(start.init)
     for j, problem in enumerate(problems):
         if streams:
             streams[j].wait_stream(main)
@@ -343,22 +374,41 @@ class _Problem:
     them eagerly."""
 
     def __init__(
-        self, m: int, d: int, u: torch.Tensor, spherical: bool, device: torch.device, sums: str = "sorted"
+        self,
+        m: int,
+        d: int,
+        u: torch.Tensor,
+        spherical: bool,
+        device: torch.device,
+        sums: str = "sorted",
+        warm: bool = False,
     ):
         f32 = {"dtype": torch.float32, "device": device}  # kmeans clusters float32 points
         self.x = torch.empty(m, d, **f32)
         self.u = torch.empty(u.shape, dtype=u.dtype, device=device)
         self.x_sq = torch.empty(m, **f32)
         self.centers = torch.empty(u.shape[0], d, **f32)
+        self.init = torch.empty(u.shape[0], d, **f32) if warm else None
+        """A warm start's centres, copied in by ``_fit_side_by_side``; the seeding step then copies them."""
         self.shift = torch.empty((), **f32)
         self.spherical, self.sums = spherical, sums
         self.graphs: tuple[torch.cuda.CUDAGraph, torch.cuda.CUDAGraph] | None = None
         self.checked = False
         """Whether a replay of ``graphs`` was compared with the eager steps (``KMeansGraphs.fit``)."""
 
+    @staticmethod
+    def of(start: _Start, spherical: bool) -> _Problem:
+        """Buffers for ``start``'s problem (its points, draws and sums, warm or seeded)."""
+        x = start.x
+        warm = start.init is not None
+        return _Problem(x.shape[0], x.shape[1], start.u, spherical, x.device, start.sums, warm)
+
     def _seed(self) -> None:
         self.x_sq.copy_((self.x * self.x).sum(1))
-        self.centers.copy_(_seed_centers(self.x, self.x_sq, self.u))
+        if self.init is not None:
+            self.centers.copy_(self.init)
+        else:
+            self.centers.copy_(_seed_centers(self.x, self.x_sq, self.u))
 
     def _iterate(self) -> None:
         centers = self.centers
@@ -423,7 +473,8 @@ class KMeansGraphs:
 
     @staticmethod
     def _key_of(start: _Start, spherical: bool) -> tuple:
-        return (*start.x.shape, *start.u.shape, start.u.dtype, spherical, start.sums, start.x.device)
+        warm = start.init is not None
+        return (*start.x.shape, *start.u.shape, start.u.dtype, spherical, start.sums, warm, start.x.device)
 
     def ready(self, start: _Start, spherical: bool) -> bool:
         """Whether a fit of this problem would replay checked graphs (with capture off: run the steps of a problem
@@ -433,11 +484,10 @@ class KMeansGraphs:
         return not self.capture or (self._problem.graphs is not None and self._problem.checked)
 
     def _problem_for(self, start: _Start, spherical: bool) -> _Problem:
-        x, u = start.x, start.u
         key = self._key_of(start, spherical)
         if key != self._key:
             self._key, self._seen = key, 0
-            self._problem = _Problem(x.shape[0], x.shape[1], u, spherical, x.device, start.sums)
+            self._problem = _Problem.of(start, spherical)
         self._seen += 1
         problem = self._problem
         if self.capture and self.failed is None and problem.graphs is None and self._seen >= 2:

@@ -40,6 +40,12 @@ TAGS: tuple[Tag, ...] = (
         "randomseeding", {"kmeans_seeding": "random"}, CLUSTERING, "k-means seeded at random, as the authors'"
     ),
     Tag(
+        "warm",
+        {"kmeans_warm_start": True},
+        CLUSTERING,
+        "k-means started from the previous selection's centres",
+    ),
+    Tag(
         "gate", {"isb_min_visited": 16384}, ISB_STRATEGIES, "remedy: the ISB used once V holds 16 384 states"
     ),
     Tag("ramp", {"isb_prob_ramp": 200}, ISB_STRATEGIES, "remedy: p ramped up over the first 200 selections"),

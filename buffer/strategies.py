@@ -44,6 +44,9 @@ class SelectionContext:
     """The k-means' CUDA graphs (None: eager)."""
     centers: torch.Tensor | None = None
     """Set by the clustering strategies: the (K, E) unit-norm centres in the space they clustered."""
+    warm_centers: torch.Tensor | None = None
+    """The previous selection's (K, E) centres to start the k-means from (``BufferConfig.kmeans_warm_start``;
+    None, or centres of another shape: a seeding)."""
     kmeans_iterations: int | None = None
     """Set by the clustering strategies: the Lloyd iterations their k-means ran (``kmeans_iters`` when it did not
     converge first), which bounds what a selection costs."""
@@ -63,6 +66,8 @@ def _cluster_select(
     if x.shape[0] > ctx.kmeans_max_points:
         sub = torch.randperm(x.shape[0], generator=ctx.generator)[: ctx.kmeans_max_points].to(x.device)
         fit_on = x[sub]
+    warm = ctx.warm_centers
+    init = warm if warm is not None and tuple(warm.shape) == (k, fit_on.shape[1]) else None
     res = yield KMeansRequest(
         fit_on,
         k,
@@ -73,6 +78,7 @@ def _cluster_select(
         graphs=ctx.kmeans_graphs,
         seeding=ctx.kmeans_seeding,
         sums=ctx.kmeans_sums,
+        init=init,
     )
     ctx.centers, ctx.kmeans_iterations = res.centers, res.iterations
     per = max(1, n // k)

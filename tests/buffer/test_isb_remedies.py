@@ -1,6 +1,6 @@
 """The ISB's remedies (a V-size gate, a ramped p) and the figures that measure its mechanism: what restarted
 episodes earn and how often they fall against nominal ones, and how far V's states and the picks lie from the
-nominal start."""
+nominal start; and the clustering's warm start across selections."""
 
 from types import SimpleNamespace
 
@@ -36,8 +36,8 @@ class _PlaneEnv:
         return torch.stack([torch.arange(4.0), torch.zeros(4), torch.zeros(4)], dim=1)
 
 
-def _storage(T, N, value=1.0):
-    states = torch.full((T, N, 3), value)
+def _storage(T, N, value=1.0, states=None):
+    states = torch.full((T, N, 3), value) if states is None else states
     z = torch.zeros(T, N, dtype=torch.bool)
     return SimpleNamespace(
         states=states,
@@ -49,9 +49,10 @@ def _storage(T, N, value=1.0):
     )
 
 
-def _rollout(isb, T, value=1.0, outcome=None):
+def _rollout(isb, T, value=1.0, outcome=None, states=None):
     """T steps of the ISB's hooks. ``outcome`` None: no episode ends; else (num_envs,) outcome codes every env's
-    episode ends with at the last step (the extras report them)."""
+    episode ends with at the last step (the extras report them). ``states`` (T, num_envs, 3): the rollout's
+    states (default: all ``value``)."""
     env, n = isb.env, isb.env.num_envs
     dones = torch.zeros(T, n, dtype=torch.bool)
     if outcome is not None:
@@ -65,7 +66,7 @@ def _rollout(isb, T, value=1.0, outcome=None):
                 "episode": {"outcome": outcome, "steps": None},
             }
         isb.after_env_step(env, dones[t], extras)
-    storage = _storage(T, n, value)
+    storage = _storage(T, n, value, states)
     storage.dones = dones
     isb.after_rollout(storage, torch.zeros(T, n, dtype=torch.bool))
 
@@ -195,3 +196,39 @@ def test_without_remedies_p_is_the_papers_from_the_first_selection():
 def test_bad_remedy_settings_are_one_line_errors(change, message):
     with pytest.raises(ValueError, match=message):
         validate_buffer(BufferConfig(buffer="random", **change))
+
+
+def test_a_warm_started_isb_clusters_from_its_last_centres_and_a_checkpoint_keeps_them():
+    """``kmeans_warm_start``: each selection's k-means starts from the previous one's centres (the obs strategy,
+    K = 4, on 40 random states a rollout), and a buffer loaded from the checkpoint picks what the original picks."""
+    cfg = BufferConfig(buffer="obs", isb_size=8, num_clusters=4, kmeans_warm_start=True, kmeans_graph=False)
+    isb = InitialStateBuffer(cfg, _PlaneEnv(), gamma=0.99, lam=0.95)
+    g = torch.Generator().manual_seed(0)
+    seen = []
+    from buffer import strategies
+
+    real = strategies._cluster_select
+
+    def spy(x, n, ctx):
+        seen.append(None if ctx.warm_centers is None else ctx.warm_centers.clone())
+        return (yield from real(x, n, ctx))
+
+    strategies._cluster_select = spy
+    try:
+        for _ in range(3):
+            _rollout(isb, 10, states=torch.rand(10, 4, 3, generator=g))
+            if len(seen) >= 2:
+                assert seen[-2] is None or seen[-1] is not None
+        first_centres = isb.centers.clone()
+        fresh = InitialStateBuffer(cfg, _PlaneEnv(), gamma=0.99, lam=0.95)
+        fresh.load_state_dict(isb.state_dict())
+        torch.testing.assert_close(fresh.centers, first_centres, rtol=0, atol=0)
+        states = torch.rand(10, 4, 3, generator=g)
+        _rollout(isb, 10, states=states)
+        torch.testing.assert_close(seen[-1], first_centres, rtol=0, atol=0)  # started from the last centres
+        _rollout(fresh, 10, states=states)
+    finally:
+        strategies._cluster_select = real
+    torch.testing.assert_close(fresh.isb, isb.isb, rtol=0, atol=0)
+    torch.testing.assert_close(fresh.centers, isb.centers, rtol=0, atol=0)
+    assert seen[0] is None  # the first selection seeds: no centres yet
