@@ -292,7 +292,12 @@ def main(argv: list[str] | None = None) -> None:
         )
     device = resolve_device(cfg.device)
     name = torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu"
-    rows = [bench_size(n, cfg, device) for n in cfg.sizes]
+    rows = []
+    for n in cfg.sizes:  # each size's row written as it comes: a run cut short keeps the sizes it finished
+        rows.append(bench_size(n, cfg, device))
+        if cfg.out is not None:
+            cfg.out.parent.mkdir(parents=True, exist_ok=True)
+            write_json(cfg.out, {"device": device, "name": name, "results": rows})
     print(f"device {device} ({name}); env-steps/s")
     keys = ["physics", "env_step", "rollout", "iteration", "env_step_over_physics", "iteration_over_physics"]
     print(f"{'envs':>6} " + " ".join(f"{k:>22}" for k in keys))
@@ -315,9 +320,6 @@ def main(argv: list[str] | None = None) -> None:
                 f"{r['num_envs']:>6} "
                 + ", ".join(f"{k} {v:,.6g}" if isinstance(v, float) else f"{k} {v}" for k, v in extra.items())
             )
-    if cfg.out is not None:
-        cfg.out.parent.mkdir(parents=True, exist_ok=True)
-        write_json(cfg.out, {"device": device, "name": name, "results": rows})
 
 
 if __name__ == "__main__":

@@ -41,6 +41,23 @@ def test_bench_quadruped_writes_json(tmp_path):
     assert (tmp_path / "prof" / "trace_4.json.gz").stat().st_size > 0
 
 
+def test_a_bench_cut_short_keeps_the_sizes_it_finished(tmp_path, monkeypatch):
+    """Each size's row reaches --out as it is measured: a process stopped during the second size (a device
+    call's time limit) leaves the first in the JSON."""
+    import apps.bench.quadruped as bench
+
+    def first_only(n, cfg, device):
+        if n != 4:
+            raise TimeoutError("the call's limit")
+        return {"num_envs": n, "physics": 123.0}
+
+    monkeypatch.setattr(bench, "bench_size", first_only)
+    out = tmp_path / "bench.json"
+    with pytest.raises(TimeoutError):
+        bench.main(["--device", "cpu", "--sizes", "4", "8", "--out", str(out)])
+    assert json.loads(out.read_text())["results"] == [{"num_envs": 4, "physics": 123.0}]
+
+
 def test_an_unknown_contact_variant_is_one_line_before_any_env_is_built():
     from apps.bench.quadruped import main
 
