@@ -162,6 +162,16 @@ def _order(method: str) -> tuple[int, str]:
     return (METHOD_ORDER.index(base) if base in METHOD_ORDER else len(METHOD_ORDER), method)
 
 
+def _seed_stats(values: np.ndarray) -> dict:
+    """{mean, std (ddof 0), n} of the finite values, one per seed."""
+    v = values[np.isfinite(values)]
+    return {
+        "mean": float(v.mean()) if v.size else float("nan"),
+        "std": float(v.std()) if v.size else float("nan"),
+        "n": int(v.size),
+    }
+
+
 def summarise(runs: list[Run]) -> dict:
     """task -> method -> metric -> {mean, std, n, iteration}: the last evaluated value of each seed."""
     out: dict = defaultdict(lambda: defaultdict(dict))
@@ -174,14 +184,9 @@ def summarise(runs: list[Run]) -> dict:
             finals = [r.curves[key] for r in group if key in r.curves]
             if not finals and key in group_keys:  # a group of evaluation envs these runs do not have
                 continue
+            last = int(min(it[-1] for it, _ in finals)) if finals else 0
             vals = np.array([v[-1] for _, v in finals])
-            vals = vals[np.isfinite(vals)]
-            out[task][method][key] = {
-                "mean": float(vals.mean()) if vals.size else float("nan"),
-                "std": float(vals.std()) if vals.size else float("nan"),
-                "n": int(vals.size),
-                "iteration": int(min(it[-1] for it, _ in finals)) if finals else 0,
-            }
+            out[task][method][key] = _seed_stats(vals) | {"iteration": last}
         if INFOS[task].seed_share is not None:
             key = INFOS[task].seed_share[0]
             finals = np.array([r.curves[key][1][-1] for r in group if key in r.curves])
@@ -204,6 +209,14 @@ PROGRESS_COLUMNS = 8
 """At most this many evaluated iterations in ``progress``'s table (evenly spread, the last one always)."""
 
 
+def _task_curves(runs: list[Run], task: str, key: str) -> tuple[list, list]:
+    """The (method, curve) of every run of ``task`` that logged ``key``, and the iterations all of them logged
+    (sorted; empty when none or no common one)."""
+    curves = [(r.method, r.curves[key]) for r in runs if r.task == task and key in r.curves]
+    common = sorted(set.intersection(*(set(it.tolist()) for _, (it, _) in curves))) if curves else []
+    return curves, common
+
+
 def progress(runs: list[Run], metric: str | None = None) -> dict:
     """task -> {"metric", "iterations", "methods": method -> [{mean, std, n}, ...]}: the headline metric (the
     task's first report metric; or ``metric``) over training, mean ± std over the seeds at the iterations every
@@ -212,10 +225,7 @@ def progress(runs: list[Run], metric: str | None = None) -> dict:
     out = {}
     for task in sorted({r.task for r in runs}):
         key = metric or INFOS[task].report_metrics[0][0]
-        curves = [(r.method, r.curves[key]) for r in runs if r.task == task and key in r.curves]
-        if not curves:
-            continue
-        common = sorted(set.intersection(*(set(it.tolist()) for _, (it, _) in curves)))
+        curves, common = _task_curves(runs, task, key)
         if not common:
             continue
         picks = np.unique(
@@ -246,8 +256,7 @@ def areas(runs: list[Run], metric: str | None = None) -> dict:
     out = {}
     for task in sorted({r.task for r in runs}):
         key = metric or INFOS[task].report_metrics[0][0]
-        curves = [(r.method, r.curves[key]) for r in runs if r.task == task and key in r.curves]
-        common = sorted(set.intersection(*(set(it.tolist()) for _, (it, _) in curves))) if curves else []
+        curves, common = _task_curves(runs, task, key)
         if not common:
             continue
         methods: dict = {}
@@ -268,16 +277,6 @@ def areas(runs: list[Run], metric: str | None = None) -> dict:
         iterations = {"first": int(common[0]), "last": int(common[-1]), "count": len(common)}
         out[task] = {"metric": key, "iterations": iterations, "methods": methods, "against_none": against}
     return out
-
-
-def _seed_stats(values: np.ndarray) -> dict:
-    """{mean, std (ddof 0, as ``summarise``), n} of the finite values, one per seed."""
-    v = values[np.isfinite(values)]
-    return {
-        "mean": float(v.mean()) if v.size else float("nan"),
-        "std": float(v.std()) if v.size else float("nan"),
-        "n": int(v.size),
-    }
 
 
 CONFIDENCE = 0.95
