@@ -445,9 +445,8 @@ class QuadrupedEnv(WarpVecEnv):
         self._sensor_env = wp.array((idx // len(local)).astype(np.int32))
         self._sensor_slot = wp.array((idx % len(local)).astype(np.int32))
         self.pipeline, contact_max = None, self.solver.get_max_contact_count()
-        if (
-            cfg.foot_contacts == "analytic"
-        ):  # the pipeline for every shape but the feet (filtered in _build_model)
+        if cfg.foot_contacts == "analytic":
+            # the pipeline for every shape but the feet (their pairs filtered in _build_model)
             self.pipeline = newton.CollisionPipeline(model, rigid_contact_max=contact_max, deterministic=True)
             self.contacts = self.pipeline.contacts()
         else:
